@@ -1,0 +1,62 @@
+"""The ``vservo`` command line: one console command, one subcommand per program.
+
+Each subcommand lives in the package it belongs to and is imported only when it
+runs, so that ``vservo --version`` or ``vservo status`` stay fast and a broken
+optional piece cannot break the others.  A subcommand module exposes
+``add_arguments(parser)`` and ``run(args) -> int`` (the exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from hal import __version__
+
+#: name -> (module implementing add_arguments/run, one-line help).  A subcommand
+#: is listed here only once its module exists and works end to end.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "doctor": ("hal.doctor", "check this machine: Python, dependencies, offscreen rendering, Zenoh on loopback"),
+    "bench": ("hal.benchmark", "run the benchmarks (all, or one group) and print or write a JSON report"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vservo",
+        description="Visual servoing of a six-axis arm with a stack of tasks, over Zenoh.",
+    )
+    parser.add_argument("--version", action="version", version=f"vservo {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        # add_arguments is imported lazily: only the chosen subcommand's module
+        # is needed to parse its options.
+        p.set_defaults(_needs_arguments=True)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    # First pass: find the subcommand without parsing its own options.
+    known, _ = parser.parse_known_args(argv)
+    if known.command is None:
+        parser.print_help()
+        return 2
+    module_name, help_text = SUBCOMMANDS[known.command]
+    module = importlib.import_module(module_name)
+    sub_parser = argparse.ArgumentParser(prog=f"vservo {known.command}", description=help_text)
+    module.add_arguments(sub_parser)
+    args = sub_parser.parse_args(argv[argv.index(known.command) + 1 :])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

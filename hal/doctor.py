@@ -1,0 +1,201 @@
+"""``vservo doctor``: check that this machine can run vservo, piece by piece.
+
+Each check prints ``ok`` with what it found, or ``FAIL`` with what is wrong and
+how to fix it.  The exit code is 0 when every required check passes; offscreen
+rendering is optional (the analytic camera works without GL), so its failure is
+a warning that says which camera mode the programs will use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+MIN_PYTHON = (3, 11)
+
+#: (distribution name, import name) of every runtime dependency
+DEPENDENCIES: tuple[tuple[str, str], ...] = (
+    ("eclipse-zenoh", "zenoh"),
+    ("numpy", "numpy"),
+    ("pin", "pinocchio"),
+    ("python-can", "can"),
+    ("opencv-python-headless", "cv2"),
+    ("mujoco", "mujoco"),
+    ("ruckig", "ruckig"),
+    ("canopen", "canopen"),
+    ("matplotlib", "matplotlib"),
+)
+
+GL_PACKAGES = "libegl1 libgl1-mesa-dri libegl-mesa0"
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """Outcome of one check: ``ok``, what was found (``detail``), how to fix it (``fix``)."""
+
+    name: str
+    ok: bool
+    detail: str
+    fix: str = ""
+    required: bool = True
+
+
+def check_python() -> CheckResult:
+    found = ".".join(map(str, sys.version_info[:3]))
+    ok = sys.version_info[:2] >= MIN_PYTHON
+    return CheckResult(
+        "python",
+        ok,
+        f"Python {found}",
+        "" if ok else f"install Python >= {'.'.join(map(str, MIN_PYTHON))}",
+    )
+
+
+def check_dependency(distribution: str, import_name: str) -> CheckResult:
+    try:
+        module = importlib.import_module(import_name)
+    except Exception as exc:  # ImportError, or a broken native extension
+        return CheckResult(
+            distribution,
+            False,
+            f"cannot import {import_name!r}: {type(exc).__name__}: {exc}",
+            f"python3 -m pip install '{distribution}'  (or reinstall vservo: pip install -e .)",
+        )
+    version = getattr(module, "__version__", None)
+    if version is None:
+        from importlib.metadata import PackageNotFoundError, version as dist_version
+
+        try:
+            version = dist_version(distribution)
+        except PackageNotFoundError:
+            version = "unknown version"
+    return CheckResult(distribution, True, f"{import_name} {version}")
+
+
+_RENDER_PROBE = """
+import mujoco
+xml = ('<mujoco><worldbody><light pos="0 0 2"/><geom type="sphere" size=".1"/>'
+       '<camera name="c" pos="0 0 1"/></worldbody></mujoco>')
+m = mujoco.MjModel.from_xml_string(xml)
+d = mujoco.MjData(m)
+mujoco.mj_forward(m, d)
+r = mujoco.Renderer(m, 48, 64)
+r.update_scene(d, "c")
+img = r.render()
+assert img.shape == (48, 64, 3) and img.max() > 0, "blank image"
+print("rendered", img.shape)
+"""
+
+
+def check_offscreen_rendering(timeout_s: float = 60.0) -> CheckResult:
+    """Render one small frame in a child process (MUJOCO_GL is read at import time)."""
+    backend = os.environ.get("MUJOCO_GL", "egl")
+    env = dict(os.environ, MUJOCO_GL=backend)
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", _RENDER_PROBE],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
+    except subprocess.TimeoutExpired:
+        proc = None
+    if proc is not None and proc.returncode == 0:
+        return CheckResult(
+            "offscreen rendering",
+            True,
+            f"MUJOCO_GL={backend}: MuJoCo renders offscreen; the simulated camera can be 'rendered'",
+            required=False,
+        )
+    reason = "timed out" if proc is None else (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    return CheckResult(
+        "offscreen rendering",
+        False,
+        f"MUJOCO_GL={backend}: cannot render ({reason}); the simulated camera falls back to 'analytic'",
+        f"sudo apt-get install -y {GL_PACKAGES}   (software Mesa; then MUJOCO_GL=egl)",
+        required=False,
+    )
+
+
+def check_zenoh_loopback(timeout_s: float = 5.0) -> CheckResult:
+    """Open a peer session on loopback, multicast scouting off, and receive our own put."""
+    try:
+        import zenoh
+
+        from hal.zenoh_config import make_config
+
+        conf = make_config()
+        received: list[bytes] = []
+        t0 = time.perf_counter()
+        with zenoh.open(conf) as session:
+            key = f"vservo/doctor/{os.getpid()}"
+            sub = session.declare_subscriber(key, lambda sample: received.append(bytes(sample.payload.to_bytes())))
+            session.put(key, b"ping")
+            deadline = time.monotonic() + timeout_s
+            while not received and time.monotonic() < deadline:
+                time.sleep(0.005)
+            sub.undeclare()
+        elapsed_ms = (time.perf_counter() - t0) * 1e3
+    except Exception as exc:
+        return CheckResult(
+            "zenoh on loopback",
+            False,
+            f"{type(exc).__name__}: {exc}",
+            "check that eclipse-zenoh is installed and that TCP on 127.0.0.1 is allowed",
+        )
+    if received != [b"ping"]:
+        return CheckResult(
+            "zenoh on loopback",
+            False,
+            f"session opened but the message did not come back within {timeout_s} s",
+            "check firewall rules for TCP on 127.0.0.1",
+        )
+    return CheckResult(
+        "zenoh on loopback",
+        True,
+        f"peer session on tcp/127.0.0.1, multicast scouting off, put/subscribe round trip ({elapsed_ms:.0f} ms)",
+    )
+
+
+def run_checks(render: bool = True) -> list[CheckResult]:
+    # ``import mujoco`` loads the GL backend named by MUJOCO_GL and fails when it
+    # cannot: the dependency check imports it without one (this process never
+    # renders), and the rendering check tries the user's choice in a child.
+    gl_backend = os.environ.pop("MUJOCO_GL", None)
+    results = [check_python()]
+    results += [check_dependency(dist, mod) for dist, mod in DEPENDENCIES]
+    if gl_backend is not None:
+        os.environ["MUJOCO_GL"] = gl_backend
+    if render:
+        results.append(check_offscreen_rendering())
+    if all(r.ok for r in results if r.name == "eclipse-zenoh"):
+        results.append(check_zenoh_loopback())
+    return results
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--no-render", action="store_true", help="skip the offscreen rendering check")
+
+
+def run(args: argparse.Namespace) -> int:
+    results = run_checks(render=not args.no_render)
+    failed = [r for r in results if r.required and not r.ok]
+    if args.json:
+        print(json.dumps({"ok": not failed, "checks": [asdict(r) for r in results]}, indent=2))
+    else:
+        width = max(len(r.name) for r in results)
+        for r in results:
+            status = "ok  " if r.ok else ("FAIL" if r.required else "warn")
+            print(f"{status}  {r.name:<{width}}  {r.detail}")
+            if not r.ok and r.fix:
+                print(f"{'':6}{'':<{width}}  fix: {r.fix}")
+        print("all required checks passed" if not failed else f"{len(failed)} required check(s) failed")
+    return 0 if not failed else 1
