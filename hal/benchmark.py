@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 #: group name -> "module:function".  A group is listed once it exists.
-GROUPS: dict[str, str] = {}
+GROUPS: dict[str, str] = {
+    "sim": "sim.bench:run",
+}
 
 
 def timing_summary(samples_s: Sequence[float] | np.ndarray) -> dict[str, float]:

@@ -20,6 +20,12 @@ from hal import __version__
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("hal.doctor", "check this machine: Python, dependencies, offscreen rendering, Zenoh on loopback"),
     "bench": ("hal.benchmark", "run the benchmarks (all, or one group) and print or write a JSON report"),
+    "hal": ("hal.hal_node", "the program that owns the arm (sim or CAN backend): joint state, commands, watchdogs"),
+    "status": ("hal.status", "list the live vservo programs (Zenoh liveliness), their rates and last errors"),
+    "certs": ("hal.certs", "generate a CA and per-program certificates for TLS and access control"),
+    "camera": ("hal.camera_node", "a camera (OpenCV VideoCapture) or a folder of images -> image messages over Zenoh"),
+    "vision": ("vision.node", "camera images (or simulated dot pixels) -> visual feature sets, over Zenoh"),
+    "controller": ("controller.node", "feature sets + joint state -> smoothed joint velocity commands (stack controller)"),
 }
 
 

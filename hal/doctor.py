@@ -164,6 +164,35 @@ def check_zenoh_loopback(timeout_s: float = 5.0) -> CheckResult:
     )
 
 
+_SIM_CAMERA_PROBE = """
+from hal.robot import available_robots
+from sim.camera import camera_mode_report
+mode, reason = camera_mode_report("rendered")
+print(mode, "|", reason, "|", ",".join(available_robots()))
+"""
+
+
+def check_sim_camera(timeout_s: float = 60.0) -> CheckResult:
+    """Which mode a simulated camera asked to render will use (sim.camera), in a child
+    process with this environment; also lists the robot models found."""
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", _SIM_CAMERA_PROBE], capture_output=True, text=True, timeout=timeout_s
+        )
+    except subprocess.TimeoutExpired:
+        return CheckResult("sim camera", False, "probe timed out", required=False)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        return CheckResult("sim camera", False, f"cannot load the simulator: {last}", "pip install -e .")
+    mode, reason, robots = (part.strip() for part in proc.stdout.strip().splitlines()[-1].split("|"))
+    return CheckResult(
+        "sim camera",
+        True,
+        f"camera mode {mode!r} ({reason}); robot models: {robots or 'none'}",
+        required=True,
+    )
+
+
 def run_checks(render: bool = True) -> list[CheckResult]:
     # ``import mujoco`` loads the GL backend named by MUJOCO_GL and fails when it
     # cannot: the dependency check imports it without one (this process never
@@ -175,6 +204,7 @@ def run_checks(render: bool = True) -> list[CheckResult]:
         os.environ["MUJOCO_GL"] = gl_backend
     if render:
         results.append(check_offscreen_rendering())
+        results.append(check_sim_camera())
     if all(r.ok for r in results if r.name == "eclipse-zenoh"):
         results.append(check_zenoh_loopback())
     return results

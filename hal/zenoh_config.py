@@ -54,3 +54,69 @@ def make_config(
     elif config_file is None and mode == "peer":
         conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_ANY_PORT]))
     return conf
+
+
+# --------------------------------------------------------------------------------------
+# Command-line options shared by every program, and TLS / access control.
+
+import argparse  # noqa: E402  (kept next to the code that uses it)
+
+#: Default listening endpoint with TLS: an ephemeral port on loopback.
+TLS_LOOPBACK_ANY_PORT = "tls/127.0.0.1:0"
+
+
+class ZenohConfigError(ValueError):
+    """An inconsistent set of Zenoh options (``reason`` says which and why)."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_robot: str = "arm") -> None:
+    """Add ``--robot --mode --connect --listen --config --tls --identity --no-acl`` to ``parser``."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--robot", default=default_robot, help=f"robot name: every key lives under vservo/<robot>/ (default {default_robot})")
+    g.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer; client = through a zenohd router)")
+    g.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default tcp/127.0.0.1:0)")
+    g.add_argument("--config", "-c", type=Path, default=None, metavar="FILE", help="Zenoh JSON5 configuration file (options above override it)")
+    g.add_argument("--tls", type=Path, default=None, metavar="DIR", help="run over mutually authenticated TLS with the certificates of DIR (made by `vservo certs`); enables access control")
+    g.add_argument("--identity", default=None, help="certificate name to use with --tls (default: the program's name)")
+    g.add_argument("--no-acl", action="store_true", help="with --tls: authenticate but do not apply the access-control rules")
+
+
+def config_from_args(args: argparse.Namespace, program: str) -> zenoh.Config:
+    """The :class:`zenoh.Config` of ``program`` from the options of :func:`add_zenoh_arguments`."""
+    tls_dir = getattr(args, "tls", None)
+    mode = args.mode or "peer"
+    listen = list(args.listen)
+    connect = list(args.connect)
+    if tls_dir is not None:
+        from hal.access import tls_settings
+
+        identity = args.identity or program
+        for endpoint in listen + connect:
+            if not endpoint.startswith("tls/"):
+                raise ZenohConfigError(f"with --tls every endpoint must be tls/...: got {endpoint!r}")
+        if not listen and args.config is None and mode == "peer":
+            listen = [TLS_LOOPBACK_ANY_PORT]
+        conf = make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)
+        for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl).items():
+            conf.insert_json5(key, json.dumps(value))
+        return conf
+    return make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)
+
+
+def loopback_args(robot: str = "arm", *, listen: Sequence[str] = (), connect: Sequence[str] = (), tls: Path | None = None, identity: str | None = None) -> list[str]:
+    """Command-line options (a list for subprocess) for a program on loopback."""
+    out = ["--robot", robot]
+    for e in listen:
+        out += ["--listen", e]
+    for e in connect:
+        out += ["--connect", e]
+    if tls is not None:
+        out += ["--tls", str(tls)]
+    if identity is not None:
+        out += ["--identity", identity]
+    return out

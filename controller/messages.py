@@ -1,0 +1,135 @@
+"""Messages published by the controller program: joint velocity commands, re-arm requests
+and the controller's status (stack content, task errors, events, removal criteria).
+
+Frozen dataclasses with a schema name and version, ``seq`` and ``stamp`` (publisher's
+wall clock [s]); they round-trip through :mod:`hal.codec`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from hal.codec import Field, Message, register
+
+#: Modes of the controller program (see :class:`controller.node.ControllerLogic`).
+CONTROLLER_MODES = ("waiting", "running", "stopping", "stopped", "converged")
+
+
+@register
+@dataclass(frozen=True)
+class JointVelocityCommand(Message):
+    """Joint velocities to apply now, ``velocities`` (n,) [rad/s or m/s].
+
+    ``controller_id`` identifies the controller session (the HAL follows only the one
+    that armed it); ``source_stamp`` is the ``stamp`` of the image the command was computed
+    from (0 when none), for end-to-end latency measurement.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.controller.JointVelocityCommand"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("controller_id", "str"),
+        Field("velocities", "f64[]", (None,)),
+        Field("source_stamp", "f64"),
+    )
+
+    seq: int
+    stamp: float
+    controller_id: str
+    velocities: np.ndarray
+    source_stamp: float = 0.0
+
+    def validate(self) -> None:
+        if not self.controller_id:
+            raise ValueError("controller_id is empty")
+
+
+@register
+@dataclass(frozen=True)
+class ArmRequest(Message):
+    """A controller's explicit request that the HAL follow its commands from now on.
+
+    The HAL grants it only while that controller's liveliness token is present.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.controller.ArmRequest"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("controller_id", "str"),
+    )
+
+    seq: int
+    stamp: float
+    controller_id: str
+
+    def validate(self) -> None:
+        if not self.controller_id:
+            raise ValueError("controller_id is empty")
+
+
+@register
+@dataclass(frozen=True)
+class ControllerStatus(Message):
+    """What the controller is doing.
+
+    ``mode`` one of :data:`CONTROLLER_MODES`; ``stack`` the task names, highest priority
+    first; ``task_errors`` the norm of each stacked task's error (same order);
+    ``feature_error`` the norm of the full visual feature error ‖s − s*‖;
+    ``criteria_c1`` / ``criteria_c2`` the removal criteria of each stacked task (eq. 21-23,
+    NaN-free: 0 when not computed); ``event_count`` the number of stack events so far and
+    ``events_json`` a JSON list of the latest ones (dicts with ``index``, ``t``, ``kind``,
+    ``task``, ``reason``); ``reason`` explains ``stopping`` / ``waiting``.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.controller.ControllerStatus"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("controller_id", "str"),
+        Field("mode", "str"),
+        Field("reason", "str"),
+        Field("stack", "str[]"),
+        Field("task_errors", "f64[]", ("k",)),
+        Field("criteria_c1", "f64[]", ("k",)),
+        Field("criteria_c2", "f64[]", ("k",)),
+        Field("feature_error", "f64"),
+        Field("command_norm", "f64"),
+        Field("event_count", "u64"),
+        Field("events_json", "json"),
+    )
+
+    seq: int
+    stamp: float
+    controller_id: str
+    mode: str
+    reason: str
+    stack: tuple[str, ...]
+    task_errors: np.ndarray
+    criteria_c1: np.ndarray
+    criteria_c2: np.ndarray
+    feature_error: float
+    command_norm: float
+    event_count: int
+    events_json: str = "[]"
+
+    def validate(self) -> None:
+        if self.mode not in CONTROLLER_MODES:
+            raise ValueError(f"mode {self.mode!r} is not one of {CONTROLLER_MODES}")
+        if len(self.stack) != self.task_errors.shape[0]:
+            raise ValueError(f"{len(self.stack)} stacked tasks but {self.task_errors.shape[0]} task errors")
+        events = json.loads(self.events_json)
+        if not isinstance(events, list) or not all(isinstance(e, dict) for e in events):
+            raise ValueError("events_json must be a JSON list of objects")
+
+    @property
+    def events(self) -> list[dict]:
+        return json.loads(self.events_json)

@@ -1,0 +1,203 @@
+"""Jerk-limited joint velocities at the control rate (Ruckig, velocity interface).
+
+:class:`VelocitySmoother` turns the control law's joint velocity into the velocity to
+send, cycle after cycle: Ruckig's velocity control interface plans, per joint, a
+jerk-limited transition to the target velocity within the velocity, acceleration
+and jerk limits, and the smoother advances it by one control period
+(``OutputParameter.pass_to_input``, as in ruckig's ``examples/05_velocity.py``).
+
+Before that, a target velocity that would carry a joint across its position limit
+within its braking distance is cut (:meth:`VelocitySmoother.braking_speed_limits`):
+moving towards a limit at distance d, with acceleration a and jerk j limits, the
+joint may go at most as fast as the speed from which it can still stop in d::
+
+    d(v) = v²/(2a) + v a/(2j)      (v >= a²/j: trapezoidal deceleration)
+    d(v) = v sqrt(v/j)             (v <  a²/j: triangular deceleration)
+
+with d reduced by the distance covered during one period and by a safety margin.
+
+Example::
+
+    limits = JointLimits.from_robot(robot)        # q_min, q_max, v_max, a_max, j_max
+    smoother = VelocitySmoother(limits, period=0.01)
+    qdot_sent = smoother.step(qdot_law, q)         # (n,), every cycle
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import ruckig
+
+from controller.exceptions import ConfigError, ShapeError
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits (all (n,)): positions ``q_min``/``q_max`` [rad or m], velocity
+    ``v_max`` [rad/s or m/s], acceleration ``a_max`` [/s²], jerk ``j_max`` [/s³]."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    v_max: np.ndarray
+    a_max: np.ndarray
+    j_max: np.ndarray
+
+    def __post_init__(self) -> None:
+        names = ("q_min", "q_max", "v_max", "a_max", "j_max")
+        arrays = {k: np.asarray(getattr(self, k), dtype=float).reshape(-1) for k in names}
+        n = arrays["q_min"].shape[0]
+        for k, a in arrays.items():
+            if a.shape != (n,):
+                raise ShapeError(k, f"({n},)", a.shape, "all limits have one value per joint")
+            if not np.all(np.isfinite(a)):
+                raise ConfigError(k, a.tolist(), "limits must be finite")
+            object.__setattr__(self, k, a)
+        bad = np.flatnonzero(~(arrays["q_max"] > arrays["q_min"]))
+        if bad.size:
+            raise ConfigError("q_max", arrays["q_max"].tolist(), f"must exceed q_min at joints {bad.tolist()}")
+        for k in ("v_max", "a_max", "j_max"):
+            bad = np.flatnonzero(~(arrays[k] > 0.0))
+            if bad.size:
+                raise ConfigError(k, arrays[k].tolist(), f"must be positive at joints {bad.tolist()}")
+
+    @property
+    def n(self) -> int:
+        return self.q_min.shape[0]
+
+    @classmethod
+    def from_robot(cls, robot) -> "JointLimits":
+        """From an object with q_min, q_max, v_max, a_max, j_max (e.g. hal.robot.RobotModel)."""
+        return cls(robot.q_min, robot.q_max, robot.v_max, robot.a_max, robot.j_max)
+
+
+_SYNC = {
+    "time": ruckig.Synchronization.Time,
+    "phase": ruckig.Synchronization.Phase,
+    "none": ruckig.Synchronization.No,
+}
+
+
+def braking_distance(speed: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) -> np.ndarray:
+    """Distance [rad or m] to stop from ``speed`` >= 0 at zero acceleration (module doc)."""
+    v = np.asarray(speed, dtype=float)
+    knee = a_max * a_max / j_max
+    trapezoid = v * v / (2.0 * a_max) + v * a_max / (2.0 * j_max)
+    triangle = v * np.sqrt(np.maximum(v, 0.0) / j_max)
+    return np.where(v >= knee, trapezoid, triangle)
+
+
+def stoppable_speed(distance: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) -> np.ndarray:
+    """Largest speed >= 0 from which a joint stops within ``distance`` (inverse of braking_distance)."""
+    d = np.maximum(np.asarray(distance, dtype=float), 0.0)
+    knee_distance = a_max**3 / (j_max * j_max)
+    b = a_max * a_max / j_max
+    trapezoid = 0.5 * (-b + np.sqrt(b * b + 8.0 * a_max * d))
+    triangle = np.cbrt(d * d * j_max)
+    return np.where(d >= knee_distance, trapezoid, triangle)
+
+
+class VelocitySmoother:
+    """Jerk-limited velocity command at a fixed period (module doc).
+
+    ``limits``: :class:`JointLimits`; ``period`` [s] the control period; ``margin``
+    [rad or m] kept between a joint and its limit when cutting; ``synchronization``
+    "time" (Ruckig's default: all joints reach their target velocity together),
+    "phase" or "none".
+
+    After each :meth:`step`, ``velocity`` and ``acceleration`` (n,) are the state sent,
+    ``cut`` (n,) bool marks joints whose target was cut by the braking rule, ``result``
+    is the last ``ruckig.Result`` and ``fallbacks`` counts the cycles where Ruckig
+    failed and a plain acceleration clamp was used instead.
+    """
+
+    def __init__(self, limits: JointLimits, period: float, *, margin: float = 0.0, synchronization: str = "time") -> None:
+        if not (period > 0.0 and math.isfinite(period)):
+            raise ConfigError("period", period, "the control period must be positive [s]")
+        if synchronization not in _SYNC:
+            raise ConfigError("synchronization", synchronization, f"one of {sorted(_SYNC)}")
+        if margin < 0.0:
+            raise ConfigError("margin", margin, "must be >= 0")
+        self.limits = limits
+        self.period = float(period)
+        self.margin = float(margin)
+        n = limits.n
+        self._ruckig = ruckig.Ruckig(n, self.period)
+        self._input = ruckig.InputParameter(n)
+        self._output = ruckig.OutputParameter(n)
+        inp = self._input
+        inp.control_interface = ruckig.ControlInterface.Velocity
+        inp.synchronization = _SYNC[synchronization]
+        inp.max_velocity = limits.v_max.tolist()
+        inp.max_acceleration = limits.a_max.tolist()
+        inp.max_jerk = limits.j_max.tolist()
+        inp.target_acceleration = [0.0] * n
+        self.cut = np.zeros(n, dtype=bool)
+        # Joints farther than this from both limits can never need a cut this cycle.
+        reach = braking_distance(limits.v_max, limits.a_max, limits.j_max) + limits.v_max * self.period + self.margin
+        self._centre = 0.5 * (limits.q_min + limits.q_max)
+        self._free_half_width = 0.5 * (limits.q_max - limits.q_min) - reach
+        self.result = ruckig.Result.Finished
+        self.fallbacks = 0
+        self.reset()
+
+    @property
+    def n(self) -> int:
+        return self.limits.n
+
+    def reset(self, velocity: np.ndarray | None = None, acceleration: np.ndarray | None = None) -> None:
+        """Restart from this state (default at rest); velocity is clipped to ±v_max."""
+        n = self.n
+        v = np.zeros(n) if velocity is None else np.clip(np.asarray(velocity, dtype=float).reshape(n), -self.limits.v_max, self.limits.v_max)
+        a = np.zeros(n) if acceleration is None else np.clip(np.asarray(acceleration, dtype=float).reshape(n), -self.limits.a_max, self.limits.a_max)
+        self.velocity = v
+        self.acceleration = a
+        self._input.current_position = [0.0] * n
+        self._input.current_velocity = v.tolist()
+        self._input.current_acceleration = a.tolist()
+        self._ruckig.reset()
+
+    def braking_speed_limits(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(v_low <= 0, v_high >= 0) (n,): the velocity range that lets each joint stop
+        before its limits from position ``q`` (module doc)."""
+        lim = self.limits
+        slack = np.abs(self.velocity) * self.period + self.margin
+        up = stoppable_speed(lim.q_max - q - slack, lim.a_max, lim.j_max)
+        down = stoppable_speed(q - lim.q_min - slack, lim.a_max, lim.j_max)
+        return -down, up
+
+    def step(self, target_velocity: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+        """Advance one period towards ``target_velocity`` (n,); returns the velocity to send.
+
+        ``q`` (n,) [rad or m]: when given, the target is first cut so that no joint
+        crosses its limit within its braking distance.
+        """
+        lim = self.limits
+        target = np.clip(target_velocity, -lim.v_max, lim.v_max)
+        if q is not None and (np.abs(q - self._centre) >= self._free_half_width).any():
+            low, high = self.braking_speed_limits(q)
+            cut = np.clip(target, low, high)
+            self.cut = cut != target
+            target = cut
+        elif self.cut.any():
+            self.cut = np.zeros(self.n, dtype=bool)
+        inp = self._input
+        inp.target_velocity = target.tolist()
+        result = self._ruckig.update(inp, self._output)
+        self.result = result
+        if result == ruckig.Result.Working or result == ruckig.Result.Finished:
+            out = self._output
+            self.velocity = np.array(out.new_velocity)
+            self.acceleration = np.array(out.new_acceleration)
+            out.pass_to_input(inp)
+        else:
+            # Ruckig refused the input: clamp the acceleration instead (never move wildly).
+            self.fallbacks += 1
+            dv = np.clip(target - self.velocity, -lim.a_max * self.period, lim.a_max * self.period)
+            self.acceleration = dv / self.period
+            self.velocity = self.velocity + dv
+            inp.current_velocity = self.velocity.tolist()
+            inp.current_acceleration = self.acceleration.tolist()
+        return self.velocity

@@ -1,0 +1,284 @@
+"""CANopen CiA 402 drives in cyclic synchronous velocity (mode 9), one drive per joint.
+
+Bring-up (:meth:`Cia402Protocol.configure`, blocking, with the ``canopen`` library's SDO
+client; the object dictionary of the drive is not needed, every access is by index):
+
+1. NMT "enter pre-operational"; read 0x1000 (device type must be profile 402);
+2. producer heartbeat 0x1017, consumer heartbeat 0x1016:01 (watching the master's
+   heartbeat), abort-connection reaction 0x6007 (fault), quick-stop option 0x605A (ramp
+   then switch on disabled), quick-stop deceleration 0x6085, software position limits
+   0x607D, max speed 0x6080, mode 0x6060 = 9;
+3. PDO mapping (see :mod:`hal.can.cia402`): RPDO1 = controlword + target velocity,
+   synchronous, with the RPDO deadline 0x1400:05; TPDO1 = position + velocity actual,
+   synchronous; TPDO2 = statusword + mode display, on change + event timer;
+4. NMT start, then SYNCs until every drive's TPDOs and heartbeat arrived.
+
+The 402 state machine is walked by the cyclic RPDOs (controlword), not by SDO.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Sequence
+
+import can
+import numpy as np
+
+from hal.can import cia402 as co
+from hal.can.protocol import BringUpError, CanLink, CanProtocol, CycleCommand, Intent, ProtocolFault
+
+log = logging.getLogger(__name__)
+
+
+class Cia402Protocol(CanProtocol):
+    """CiA 402 CSV over raw PDO frames.
+
+    ``node_ids``: one CANopen node id per joint, in joint order (default 1..n).
+    ``scaling``: :class:`~hal.can.cia402.AxisScaling` per joint (or one for all).
+    ``master_node_id``: node id of this driver's heartbeat (watched by the drives).
+    ``heartbeat_period`` [s]: drives' and master's heartbeat producer time;
+    ``heartbeat_timeout`` [s]: consumer time on both sides (default 4 periods).
+    ``rpdo_deadline`` [s]: 0x1400:05 event timer, the drive's reaction to a silent driver.
+    ``statusword_event_timer`` [s]: TPDO2 repetition when the statusword does not change.
+    """
+
+    name = "cia402"
+    supervises_liveness = True
+
+    def __init__(
+        self,
+        n_joints: int = 6,
+        node_ids: Sequence[int] | None = None,
+        scaling: co.AxisScaling | Sequence[co.AxisScaling] | None = None,
+        master_node_id: int = 0x7F,
+        heartbeat_period: float = 0.02,
+        heartbeat_timeout: float | None = None,
+        rpdo_deadline: float = 0.05,
+        statusword_event_timer: float = 0.1,
+        sdo_timeout: float = 0.3,
+        bringup_timeout: float = 2.0,
+    ) -> None:
+        super().__init__(n_joints)
+        self.node_ids = tuple(int(i) for i in (node_ids if node_ids is not None else range(1, self.n + 1)))
+        if len(self.node_ids) != self.n or len(set(self.node_ids)) != self.n:
+            raise ValueError(f"need {self.n} distinct node ids, got {self.node_ids}")
+        if not all(1 <= i <= 127 for i in self.node_ids) or not 1 <= master_node_id <= 127:
+            raise ValueError("CANopen node ids are 1..127")
+        if master_node_id in self.node_ids:
+            raise ValueError(f"master node id {master_node_id} collides with a drive")
+        if scaling is None:
+            scaling = co.AxisScaling()
+        self.scaling = tuple(scaling) if isinstance(scaling, Sequence) else (scaling,) * self.n
+        self.counts = np.array([s.counts_per_unit for s in self.scaling], dtype=float)
+        self.master_node_id = int(master_node_id)
+        self.heartbeat_period = float(heartbeat_period)
+        self.heartbeat_timeout = float(heartbeat_timeout if heartbeat_timeout is not None else 4 * heartbeat_period)
+        self.liveness_timeout = self.heartbeat_timeout
+        self.rpdo_deadline = float(rpdo_deadline)
+        self.statusword_event_timer = float(statusword_event_timer)
+        self.sdo_timeout = float(sdo_timeout)
+        self.bringup_timeout = float(bringup_timeout)
+        self._axis_of_node = {node: i for i, node in enumerate(self.node_ids)}
+        self.drive_states = [co.DriveState.NOT_READY_TO_SWITCH_ON] * self.n
+        self.statuswords = np.zeros(self.n, dtype=int)
+        self.nmt_states = [None] * self.n
+        self._controlwords = np.zeros(self.n, dtype=int)
+        self._last_master_heartbeat = -np.inf
+        self._intent = Intent.HOLD
+        self._was_enabled = np.zeros(self.n, dtype=bool)
+        self._operational = False
+
+    # ------------------------------------------------------------------ bring-up
+    def configure(self, link: CanLink, limits, period: float, clock=None) -> None:
+        import canopen
+
+        network = link.network
+        for axis, node_id in enumerate(self.node_ids):
+            if node_id in network:
+                del network[node_id]
+            node = network.add_node(canopen.RemoteNode(node_id, canopen.ObjectDictionary()))
+            node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
+            node.nmt.send_command(co.NMT_PRE_OPERATIONAL)
+            try:
+                self._configure_drive(node, axis, limits)
+            except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
+                raise BringUpError("SDO configuration", str(exc), node_id) from exc
+        link.send(*co.nmt_frame(co.NMT_START, 0))
+        self._operational = True
+        self._wait_first_feedback(link, period, clock)
+
+    def _configure_drive(self, node, axis: int, limits) -> None:
+        def write(index: int, sub: int, fmt: str, value: int) -> None:
+            node.sdo.download(index, sub, struct.pack(fmt, value))
+
+        device_type = struct.unpack("<L", node.sdo.upload(0x1000, 0).ljust(4, b"\0")[:4])[0]
+        if device_type & 0xFFFF != 402:
+            raise BringUpError("device type 0x1000", f"profile {device_type & 0xFFFF}, expected 402", node.id)
+        c = self.counts[axis]
+        hb_ms = max(1, round(self.heartbeat_period * 1000))
+        timeout_ms = max(1, round(self.heartbeat_timeout * 1000))
+        write(co.OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
+        write(co.OD_CONSUMER_HEARTBEAT, 1, "<L", co.consumer_heartbeat_entry(self.master_node_id, timeout_ms))
+        write(co.OD_ABORT_CONNECTION, 0, "<h", co.ABORT_FAULT)
+        write(co.OD_QUICK_STOP_OPTION, 0, "<h", 2)  # quick-stop ramp, then switch on disabled
+        write(co.OD_QUICK_STOP_DECELERATION, 0, "<L", int(round(limits.a_max[axis] * c)))
+        write(co.OD_SOFTWARE_POSITION_LIMIT, 1, "<l", int(round(limits.q_min[axis] * c)))
+        write(co.OD_SOFTWARE_POSITION_LIMIT, 2, "<l", int(round(limits.q_max[axis] * c)))
+        write(co.OD_MAX_MOTOR_SPEED, 0, "<L", int(round(limits.v_max[axis] * c)))
+        write(co.OD_MODES_OF_OPERATION, 0, "<b", co.MODE_CSV)
+        node_id = node.id
+        # RPDO1: disable, map, set type + deadline, enable (CiA 301 mapping procedure)
+        write(co.OD_RPDO1_COMM, 1, "<L", 0x80000000 | (co.RPDO1_BASE + node_id))
+        write(co.OD_RPDO1_MAP, 0, "<B", 0)
+        write(co.OD_RPDO1_MAP, 1, "<L", co.pdo_mapping_entry(co.OD_CONTROLWORD, 0, 16))
+        write(co.OD_RPDO1_MAP, 2, "<L", co.pdo_mapping_entry(co.OD_TARGET_VELOCITY, 0, 32))
+        write(co.OD_RPDO1_MAP, 0, "<B", 2)
+        write(co.OD_RPDO1_COMM, 2, "<B", 1)
+        write(co.OD_RPDO1_COMM, 5, "<H", max(1, round(self.rpdo_deadline * 1000)))
+        write(co.OD_RPDO1_COMM, 1, "<L", co.RPDO1_BASE + node_id)
+        # TPDO1: position + velocity actual, every SYNC
+        write(co.OD_TPDO1_COMM, 1, "<L", 0x80000000 | (co.TPDO1_BASE + node_id))
+        write(co.OD_TPDO1_MAP, 0, "<B", 0)
+        write(co.OD_TPDO1_MAP, 1, "<L", co.pdo_mapping_entry(co.OD_POSITION_ACTUAL, 0, 32))
+        write(co.OD_TPDO1_MAP, 2, "<L", co.pdo_mapping_entry(co.OD_VELOCITY_ACTUAL, 0, 32))
+        write(co.OD_TPDO1_MAP, 0, "<B", 2)
+        write(co.OD_TPDO1_COMM, 2, "<B", 1)
+        write(co.OD_TPDO1_COMM, 1, "<L", co.TPDO1_BASE + node_id)
+        # TPDO2: statusword + mode display, on change (type 255) + event timer
+        write(co.OD_TPDO2_COMM, 1, "<L", 0x80000000 | (co.TPDO2_BASE + node_id))
+        write(co.OD_TPDO2_MAP, 0, "<B", 0)
+        write(co.OD_TPDO2_MAP, 1, "<L", co.pdo_mapping_entry(co.OD_STATUSWORD, 0, 16))
+        write(co.OD_TPDO2_MAP, 2, "<L", co.pdo_mapping_entry(co.OD_MODES_DISPLAY, 0, 8))
+        write(co.OD_TPDO2_MAP, 0, "<B", 2)
+        write(co.OD_TPDO2_COMM, 2, "<B", 255)
+        write(co.OD_TPDO2_COMM, 5, "<H", max(1, round(self.statusword_event_timer * 1000)))
+        write(co.OD_TPDO2_COMM, 1, "<L", co.TPDO2_BASE + node_id)
+
+    def _wait_first_feedback(self, link: CanLink, period: float, clock) -> None:
+        """SYNC until each drive sent TPDO1, TPDO2 and a heartbeat."""
+        import time
+
+        deadline = time.monotonic() + self.bringup_timeout
+        got_status = np.zeros(self.n, dtype=bool)
+        while time.monotonic() < deadline:
+            self.cache.begin_cycle()
+            now = clock.now() if clock else time.monotonic()
+            link.send(*co.heartbeat_frame(self.master_node_id, 0x05))
+            link.send(*co.sync_frame())
+            if clock:
+                clock.tick(period)
+            t_end = time.monotonic() + max(period, 0.01)
+            while time.monotonic() < t_end:
+                try:
+                    msg = link.frames.get(timeout=max(1e-4, t_end - time.monotonic()))
+                except Exception:
+                    break
+                self.decode(msg, clock.now() if clock else time.monotonic())
+                if msg.arbitration_id & 0x780 == co.TPDO2_BASE and msg.arbitration_id & 0x7F in self._axis_of_node:
+                    got_status[self._axis_of_node[msg.arbitration_id & 0x7F]] = True
+            del now
+            if self.cache.received.all() and got_status.all() and np.isfinite(self.cache.alive).all():
+                self.cache.take_faults()  # EMCY reset / boot messages of the bring-up
+                return
+        missing = [self.node_ids[i] for i in range(self.n) if not (self.cache.received[i] and got_status[i])]
+        missing += [self.node_ids[i] for i in range(self.n) if not np.isfinite(self.cache.alive[i])]
+        raise BringUpError("first feedback", f"no TPDO / heartbeat within {self.bringup_timeout} s", sorted(set(missing))[0])
+
+    # ------------------------------------------------------------------ cyclic
+    def encode(self, command: CycleCommand, now: float) -> list[tuple[int, bytes]]:
+        self._intent = command.intent
+        frames = []
+        S = co.DriveState
+        for i, node_id in enumerate(self.node_ids):
+            state = self.drive_states[i]
+            prev = int(self._controlwords[i])
+            velocity = 0
+            if command.intent is Intent.RUN:
+                cw = co.controlword_towards_enabled(state, prev)
+                if state is S.OPERATION_ENABLED:
+                    velocity = int(round(float(command.velocities[i]) * self.counts[i]))
+            elif command.intent is Intent.QUICK_STOP:
+                cw = co.CW_QUICK_STOP
+            elif command.intent is Intent.FAULT_RESET:  # rising edge of bit 7 while in FAULT
+                cw = (co.CW_DISABLE_VOLTAGE if prev & 0x80 else co.CW_FAULT_RESET) if state is S.FAULT else co.CW_DISABLE_VOLTAGE
+            else:  # HOLD: voltage on, no torque (brakes hold)
+                cw = co.CW_SHUTDOWN if state is not S.FAULT else co.CW_DISABLE_VOLTAGE
+            self._controlwords[i] = cw
+            frames.append(co.rpdo1_frame(node_id, cw, velocity))
+        if now - self._last_master_heartbeat >= self.heartbeat_period - 1e-9:
+            frames.append(co.heartbeat_frame(self.master_node_id, 0x05))
+            self._last_master_heartbeat = now
+        frames.append(co.sync_frame())
+        return frames
+
+    def decode(self, msg: can.Message, now: float) -> bool:
+        service, node_id = co.classify(msg.arbitration_id)
+        axis = self._axis_of_node.get(node_id)
+        if axis is None:
+            return service in ("sync", "nmt") or node_id == self.master_node_id
+        cache = self.cache
+        cache.frames_in += 1
+        if service == "tpdo1":
+            pos, vel = co.decode_tpdo1(msg.data)
+            cache.positions[axis] = pos / self.counts[axis]
+            cache.velocities[axis] = vel / self.counts[axis]
+            cache.fresh[axis] = True
+            cache.received[axis] = True
+            cache.stamp[axis] = now
+        elif service == "tpdo2":
+            statusword, _mode = co.decode_tpdo2(msg.data)
+            state = co.drive_state_from_statusword(statusword)
+            previous = self.drive_states[axis]
+            self.statuswords[axis] = statusword
+            self.drive_states[axis] = state
+            cache.states[axis] = state.value
+            enabled = state is co.DriveState.OPERATION_ENABLED
+            if state in (co.DriveState.FAULT, co.DriveState.FAULT_REACTION_ACTIVE) and previous not in (
+                co.DriveState.FAULT,
+                co.DriveState.FAULT_REACTION_ACTIVE,
+            ):
+                cache.faults.append(ProtocolFault("drive fault", axis, f"drive {node_id} entered {state.value}", statusword))
+            elif self._was_enabled[axis] and not enabled and self._intent is Intent.RUN:
+                cache.faults.append(
+                    ProtocolFault("drive disabled", axis, f"drive {node_id} left operation enabled ({state.value})", statusword)
+                )
+            self._was_enabled[axis] = enabled and self._intent is Intent.RUN
+            cache.enabled[axis] = enabled
+        elif service == "heartbeat":
+            nmt_state = msg.data[0] & 0x7F if len(msg.data) else None
+            self.nmt_states[axis] = nmt_state
+            cache.alive[axis] = now
+            if self._operational and nmt_state != 0x05:
+                name = co.NMT_STATE_NAMES.get(nmt_state, str(nmt_state))
+                cache.faults.append(ProtocolFault("nmt", axis, f"drive {node_id} reports NMT state {name}", nmt_state))
+        elif service == "emcy":
+            emcy = co.decode_emcy(node_id, msg.data)
+            if not emcy.is_reset:
+                cache.faults.append(ProtocolFault("emcy", axis, emcy.describe(), emcy.error_code))
+        elif service in ("sdo_tx", "sdo_rx", "rpdo1"):
+            pass
+        else:
+            return False
+        return True
+
+    def shutdown(self, link: CanLink) -> None:
+        try:
+            for node_id in self.node_ids:
+                link.send(*co.rpdo1_frame(node_id, co.CW_DISABLE_VOLTAGE, 0))
+            link.send(*co.sync_frame())
+            link.send(*co.nmt_frame(co.NMT_PRE_OPERATIONAL, 0))
+        except Exception as exc:  # best effort
+            log.warning("CiA 402 shutdown frames not sent: %s", exc)
+        self._operational = False
+
+    def describe(self) -> dict:
+        return {
+            "protocol": self.name,
+            "joints": self.n,
+            "node_ids": list(self.node_ids),
+            "master_node_id": self.master_node_id,
+            "heartbeat_period_s": self.heartbeat_period,
+            "heartbeat_timeout_s": self.heartbeat_timeout,
+            "rpdo_deadline_s": self.rpdo_deadline,
+        }

@@ -1,0 +1,452 @@
+"""CanArm: the arm interface over a CAN bus (backend name ``"can"``).
+
+One cyclic exchange per period (``rate`` [Hz]), the same for every protocol:
+
+1. the command: the last ``write()`` target while ACTIVE and fresh (else zero: the
+   command watchdog, ``command_timeout``), ramped at a_max, clipped by the position guard
+   (:meth:`hal.interface.ArmLimits.guard`, one-period look-ahead) with the last feedback;
+2. ``protocol.encode`` -> raw python-can frames, sent (CiA 402: RPDOs, heartbeat, SYNC);
+3. feedback collected until every joint answered or ``feedback_timeout``, each frame
+   through ``protocol.decode`` (the ``canopen`` notifier is the only bus reader);
+4. supervision, latched as a fault (FAULTED, quick stop of every drive, until ``reset()``):
+   EMCY / drive fault / NMT state change reported by the protocol; a joint whose feedback
+   was missing ``stale_limit`` cycles in a row; a heartbeat older than the protocol's
+   liveness timeout; an error frame, a failed send, bus-off.
+
+``stop()`` and every fault send the drives a quick stop (they brake on their own ramp
+0x6085 = a_max, even if the driver dies right after); a rejected command ramps the
+target to zero and stays ACTIVE, like the other backends.  Nothing resumes motion by
+itself: after a fault only ``reset()`` + ``activate()`` + a new ``write()`` move the arm.
+
+Clocks: ``clock="realtime"``: a thread runs the cycles at ``rate`` on the wall clock;
+``clock="stepped"``: cycles run only in :meth:`CanArm.advance`, the driver's clock
+advances one period per cycle (deterministic against a stepped emulated arm).
+
+The bus comes from python-can's configuration: ``interface``/``channel``/``bitrate`` here,
+else its config file (``~/.canrc``, ``can.ini``) and ``CAN_INTERFACE``/``CAN_CHANNEL``/
+``CAN_BITRATE`` environment variables; or pass an open ``bus``.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import can
+import numpy as np
+
+from hal.can.clock import MonotonicClock, SteppedClock
+from hal.can.protocol import CanLink, CanProtocol, CycleCommand, Intent, make_protocol
+from hal.exceptions import ArmCommunicationError, ArmError, ArmFault
+from hal.interface import ArmInterface, ArmLimits, LifecycleState
+
+log = logging.getLogger(__name__)
+
+CLOCKS = ("realtime", "stepped")
+
+
+def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | None = None, **options) -> can.BusABC:
+    """A python-can bus; unset arguments come from python-can's config file / CAN_* env."""
+    kwargs = dict(options)
+    if interface is not None:
+        kwargs["interface"] = interface
+    if channel is not None:
+        kwargs["channel"] = channel
+    if bitrate is not None:
+        kwargs["bitrate"] = int(bitrate)
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+        raise ArmCommunicationError(f"cannot open CAN bus {kwargs or '(python-can configuration)'}: {exc}") from exc
+
+
+class CanArm(ArmInterface):
+    """An arm on a CAN bus.
+
+    ``robot``: model name or :class:`hal.robot.RobotModel` (kinematics and limits);
+    ``protocol``: registry name ("cia402", "piper") or a :class:`CanProtocol` instance,
+    ``protocol_options``: its constructor arguments; bus: ``interface``, ``channel``,
+    ``bitrate``, ``bus_options`` or an open ``bus`` (not closed by shutdown);
+    ``rate`` [Hz]: cycle rate; ``stale_limit``: missing feedback cycles in a row that fault;
+    ``feedback_timeout`` [s]: wait for a cycle's feedback (default 0.8 period realtime,
+    0.25 s stepped); ``enable_timeout`` [s]: activate() waits this long for the drives.
+    """
+
+    backend_name = "can"
+
+    def __init__(
+        self,
+        robot="ur5e",
+        *,
+        protocol: str | CanProtocol = "cia402",
+        protocol_options: dict | None = None,
+        interface: str | None = None,
+        channel: Any = None,
+        bitrate: int | None = None,
+        bus: can.BusABC | None = None,
+        bus_options: dict | None = None,
+        rate: float = 250.0,
+        clock: str = "realtime",
+        command_timeout: float = 0.1,
+        limits: ArmLimits | None = None,
+        stale_limit: int = 3,
+        feedback_timeout: float | None = None,
+        enable_timeout: float = 1.0,
+    ) -> None:
+        from hal.robot import RobotModel
+
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        if not rate > 0:
+            raise ValueError(f"rate must be > 0 Hz, got {rate}")
+        if stale_limit < 1:
+            raise ValueError(f"stale_limit must be >= 1, got {stale_limit}")
+        model = RobotModel.load(robot) if isinstance(robot, str) else robot
+        super().__init__(model, limits, command_timeout=command_timeout)
+        if isinstance(protocol, str):
+            protocol = make_protocol(protocol, n_joints=self.n, **(protocol_options or {}))
+        elif protocol_options:
+            raise ValueError("protocol_options only apply to a protocol given by name")
+        if protocol.n != self.n:
+            raise ValueError(f"protocol for {protocol.n} joints, robot has {self.n}")
+        self.protocol = protocol
+        self.period = 1.0 / float(rate)
+        self.clock_mode = clock
+        self._clock = SteppedClock() if clock == "stepped" else MonotonicClock()
+        self.stale_limit = int(stale_limit)
+        self.feedback_timeout = float(
+            feedback_timeout if feedback_timeout is not None else (0.8 * self.period if clock == "realtime" else 0.25)
+        )
+        self.enable_timeout = float(enable_timeout)
+        self._bus_args = dict(interface=interface, channel=channel, bitrate=bitrate, **(bus_options or {}))
+        self._external_bus = bus
+        self.link: CanLink | None = None
+        self._data = threading.Lock()  # protects the fields below (never held while waiting)
+        self._intent = Intent.HOLD
+        self._target = np.zeros(self.n)
+        self._setpoint = np.zeros(self.n)
+        self._last_write_time = -np.inf
+        self._watchdog_tripped = False
+        self._positions = np.zeros(self.n)
+        self._velocities = np.zeros(self.n)
+        self._stamp = 0.0
+        self._stale = np.zeros(self.n, dtype=int)
+        self._pending_fault: ArmFault | None = None
+        self._leftover = 0.0
+        self._in_cycle = False
+        self._thread: threading.Thread | None = None
+        self._stop_thread = threading.Event()
+        self.cycle_times: list[float] = []  # work per cycle [s] (last 10000), for the benchmark
+        self.counters.extra.update(
+            cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, error_frames=0, send_errors=0
+        )
+
+    # ------------------------------------------------------------------ time
+    def now(self) -> float:
+        """The driver's clock [s] (stepped: cycles x period; realtime: time.monotonic())."""
+        return self._clock.now()
+
+    def advance(self, duration: float) -> int:
+        """Stepped clock: run the cycles of ``duration`` [s] (fractions carry over);
+        returns the number of cycles run."""
+        if self.clock_mode != "stepped":
+            raise ArmError(f"advance() needs clock='stepped' (this arm runs clock={self.clock_mode!r})")
+        total = duration + self._leftover
+        cycles = int(total / self.period + 1e-9)
+        self._leftover = total - cycles * self.period
+        with self._lock:
+            if self.link is None:
+                return 0
+            for _ in range(cycles):
+                self.cycle()
+        return cycles
+
+    # ------------------------------------------------------------------ the cycle
+    def cycle(self) -> None:
+        """One cyclic exchange (see the module docstring). Called by the real-time thread
+        or by :meth:`advance`; never raises for bus problems (they latch a fault)."""
+        link, protocol = self.link, self.protocol
+        if link is None or self._in_cycle:
+            return
+        self._in_cycle = True
+        t_work = time.perf_counter()
+        try:
+            now = self._clock.now()
+            command = self._next_command(now)
+            frames = protocol.encode(command, now)
+            protocol.cache.begin_cycle()
+            try:
+                for arbitration_id, data in frames:
+                    link.send(arbitration_id, data)
+            except (can.CanError, OSError) as exc:
+                self.counters.extra["send_errors"] += 1
+                self._latch(ArmCommunicationError(f"CAN send failed (bus error / bus-off?): {exc}"))
+            self._clock.tick(self.period)
+            t_wait = time.perf_counter()
+            self._collect(link, protocol)
+            t_waited = time.perf_counter() - t_wait
+            self._supervise(self._clock.now())
+            self.counters.extra["cycles"] += 1
+            work = time.perf_counter() - t_work - t_waited
+            self.cycle_times.append(work)
+            if len(self.cycle_times) > 10000:
+                del self.cycle_times[:5000]
+        finally:
+            self._in_cycle = False
+        self._apply_pending_fault()
+
+    def _next_command(self, now: float) -> CycleCommand:
+        with self._data:
+            intent = self._intent
+            if intent is Intent.RUN:
+                if now - self._last_write_time <= self.command_timeout + 1e-9:
+                    target = self._target
+                    self._watchdog_tripped = False
+                else:
+                    target = np.zeros(self.n)
+                    if not self._watchdog_tripped and np.any(self._target != 0.0):
+                        self.counters.extra["watchdog"] += 1
+                        log.info("can arm: no command for %.3f s, braking (watchdog)", self.command_timeout)
+                    self._watchdog_tripped = True
+                if not self.protocol.enabled():
+                    self._setpoint = np.zeros(self.n)  # drives not following yet: start from rest
+                dv = self.limits.a_max * self.period
+                sp = self._setpoint + np.clip(target - self._setpoint, -dv, dv)
+                sp = self.limits.guard(self._positions, sp, self.period)
+                self._setpoint = sp
+            else:
+                self._setpoint = np.zeros(self.n)
+            return CycleCommand(intent, self._setpoint.copy(), self.period)
+
+    def _collect(self, link: CanLink, protocol: CanProtocol) -> None:
+        deadline = time.monotonic() + self.feedback_timeout
+        frames = link.frames
+        while not protocol.feedback_complete():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.counters.extra["late_cycles"] += 1
+                break
+            try:
+                msg = frames.get(timeout=remaining)
+            except queue.Empty:
+                self.counters.extra["late_cycles"] += 1
+                break
+            self._handle(msg)
+        for msg in link.drain():  # heartbeats, EMCY, stragglers
+            self._handle(msg)
+        cache = protocol.cache
+        with self._data:
+            self._positions = cache.positions.copy()
+            self._velocities = cache.velocities.copy()
+            self._stamp = self._clock.now()
+
+    def _handle(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.counters.extra["error_frames"] += 1
+            self._latch(ArmCommunicationError("error frame on the CAN bus (bus error)"))
+            return
+        if not self.protocol.decode(msg, self._clock.now()):
+            self.counters.extra["foreign_frames"] += 1
+
+    def _supervise(self, now: float) -> None:
+        protocol = self.protocol
+        cache = protocol.cache
+        for fault in cache.take_faults():
+            self._latch(ArmFault(f"{fault.kind}: {fault.detail}", fault.joint))
+        if cache.received.all():
+            self._stale = np.where(cache.fresh, 0, self._stale + 1)
+            self.counters.extra["stale_cycles"] += int(np.count_nonzero(~cache.fresh))
+            over = np.flatnonzero(self._stale >= self.stale_limit)
+            if over.size:
+                i = int(over[0])
+                self._latch(
+                    ArmCommunicationError(f"no feedback from joint {self.joint_names[i]} for {self._stale[i]} cycles", i)
+                )
+        if protocol.supervises_liveness:
+            age = now - cache.alive
+            lost = np.flatnonzero(~(age <= protocol.liveness_timeout))
+            if lost.size:
+                i = int(lost[0])
+                self._latch(
+                    ArmCommunicationError(
+                        f"heartbeat of joint {self.joint_names[i]} lost ({age[i] * 1e3:.0f} ms old, "
+                        f"timeout {protocol.liveness_timeout * 1e3:.0f} ms)",
+                        i,
+                    )
+                )
+        state = getattr(self.link.bus, "state", None) if self.link else None
+        if state is can.BusState.ERROR:
+            self._latch(ArmCommunicationError("CAN controller is bus-off"))
+
+    def _latch(self, fault: ArmFault) -> None:
+        """Record a fault and quick-stop the drives from the next frames on; the lifecycle
+        switches to FAULTED when the interface lock is free (at once in stepped mode)."""
+        with self._data:
+            self._intent = Intent.QUICK_STOP
+            self._target = np.zeros(self.n)
+            if self._pending_fault is None and self._state is not LifecycleState.FAULTED:
+                self._pending_fault = fault
+
+    def _apply_pending_fault(self) -> None:
+        if self._pending_fault is None:
+            return
+        if not self._lock.acquire(blocking=self.clock_mode == "stepped"):
+            return  # the interface lock is busy: retry after the next cycle
+        try:
+            with self._data:
+                fault, self._pending_fault = self._pending_fault, None
+            if fault is not None and self._state not in (LifecycleState.FAULTED, LifecycleState.FINALIZED):
+                self._enter_fault_locked(fault)
+        finally:
+            self._lock.release()
+
+    def _realtime_loop(self) -> None:
+        t_next = time.monotonic()
+        while not self._stop_thread.is_set():
+            try:
+                self.cycle()
+            except Exception as exc:  # never let the loop die silently: latch and keep cycling
+                log.exception("can arm cycle failed")
+                self._latch(ArmFault(f"cycle failed: {exc!r}"))
+            t_next += self.period
+            delay = t_next - time.monotonic()
+            if delay < -self.period:  # late by more than a cycle: resynchronise
+                t_next = time.monotonic()
+                delay = 0.0
+            if delay > 0:
+                self._stop_thread.wait(delay)
+
+    # ------------------------------------------------------------------ hooks
+    def _open(self) -> None:
+        bus = self._external_bus if self._external_bus is not None else open_bus(**self._bus_args)
+        try:
+            link = CanLink(bus)
+        except Exception as exc:
+            if self._external_bus is None:
+                bus.shutdown()
+            raise ArmCommunicationError(f"cannot start the CAN reader: {exc}") from exc
+        try:
+            self.protocol.configure(link, self.limits, self.period, self._clock if self._clock.stepped else None)
+        except BaseException:
+            self._shutdown_link(link)
+            raise
+        self.link = link
+        cache = self.protocol.cache
+        with self._data:
+            self._positions = cache.positions.copy()
+            self._velocities = cache.velocities.copy()
+            self._stamp = self._clock.now()
+            self._intent = Intent.HOLD
+        if self.clock_mode == "realtime":
+            self._stop_thread.clear()
+            self._thread = threading.Thread(target=self._realtime_loop, name="can-arm-cycle", daemon=True)
+            self._thread.start()
+
+    def _enable(self) -> None:
+        with self._data:
+            self._intent = Intent.RUN
+            self._target = np.zeros(self.n)
+            self._setpoint = np.zeros(self.n)
+            self._last_write_time = self._clock.now()
+        self._wait_for(self.protocol.enabled, "drives did not reach operation enabled")
+
+    def _wait_for(self, condition, what: str) -> None:
+        if self.clock_mode == "stepped":
+            for _ in range(max(1, int(self.enable_timeout / self.period))):
+                if condition():
+                    break
+                self.cycle()
+                if self._pending_fault is not None:
+                    break
+        else:
+            deadline = time.monotonic() + self.enable_timeout
+            while not condition() and time.monotonic() < deadline and self._pending_fault is None:
+                time.sleep(self.period)
+        with self._data:
+            fault, self._pending_fault = self._pending_fault, None
+        if fault is not None:
+            raise fault
+        if not condition():
+            raise ArmFault(f"{what} within {self.enable_timeout} s (states: {', '.join(self.protocol.cache.states)})")
+
+    def _read_state(self) -> tuple[np.ndarray, np.ndarray, float]:
+        if self.link is None:
+            raise ArmCommunicationError("the CAN link is closed")
+        with self._data:
+            return self._positions.copy(), self._velocities.copy(), self._stamp
+
+    def _current_positions(self) -> np.ndarray:
+        with self._data:
+            return self._positions.copy()
+
+    def _send_velocity(self, qdot: np.ndarray) -> None:
+        with self._data:
+            if self._pending_fault is not None:
+                fault, self._pending_fault = self._pending_fault, None
+            else:
+                fault = None
+            self._target = np.array(qdot, dtype=float)
+            self._last_write_time = self._clock.now()
+        if fault is not None:
+            raise fault
+
+    def _brake(self) -> None:
+        with self._data:
+            self._target = np.zeros(self.n)
+            if self._state in (LifecycleState.FAULTED, LifecycleState.STOPPED):
+                self._intent = Intent.QUICK_STOP
+            # ACTIVE (a rejected command): ramp to zero at a_max, stay enabled
+
+    def stop(self) -> None:
+        """Quick stop of every drive (they brake at a_max on their own); ACTIVE -> STOPPED."""
+        super().stop()
+        if self._state in (LifecycleState.STOPPED, LifecycleState.FAULTED):
+            with self._data:
+                self._intent = Intent.QUICK_STOP
+                self._target = np.zeros(self.n)
+
+    def _clear_fault(self) -> None:
+        with self._data:
+            self._intent = Intent.FAULT_RESET
+            self._pending_fault = None
+            self._stale[:] = 0
+        cache = self.protocol.cache
+        self._wait_for(lambda: not any(s.startswith("fault") for s in cache.states), "drive faults did not clear")
+        with self._data:
+            self._intent = Intent.HOLD
+
+    def _close(self) -> None:
+        self._stop_thread.set()
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=2.0)
+        link, self.link = self.link, None
+        if link is not None:
+            self.protocol.shutdown(link)
+            self._shutdown_link(link)
+
+    def _shutdown_link(self, link: CanLink) -> None:
+        if self._external_bus is not None:
+            if link.network.notifier is not None:
+                link.network.notifier.stop()
+        else:
+            link.close()
+
+    # ------------------------------------------------------------------ diagnostics
+    def diagnostics(self) -> dict:
+        """Counters and protocol states (plain data)."""
+        cache = self.protocol.cache
+        with self._data:
+            return {
+                "state": self._state.value,
+                "intent": self._intent.value,
+                "drive_states": list(cache.states),
+                "stale": self._stale.tolist(),
+                "frames_out": self.link.frames_out if self.link else 0,
+                "frames_in": cache.frames_in,
+                **self.counters.extra,
+                **self.protocol.describe(),
+            }

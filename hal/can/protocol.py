@@ -1,0 +1,274 @@
+"""Pluggable CAN arm protocols: the base class, the cyclic command, the feedback cache and
+the registry (name -> class, plus the entry-point group ``vservo.can_protocols``).
+
+A protocol is the only piece of the CAN arm driver (:class:`hal.can.driver.CanArm`) that
+knows frame layouts.  It has three parts, like a python-can interface has one hook:
+
+- :meth:`CanProtocol.configure` — blocking bring-up, outside the cyclic loop (SDO
+  configuration, NMT, mode frames...). Leaves the arm readable, not moving.
+- :meth:`CanProtocol.encode` — pure: one cycle's :class:`CycleCommand` -> frames to send.
+- :meth:`CanProtocol.decode` — one received frame -> updates the :class:`FeedbackCache`.
+
+Everything that is safety (watchdog, stale counting, fault latching, limits) lives in the
+driver and is the same for every protocol.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import importlib
+import queue
+import threading
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import ClassVar
+
+import can
+import numpy as np
+
+from hal.exceptions import ArmError
+
+ENTRY_POINT_GROUP = "vservo.can_protocols"
+
+
+class UnknownProtocol(ArmError):
+    """No CAN protocol registered under ``name``; ``known`` lists the registered ones."""
+
+    def __init__(self, name: str, known) -> None:
+        self.name = name
+        self.known = tuple(known)
+        super().__init__(f"unknown CAN protocol {name!r}; known: {', '.join(self.known) or 'none'}")
+
+
+class BringUpError(ArmError):
+    """The bring-up of the arm on the bus failed: ``step`` says which, ``node`` which drive."""
+
+    def __init__(self, step: str, reason: str, node: int | None = None) -> None:
+        self.step = step
+        self.reason = reason
+        self.node = node
+        where = f" (node {node})" if node is not None else ""
+        super().__init__(f"CAN bring-up failed at {step}{where}: {reason}")
+
+
+class Intent(enum.Enum):
+    """What the driver wants from the drives this cycle."""
+
+    HOLD = "hold"  # communication up, drives not enabled (or disabled)
+    RUN = "run"  # enabled, following the velocity targets
+    QUICK_STOP = "quick stop"  # drives brake on their own quick-stop ramp
+    FAULT_RESET = "fault reset"  # clear drive faults, then hold
+
+
+@dataclass(frozen=True)
+class CycleCommand:
+    """One cycle's command: ``intent`` and joint velocity targets [rad/s or m/s] (n,)
+    (already validated, limited and ramped by the driver), ``period`` [s] of the cycle."""
+
+    intent: Intent
+    velocities: np.ndarray
+    period: float
+
+
+@dataclass(frozen=True)
+class ProtocolFault:
+    """A fault reported by the arm: ``kind`` ("emcy", "drive fault", "arm status", ...),
+    ``joint`` index (None for the whole arm), ``code`` (EMCY / status code) and text."""
+
+    kind: str
+    joint: int | None
+    detail: str
+    code: int | None = None
+
+
+@dataclass
+class FeedbackCache:
+    """What the decoders know about the arm, updated frame by frame.
+
+    positions (n,) [rad or m], velocities (n,) [rad/s or m/s], ``fresh`` (n,): feedback
+    received since :meth:`begin_cycle`; ``stamp`` (n,): driver-clock time [s] of the last
+    feedback; ``alive`` (n,): time [s] of the last heartbeat / liveness frame (NaN: none
+    yet); ``enabled`` (n,): the drive follows velocity targets; ``states`` (n,): protocol
+    state names; ``faults``: pending fault events, taken by the driver with
+    :meth:`take_faults`; ``frames_in``: frames decoded.
+    """
+
+    n: int
+    positions: np.ndarray = None  # type: ignore[assignment]
+    velocities: np.ndarray = None  # type: ignore[assignment]
+    fresh: np.ndarray = None  # type: ignore[assignment]
+    received: np.ndarray = None  # type: ignore[assignment]
+    stamp: np.ndarray = None  # type: ignore[assignment]
+    alive: np.ndarray = None  # type: ignore[assignment]
+    enabled: np.ndarray = None  # type: ignore[assignment]
+    states: list = None  # type: ignore[assignment]
+    faults: list = field(default_factory=list)
+    frames_in: int = 0
+
+    def __post_init__(self) -> None:
+        n = self.n
+        self.positions = np.zeros(n)
+        self.velocities = np.zeros(n)
+        self.fresh = np.zeros(n, dtype=bool)
+        self.received = np.zeros(n, dtype=bool)  # ever received
+        self.stamp = np.full(n, np.nan)
+        self.alive = np.full(n, np.nan)
+        self.enabled = np.zeros(n, dtype=bool)
+        self.states = ["unknown"] * n
+
+    def begin_cycle(self) -> None:
+        self.fresh[:] = False
+
+    def take_faults(self) -> list[ProtocolFault]:
+        out, self.faults = self.faults, []
+        return out
+
+
+class CanLink:
+    """The driver's end of the bus: a python-can bus, the ``canopen`` network around it
+    (its notifier is the only reader of the bus) and a queue of received frames for the
+    cyclic exchange.  Protocols use it during :meth:`CanProtocol.configure`."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        import canopen
+
+        self.bus = bus
+        self.network = canopen.Network(bus)
+        self.frames: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        self._listener = _QueueListener(self.frames)
+        self.network.listeners.append(self._listener)
+        self.network.connect()
+        self.send_lock = threading.Lock()
+        self.frames_out = 0
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        """Send one frame (raises can.CanError on a failed send)."""
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        with self.send_lock:
+            self.bus.send(msg)
+        self.frames_out += 1
+
+    def drain(self) -> list[can.Message]:
+        out = []
+        try:
+            while True:
+                out.append(self.frames.get_nowait())
+        except queue.Empty:
+            return out
+
+    def close(self) -> None:
+        try:
+            self.network.disconnect()  # stops the notifier and shuts the bus down
+        except Exception:
+            try:
+                self.bus.shutdown()
+            except Exception:
+                pass
+
+
+class _QueueListener(can.Listener):
+    def __init__(self, frames: queue.SimpleQueue) -> None:
+        self.frames = frames
+        self.errors: list[Exception] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames.put(msg)
+
+    def on_error(self, exc: Exception) -> bool:
+        # The notifier's reader hit a bus error (e.g. bus-off on SocketCAN): hand the
+        # driver an error frame (it latches a bus fault); returning False lets the
+        # reader stop, so the driver also sees the feedback go stale.
+        self.errors.append(exc)
+        self.frames.put(can.Message(is_error_frame=True, data=b""))
+        return False
+
+    def stop(self) -> None:
+        pass
+
+
+class CanProtocol(abc.ABC):
+    """Base class of a CAN arm protocol (see the module docstring).
+
+    ``supervises_liveness``: the protocol fills ``FeedbackCache.alive`` (heartbeats), so the
+    driver latches a fault when a joint's liveness is older than ``liveness_timeout`` [s].
+    """
+
+    name: ClassVar[str] = ""
+    supervises_liveness: ClassVar[bool] = False
+
+    def __init__(self, n_joints: int = 6) -> None:
+        self.n = int(n_joints)
+        self.cache = FeedbackCache(self.n)
+        self.liveness_timeout = float("inf")
+
+    @abc.abstractmethod
+    def configure(self, link: CanLink, limits, period: float) -> None:
+        """Blocking bring-up: after it, feedback flows and the drives are not enabled.
+
+        ``limits`` is a :class:`hal.interface.ArmLimits`, ``period`` the cycle period [s].
+        Raise :class:`BringUpError` on failure."""
+
+    @abc.abstractmethod
+    def encode(self, command: CycleCommand, now: float) -> list[tuple[int, bytes]]:
+        """The frames of one cycle for ``command`` (``now``: driver clock [s])."""
+
+    @abc.abstractmethod
+    def decode(self, msg: can.Message, now: float) -> bool:
+        """Update the cache from one received frame; False if the frame is not this
+        protocol's (the driver counts it as foreign)."""
+
+    def feedback_complete(self) -> bool:
+        """All joints' cyclic feedback arrived since ``cache.begin_cycle()``."""
+        return bool(self.cache.fresh.all())
+
+    def enabled(self) -> bool:
+        """All drives follow velocity targets."""
+        return bool(self.cache.enabled.all())
+
+    def shutdown(self, link: CanLink) -> None:
+        """Best-effort: leave the arm disabled and quiet on the bus (never raises)."""
+
+    def describe(self) -> dict:
+        """Protocol settings, for logs and the monitor."""
+        return {"protocol": self.name, "joints": self.n}
+
+
+#: built-in protocols: name -> "module:Class"
+PROTOCOLS: dict[str, str] = {
+    "cia402": "hal.can.cia402_protocol:Cia402Protocol",
+    "piper": "hal.can.piper_protocol:PiperProtocol",
+}
+
+
+def register_protocol(name: str, target) -> None:
+    """Register (or replace) protocol ``name``: a CanProtocol subclass or "module:Class"."""
+    if not isinstance(target, str):
+        if not (isinstance(target, type) and issubclass(target, CanProtocol)):
+            raise TypeError(f"{target!r} is not a CanProtocol subclass")
+        target = f"{target.__module__}:{target.__qualname__}"
+    PROTOCOLS[name] = target
+
+
+def available_protocols() -> dict[str, str]:
+    found = dict(PROTOCOLS)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(ep.name, ep.value)
+    return found
+
+
+def protocol_class(name: str) -> type[CanProtocol]:
+    known = available_protocols()
+    if name not in known:
+        raise UnknownProtocol(name, sorted(known))
+    module_name, _, attr = known[name].partition(":")
+    obj = importlib.import_module(module_name)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and issubclass(obj, CanProtocol)):
+        raise TypeError(f"CAN protocol {name!r} -> {known[name]} is not a CanProtocol subclass")
+    return obj
+
+
+def make_protocol(name: str, **options) -> CanProtocol:
+    return protocol_class(name)(**options)

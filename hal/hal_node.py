@@ -1,0 +1,239 @@
+"""``vservo hal``: the program that owns the arm.
+
+Every control period (``--rate``, default 100 Hz) it
+
+1. applies the re-arm requests, the controller liveliness changes and the commands received
+   since the last cycle to the command gate (:class:`hal.hal_logic.HalLogic`: watchdogs,
+   controlled deceleration, re-arm only on request);
+2. writes the gate's velocity target to the arm (:class:`hal.interface.ArmInterface`);
+3. reads the arm and publishes :class:`hal.messages.JointStateMsg` on ``vservo/<robot>/hal/state``,
+   and :class:`hal.messages.HalStatus` (10 Hz) on ``vservo/<robot>/hal/status``.
+
+With ``--backend sim`` it also owns the MuJoCo world (a real-time clock) and publishes the
+eye-in-hand camera (``--camera rendered`` images on ``camera/image`` when offscreen GL
+works, ``analytic`` dot pixels on ``camera/dots`` otherwise, ``--camera auto`` chooses),
+from a thread at ``--camera-rate``. On SIGINT / SIGTERM, or any error, the arm is braked to
+rest before the program exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from controller.messages import ArmRequest, JointVelocityCommand
+from hal.exceptions import ArmError, CommandRejected
+from hal.hal_logic import HalLogic
+from hal.keys import Keys
+from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg, now_stamp
+from hal.node import NodeRuntime, setup_logging
+from hal.zenoh_config import add_zenoh_arguments, config_from_args
+
+log = logging.getLogger("vservo.hal")
+PROGRAM = "hal"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time) or a registered one such as can (default sim)")
+    parser.add_argument("--arm", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    parser.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
+    parser.add_argument("--command-timeout", type=float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
+    parser.add_argument("--decel", type=float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
+    parser.add_argument("--q-start", type=float, nargs="+", default=None, metavar="Q", help="sim: initial joint positions [rad] (default the home keyframe)")
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
+    parser.add_argument("--camera-rate", type=float, default=30.0, help="sim: camera rate [Hz] (default 30)")
+    parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
+    parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for a non-sim backend (repeatable)")
+    parser.add_argument("--verbose", "-v", action="store_true")
+    add_zenoh_arguments(parser)
+
+
+class SimCameraPublisher:
+    """Thread publishing the simulated eye-in-hand camera of ``world`` at ``rate_hz``.
+
+    The :class:`sim.camera.SimCamera` is built inside the thread: an offscreen GL context
+    belongs to the thread that made it. Rendered frames (RGB) go out as BGR images
+    (OpenCV's order, :class:`hal.messages.ImageMsg`); analytic frames as dot pixels.
+    """
+
+    def __init__(self, node: NodeRuntime, world, mode: str, rate_hz: float, encoding: str = "raw", size: tuple[int, int] = (640, 480)) -> None:
+        self.node = node
+        self.world = world
+        self.requested_mode = mode
+        self.encoding = encoding
+        self.rate_hz = rate_hz
+        self.size = size
+        self.period = 1.0 / rate_hz
+        self.seq = 0
+        self.mode = ""
+        self.ready = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="sim-camera", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _loop(self) -> None:
+        from sim.camera import SimCamera
+
+        try:
+            camera = SimCamera(self.world, self.requested_mode, self.size[0], self.size[1], self.rate_hz)
+        except Exception as exc:
+            self.node.record_error(f"camera: {exc!r}")
+            self.ready.set()
+            return
+        self.mode = camera.mode
+        if camera.fallback_reason:
+            self.node.record_error(f"camera: rendering unavailable ({camera.fallback_reason}), analytic camera")
+        self.ready.set()
+        stop = self.node.stop
+        next_t = time.monotonic()
+        try:
+            while not stop.is_set():
+                try:
+                    self.publish_one(camera)
+                except Exception as exc:  # the camera failing must not kill the arm's loop
+                    self.node.record_error(f"camera: {exc!r}")
+                next_t += self.period
+                delay = next_t - time.monotonic()
+                if delay < 0:
+                    next_t = time.monotonic()
+                elif stop.wait(delay):
+                    break
+        finally:
+            camera.close()
+
+    def publish_one(self, camera) -> None:
+        self.seq += 1
+        frame = camera.capture()
+        stamp = now_stamp()
+        if frame.image is None:
+            dots = frame.dots
+            visible = dots.all_visible
+            uv = dots.uv if visible else dots.uv[dots.visible]
+            msg = DotPixelsMsg(self.seq, stamp, camera.width, camera.height, bool(visible), np.asarray(uv, dtype=float).reshape(-1, 2))
+            self.node.publish(self.node.keys.dots, msg)
+        else:
+            import cv2
+
+            bgr = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
+            self.node.publish(self.node.keys.image, ImageMsg.from_array(self.seq, stamp, bgr, self.encoding))
+
+
+def _parse_backend_args(items: list[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"vservo hal: --backend-arg {item!r}: expected KEY=VALUE")
+        for cast in (int, float):
+            try:
+                out[key] = cast(value)
+                break
+            except ValueError:
+                continue
+        else:
+            out[key] = value
+    return out
+
+
+def choose_camera_mode(requested: str) -> str:
+    """``auto`` -> ``rendered`` when offscreen GL works in this process, else ``analytic``."""
+    if requested != "auto":
+        return requested
+    from sim.gl import rendering_available
+
+    ok, _why = rendering_available()
+    return "rendered" if ok else "analytic"
+
+
+def make_backend(args: argparse.Namespace, camera_mode: str):
+    if args.backend == "sim":
+        from sim.mujoco_arm import MujocoArm
+
+        # arm watchdog: a little longer than the gate's, so the gate's controlled stop acts first
+        return MujocoArm(
+            args.robot_model,
+            clock="realtime",
+            command_timeout=max(2.0 / args.rate, 0.05),
+            q_initial=args.q_start,
+            rendering=camera_mode == "rendered",
+        )
+    from hal.backends import make_arm
+
+    return make_arm(args.backend, **_parse_backend_args(args.backend_arg))
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    keys = Keys(args.robot)
+    conf = config_from_args(args, PROGRAM)
+    camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
+    if camera_mode == "rendered":
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    arm = make_backend(args, camera_mode)
+    limits = arm.limits
+    decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
+    gate = HalLogic(limits.v_max, decel, args.command_timeout)
+    events: deque = deque()  # (kind, payload) from Zenoh callbacks, applied by the loop
+    try:
+        arm.configure()
+        arm.activate()
+        with NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate) as node:
+            commands = node.inbox(keys.command, JointVelocityCommand, queue_len=16)
+            requests = node.inbox(keys.arm_request, ArmRequest, queue_len=16)
+            node.watch_liveliness("controller", lambda alive: events.append(alive))
+            camera = None
+            if camera_mode in ("rendered", "analytic"):
+                camera = SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding)
+                camera.start()
+            node.state = "running"
+            seq = 0
+            last_status = -1.0
+
+            def step() -> None:
+                nonlocal seq, last_status
+                now = time.monotonic()
+                while events:
+                    gate.on_controller_liveliness(events.popleft(), now)
+                for _rx, req in requests.drain():
+                    if gate.on_arm_request(req, now):
+                        if arm.state.value == "stopped":
+                            arm.reset()
+                            arm.activate()
+                        log.info("armed by controller %s", req.controller_id)
+                for _rx, cmd in commands.drain():
+                    gate.on_command(cmd, now)
+                target = gate.step(now)
+                if arm.state.value == "active":
+                    try:
+                        arm.write(target)
+                    except CommandRejected as exc:
+                        gate.request_stop(str(exc))
+                        node.record_error(exc)
+                state = arm.read()
+                seq += 1
+                node.publish(keys.joint_state, JointStateMsg(seq, now_stamp(), state.positions, state.velocities))
+                node.state = gate.gate
+                if now - last_status >= 0.1:
+                    last_status = now
+                    st = gate.status()
+                    node.publish(
+                        keys.hal_status,
+                        HalStatus(seq, now_stamp(), st.gate, arm.state.value, st.controller_id, st.stop_reason, st.rejected_commands, st.arm_count),
+                    )
+
+            node.spin(step, args.rate)
+            log.info("stopping (%s): braking the arm", node.stop.signal_name or "stop requested")
+    except ArmError as exc:
+        log.error("arm error: %s", exc)
+        return 1
+    finally:
+        arm.stop()
+        arm.shutdown()
+    return 0

@@ -1,0 +1,100 @@
+"""Zenoh key expressions of one robot: every topic lives under ``vservo/<robot>/``.
+
+One place names them all, so that programs, access-control rules and ``vservo status``
+agree.  The robot name is configurable (``--robot``, default ``arm``) so that several
+robots share one Zenoh network without seeing each other's messages.
+
+| key | publisher | message |
+|---|---|---|
+| ``vservo/<robot>/hal/state`` | hal | :class:`hal.messages.JointStateMsg` |
+| ``vservo/<robot>/hal/status`` | hal | :class:`hal.messages.HalStatus` |
+| ``vservo/<robot>/camera/image`` | camera, or hal (sim backend) | :class:`hal.messages.ImageMsg` |
+| ``vservo/<robot>/camera/dots`` | hal (sim backend, analytic camera) | :class:`hal.messages.DotPixelsMsg` |
+| ``vservo/<robot>/vision/features`` | vision | :class:`vision.messages.FeatureSetMsg` |
+| ``vservo/<robot>/controller/command`` | controller | :class:`controller.messages.JointVelocityCommand` |
+| ``vservo/<robot>/controller/arm`` | controller | :class:`controller.messages.ArmRequest` |
+| ``vservo/<robot>/controller/status`` | controller | :class:`controller.messages.ControllerStatus` |
+| ``vservo/<robot>/<program>/health`` | every program | :class:`hal.messages.NodeHealth` |
+| ``vservo/<robot>/alive/<program>`` | every program | liveliness token |
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+PROGRAMS = ("hal", "camera", "vision", "controller")
+_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+class InvalidRobotName(ValueError):
+    """A robot or program name that cannot be one chunk of a key expression."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        super().__init__(f"{name!r} is not a valid name: use letters, digits, '_' and '-' only")
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of robot ``robot``."""
+
+    robot: str = "arm"
+
+    def __post_init__(self) -> None:
+        if not _NAME.match(self.robot):
+            raise InvalidRobotName(self.robot)
+
+    @property
+    def root(self) -> str:
+        return f"vservo/{self.robot}"
+
+    @property
+    def joint_state(self) -> str:
+        return f"{self.root}/hal/state"
+
+    @property
+    def hal_status(self) -> str:
+        return f"{self.root}/hal/status"
+
+    @property
+    def image(self) -> str:
+        return f"{self.root}/camera/image"
+
+    @property
+    def dots(self) -> str:
+        return f"{self.root}/camera/dots"
+
+    @property
+    def features(self) -> str:
+        return f"{self.root}/vision/features"
+
+    @property
+    def command(self) -> str:
+        return f"{self.root}/controller/command"
+
+    @property
+    def arm_request(self) -> str:
+        return f"{self.root}/controller/arm"
+
+    @property
+    def controller_status(self) -> str:
+        return f"{self.root}/controller/status"
+
+    def health(self, program: str) -> str:
+        if not _NAME.match(program):
+            raise InvalidRobotName(program)
+        return f"{self.root}/{program}/health"
+
+    @property
+    def all_health(self) -> str:
+        return f"{self.root}/*/health"
+
+    def alive(self, program: str) -> str:
+        if not _NAME.match(program):
+            raise InvalidRobotName(program)
+        return f"{self.root}/alive/{program}"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.root}/alive/*"

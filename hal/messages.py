@@ -1,0 +1,233 @@
+"""Messages published by the HAL program and the camera, and the health message of every program.
+
+Each is a frozen dataclass with a schema name and version, a sequence number ``seq``
+and a timestamp ``stamp`` (publisher's wall clock, ``time.time()`` [s]; consumers judge
+staleness by their own receive time, never by comparing clocks of two machines).
+They round-trip through :mod:`hal.codec`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from hal.codec import Field, Message, register
+
+#: Image encodings of :class:`ImageMsg`: raw pixels on one host, compressed across machines.
+IMAGE_ENCODINGS = ("raw", "jpeg", "png")
+#: States of the HAL's command gate (see :class:`hal.hal_node.HalLogic`).
+GATE_STATES = ("disarmed", "armed", "stopping")
+
+
+def now_stamp() -> float:
+    """Wall-clock timestamp for ``stamp`` fields [s since the epoch]."""
+    return time.time()
+
+
+@register
+@dataclass(frozen=True)
+class JointStateMsg(Message):
+    """Measured joint state of the arm: ``positions`` [rad or m], ``velocities`` [rad/s or m/s]."""
+
+    SCHEMA: ClassVar[str] = "vservo.hal.JointState"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("positions", "f64[]", ("n",)),
+        Field("velocities", "f64[]", ("n",)),
+    )
+
+    seq: int
+    stamp: float
+    positions: np.ndarray
+    velocities: np.ndarray
+
+    def validate(self) -> None:
+        if self.positions.size == 0:
+            raise ValueError("a joint state has at least one joint")
+
+
+@register
+@dataclass(frozen=True)
+class HalStatus(Message):
+    """State of the HAL's command gate and of the arm.
+
+    ``gate``: ``disarmed`` (holding still, waiting for a controller's :class:`ArmRequest`),
+    ``armed`` (following the commands of controller ``controller_id``), ``stopping``
+    (decelerating to rest after ``stop_reason``). ``lifecycle`` is the arm's
+    :class:`hal.interface.LifecycleState` name. ``rejected_commands`` counts commands
+    refused (wrong controller, wrong size, over a limit, while disarmed).
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.hal.HalStatus"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("gate", "str"),
+        Field("lifecycle", "str"),
+        Field("controller_id", "str"),
+        Field("stop_reason", "str"),
+        Field("rejected_commands", "u64"),
+        Field("arm_count", "u64"),
+    )
+
+    seq: int
+    stamp: float
+    gate: str
+    lifecycle: str
+    controller_id: str
+    stop_reason: str
+    rejected_commands: int
+    arm_count: int
+
+    def validate(self) -> None:
+        if self.gate not in GATE_STATES:
+            raise ValueError(f"gate {self.gate!r} is not one of {GATE_STATES}")
+
+
+@register
+@dataclass(frozen=True)
+class ImageMsg(Message):
+    """One camera frame. ``encoding`` ``raw``: ``data`` is ``height*width*channels`` uint8 in
+    row-major order (OpenCV's BGR for 3 channels); ``jpeg`` / ``png``: an encoded file."""
+
+    SCHEMA: ClassVar[str] = "vservo.camera.Image"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("width", "u64"),
+        Field("height", "u64"),
+        Field("channels", "u64"),
+        Field("encoding", "str"),
+        Field("data", "bytes"),
+    )
+
+    seq: int
+    stamp: float
+    width: int
+    height: int
+    channels: int
+    encoding: str
+    data: bytes
+
+    def validate(self) -> None:
+        if self.encoding not in IMAGE_ENCODINGS:
+            raise ValueError(f"encoding {self.encoding!r} is not one of {IMAGE_ENCODINGS}")
+        if self.channels not in (1, 3):
+            raise ValueError(f"{self.channels} channels; 1 (grey) or 3 (BGR) expected")
+        if not (0 < self.width <= 16384 and 0 < self.height <= 16384):
+            raise ValueError(f"image size {self.width}x{self.height} out of range")
+        if self.encoding == "raw" and len(self.data) != self.width * self.height * self.channels:
+            raise ValueError(
+                f"raw image of {self.width}x{self.height}x{self.channels} needs "
+                f"{self.width * self.height * self.channels} bytes, got {len(self.data)}"
+            )
+
+    @classmethod
+    def from_array(cls, seq: int, stamp: float, image: np.ndarray, encoding: str = "raw", jpeg_quality: int = 90) -> ImageMsg:
+        """Wrap a uint8 image (H, W) or (H, W, 3) [BGR], compressing it with OpenCV if asked."""
+        image = np.ascontiguousarray(image, dtype=np.uint8)
+        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+            raise ValueError(f"image of shape {image.shape}: (H, W) or (H, W, 3) expected")
+        height, width = image.shape[:2]
+        channels = 1 if image.ndim == 2 else 3
+        if encoding == "raw":
+            data = image.tobytes()
+        elif encoding in ("jpeg", "png"):
+            import cv2
+
+            ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]) if encoding == "jpeg" else (".png", [])
+            ok, buf = cv2.imencode(ext, image, params)
+            if not ok:
+                raise ValueError(f"OpenCV could not encode a {width}x{height} image as {encoding}")
+            data = buf.tobytes()
+        else:
+            raise ValueError(f"encoding {encoding!r} is not one of {IMAGE_ENCODINGS}")
+        return cls(seq, stamp, width, height, channels, encoding, data)
+
+    def to_array(self) -> np.ndarray:
+        """The pixels as uint8 (H, W) or (H, W, 3); raises ValueError if a compressed
+        payload does not decode to the announced size."""
+        if self.encoding == "raw":
+            shape = (self.height, self.width) if self.channels == 1 else (self.height, self.width, 3)
+            return np.frombuffer(self.data, dtype=np.uint8).reshape(shape)
+        import cv2
+
+        flag = cv2.IMREAD_GRAYSCALE if self.channels == 1 else cv2.IMREAD_COLOR
+        image = cv2.imdecode(np.frombuffer(self.data, dtype=np.uint8), flag)
+        if image is None or image.shape[:2] != (self.height, self.width):
+            got = None if image is None else image.shape
+            raise ValueError(f"{self.encoding} payload decodes to {got}, announced {self.height}x{self.width}")
+        return image
+
+
+@register
+@dataclass(frozen=True)
+class DotPixelsMsg(Message):
+    """What an ideal dot detector would see (the simulator's analytic camera): the pixels
+    ``uv`` (k, 2) [px] of the k target dots inside the image, in the target's dot order,
+    with ``visible`` false when some dot is outside the image or behind the camera."""
+
+    SCHEMA: ClassVar[str] = "vservo.camera.DotPixels"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("width", "u64"),
+        Field("height", "u64"),
+        Field("visible", "bool"),
+        Field("uv", "f64[]", (None, 2)),
+    )
+
+    seq: int
+    stamp: float
+    width: int
+    height: int
+    visible: bool
+    uv: np.ndarray
+
+
+@register
+@dataclass(frozen=True)
+class NodeHealth(Message):
+    """Health of one program, published about once a second by every program.
+
+    ``rate_hz`` is the measured loop rate, ``target_rate_hz`` the asked one;
+    ``late_cycles`` counts cycles that overran their period; ``dropped`` counts input
+    messages dropped (failed to decode, unknown version, refused); ``last_error`` is the
+    latest error message (empty if none); ``state`` a one-word state of the program.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.node.Health"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("seq", "u64"),
+        Field("stamp", "f64"),
+        Field("program", "str"),
+        Field("session_id", "str"),
+        Field("state", "str"),
+        Field("rate_hz", "f64"),
+        Field("target_rate_hz", "f64"),
+        Field("late_cycles", "u64"),
+        Field("dropped", "u64"),
+        Field("last_error", "str"),
+        Field("uptime_s", "f64"),
+    )
+
+    seq: int
+    stamp: float
+    program: str
+    session_id: str
+    state: str
+    rate_hz: float
+    target_rate_hz: float
+    late_cycles: int
+    dropped: int
+    last_error: str
+    uptime_s: float

@@ -1,0 +1,112 @@
+"""``vservo status``: which vservo programs are alive, their rates and their last errors.
+
+Queries the liveliness tokens ``vservo/<robot>/alive/*`` (a program's token disappears
+when it stops or its session is lost) and listens to the programs' health messages
+(:class:`hal.messages.NodeHealth`, published about once a second) for ``--wait`` seconds.
+Prints a table, or JSON with ``--json``; exits 0 when at least one program is alive
+(``--expect NAME`` repeatable: 0 only when all of those are alive).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import zenoh
+
+from hal.codec import DecodeError, decode
+from hal.keys import Keys
+from hal.messages import HalStatus, NodeHealth
+from hal.zenoh_config import add_zenoh_arguments, config_from_args
+
+PROGRAM = "status"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--wait", type=float, default=1.5, help="how long to listen for health messages [s] (default 1.5)")
+    parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument("--expect", action="append", default=[], metavar="PROGRAM", help="fail unless this program is alive (repeatable)")
+    add_zenoh_arguments(parser)
+
+
+def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
+    """Live programs (liveliness) and their latest health, listening ``wait_s`` [s]."""
+    health: dict[str, NodeHealth] = {}
+    hal_status: list[HalStatus] = []
+    bad = [0]
+
+    def on_health(sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), NodeHealth)
+        except DecodeError:
+            bad[0] += 1
+            return
+        health[msg.program] = msg
+
+    def on_hal(sample: zenoh.Sample) -> None:
+        try:
+            hal_status.append(decode(sample.payload.to_bytes(), HalStatus))
+        except DecodeError:
+            bad[0] += 1
+
+    subs = [session.declare_subscriber(keys.all_health, on_health), session.declare_subscriber(keys.hal_status, on_hal)]
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive: list[str] = []
+    for reply in session.liveliness().get(keys.all_alive, timeout=max(1.0, wait_s)):
+        if reply.ok is not None:
+            alive.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    for s in subs:
+        s.undeclare()
+    programs = {}
+    for name in sorted(set(alive) | set(health)):
+        h = health.get(name)
+        programs[name] = {
+            "alive": name in alive,
+            "state": h.state if h else "",
+            "rate_hz": round(h.rate_hz, 2) if h else None,
+            "target_rate_hz": h.target_rate_hz if h else None,
+            "late_cycles": h.late_cycles if h else None,
+            "dropped": h.dropped if h else None,
+            "last_error": h.last_error if h else "",
+            "uptime_s": round(h.uptime_s, 1) if h else None,
+        }
+    out = {"robot": keys.robot, "programs": programs, "undecodable_messages": bad[0]}
+    if hal_status:
+        hs = hal_status[-1]
+        out["hal"] = {"gate": hs.gate, "lifecycle": hs.lifecycle, "controller_id": hs.controller_id, "stop_reason": hs.stop_reason, "rejected_commands": hs.rejected_commands}
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.tls is not None and args.identity is None:
+        args.identity = "monitor"
+    keys = Keys(args.robot)
+    with zenoh.open(config_from_args(args, PROGRAM)) as session:
+        report = collect(session, keys, args.wait)
+    alive = {n for n, p in report["programs"].items() if p["alive"]}
+    missing = [p for p in args.expect if p not in alive]
+    report["missing"] = missing
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        if not report["programs"]:
+            print(f"no vservo program alive for robot {keys.robot!r} (are you connected to the right endpoints?)")
+        else:
+            print(f"{'program':<12}{'alive':<7}{'state':<11}{'rate [Hz]':>14}{'late':>7}{'dropped':>9}  last error")
+            for name, p in report["programs"].items():
+                rate = "-" if p["rate_hz"] is None else f"{p['rate_hz']:.1f}/{p['target_rate_hz']:.0f}"
+                late = "-" if p["late_cycles"] is None else str(p["late_cycles"])
+                dropped = "-" if p["dropped"] is None else str(p["dropped"])
+                print(f"{name:<12}{'yes' if p['alive'] else 'NO':<7}{p['state']:<11}{rate:>14}{late:>7}{dropped:>9}  {p['last_error']}")
+        if "hal" in report:
+            h = report["hal"]
+            print(f"hal gate: {h['gate']} (arm {h['lifecycle']})" + (f", {h['stop_reason']}" if h["stop_reason"] else ""))
+        if missing:
+            print(f"missing: {', '.join(missing)}", file=sys.stderr)
+    if missing or not alive:
+        return 1
+    return 0

@@ -1,0 +1,227 @@
+"""The one codec of vservo messages: round trips, and strict decoding of bad payloads
+(random bytes, truncated, wrong version, NaN/inf, wrong shapes) — never a crash, always
+a DecodeError, and a consumer that counts and drops."""
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.messages import ArmRequest, ControllerStatus, JointVelocityCommand
+from hal.codec import (
+    DecodeError,
+    InvalidField,
+    TruncatedMessage,
+    UnknownSchema,
+    UnsupportedVersion,
+    WrongMessageType,
+    decode,
+    encode,
+    registered_schemas,
+)
+from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg, NodeHealth
+from hal.node import DropCounters, Inbox
+from vision.messages import FeatureSetMsg
+
+rng = np.random.default_rng(7)
+
+
+def examples():
+    """One valid instance of every message type."""
+    img = rng.integers(0, 255, size=(12, 16, 3), dtype=np.uint8)
+    return [
+        JointStateMsg(3, 1.5, rng.normal(size=6), rng.normal(size=6)),
+        HalStatus(1, 2.0, "armed", "active", "abc", "", 2, 1),
+        ImageMsg.from_array(4, 3.0, img),
+        ImageMsg.from_array(5, 3.0, img, "png"),
+        DotPixelsMsg(6, 4.0, 640, 480, True, rng.uniform(0, 480, size=(4, 2))),
+        NodeHealth(7, 5.0, "hal", "zid", "running", 99.0, 100.0, 0, 3, "", 12.0),
+        JointVelocityCommand(8, 6.0, "ctl", rng.normal(size=6) * 0.1, 5.5),
+        ArmRequest(9, 7.0, "ctl"),
+        ControllerStatus(
+            10, 8.0, "ctl", "running", "", ("cog", "alpha"), np.array([0.1, 0.2]), np.zeros(2), np.ones(2), 0.3, 0.05, 1,
+            '[{"index": 0, "t": 0.0, "kind": "push", "task": "cog", "reason": "start"}]',
+        ),
+        FeatureSetMsg(11, 9.0, 4, 3.0, True, "", rng.normal(size=6), rng.normal(size=(6, 6)), rng.normal(size=(4, 2)), np.full(4, 0.5)),
+        FeatureSetMsg(12, 9.0, 5, 3.1, False, "target lost: 3 dots", np.zeros(6), np.zeros((6, 6)), np.zeros((0, 2)), np.zeros(0)),
+    ]
+
+
+def _equal(a, b):
+    assert type(a) is type(b)
+    for f in a.FIELDS:
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y)
+        else:
+            assert x == y, f.name
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)
+def test_round_trip(msg):
+    out = decode(encode(msg))
+    _equal(msg, out)
+    _equal(msg, decode(encode(msg), type(msg)))
+
+
+def test_every_registered_schema_has_an_example():
+    assert {m.SCHEMA for m in examples()} == set(registered_schemas())
+
+
+def test_image_pixels_survive_raw_and_png_and_jpeg_keeps_size():
+    img = rng.integers(0, 255, size=(24, 32, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(decode(ImageMsg.from_array(0, 0.0, img).encode()).to_array(), img)
+    np.testing.assert_array_equal(decode(ImageMsg.from_array(0, 0.0, img, "png").encode()).to_array(), img)
+    assert decode(ImageMsg.from_array(0, 0.0, img, "jpeg").encode()).to_array().shape == img.shape
+
+
+def test_messages_are_frozen_including_arrays():
+    m = JointStateMsg(0, 0.0, np.zeros(6), np.zeros(6))
+    with pytest.raises(ValueError):
+        m.positions[0] = 1.0
+    with pytest.raises(AttributeError):
+        m.seq = 3  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)
+def test_every_truncation_raises_decode_error(msg):
+    data = encode(msg)
+    for cut in range(len(data)):
+        with pytest.raises(DecodeError):
+            decode(data[:cut])
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)
+def test_trailing_bytes_are_refused(msg):
+    with pytest.raises(DecodeError, match="trailing"):
+        decode(encode(msg) + b"\0")
+
+
+def _version_offset(data: bytes) -> int:
+    return 4 + data[3]
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)
+def test_wrong_version_is_refused(msg):
+    data = bytearray(encode(msg))
+    off = _version_offset(data)
+    data[off : off + 2] = struct.pack("<H", msg.VERSION + 1)
+    with pytest.raises(UnsupportedVersion) as exc:
+        decode(bytes(data))
+    assert exc.value.version == msg.VERSION + 1 and exc.value.supported == msg.VERSION
+
+
+def test_wrong_codec_version_and_magic_and_schema():
+    data = bytearray(encode(examples()[0]))
+    bad = bytearray(data)
+    bad[2] = 99
+    with pytest.raises(UnsupportedVersion):
+        decode(bytes(bad))
+    with pytest.raises(UnknownSchema):
+        decode(b"XX" + bytes(data[2:]))
+    renamed = bytes(data).replace(b"vservo.hal.JointState", b"vservo.hal.JointStatf")
+    with pytest.raises(UnknownSchema):
+        decode(renamed)
+    with pytest.raises(WrongMessageType):
+        decode(bytes(data), ArmRequest)
+
+
+def _replace_doubles(data: bytes, old: float, new: float) -> bytes:
+    return data.replace(struct.pack("<d", old), struct.pack("<d", new))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_values_are_refused(bad):
+    marker = 1234.5678
+    cmd = JointVelocityCommand(1, 1.0, "ctl", np.array([0.1, marker, 0.0, 0, 0, 0]))
+    with pytest.raises(InvalidField, match="velocities"):
+        decode(_replace_doubles(encode(cmd), marker, bad))
+    fs = examples()[9]
+    L = np.array(fs.L)
+    L[2, 3] = marker
+    fs2 = FeatureSetMsg(fs.seq, fs.stamp, fs.image_seq, fs.image_stamp, True, "", fs.s, L, fs.uv, fs.depths)
+    with pytest.raises(InvalidField, match="'L'"):
+        decode(_replace_doubles(encode(fs2), marker, bad))
+    st_msg = JointStateMsg(1, marker, np.zeros(6), np.zeros(6))
+    with pytest.raises(InvalidField, match="stamp"):
+        decode(_replace_doubles(encode(st_msg), marker, bad))
+
+
+def test_non_finite_values_cannot_be_built_either():
+    with pytest.raises(ValueError):
+        JointVelocityCommand(1, 1.0, "ctl", np.array([np.nan] * 6))
+
+
+def test_wrong_shapes_are_refused():
+    with pytest.raises(InvalidField, match="dimension 'n'"):
+        JointStateMsg(1, 0.0, np.zeros(6), np.zeros(5))
+    with pytest.raises(InvalidField, match="shape"):
+        FeatureSetMsg(1, 0.0, 1, 0.0, True, "", np.zeros(5), np.zeros((6, 6)), np.zeros((4, 2)), np.ones(4))
+    # A payload whose L is announced 6x5 (with the bytes to match) is refused on decode.
+    fs = examples()[9]
+    data = encode(fs)
+    good = struct.pack("<BII", 2, 6, 6)
+    i = data.index(good)
+    L_bytes = np.asarray(fs.L, "<f8").tobytes()
+    bad = data[:i] + struct.pack("<BII", 2, 6, 5) + L_bytes[: 8 * 30] + data[i + 9 + len(L_bytes) :]
+    with pytest.raises(InvalidField, match="'L'"):
+        decode(bad)
+
+
+def test_invalid_enumerations_and_inconsistent_fields_are_refused():
+    with pytest.raises(ValueError):
+        HalStatus(1, 2.0, "flying", "active", "", "", 0, 0)
+    with pytest.raises(ValueError):
+        ImageMsg(1, 0.0, 4, 4, 3, "raw", b"\0" * 10)
+    with pytest.raises(ValueError):
+        FeatureSetMsg(1, 0.0, 1, 0.0, False, "", np.zeros(6), np.zeros((6, 6)), np.zeros((0, 2)), np.zeros(0))
+    data = encode(HalStatus(1, 2.0, "armed", "active", "", "", 0, 0))
+    with pytest.raises(InvalidField):
+        decode(data.replace(b"armed", b"xrmed"))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=400))
+def test_random_bytes_never_crash(data):
+    try:
+        decode(data)
+    except DecodeError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_mutated_valid_messages_decode_or_raise_decode_error(data):
+    msg = data.draw(st.sampled_from(examples()))
+    raw = bytearray(encode(msg))
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] = data.draw(st.integers(0, 255))
+    try:
+        out = decode(bytes(raw))
+    except DecodeError:
+        return
+    for f in out.FIELDS:  # whatever decodes satisfies the declared shapes and finiteness
+        v = getattr(out, f.name)
+        if isinstance(v, np.ndarray) and f.finite:
+            assert np.isfinite(v).all()
+
+
+def test_inbox_counts_and_drops_bad_payloads():
+    drops = DropCounters()
+    box = Inbox(JointVelocityCommand, drops)
+    good = JointVelocityCommand(1, 0.0, "ctl", np.zeros(6))
+    assert box.offer(b"garbage") is None
+    assert box.offer(encode(good)[:-3]) is None
+    assert box.offer(encode(ArmRequest(1, 0.0, "ctl"))) is None
+    data = bytearray(encode(good))
+    off = _version_offset(data)
+    data[off : off + 2] = struct.pack("<H", 9)
+    assert box.offer(bytes(data)) is None
+    assert box.latest()[0] is None and box.received == 0
+    assert drops.by_reason == {"decode": 3, "version": 1} and drops.total == 4
+    assert "version 9" in drops.last_error
+    assert box.offer(encode(good)) is not None
+    assert box.latest()[0].seq == 1 and box.received == 1 and len(box.drain()) == 1 and box.drain() == []

@@ -1,0 +1,58 @@
+"""Target pose and per-point depths (vision.pose)."""
+
+import numpy as np
+import pytest
+
+from vision.exceptions import PoseEstimationError
+from vision.geometry import rotation_about, transform, viewing_pose
+from vision.pose import estimate_pose, pnp_depths
+from vision.target import TargetModel
+
+TARGET = TargetModel()
+
+POSES = [
+    viewing_pose(0.6),
+    viewing_pose(0.6, (0, 1, 0), 20.0),
+    viewing_pose(0.8, (1, 0, 0), 40.0, offset=(0.1, -0.05)),
+    (rotation_about((0, 0, 1), 2.0) @ rotation_about((1, 1, 0), 0.6), np.array([-0.1, 0.05, 1.1])),
+]
+
+
+def normalised(R, t):
+    P = transform(R, t, TARGET.points)
+    return P[:, :2] / P[:, 2:], P[:, 2]
+
+
+@pytest.mark.parametrize("pose", range(len(POSES)))
+def test_pnp_recovers_pose_and_depths_exactly(pose):
+    R, t = POSES[pose]
+    xy, z = normalised(R, t)
+    depths, est = pnp_depths(xy, TARGET)
+    np.testing.assert_allclose(est.R, R, atol=1e-9)
+    np.testing.assert_allclose(est.t, t, atol=1e-9)
+    np.testing.assert_allclose(depths, z, rtol=1e-9)
+    assert est.reprojection_rms < 1e-9
+    # the plane 1/Z = A x + B y + C holds at every dot
+    A, B, C = est.plane
+    np.testing.assert_allclose(1 / z, A * xy[:, 0] + B * xy[:, 1] + C, rtol=1e-9)
+
+
+def test_depths_with_pixel_noise_are_close():
+    rng = np.random.default_rng(0)
+    R, t = POSES[2]
+    xy, z = normalised(R, t)
+    f = 500.0  # [px]
+    for _ in range(10):
+        depths, est = pnp_depths(xy + rng.normal(0, 0.3 / f, xy.shape), TARGET)
+        np.testing.assert_allclose(depths, z, rtol=0.02)
+        assert est.reprojection_rms * f < 1.0
+
+
+def test_mirrored_or_crossed_labels_are_rejected():
+    xy, _ = normalised(*POSES[1])
+    with pytest.raises(PoseEstimationError):
+        pnp_depths(xy[[0, 3, 2, 1]], TARGET)  # mirror image: the target seen from its back
+    with pytest.raises(PoseEstimationError):
+        pnp_depths(xy[[0, 2, 1, 3]], TARGET)  # crossed quadrilateral
+    with pytest.raises(PoseEstimationError):
+        estimate_pose(xy[:3], TARGET)

@@ -1,0 +1,242 @@
+"""The four visual tasks of the paper, for N coplanar points (METHOD.md section 5).
+
+Features, in this order (:data:`FEATURE_NAMES`):
+
+- ``x_g, y_g``: centre of gravity of the normalised points, x_g = m10 / N, y_g = m01 / N;
+- ``alpha``: angle of the diagonal (i, j) = ``diagonal``, alpha = atan2(y_j - y_i, x_j - x_i) [rad];
+- ``a_n``: normalised area a_n = Z* sqrt(a* / a), a = mu20 + mu02 (discrete centred moments,
+  a* and Z* = ``area_ref`` and ``depth_ref`` measured at the desired pose), so a_n -> Z* [m];
+- ``s_x, s_y``: third-order features of Tahri & Chaumette (2005) with
+  c1 = mu20 - mu02, s1 = 2 mu11, c2 = mu03 - 3 mu21, s2 = mu30 - 3 mu12,
+  c3 = c1^2 - s1^2, s3 = 2 c1 s1, I1 = c1^2 + s1^2, I3 = mu20 + mu02, K = I1 I3^(3/2),
+  s_x = (c2 c3 + s2 s3) / K, s_y = (s2 c3 - c2 s3) / K.
+
+Interaction matrices (``s_dot = L v``, v the camera twist in the camera frame):
+
+- ``method="exact"`` (default): the chain rule L_s = sum_k (ds/dx_k L_xk + ds/dy_k L_yk) with
+  the per-point matrices L_x = [-1/Z, 0, x/Z, x y, -(1 + x^2), y],
+  L_y = [0, -1/Z, y/Z, 1 + y^2, -x y, -x] and the per-point depths Z_k.  This is exact at any
+  pose (given exact depths) and reproduces METHOD's closed forms for x_g, y_g, alpha and a_n.
+- ``method="paper"``: the paper's approximations, exact only for a target parallel to the
+  image plane: its eq. (31) for (x_g, y_g) (without the n_ij terms), eq. (32) for alpha (no
+  translational part), eq. (35) for a_n (with the factor a_n and the third-order terms that
+  METHOD restores), and the chain rule with a single depth for (s_x, s_y).  The single depth
+  Z_bar is the depth of the plane on the ray of the image centroid, 1/Z_bar = mean(1/Z_k).
+
+Invariances (tested): s_x, s_y are invariant to image translation and scale, and to the order
+of the points; x_g, y_g, a_n too.  Under an image *rotation* by theta the vector (s_x, s_y)
+keeps its norm and turns by -theta (the formula above is not rotation-invariant: METHOD's claim
+is wrong on that point, as ViSP's vpMomentCInvariant shows with the same formula).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vision.exceptions import DegenerateFeatures, InvalidPoints
+
+FEATURE_NAMES: tuple[str, ...] = ("x_g", "y_g", "alpha", "a_n", "s_x", "s_y")
+
+#: task name -> rows of s / L (push order: centre, alpha, area, moments3)
+TASK_ROWS: dict[str, tuple[int, ...]] = {"centre": (0, 1), "alpha": (2,), "area": (3,), "moments3": (4, 5)}
+
+#: index of alpha in s
+ALPHA_INDEX = 2
+
+METHODS = ("exact", "paper")
+
+
+@dataclass(frozen=True, eq=False)
+class MomentFeatures:
+    """Features and interaction matrix at one image.
+
+    s: (6,) features (x_g, y_g, alpha [rad], a_n [m], s_x, s_y); L: (6, 6) interaction matrix;
+    area: a = mu20 + mu02 of the normalised points; depth: Z_bar [m] with 1/Z_bar = mean(1/Z_k);
+    method: "exact" or "paper".
+    """
+
+    s: np.ndarray
+    L: np.ndarray
+    area: float
+    depth: float
+    method: str
+
+    def rows(self, task: str) -> tuple[np.ndarray, np.ndarray]:
+        """(s[rows], L[rows]) of a task named in :data:`TASK_ROWS`."""
+        idx = list(task_rows(task))
+        return self.s[idx], self.L[idx]
+
+    def singular_values(self) -> np.ndarray:
+        return np.linalg.svd(self.L, compute_uv=False)
+
+
+def task_rows(task: str) -> tuple[int, ...]:
+    try:
+        return TASK_ROWS[task]
+    except KeyError:
+        raise KeyError(f"unknown visual task {task!r}; known: {sorted(TASK_ROWS)}") from None
+
+
+def wrap_half_turn(angle):
+    """Wrap an angle [rad] to (-pi/2, pi/2] (the rectangle is symmetric under a half turn)."""
+    return angle - np.pi * np.ceil((np.asarray(angle) - np.pi / 2) / np.pi)
+
+
+def feature_error(s, s_star) -> np.ndarray:
+    """e = s - s*, with the alpha component wrapped to (-pi/2, pi/2].  Works on (..., 6) arrays."""
+    e = np.asarray(s, dtype=float) - np.asarray(s_star, dtype=float)
+    if e.shape[-1] != len(FEATURE_NAMES):
+        raise ValueError(f"feature vectors must have {len(FEATURE_NAMES)} components, got shape {e.shape}")
+    e = np.array(e, copy=True)
+    e[..., ALPHA_INDEX] = wrap_half_turn(e[..., ALPHA_INDEX])
+    return e
+
+
+def point_interaction_matrices(xy: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-point interaction matrices (L_x (N, 6), L_y (N, 6)) of normalised points with depths [m]."""
+    x, y = xy[:, 0], xy[:, 1]
+    inv_z = 1.0 / depths
+    n = len(x)
+    Lx = np.empty((n, 6))
+    Ly = np.empty((n, 6))
+    xy_prod = x * y
+    Lx[:, 0] = -inv_z
+    Lx[:, 1] = 0.0
+    Lx[:, 2] = x * inv_z
+    Lx[:, 3] = xy_prod
+    Lx[:, 4] = -(1.0 + x * x)
+    Lx[:, 5] = y
+    Ly[:, 0] = 0.0
+    Ly[:, 1] = -inv_z
+    Ly[:, 2] = y * inv_z
+    Ly[:, 3] = 1.0 + y * y
+    Ly[:, 4] = -xy_prod
+    Ly[:, 5] = -x
+    return Lx, Ly
+
+
+def _validate(xy, depths, diagonal) -> tuple[np.ndarray, np.ndarray, int, int]:
+    p = np.asarray(xy, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
+        raise InvalidPoints("xy must be an (N, 2) array with N >= 3", tuple(p.shape))
+    z = np.asarray(depths, dtype=float).reshape(-1)
+    if z.shape[0] == 1:
+        z = np.full(p.shape[0], z[0])
+    if z.shape[0] != p.shape[0]:
+        raise InvalidPoints(f"{z.shape[0]} depths for {p.shape[0]} points", tuple(p.shape))
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+        raise InvalidPoints("non-finite coordinates or depths", tuple(p.shape))
+    if np.any(z <= 0):
+        raise InvalidPoints(f"depths must be > 0 [m], got {z.tolist()}", tuple(p.shape))
+    i, j = int(diagonal[0]), int(diagonal[1])
+    if not (0 <= i < p.shape[0] and 0 <= j < p.shape[0] and i != j):
+        raise InvalidPoints(f"diagonal {diagonal} does not name two distinct points", tuple(p.shape))
+    return p, z, i, j
+
+
+def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(0, 2),
+                    method: str = "exact") -> MomentFeatures:
+    """Features s (6,) and interaction matrix L (6, 6) of N coplanar points (METHOD section 5).
+
+    xy: (N, 2) normalised image coordinates, in the labelled order; depths: (N,) depths Z_k [m]
+    (or one value for all); area_ref: a* = mu20 + mu02 at the desired pose; depth_ref: Z* [m];
+    diagonal: the two point indices whose segment defines alpha; method: "exact" or "paper".
+    Raises InvalidPoints on bad input and DegenerateFeatures when a feature is undefined.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not (area_ref > 0 and depth_ref > 0):
+        raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
+    p, z, i, j = _validate(xy, depths, diagonal)
+    n = p.shape[0]
+    x, y = p[:, 0], p[:, 1]
+
+    # ---- moments (centred, not normalised by N)
+    xg, yg = x.mean(), y.mean()
+    xt, yt = x - xg, y - yg
+    xt2, yt2, xtyt = xt * xt, yt * yt, xt * yt
+    mu20, mu02, mu11 = xt2.sum(), yt2.sum(), xtyt.sum()
+    mu30, mu03, mu21, mu12 = (xt2 * xt).sum(), (yt2 * yt).sum(), (xt2 * yt).sum(), (xt * yt2).sum()
+    a = mu20 + mu02
+    scale2 = max(float(np.max(np.abs(p))) ** 2, 1e-300)
+    if not a > 1e-18 * scale2 or a <= 0:
+        raise DegenerateFeatures("area mu20 + mu02", float(a))
+
+    dx, dy = x[j] - x[i], y[j] - y[i]
+    l2 = dx * dx + dy * dy
+    if not l2 > 0:
+        raise DegenerateFeatures("diagonal length", math.sqrt(l2))
+    alpha = math.atan2(dy, dx)
+    a_n = depth_ref * math.sqrt(area_ref / a)
+
+    c1, s1 = mu20 - mu02, 2.0 * mu11
+    c2, s2 = mu03 - 3.0 * mu21, mu30 - 3.0 * mu12
+    c3, s3 = c1 * c1 - s1 * s1, 2.0 * c1 * s1
+    I1, I3 = c1 * c1 + s1 * s1, a
+    if not I1 > 1e-12 * a * a:
+        raise DegenerateFeatures("I1 = (mu20 - mu02)^2 + 4 mu11^2 (isotropic point set)", float(I1))
+    K = I1 * I3 ** 1.5
+    sx = (c2 * c3 + s2 * s3) / K
+    sy = (s2 * c3 - c2 * s3) / K
+    s = np.array([xg, yg, alpha, a_n, sx, sy])
+
+    # ---- gradients ds/dx_k (Gx) and ds/dy_k (Gy), shape (6, N)
+    Gx = np.zeros((6, n))
+    Gy = np.zeros((6, n))
+    inv_n = 1.0 / n
+    Gx[0] = inv_n
+    Gy[1] = inv_n
+    Gx[2, j], Gx[2, i] = -dy / l2, dy / l2
+    Gy[2, j], Gy[2, i] = dx / l2, -dx / l2
+    k_an = -a_n / a  # d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k
+    Gx[3] = k_an * xt
+    Gy[3] = k_an * yt
+    # third-order: partials of centred moments w.r.t. each point (sum x~ = sum y~ = 0)
+    px2 = xt2 - mu20 * inv_n
+    py2 = yt2 - mu02 * inv_n
+    pxy = xtyt - mu11 * inv_n
+    c1_x, c1_y = 2.0 * xt, -2.0 * yt
+    s1_x, s1_y = 2.0 * yt, 2.0 * xt
+    c2_x, c2_y = -6.0 * pxy, 3.0 * (py2 - px2)
+    s2_x, s2_y = 3.0 * (px2 - py2), -6.0 * pxy
+    i3_x, i3_y = 2.0 * xt, 2.0 * yt
+    inv_k = 1.0 / K
+    # partial derivatives of s_x, s_y w.r.t. (c1, s1, c2, s2, I3)
+    dsx = ((2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1,
+           (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1,
+           c3 * inv_k, s3 * inv_k, -1.5 * sx / I3)
+    dsy = ((2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1,
+           (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1,
+           -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3)
+    for row, d in ((4, dsx), (5, dsy)):
+        Gx[row] = d[0] * c1_x + d[1] * s1_x + d[2] * c2_x + d[3] * s2_x + d[4] * i3_x
+        Gy[row] = d[0] * c1_y + d[1] * s1_y + d[2] * c2_y + d[3] * s2_y + d[4] * i3_y
+
+    inv_z_bar = float(np.mean(1.0 / z))
+    z_bar = 1.0 / inv_z_bar
+    if method == "exact":
+        Lx, Ly = point_interaction_matrices(p, z)
+        L = Gx @ Lx + Gy @ Ly
+    else:
+        Lx, Ly = point_interaction_matrices(p, np.full(n, z_bar))
+        L = Gx @ Lx + Gy @ Ly
+        _paper_rows(L, s, inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12), p[i], p[j])
+    return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
+
+
+def _paper_rows(L, s, inv_z, a, mu, p_i, p_j) -> None:
+    """Overwrite rows 0..3 of L with the paper's parallel-target approximations (in place)."""
+    xg, yg, alpha, a_n = s[0], s[1], s[2], s[3]
+    mu20, mu02, mu11, mu30, mu03, mu21, mu12 = mu
+    L[0] = (-inv_z, 0.0, xg * inv_z, xg * yg, -(1.0 + xg * xg), yg)            # eq. (31)
+    L[1] = (0.0, -inv_z, yg * inv_z, 1.0 + yg * yg, -xg * yg, -xg)
+    xc, yc = 0.5 * (p_i[0] + p_j[0]), 0.5 * (p_i[1] + p_j[1])
+    sa, ca = math.sin(alpha), math.cos(alpha)
+    rho = xc * sa - yc * ca
+    L[2] = (0.0, 0.0, 0.0, -rho * sa, rho * ca, -1.0)                          # eq. (32)
+    e1 = yg + (yg * mu02 + xg * mu11 + mu21 + mu03) / a
+    e2 = xg + (xg * mu20 + yg * mu11 + mu30 + mu12) / a
+    L[3] = (0.0, 0.0, -a_n * inv_z, -a_n * e1, a_n * e2, 0.0)                  # eq. (35), corrected

@@ -1,0 +1,420 @@
+"""From an image (or the dots' pixels) to the feature set the controller's visual tasks need.
+
+Transport-free: :class:`VisionPipeline` runs in-process for the simulation and the tests, and
+inside the vision node over Zenoh.  Per frame::
+
+    image --detect--> uv (4, 2) --label--> uv in model order --intrinsics--> xy (normalised)
+          --depths (PnP or prior)--> Z (4,) --moment_features--> s (6,), L (6, 6), e = s - s*
+
+A lost target (dots missing, too many, merged, out of the image, degenerate) is *reported*:
+``FeatureSet.valid`` is False, ``lost_reason`` one of :data:`LOST_REASONS` and ``lost_detail``
+the explanation; nothing is raised, so a control loop never crashes on a bad frame.
+
+:class:`DesiredFeatures` (s*, a*, Z*, the labelled pixels) is the goal, stored as a small JSON
+file; it comes from a taught view (:meth:`VisionPipeline.teach`, image or pixels) or from a
+desired camera-from-target pose (:meth:`DesiredFeatures.from_pose`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vision.camera import CameraIntrinsics
+from vision.detect import DetectorConfig, DotDetector
+from vision.exceptions import (
+    DegenerateFeatures,
+    DetectionError,
+    InvalidPoints,
+    PoseEstimationError,
+    VisionError,
+)
+from vision.features import FEATURE_NAMES, METHODS, feature_error, moment_features, task_rows
+from vision.geometry import transform
+from vision.labelling import PointLabeller, initial_permutation
+from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
+from vision.target import TargetModel
+
+#: values of FeatureSet.lost_reason
+LOST_REASONS = (
+    "too_few_dots", "too_many_dots", "ambiguous_dots", "out_of_image", "detection_failed",
+    "invalid_pixels", "degenerate", "pose_failed",
+)
+
+
+class TargetLost(VisionError):
+    """Raised by :meth:`FeatureSet.task` when the feature set is not valid."""
+
+    def __init__(self, reason: str | None, detail: str | None):
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"target lost ({reason}): {detail}")
+
+
+class DesiredFormatError(VisionError):
+    """A desired-features file that is not one (wrong schema, version or content)."""
+
+    def __init__(self, path: str, reason: str):
+        self.path = path
+        self.reason = reason
+        super().__init__(f"desired features {path}: {reason}")
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureSet:
+    """The vision output of one frame.
+
+    stamp [s]; valid; lost_reason (None or one of LOST_REASONS) and lost_detail (message);
+    s (6,) features (x_g, y_g, alpha [rad], a_n [m], s_x, s_y); L (6, 6) interaction matrix
+    (camera twist in the camera frame); error = s - s* with alpha wrapped to (-pi/2, pi/2]
+    (None when no desired features are set); uv (4, 2) labelled pixels [px]; xy (4, 2)
+    normalised coordinates; depths (4,) [m]; depth_source "pnp", "prior" or "prior_fallback"
+    (PnP failed); target_pose camera-from-target (TargetPose) or None; timings [s] per stage
+    ("detect", "label", "pose", "features", "total").  When not valid, s, L, error, xy, depths
+    are None (uv holds the raw pixels if there were any).
+    """
+
+    stamp: float
+    valid: bool
+    lost_reason: str | None = None
+    lost_detail: str | None = None
+    s: np.ndarray | None = None
+    L: np.ndarray | None = None
+    error: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    xy: np.ndarray | None = None
+    depths: np.ndarray | None = None
+    depth_source: str | None = None
+    target_pose: TargetPose | None = None
+    timings: dict = field(default_factory=dict)
+
+    def task(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(error[rows], L[rows]) of a visual task ("centre", "alpha", "area", "moments3").
+
+        Raises TargetLost when the set is not valid or has no desired features."""
+        if not self.valid or self.error is None:
+            raise TargetLost(self.lost_reason or "no_desired", self.lost_detail or "no desired features set")
+        rows = list(task_rows(name))
+        return self.error[rows], self.L[rows]
+
+
+def _lost(stamp, reason: str, detail: str, uv=None, timings=None) -> FeatureSet:
+    return FeatureSet(stamp=float(stamp), valid=False, lost_reason=reason, lost_detail=detail,
+                      uv=None if uv is None else np.asarray(uv, dtype=float), timings=timings or {})
+
+
+# ---------------------------------------------------------------------------- desired features
+@dataclass(frozen=True, eq=False)
+class DesiredFeatures:
+    """The goal: s_star (6,), area_ref a* = mu20 + mu02 and depth_ref Z* [m] at the desired
+    view (a_n* = Z*), uv (4, 2) its labelled pixels, diagonal used for alpha, and how the depths
+    were obtained ("pose", "pnp" or "prior")."""
+
+    s_star: np.ndarray
+    area_ref: float
+    depth_ref: float
+    uv: np.ndarray
+    diagonal: tuple[int, int] = (0, 2)
+    depth_mode: str = "pnp"
+
+    SCHEMA = "vservo.vision.desired"
+    VERSION = 1
+
+    @classmethod
+    def from_normalized(cls, uv, xy, depths, *, diagonal=(0, 2), depth_mode: str) -> DesiredFeatures:
+        """From labelled pixels, their normalised coordinates and depths [m]."""
+        z = np.asarray(depths, dtype=float)
+        depth_ref = float(1.0 / np.mean(1.0 / z))
+        xy = np.asarray(xy, dtype=float)
+        xt = xy - xy.mean(axis=0)
+        area_ref = float(np.sum(xt * xt))
+        f = moment_features(xy, z, area_ref=area_ref, depth_ref=depth_ref, diagonal=diagonal)
+        return cls(s_star=f.s, area_ref=area_ref, depth_ref=depth_ref, uv=np.asarray(uv, dtype=float),
+                   diagonal=tuple(int(i) for i in diagonal), depth_mode=depth_mode)
+
+    @classmethod
+    def from_pixels(cls, uv, intrinsics: CameraIntrinsics, target: TargetModel | None = None, *,
+                    depth_mode: str = "pnp", depth_prior: float | None = None, labelled: bool = False,
+                    diagonal=(0, 2)) -> DesiredFeatures:
+        """Teach from the dots' pixels (labelled afresh unless ``labelled``).  Depths by PnP of the
+        target model, or ``depth_prior`` [m] for every point (``depth_mode="prior"``)."""
+        target = target or TargetModel()
+        uv = np.asarray(uv, dtype=float)
+        xy = intrinsics.pixel_to_normalized(uv)
+        if not labelled:
+            perm = _acquisition_permutation(xy, target, depth_mode)
+            uv, xy = uv[perm], xy[perm]
+        if depth_mode == "pnp":
+            depths, _ = pnp_depths(xy, target)
+        elif depth_mode == "prior":
+            if depth_prior is None or not depth_prior > 0:
+                raise VisionError(f"depth_mode='prior' needs depth_prior > 0 [m], got {depth_prior}")
+            depths = np.full(len(xy), float(depth_prior))
+        else:
+            raise VisionError(f"depth_mode must be one of {DEPTH_MODES}, got {depth_mode!r}")
+        return cls.from_normalized(uv, xy, depths, diagonal=diagonal, depth_mode=depth_mode)
+
+    @classmethod
+    def from_pose(cls, R, t, intrinsics: CameraIntrinsics, target: TargetModel | None = None, *,
+                  diagonal=(0, 2)) -> DesiredFeatures:
+        """Goal from a desired camera-from-target pose (R, t): the model's dots projected, with
+        their exact depths, labelled in the model's order."""
+        target = target or TargetModel()
+        P = transform(R, t, target.points)
+        if np.any(P[:, 2] <= 0):
+            raise VisionError(f"desired pose puts target dots behind the camera (depths {P[:, 2].tolist()})")
+        xy = P[:, :2] / P[:, 2:3]
+        uv = intrinsics.normalized_to_pixel(xy)
+        return cls.from_normalized(uv, xy, P[:, 2], diagonal=diagonal, depth_mode="pose")
+
+    # ---- JSON
+    def to_dict(self) -> dict:
+        return {
+            "schema": self.SCHEMA, "version": self.VERSION,
+            "feature_names": list(FEATURE_NAMES), "s_star": [float(v) for v in self.s_star],
+            "area_ref": self.area_ref, "depth_ref": self.depth_ref,
+            "uv": np.asarray(self.uv, dtype=float).tolist(), "diagonal": list(self.diagonal),
+            "depth_mode": self.depth_mode,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<dict>") -> DesiredFeatures:
+        if not isinstance(data, dict) or data.get("schema") != cls.SCHEMA:
+            raise DesiredFormatError(source, f"schema is not {cls.SCHEMA!r}")
+        if data.get("version") != cls.VERSION:
+            raise DesiredFormatError(source, f"version {data.get('version')!r}, this code reads {cls.VERSION}")
+        try:
+            s_star = np.asarray(data["s_star"], dtype=float)
+            uv = np.asarray(data["uv"], dtype=float)
+            area_ref, depth_ref = float(data["area_ref"]), float(data["depth_ref"])
+            diagonal = tuple(int(i) for i in data.get("diagonal", (0, 2)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DesiredFormatError(source, f"bad or missing field: {exc}") from exc
+        if s_star.shape != (6,) or uv.ndim != 2 or uv.shape[1] != 2 or not (area_ref > 0 and depth_ref > 0):
+            raise DesiredFormatError(source, "s_star must have 6 values, uv (N, 2), area_ref and depth_ref > 0")
+        return cls(s_star=s_star, area_ref=area_ref, depth_ref=depth_ref, uv=uv, diagonal=diagonal,
+                   depth_mode=str(data.get("depth_mode", "pnp")))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> DesiredFeatures:
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DesiredFormatError(str(path), f"cannot read JSON: {exc}") from exc
+        return cls.from_dict(data, str(path))
+
+
+def _acquisition_permutation(xy, target: TargetModel, depth_mode: str) -> np.ndarray:
+    """Labels for a first view.  The image rule (labelling.initial_permutation) can take a short
+    edge for a long one under strong perspective; with PnP available, the rule's labelling and
+    the one shifted by one point are both fitted to the model and the better fit wins."""
+    perm = initial_permutation(xy)
+    if depth_mode != "pnp":
+        return perm
+    best, best_rms = perm, np.inf
+    for candidate in (perm, np.roll(perm, -1)):
+        try:
+            rms = estimate_pose(xy[candidate], target).reprojection_rms
+        except PoseEstimationError:
+            continue
+        if rms < best_rms * 0.5 or (candidate is perm and rms <= best_rms):
+            best, best_rms = candidate, rms
+    return best
+
+
+# ---------------------------------------------------------------------------- pipeline
+class VisionPipeline:
+    """Image or pixels -> FeatureSet (see the module docstring).
+
+    intrinsics: the camera; target: the dot rectangle (default 0.20 x 0.14 m); desired: goal
+    features (may be set later with :meth:`set_desired` or :meth:`teach`); depth_mode: "pnp"
+    (target pose by IPPE, falling back to the prior depth if PnP fails) or "prior" (one depth
+    for every point); depth_prior [m]: defaults to the desired depth Z*; feature_method:
+    "exact" (chain rule) or "paper" (approximations, for comparison); detector_config:
+    detection settings; roi_search: look for the dots in a window around the previous ones
+    first (full image on failure); border_margin_px: pixels closer than this to the image edge
+    (process_pixels) count as out of the image.
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, target: TargetModel | None = None,
+                 desired: DesiredFeatures | None = None, *, depth_mode: str = "pnp",
+                 depth_prior: float | None = None, feature_method: str = "exact",
+                 detector_config: DetectorConfig | None = None, roi_search: bool = True,
+                 roi_margin_px: float = 40.0, border_margin_px: float = 0.0):
+        if depth_mode not in DEPTH_MODES:
+            raise VisionError(f"depth_mode must be one of {DEPTH_MODES}, got {depth_mode!r}")
+        if feature_method not in METHODS:
+            raise VisionError(f"feature_method must be one of {METHODS}, got {feature_method!r}")
+        self.intrinsics = intrinsics
+        self.target = target or TargetModel()
+        self.depth_mode = depth_mode
+        self.feature_method = feature_method
+        self._depth_prior = depth_prior
+        self.detector = DotDetector(detector_config, expected=self.target.count)
+        self.roi_search = roi_search
+        self.roi_margin_px = float(roi_margin_px)
+        self.border_margin_px = float(border_margin_px)
+        self.labeller = PointLabeller()
+        self._roi: tuple[int, int, int, int] | None = None
+        self.desired: DesiredFeatures | None = None
+        if desired is not None:
+            self.set_desired(desired)
+        if depth_mode == "prior" and self.depth_prior is None:
+            raise VisionError("depth_mode='prior' needs depth_prior [m] or desired features (their Z*)")
+
+    @property
+    def depth_prior(self) -> float | None:
+        """A-priori depth [m]: the given one, else the desired depth Z*."""
+        if self._depth_prior is not None:
+            return float(self._depth_prior)
+        return None if self.desired is None else float(self.desired.depth_ref)
+
+    def set_desired(self, desired: DesiredFeatures | None) -> None:
+        self.desired = desired
+
+    def reset(self) -> None:
+        """Forget the previous frame: next labels are assigned afresh, the search is full-image."""
+        self.labeller.reset()
+        self._roi = None
+
+    # ------------------------------------------------------------------ frames
+    def process_image(self, image, stamp: float) -> FeatureSet:
+        """Detect the dots in ``image`` (grey or colour) and compute the feature set."""
+        t0 = time.perf_counter()
+        try:
+            detection = None
+            if self.roi_search and self._roi is not None:
+                try:
+                    detection = self.detector.detect(image, roi=self._roi)
+                except DetectionError:
+                    detection = None
+            if detection is None:
+                detection = self.detector.detect(image)
+        except DetectionError as exc:
+            self.reset()
+            return _lost(stamp, exc.reason, str(exc), timings={"detect": time.perf_counter() - t0})
+        except VisionError as exc:
+            self.reset()
+            return _lost(stamp, "detection_failed", str(exc), timings={"detect": time.perf_counter() - t0})
+        t_detect = time.perf_counter() - t0
+        result = self._features(detection.uv, stamp, labelled=False, check_bounds=False, t_start=t0,
+                                timings={"detect": t_detect})
+        if result.valid and self.roi_search:
+            self._roi = self._search_window(result.uv, detection.areas)
+        return result
+
+    def process_pixels(self, uv, stamp: float, *, labelled: bool = False) -> FeatureSet:
+        """Feature set from the dots' pixels (u, v) [px] (e.g. the simulator's analytic camera).
+
+        ``uv`` (4, 2) in any order (labelled here) or, with ``labelled=True``, already in the
+        model's order.  Non-finite values (a dot behind the camera) or pixels outside the image
+        give a lost feature set, not an exception."""
+        return self._features(uv, stamp, labelled=labelled, check_bounds=True, t_start=time.perf_counter(),
+                              timings={"detect": 0.0})
+
+    def teach(self, image=None, uv=None, *, labelled: bool = False) -> DesiredFeatures:
+        """Record the current view (an image, or the dots' pixels) as the goal, set it, return it.
+
+        Raises the detection error (or VisionError) if the view cannot serve as a goal."""
+        if (image is None) == (uv is None):
+            raise VisionError("teach needs exactly one of image or uv")
+        if image is not None:
+            uv = self.detector.detect(image).uv
+        desired = DesiredFeatures.from_pixels(uv, self.intrinsics, self.target, depth_mode=self.depth_mode,
+                                              depth_prior=self.depth_prior, labelled=labelled)
+        self.set_desired(desired)
+        self.reset()
+        return desired
+
+    # ------------------------------------------------------------------ internals
+    def _search_window(self, uv: np.ndarray, areas: np.ndarray) -> tuple[int, int, int, int] | None:
+        radius = float(np.sqrt(np.max(areas) / np.pi)) if len(areas) else 0.0
+        margin = self.roi_margin_px + 4.0 * radius
+        x0, y0 = np.floor(uv.min(axis=0) - margin).astype(int)
+        x1, y1 = np.ceil(uv.max(axis=0) + margin).astype(int) + 1
+        w, h = self.intrinsics.width, self.intrinsics.height
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if (x1 - x0) * (y1 - y0) > 0.6 * w * h:
+            return None
+        return int(x0), int(y0), int(x1), int(y1)
+
+    def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict) -> FeatureSet:
+        clock = time.perf_counter
+        uv = np.asarray(uv, dtype=float)
+        expected = self.target.count
+        if uv.shape != (expected, 2) or not np.all(np.isfinite(uv)):
+            self.reset()
+            timings["total"] = clock() - t_start
+            reason = "invalid_pixels" if uv.shape == (expected, 2) else "detection_failed"
+            return _lost(stamp, reason, f"need {expected} finite pixels, got shape {uv.shape}", timings=timings)
+        if check_bounds:
+            inside = self.intrinsics.contains(uv, self.border_margin_px)
+            if not np.all(inside):
+                self.reset()
+                timings["total"] = clock() - t_start
+                return _lost(stamp, "out_of_image", f"dot(s) {np.flatnonzero(~inside).tolist()} outside the image",
+                             uv=uv, timings=timings)
+        t0 = clock()
+        xy_raw = self.intrinsics.pixel_to_normalized(uv)
+        try:
+            if labelled:
+                perm = np.arange(expected)
+            elif self.labeller.previous is None:
+                perm = _acquisition_permutation(xy_raw, self.target, self.depth_mode)
+            else:
+                perm = None
+            if perm is None:
+                uv_l, perm = self.labeller.label(uv)
+            else:
+                uv_l = uv[perm]
+                self.labeller.previous = uv_l
+        except InvalidPoints as exc:
+            self.reset()
+            return _lost(stamp, "invalid_pixels", str(exc), uv=uv, timings=timings)
+        xy = xy_raw[perm]
+        t1 = clock()
+        timings["label"] = t1 - t0
+
+        pose, source = None, self.depth_mode
+        depths = None
+        if self.depth_mode == "pnp":
+            try:
+                depths, pose = pnp_depths(xy, self.target)
+            except PoseEstimationError as exc:
+                if self.depth_prior is None:
+                    self.reset()
+                    timings["pose"] = clock() - t1
+                    return _lost(stamp, "pose_failed", str(exc), uv=uv_l, timings=timings)
+                source = "prior_fallback"
+        if depths is None:
+            depths = np.full(expected, self.depth_prior)
+        t2 = clock()
+        timings["pose"] = t2 - t1
+
+        desired = self.desired
+        try:
+            if desired is not None:
+                f = moment_features(xy, depths, area_ref=desired.area_ref, depth_ref=desired.depth_ref,
+                                    diagonal=desired.diagonal, method=self.feature_method)
+                error = feature_error(f.s, desired.s_star)
+            else:
+                xt = xy - xy.mean(axis=0)
+                f = moment_features(xy, depths, area_ref=float(np.sum(xt * xt)),
+                                    depth_ref=float(1.0 / np.mean(1.0 / depths)), method=self.feature_method)
+                error = None
+        except (DegenerateFeatures, InvalidPoints) as exc:
+            self.reset()
+            timings["features"] = clock() - t2
+            return _lost(stamp, "degenerate", str(exc), uv=uv_l, timings=timings)
+        t3 = clock()
+        timings["features"] = t3 - t2
+        timings["total"] = t3 - t_start
+        return FeatureSet(stamp=float(stamp), valid=True, s=f.s, L=f.L, error=error, uv=uv_l, xy=xy,
+                          depths=depths, depth_source=source, target_pose=pose, timings=timings)

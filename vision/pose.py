@@ -1,0 +1,78 @@
+"""Target pose and per-point depths, for exact interaction matrices at any pose.
+
+Two ways to get the depths Z_k of the dots (the setting ``depth_mode`` of the pipeline):
+
+- ``"pnp"``: the camera-from-target pose by ``cv2.solvePnP`` with the IPPE solver (Collins &
+  Bartoli, exact for four coplanar points) on the *normalised* points (K = I, distortion already
+  removed), then the depths where each measured ray meets the target plane
+  1/Z = A x + B y + C (METHOD section 5), so that the depths match the measured points;
+- ``"prior"``: one a-priori depth for every point (e.g. the desired depth Z*): the paper's
+  choice, exact only for a target parallel to the image at that depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.exceptions import PoseEstimationError
+from vision.geometry import rotation_from_vector
+from vision.target import TargetModel
+
+DEPTH_MODES = ("pnp", "prior")
+
+_EYE3 = np.eye(3)
+
+
+@dataclass(frozen=True, eq=False)
+class TargetPose:
+    """Camera-from-target pose: P_camera = R @ P_target + t [m]; rms reprojection error of the
+    fit in normalised image units (multiply by a focal length for pixels)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    reprojection_rms: float
+
+    @property
+    def plane(self) -> np.ndarray:
+        """(A, B, C) of the target plane 1/Z = A x + B y + C in the camera frame [1/m]."""
+        n = self.R[:, 2]
+        return n / float(n @ self.t)
+
+    def depths_along_rays(self, xy) -> np.ndarray:
+        """Depth [m] where each normalised ray (x, y, 1) meets the target plane."""
+        A, B, C = self.plane
+        p = np.asarray(xy, dtype=float)
+        return 1.0 / (A * p[:, 0] + B * p[:, 1] + C)
+
+
+def estimate_pose(xy, target: TargetModel) -> TargetPose:
+    """Camera-from-target pose from the labelled normalised points (in the model's order)."""
+    image_points = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 1, 2))
+    object_points = target.points
+    if image_points.shape[0] != len(object_points):
+        raise PoseEstimationError(f"{image_points.shape[0]} image points for {len(object_points)} target points")
+    try:
+        ok, rvec, tvec = cv2.solvePnP(object_points, image_points, _EYE3, None, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error as exc:
+        raise PoseEstimationError(f"cv2.solvePnP: {exc}") from exc
+    if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        raise PoseEstimationError("cv2.solvePnP found no solution (points crossed or degenerate?)")
+    R = rotation_from_vector(rvec.reshape(3))
+    t = tvec.reshape(3).astype(float)
+    cam = object_points @ R.T + t
+    if np.any(cam[:, 2] <= 0) or float(R[:, 2] @ t) <= 0:
+        raise PoseEstimationError("the target would be behind the camera or seen from its back", cam[:, 2])
+    residual = cam[:, :2] / cam[:, 2:3] - image_points.reshape(-1, 2)
+    return TargetPose(R=R, t=t, reprojection_rms=float(np.sqrt(np.mean(residual**2))))
+
+
+def pnp_depths(xy, target: TargetModel) -> tuple[np.ndarray, TargetPose]:
+    """(depths (N,) [m] along the measured rays, pose) by PnP.  Raises PoseEstimationError."""
+    pose = estimate_pose(xy, target)
+    depths = pose.depths_along_rays(xy)
+    if not np.all(np.isfinite(depths)) or np.any(depths <= 0):
+        raise PoseEstimationError("a measured ray does not meet the target plane in front of the camera", depths)
+    return depths, pose
