@@ -12,7 +12,7 @@ The simulated drive, run at every physics step (dt = the model's timestep, 2 ms)
    kv (set-point - qdot), saturated; gravity compensated by the model), and mj_step.
 
 A simulator instability (a MuJoCo warning such as bad qacc) or a joint found past its
-range faults the arm.
+range faults the arm (checked after every advance() / real-time batch of steps).
 
 Clocks:
 
@@ -115,6 +115,7 @@ class MujocoArm(ArmInterface):
         with self._lock:
             for _ in range(steps):
                 self._servo_step()
+            self._check_health()
         return steps
 
     def _realtime_loop(self) -> None:
@@ -130,6 +131,7 @@ class MujocoArm(ArmInterface):
                 while lag >= self._dt * 0.5 and not self._stop_event.is_set():
                     self._servo_step()
                     lag -= self._dt
+                self._check_health()
             self._stop_event.wait(period)
 
     # ------------------------------------------------------------------ the simulated drive
@@ -155,9 +157,10 @@ class MujocoArm(ArmInterface):
         self._setpoint = sp
         w.data.ctrl[w.actuator_ids] = sp
         w.step(1)
-        self._check_health()
 
     def _check_health(self) -> None:
+        """Fault on simulator warnings or a joint past its range (after each advance /
+        real-time batch of steps: MuJoCo's warning counters accumulate)."""
         w = self.world
         if self._state in (LifecycleState.FAULTED, LifecycleState.FINALIZED):
             return

@@ -116,6 +116,8 @@ class SimWorld:
     def warnings(self) -> dict[str, int]:
         """Simulator warnings raised since the last reset: name -> count (empty if none)."""
         out = {}
+        if not any(self.data.warning[i].number for i in range(len(self.data.warning))):
+            return out
         for name, w in self.mujoco.mjtWarning.__members__.items():
             if name == "mjNWARNING":
                 continue
