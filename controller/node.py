@@ -7,7 +7,8 @@ program needs:
 - it drives the arm only while the HAL is **armed for this controller** (its
   ``controller_id``); otherwise it keeps the servo reset and sends zero commands (which a
   HAL refuses anyway), so a restarted controller never moves the arm before it re-arms;
-- re-arming is explicit: ``--arm`` (as soon as joint state arrives) or SIGUSR1 at any time;
+- re-arming is explicit: ``--request-arm`` (as soon as joint state and a valid feature set
+  have arrived) or SIGUSR1 at any time;
 - feature sets older than ``feature_timeout`` (vision stopped or slow), or invalid (target
   lost), make the servo *hold*: its command ramps to zero through the jerk-limited smoother
   (mode ``stopping``) and resumes continuously when features come back;
@@ -119,7 +120,7 @@ class ControllerLogic:
             self.mode, self.reason = "waiting", f"joint state has {state.positions.size} joints, the controller {self.n}"
             return ControllerCycle(zero, self.mode, self.reason, None, 0.0)
         if not self.armed:
-            self.mode, self.reason = "waiting", "HAL not armed for this controller (re-arm: --arm or SIGUSR1)"
+            self.mode, self.reason = "waiting", "HAL not armed for this controller (re-arm: --request-arm or SIGUSR1)"
             return ControllerCycle(zero, self.mode, self.reason, None, 0.0)
         if self._t0 is None:
             self._t0 = now
@@ -191,7 +192,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--gain", type=float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
     parser.add_argument("--feature-timeout", type=float, default=0.25, help="features older than this are stale [s] (default 0.25)")
-    parser.add_argument("--request-arm", "--rearm", dest="request_arm", action="store_true", help="ask the HAL to follow this controller as soon as joint state arrives (else: send SIGUSR1)")
+    parser.add_argument("--request-arm", "--rearm", dest="request_arm", action="store_true", help="ask the HAL to follow this controller as soon as joint state and valid features arrive (else: send SIGUSR1)")
     parser.add_argument("--verbose", "-v", action="store_true")
     add_zenoh_arguments(parser)
 
@@ -234,15 +235,15 @@ def run(args: argparse.Namespace) -> int:
             for _rx, st in hal_status.drain():
                 logic.on_hal_status(st)
             state, state_rx = states.latest()
+            fs, fs_rx = features.latest()
             if arm_wanted.is_set():
                 if logic.armed:
                     arm_wanted.clear()
-                elif state is not None and now - last_arm_request > 0.5:
+                elif state is not None and fs is not None and fs.valid and now - last_arm_request > 0.5:
                     arm_seq += 1
                     last_arm_request = now
                     node.publish(keys.arm_request, ArmRequest(arm_seq, now_stamp(), node.session_id))
                     log.info("asked the HAL to arm for controller %s", node.session_id)
-            fs, fs_rx = features.latest()
             cycle = logic.step(now, state, state_rx, fs, fs_rx)
             for e in cycle.new_events:
                 log.info("event %s %s: %s", e["kind"], e["task"], e["reason"])

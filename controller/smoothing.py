@@ -14,7 +14,11 @@ joint may go at most as fast as the speed from which it can still stop in d::
     d(v) = v²/(2a) + v a/(2j)      (v >= a²/j: trapezoidal deceleration)
     d(v) = v sqrt(v/j)             (v <  a²/j: triangular deceleration)
 
-with d reduced by the distance covered during one period and by a safety margin.
+with d reduced by the distance covered during one period and by a safety margin;
+and a joint whose current velocity and acceleration already need the whole remaining
+distance to stop is given a zero target (full braking) in that direction.  With the
+command held constant over each period (zero-order hold) a joint may still overshoot
+by a fraction of one period's motion: ``margin`` should cover that.
 
 Example::
 
@@ -99,6 +103,16 @@ def stoppable_speed(distance: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) 
     return np.where(d >= knee_distance, trapezoid, triangle)
 
 
+def stopping_distance(speed: np.ndarray, acceleration: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) -> np.ndarray:
+    """Distance to stop from ``speed`` >= 0 with ``acceleration`` (signed, > 0 speeding up):
+    an acceleration first takes a/j to cancel (gaining a²/2j of speed), then
+    :func:`braking_distance`.  A deceleration already under way is ignored (conservative)."""
+    a = np.maximum(acceleration, 0.0)
+    t1 = a / j_max
+    d1 = speed * t1 + 0.5 * a * t1 * t1 - j_max * t1**3 / 6.0
+    return d1 + braking_distance(speed + a * a / (2.0 * j_max), a_max, j_max)
+
+
 class VelocitySmoother:
     """Jerk-limited velocity command at a fixed period (module doc).
 
@@ -161,11 +175,28 @@ class VelocitySmoother:
 
     def braking_speed_limits(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(v_low <= 0, v_high >= 0) (n,): the velocity range that lets each joint stop
-        before its limits from position ``q`` (module doc)."""
+        before its limits from position ``q`` (module doc).
+
+        Two rules, per direction: the speed is capped at the stoppable speed of the
+        remaining distance (less one period of motion and the margin), and a joint
+        whose current state (velocity and acceleration) already needs all the remaining
+        distance to stop gets a zero target in that direction (full braking)."""
         lim = self.limits
-        slack = np.abs(self.velocity) * self.period + self.margin
-        up = stoppable_speed(lim.q_max - q - slack, lim.a_max, lim.j_max)
-        down = stoppable_speed(q - lim.q_min - slack, lim.a_max, lim.j_max)
+        v, a = self.velocity, self.acceleration
+        step = np.abs(v) * self.period
+        room_up = lim.q_max - q - self.margin
+        room_down = q - lim.q_min - self.margin
+        up = stoppable_speed(room_up - step, lim.a_max, lim.j_max)
+        down = stoppable_speed(room_down - step, lim.a_max, lim.j_max)
+        # Worst case of the cycle about to run: the acceleration grows by j·dt first.
+        dt = self.period
+        jdt = lim.j_max * dt
+        a_up = np.minimum(np.maximum(a, 0.0) + jdt, lim.a_max)
+        a_down = np.minimum(np.maximum(-a, 0.0) + jdt, lim.a_max)
+        need_up = stopping_distance(np.maximum(v, 0.0) + a_up * dt, a_up, lim.a_max, lim.j_max) + step
+        need_down = stopping_distance(np.maximum(-v, 0.0) + a_down * dt, a_down, lim.a_max, lim.j_max) + step
+        up = np.where(room_up <= need_up, 0.0, up)
+        down = np.where(room_down <= need_down, 0.0, down)
         return -down, up
 
     def step(self, target_velocity: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:

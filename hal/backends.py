@@ -22,6 +22,7 @@ ENTRY_POINT_GROUP = "vservo.arm_backends"
 #: built-in backends: name -> "module:Class"
 BACKENDS: dict[str, str] = {
     "mujoco": "sim.mujoco_arm:MujocoArm",
+    "can": "hal.can.driver:CanArm",
 }
 
 

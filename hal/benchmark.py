@@ -22,6 +22,8 @@ import numpy as np
 #: group name -> "module:function".  A group is listed once it exists.
 GROUPS: dict[str, str] = {
     "sim": "sim.bench:run",
+    "vision": "vision.bench:run",
+    "zenoh": "hal.transport_bench:run",
 }
 
 

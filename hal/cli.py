@@ -25,6 +25,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "certs": ("hal.certs", "generate a CA and per-program certificates for TLS and access control"),
     "camera": ("hal.camera_node", "a camera (OpenCV VideoCapture) or a folder of images -> image messages over Zenoh"),
     "vision": ("vision.node", "camera images (or simulated dot pixels) -> visual feature sets, over Zenoh"),
+    "teach": ("vision.teach", "record the servoing goal (desired features JSON) from an image or a desired pose"),
+    "demo": ("hal.demo", "the whole method as separate programs over Zenoh on loopback, to convergence; writes a run directory"),
     "controller": ("controller.node", "feature sets + joint state -> smoothed joint velocity commands (stack controller)"),
 }
 

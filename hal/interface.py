@@ -51,7 +51,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from hal.exceptions import ArmError, ArmFault, CommandRejected, LifecycleError
+from hal.exceptions import ArmFault, CommandRejected, LifecycleError
 
 if TYPE_CHECKING:  # pinocchio is only needed by backends that build a RobotModel
     from hal.robot import RobotModel

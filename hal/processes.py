@@ -84,3 +84,55 @@ class Program:
         except OSError:
             return ""
         return "\n".join(text.splitlines()[-lines:])
+
+
+class Watcher:
+    """Records, with their receive time [s, monotonic], the decoded messages of some keys
+    (for tests, the benchmark and the demo): ``watcher.messages[key]`` is a list of
+    (receive time, message); undecodable payloads are counted in ``bad``."""
+
+    def __init__(self, session, keys: Sequence[str]) -> None:
+        import threading
+
+        self.lock = threading.Lock()
+        self.messages: dict[str, list] = {k: [] for k in keys}
+        self.bad = 0
+        self._subs = [session.declare_subscriber(k, self._callback(k)) for k in keys]
+
+    def _callback(self, key: str):
+        from hal.codec import DecodeError, decode
+
+        def cb(sample) -> None:
+            rx = time.monotonic()
+            try:
+                msg = decode(sample.payload.to_bytes())
+            except DecodeError:
+                with self.lock:
+                    self.bad += 1
+                return
+            with self.lock:
+                self.messages[key].append((rx, msg))
+
+        return cb
+
+    def latest(self, key: str):
+        with self.lock:
+            items = self.messages[key]
+            return items[-1][1] if items else None
+
+    def since(self, key: str, t: float) -> list:
+        with self.lock:
+            return [(rx, m) for rx, m in self.messages[key] if rx >= t]
+
+    def wait_for(self, predicate, timeout: float, poll: float = 0.02) -> bool:
+        """Poll ``predicate()`` until true (returns True) or ``timeout`` [s] (returns False)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(poll)
+        return bool(predicate())
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()

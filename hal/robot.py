@@ -81,8 +81,11 @@ class RobotModel:
     """
 
     def __init__(self, path: str | Path, scene: str | Path | None = None, camera_site: str = CAMERA_SITE) -> None:
-        import mujoco
         import pinocchio as pin
+
+        from sim.gl import import_mujoco  # survives a MUJOCO_GL that cannot load
+
+        mujoco = import_mujoco()
 
         self.path = Path(path)
         self.scene = Path(scene) if scene is not None else None
@@ -176,8 +179,9 @@ class RobotModel:
         return values
 
     def _home(self, mj) -> np.ndarray:
-        import mujoco
+        from sim.gl import import_mujoco
 
+        mujoco = import_mujoco()
         if self.scene is not None and self.scene.exists():
             scene = mujoco.MjModel.from_xml_path(str(self.scene))
             try:

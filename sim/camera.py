@@ -5,12 +5,16 @@
   ``u = fx X/Z + cx, v = fy Y/Z + cy``. No GL needed, microseconds per frame. Occlusions
   are ignored (nothing in the scenes occludes the target from the camera in practice).
 - ``mode="rendered"``: MuJoCo's offscreen ``Renderer`` draws the ``eye_in_hand`` camera
-  (RGB, ``height x width x 3`` uint8, row 0 at the top); software Mesa takes ~10-30 ms a
+  (``height x width x 3`` uint8 in OpenCV's BGR order, row 0 at the top, like every
+  vision.sources image source); software Mesa takes ~10-30 ms a
   frame, so ``width``, ``height`` and ``rate`` are settings. When offscreen GL is not
   available the camera falls back to analytic (``fallback_reason`` says why) unless
   ``fallback=False``, which raises :class:`hal.exceptions.RenderingUnavailable`.
 
-Both modes give the analytic projection of every frame (ground truth for tests). The
+Both modes give the analytic projection of every frame (ground truth for tests).
+SimCamera follows vision.sources' ImageSource protocol (``read() -> (stamp, image)``,
+iteration, ``close()``, context manager); in analytic mode ``read()`` raises
+``vision.exceptions.SourceError`` (there is no image: use :meth:`SimCamera.project`). The
 intrinsics are ``vision.camera.CameraIntrinsics.from_fovy(width, height, fovy)`` with the
 model camera's ``fovy``: MuJoCo renders a centred, square-pixel pinhole, consistent with it.
 """
@@ -28,6 +32,8 @@ from hal.exceptions import RenderingUnavailable
 from sim.gl import rendering_available
 from sim.world import SimWorld
 from vision.camera import CameraIntrinsics
+from vision.exceptions import SourceError
+from vision.sources import ImageSource
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +67,7 @@ class DotProjection:
 
 @dataclass(frozen=True)
 class CameraFrame:
-    """One camera frame: ``stamp`` [s], the analytic ``dots``, and ``image`` (RGB uint8,
+    """One camera frame: ``stamp`` [s], the analytic ``dots``, and ``image`` (BGR uint8,
     height x width x 3) in rendered mode or None in analytic mode."""
 
     stamp: float
@@ -77,7 +83,7 @@ def camera_mode_report(requested: str = "rendered") -> tuple[str, str]:
     return ("rendered", reason) if ok else ("analytic", f"fallback: {reason}")
 
 
-class SimCamera:
+class SimCamera(ImageSource):
     """Eye-in-hand camera of ``world`` (see the module docstring).
 
     ``rate`` [Hz]: frame rate used by :meth:`poll`; ``clock``: returns the stamp of a
@@ -117,6 +123,7 @@ class SimCamera:
             else:
                 self._make_renderer(width, height)
         self.mode = "rendered" if self._renderer is not None else "analytic"
+        self.name = f"sim:{world.robot_name}:{self.mode}:{width}x{height}"
 
     def _make_renderer(self, width: int, height: int) -> None:
         mujoco = self.world.mujoco
@@ -167,7 +174,9 @@ class SimCamera:
                 self._renderer.update_scene(
                     self.world.data, camera=self.world.camera_id, scene_option=self._scene_option
                 )
-        image = self._renderer.render() if self._renderer is not None else None
+        image = None
+        if self._renderer is not None:
+            image = np.ascontiguousarray(self._renderer.render()[:, :, ::-1])  # RGB -> BGR
         return CameraFrame(dots.stamp, dots, image)
 
     def poll(self, t: float | None = None) -> CameraFrame | None:
@@ -181,11 +190,10 @@ class SimCamera:
         return self.capture()
 
     def read(self) -> tuple[float, np.ndarray]:
-        """Image source protocol: (stamp [s], RGB image). Rendered mode only."""
+        """Image source protocol: (stamp [s], BGR image). Rendered mode only."""
         if self._renderer is None:
-            raise RenderingUnavailable(
-                self.fallback_reason or "this SimCamera is analytic (mode='analytic'): it has no image"
-            )
+            reason = "analytic camera: no image (use project())"
+            raise SourceError(self.name, f"{reason}; {self.fallback_reason}" if self.fallback_reason else reason)
         frame = self.capture()
         return frame.stamp, frame.image
 

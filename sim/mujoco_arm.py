@@ -79,6 +79,7 @@ class MujocoArm(ArmInterface):
         self._setpoint = np.zeros(self.n)
         self._last_write_time = -np.inf
         self._watchdog_tripped = False
+        self._zeros = np.zeros(self.n)
         self.counters.extra.update(watchdog=0, realtime_overruns=0)
         if q_initial is not None:
             self.world.reset(q=np.asarray(q_initial, dtype=float))
@@ -113,10 +114,38 @@ class MujocoArm(ArmInterface):
             raise ArmError(f"advance() needs clock='stepped' (this arm runs clock={self.clock!r})")
         steps = max(1, int(round(duration / self._dt)))
         with self._lock:
-            for _ in range(steps):
-                self._servo_step()
+            done = 0
+            while done < steps:
+                if self._steady_for(steps - done):
+                    self.world.step(steps - done)  # the drive would change nothing: batch
+                    done = steps
+                else:
+                    self._servo_step()
+                    done += 1
             self._check_health()
         return steps
+
+    def _steady_for(self, steps: int) -> bool:
+        """Would ``steps`` servo steps leave the set-point unchanged? (then mj_step can run
+        them in one call, with bitwise the same result): the target stays the same (no
+        watchdog expiry inside), the ramp is done, and every joint is so far from its
+        limits that the guard cannot act (conservatively: 2x the distance it covers)."""
+        horizon = steps * self._dt
+        active = self._state is LifecycleState.ACTIVE
+        if active and self.world.time + horizon - self._last_write_time > self.command_timeout:
+            return False
+        target = self._target if active else self._zeros
+        sp = self._setpoint
+        if not np.array_equal(sp, target):
+            return False
+        speed = np.abs(sp)
+        if not speed.any():
+            return True
+        q = self.world.data.qpos[self.world.qpos_adr]
+        lim = self.limits
+        room = np.minimum(lim.q_max - lim.position_margin - q, q - lim.q_min - lim.position_margin)
+        need = 2.0 * speed * (horizon + self._dt) + speed * speed / lim.a_max
+        return bool(np.all(need < room))
 
     def _realtime_loop(self) -> None:
         period = self._dt / self.realtime_factor

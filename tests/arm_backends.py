@@ -54,10 +54,24 @@ def mujoco_stepped(robot: str) -> Callable[[], ArmHarness]:
     return factory
 
 
+def can_emulated(protocol: str, robot: str = "ur5e") -> Callable[[], ArmHarness]:
+    """The CAN driver against an emulated arm (MuJoCo joints) on a virtual bus, stepped."""
+
+    def factory() -> ArmHarness:
+        from sim.can_emulator.setup import EmulatedCanSetup
+
+        pair = EmulatedCanSetup(protocol, robot, clock="stepped", rate=250.0)
+        return ArmHarness(pair.arm, pair.advance, pair.close)
+
+    return factory
+
+
 #: name -> Backend: every backend the contract suite runs against
 BACKENDS: dict[str, Backend] = {
     f"mujoco-{robot}": Backend(mujoco_stepped(robot), (pytest.mark.sim,)) for robot in available_robots()
 }
+BACKENDS["can-cia402-ur5e"] = Backend(can_emulated("cia402"), (pytest.mark.hil,))
+BACKENDS["can-piper-ur5e"] = Backend(can_emulated("piper"), (pytest.mark.hil,))
 
 
 def backend_params() -> list:

@@ -1,7 +1,7 @@
 """The MJCF models of sim/models, for every robot whose robot and scene files exist:
 scenes compile and step with random commands without simulator warnings; MuJoCo and
-Pinocchio (hal.robot.RobotModel) agree on the camera pose and Jacobian; the gantry matches
-its published forward kinematics."""
+Pinocchio (hal.robot.RobotModel) agree on the camera pose and Jacobian (the gantry's
+published forward kinematics: tests/test_afma6_model.py)."""
 
 from __future__ import annotations
 
@@ -99,6 +99,10 @@ def test_home_view_sees_all_dots(world):
 
 def test_camera_pose_mujoco_equals_pinocchio(world):
     robot = RobotModel.load(world.robot_name)
+    # the fixed base placement is the same in the scene and in the robot model
+    base = world.data.body(robot.base_body)
+    np.testing.assert_allclose(robot.world_from_base.translation, base.xpos, atol=1e-12)
+    np.testing.assert_allclose(robot.world_from_base.rotation, base.xmat.reshape(3, 3), atol=1e-12)
     for q in random_configurations(robot, 25, seed=2):
         R_mj, p_mj = mujoco_camera_pose(world, q)
         R_pin, p_pin = robot.camera_pose(q)
@@ -124,26 +128,3 @@ def test_camera_jacobian_matches_mujoco_finite_differences(world):
             J_fd[3:, i] = (log3(R0.T @ Rp) - log3(R0.T @ Rm)) / (2 * h)  # angular, camera frame
         np.testing.assert_allclose(J, J_fd, atol=1e-6)
     world.reset()
-
-
-@pytest.mark.skipif("afma6" not in ROBOTS, reason="the gantry model is not there yet")
-def test_gantry_matches_published_forward_kinematics():
-    """METHOD.md section 6: p = (q1 + L c4, q2 + L s4, q3), L = -0.06924 m, and the
-    published rotation, both in the gantry's base frame (camera = published effector)."""
-    world = SimWorld("afma6")
-    robot = RobotModel.load("afma6")
-    base = world.data.body(robot.base_body)
-    R_base, p_base = base.xmat.reshape(3, 3).copy(), base.xpos.copy()
-    L = -0.06924
-    for q in random_configurations(robot, 20, seed=4):
-        q1, q2, q3, q4, q5, q6 = q
-        c4, s4, c5, s5, c6, s6 = np.cos(q4), np.sin(q4), np.cos(q5), np.sin(q5), np.cos(q6), np.sin(q6)
-        p_pub = np.array([q1 + L * c4, q2 + L * s4, q3])
-        R_pub = np.array([
-            [s4 * s5 * c6 + c4 * s6, -s4 * s5 * s6 + c4 * c6, -s4 * c5],
-            [-c4 * s5 * c6 + s4 * s6, c4 * s5 * s6 + s4 * c6, c4 * c5],
-            [c5 * c6, -c5 * s6, s5],
-        ])
-        R, p = robot.camera_pose(q)
-        np.testing.assert_allclose(R_base.T @ (p - p_base), p_pub, atol=1e-9)
-        np.testing.assert_allclose(R_base.T @ R, R_pub, atol=1e-9)

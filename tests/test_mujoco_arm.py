@@ -59,6 +59,29 @@ def test_stepped_arm_is_deterministic():
     np.testing.assert_array_equal(run(), run())
 
 
+def test_batched_steps_equal_servo_steps(monkeypatch):
+    """advance() batches physics steps when the drive would not change the set-point:
+    the result must be bitwise that of running the drive at every step."""
+
+    def run(batch: bool):
+        arm = MujocoArm("ur5e")
+        if not batch:
+            monkeypatch.setattr(arm, "_steady_for", lambda steps: False)
+        arm.configure()
+        arm.activate()
+        cmd = np.array([0.4, -0.3, 0.3, 0.5, -0.5, 1.0])
+        for k in range(120):  # steady phases, a change, limits approached, watchdog expiry
+            if k < 100:
+                arm.write(cmd if k < 60 else -cmd)
+            arm.advance(0.02)
+        s = arm.read()
+        arm.shutdown()
+        return s.positions, s.velocities
+
+    for a, b in zip(run(True), run(False)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_set_joint_positions_only_when_not_active():
     arm = MujocoArm("ur5e")
     q = arm.robot.q_home + 0.1

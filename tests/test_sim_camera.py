@@ -13,6 +13,7 @@ from hal.robot import available_robots
 from sim.camera import SimCamera
 from sim.gl import rendering_available
 from sim.world import SimWorld
+from vision.exceptions import SourceError
 
 pytestmark = pytest.mark.sim
 ROBOTS = available_robots()
@@ -28,7 +29,7 @@ def detect_dot_centres(image: np.ndarray) -> np.ndarray:
     except ImportError:
         import cv2
 
-        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         count, _, stats, centroids = cv2.connectedComponentsWithStats((gray > 128).astype(np.uint8))
         return centroids[1:][stats[1:, cv2.CC_STAT_AREA] >= 10]
     return np.asarray(detect_dots(image, expected=4), dtype=float)
@@ -62,7 +63,7 @@ def test_analytic_projection_matches_robot_kinematics(world):
         np.testing.assert_allclose(dots.uv, cam.intrinsics.project(pc), atol=1e-9)
     world.reset()
     assert cam.mode == "analytic" and cam.capture().image is None
-    with pytest.raises(RenderingUnavailable):
+    with pytest.raises(SourceError, match="analytic"):
         cam.read()
 
 
@@ -116,7 +117,7 @@ def test_rendered_dots_agree_with_analytic_projection(world, size):
             checked += 1
         assert checked >= 2
         stamp, image = cam.read()
-        assert image.shape == (height, width, 3)
+        assert image.shape == (height, width, 3) and stamp == world.time
     world.reset()
 
 

@@ -10,12 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-try:  # the HAL owns the project's root exception
-    from hal.exceptions import VservoError
-except ImportError:  # pragma: no cover - only while hal/exceptions.py does not exist yet
-
-    class VservoError(Exception):
-        """Stand-in for hal.exceptions.VservoError (root of every vservo error)."""
+from hal.exceptions import VservoError
 
 
 class VisionError(VservoError):

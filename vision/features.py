@@ -97,11 +97,17 @@ def feature_error(s, s_star) -> np.ndarray:
 
 def point_interaction_matrices(xy: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-point interaction matrices (L_x (N, 6), L_y (N, 6)) of normalised points with depths [m]."""
+    xy = np.asarray(xy, dtype=float)
+    stacked = _stacked_point_matrices(xy, 1.0 / np.asarray(depths, dtype=float))
+    return stacked[: len(xy)], stacked[len(xy):]
+
+
+def _stacked_point_matrices(xy: np.ndarray, inv_z: np.ndarray) -> np.ndarray:
+    """(2N, 6): the N rows L_x then the N rows L_y (METHOD section 5)."""
     x, y = xy[:, 0], xy[:, 1]
-    inv_z = 1.0 / depths
     n = len(x)
-    Lx = np.empty((n, 6))
-    Ly = np.empty((n, 6))
+    stacked = np.empty((2 * n, 6))
+    Lx, Ly = stacked[:n], stacked[n:]
     xy_prod = x * y
     Lx[:, 0] = -inv_z
     Lx[:, 1] = 0.0
@@ -115,7 +121,7 @@ def point_interaction_matrices(xy: np.ndarray, depths: np.ndarray) -> tuple[np.n
     Ly[:, 3] = 1.0 + y * y
     Ly[:, 4] = -xy_prod
     Ly[:, 5] = -x
-    return Lx, Ly
+    return stacked
 
 
 def _validate(xy, depths, diagonal) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -154,18 +160,18 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     n = p.shape[0]
     x, y = p[:, 0], p[:, 1]
 
-    # ---- moments (centred, not normalised by N)
-    xg, yg = x.mean(), y.mean()
+    # ---- moments (centred, not normalised by N); scalars as Python floats (N is small)
+    xg, yg = float(x.mean()), float(y.mean())
     xt, yt = x - xg, y - yg
     xt2, yt2, xtyt = xt * xt, yt * yt, xt * yt
-    mu20, mu02, mu11 = xt2.sum(), yt2.sum(), xtyt.sum()
-    mu30, mu03, mu21, mu12 = (xt2 * xt).sum(), (yt2 * yt).sum(), (xt2 * yt).sum(), (xt * yt2).sum()
+    mu20, mu02, mu11, mu30, mu03, mu21, mu12 = np.stack(
+        (xt2, yt2, xtyt, xt2 * xt, yt2 * yt, xt2 * yt, xt * yt2)).sum(axis=1).tolist()
     a = mu20 + mu02
     scale2 = max(float(np.max(np.abs(p))) ** 2, 1e-300)
-    if not a > 1e-18 * scale2 or a <= 0:
+    if not a > 1e-18 * scale2:
         raise DegenerateFeatures("area mu20 + mu02", float(a))
 
-    dx, dy = x[j] - x[i], y[j] - y[i]
+    dx, dy = float(x[j] - x[i]), float(y[j] - y[i])
     l2 = dx * dx + dy * dy
     if not l2 > 0:
         raise DegenerateFeatures("diagonal length", math.sqrt(l2))
@@ -183,46 +189,43 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     sy = (s2 * c3 - c2 * s3) / K
     s = np.array([xg, yg, alpha, a_n, sx, sy])
 
-    # ---- gradients ds/dx_k (Gx) and ds/dy_k (Gy), shape (6, N)
-    Gx = np.zeros((6, n))
-    Gy = np.zeros((6, n))
+    # ---- gradient G = [ds/dx_1..N, ds/dy_1..N], shape (6, 2N)
+    G = np.zeros((6, 2 * n))
     inv_n = 1.0 / n
-    Gx[0] = inv_n
-    Gy[1] = inv_n
-    Gx[2, j], Gx[2, i] = -dy / l2, dy / l2
-    Gy[2, j], Gy[2, i] = dx / l2, -dx / l2
+    G[0, :n] = inv_n
+    G[1, n:] = inv_n
+    G[2, j], G[2, i] = -dy / l2, dy / l2
+    G[2, n + j], G[2, n + i] = dx / l2, -dx / l2
     k_an = -a_n / a  # d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k
-    Gx[3] = k_an * xt
-    Gy[3] = k_an * yt
-    # third-order: partials of centred moments w.r.t. each point (sum x~ = sum y~ = 0)
+    G[3, :n] = k_an * xt
+    G[3, n:] = k_an * yt
+    # third order: partials of (c1, s1, c2, s2, I3) w.r.t. every x_k then y_k (sum x~ = sum y~ = 0)
     px2 = xt2 - mu20 * inv_n
     py2 = yt2 - mu02 * inv_n
     pxy = xtyt - mu11 * inv_n
-    c1_x, c1_y = 2.0 * xt, -2.0 * yt
-    s1_x, s1_y = 2.0 * yt, 2.0 * xt
-    c2_x, c2_y = -6.0 * pxy, 3.0 * (py2 - px2)
-    s2_x, s2_y = 3.0 * (px2 - py2), -6.0 * pxy
-    i3_x, i3_y = 2.0 * xt, 2.0 * yt
+    basis = np.empty((5, 2 * n))
+    basis[0, :n], basis[0, n:] = 2.0 * xt, -2.0 * yt          # c1 = mu20 - mu02
+    basis[1, :n], basis[1, n:] = 2.0 * yt, 2.0 * xt           # s1 = 2 mu11
+    basis[2, :n], basis[2, n:] = -6.0 * pxy, 3.0 * (py2 - px2)  # c2 = mu03 - 3 mu21
+    basis[3, :n], basis[3, n:] = 3.0 * (px2 - py2), -6.0 * pxy  # s2 = mu30 - 3 mu12
+    basis[4, :n], basis[4, n:] = 2.0 * xt, 2.0 * yt           # I3 = mu20 + mu02
     inv_k = 1.0 / K
     # partial derivatives of s_x, s_y w.r.t. (c1, s1, c2, s2, I3)
-    dsx = ((2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1,
-           (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1,
-           c3 * inv_k, s3 * inv_k, -1.5 * sx / I3)
-    dsy = ((2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1,
-           (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1,
-           -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3)
-    for row, d in ((4, dsx), (5, dsy)):
-        Gx[row] = d[0] * c1_x + d[1] * s1_x + d[2] * c2_x + d[3] * s2_x + d[4] * i3_x
-        Gy[row] = d[0] * c1_y + d[1] * s1_y + d[2] * c2_y + d[3] * s2_y + d[4] * i3_y
+    D = np.array((
+        ((2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1,
+         (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1,
+         c3 * inv_k, s3 * inv_k, -1.5 * sx / I3),
+        ((2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1,
+         (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1,
+         -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3)))
+    G[4:6] = D @ basis
 
     inv_z_bar = float(np.mean(1.0 / z))
     z_bar = 1.0 / inv_z_bar
     if method == "exact":
-        Lx, Ly = point_interaction_matrices(p, z)
-        L = Gx @ Lx + Gy @ Ly
+        L = G @ _stacked_point_matrices(p, 1.0 / z)
     else:
-        Lx, Ly = point_interaction_matrices(p, np.full(n, z_bar))
-        L = Gx @ Lx + Gy @ Ly
+        L = G @ _stacked_point_matrices(p, np.full(n, inv_z_bar))
         _paper_rows(L, s, inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12), p[i], p[j])
     return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
 

@@ -64,10 +64,20 @@ def nearest_permutation(uv, previous) -> np.ndarray:
     if prev.shape != p.shape:
         raise InvalidPoints(f"previous labelled points have shape {prev.shape}, current {p.shape}", tuple(p.shape))
     order = order_by_angle(p)
-    q = p[order]
-    n = len(q)
-    costs = [np.sum((np.roll(q, -k, axis=0) - prev) ** 2) for k in range(n)]
-    return np.roll(order, -int(np.argmin(costs)))
+    n = len(order)
+    rotations = _cyclic_rotations(n)  # (n, n): row k = (k, k+1, ...) mod n
+    candidates = order[rotations]  # candidate permutations
+    costs = ((p[candidates] - prev) ** 2).sum(axis=(1, 2))
+    return candidates[int(np.argmin(costs))]
+
+
+_ROTATIONS: dict[int, np.ndarray] = {}
+
+
+def _cyclic_rotations(n: int) -> np.ndarray:
+    if n not in _ROTATIONS:
+        _ROTATIONS[n] = (np.arange(n)[:, None] + np.arange(n)[None, :]) % n
+    return _ROTATIONS[n]
 
 
 class PointLabeller:

@@ -102,7 +102,8 @@ class FeatureSet:
         return self.error[rows], self.L[rows]
 
 
-def _lost(stamp, reason: str, detail: str, uv=None, timings=None) -> FeatureSet:
+def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None) -> FeatureSet:
+    """A FeatureSet reporting a lost target (reason: one of LOST_REASONS)."""
     return FeatureSet(stamp=float(stamp), valid=False, lost_reason=reason, lost_detail=detail,
                       uv=None if uv is None else np.asarray(uv, dtype=float), timings=timings or {})
 
@@ -299,10 +300,10 @@ class VisionPipeline:
                 detection = self.detector.detect(image)
         except DetectionError as exc:
             self.reset()
-            return _lost(stamp, exc.reason, str(exc), timings={"detect": time.perf_counter() - t0})
+            return lost_feature_set(stamp, exc.reason, str(exc), timings={"detect": time.perf_counter() - t0})
         except VisionError as exc:
             self.reset()
-            return _lost(stamp, "detection_failed", str(exc), timings={"detect": time.perf_counter() - t0})
+            return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": time.perf_counter() - t0})
         t_detect = time.perf_counter() - t0
         result = self._features(detection.uv, stamp, labelled=False, check_bounds=False, t_start=t0,
                                 timings={"detect": t_detect})
@@ -353,13 +354,13 @@ class VisionPipeline:
             self.reset()
             timings["total"] = clock() - t_start
             reason = "invalid_pixels" if uv.shape == (expected, 2) else "detection_failed"
-            return _lost(stamp, reason, f"need {expected} finite pixels, got shape {uv.shape}", timings=timings)
+            return lost_feature_set(stamp, reason, f"need {expected} finite pixels, got shape {uv.shape}", timings=timings)
         if check_bounds:
             inside = self.intrinsics.contains(uv, self.border_margin_px)
             if not np.all(inside):
                 self.reset()
                 timings["total"] = clock() - t_start
-                return _lost(stamp, "out_of_image", f"dot(s) {np.flatnonzero(~inside).tolist()} outside the image",
+                return lost_feature_set(stamp, "out_of_image", f"dot(s) {np.flatnonzero(~inside).tolist()} outside the image",
                              uv=uv, timings=timings)
         t0 = clock()
         xy_raw = self.intrinsics.pixel_to_normalized(uv)
@@ -377,7 +378,7 @@ class VisionPipeline:
                 self.labeller.previous = uv_l
         except InvalidPoints as exc:
             self.reset()
-            return _lost(stamp, "invalid_pixels", str(exc), uv=uv, timings=timings)
+            return lost_feature_set(stamp, "invalid_pixels", str(exc), uv=uv, timings=timings)
         xy = xy_raw[perm]
         t1 = clock()
         timings["label"] = t1 - t0
@@ -391,7 +392,7 @@ class VisionPipeline:
                 if self.depth_prior is None:
                     self.reset()
                     timings["pose"] = clock() - t1
-                    return _lost(stamp, "pose_failed", str(exc), uv=uv_l, timings=timings)
+                    return lost_feature_set(stamp, "pose_failed", str(exc), uv=uv_l, timings=timings)
                 source = "prior_fallback"
         if depths is None:
             depths = np.full(expected, self.depth_prior)
@@ -412,9 +413,13 @@ class VisionPipeline:
         except (DegenerateFeatures, InvalidPoints) as exc:
             self.reset()
             timings["features"] = clock() - t2
-            return _lost(stamp, "degenerate", str(exc), uv=uv_l, timings=timings)
+            return lost_feature_set(stamp, "degenerate", str(exc), uv=uv_l, timings=timings)
         t3 = clock()
         timings["features"] = t3 - t2
         timings["total"] = t3 - t_start
         return FeatureSet(stamp=float(stamp), valid=True, s=f.s, L=f.L, error=error, uv=uv_l, xy=xy,
                           depths=depths, depth_source=source, target_pose=pose, timings=timings)
+
+
+#: former private name, used by vision/node.py
+_lost = lost_feature_set

@@ -18,7 +18,6 @@ import cv2
 import numpy as np
 
 from vision.exceptions import PoseEstimationError
-from vision.geometry import rotation_from_vector
 from vision.target import TargetModel
 
 DEPTH_MODES = ("pnp", "prior")
@@ -60,7 +59,7 @@ def estimate_pose(xy, target: TargetModel) -> TargetPose:
         raise PoseEstimationError(f"cv2.solvePnP: {exc}") from exc
     if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
         raise PoseEstimationError("cv2.solvePnP found no solution (points crossed or degenerate?)")
-    R = rotation_from_vector(rvec.reshape(3))
+    R, _ = cv2.Rodrigues(rvec)
     t = tvec.reshape(3).astype(float)
     cam = object_points @ R.T + t
     if np.any(cam[:, 2] <= 0) or float(R[:, 2] @ t) <= 0:

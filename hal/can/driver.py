@@ -353,16 +353,19 @@ class CanArm(ArmInterface):
             self._last_write_time = self._clock.now()
         self._wait_for(self.protocol.enabled, "drives did not reach operation enabled")
 
-    def _wait_for(self, condition, what: str) -> None:
+    def _wait_for(self, condition, what: str, min_cycles: int = 0) -> None:
+        """Cycle (stepped) or wait (realtime) until ``condition()``, at least ``min_cycles``
+        cycles, at most ``enable_timeout``; raise the fault latched meanwhile, if any."""
         if self.clock_mode == "stepped":
-            for _ in range(max(1, int(self.enable_timeout / self.period))):
-                if condition():
+            for k in range(max(1, int(self.enable_timeout / self.period))):
+                if k >= min_cycles and condition():
                     break
                 self.cycle()
                 if self._pending_fault is not None:
                     break
         else:
             deadline = time.monotonic() + self.enable_timeout
+            time.sleep(min_cycles * self.period)
             while not condition() and time.monotonic() < deadline and self._pending_fault is None:
                 time.sleep(self.period)
         with self._data:
@@ -413,8 +416,7 @@ class CanArm(ArmInterface):
             self._intent = Intent.FAULT_RESET
             self._pending_fault = None
             self._stale[:] = 0
-        cache = self.protocol.cache
-        self._wait_for(lambda: not any(s.startswith("fault") for s in cache.states), "drive faults did not clear")
+        self._wait_for(self.protocol.faults_cleared, "drive faults did not clear", min_cycles=3)
         with self._data:
             self._intent = Intent.HOLD
 

@@ -179,3 +179,53 @@ def status_frame(status: PiperStatus) -> tuple[int, bytes]:
 
 def decode_status(data: bytes) -> PiperStatus:
     return PiperStatus(*struct.unpack_from(">BBBBBBH", bytes(data)))
+
+
+# --- limits and drive status (firmware V1.5+; piper_sdk msg_v2 transmit/
+# arm_motor_angle_limit_max_spd_config.py, feedback/arm_feedback_low_spd.py) ------------
+MOTOR_LIMIT_SET_ID = 0x474
+LOW_SPEED_FEEDBACK_BASE = 0x260  # + joint number 1..6
+#: low-speed feedback byte 5 (driver status) bit 6: driver enabled
+FOC_STATUS_ENABLED = 1 << 6
+_LIMITS = struct.Struct(">BhhHx")
+_LOW_SPEED = struct.Struct(">HhbBH")
+
+
+#: 0x474 max joint speed unit [rad/s]: 0.01 from firmware V1.5-8 on (0.001 before)
+SPEED_LIMIT_UNIT = 0.01
+
+
+def motor_limit_frame(
+    joint_number: int, q_min_rad: float, q_max_rad: float, v_max_rad_s: float, speed_unit: float = SPEED_LIMIT_UNIT
+) -> tuple[int, bytes]:
+    """0x474: B motor 1..6, >h max angle [0.1 deg], >h min angle [0.1 deg], >H max joint
+    speed [``speed_unit`` rad/s], 1 pad byte."""
+    deci = 1800.0 / math.pi
+    return MOTOR_LIMIT_SET_ID, _LIMITS.pack(
+        joint_number,
+        int(round(q_max_rad * deci)),
+        int(round(q_min_rad * deci)),
+        max(0, min(0x7FFE, int(round(v_max_rad_s / speed_unit)))),
+    )
+
+
+def decode_motor_limit(data: bytes, speed_unit: float = SPEED_LIMIT_UNIT) -> tuple[int, float, float, float]:
+    """-> (joint number, q_min [rad], q_max [rad], v_max [rad/s])."""
+    joint, hi, lo, v = _LIMITS.unpack_from(bytes(data))
+    deci = math.pi / 1800.0
+    return joint, lo * deci, hi * deci, v * speed_unit
+
+
+def low_speed_frame(joint_number: int, enabled: bool, voltage_v: float = 24.0, temperature_c: int = 30) -> tuple[int, bytes]:
+    """0x261..0x266: >H voltage [0.1 V], >h driver temperature [deg C], b motor
+    temperature [deg C], B driver status (bit 6 enabled), >H bus current [0.001 A]."""
+    status = FOC_STATUS_ENABLED if enabled else 0
+    return LOW_SPEED_FEEDBACK_BASE + joint_number, _LOW_SPEED.pack(
+        int(round(voltage_v * 10)), temperature_c, temperature_c, status, 0
+    )
+
+
+def decode_low_speed(data: bytes) -> tuple[float, int, int, int]:
+    """-> (voltage [V], driver temperature, motor temperature, driver status byte)."""
+    v, t_drv, t_mot, status, _current = _LOW_SPEED.unpack_from(bytes(data))
+    return v / 10.0, t_drv, t_mot, status

@@ -226,6 +226,10 @@ class CanProtocol(abc.ABC):
         """All drives follow velocity targets."""
         return bool(self.cache.enabled.all())
 
+    def faults_cleared(self) -> bool:
+        """After a fault reset: no drive reports a fault any more."""
+        return not any(state.startswith("fault") for state in self.cache.states)
+
     def shutdown(self, link: CanLink) -> None:
         """Best-effort: leave the arm disabled and quiet on the bus (never raises)."""
 

@@ -31,14 +31,13 @@ from __future__ import annotations
 
 import logging
 import struct
-import threading
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import can
 import numpy as np
 
 from hal.can import cia402 as co
+from sim.can_emulator.base import EmulatedCanArm
 
 log = logging.getLogger(__name__)
 
@@ -327,27 +326,13 @@ class EmulatedDrive:
         return False
 
 
-class _Listener(can.Listener):
-    def __init__(self, emulator: EmulatedCia402Arm) -> None:
-        self.emulator = emulator
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_remote_frame:
-            return
-        self.emulator._on_frame(msg)
-
-    def stop(self) -> None:
-        pass
-
-
-class EmulatedCia402Arm:
+class EmulatedCia402Arm(EmulatedCanArm):
     """Six (n) emulated CiA 402 drives on one bus, joints = ``joints``.
 
-    ``bus``: a python-can bus (the emulator's own end; shut down by :meth:`close`);
+    ``bus``: the emulator's own python-can bus (shut down by :meth:`close`);
     ``node_ids`` per joint (default 1..n); ``scaling`` per joint (as the driver's);
     ``clock``: "stepped" or "realtime"; ``period`` [s]: physics advanced per SYNC
-    (stepped); ``physics_dt`` [s]: step of the real-time thread and of :meth:`advance`.
-    ``drop_filter(arbitration_id) -> bool``: drop an outgoing frame (fault injection).
+    (stepped); ``physics_dt`` [s]: physics sub-step.  See :class:`EmulatedCanArm`.
     """
 
     def __init__(
@@ -360,90 +345,26 @@ class EmulatedCia402Arm:
         period: float = 0.004,
         physics_dt: float = 0.002,
     ) -> None:
-        import canopen
-
-        if clock not in ("stepped", "realtime"):
-            raise ValueError(f"clock must be 'stepped' or 'realtime', got {clock!r}")
-        self.joints = joints
-        self.n = joints.n
+        super().__init__(bus, joints, clock, period, physics_dt)
         node_ids = tuple(node_ids if node_ids is not None else range(1, self.n + 1))
         if len(node_ids) != self.n:
             raise ValueError(f"{len(node_ids)} node ids for {self.n} joints")
         scaling = scaling if scaling is not None else co.AxisScaling()
         scalings = tuple(scaling) if isinstance(scaling, Sequence) else (scaling,) * self.n
-        self.clock = clock
-        self.period = float(period)
-        self.physics_dt = float(physics_dt)
-        self.time = 0.0
-        self.lock = threading.RLock()
-        self.drop_filter: Callable[[int], bool] | None = None
-        self.frames_out = 0
-        self.frames_dropped = 0
         self.syncs = 0
-        self.bus = bus
-        self.network = canopen.Network(bus)
         self.drives = [EmulatedDrive(self, node, i, scalings[i]) for i, node in enumerate(node_ids)]
         self._drive_of_node = {d.node_id: d for d in self.drives}
         for d in self.drives:
             self.network.add_node(d.node)
-        self.network.listeners.append(_Listener(self))
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._t0 = time.monotonic()
-        self._started = False
 
-    # ------------------------------------------------------------------ life
-    def start(self) -> EmulatedCia402Arm:
-        """Connect, boot every drive (boot-up message, pre-operational, 402 state switch
-        on disabled) and, with the real-time clock, start the physics thread."""
-        self.network.connect()
-        with self.lock:
-            for d in self.drives:
-                self.send(*co.heartbeat_frame(d.node_id, 0x00))  # boot-up
-                d.node.nmt._state = 127
-                d.state = co.DriveState.SWITCH_ON_DISABLED
-        self._started = True
-        if self.clock == "realtime":
-            self._t0 = time.monotonic() - self.time
-            self._thread = threading.Thread(target=self._realtime_loop, name="cia402-emulator", daemon=True)
-            self._thread.start()
-        return self
+    def boot(self) -> None:
+        """Boot-up message, NMT pre-operational, 402 state switch on disabled."""
+        for d in self.drives:
+            self.send(*co.heartbeat_frame(d.node_id, 0x00))
+            d.node.nmt._state = 127
+            d.state = co.DriveState.SWITCH_ON_DISABLED
 
-    def close(self) -> None:
-        """Stop the physics thread and disconnect (idempotent)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._started:
-            self._started = False
-            try:
-                self.network.disconnect()
-            except Exception:  # pragma: no cover
-                log.exception("emulator disconnect")
-
-    def __enter__(self) -> EmulatedCia402Arm:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    # ------------------------------------------------------------------ bus
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        if self.drop_filter is not None and self.drop_filter(arbitration_id):
-            self.frames_dropped += 1
-            return
-        try:
-            self.network.send_message(arbitration_id, data)
-            self.frames_out += 1
-        except can.CanError as exc:
-            log.warning("emulator send failed: %s", exc)
-
-    def send_error_frame(self) -> None:
-        """Put an error frame on the bus (what a controller reports on a bus error)."""
-        self.bus.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
-
-    def _on_frame(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         cob = msg.arbitration_id
         with self.lock:
             if cob == co.SYNC_ID:
@@ -478,37 +399,24 @@ class EmulatedCia402Arm:
             if d.node.nmt.state == "OPERATIONAL":
                 d.latch()
         if self.clock == "stepped":
-            self._advance_locked(self.period)
+            self.advance_locked(self.period)
         self._send_tpdos(sync=True)
 
     def _send_tpdos(self, sync: bool) -> None:
+        """Event TPDO2s (statusword changed / event timer) first, then at SYNC the
+        synchronous TPDO1s: a master that has every TPDO1 also has the fresh statuswords."""
         now = self.time
-        for d in self.drives:
-            if d.node.nmt.state != "OPERATIONAL":
-                continue
-            if sync:
+        operational = [d for d in self.drives if d.node.nmt.state == "OPERATIONAL"]
+        for d in operational:
+            if d.tpdo2_due(now):
+                self.send(d.pdo_enabled(0x1801)[1], d.pack_pdo(0x1A01))
+        if sync:
+            for d in operational:
                 enabled, cob = d.pdo_enabled(0x1800)
                 if enabled and d.get(0x1800, 2) in range(1, 241):
                     self.send(cob, d.pack_pdo(0x1A00))
-            if d.tpdo2_due(now):
-                self.send(d.pdo_enabled(0x1801)[1], d.pack_pdo(0x1A01))
 
-    # ------------------------------------------------------------------ time
-    def advance(self, duration: float) -> None:
-        """Let ``duration`` [s] of drive time pass with no SYNC (stepped clock): physics,
-        heartbeats, supervision.  E.g. what the drives do after the driver died."""
-        if self.clock != "stepped":
-            raise RuntimeError("advance() is for the stepped clock; the real-time thread advances by itself")
-        with self.lock:
-            self._advance_locked(duration)
-
-    def _advance_locked(self, duration: float) -> None:
-        steps = max(1, int(round(duration / self.physics_dt)))
-        h = duration / steps
-        for _ in range(steps):
-            self._physics_step(h)
-
-    def _physics_step(self, h: float) -> None:
+    def physics_step(self, h: float) -> None:
         now = self.time
         fault = self.joints.fault()
         for d in self.drives:
@@ -523,19 +431,6 @@ class EmulatedCia402Arm:
             if d.heartbeat_due(self.time):
                 self.send(*co.heartbeat_frame(d.node_id, d.node.nmt._state & 0x7F))
         self._send_tpdos(sync=False)
-
-    def _realtime_loop(self) -> None:
-        while not self._stop.is_set():
-            with self.lock:
-                due = time.monotonic() - self._t0
-                lag = due - self.time
-                if lag > 0.25:  # fell behind (machine busy): drop the lag, do not race
-                    self._t0 += lag - self.physics_dt
-                    lag = self.physics_dt
-                while lag >= self.physics_dt * 0.5:
-                    self._physics_step(self.physics_dt)
-                    lag -= self.physics_dt
-            self._stop.wait(self.physics_dt / 2)
 
     # ------------------------------------------------------------------ fault injection
     def inject_emcy(self, axis: int, code: int = co.EMCY_CONTINUOUS_OVERCURRENT) -> None:
@@ -552,11 +447,3 @@ class EmulatedCia402Arm:
     def states(self) -> list[str]:
         with self.lock:
             return [d.state.value for d in self.drives]
-
-    def positions(self) -> np.ndarray:
-        with self.lock:
-            return self.joints.positions()
-
-    def velocities(self) -> np.ndarray:
-        with self.lock:
-            return self.joints.velocities()

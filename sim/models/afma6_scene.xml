@@ -11,7 +11,7 @@
   docs in the README "Reproducing the paper"): at the home keyframe (= the desired joint
   configuration q*), the target is centred on the optical axis at 0.55 m and tilted 20 deg
   about its long-side (x) axis, i.e. target pose in the camera frame
-  cMt = (Rx(20 deg), (0, 0, 0.55)).  Tilting about the long side keeps the stacked
+  cMt = (Rx(-20 deg), (0, 0, 0.55)).  Tilting about the long side keeps the stacked
   interaction matrix well conditioned (METHOD.md section 5).
 -->
 <mujoco model="afma6_scene">
@@ -32,7 +32,7 @@
   <worldbody>
     <light name="top" pos="0 0 3" dir="0 0 -1" directional="true" diffuse="0.6 0.6 0.6" specular="0 0 0"/>
     <geom name="floor" type="plane" size="3 3 0.05" material="floor_mat" contype="0" conaffinity="0"/>
-    <body name="target" pos="-0.069240 -0.341885 1.169170" quat="0.1132589 0.6979774 0.6171473 -0.3451509">
+    <body name="target" pos="0.010589 -0.454454 0.958591" quat="0.1472319 0.1311076 0.9800792 -0.0240506">
       <site name="target" pos="0 0 0" size="0.005"/>
       <geom name="target_plate" type="box" size="0.2 0.15 0.005" pos="0 0 0.005" material="plate_mat" contype="0" conaffinity="0"/>
       <geom name="target_dot0" type="cylinder" size="0.012 0.0001" pos="-0.10 -0.07 -0.0001" material="dot_mat" contype="0" conaffinity="0"/>
@@ -47,6 +47,6 @@
   </worldbody>
 
   <keyframe>
-    <key name="home" qpos="0 0 0 0 0.9 0"/>
+    <key name="home" qpos="-0.0219376 0.20156 0.149189 -0.402922 1.10831 -0.848697"/>
   </keyframe>
 </mujoco>

@@ -1,0 +1,264 @@
+"""``vservo bench control``: time of one control cycle of the control core.
+
+The workload is the paper's: four tasks of 2 + 1 + 1 + 2 rows (centre, alpha, area,
+third_order) on six joints, all in the stack, with some joints inside their avoidance
+band so that the gradient, its projection and both removal criteria are non-trivial.
+Inputs cycle through 64 precomputed random feature sets (well-conditioned interaction
+matrices and camera Jacobians) so that nothing is cached between cycles.
+
+Measured, side by side in the same run (median and p99 [µs]):
+
+- ``controller_step``: :meth:`controller.servo.ServoController.step`, variant "full",
+  everything a cycle does: task evaluation, stack law (eq. 6-8), projected gradient,
+  continuity term, both removal criteria, Ruckig, prediction (eq. 20), the stack
+  controller's decisions and the status.  (Thresholds set so that no event fires.)
+- ``kernel``: the same computations without the controller object (the functions of
+  controller.stack / avoidance / smoothing called directly).
+- ``naive_kernel``: the same cycle computed naively: each level's projector from the
+  augmented Jacobian by a fresh ``np.linalg.pinv`` (eq. 6 used directly), the
+  projected pseudo-inverse by ``pinv``, the criteria by ``pinv`` per task.
+- ``stack_law``: the stack law alone, three ways: ``gram`` (the controller's
+  task-space path), ``recursion`` (eq. 6-8 with the closed-form small SVDs) and
+  ``naive``; ``criteria``: both criteria, ``gram`` vs ``naive``; ``ruckig``: the
+  smoother's step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.avoidance import JointLimitCost
+from controller.inputs import ControlInputs
+from controller.servo import ServoConfig, ServoController
+from controller.smoothing import JointLimits, VelocitySmoother
+from controller.stack import criteria_from_gram, solve_stack, solve_stack_gram
+from controller.tasks import paper_tasks
+from hal.benchmark import time_calls, timing_summary
+
+N_JOINTS = 6
+SIZES = (2, 1, 1, 2)
+PERIOD = 0.01
+# The Afma6 limits of the paper (m, m, m, rad, rad, rad); jerk/acceleration illustrative.
+LIMITS = JointLimits(
+    q_min=np.array([-0.7501, -0.6501, -0.5001, -2.7301, -0.3001, -1.5901]),
+    q_max=np.array([0.6001, 0.6701, 0.4601, 2.7301, 2.4801, 1.5901]),
+    v_max=np.array([0.3, 0.3, 0.3, 1.0, 1.0, 1.0]),
+    a_max=np.array([1.0, 1.0, 1.0, 3.0, 3.0, 3.0]),
+    j_max=np.array([10.0, 10.0, 10.0, 30.0, 30.0, 30.0]),
+)
+
+
+class _Features:
+    def __init__(self, s: np.ndarray, lmat: np.ndarray) -> None:
+        self.s = s
+        self.L = lmat
+        self.valid = True
+        self.lost_reason = None
+
+
+def make_inputs(count: int = 64, seed: int = 0) -> list[ControlInputs]:
+    """Random but well-conditioned cycles: q partly inside the avoidance band."""
+    rng = np.random.default_rng(seed)
+    out = []
+    width = LIMITS.q_max - LIMITS.q_min
+    for k in range(count):
+        lmat = np.eye(6) + 0.3 * rng.normal(size=(6, 6))
+        jc = np.eye(6) + 0.3 * rng.normal(size=(6, 6))
+        s = 0.2 * rng.normal(size=6)
+        q = LIMITS.q_min + width * rng.uniform(0.2, 0.8, size=6)
+        q[k % 3] = LIMITS.q_max[k % 3] - 0.05 * width[k % 3]  # inside the ρ = 0.1 band
+        out.append(ControlInputs(k * PERIOD, q, np.zeros(6), _Features(s, lmat), jc))
+    return out
+
+
+def _controller(s_star: np.ndarray) -> ServoController:
+    cfg = ServoConfig(
+        variant="full",
+        control_period=PERIOD,
+        gain=0.5,
+        push_speed_threshold=1e-12,  # never push by itself: the stack is filled below
+        removal_cost_threshold=1e9,  # never remove: every cycle does the same work
+    )
+    ctrl = ServoController.for_features(cfg, LIMITS, s_star)
+    return ctrl
+
+
+def _filled_controller(inputs: list[ControlInputs], s_star: np.ndarray) -> ServoController:
+    ctrl = _controller(s_star)
+    ctrl.step(inputs[0])
+    for _ in range(3):
+        ctrl.request_push()
+        ctrl.step(inputs[1])
+    assert ctrl.stack == ("centre", "alpha", "area", "third_order"), ctrl.stack
+    return ctrl
+
+
+def naive_stack(jacobians, rates):
+    """Eq. 6-8 used directly: J̃_i⁺ and P_i = I - J_aug⁺ J_aug by fresh pseudo-inverses."""
+    n = jacobians[0].shape[1]
+    qdot = np.zeros(n)
+    projector = np.eye(n)
+    for i, (j, rate) in enumerate(zip(jacobians, rates)):
+        jt_pinv = np.linalg.pinv(j @ projector)
+        qdot = qdot + jt_pinv @ (rate - j @ qdot)
+        aug = np.vstack(jacobians[: i + 1])
+        projector = np.eye(n) - np.linalg.pinv(aug) @ aug
+    return qdot, projector
+
+
+def naive_criteria(jacobians, errors, g):
+    c1, c2 = [], []
+    for j, e in zip(jacobians, errors):
+        jp = np.linalg.pinv(j)
+        c1.append(-(jp @ e) @ g / np.linalg.norm(e))
+        c2.append(np.linalg.norm((np.eye(j.shape[1]) - jp @ j) @ g))
+    return np.array(c1), np.array(c2)
+
+
+class _Kernel:
+    """The cycle's computations without the controller object (ours or naive)."""
+
+    def __init__(self, tasks, naive: bool) -> None:
+        self.tasks = tasks
+        self.naive = naive
+        self.cost = JointLimitCost(LIMITS.q_min, LIMITS.q_max, 0.1)
+        self.smoother = VelocitySmoother(LIMITS, PERIOD)
+        self.offset = 0.01 * np.ones(N_JOINTS)
+        self.mu = 5.0
+        self.kappa = 1.0
+        self.gains = np.repeat([t.gain for t in tasks], SIZES)
+
+    def __call__(self, inp: ControlInputs) -> float:
+        q = inp.q
+        cost, g = self.cost(q)
+        s = inp.features.s
+        fj = inp.features.L @ inp.camera_jacobian
+        errors, jacobians = [], []
+        for task in self.tasks:
+            e, j = task.error_and_jacobian(s, fj)
+            errors.append(e)
+            jacobians.append(j)
+        if self.naive:
+            qdot, projector = naive_stack(jacobians, [-t.gain * e for t, e in zip(self.tasks, errors)])
+            qdot = qdot - self.kappa * projector @ g
+            naive_criteria(jacobians, errors, g)
+        else:
+            jac = np.concatenate(jacobians)
+            err = np.concatenate(errors)
+            sol = solve_stack_gram(jac, SIZES, -self.gains * err, g)
+            qdot = sol.qdot - self.kappa * sol.projected_gradient
+            criteria_from_gram(jac, SIZES, err, g, [t.gain for t in self.tasks], sol.gram, sol.jg)
+        qdot = qdot + math.exp(-self.mu * 0.05) * self.offset  # continuity term
+        sent = self.smoother.step(qdot, q)
+        return self.cost.value(q + PERIOD * sent)  # prediction, eq. 20
+
+
+def _cycler(items):
+    state = {"k": 0}
+    count = len(items)
+
+    def next_item():
+        k = state["k"]
+        state["k"] = k + 1
+        return items[k % count]
+
+    return next_item
+
+
+def run(quick: bool = False) -> dict:
+    cycles = 2000 if quick else 10000
+    inputs = make_inputs()
+    s_star = np.zeros(6)
+    tasks = paper_tasks(s_star, gain=0.5)
+
+    ctrl = _filled_controller(inputs, s_star)
+    nxt = _cycler(inputs)
+
+    def controller_step():
+        inp = nxt()
+        ctrl.step(ControlInputs(ctrl_time(), inp.q, inp.qdot_measured, inp.features, inp.camera_jacobian))
+
+    clock = {"t": 1.0}
+
+    def ctrl_time():
+        clock["t"] += PERIOD
+        return clock["t"]
+
+    results: dict = {"workload": "4 tasks (2+1+1+2 rows), 6 joints, variant full, all in the stack", "cycles": cycles}
+    results["controller_step"] = timing_summary(time_calls(controller_step, cycles))
+    assert not ctrl.removed and len(ctrl.stack) == 4
+
+    ours = _Kernel(tasks, naive=False)
+    naive = _Kernel(tasks, naive=True)
+    nxt_a, nxt_b = _cycler(inputs), _cycler(inputs)
+    results["kernel"] = timing_summary(time_calls(lambda: ours(nxt_a()), cycles))
+    results["naive_kernel"] = timing_summary(time_calls(lambda: naive(nxt_b()), cycles))
+
+    # The stack law alone, three ways, on the same tasks.
+    per = []
+    for inp in inputs:
+        fj = inp.features.L @ inp.camera_jacobian
+        ej = [t.error_and_jacobian(inp.features.s, fj) for t in tasks]
+        jacs = [j for _, j in ej]
+        errs = [e for e, _ in ej]
+        _, g = ours.cost(inp.q)
+        per.append((jacs, errs, [-0.5 * e for e in errs], np.concatenate(jacs), np.concatenate(errs), g))
+    sub = max(cycles // 2, 2000)
+    c1, c2, c3, c4, c5 = (_cycler(per) for _ in range(5))
+
+    def gram():
+        jacs, errs, rates, jac, err, g = c1()
+        return solve_stack_gram(jac, SIZES, -0.5 * err, g)
+
+    def recursion():
+        jacs, errs, rates, jac, err, g = c2()
+        return solve_stack(jacs, rates, validate=False)
+
+    def naive_law():
+        jacs, errs, rates, jac, err, g = c3()
+        return naive_stack(jacs, rates)
+
+    def crit_gram():
+        jacs, errs, rates, jac, err, g = c4()
+        gram_m = (jac @ jac.T).tolist()
+        return criteria_from_gram(jac, SIZES, err, g, (0.5,) * 4, gram_m, (jac @ g).tolist())
+
+    def crit_naive():
+        jacs, errs, rates, jac, err, g = c5()
+        return naive_criteria(jacs, errs, g)
+
+    results["stack_law"] = {
+        "gram": timing_summary(time_calls(gram, sub)),
+        "recursion": timing_summary(time_calls(recursion, sub)),
+        "naive": timing_summary(time_calls(naive_law, sub)),
+    }
+    results["criteria"] = {
+        "gram": timing_summary(time_calls(crit_gram, sub)),
+        "naive": timing_summary(time_calls(crit_naive, sub)),
+    }
+    smoother = VelocitySmoother(LIMITS, PERIOD)
+    targets = _cycler([0.2 * np.sin(np.arange(6) + k) for k in range(64)])
+    q_mid = 0.5 * (LIMITS.q_min + LIMITS.q_max)
+    results["ruckig"] = timing_summary(time_calls(lambda: smoother.step(targets(), q_mid), sub))
+
+    # Agreement: the fast paths give the recursion's and the naive values.
+    jacs, errs, rates, jac, err, g = per[0]
+    fast = solve_stack_gram(jac, SIZES, -0.5 * err, g)
+    ref_q, ref_p = naive_stack(jacs, rates)
+    results["max_abs_difference_vs_naive"] = float(
+        max(np.abs(fast.qdot - ref_q).max(), np.abs(fast.projected_gradient - ref_p @ g).max())
+    )
+
+    med = lambda key: results[key]["median_us"]  # noqa: E731
+    results["ratios"] = {
+        "naive_kernel_over_kernel": med("naive_kernel") / med("kernel"),
+        "naive_kernel_over_controller_step": med("naive_kernel") / med("controller_step"),
+        "naive_stack_over_gram_stack": results["stack_law"]["naive"]["median_us"] / results["stack_law"]["gram"]["median_us"],
+        "naive_stack_over_recursion": results["stack_law"]["naive"]["median_us"] / results["stack_law"]["recursion"]["median_us"],
+        "naive_criteria_over_gram": results["criteria"]["naive"]["median_us"] / results["criteria"]["gram"]["median_us"],
+    }
+    results["target_median_us"] = 100.0
+    results["meets_target"] = bool(med("controller_step") < 100.0 and med("controller_step") < med("naive_kernel"))
+    return results

@@ -1,0 +1,304 @@
+"""``vservo demo``: the whole method, as separate programs over Zenoh on loopback.
+
+1. Teaches the goal: the simulated camera's view at the goal pose gives the desired
+   features (:meth:`vision.pipeline.VisionPipeline.teach`), saved as ``desired.json``.
+2. Starts ``vservo hal`` (sim backend, ur5e, at the start pose; rendered camera if offscreen
+   GL works, analytic otherwise), ``vservo vision`` and ``vservo controller --request-arm``
+   (the full method: stack of tasks, projected-gradient avoidance, stack controller), each
+   in its own process, peers on ``tcp/127.0.0.1`` with multicast scouting off.
+3. Shows live progress (stack content, feature error, events) while it records every
+   message (images thinned to 2 Hz) into ``messages.mcap``.
+4. Converged = the controller says so (all tasks stacked, none removed, slow) and the
+   feature error ‖s − s*‖ stays under ``--tolerance`` for 0.5 s. Then it stops every
+   process with SIGINT, writes ``summary.json`` and the figures (joint positions
+   normalised between their limits, feature error, a line at each stack event), and
+   prints a summary. Exit code 0 only on convergence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hal.keys import Keys
+
+#: Goal and start of the demo on the ur5e [rad]: the goal is the home pose (the target
+#: centred in view); the start is offset on every joint so that all four tasks have work
+#: to do, with the target still in view.
+UR5E_GOAL = (-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
+UR5E_START_OFFSET = (0.3, 0.15, -0.25, 0.2, -0.15, 0.8)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="auto", help="simulated camera (default auto: rendered if offscreen GL works)")
+    parser.add_argument("--timeout", type=float, default=90.0, help="give up after this long [s] (default 90)")
+    parser.add_argument("--tolerance", type=float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
+    parser.add_argument("--gain", type=float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
+    parser.add_argument("--rate", type=float, default=100.0, help="control rate of HAL and controller [Hz] (default 100)")
+    parser.add_argument("--run-dir", type=Path, default=None, help="where to write the run (default runs/demo-<UTC time>)")
+    parser.add_argument("--robot", default="demo", help="robot name in the key expressions (default demo)")
+    parser.add_argument("--port", type=int, default=0, help="HAL's TCP port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--tls", action="store_true", help="run over mutual TLS with access control (certificates made in the run directory)")
+    parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def teach_goal(q_goal, camera_mode: str, run_dir: Path):
+    """Desired features of the view at ``q_goal``; returns (DesiredFeatures, camera mode used)."""
+    from sim.camera import SimCamera
+    from sim.world import SimWorld
+    from vision.pipeline import VisionPipeline
+
+    world = SimWorld("ur5e", rendering=camera_mode == "rendered")
+    world.reset(q=np.asarray(q_goal, dtype=float))
+    with SimCamera(world, camera_mode) as cam:
+        pipeline = VisionPipeline(cam.intrinsics)
+        frame = cam.capture()
+        if frame.image is not None:
+            import cv2
+
+            desired = pipeline.teach(image=cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
+        else:
+            desired = pipeline.teach(uv=frame.dots.uv)
+        mode = cam.mode
+    desired.save(run_dir / "desired.json")
+    return desired, mode
+
+
+class Recorder:
+    """Subscribes to everything under ``vservo/<robot>/`` and records it to MCAP; keeps the
+    joint states and controller statuses in memory for the summary and the figures."""
+
+    def __init__(self, session, keys: Keys, path: Path, image_period_s: float = 0.5) -> None:
+        from hal.mcap import McapWriter
+
+        self.keys = keys
+        self.writer = McapWriter(path, profile="", library="vservo demo")
+        self.image_period_s = image_period_s
+        self._last_image = 0.0
+        self.lock = threading.Lock()
+        self.joint_states: list = []
+        self.statuses: list = []
+        self.hal_status = None
+        self.t0 = time.time()
+        self.sub = session.declare_subscriber(f"{keys.root}/**", self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        from controller.messages import ControllerStatus
+        from hal.codec import DecodeError, decode
+        from hal.messages import HalStatus, JointStateMsg
+
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        now = time.time()
+        if key == self.keys.image:
+            if now - self._last_image < self.image_period_s:
+                return
+            self._last_image = now
+        self.writer.write(key, data, int(now * 1e9))
+        try:
+            msg = decode(data)
+        except DecodeError:
+            return
+        with self.lock:
+            if isinstance(msg, JointStateMsg):
+                self.joint_states.append((now - self.t0, msg.positions.copy()))
+            elif isinstance(msg, ControllerStatus):
+                self.statuses.append((now - self.t0, msg))
+            elif isinstance(msg, HalStatus):
+                self.hal_status = msg
+
+    def latest_status(self):
+        with self.lock:
+            return self.statuses[-1][1] if self.statuses else None
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.writer.close()
+
+
+def draw_figures(recorder: Recorder, robot, events: list[dict], path: Path) -> Path | None:
+    """Joint positions normalised to [0, 1] between their limits, and the feature error, over
+    time, with a vertical line at each stack event (the reproduction's figure layout)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with recorder.lock:
+        js = list(recorder.joint_states)
+        sts = list(recorder.statuses)
+    if not js:
+        return None
+    t = np.array([x[0] for x in js])
+    q = np.array([x[1] for x in js])
+    qn = (q - robot.q_min) / (robot.q_max - robot.q_min)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i, name in enumerate(robot.joint_names):
+        ax1.plot(t, qn[:, i], label=name)
+    ax1.set_ylim(-0.02, 1.02)
+    ax1.set_ylabel("q normalised to [0, 1]")
+    ax1.legend(fontsize=7, ncol=3)
+    ts = [x[0] for x in sts if x[1].feature_error >= 0]
+    es = [x[1].feature_error for x in sts if x[1].feature_error >= 0]
+    ax2.semilogy(ts, es)
+    ax2.set_ylabel("‖s − s*‖")
+    ax2.set_xlabel("time [s]")
+    stack_events = [e for e in events if e["kind"] in ("push", "remove", "reinsert")]
+    for e in stack_events:
+        # events carry the controller's own clock: place each at the first status announcing it
+        t_e = next((x[0] for x in sts if x[1].event_count > e["index"]), None)
+        if t_e is None:
+            continue
+        for ax in (ax1, ax2):
+            ax.axvline(t_e, color="k", lw=0.6, ls="--")
+        ax1.text(t_e, 1.0, f" {e['kind']} {e['task']}", fontsize=7, rotation=90, va="top")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _progress_line(elapsed: float, status) -> str:
+    if status is None:
+        return f"[{elapsed:5.1f} s] waiting for the controller..."
+    stack = ",".join(status.stack) or "-"
+    err = "-" if status.feature_error < 0 else f"{status.feature_error:.2e}"
+    reason = f" ({status.reason})" if status.reason else ""
+    return f"[{elapsed:5.1f} s] {status.mode:<9} stack [{stack}] ‖s−s*‖ {err} events {status.event_count}{reason}"
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from hal.processes import Program, free_tcp_port
+    from hal.zenoh_config import make_config
+
+    t_start = time.monotonic()
+    run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%dT%H%M%SZ", time.gmtime())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
+    camera_mode = args.camera
+    if camera_mode in ("auto", "rendered"):
+        from sim.gl import rendering_available
+
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        ok, why = rendering_available()
+        if not ok:
+            if camera_mode == "rendered":
+                say(f"vservo demo: offscreen rendering unavailable ({why}); use --camera analytic")
+                return 1
+            say(f"offscreen rendering unavailable ({why}): analytic camera")
+        camera_mode = "rendered" if ok else "analytic"
+    q_goal = np.array(UR5E_GOAL)
+    q_start = q_goal + np.array(UR5E_START_OFFSET)
+    desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
+    say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
+
+    keys = Keys(args.robot)
+    port = args.port or free_tcp_port()
+    scheme = "tls" if args.tls else "tcp"
+    hal_endpoint = f"{scheme}/127.0.0.1:{port}"
+    common = ["--robot", keys.robot]
+    tls_args: dict[str, list[str]] = {p: [] for p in ("hal", "vision", "controller", "monitor")}
+    if args.tls:
+        from hal.certs import generate
+
+        certs = run_dir / "certs"
+        generate(certs)
+        for p in tls_args:
+            tls_args[p] = ["--tls", str(certs), "--identity", p]
+    desired_path = str(run_dir / "desired.json")
+    env = {"MUJOCO_GL": "egl"} if camera_mode == "rendered" else {}
+    programs: list[Program] = []
+    summary: dict = {"converged": False, "final_error": None, "events": [], "duration_s": 0.0, "run_dir": str(run_dir.resolve())}
+    recorder = None
+    try:
+        programs.append(Program("hal", ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]], run_dir, env))
+        programs.append(Program("vision", ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]], run_dir))
+        programs.append(Program("controller", ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--connect", hal_endpoint, *common, *tls_args["controller"]], run_dir))
+        if args.tls:
+            from hal.access import tls_settings
+
+            conf = make_config(connect=[hal_endpoint], listen=["tls/127.0.0.1:0"])
+            for k, v in tls_settings(run_dir / "certs", "monitor", keys_robot=keys.robot).items():
+                conf.insert_json5(k, json.dumps(v))
+        else:
+            conf = make_config(connect=[hal_endpoint])
+        with zenoh.open(conf) as session:
+            recorder = Recorder(session, keys, run_dir / "messages.mcap")
+            tty = sys.stdout.isatty() and not args.json
+            t_run = time.monotonic()
+            below_since = None
+            last_print = 0.0
+            failure = ""
+            while True:
+                now = time.monotonic()
+                dead = [p.name for p in programs if not p.alive()]
+                if dead:
+                    failure = f"program(s) exited early: {', '.join(dead)}"
+                    break
+                if now - t_run > args.timeout:
+                    failure = f"no convergence within {args.timeout:.0f} s"
+                    break
+                status = recorder.latest_status()
+                if status is not None and status.mode == "converged" and 0 <= status.feature_error < args.tolerance:
+                    below_since = below_since or now
+                    if now - below_since >= 0.5:
+                        summary["converged"] = True
+                        break
+                else:
+                    below_since = None
+                if now - last_print >= (0.2 if tty else 1.0):
+                    last_print = now
+                    line = _progress_line(now - t_run, status)
+                    if tty:
+                        print("\r" + line[:150].ljust(150), end="", flush=True)
+                    else:
+                        say(line)
+                time.sleep(0.05)
+            if tty:
+                print()
+            status = recorder.latest_status()
+            # events: the full list, from every status seen (each carries the latest ones)
+            events: dict[int, dict] = {}
+            with recorder.lock:
+                for _t, st in recorder.statuses:
+                    for e in st.events:
+                        events[e["index"]] = e
+            summary["events"] = [events[i] for i in sorted(events)]
+            summary["final_error"] = None if status is None or status.feature_error < 0 else float(status.feature_error)
+            if failure:
+                summary["failure"] = failure
+            recorder.close()
+    finally:
+        codes = {p.name: p.stop() for p in reversed(programs)}  # controller first: the HAL sees it go
+        summary["exit_codes"] = codes
+    summary["duration_s"] = round(time.monotonic() - t_start, 2)
+    summary["camera"] = camera_mode
+    summary["mcap_messages"] = recorder.writer.count if recorder else 0
+    if recorder is not None and not args.no_figures:
+        from hal.robot import RobotModel
+
+        fig = draw_figures(recorder, RobotModel.load("ur5e"), summary["events"], run_dir / "figure_demo.png")
+        summary["figures"] = [str(fig)] if fig else []
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        verdict = "CONVERGED" if summary["converged"] else f"FAILED ({summary.get('failure', '')})"
+        print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), {summary['duration_s']} s")
+        for e in summary["events"]:
+            print(f"  t={e['t']:6.2f} s  {e['kind']:<8} {e['task']:<12} {e['reason']}")
+        print(f"run directory: {summary['run_dir']} (messages.mcap, summary.json, figure_demo.png, logs)")
+        if not summary["converged"]:
+            for p in programs:
+                print(f"--- {p.name}.log (tail)\n{p.log_tail(8)}")
+    return 0 if summary["converged"] else 1

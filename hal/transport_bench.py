@@ -1,0 +1,220 @@
+"""``vservo bench zenoh``: message latencies across processes on loopback.
+
+Two measurements, both with the real codec and Zenoh peers on ``tcp/127.0.0.1`` (multicast
+scouting off); latency = receive time - the message's ``stamp`` (one host: every process
+reads the same clock):
+
+1. **one hop** at the control rate (100 Hz): a helper process publishes joint-state and
+   joint-velocity-command messages (the sizes of the real ones); this process receives them.
+2. **image -> command**: this process plays the HAL (joint state at 100 Hz, an armed gate) and
+   the camera (a 640x480 image of the target, drawn once: rendering is excluded, published
+   raw at 30 Hz); the real ``vservo vision`` and ``vservo controller`` programs run in their
+   own processes; for each command, latency = receive time - ``source_stamp`` (the stamp of
+   the image it was computed from). The controller computes at its own 100 Hz clock, so
+   this includes the wait for its next cycle (up to one period); ``features_hop`` is the
+   image -> feature-set part, and ``controller_cycle_wait`` what the controller's period adds.
+
+Targets: under 0.5 ms median per hop; under 5 ms median image -> command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hal.benchmark import timing_summary
+from hal.keys import Keys
+
+
+def _publisher_main(argv: list[str]) -> int:
+    """Helper process: publish joint states and commands at ``--rate`` for ``--count`` cycles."""
+    import zenoh
+
+    from controller.messages import JointVelocityCommand
+    from hal.messages import JointStateMsg, now_stamp
+    from hal.node import LoopClock
+    from hal.zenoh_config import make_config
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--listen", required=True)
+    p.add_argument("--robot", default="bench")
+    p.add_argument("--rate", type=float, default=100.0)
+    p.add_argument("--count", type=int, default=1000)
+    p.add_argument("--wait", type=float, default=10.0)
+    a = p.parse_args(argv)
+    keys = Keys(a.robot)
+    rng = np.random.default_rng(0)
+    with zenoh.open(make_config(listen=[a.listen])) as session:
+        kw = dict(congestion_control=zenoh.CongestionControl.DROP, express=True)
+        state_pub = session.declare_publisher(keys.joint_state, **kw)
+        cmd_pub = session.declare_publisher(keys.command, **kw)
+        ready = session.declare_subscriber(f"{keys.root}/bench/ready", lambda s: None)
+        deadline = time.monotonic() + a.wait
+        while not state_pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)
+        clock = LoopClock(a.rate, "bench-publisher")
+        for i in range(a.count):
+            q = rng.normal(size=6)
+            state_pub.put(JointStateMsg(i, now_stamp(), q, q).encode())
+            cmd_pub.put(JointVelocityCommand(i, now_stamp(), "bench", q * 0.1, 0.0).encode())
+            clock.sleep()
+        ready.undeclare()
+    return 0
+
+
+def _target_image(robot: str = "ur5e") -> tuple[np.ndarray, Path]:
+    """A 640x480 image of the target at the demo's goal pose, and the desired-features file."""
+    from hal.demo import UR5E_GOAL, teach_goal
+    from vision.synthetic import render_discs
+
+    tmp = Path(tempfile.mkdtemp(prefix="vservo-bench-"))
+    desired, _mode = teach_goal(np.array(UR5E_GOAL), "analytic", tmp)
+    image = render_discs(desired.uv, 7.0, (640, 480))
+    return image, tmp / "desired.json"
+
+
+def measure_hops(quick: bool) -> dict:
+    import zenoh
+
+    from hal.processes import Watcher, free_tcp_port
+    from hal.zenoh_config import make_config
+
+    keys = Keys("benchhop")
+    count = 300 if quick else 2000
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    helper = __import__("subprocess").Popen(
+        [sys.executable, "-m", "hal.transport_bench", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count)]
+    )
+    try:
+        with zenoh.open(make_config(connect=[endpoint])) as session:
+            w = Watcher(session, [keys.joint_state, keys.command])
+            helper.wait(timeout=count / 100 + 60)
+            time.sleep(0.2)
+            w.close()
+    finally:
+        if helper.poll() is None:
+            helper.kill()
+    out = {}
+    for name, key in (("joint_state", keys.joint_state), ("command", keys.command)):
+        items = w.messages[key]
+        lat = np.array([rx_mono - m.stamp for rx_mono, m in _wall(items)])
+        out[name] = {**timing_summary(lat), "lost": count - len(items)}
+    return out
+
+
+def _wall(items):
+    """Watcher gives monotonic receive times; message stamps are wall-clock: convert."""
+    offset = time.time() - time.monotonic()
+    return [(rx + offset, m) for rx, m in items]
+
+
+def measure_image_to_command(quick: bool) -> dict:
+    import zenoh
+
+    from controller.messages import ArmRequest
+    from hal.messages import HalStatus, ImageMsg, JointStateMsg, now_stamp
+    from hal.node import LoopClock
+    from hal.processes import Program, Watcher, free_tcp_port
+    from hal.zenoh_config import make_config
+    from vision.messages import FeatureSetMsg
+
+    keys = Keys("benchimg")
+    image, desired = _target_image()
+    log_dir = desired.parent
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    duration = 6.0 if quick else 20.0
+    q_goal = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+    with zenoh.open(make_config(listen=[endpoint])) as session:
+        armed_for = [""]
+
+        def on_arm(sample) -> None:
+            from hal.codec import DecodeError, decode
+
+            try:
+                armed_for[0] = decode(sample.payload.to_bytes(), ArmRequest).controller_id
+            except DecodeError:
+                pass
+
+        arm_sub = session.declare_subscriber(keys.arm_request, on_arm)
+        w = Watcher(session, [keys.command, keys.features])
+        common = ["--robot", keys.robot, "--connect", endpoint]
+        programs = [
+            Program("vision", ["vision", "--desired", str(desired), *common], log_dir),
+            Program("controller", ["controller", "--desired", str(desired), "--request-arm", *common], log_dir),
+        ]
+        kw = dict(congestion_control=zenoh.CongestionControl.DROP, express=True)
+        state_pub = session.declare_publisher(keys.joint_state, **kw)
+        status_pub = session.declare_publisher(keys.hal_status, **kw)
+        image_pub = session.declare_publisher(keys.image, **kw)
+        clock = LoopClock(100.0, "bench-hal")
+        t_end = None
+        i = 0
+        t_measure = None
+        try:
+            start_deadline = time.monotonic() + 60
+            while True:
+                now = time.monotonic()
+                if t_end is None and armed_for[0] and w.latest(keys.command) is not None:
+                    t_measure = now + 1.0  # warm-up
+                    t_end = t_measure + duration
+                if t_end is not None and now > t_end:
+                    break
+                if t_end is None and now > start_deadline:
+                    raise RuntimeError("controller did not start: " + programs[1].log_tail())
+                i += 1
+                state_pub.put(JointStateMsg(i, now_stamp(), q_goal, np.zeros(6)).encode())
+                if i % 10 == 0:
+                    gate = "armed" if armed_for[0] else "disarmed"
+                    status_pub.put(HalStatus(i, now_stamp(), gate, "active", armed_for[0], "", 0, 1 if armed_for[0] else 0).encode())
+                if i % 3 == 0:  # ~33 Hz camera
+                    image_pub.put(ImageMsg.from_array(i, now_stamp(), image).encode())
+                clock.sleep()
+        finally:
+            for p in programs:
+                p.stop()
+            w.close()
+            arm_sub.undeclare()
+    cmds = [(rx, m) for rx, m in _wall(w.since(keys.command, t_measure or 0)) if m.source_stamp > 0]
+    feats = [(rx, m) for rx, m in _wall(w.since(keys.features, t_measure or 0)) if m.valid]
+    # each image's first command only (later cycles reuse the same features)
+    first: dict[float, float] = {}
+    for rx, m in cmds:
+        first.setdefault(m.source_stamp, rx - m.source_stamp)
+    e2e = np.array(list(first.values()))
+    feat_lat = np.array([rx - m.image_stamp for rx, m in feats])
+    out = {
+        "image_to_command": timing_summary(e2e),
+        "features_hop": timing_summary(feat_lat),
+        "images": len(first),
+    }
+    out["controller_cycle_wait_median_us"] = out["image_to_command"]["median_us"] - out["features_hop"]["median_us"]
+    return out
+
+
+def run(quick: bool = False) -> dict:
+    hops = measure_hops(quick)
+    img = measure_image_to_command(quick)
+    return {
+        "hop_joint_state": hops["joint_state"],
+        "hop_command": hops["command"],
+        "image_pipeline": img,
+        "targets": {
+            "hop_median_us": 500.0,
+            "image_to_command_median_us": 5000.0,
+            "hop_ok": bool(max(hops["joint_state"]["median_us"], hops["command"]["median_us"]) < 500.0),
+            "image_to_command_ok": bool(img["image_to_command"]["median_us"] < 5000.0),
+        },
+    }
+
+
+if __name__ == "__main__":  # helper process of measure_hops
+    if len(sys.argv) > 1 and sys.argv[1] == "publish":
+        sys.exit(_publisher_main(sys.argv[2:]))
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=2))

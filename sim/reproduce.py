@@ -1,0 +1,605 @@
+"""``vservo reproduce``: the paper's experiment (METHOD.md section 6), measured on the simulator.
+
+Four controllers, the same start, goal, gains and camera, on the Afma6 gantry and then on the
+UR5e arm (:data:`SCENARIOS`):
+
+1. ``classical``: the six features as one task from the start;
+2. ``stack``: the tasks pushed one by one (centre, alpha, area, third_order), no avoidance;
+3. ``stack+gradient``: + the projected gradient of the joint-limit cost;
+4. ``full``: + the stack controller (removal and re-insertion of a task).
+
+Everything runs in one process, stepped and deterministic, faster than real time:
+:class:`sim.mujoco_arm.MujocoArm` with the stepped clock, :class:`sim.camera.SimCamera`
+(analytic projection of the dots by default, rendered images with ``--camera rendered``),
+:class:`vision.pipeline.VisionPipeline` from the dots' pixels (or the image) to the feature
+set, and :class:`controller.servo.ServoController` for the law.  One control cycle::
+
+    state = arm.read(); frame = camera.capture(); features = pipeline.process_*(frame)
+    out = controller.step(ControlInputs(state.stamp, q, qdot, features, J_camera(q)))
+    arm.write(out.qdot); arm.advance(control_period)
+
+The goal features are taught by the pipeline itself from the camera's view at the goal
+configuration (as an operator would teach them), then the arm is put at the start.
+
+A run ends (:class:`RunResult` ``outcome``) when
+
+- ``converged``: every task is in the stack (none pending or removed) and every feature error
+  is below ``convergence_tolerance``;
+- ``joint_limit``: a joint reaches one of its limits, where the arm's position guard stops it
+  (``hal.interface.ArmLimits.position_margin`` inside the range, plus ``limit_tolerance`` of
+  the range), as the real robot's stop would (``limit_joint``, ``limit_time_s`` say which and
+  when);
+- ``diverged``: the target is lost for longer than ``lost_timeout`` (out of the image,
+  degenerate view) or the arm faults;
+- ``timeout``: none of these within the scenario's duration.
+
+The displacement, the goal and the controller settings, and why they were chosen, are in the
+README section "Reproducing the paper" and in :data:`SCENARIOS` / :class:`ReproduceSettings`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.servo import ControlInputs, ServoConfig, ServoController, Variant
+from controller.smoothing import JointLimits
+from hal.exceptions import ArmError
+
+#: the four controllers, in the paper's order
+VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
+#: push order of the paper's tasks (controller.tasks.PAPER_TASK_ROWS)
+TASK_NAMES: tuple[str, ...] = ("centre", "alpha", "area", "third_order")
+CLASSICAL_TASK = "all_features"
+OUTCOMES = ("converged", "joint_limit", "diverged", "timeout")
+
+
+# ---------------------------------------------------------------------------- scenarios
+@dataclass(frozen=True)
+class Scenario:
+    """A start and a goal for one robot.
+
+    ``robot``: model name in sim/models; ``q_start``, ``q_goal`` (6,) [rad or m]; ``duration``
+    [s] of simulated time before a run is a timeout; ``description``: what was chosen and why.
+    """
+
+    robot: str
+    q_start: tuple[float, ...]
+    q_goal: tuple[float, ...]
+    duration: float
+    description: str
+
+
+#: The paper's displacement as used here, start camera from goal camera (sMd): translation
+#: [m] and rotation vector u·θ [deg].  The translation and the rotation's magnitudes are the
+#: published ones; the signs of the last two rotation components are flipped, see AFMA6.
+AFMA6_DISPLACEMENT_T = (-0.491, -0.120, 0.340)
+AFMA6_DISPLACEMENT_UTHETA_DEG = (-70.0, 35.0, -110.0)
+
+AFMA6 = Scenario(
+    robot="afma6",
+    # start = goal camera pose composed with the inverse of the displacement, by the
+    # gantry's closed-form inverse kinematics (tests/test_reproduce.py checks it)
+    q_start=(0.50562781, 0.19707999, 0.41521878, 0.78087435, 0.30116244, 0.46768579),
+    # = the home keyframe of sim/models/afma6_scene.xml, where the target is centred at
+    # 0.55 m and tilted 20 deg about its long side
+    q_goal=(-0.02193758, 0.20156024, 0.14918914, -0.40292197, 1.10831017, -0.84869685),
+    duration=90.0,
+    description=(
+        "Afma6 gantry. Goal: target centred on the optical axis at 0.55 m, tilted 20 deg about its "
+        "long-side axis (well conditioned; about the short side the stacked matrix is singular near "
+        "20.8 deg). Start: the goal camera displaced by t = (-491, -120, 340) mm, u.theta = "
+        "(-70, +35, -110) deg (start-from-goal). Read literally, the published u.theta = "
+        "(-70, -35, 110) deg puts the target 59 deg off the start camera's axis (out of any "
+        "usual field of view) or behind it, in every frame convention tried; flipping the signs "
+        "of its last two components is the only reading of the published numbers (64 sign "
+        "patterns x 12 conventions) that keeps the target in view at both ends (11.5 deg off "
+        "axis at the start for a goal depth of 0.55 m). The goal joints were then chosen, among "
+        "goals from which this start is reachable within the limits, so that the runs show the "
+        "paper's phenomena; the start lies near the upper limits of q1 and q3 (the avoidance zone "
+        "of q3 is active from the first task, as in the paper's Fig. 7)."
+    ),
+)
+
+UR5E = Scenario(
+    robot="ur5e",
+    q_start=(-0.0849, -1.0339, 1.2644, -0.7758, -2.5336, -2.4883),
+    # camera above the ur5e scene's target, centred at 0.45 m, tilted 20 deg about its long side
+    q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
+    duration=90.0,
+    description=(
+        "UR5e with the cell-restricted joint ranges of sim/models/ur5e.xml. Goal: target centred "
+        "at 0.45 m, tilted 20 deg about its long side. Start: the camera far to the side with the "
+        "target seen obliquely and turned by about 140 deg in the image, wrist 3 near its lower "
+        "limit; chosen (among random starts that see the target) so that classical servoing "
+        "drives wrist 1 into its limit while the incomplete stacks fail in the fourth task on "
+        "wrist 3, like on the gantry."
+    ),
+)
+
+SCENARIOS: dict[str, Scenario] = {"afma6": AFMA6, "ur5e": UR5E}
+
+
+# ---------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """Settings shared by every run (units in brackets).
+
+    Controller (the same for the four variants; see :class:`controller.servo.ServoConfig`):
+    ``gain`` λ [1/s], ``avoidance_gain`` κ, ``rho``, ``push_speed_threshold`` [‖q̇‖],
+    ``removal_cost_threshold`` [units of V]: 2e-3 is reached when one joint of range Δq is
+    sqrt(4e-3 Δq) past its avoidance threshold, about 6 % of the range for Δq ≈ 1, so a task
+    is removed only when the projected gradient no longer holds the joint in its avoidance
+    zone (the controller's default, 1e-4, removes a task as soon as a joint enters the zone,
+    which makes the stack controller remove and re-insert in a loop while the gradient still
+    copes).
+
+    Loop: ``control_period`` [s] (default 0.01 with the analytic camera, the frame period
+    with the rendered one), ``camera`` "analytic" or "rendered", ``width``/``height`` [px],
+    ``camera_rate`` [Hz] for the rendered camera.
+
+    Outcome: ``convergence_tolerance`` on max |e| (feature units), ``limit_tolerance``
+    (fraction of each joint's range, beyond the arm's own stop margin), ``lost_timeout`` [s].
+    """
+
+    gain: float = 0.5
+    avoidance_gain: float = 1.0
+    rho: float = 0.1
+    push_speed_threshold: float = 0.01
+    removal_cost_threshold: float = 2e-3
+    reinsert_cost_threshold: float | None = None
+    prediction_horizon: float | None = None
+    control_period: float | None = None
+    camera: str = "analytic"
+    width: int = 640
+    height: int = 480
+    camera_rate: float = 25.0
+    convergence_tolerance: float = 1e-4
+    limit_tolerance: float = 1e-3
+    lost_timeout: float = 0.5
+
+    @property
+    def period(self) -> float:
+        """The control period [s] in use."""
+        if self.control_period is not None:
+            return float(self.control_period)
+        return 0.01 if self.camera == "analytic" else 1.0 / self.camera_rate
+
+    def servo_config(self, variant: str) -> ServoConfig:
+        return ServoConfig(
+            variant=variant,
+            control_period=self.period,
+            gain=self.gain,
+            avoidance_gain=self.avoidance_gain,
+            rho=self.rho,
+            push_speed_threshold=self.push_speed_threshold,
+            removal_cost_threshold=self.removal_cost_threshold,
+            reinsert_cost_threshold=self.reinsert_cost_threshold,
+            prediction_horizon=self.prediction_horizon,
+        )
+
+
+# ---------------------------------------------------------------------------- results
+@dataclass
+class RunRecord:
+    """Time series of one run, one row per control cycle.
+
+    ``t`` (N,) [s]; ``q`` (N, n); ``qdot`` (N, n) the velocity sent (jerk-limited);
+    ``qdot_law`` (N, n) the law before smoothing; ``error`` (N, 6) e = s - s* (NaN when the
+    target is lost); ``cost`` (N,) V(q); ``c1``, ``c2``, ``score`` (N, 4): the removal
+    criteria of each paper task (columns in :data:`TASK_NAMES`, NaN when not in the stack
+    or when the gradient is zero).
+    """
+
+    t: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    qdot: list = field(default_factory=list)
+    qdot_law: list = field(default_factory=list)
+    error: list = field(default_factory=list)
+    cost: list = field(default_factory=list)
+    c1: list = field(default_factory=list)
+    c2: list = field(default_factory=list)
+    score: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v, dtype=float) for k, v in asdict(self).items()}
+
+
+@dataclass
+class RunResult:
+    """Outcome of one run (module doc); :meth:`summary` is its JSON form."""
+
+    robot: str
+    variant: str
+    outcome: str
+    failed_task: str | None
+    events: list[dict]
+    final_error: float
+    converge_time_s: float | None
+    min_limit_margin: dict[str, float]
+    min_limit_margin_normalised: dict[str, float]
+    limit_joint: str | None
+    limit_time_s: float | None
+    detail: str
+    duration_s: float
+    wall_time_s: float
+    continuity: dict[str, float | None]
+    joint_names: tuple[str, ...]
+    q_min: np.ndarray
+    q_max: np.ndarray
+    rho: float
+    record: RunRecord
+
+    def summary(self) -> dict:
+        return {
+            "robot": self.robot,
+            "variant": self.variant,
+            "outcome": self.outcome,
+            "failed_task": self.failed_task,
+            "events": self.events,
+            "final_error": self.final_error,
+            "converge_time_s": self.converge_time_s,
+            "min_limit_margin": self.min_limit_margin,
+            "min_limit_margin_normalised": self.min_limit_margin_normalised,
+            "limit_joint": self.limit_joint,
+            "limit_time_s": self.limit_time_s,
+            "detail": self.detail,
+            "simulated_s": self.duration_s,
+            "wall_time_s": self.wall_time_s,
+            "velocity_continuity": self.continuity,
+        }
+
+
+def _event_dict(event) -> dict:
+    return {
+        "time_s": round(float(event.stamp), 6),
+        "kind": event.kind.value,
+        "task": event.task,
+        "level": int(event.level),
+        "reason": event.reason,
+        "cost": float(event.cost),
+        "predicted_cost": float(event.predicted_cost),
+        "criteria": {name: {k: float(v) for k, v in values.items()} for name, values in event.criteria.items()},
+    }
+
+
+# ---------------------------------------------------------------------------- one run
+class _Simulation:
+    """The simulated arm, camera and vision pipeline of one scenario (built once per run)."""
+
+    def __init__(self, scenario: Scenario, settings: ReproduceSettings) -> None:
+        from sim.camera import SimCamera
+        from sim.mujoco_arm import MujocoArm
+        from sim.world import SimWorld
+        from vision.pipeline import VisionPipeline
+        from vision.target import TargetModel
+
+        rendered = settings.camera == "rendered"
+        self.world = SimWorld(scenario.robot, rendering=rendered)
+        self.robot = self.world.robot
+        self.camera = SimCamera(
+            self.world, settings.camera, settings.width, settings.height, rate=settings.camera_rate
+        )
+        self.pipeline = VisionPipeline(self.camera.intrinsics, TargetModel())
+        # teach the goal from the camera's own view at the goal configuration
+        self.world.reset(q=np.asarray(scenario.q_goal, dtype=float))
+        frame = self.camera.capture()
+        if self.camera.mode == "rendered":
+            self.desired = self.pipeline.teach(image=frame.image)
+        else:
+            self.desired = self.pipeline.teach(uv=frame.dots.uv)
+        self.arm = MujocoArm(world=self.world, clock="stepped", q_initial=np.asarray(scenario.q_start, dtype=float))
+        self.pipeline.reset()
+
+    def features(self, frame):
+        if frame.image is not None:
+            return self.pipeline.process_image(frame.image, frame.stamp)
+        return self.pipeline.process_pixels(frame.dots.uv, frame.stamp)
+
+    def close(self) -> None:
+        self.arm.shutdown()
+        self.camera.close()
+
+
+def _criteria_rows(out) -> tuple[list, list, list]:
+    c1 = [math.nan] * len(TASK_NAMES)
+    c2 = [math.nan] * len(TASK_NAMES)
+    score = [math.nan] * len(TASK_NAMES)
+    if out.gradient_norm > 0.0:
+        for status in out.tasks:
+            if status.name in TASK_NAMES:
+                i = TASK_NAMES.index(status.name)
+                c1[i], c2[i], score[i] = status.c1, status.c2, status.score
+    return c1, c2, score
+
+
+def run_variant(
+    scenario: Scenario,
+    variant: str,
+    settings: ReproduceSettings | None = None,
+    *,
+    duration: float | None = None,
+) -> RunResult:
+    """One run of ``variant`` on ``scenario`` (module doc); returns its :class:`RunResult`."""
+    settings = settings or ReproduceSettings()
+    variant = Variant(variant).value
+    duration = scenario.duration if duration is None else float(duration)
+    wall0 = time.perf_counter()
+    sim = _Simulation(scenario, settings)
+    robot = sim.robot
+    limits = JointLimits.from_robot(robot)
+    controller = ServoController.for_features(settings.servo_config(variant), limits, sim.desired.s_star)
+    period = settings.period
+    width = robot.q_max - robot.q_min
+    record = RunRecord()
+    outcome, detail = "timeout", f"not converged within {duration:g} s"
+    limit_joint = limit_time = converge_time = None
+    failed_task: str | None = None
+    lost_since: float | None = None
+    margin_min = np.full(robot.n, np.inf)
+    # the arm's guard stops a joint position_margin inside its range: that is "at the limit"
+    stop_distance = np.asarray(sim.arm.limits.position_margin) + settings.limit_tolerance * width
+    last_error = np.full(6, np.nan)
+    try:
+        sim.arm.configure()
+        sim.arm.activate()
+        steps = int(round(duration / period))
+        for _ in range(steps + 1):
+            state = sim.arm.read()
+            q = np.asarray(state.positions)
+            t = float(state.stamp)
+            margin = np.minimum(q - robot.q_min, robot.q_max - q)
+            margin_min = np.minimum(margin_min, margin)
+            frame = sim.camera.capture()
+            features = sim.features(frame)
+            out = controller.step(
+                ControlInputs(
+                    stamp=t,
+                    q=q,
+                    qdot_measured=np.asarray(state.velocities),
+                    features=features,
+                    camera_jacobian=robot.camera_jacobian(q),
+                )
+            )
+            error = np.asarray(features.error, dtype=float) if features.valid else np.full(6, np.nan)
+            if features.valid:
+                last_error = error
+            c1, c2, score = _criteria_rows(out)
+            record.t.append(t)
+            record.q.append(q.copy())
+            record.qdot.append(out.qdot.copy())
+            record.qdot_law.append(np.asarray(out.qdot_law, dtype=float).copy())
+            record.error.append(error)
+            record.cost.append(out.cost)
+            record.c1.append(c1)
+            record.c2.append(c2)
+            record.score.append(score)
+            active = out.stack[-1] if out.stack else None
+
+            at_limit = np.flatnonzero(margin <= stop_distance)
+            if at_limit.size:
+                j = int(at_limit[np.argmin(margin[at_limit] / width[at_limit])])
+                side = "lower" if q[j] - robot.q_min[j] < robot.q_max[j] - q[j] else "upper"
+                outcome, limit_joint, limit_time, failed_task = "joint_limit", robot.joint_names[j], t, active
+                detail = f"{robot.joint_names[j]} at its {side} limit ({q[j]:.4f}) at t = {t:.2f} s"
+                break
+            if not features.valid:
+                lost_since = t if lost_since is None else lost_since
+                if t - lost_since >= settings.lost_timeout:
+                    outcome, failed_task = "diverged", active
+                    detail = f"target lost for {t - lost_since:.2f} s: {features.lost_reason} ({features.lost_detail})"
+                    break
+            else:
+                lost_since = None
+                complete = not out.pending and not out.removed and len(out.stack) > 0
+                if complete and np.max(np.abs(error)) < settings.convergence_tolerance:
+                    outcome, converge_time = "converged", t
+                    detail = f"max |e| = {np.max(np.abs(error)):.2e} < {settings.convergence_tolerance:g} at t = {t:.2f} s"
+                    break
+            sim.arm.write(out.qdot)
+            sim.arm.advance(period)
+    except ArmError as exc:
+        outcome, detail = "diverged", f"arm error: {exc}"
+        failed_task = controller.stack[-1] if controller.stack else None
+    finally:
+        sim.close()
+
+    events = [_event_dict(e) for e in controller.events if e.kind.is_stack_event]
+    continuity = _velocity_continuity(record, events)
+    names = robot.joint_names
+    return RunResult(
+        robot=scenario.robot,
+        variant=variant,
+        outcome=outcome,
+        failed_task=failed_task,
+        events=events,
+        final_error=float(np.nanmax(np.abs(last_error))) if np.any(np.isfinite(last_error)) else math.nan,
+        converge_time_s=converge_time,
+        min_limit_margin={n: float(m) for n, m in zip(names, margin_min)},
+        min_limit_margin_normalised={n: float(m / w) for n, m, w in zip(names, margin_min, width)},
+        limit_joint=limit_joint,
+        limit_time_s=limit_time,
+        detail=detail,
+        duration_s=float(record.t[-1]) if record.t else 0.0,
+        wall_time_s=time.perf_counter() - wall0,
+        continuity=continuity,
+        joint_names=tuple(names),
+        q_min=robot.q_min.copy(),
+        q_max=robot.q_max.copy(),
+        rho=settings.rho,
+        record=record,
+    )
+
+
+def _velocity_continuity(record: RunRecord, events: Sequence[dict]) -> dict[str, float | None]:
+    """Continuity of the joint velocity at the stack events (METHOD.md section 2).
+
+    For the law (``qdot_law``, stack + gradient + continuity term, before smoothing) and the
+    velocity sent (``qdot``, after the jerk-limited smoother): the largest change over one
+    control cycle around a stack event (an event decided at cycle k takes effect from cycle
+    k + 1; the initial pushes at t = 0 start from rest and are skipped), and the 99th
+    percentile of the per-cycle change over the whole run, both the max over joints
+    [rad/s or m/s]."""
+    out: dict[str, float | None] = {}
+    t = np.asarray(record.t)
+    for key in ("qdot_law", "qdot"):
+        v = np.asarray(getattr(record, key))
+        if len(v) < 2:
+            out[f"{key}_jump_at_events"], out[f"{key}_change_p99"] = None, 0.0
+            continue
+        change = np.max(np.abs(np.diff(v, axis=0)), axis=1)  # change[k] = |v[k+1] - v[k]|
+        jumps = []
+        for ev in events:
+            if ev["time_s"] <= t[0] + 1e-9:
+                continue
+            k = int(np.searchsorted(t, ev["time_s"] - 1e-9))
+            window = change[max(k - 1, 0) : min(k + 2, len(change))]
+            if window.size:
+                jumps.append(float(window.max()))
+        out[f"{key}_jump_at_events"] = max(jumps) if jumps else None
+        out[f"{key}_change_p99"] = float(np.percentile(change, 99))
+    return out
+
+
+def run_all(
+    robots: Sequence[str],
+    variants: Sequence[str] = VARIANTS,
+    settings: ReproduceSettings | None = None,
+    *,
+    progress: Callable[[RunResult], None] | None = None,
+) -> list[RunResult]:
+    """Every variant on every robot's scenario, in order."""
+    results = []
+    for robot in robots:
+        for variant in variants:
+            result = run_variant(SCENARIOS[robot], variant, settings)
+            if progress is not None:
+                progress(result)
+            results.append(result)
+    return results
+
+
+# ---------------------------------------------------------------------------- reporting
+def _event_sequence(events: Sequence[dict]) -> str:
+    short = {"push": "+", "remove": "-", "reinsert": "^"}
+    return " ".join(f"{short[e['kind']]}{e['task']}@{e['time_s']:.1f}" for e in events if e["time_s"] > 0.0)
+
+
+def format_table(results: Sequence[RunResult]) -> str:
+    """The terminal table of the runs."""
+    header = ("robot", "variant", "outcome", "failed task", "final |e|", "conv. [s]", "min margin", "events")
+    rows = []
+    for r in results:
+        outcome = r.outcome if r.outcome != "joint_limit" else f"joint_limit {r.limit_joint} @{r.limit_time_s:.1f}s"
+        worst = min(r.min_limit_margin_normalised, key=r.min_limit_margin_normalised.get)
+        rows.append(
+            (
+                r.robot,
+                r.variant,
+                outcome,
+                r.failed_task or "-",
+                f"{r.final_error:.1e}",
+                "-" if r.converge_time_s is None else f"{r.converge_time_s:.1f}",
+                f"{100 * r.min_limit_margin_normalised[worst]:.1f}% {worst}",
+                _event_sequence(r.events) or "-",
+            )
+        )
+    widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    out = [line(header), line(tuple("-" * w for w in widths))]
+    out += [line(row) for row in rows]
+    out.append(
+        "events: +push -remove ^reinsert task@time[s]; min margin: smallest distance to a limit over "
+        "the run, in % of that joint's range"
+    )
+    return "\n".join(out)
+
+
+def report(results: Sequence[RunResult], settings: ReproduceSettings) -> dict:
+    """The JSON report: {"runs": [...], "scenarios": {...}, "settings": {...}}."""
+    robots = sorted({r.robot for r in results}, key=list(SCENARIOS).index)
+    return {
+        "runs": [r.summary() for r in results],
+        "scenarios": {name: asdict(SCENARIOS[name]) for name in robots},
+        "settings": {**asdict(settings), "control_period": settings.period},
+    }
+
+
+# ---------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--robot", choices=(*SCENARIOS, "all"), default="all", help="which scenario to run (default: both)"
+    )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        choices=VARIANTS,
+        help="run only this variant (repeatable; default: the four)",
+    )
+    parser.add_argument(
+        "--camera",
+        choices=("analytic", "rendered"),
+        default="analytic",
+        help="analytic projection of the dots (default) or rendered images (MUJOCO_GL=egl, slower)",
+    )
+    parser.add_argument("--camera-rate", type=float, default=25.0, help="rendered camera frame rate [Hz]")
+    parser.add_argument("--period", type=float, help="control period [s] (default 0.01, or the frame period)")
+    parser.add_argument("--run-dir", type=Path, help="directory for the figures and results.json "
+                        "(default ./vservo-reproduce/<UTC time>)")
+    parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    parser.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.camera == "rendered":
+        import os
+
+        os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
+    robots = list(SCENARIOS) if args.robot == "all" else [args.robot]
+    variants = args.variant or list(VARIANTS)
+    settings = ReproduceSettings(camera=args.camera, camera_rate=args.camera_rate, control_period=args.period)
+    run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    def progress(r: RunResult) -> None:
+        print(
+            f"  {r.robot:6s} {r.variant:15s} {r.outcome:12s} {r.duration_s:6.1f} s simulated "
+            f"in {r.wall_time_s:5.1f} s",
+            file=sys.stderr,
+        )
+
+    print(f"vservo reproduce: {len(robots) * len(variants)} runs, camera {args.camera}, "
+          f"control period {settings.period:g} s", file=sys.stderr)
+    results = run_all(robots, variants, settings, progress=progress)
+    data = report(results, settings)
+    (run_dir / "results.json").write_text(json.dumps(data, indent=2) + "\n")
+    figures: list[Path] = []
+    if not args.no_figures:
+        from sim.figures import draw_all
+
+        figures = draw_all(results, run_dir)
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        print(format_table(results))
+        for r in results:
+            c = r.continuity
+            if r.variant == Variant.FULL.value and c.get("qdot_law_jump_at_events") is not None:
+                print(
+                    f"{r.robot} full: largest velocity change over one cycle at a stack event: law "
+                    f"{c['qdot_law_jump_at_events']:.2e}, sent {c['qdot_jump_at_events']:.2e} "
+                    f"(99th percentile per cycle over the run: {c['qdot_law_change_p99']:.2e}, "
+                    f"{c['qdot_change_p99']:.2e}) [rad/s or m/s]"
+                )
+        print(f"run directory: {run_dir}")
+        for path in figures:
+            print(f"  {path}")
+    return 0

@@ -1,0 +1,73 @@
+"""Joint-limit cost V and gradient g (eq. 37-38): pure math."""
+
+import numpy as np
+import pytest
+
+from controller.avoidance import JointLimitCost, joint_limit_cost
+from controller.exceptions import ConfigError, ShapeError
+
+# The paper's Afma6 limits (m, m, m, rad, rad, rad)
+Q_MIN = np.array([-0.7501, -0.6501, -0.5001, -2.7301, -0.3001, -1.5901])
+Q_MAX = np.array([0.6001, 0.6701, 0.4601, 2.7301, 2.4801, 1.5901])
+
+
+def random_configurations(rng, count, spread=0.2):
+    width = Q_MAX - Q_MIN
+    return Q_MIN - spread * width + rng.uniform(size=(count, 6)) * (1 + 2 * spread) * width
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.1, 0.25, 0.5])
+def test_gradient_matches_finite_differences(rho):
+    rng = np.random.default_rng(int(rho * 100))
+    h = 1e-6
+    for q in random_configurations(rng, 50):
+        v, g = joint_limit_cost(q, Q_MIN, Q_MAX, rho)
+        fd = np.array([(joint_limit_cost(q + h * ei, Q_MIN, Q_MAX, rho)[0] - joint_limit_cost(q - h * ei, Q_MIN, Q_MAX, rho)[0]) / (2 * h) for ei in np.eye(6)])
+        np.testing.assert_allclose(g, fd, atol=1e-7)
+        assert v >= 0.0
+
+
+def test_value_is_the_formula():
+    q = Q_MAX.copy()  # every joint at its upper limit: δ_i = ρ Δq_i
+    rho = 0.1
+    width = Q_MAX - Q_MIN
+    v, g = joint_limit_cost(q, Q_MIN, Q_MAX, rho)
+    assert v == pytest.approx(0.5 * np.sum((rho * width) ** 2 / width))
+    np.testing.assert_allclose(g, rho * np.ones(6))
+    v, g = joint_limit_cost(Q_MIN, Q_MIN, Q_MAX, rho)
+    np.testing.assert_allclose(g, -rho * np.ones(6))
+
+
+def test_zero_inside_the_thresholds():
+    rng = np.random.default_rng(7)
+    rho = 0.1
+    width = Q_MAX - Q_MIN
+    lower, upper = Q_MIN + rho * width, Q_MAX - rho * width
+    for _ in range(200):
+        q = lower + rng.uniform(size=6) * (upper - lower)
+        v, g = joint_limit_cost(q, Q_MIN, Q_MAX, rho)
+        assert v == 0.0 and np.all(g == 0.0)
+    # exactly on the thresholds, still zero; just beyond, not
+    assert joint_limit_cost(upper, Q_MIN, Q_MAX, rho)[0] == 0.0
+    v, g = joint_limit_cost(upper + 1e-3 * np.eye(6)[2], Q_MIN, Q_MAX, rho)
+    assert v > 0.0 and g[2] > 0.0 and np.count_nonzero(g) == 1
+
+
+def test_class_and_function_agree_and_value_shortcut():
+    rng = np.random.default_rng(8)
+    cost = JointLimitCost(Q_MIN, Q_MAX, 0.15)
+    for q in random_configurations(rng, 20):
+        v, g = cost(q)
+        v2, g2 = joint_limit_cost(q, Q_MIN, Q_MAX, 0.15)
+        assert v == pytest.approx(v2) and cost.value(q) == pytest.approx(v)
+        np.testing.assert_allclose(g, g2)
+
+
+def test_bad_arguments_raise_specific_errors():
+    with pytest.raises(ConfigError) as err:
+        joint_limit_cost(np.zeros(6), Q_MIN, Q_MAX, rho=0.7)
+    assert err.value.field == "rho"
+    with pytest.raises(ConfigError):
+        joint_limit_cost(np.zeros(6), Q_MAX, Q_MIN)
+    with pytest.raises(ShapeError):
+        joint_limit_cost(np.zeros(5), Q_MIN, Q_MAX)

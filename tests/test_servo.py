@@ -1,0 +1,222 @@
+"""ServoController: the stack controller end to end on a synthetic plant (pure math).
+
+The plant (tests/control_plant.py) reads six joints as features through a polar map,
+so that turning θ at a fixed radius drives joint 2 across its avoidance band: the
+situation of the paper's fourth task.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import control_plant as plant
+from controller.exceptions import ConfigError, ShapeError, StackError
+from controller.servo import ControlInputs, EventKind, ServoConfig, ServoController, Variant
+
+BASE = dict(control_period=0.01, gain=1.0, push_speed_threshold=0.02, removal_cost_threshold=2e-4, avoidance_gain=10.0)
+
+
+def make(variant="full", **overrides):
+    cfg = ServoConfig(variant=variant, **{**BASE, **overrides})
+    return ServoController.for_features(cfg, plant.LIMITS, plant.S_STAR)
+
+
+@pytest.fixture(scope="module")
+def full_run():
+    controller = make("full")
+    return controller, *plant.run(controller, duration=25.0)
+
+
+@pytest.fixture(scope="module")
+def gradient_run():
+    controller = make("stack+gradient")
+    return controller, *plant.run(controller, duration=25.0)
+
+
+def stack_events(controller):
+    return [(e.kind, e.task) for e in controller.events if e.kind.is_stack_event]
+
+
+def test_full_pushes_in_order_removes_and_reinserts_then_converges(full_run):
+    controller, times, qs, outs = full_run
+    P, R, I = EventKind.PUSH, EventKind.REMOVE, EventKind.REINSERT
+    assert stack_events(controller) == [
+        (P, "centre"), (P, "alpha"), (P, "area"), (P, "third_order"), (R, "area"), (I, "area"),
+    ]
+    removal = next(e for e in controller.events if e.kind is R)
+    assert removal.predicted_cost > BASE["removal_cost_threshold"]
+    assert set(removal.criteria) == {"centre", "alpha", "area", "third_order"}
+    assert max(removal.criteria, key=lambda k: removal.criteria[k]["score"]) == "area"
+    assert "V(q+Δt·q̇)" in removal.reason
+    final = outs[-1]
+    assert final.converged and final.stack == ("centre", "alpha", "area", "third_order")
+    for status in final.tasks:
+        assert np.linalg.norm(status.error) < 0.02, status
+    np.testing.assert_allclose(qs[-1][2:4], plant.polar(0.85, 70.0), atol=0.02)
+
+
+def test_removal_keeps_the_robot_out_of_the_band_better_than_the_gradient_alone(full_run, gradient_run):
+    _, _, _, outs_full = full_run
+    ctrl_g, _, _, outs_g = gradient_run
+    assert not any(e.kind is EventKind.REMOVE for e in ctrl_g.events)
+    assert outs_g[-1].converged
+    worst_full = max(o.cost for o in outs_full)
+    worst_grad = max(o.cost for o in outs_g)
+    assert worst_full < 0.75 * worst_grad
+
+
+def test_prediction_uses_the_velocity_sent(full_run):
+    controller, times, qs, outs = full_run
+    for k in range(0, len(outs), 97):
+        o = outs[k]
+        assert o.predicted_cost == pytest.approx(controller.cost.value(qs[k] + controller.horizon * o.qdot))
+
+
+def test_status_reports_criteria_and_singular_values(full_run):
+    _, _, _, outs = full_run
+    o = outs[-1]
+    assert [t.name for t in o.tasks] == list(o.stack)
+    assert all(t.sigma_min > 0 and t.rank == t.error.shape[0] for t in o.tasks)
+    assert set(o.errors) == set(o.stack)
+    mid = next(o for o in outs if o.cost > 0 and len(o.tasks) == 4)
+    assert all(math.isfinite(t.c1) and t.c2 >= 0 for t in mid.tasks)
+
+
+def _event_steps(outs):
+    """Per stack event after the start: (change of q̇_law into the event cycle k,
+    change from k to k+1, when the new stack takes over)."""
+    law = np.array([o.qdot_law for o in outs])
+    steps = np.linalg.norm(np.diff(law, axis=0), axis=1)
+    cycles = [k for k, o in enumerate(outs) if o.stack_events and o.stamp > 0]
+    return [(steps[k - 1], steps[k]) for k in cycles]
+
+
+def test_continuity_at_push_removal_and_reinsertion(full_run):
+    controller, _, _, outs = full_run
+    with_c = _event_steps(outs)
+    assert len(with_c) == 5  # 3 pushes after the first, 1 removal, 1 re-insertion
+    ctrl_nc = make("full", continuity=False)
+    _, _, outs_nc = plant.run(ctrl_nc, duration=25.0)
+    assert stack_events(ctrl_nc)[:4] == stack_events(controller)[:4]
+    without = _event_steps(outs_nc)
+    mu_dt = controller.mu * controller.config.control_period
+    for (into, after), (_, jump) in zip(with_c[:3], without[:3]):  # the pushes: same states
+        assert into < 0.02  # the event cycle itself sends the old law (exact continuity at τ)
+        # afterwards the law moves at the rate μ of the transient: a fraction μ·Δt of the
+        # jump that the stack change alone would cause (→ 0 with the period)
+        assert after <= 1.1 * mu_dt * jump + 0.02
+    assert max(jump for _, jump in without) > 1.0  # [rad/s]: what continuity removes
+    for into, after in with_c:
+        assert into < 0.02 and after < 0.25
+
+
+def test_transient_decays_at_rate_mu(full_run):
+    controller, _, _, outs = full_run
+    mu, dt = controller.mu, controller.config.control_period
+    assert mu == pytest.approx(10 * BASE["gain"])
+    k0 = next(k for k, o in enumerate(outs) if any(e.kind is EventKind.REMOVE for e in o.events))
+    norms = [np.linalg.norm(outs[k].transient) for k in range(k0 + 1, k0 + 40)]
+    assert norms[0] > 1e-3
+    ratios = np.array(norms[1:]) / np.array(norms[:-1])
+    np.testing.assert_allclose(ratios, math.exp(-mu * dt), rtol=1e-9)
+    # much shorter than the convergence (1/λ): gone long before the next event
+    assert 5.0 / mu < 1.0 / BASE["gain"]
+
+
+def test_classical_variant_pushes_everything_at_once():
+    controller = make("classical")
+    _, qs, outs = plant.run(controller, duration=12.0)
+    assert stack_events(controller) == [(EventKind.PUSH, "all_features")]
+    assert outs[-1].converged
+    np.testing.assert_allclose(qs[-1][2:4], plant.polar(0.85, 70.0), atol=0.02)
+
+
+def test_stack_variant_has_no_avoidance():
+    q = plant.Q_START.copy()
+    q[4] = 0.95  # joint 4 deep in its band; it is free until the last task is pushed
+    a = make("stack").step(plant.inputs(0.0, q, np.zeros(6)))
+    b = make("stack+gradient").step(plant.inputs(0.0, q, np.zeros(6)))
+    # the first cycle's law equals the measured velocity (continuity); q̇_new = law - transient
+    np.testing.assert_allclose(a.qdot_law, 0.0, atol=1e-12)
+    assert (b.qdot_law - b.transient)[4] < -0.5  # pushed back from the limit: -κ P g
+    assert abs((a.qdot_law - a.transient)[4]) < 1e-12
+
+
+def test_requests_act_at_any_level_with_continuity():
+    controller = make("stack")
+    q, qdot = plant.Q_START.copy(), np.zeros(6)
+    dt = controller.config.control_period
+    t = 0.0
+    for _ in range(700):  # until centre, alpha and area are in
+        out = controller.step(plant.inputs(t, q, qdot))
+        qdot = out.qdot
+        q = q + dt * qdot
+        t += dt
+        if len(controller.stack) == 3:
+            break
+    assert controller.stack == ("centre", "alpha", "area")
+    controller.request_remove("alpha")  # a middle level
+    prev = out.qdot_law
+    out = controller.step(plant.inputs(t, q, qdot))
+    assert [(e.kind, e.task, e.level) for e in out.events] == [(EventKind.REMOVE, "alpha", 1)]
+    assert controller.stack == ("centre", "area") and controller.removed == ("alpha",)
+    assert np.linalg.norm(out.qdot_law - prev) < 0.05
+    controller.request_reinsert("alpha")
+    out = controller.step(plant.inputs(t + dt, q, qdot))
+    assert [(e.kind, e.task, e.level) for e in out.events] == [(EventKind.REINSERT, "alpha", 1)]
+    assert controller.stack == ("centre", "alpha", "area")
+    with pytest.raises(StackError):
+        controller.request_remove("third_order")
+    with pytest.raises(StackError):
+        controller.request_reinsert("centre")
+    controller.request_push("third_order")
+    out = controller.step(plant.inputs(t + 2 * dt, q, qdot))
+    assert controller.stack[-1] == "third_order" and controller.pending == ()
+
+
+def test_lost_target_ramps_to_zero_then_resumes_continuously():
+    controller = make("full")
+    times, qs, outs = plant.run(controller, duration=8.0, lost=(2.0, 4.0))
+    lost = [o for o in outs if o.holding]
+    assert lost and all(o.hold_reason == "target occluded" for o in lost)
+    holds = [e for e in controller.events if e.kind is EventKind.HOLD]
+    assert len(holds) == 1 and holds[0].reason == "target occluded" and holds[0].stamp == pytest.approx(2.0)
+    speeds = np.array([np.linalg.norm(o.qdot) for o in lost])
+    assert speeds[0] > 0.05 and np.all(speeds[-50:] < 1e-9)  # ramped down to rest
+    acc = np.abs(np.diff(np.array([o.qdot for o in outs]), axis=0)) / controller.config.control_period
+    assert np.all(acc <= plant.LIMITS.a_max * (1 + 1e-6))  # no step, even when the target is lost
+    resume = [e for e in controller.events if e.kind is EventKind.RESUME]
+    assert len(resume) == 1 and resume[0].stamp == pytest.approx(4.0)
+    k = next(i for i, o in enumerate(outs) if o.stamp >= 4.0 - 1e-9)
+    assert np.linalg.norm(outs[k].qdot_law - outs[k - 1].qdot) < 1e-9  # law restarts from the sent velocity
+
+
+def test_bad_inputs_hold_or_raise_specific_errors():
+    controller = make("full")
+    with pytest.raises(ShapeError):
+        controller.step(ControlInputs(0.0, np.zeros(5)))
+    out = controller.step(ControlInputs(0.0, np.full(6, np.nan)))
+    assert out.holding and "non-finite" in out.hold_reason and np.all(out.qdot == 0.0)
+    f = plant.features(plant.Q_START)
+    bad = plant.Features(f.s, f.L * np.nan)
+    out = controller.step(ControlInputs(0.01, plant.Q_START, features=bad, camera_jacobian=np.eye(6)))
+    assert out.holding and "non-finite" in out.hold_reason
+    out = controller.step(ControlInputs(0.02, plant.Q_START, features=f, camera_jacobian=np.eye(6)[:, :5]))
+    assert out.holding and "columns" in out.hold_reason
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("variant", "bogus"), ("control_period", 0.0), ("rho", 0.8), ("removal_rule", "max"), ("gains", {"alpha": -1.0}), ("avoidance_gain", -1.0)],
+)
+def test_bad_config_raises_config_error(field, value):
+    with pytest.raises(ConfigError) as err:
+        ServoConfig(**{field: value})
+    assert field in err.value.field
+
+
+def test_variant_flags():
+    assert not Variant.CLASSICAL.pushes and Variant.STACK.pushes
+    assert Variant.STACK_GRADIENT.avoids and not Variant.STACK.avoids
+    assert Variant.FULL.removes and not Variant.STACK_GRADIENT.removes

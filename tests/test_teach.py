@@ -1,0 +1,48 @@
+"""``vservo teach`` end to end (image file or pose -> desired-features JSON)."""
+
+import json
+
+import cv2
+import numpy as np
+
+from hal.cli import main
+from vision.camera import CameraIntrinsics
+from vision.features import feature_error
+from vision.geometry import viewing_pose
+from vision.pipeline import DesiredFeatures
+from vision.synthetic import render_target
+from vision.target import TargetModel
+
+K = CameraIntrinsics.from_fovy(640, 480, 45.0)
+
+
+def test_teach_from_image_and_from_pose_agree(tmp_path, capsys):
+    K.save(tmp_path / "cam.json")
+    pose = viewing_pose(0.6, (1, 0, 0), 20.0)
+    cv2.imwrite(str(tmp_path / "goal.png"), render_target(K, TargetModel(), *pose, blur_sigma=0.7))
+    rc = main(["teach", "--intrinsics", str(tmp_path / "cam.json"), "--image", str(tmp_path / "goal.png"),
+               "-o", str(tmp_path / "from_image.json")])
+    assert rc == 0 and "written" in capsys.readouterr().out
+    rc = main(["teach", "--fovy", "45", "--size", "640x480", "--pose", "0", "0", "0.6", "20", "0", "0",
+               "-o", str(tmp_path / "from_pose.json"), "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["written"] and 10 < summary["condition_number"] < 30 and len(summary["singular_values"]) == 6
+    from_image = DesiredFeatures.load(tmp_path / "from_image.json")
+    from_pose = DesiredFeatures.load(tmp_path / "from_pose.json")
+    assert from_pose.depth_mode == "pose" and from_image.depth_mode == "pnp"
+    np.testing.assert_allclose(feature_error(from_image.s_star, from_pose.s_star), 0, atol=2e-3)
+
+
+def test_teach_refuses_a_singular_goal_and_reports_errors(tmp_path, capsys):
+    out = tmp_path / "d.json"
+    # tilted 20.8 deg about the short-side axis: the stacked 6x6 is singular there (METHOD)
+    assert main(["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "0", "20.8", "0", "-o", str(out)]) == 3
+    assert not out.exists() and "singularity" in capsys.readouterr().err
+    assert main(["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "0", "20.8", "0", "-o", str(out), "--force"]) == 0
+    assert out.exists()
+    assert main(["teach", "--fovy", "45", "--image", str(tmp_path / "missing.png"), "-o", str(out)]) == 1
+    assert main(["teach", "--pose", "0", "0", "0.6", "0", "0", "0", "-o", str(out)]) == 1  # no camera given
+    cv2.imwrite(str(tmp_path / "blank.png"), np.zeros((480, 640), np.uint8))
+    assert main(["teach", "--fovy", "45", "--image", str(tmp_path / "blank.png"), "-o", str(out)]) == 1
+    assert "found 0 dot(s)" in capsys.readouterr().err

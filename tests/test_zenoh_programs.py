@@ -1,0 +1,321 @@
+"""The real programs (vservo hal / vision / controller / status / demo) as separate processes,
+over Zenoh on loopback (explicit tcp/127.0.0.1 endpoints, multicast scouting off), stopped by
+signals. Watchdogs: kill the controller, kill vision, restart a controller; bad payloads;
+TLS with access control."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from controller.messages import ArmRequest, JointVelocityCommand
+from hal.keys import Keys
+from hal.processes import Program, Watcher, free_tcp_port
+from hal.zenoh_config import make_config
+
+pytestmark = pytest.mark.multiproc
+
+Q_GOAL = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+Q_START = Q_GOAL + np.array([0.3, 0.15, -0.25, 0.2, -0.15, 0.8])
+COMMAND_TIMEOUT = 0.2
+
+
+@pytest.fixture(scope="module")
+def desired_file(tmp_path_factory):
+    from hal.demo import teach_goal
+
+    d = tmp_path_factory.mktemp("desired")
+    teach_goal(Q_GOAL, "analytic", d)
+    return d / "desired.json"
+
+
+class Stack:
+    """hal + vision + controller on loopback, and a watcher session."""
+
+    def __init__(self, tmp_path, desired, robot, *, controller=True, request_arm=True):
+        self.tmp = tmp_path
+        self.desired = str(desired)
+        self.keys = Keys(robot)
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.common = ["--robot", robot]
+        self.programs = {}
+        self.start("hal", ["hal", "--camera", "analytic", "--command-timeout", str(COMMAND_TIMEOUT), "--q-start", *map(str, Q_START), "--listen", self.endpoint])
+        self.session = zenoh.open(make_config(connect=[self.endpoint]))
+        k = self.keys
+        self.watch = Watcher(self.session, [k.joint_state, k.hal_status, k.controller_status, k.command, k.features])
+        assert self.watch.wait_for(lambda: self.watch.latest(k.hal_status) is not None, 30), self.programs["hal"].log_tail()
+        self.start("vision", ["vision", "--desired", self.desired, "--connect", self.endpoint])
+        if controller:
+            self.start_controller(request_arm)
+
+    def start(self, name, argv):
+        self.programs[name] = Program(name, [*argv, *self.common], self.tmp)
+        return self.programs[name]
+
+    def start_controller(self, request_arm=True, name="controller"):
+        argv = ["controller", "--desired", self.desired, "--gain", "1.0", "--connect", self.endpoint]
+        if request_arm:
+            argv.append("--request-arm")
+        return self.start(name, argv)
+
+    def gate(self):
+        return self.watch.latest(self.keys.hal_status)
+
+    def state(self):
+        return self.watch.latest(self.keys.joint_state)
+
+    def speed(self):
+        s = self.state()
+        return 0.0 if s is None else float(np.abs(s.velocities).max())
+
+    def wait_moving(self, speed=0.03, timeout=40):
+        ok = self.watch.wait_for(lambda: self.gate() is not None and self.gate().gate == "armed" and self.speed() > speed, timeout)
+        assert ok, "\n".join(p.log_tail() for p in self.programs.values())
+
+    def close(self):
+        for p in reversed(list(self.programs.values())):
+            if p.alive():
+                p.stop()
+        self.watch.close()
+        self.session.close()
+
+
+@pytest.fixture
+def stack_factory(tmp_path, desired_file):
+    made = []
+
+    def make(robot, **kw):
+        s = Stack(tmp_path, desired_file, robot, **kw)
+        made.append(s)
+        return s
+
+    yield make
+    for s in made:
+        s.close()
+
+
+@pytest.mark.slow
+def test_demo_converges_as_separate_processes(tmp_path):
+    from hal.codec import decode
+    from hal.mcap import read_messages
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "hal.cli", "demo", "--camera", "analytic", "--json", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
+        capture_output=True, text=True, timeout=200,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    assert summary["converged"] is True and summary["final_error"] < 2e-3
+    assert set(summary) >= {"converged", "final_error", "events", "duration_s", "run_dir"}
+    pushes = [e["task"] for e in summary["events"] if e["kind"] == "push"]
+    assert pushes == ["centre", "alpha", "area", "third_order"]
+    assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
+    topics = {}
+    for m in read_messages(tmp_path / "run" / "messages.mcap"):
+        topics.setdefault(m.topic, 0)
+        topics[m.topic] += 1
+        if topics[m.topic] == 1:
+            decode(m.data)  # recorded payloads are the codec's bytes
+    assert topics["vservo/demo/hal/state"] > 500 and topics["vservo/demo/controller/command"] > 500
+    assert topics["vservo/demo/vision/features"] > 100
+    assert (tmp_path / "run" / "figure_demo.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_killed_controller_stops_the_arm_and_a_restarted_one_waits_for_re_arm(stack_factory):
+    st = stack_factory("killctl")
+    st.wait_moving()
+    time.sleep(0.5)
+    v_kill = st.speed()
+    q_kill = st.state().positions.copy()
+    t_kill = time.monotonic()
+    st.programs["controller"].kill()
+    assert st.watch.wait_for(lambda: st.gate().gate == "disarmed" and st.speed() < 1e-3, 5.0)
+    t_rest = time.monotonic() - t_kill
+    q_rest = st.state().positions.copy()
+    moved = float(np.abs(q_rest - q_kill).max())
+    print(f"controller killed at {v_kill:.3f} rad/s: at rest after {t_rest:.3f} s, moved {moved * 1e3:.2f} mrad; {st.gate().stop_reason}")
+    assert "liveliness" in st.gate().stop_reason or "no command" in st.gate().stop_reason
+    # within the watchdog time plus the deceleration, plus what the loops and messages add
+    assert t_rest < COMMAND_TIMEOUT + 1.0
+    assert moved < v_kill * (COMMAND_TIMEOUT + 0.5) + 0.01
+
+    # a restarted controller (no --request-arm) computes and sends, but the HAL stays put
+    old_id = st.gate().controller_id
+    new = st.start_controller(request_arm=False, name="controller2")
+    assert st.watch.wait_for(lambda: st.watch.latest(st.keys.controller_status).controller_id != old_id, 30), new.log_tail()
+    rejected0 = st.gate().rejected_commands
+    time.sleep(2.0)
+    assert st.gate().gate == "disarmed"
+    assert float(np.abs(st.state().positions - q_rest).max()) < 1e-3
+    assert st.gate().rejected_commands > rejected0  # its commands arrived and were refused
+    # explicit re-arm (SIGUSR1): now it moves the arm
+    new.signal(signal.SIGUSR1)
+    st.wait_moving(speed=0.01, timeout=20)
+    assert st.gate().arm_count == 2
+
+
+@pytest.mark.slow
+def test_killed_vision_makes_the_controller_ramp_to_zero(stack_factory):
+    st = stack_factory("killvis")
+    st.wait_moving()
+    time.sleep(0.5)
+    t_kill = time.monotonic()
+    st.programs["vision"].kill()
+    k = st.keys
+    assert st.watch.wait_for(lambda: st.watch.latest(k.controller_status).mode == "stopping", 3.0)
+    status = st.watch.latest(k.controller_status)
+    assert "old" in status.reason or "no feature" in status.reason
+    assert st.watch.wait_for(lambda: st.speed() < 1e-3, 5.0)
+    print(f"vision killed: controller stopping, arm at rest after {time.monotonic() - t_kill:.2f} s")
+    assert st.gate().gate == "armed"  # the controller is alive and in charge: a smooth hold, not a watchdog stop
+    cmds = [m.velocities for rx, m in st.watch.since(k.command, t_kill - 0.2)]
+    jumps = np.abs(np.diff(np.array(cmds), axis=0)).max()
+    from hal.robot import RobotModel
+
+    a_max = RobotModel.load("ur5e").a_max.max()
+    assert jumps <= a_max * 0.01 * 1.05 + 1e-9  # ramped (jerk-limited), never a step to zero
+    assert np.abs(cmds[-1]).max() < 1e-6
+
+
+def _fuzz_payloads(rng, good: bytes, n: int):
+    out = [bytes(rng.integers(0, 256, size=rng.integers(0, 200), dtype=np.uint8)) for _ in range(n)]
+    for _ in range(n):
+        b = bytearray(good)
+        for _ in range(rng.integers(1, 4)):
+            b[rng.integers(0, len(b))] = rng.integers(0, 256)
+        out.append(bytes(b))
+    out += [good[:i] for i in range(0, len(good), 7)]
+    return out
+
+
+def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_programs(tmp_path, desired_file):
+    robot = "fuzz"
+    keys = Keys(robot)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    hal = Program("hal", ["hal", "--camera", "analytic", "--listen", endpoint, "--robot", robot], tmp_path)
+    try:
+        with zenoh.open(make_config(connect=[endpoint])) as session:
+            w = Watcher(session, [keys.joint_state, keys.hal_status, keys.health("hal")])
+            assert w.wait_for(lambda: w.latest(keys.hal_status) is not None, 30), hal.log_tail()
+            q0 = w.latest(keys.joint_state).positions.copy()
+            rng = np.random.default_rng(11)
+            token = session.liveliness().declare_token(keys.alive("controller"))
+            good_cmd = JointVelocityCommand(1, 0.0, "fuzzer", np.full(6, 0.2)).encode()
+            good_arm = ArmRequest(1, 0.0, "fuzzer").encode()
+            payloads = _fuzz_payloads(rng, good_cmd, 100) + _fuzz_payloads(rng, good_arm, 100)
+            for p in payloads:
+                session.put(keys.command, p)
+                session.put(keys.arm_request, p)
+            time.sleep(1.5)
+            assert hal.alive()
+            health = w.latest(keys.health("hal"))
+            assert health.dropped > 100, health
+            status = w.latest(keys.hal_status)
+            # a mutation may decode into a valid arm request: then the gate armed, but no valid
+            # command followed and the watchdog stopped it again (nothing moved)
+            assert status.gate in ("disarmed", "stopping"), status
+            assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) < 1e-3
+            token.undeclare()
+            # vservo status sees the HAL, its rate and its drop count
+            proc = subprocess.run(
+                [sys.executable, "-m", "hal.cli", "status", "--json", "--connect", endpoint, "--robot", robot, "--expect", "hal"],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert proc.returncode == 0, proc.stdout + proc.stderr
+            report = json.loads(proc.stdout)
+            assert report["programs"]["hal"]["alive"] is True
+            assert 80 < report["programs"]["hal"]["rate_hz"] < 120
+            assert report["programs"]["hal"]["dropped"] > 100
+            proc = subprocess.run(
+                [sys.executable, "-m", "hal.cli", "status", "--connect", endpoint, "--robot", robot, "--expect", "controller"],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert proc.returncode == 1 and "missing: controller" in proc.stderr
+            w.close()
+    finally:
+        assert hal.stop() == 0, hal.log_tail()
+
+
+def test_without_acl_any_certified_identity_could_move_the_arm(tmp_path):
+    """The control experiment of the next test: authentication alone does not protect the arm."""
+    _access_control_run(tmp_path, acl=False)
+
+
+def test_access_control_only_the_controller_identity_moves_the_arm(tmp_path):
+    _access_control_run(tmp_path, acl=True)
+
+
+def _access_control_run(tmp_path, acl):
+    from hal.access import tls_settings
+    from hal.certs import generate
+
+    certs = tmp_path / "certs"
+    generate(certs)
+    robot = "acl"
+    keys = Keys(robot)
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    hal = Program("hal", ["hal", "--camera", "none", "--listen", endpoint, "--robot", robot, "--tls", str(certs), *([] if acl else ["--no-acl"])], tmp_path)
+
+    def tls_conf(identity):
+        conf = make_config(connect=[endpoint], listen=["tls/127.0.0.1:0"])
+        for key, value in tls_settings(certs, identity, keys_robot=robot, acl=acl).items():
+            conf.insert_json5(key, json.dumps(value))
+        return conf
+
+    def try_to_move(session, cid, seconds=1.5):
+        token = session.liveliness().declare_token(keys.alive("controller"))
+        t_end = time.monotonic() + seconds
+        i = 0
+        while time.monotonic() < t_end:
+            i += 1
+            if i % 20 == 1:
+                session.put(keys.arm_request, ArmRequest(i, 0.0, cid).encode())
+            session.put(keys.command, JointVelocityCommand(i, 0.0, cid, np.full(6, 0.1)).encode())
+            time.sleep(0.01)
+        return token
+
+    try:
+        with zenoh.open(tls_conf("monitor")) as mon:
+            w = Watcher(mon, [keys.joint_state, keys.hal_status])
+            assert w.wait_for(lambda: w.latest(keys.hal_status) is not None, 30), hal.log_tail()
+            q0 = w.latest(keys.joint_state).positions.copy()
+            # 1. vision's certificate: its commands, arm requests and token are refused
+            with zenoh.open(tls_conf("vision")) as intruder:
+                token = try_to_move(intruder, "intruder")
+                if not acl:
+                    assert w.latest(keys.hal_status).arm_count == 1  # armed by the intruder
+                    assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) > 0.02
+                    token.undeclare()
+                    w.close()
+                    return
+                assert w.latest(keys.hal_status).gate == "disarmed"
+                assert w.latest(keys.hal_status).arm_count == 0
+                assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) < 1e-4
+                token.undeclare()
+            # 2. no certificate at all: a plain session cannot even reach the TLS endpoint
+            plain = zenoh.open(make_config(connect=[endpoint.replace("tls/", "tcp/")]))
+            plain_w = Watcher(plain, [keys.joint_state])
+            time.sleep(1.0)
+            assert plain_w.latest(keys.joint_state) is None
+            plain_w.close()
+            plain.close()
+            # 3. only the HAL may publish joint state: a forged one from the controller's
+            #    identity does not reach the monitor
+            # 4. the controller's certificate moves the arm
+            with zenoh.open(tls_conf("controller")) as ctl:
+                n_before = len(w.messages[keys.joint_state])
+                ctl.put(keys.joint_state, b"forged")
+                token = try_to_move(ctl, "legit")
+                assert w.wait_for(lambda: w.latest(keys.hal_status).gate in ("armed", "stopping", "disarmed") and w.latest(keys.hal_status).arm_count == 1, 5)
+                assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) > 0.02
+                assert w.bad == 0 and len(w.messages[keys.joint_state]) > n_before
+                token.undeclare()
+            w.close()
+    finally:
+        assert hal.stop() == 0, hal.log_tail()

@@ -1,0 +1,142 @@
+"""``vservo bench vision``: time per 640x480 frame from image to features and interaction matrix.
+
+Frames are rendered once (the target seen from 24 poses along a path, with blur and noise) and
+cycled.  Reported, median and p99 [µs]: detection (full image and in the window around the
+previous dots), labelling, pose (PnP), features (exact and paper), the whole pipeline on grey
+and BGR frames with and without the window search, and the pipeline's own per-stage split.
+Also the detection accuracy on these frames and the singular values of the stacked 6x6 at
+the reference desired pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hal.benchmark import time_calls, timing_summary
+from vision.camera import CameraIntrinsics
+from vision.detect import DotDetector
+from vision.features import moment_features
+from vision.geometry import rotation_about, transform, viewing_pose
+from vision.labelling import PointLabeller
+from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.pose import pnp_depths
+from vision.synthetic import render_target
+from vision.target import TargetModel
+
+#: the reference desired pose used in tests and docs: centred at 0.6 m, tilted 20 deg about the
+#: target's long-side axis (about the short-side axis the stacked 6x6 is singular near 20.8 deg)
+DESIRED_POSE = viewing_pose(0.6, (1, 0, 0), 20.0)
+
+
+def _frames(K, target, count):
+    poses, images = [], []
+    for k in range(count):
+        s = k / count
+        R = rotation_about((0, 0, 1), 0.6 * s) @ rotation_about((1, 0.4, 0), 0.3 + 0.2 * s)
+        t = np.array([0.03 * np.sin(6 * s), 0.02 * s, 0.75 - 0.1 * s])
+        poses.append((R, t))
+        images.append(render_target(K, target, R, t, supersample=2, blur_sigma=0.8, noise_sigma=2.0, rng=k))
+    return poses, images
+
+
+def _cycle(items):
+    state = {"i": 0}
+
+    def nxt():
+        state["i"] = (state["i"] + 1) % len(items)
+        return items[state["i"]]
+
+    return nxt
+
+
+def run(quick: bool = False) -> dict:
+    n = 300 if quick else 3000
+    K = CameraIntrinsics.from_fovy(640, 480, 50.0)
+    target = TargetModel()
+    desired = DesiredFeatures.from_pose(*DESIRED_POSE, K, target)
+    poses, images = _frames(K, target, 24)
+    bgr = [np.repeat(img[:, :, None], 3, axis=2) for img in images]
+    detector = DotDetector()
+    truths = [K.project(transform(R, t, target.points)) for R, t in poses]
+
+    # accuracy of the detector on these frames
+    errors = []
+    for img, truth in zip(images, truths):
+        uv = detector.detect(img).uv
+        d = np.linalg.norm(uv[:, None] - truth[None], axis=2)
+        errors.append(d.min(axis=0).max())
+
+    out: dict = {"frame": "640x480 grey, 4 dots, blur 0.8 px, noise 2 grey levels", "iterations": n}
+    nxt = _cycle(images)
+    out["detect_full_image"] = timing_summary(time_calls(lambda: detector.detect(nxt()), n))
+    pipe_probe = VisionPipeline(K, target, desired)
+    rois = []
+    for img in images:
+        pipe_probe.reset()
+        pipe_probe.process_image(img, 0.0)
+        pipe_probe.process_image(img, 0.0)
+        rois.append(pipe_probe._roi)
+    pairs = list(zip(images, rois))
+    nxt_pair = _cycle(pairs)
+
+    def detect_window():
+        img, roi = nxt_pair()
+        return detector.detect(img, roi=roi)
+
+    out["detect_window"] = timing_summary(time_calls(detect_window, n))
+
+    uvs = [detector.detect(img).uv for img in images]
+    labeller = PointLabeller()
+    nxt_uv = _cycle(uvs)
+    out["label_tracking"] = timing_summary(time_calls(lambda: labeller.label(nxt_uv()), n))
+    xys = [K.pixel_to_normalized(truth) for truth in truths]
+    nxt_xy = _cycle(xys)
+    out["pose_pnp"] = timing_summary(time_calls(lambda: pnp_depths(nxt_xy(), target), n))
+    depths = [transform(R, t, target.points)[:, 2] for R, t in poses]
+    xz = list(zip(xys, depths))
+    nxt_xz = _cycle(xz)
+    for method in ("exact", "paper"):
+        def feats(method=method):
+            xy, z = nxt_xz()
+            return moment_features(xy, z, area_ref=desired.area_ref, depth_ref=desired.depth_ref, method=method)
+        out[f"features_{method}"] = timing_summary(time_calls(feats, n))
+
+    def pipeline_case(frames, **options):
+        pipe = VisionPipeline(K, target, desired, **options)
+        nxt_img = _cycle(frames)
+        stages = {"detect": [], "label": [], "pose": [], "features": []}
+
+        def step():
+            fs = pipe.process_image(nxt_img(), 0.0)
+            if not fs.valid:
+                raise RuntimeError(f"benchmark frame lost: {fs.lost_reason}: {fs.lost_detail}")
+            for key in stages:
+                stages[key].append(fs.timings[key])
+
+        total = timing_summary(time_calls(step, n))
+        split = {key: timing_summary(v[-n:]) for key, v in stages.items()}
+        return {"total": total, "split": split}
+
+    out["pipeline_grey_window"] = pipeline_case(images)
+    out["pipeline_grey_full_image"] = pipeline_case(images, roi_search=False)
+    out["pipeline_bgr_window"] = pipeline_case(bgr)
+    pixel_pipe = VisionPipeline(K, target, desired)
+    nxt_truth = _cycle(truths)
+    out["pipeline_pixels"] = timing_summary(time_calls(lambda: pixel_pipe.process_pixels(nxt_truth(), 0.0), n))
+
+    median = out["pipeline_grey_window"]["total"]["median_us"]
+    out["summary"] = {
+        "image_to_features_median_us": median,
+        "image_to_features_p99_us": out["pipeline_grey_window"]["total"]["p99_us"],
+        "full_image_search_median_us": out["pipeline_grey_full_image"]["total"]["median_us"],
+        "window_speedup": out["pipeline_grey_full_image"]["total"]["median_us"] / median,
+        "paper_over_exact_features": out["features_paper"]["median_us"] / out["features_exact"]["median_us"],
+        "target_median_us": 2000.0,
+        "meets_target": bool(median < 2000.0),
+        "max_centroid_error_px": float(max(errors)),
+    }
+    sv = moment_features(K.pixel_to_normalized(desired.uv), transform(*DESIRED_POSE, target.points)[:, 2],
+                         area_ref=desired.area_ref, depth_ref=desired.depth_ref).singular_values()
+    out["desired_pose"] = {"pose": "centred, 0.6 m, tilted 20 deg about the long-side axis",
+                           "singular_values": [float(v) for v in sv], "condition_number": float(sv[0] / sv[-1])}
+    return out

@@ -1,0 +1,127 @@
+"""``vservo teach``: record the goal of the visual servoing as a desired-features JSON file.
+
+From an image of the target at the desired view (``--image``) or from a desired
+camera-from-target pose (``--pose X Y Z RX RY RZ``: translation [m] and rotation vector [deg]),
+with the camera's intrinsics from a JSON file (``--intrinsics``) or a field of view
+(``--fovy`` and ``--size``).  Prints s*, a*, Z*, the labelled pixels and the singular values
+of the stacked 6x6 interaction matrix at that view: a goal near a singularity (condition
+number above ``--max-condition``) is refused unless ``--force``.
+
+Examples::
+
+    vservo teach --intrinsics cam.json --image goal.png -o desired.json
+    vservo teach --fovy 45 --size 640x480 --pose 0 0 0.6 20 0 0 -o desired.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vision.camera import CameraIntrinsics
+from vision.detect import DetectorConfig
+from vision.exceptions import VisionError
+from vision.features import FEATURE_NAMES, moment_features
+from vision.geometry import rotation_from_vector
+from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.pose import DEPTH_MODES, pnp_depths
+from vision.target import TargetModel
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    goal = parser.add_mutually_exclusive_group(required=True)
+    goal.add_argument("--image", type=Path, help="image of the target at the desired view")
+    goal.add_argument("--pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
+                      help="desired camera-from-target pose: translation [m], rotation vector [deg]")
+    cam = parser.add_argument_group("camera")
+    cam.add_argument("--intrinsics", type=Path, help="camera intrinsics JSON (vision.camera format)")
+    cam.add_argument("--fovy", type=float, help="vertical field of view [deg] (square pixels, centred)")
+    cam.add_argument("--size", default="640x480", help="image size WIDTHxHEIGHT [px] with --fovy (default 640x480)")
+    tgt = parser.add_argument_group("target")
+    tgt.add_argument("--target-width", type=float, default=TargetModel.width, help="long side [m] (default 0.20)")
+    tgt.add_argument("--target-height", type=float, default=TargetModel.height, help="short side [m] (default 0.14)")
+    tgt.add_argument("--dot-radius", type=float, default=TargetModel.dot_radius, help="dot radius [m] (default 0.012)")
+    parser.add_argument("--depth-mode", choices=DEPTH_MODES, default="pnp", help="depths by PnP (default) or prior")
+    parser.add_argument("--depth", type=float, help="a-priori depth [m] for --depth-mode prior")
+    parser.add_argument("--threshold", default="otsu", help="detection threshold: otsu, adaptive or a grey level")
+    parser.add_argument("--max-condition", type=float, default=100.0,
+                        help="refuse a goal whose 6x6 interaction matrix has a larger condition number (default 100)")
+    parser.add_argument("--force", action="store_true", help="write the goal even if badly conditioned")
+    parser.add_argument("--output", "-o", type=Path, required=True, help="desired-features JSON file to write")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _intrinsics(args) -> CameraIntrinsics:
+    if args.intrinsics is not None:
+        return CameraIntrinsics.load(args.intrinsics)
+    if args.fovy is None:
+        raise VisionError("give the camera: --intrinsics FILE or --fovy DEG [--size WxH]")
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        raise VisionError(f"--size must be WIDTHxHEIGHT, got {args.size!r}") from None
+    return CameraIntrinsics.from_fovy(width, height, args.fovy)
+
+
+def _summary(desired: DesiredFeatures, intrinsics: CameraIntrinsics, target: TargetModel, depths) -> dict:
+    xy = intrinsics.pixel_to_normalized(desired.uv)
+    f = moment_features(xy, depths, area_ref=desired.area_ref, depth_ref=desired.depth_ref, diagonal=desired.diagonal)
+    sv = f.singular_values()
+    return {
+        "s_star": dict(zip(FEATURE_NAMES, (float(v) for v in desired.s_star))),
+        "area_ref": desired.area_ref, "depth_ref_m": desired.depth_ref, "depth_mode": desired.depth_mode,
+        "uv_px": np.round(desired.uv, 3).tolist(),
+        "singular_values": [float(v) for v in sv], "condition_number": float(sv[0] / sv[-1]),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        intrinsics = _intrinsics(args)
+        target = TargetModel(args.target_width, args.target_height, args.dot_radius)
+        threshold = int(args.threshold) if str(args.threshold).isdigit() else args.threshold
+        if args.pose is not None:
+            R = rotation_from_vector(np.radians(args.pose[3:]))
+            desired = DesiredFeatures.from_pose(R, np.array(args.pose[:3]), intrinsics, target)
+        else:
+            image = cv2.imread(str(args.image), cv2.IMREAD_UNCHANGED) if args.image.is_file() else None
+            if image is None:
+                raise VisionError(f"cannot read image {args.image}")
+            pipeline = VisionPipeline(intrinsics, target, depth_mode=args.depth_mode, depth_prior=args.depth,
+                                      detector_config=DetectorConfig(threshold=threshold))
+            desired = pipeline.teach(image=image)
+        xy = intrinsics.pixel_to_normalized(desired.uv)
+        if desired.depth_mode == "prior":
+            depths = np.full(len(xy), desired.depth_ref)
+        else:
+            depths, _ = pnp_depths(xy, target)
+        summary = _summary(desired, intrinsics, target, depths)
+    except VisionError as exc:
+        print(f"vservo teach: {exc}", file=sys.stderr)
+        return 1
+    refused = summary["condition_number"] > args.max_condition and not args.force
+    if not refused:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        desired.save(args.output)
+    summary["written"] = None if refused else str(args.output)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for name, value in summary["s_star"].items():
+            print(f"{name:>6} = {value:+.6f}")
+        print(f"a* = {summary['area_ref']:.6g}   Z* = {summary['depth_ref_m']:.4f} m   depths: {summary['depth_mode']}")
+        print("labelled dots [px]:", summary["uv_px"])
+        print("singular values of L:", np.array2string(np.array(summary["singular_values"]), precision=4),
+              f" condition {summary['condition_number']:.1f}")
+        if not refused:
+            print(f"written {args.output}")
+    if refused:
+        print(f"vservo teach: the goal's interaction matrix has condition number {summary['condition_number']:.1f} "
+              f"> {args.max_condition} (near a singularity); choose another goal or pass --force", file=sys.stderr)
+        return 3
+    return 0
