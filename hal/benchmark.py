@@ -24,6 +24,7 @@ GROUPS: dict[str, str] = {
     "sim": "sim.bench:run",
     "vision": "vision.bench:run",
     "zenoh": "hal.transport_bench:run",
+    "control": "controller.bench:run",
 }
 
 

@@ -309,8 +309,14 @@ class NodeRuntime:
         )
         self.publish(self.keys.health(self.program), msg)
 
-    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True) -> None:
+    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, wake: threading.Event | None = None, min_gap: float = 0.5) -> None:
         """Call ``step()`` at ``rate_hz`` until SIGINT / SIGTERM / :attr:`stop`.
+
+        With ``wake`` (an event an inbox listener sets when a fresh input arrives), a cycle
+        runs as soon as the input arrives — but never sooner than ``min_gap`` periods after
+        the previous cycle — and the period clock restarts from it: the output then follows
+        its input within a fraction of a period instead of waiting up to a whole one. The
+        interval between cycles stays within [min_gap, 1] period.
 
         A :class:`VservoError` raised by ``step`` is recorded as the last error and the
         loop goes on; any other exception propagates (after the runtime is closed by the
@@ -319,15 +325,37 @@ class NodeRuntime:
         if install_signals:
             self.stop.install()
         self.target_rate_hz = rate_hz
-        self.clock = LoopClock(rate_hz, self.program)
+        self.clock = clock = LoopClock(rate_hz, self.program)
+        period = clock.period
+        next_t = time.perf_counter()
+        last = -float("inf")
         while not self.stop.is_set():
+            now = time.perf_counter()
+            if wake is not None:
+                if wake.wait(max(next_t - now, 0.0)):
+                    wake.clear()
+                    now = time.perf_counter()
+                    early = last + min_gap * period - now
+                    if early > 0:
+                        time.sleep(early)
+                        now = time.perf_counter()
+                    next_t = now  # re-phase on the fresh input
+                now = time.perf_counter()
+            elif next_t > now:
+                time.sleep(next_t - now)
+                now = time.perf_counter()
+            if now - next_t > 0.5 * period:
+                clock.late_cycles += 1
             try:
                 step()
             except VservoError as exc:
                 self.record_error(exc)
+            last = now
+            clock.tick()
             self.publish_health()
-            self.clock.sleep()
-
+            next_t += period
+            if next_t < time.perf_counter() - period:  # far behind: no burst to catch up
+                next_t = time.perf_counter()
 
     def spin_on(self, wake: threading.Event, step: Callable[[], bool], *, expected_rate_hz: float = 0.0, idle_s: float = 0.1, install_signals: bool = True) -> None:
         """Event-driven loop: wait for ``wake`` (set by an inbox listener), call ``step()``
