@@ -58,14 +58,19 @@ class _Features:
         self.lost_reason = None
 
 
-def make_inputs(count: int = 64, seed: int = 0) -> list[ControlInputs]:
-    """Random but well-conditioned cycles: q partly inside the avoidance band."""
+def make_inputs(count: int = 64, seed: int = 0, conflicting: bool = False) -> list[ControlInputs]:
+    """Random but well-conditioned cycles: q partly inside the avoidance band.
+
+    ``conflicting``: the a_n row of L almost repeats the x_g row, so that J̃_3 is near an
+    algorithmic singularity (σ < σ_d): the law takes the recursion path."""
     rng = np.random.default_rng(seed)
     out = []
     width = LIMITS.q_max - LIMITS.q_min
     for k in range(count):
         lmat = np.eye(6) + 0.3 * rng.normal(size=(6, 6))
         jc = np.eye(6) + 0.3 * rng.normal(size=(6, 6))
+        if conflicting:
+            lmat[3] = lmat[0] + 1e-5 * rng.normal(size=6)
         s = 0.2 * rng.normal(size=6)
         q = LIMITS.q_min + width * rng.uniform(0.2, 0.8, size=6)
         q[k % 3] = LIMITS.q_max[k % 3] - 0.05 * width[k % 3]  # inside the ρ = 0.1 band
@@ -174,21 +179,35 @@ def run(quick: bool = False) -> dict:
     tasks = paper_tasks(s_star, gain=0.5)
 
     ctrl = _filled_controller(inputs, s_star)
-    nxt = _cycler(inputs)
+    # Inputs prepared in advance with increasing stamps (the caller builds them anyway).
+    stamped = [
+        ControlInputs(1.0 + k * PERIOD, inp.q, inp.qdot_measured, inp.features, inp.camera_jacobian)
+        for k, inp in enumerate(inputs[k % len(inputs)] for k in range(cycles + 200))
+    ]
+    nxt = _cycler(stamped)
 
     def controller_step():
-        inp = nxt()
-        ctrl.step(ControlInputs(ctrl_time(), inp.q, inp.qdot_measured, inp.features, inp.camera_jacobian))
-
-    clock = {"t": 1.0}
-
-    def ctrl_time():
-        clock["t"] += PERIOD
-        return clock["t"]
+        ctrl.step(nxt())
 
     results: dict = {"workload": "4 tasks (2+1+1+2 rows), 6 joints, variant full, all in the stack", "cycles": cycles}
     results["controller_step"] = timing_summary(time_calls(controller_step, cycles))
     assert not ctrl.removed and len(ctrl.stack) == 4
+
+    # Near an algorithmic singularity: the task-space path declines, the recursion runs.
+    hard = make_inputs(conflicting=True)
+    ctrl_hard = _filled_controller(hard, s_star)
+    hard_stamped = [
+        ControlInputs(1.0 + k * PERIOD, inp.q, inp.qdot_measured, inp.features, inp.camera_jacobian)
+        for k, inp in enumerate(hard[k % len(hard)] for k in range(cycles // 2 + 200))
+    ]
+    nxt_hard = _cycler(hard_stamped)
+    last = {}
+
+    def controller_step_hard():
+        last["out"] = ctrl_hard.step(nxt_hard())
+
+    results["controller_step_near_singularity"] = timing_summary(time_calls(controller_step_hard, cycles // 2))
+    results["controller_step_near_singularity"]["sigma_min_area"] = float(last["out"].tasks[2].sigma_min)
 
     ours = _Kernel(tasks, naive=False)
     naive = _Kernel(tasks, naive=True)

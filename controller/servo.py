@@ -24,8 +24,10 @@ controller node; no I/O, no clock of its own: time comes with the inputs)::
 
 What one :meth:`ServoController.step` does (sections 1-4 of METHOD.md):
 
-1. evaluates the tasks of the stack (e_i, J_i) and solves the stack, eq. 6-8
-   (:func:`controller.stack.solve_stack`) with ė_i* = -λ_i e_i;
+1. evaluates the tasks of the stack (e_i, J_i) and solves the stack, eq. 6-8, with
+   ė_i* = -λ_i e_i (:func:`controller.stack.solve_stack_gram`: the same result as the
+   recursion :func:`controller.stack.solve_stack`, computed in task space when the stack
+   is well conditioned);
 2. adds the projected gradient -κ P_k g of the joint-limit cost (eq. 19, 37-38) in the
    variants with avoidance, and the continuity term of the last stack event at τ, in
    joint space: q̇(t) = q̇_new(t) + e^{-μ(t-τ)} (q̇(τ⁻) - q̇_new(τ)) (section 2);
@@ -58,6 +60,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,12 +78,14 @@ from controller.stack import (
     solve_stack_gram,
 )
 from controller.tasks import (
+    ALPHA_ROW,
     FeaturesUnavailable,
     FeatureTask,
     Task,
     _feature_arrays,
     classical_task,
     paper_tasks,
+    wrap_half_turn,
 )
 
 __all__ = [
@@ -151,8 +156,7 @@ class StackEvent:
     criteria: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class TaskStatus:
+class TaskStatus(NamedTuple):
     """A task of the stack at this cycle: ``error`` e_i (m,), ``sigma_min`` the smallest
     singular value of J̃_i = J_i P_{i-1} and ``rank`` its numerical rank, ``c1``/``c2``
     the removal criteria (eq. 22, 23) and ``score`` the combined one."""
@@ -166,8 +170,7 @@ class TaskStatus:
     score: float
 
 
-@dataclass(frozen=True)
-class ControlOutput:
+class ControlOutput(NamedTuple):
     """Result of one :meth:`ServoController.step`.
 
     - ``qdot`` (n,): the jerk-limited joint velocity to send [rad/s or m/s];
@@ -227,7 +230,10 @@ class ServoConfig:
     - ``avoidance_gain`` κ [rad/s]: q̇ += -κ P_k g (g is dimensionless).
     - ``rho``: fraction of each joint range where avoidance acts (eq. 37).
     - ``push_speed_threshold`` [rad/s, ‖q̇‖ over all joints]: push when the law is slower.
-    - ``removal_cost_threshold`` [rad or m, units of V]: remove when V(q(t+Δt)) exceeds it.
+    - ``removal_cost_threshold`` [rad or m, units of V]: remove when V(q(t+Δt)) exceeds it
+      (and rises).  One joint a fraction f of its range Δq past its avoidance threshold
+      gives V = ½ f² Δq: the default 2e-3 is f ≈ 6 % for Δq = 1 (the band is ρ = 10 %);
+      much lower values remove tasks while the projected gradient still copes.
     - ``prediction_horizon`` Δt [s] of eq. 20 (default ``control_period``).
     - ``reinsert_cost_threshold`` [units of V] (default ¼ of the removal threshold) and
       ``reinsert_speed_threshold`` [rad/s] (default the push threshold): the
@@ -252,7 +258,7 @@ class ServoConfig:
     avoidance_gain: float = 1.0
     rho: float = 0.1
     push_speed_threshold: float = 0.01
-    removal_cost_threshold: float = 1e-4
+    removal_cost_threshold: float = 2e-3
     prediction_horizon: float | None = None
     reinsert_cost_threshold: float | None = None
     reinsert_speed_threshold: float | None = None
@@ -305,7 +311,7 @@ class ServoConfig:
         return 10.0 * max((t.gain for t in tasks), default=self.gain)
 
 
-@dataclass
+@dataclass(slots=True)
 class _Law:
     """The law at one stamp for one stack."""
 
@@ -339,6 +345,9 @@ class ServoController:
         self.n = limits.n
         self.tasks: tuple[Task, ...] = tuple(tasks)
         self._priority = {t.name: i for i, t in enumerate(self.tasks)}
+        self._has_feature_tasks = any(isinstance(t, FeatureTask) for t in self.tasks)
+        self._no_transient = np.zeros(self.n)
+        self._no_transient.flags.writeable = False
         self.mu = config.resolved_continuity_rate(self.tasks)
         self.horizon = config.prediction_horizon or config.control_period
         self.min_interval = 5.0 / self.mu if config.min_event_interval is None else config.min_event_interval
@@ -373,6 +382,7 @@ class ServoController:
         self._stack: list[Task] = []
         self._removed: list[Task] = []
         self._pending: list[Task] = list(self.tasks)
+        self._stack_changed()
         self._offset: np.ndarray | None = None
         self._tau = 0.0
         self._last_event = -math.inf
@@ -386,15 +396,40 @@ class ServoController:
     # ------------------------------------------------------------------ queries
     @property
     def stack(self) -> tuple[str, ...]:
-        return tuple(t.name for t in self._stack)
+        """Names of the tasks in the stack, in priority order."""
+        return self._names[0]
 
     @property
     def removed(self) -> tuple[str, ...]:
-        return tuple(t.name for t in self._removed)
+        """Names of the tasks removed by the stack controller (last removed last)."""
+        return self._names[1]
 
     @property
     def pending(self) -> tuple[str, ...]:
-        return tuple(t.name for t in self._pending)
+        """Names of the tasks not pushed yet, in push order."""
+        return self._names[2]
+
+    def _stack_changed(self) -> None:
+        self._names = (
+            tuple(t.name for t in self._stack),
+            tuple(t.name for t in self._removed),
+            tuple(t.name for t in self._pending),
+        )
+        self._gains = [t.gain for t in self._stack]
+        sizes = [t.dim for t in self._stack]
+        self._row_gains = np.repeat(self._gains, sizes) if self._stack else np.zeros(0)
+        # When every task of the stack is a FeatureTask, the stacked e and J are one
+        # gather from the features (see _law): rows, s* rows, α positions, slices.
+        self._feature_stack = None
+        if self._stack and all(isinstance(t, FeatureTask) for t in self._stack):
+            rows = [r for t in self._stack for r in t.rows]
+            s_star = np.concatenate([t.s_star[list(t.rows)] for t in self._stack])
+            alpha = [k for k, r in enumerate(rows) if r == ALPHA_ROW]
+            bounds, start = [], 0
+            for m in sizes:
+                bounds.append(slice(start, start + m))
+                start += m
+            self._feature_stack = (rows, s_star, alpha, bounds, tuple(sizes))
 
     # ------------------------------------------------------------------ operator requests
     def request_push(self, name: str | None = None) -> None:
@@ -445,18 +480,18 @@ class ServoController:
             self._set_offset(t, self.smoother.velocity, law.qdot_new)
             events.append(self._record(StackEvent(t, EventKind.RESUME, "", "features available again", cost=cost)))
         qdot_law = self._with_transient(t, law.qdot_new)
-        transient = qdot_law - law.qdot_new if self._offset is not None else np.zeros(self.n)
+        transient = qdot_law - law.qdot_new if self._offset is not None else self._no_transient
         criteria = self._criteria(law, g)
         qdot = self.smoother.step(qdot_law, q)
         q_pred = q + self.horizon * qdot
         cost_pred = self.cost.value(q_pred)
         statuses = self._statuses(law, criteria)
+        speed = math.sqrt(float(law.qdot_new @ law.qdot_new))
         try:
-            self._decide(t, inputs, shared, g, law, qdot_law, cost, cost_pred, criteria, events)
+            self._decide(t, inputs, shared, g, law, qdot_law, cost, cost_pred, criteria, events, speed)
         except FeaturesUnavailable as exc:  # a task to push could not be evaluated
             events.append(self._record(StackEvent(t, EventKind.HOLD, "", f"event skipped: {exc.reason}", cost=cost)))
         self._last_law = qdot_law
-        speed = math.sqrt(float(law.qdot_new @ law.qdot_new))
         converged = not self._pending and not self._removed and speed < self.config.push_speed_threshold
         return ControlOutput(
             stamp=t,
@@ -473,7 +508,7 @@ class ServoController:
             holding=False,
             hold_reason=None,
             converged=converged,
-            cut=tuple(int(i) for i in np.flatnonzero(self.smoother.cut)),
+            cut=self._cut_joints(),
             transient=transient,
         )
 
@@ -493,7 +528,7 @@ class ServoController:
 
     def _shared_features(self, inputs: ControlInputs):
         """(s, L @ camera_jacobian) once per cycle for the feature tasks (or None)."""
-        if not any(isinstance(t, FeatureTask) for t in self.tasks):
+        if not self._has_feature_tasks:
             return None
         s, lmat, jc = _feature_arrays(inputs)
         if jc.shape[1] != self.n:
@@ -517,6 +552,8 @@ class ServoController:
         return e, j
 
     def _law(self, stack: Sequence[Task], inputs, shared, g, cache: dict | None = None) -> _Law:
+        if stack is self._stack and self._feature_stack is not None and shared is not None:
+            return self._feature_law(shared, g)
         errors, jacobians = [], []
         for task in stack:
             if cache is not None and task.name in cache:
@@ -533,7 +570,10 @@ class ServoController:
         sizes = tuple(e.shape[0] for e in errors)
         jac = np.concatenate(jacobians) if len(jacobians) > 1 else jacobians[0]
         err = np.concatenate(errors) if len(errors) > 1 else errors[0]
-        gains = np.repeat([t.gain for t in stack], sizes) if len(stack) > 1 else stack[0].gain
+        if stack is self._stack and self._row_gains.shape[0] == err.shape[0]:
+            gains = self._row_gains
+        else:
+            gains = np.repeat([t.gain for t in stack], sizes)
         sol = solve_stack_gram(
             jac,
             sizes,
@@ -543,6 +583,31 @@ class ServoController:
             rank_tolerance=cfg.rank_tolerance,
         )
         qdot = sol.qdot - cfg.avoidance_gain * sol.projected_gradient if avoid else sol.qdot
+        return _Law(errors, jacobians, qdot, sol.sigma_min, sol.rank, sol, jac, err, sizes)
+
+    def _feature_law(self, shared, g) -> _Law:
+        """_law for a stack of FeatureTasks: one gather of the stacked e and J."""
+        s, fj = shared
+        rows, s_star, alpha, bounds, sizes = self._feature_stack
+        err = s[rows] - s_star
+        for k in alpha:
+            err[k] = wrap_half_turn(float(err[k]))
+        jac = fj[rows]
+        cfg = self.config
+        sol = solve_stack_gram(
+            jac,
+            sizes,
+            -self._row_gains * err,
+            g,
+            damping_threshold=cfg.damping_threshold,
+            rank_tolerance=cfg.rank_tolerance,
+        )
+        if cfg.variant.avoids and cfg.avoidance_gain > 0.0:
+            qdot = sol.qdot - cfg.avoidance_gain * sol.projected_gradient
+        else:
+            qdot = sol.qdot
+        errors = [err[b] for b in bounds]
+        jacobians = [jac[b] for b in bounds]
         return _Law(errors, jacobians, qdot, sol.sigma_min, sol.rank, sol, jac, err, sizes)
 
     def _with_transient(self, t: float, qdot_new: np.ndarray) -> np.ndarray:
@@ -571,7 +636,7 @@ class ServoController:
             law.sizes,
             law.error,
             g,
-            [t.gain for t in self._stack],
+            self._gains,
             law.solution.gram,
             law.solution.jg,
             speed_scale=self.speed_scale,
@@ -595,14 +660,18 @@ class ServoController:
             for i, t in enumerate(self._stack)
         }
 
+    def _cut_joints(self) -> tuple[int, ...]:
+        return self.smoother.cut_joints
+
     def _record(self, event: StackEvent) -> StackEvent:
         self.events.append(event)
         return event
 
-    def _decide(self, t, inputs, shared, g, law, qdot_law, cost, cost_pred, crit, events) -> None:
+    def _decide(self, t, inputs, shared, g, law, qdot_law, cost, cost_pred, crit, events, speed) -> None:
         """Operator requests, then at most one automatic stack event (module doc)."""
         cfg = self.config
-        cache = {task.name: (law.errors[i], law.jacobians[i]) for i, task in enumerate(self._stack)}
+        stack_before = self.stack
+        cache = None
         changed = False
         while self._requests:
             kind, name, reason = self._requests.pop(0)
@@ -615,7 +684,6 @@ class ServoController:
             events.append(self._record(StackEvent(t, kind, task.name, reason, level, cost, cost_pred, crit_map)))
             changed = True
         if not changed:
-            speed = math.sqrt(float(law.qdot_new @ law.qdot_new))
             waited = t - self._last_event >= self.min_interval - 1e-12
             kind = task = None
             reason = ""
@@ -648,6 +716,8 @@ class ServoController:
             self._apply(kind, task)
             events.append(self._record(StackEvent(t, kind, task.name, reason, level, cost, cost_pred, crit_map)))
         # Continuity: the law of the new stack at τ = t, offset from the law just used.
+        # (``law`` was computed for the stack as it was before the events: reuse its tasks.)
+        cache = {name: (law.errors[i], law.jacobians[i]) for i, name in enumerate(stack_before)}
         new_law = self._law(self._stack, inputs, shared, g, cache)
         self._set_offset(t, qdot_law, new_law.qdot_new)
         self._last_event = t
@@ -677,12 +747,13 @@ class ServoController:
         if kind is EventKind.REMOVE:
             self._stack.remove(task)
             self._removed.append(task)
-            return
-        if task in self._pending:
-            self._pending.remove(task)
-        if task in self._removed:
-            self._removed.remove(task)
-        self._stack.insert(self._insertion_index(task), task)
+        else:
+            if task in self._pending:
+                self._pending.remove(task)
+            if task in self._removed:
+                self._removed.remove(task)
+            self._stack.insert(self._insertion_index(task), task)
+        self._stack_changed()
 
     def _hold(self, t: float, q: np.ndarray | None, reason: str) -> ControlOutput:
         """Target lost / unusable input: ramp the command to zero and say why."""
@@ -715,6 +786,6 @@ class ServoController:
             holding=True,
             hold_reason=reason,
             converged=False,
-            cut=tuple(int(i) for i in np.flatnonzero(self.smoother.cut)),
+            cut=self._cut_joints(),
             transient=zeros,
         )

@@ -113,6 +113,29 @@ def stopping_distance(speed: np.ndarray, acceleration: np.ndarray, a_max: np.nda
     return d1 + braking_distance(speed + a * a / (2.0 * j_max), a_max, j_max)
 
 
+def _stoppable_speed_1(d: float, a: float, j: float) -> float:
+    """Scalar :func:`stoppable_speed`."""
+    if d <= 0.0:
+        return 0.0
+    if d >= a * a * a / (j * j):
+        b = a * a / j
+        return 0.5 * (-b + math.sqrt(b * b + 8.0 * a * d))
+    return (d * d * j) ** (1.0 / 3.0)
+
+
+def _stopping_distance_1(v: float, acc: float, a: float, j: float) -> float:
+    """Scalar :func:`stopping_distance` (v >= 0)."""
+    if acc > 0.0:
+        t1 = acc / j
+        d1 = v * t1 + 0.5 * acc * t1 * t1 - j * t1 * t1 * t1 / 6.0
+        v = v + acc * acc / (2.0 * j)
+    else:
+        d1 = 0.0
+    if v >= a * a / j:
+        return d1 + v * v / (2.0 * a) + v * a / (2.0 * j)
+    return d1 + v * math.sqrt(v / j)
+
+
 class VelocitySmoother:
     """Jerk-limited velocity command at a fixed period (module doc).
 
@@ -122,9 +145,11 @@ class VelocitySmoother:
     "phase" or "none".
 
     After each :meth:`step`, ``velocity`` and ``acceleration`` (n,) are the state sent,
-    ``cut`` (n,) bool marks joints whose target was cut by the braking rule, ``result``
-    is the last ``ruckig.Result`` and ``fallbacks`` counts the cycles where Ruckig
-    failed and a plain acceleration clamp was used instead.
+    ``cut_joints`` lists the joints whose target was cut by the braking rule (``cut``:
+    the same as an (n,) bool mask), ``result``
+    is the last ``ruckig.Result``, ``fallbacks`` counts the cycles where Ruckig
+    failed and a plain acceleration clamp was used instead, and ``rejected`` the cycles
+    whose target had non-finite entries (those joints get a zero target).
     """
 
     def __init__(self, limits: JointLimits, period: float, *, margin: float = 0.0, synchronization: str = "time") -> None:
@@ -148,13 +173,19 @@ class VelocitySmoother:
         inp.max_acceleration = limits.a_max.tolist()
         inp.max_jerk = limits.j_max.tolist()
         inp.target_acceleration = [0.0] * n
-        self.cut = np.zeros(n, dtype=bool)
+        self.cut_joints: tuple[int, ...] = ()
         # Joints farther than this from both limits can never need a cut this cycle.
-        reach = braking_distance(limits.v_max, limits.a_max, limits.j_max) + limits.v_max * self.period + self.margin
+        worst = limits.v_max + limits.a_max * self.period
+        reach = stopping_distance(worst, limits.a_max, limits.a_max, limits.j_max) + limits.v_max * self.period + self.margin
         self._centre = 0.5 * (limits.q_min + limits.q_max)
         self._free_half_width = 0.5 * (limits.q_max - limits.q_min) - reach
+        self._q_min, self._q_max = limits.q_min.tolist(), limits.q_max.tolist()
+        self._a_max, self._j_max = limits.a_max.tolist(), limits.j_max.tolist()
+        self._v_max = limits.v_max.tolist()
+        self._centre_list, self._free_list = self._centre.tolist(), self._free_half_width.tolist()
         self.result = ruckig.Result.Finished
         self.fallbacks = 0
+        self.rejected = 0
         self.reset()
 
     @property
@@ -173,49 +204,81 @@ class VelocitySmoother:
         self._input.current_acceleration = a.tolist()
         self._ruckig.reset()
 
+    def _near_joints(self, qs: list[float]) -> list[int]:
+        """Joints close enough to a limit that a cut may be needed this cycle."""
+        c, w = self._centre_list, self._free_list
+        return [i for i in range(self.n) if abs(qs[i] - c[i]) >= w[i]]
+
+    def _caps(self, qs: list[float], joints: list[int]) -> list[tuple[int, float, float]]:
+        """(joint, v_low <= 0, v_high >= 0) for ``joints`` (see braking_speed_limits)."""
+        dt = self.period
+        vs, accs = self.velocity.tolist(), self.acceleration.tolist()
+        out = []
+        for i in joints:
+            a_max, j_max = self._a_max[i], self._j_max[i]
+            v, acc = vs[i], accs[i]
+            step = abs(v) * dt
+            caps = []
+            for sign, room in ((1.0, self._q_max[i] - qs[i]), (-1.0, qs[i] - self._q_min[i])):
+                room -= self.margin
+                toward, acc_toward = max(sign * v, 0.0), max(sign * acc, 0.0)
+                a_next = min(acc_toward + j_max * dt, a_max)
+                need = _stopping_distance_1(toward + a_next * dt, a_next, a_max, j_max) + step
+                caps.append(0.0 if room <= need else _stoppable_speed_1(room - step, a_max, j_max))
+            out.append((i, -caps[1], caps[0]))
+        return out
+
     def braking_speed_limits(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(v_low <= 0, v_high >= 0) (n,): the velocity range that lets each joint stop
         before its limits from position ``q`` (module doc).
 
         Two rules, per direction: the speed is capped at the stoppable speed of the
         remaining distance (less one period of motion and the margin), and a joint
-        whose current state (velocity and acceleration) already needs all the remaining
-        distance to stop gets a zero target in that direction (full braking)."""
-        lim = self.limits
-        v, a = self.velocity, self.acceleration
-        step = np.abs(v) * self.period
-        room_up = lim.q_max - q - self.margin
-        room_down = q - lim.q_min - self.margin
-        up = stoppable_speed(room_up - step, lim.a_max, lim.j_max)
-        down = stoppable_speed(room_down - step, lim.a_max, lim.j_max)
-        # Worst case of the cycle about to run: the acceleration grows by j·dt first.
-        dt = self.period
-        jdt = lim.j_max * dt
-        a_up = np.minimum(np.maximum(a, 0.0) + jdt, lim.a_max)
-        a_down = np.minimum(np.maximum(-a, 0.0) + jdt, lim.a_max)
-        need_up = stopping_distance(np.maximum(v, 0.0) + a_up * dt, a_up, lim.a_max, lim.j_max) + step
-        need_down = stopping_distance(np.maximum(-v, 0.0) + a_down * dt, a_down, lim.a_max, lim.j_max) + step
-        up = np.where(room_up <= need_up, 0.0, up)
-        down = np.where(room_down <= need_down, 0.0, down)
-        return -down, up
+        whose current state (velocity and acceleration, assuming the worst for the cycle
+        about to run: the acceleration first grows by j·dt) already needs all the
+        remaining distance to stop gets a zero target in that direction (full braking).
+        Joints far from both limits get ±inf."""
+        qs = np.asarray(q, dtype=float).tolist()
+        low = [-math.inf] * self.n
+        high = [math.inf] * self.n
+        for i, lo, hi in self._caps(qs, self._near_joints(qs)):
+            low[i], high[i] = lo, hi
+        return np.array(low), np.array(high)
+
+    @property
+    def cut(self) -> np.ndarray:
+        """(n,) bool: joints whose target was cut by the braking rule at the last step."""
+        mask = np.zeros(self.n, dtype=bool)
+        mask[list(self.cut_joints)] = True
+        return mask
 
     def step(self, target_velocity: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """Advance one period towards ``target_velocity`` (n,); returns the velocity to send.
 
         ``q`` (n,) [rad or m]: when given, the target is first cut so that no joint
-        crosses its limit within its braking distance.
+        crosses its limit within its braking distance (``cut_joints`` lists them).
         """
-        lim = self.limits
-        target = np.clip(target_velocity, -lim.v_max, lim.v_max)
-        if q is not None and (np.abs(q - self._centre) >= self._free_half_width).any():
-            low, high = self.braking_speed_limits(q)
-            cut = np.clip(target, low, high)
-            self.cut = cut != target
-            target = cut
-        elif self.cut.any():
-            self.cut = np.zeros(self.n, dtype=bool)
+        vmax = self._v_max
+        raw = np.asarray(target_velocity, dtype=float).reshape(self.n).tolist()
+        if not math.isfinite(sum(raw)):  # never pass NaN/inf on: brake those joints
+            self.rejected += 1
+            raw = [x if math.isfinite(x) else 0.0 for x in raw]
+        target = [min(max(x, -m), m) for x, m in zip(raw, vmax)]
+        cut_joints = ()
+        if q is not None:
+            qs = np.asarray(q, dtype=float).tolist()
+            near = self._near_joints(qs)
+            if near:
+                cut_list = []
+                for i, lo, hi in self._caps(qs, near):
+                    x = target[i]
+                    if x < lo or x > hi:
+                        target[i] = min(max(x, lo), hi)
+                        cut_list.append(i)
+                cut_joints = tuple(cut_list)
+        self.cut_joints = cut_joints
         inp = self._input
-        inp.target_velocity = target.tolist()
+        inp.target_velocity = target
         result = self._ruckig.update(inp, self._output)
         self.result = result
         if result == ruckig.Result.Working or result == ruckig.Result.Finished:
@@ -226,7 +289,8 @@ class VelocitySmoother:
         else:
             # Ruckig refused the input: clamp the acceleration instead (never move wildly).
             self.fallbacks += 1
-            dv = np.clip(target - self.velocity, -lim.a_max * self.period, lim.a_max * self.period)
+            lim = self.limits
+            dv = np.clip(np.array(target) - self.velocity, -lim.a_max * self.period, lim.a_max * self.period)
             self.acceleration = dv / self.period
             self.velocity = self.velocity + dv
             inp.current_velocity = self.velocity.tolist()

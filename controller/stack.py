@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -47,8 +48,7 @@ DEFAULT_DAMPING_THRESHOLD = 1e-3
 DEFAULT_RANK_TOLERANCE = 1e-9
 
 
-@dataclass(frozen=True)
-class RowSVD:
+class RowSVD(NamedTuple):
     """Thin singular value decomposition of a wide matrix A (m, n), m small.
 
     ``sigma`` (min(m, n),) all singular values, decreasing; ``u`` (m, r) and ``v`` (n, r)
@@ -124,6 +124,10 @@ def bounded_pinv_apply(svd: RowSVD, x: np.ndarray, damping_threshold: float = DE
     r = svd.rank
     if r == 0:
         return np.zeros(svd.v.shape[0])
+    if r <= 2:  # the gains in plain floats (cheaper than array ops at this size)
+        sd = damping_threshold
+        gains = [1.0 / s if s >= sd else s / (sd * sd) for s in svd.sigma[:r].tolist()]
+        return svd.v @ (np.array(gains) * (svd.u.T @ x))
     return svd.v @ (inverse_gains(svd.sigma[:r], damping_threshold) * (svd.u.T @ x))
 
 
@@ -235,8 +239,7 @@ def stack_velocity(
 # Removal criteria (section 4.2)
 
 
-@dataclass(frozen=True)
-class RemovalCriteria:
+class RemovalCriteria(NamedTuple):
     """The criteria of every task of the stack, in stack order.
 
     - ``c1`` (k,): eq. 22, C1_i = -<J_i⁺ e_i, g> / ‖e_i‖ (0 when e_i = 0).  Large
@@ -395,13 +398,12 @@ def removal_criteria(
 # projector is P = I - Jᵀ G⁻¹ J.  Moreover the Cholesky factor G = L Lᵀ is block
 # Gram-Schmidt on the rows of J in priority order: J̃_i J̃_iᵀ = L_ii L_iiᵀ, so the
 # singular values of J̃_i are those of the diagonal block L_ii.  The fast path
-# factorises the small M x M Gram matrix in plain Python floats (M <= 6 here), checks
-# the blocks, and falls back to the recursion (solve_stack) as soon as one block is
-# below σ_d: the result is the recursion's in every case.
+# factorises the small M x M Gram matrix (one LAPACK call), checks the blocks' σ_min in
+# plain floats, solves with G⁻¹, and falls back to the recursion (solve_stack) as soon
+# as one block is below σ_d: the result is the recursion's in every case.
 
 
-@dataclass(frozen=True)
-class GramSolution:
+class GramSolution(NamedTuple):
     """Result of :func:`solve_stack_gram`: ``qdot`` (n,) of the stack, ``projected_gradient``
     P g (n,), ``sigma_min``/``rank`` per level (of J̃_i), ``fast`` whether the task-space
     path was used, and ``gram`` (M x M nested lists, G = J Jᵀ) / ``jg`` (M,) = J g for
@@ -416,63 +418,46 @@ class GramSolution:
     jg: list
 
 
-def _cholesky_blocks(gram: list, sizes: Sequence[int], sigma_floor: float):
-    """Cholesky of ``gram`` (nested lists) and σ_min of each diagonal block, or None if a
-    pivot or a block's smallest singular value is under ``sigma_floor``."""
-    k = len(gram)
-    lo = [[0.0] * k for _ in range(k)]
-    floor2 = sigma_floor * sigma_floor
-    for i in range(k):
-        li = lo[i]
-        gi = gram[i]
-        for j in range(i):
-            lj = lo[j]
-            s = gi[j]
-            for p in range(j):
-                s -= li[p] * lj[p]
-            li[j] = s / lj[j]
-        s = gi[i]
-        for p in range(i):
-            s -= li[p] * li[p]
-        if s <= floor2:
-            return None
-        li[i] = math.sqrt(s)
+try:  # numpy's LAPACK gufuncs without the per-call wrappers (about 3x faster on 6x6)
+    from numpy.linalg import _umath_linalg as _lapack
+
+    def _cholesky_and_solve(gram: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(L, G⁻¹ rhs); NaN where G is not positive definite / singular (no exception)."""
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            return _lapack.cholesky_lo(gram, signature="d->d"), _lapack.solve(gram, rhs, signature="dd->d")
+
+except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
+
+    def _cholesky_and_solve(gram: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            return np.linalg.cholesky(gram), np.linalg.solve(gram, rhs)
+        except np.linalg.LinAlgError:
+            nan = np.full_like(gram, np.nan)
+            return nan, np.full_like(rhs, np.nan)
+
+
+def _block_sigma_min(chol: np.ndarray, sizes: Sequence[int], sigma_floor: float) -> list[float] | None:
+    """σ_min of each diagonal block of the Cholesky factor ``chol`` (the σ_min of each
+    J̃_i), or None if a block is under ``sigma_floor`` (or NaN: G not positive definite)."""
+    lo = chol.tolist()
     sigma_min = []
     start = 0
     for m in sizes:
         if m == 1:
-            sigma_min.append(lo[start][start])
+            smin = lo[start][start]
         elif m == 2:
             p, q, r = lo[start][start], lo[start + 1][start], lo[start + 1][start + 1]
             tr = p * p + q * q + r * r
             det = p * r
             smax = math.sqrt(0.5 * (tr + math.sqrt(max(tr * tr - 4.0 * det * det, 0.0))))
-            sigma_min.append(abs(det) / smax)
+            smin = abs(det) / smax if smax > 0.0 else 0.0
         else:
-            block = np.array([row[start : start + m] for row in lo[start : start + m]])
-            sigma_min.append(float(np.linalg.svd(block, compute_uv=False)[-1]))
-        if sigma_min[-1] < sigma_floor:
+            smin = float(np.linalg.svd(chol[start : start + m, start : start + m], compute_uv=False)[-1])
+        if not smin >= sigma_floor:  # also catches NaN
             return None
+        sigma_min.append(smin)
         start += m
-    return lo, sigma_min
-
-
-def _cho_solve(lo: list, b: list) -> list:
-    """Solve L Lᵀ x = b (nested lists, L lower triangular)."""
-    k = len(lo)
-    y = [0.0] * k
-    for i in range(k):
-        li = lo[i]
-        s = b[i]
-        for p in range(i):
-            s -= li[p] * y[p]
-        y[i] = s / li[i]
-    for i in range(k - 1, -1, -1):
-        s = y[i]
-        for p in range(i + 1, k):
-            s -= lo[p][i] * y[p]
-        y[i] = s / lo[i][i]
-    return y
+    return sigma_min
 
 
 def solve_stack_gram(
@@ -489,19 +474,16 @@ def solve_stack_gram(
     the projected gradient P g.  Same result as the recursion (see the comment above):
     task-space Cholesky when well conditioned, the recursion otherwise."""
     n = jacobian.shape[1]
-    gram = (jacobian @ jacobian.T).tolist()
-    jg = (jacobian @ gradient).tolist()
-    total = len(gram)
-    if total <= n:
-        chol = _cholesky_blocks(gram, sizes, damping_threshold)
-        if chol is not None:
-            lo, sigma_min = chol
-            z = _cho_solve(lo, desired_rates.tolist())
-            w = _cho_solve(lo, jg)
-            jt = jacobian.T
-            qdot = jt @ np.array(z)
-            pg = gradient - jt @ np.array(w)
-            return GramSolution(qdot, pg, tuple(sigma_min), tuple(sizes), True, gram, jg)
+    gram_m = jacobian @ jacobian.T
+    jg_v = jacobian @ gradient
+    gram, jg = gram_m.tolist(), jg_v.tolist()
+    if len(gram) <= n:
+        chol, solved = _cholesky_and_solve(gram_m, np.array((desired_rates, jg_v)).T)
+        sigma_min = _block_sigma_min(chol, sizes, damping_threshold)
+        if sigma_min is not None:
+            # q̇ = Jᵀ G⁻¹ ė*,  P g = g - Jᵀ G⁻¹ J g
+            both = jacobian.T @ solved
+            return GramSolution(both[:, 0], gradient - both[:, 1], tuple(sigma_min), tuple(sizes), True, gram, jg)
     jacs, rates = [], []
     start = 0
     for m in sizes:
@@ -591,5 +573,11 @@ def criteria_from_gram(
             c1[i], c2[i], motion[i] = float(one.c1[0]), float(one.c2[0]), float(one.motion[0])
             climb[i] = float(one.score[0]) * float(np.linalg.norm(errors[start : start + m])) * float(gains[i])
         start += m
+    if rule == "sum":  # removal_scores in floats
+        if gnorm > 0.0:
+            score = [cl / (gnorm * (mo + speed_scale)) + 1.0 - cc / gnorm for cl, mo, cc in zip(climb, motion, c2)]
+        else:
+            score = [0.0] * k
+        return RemovalCriteria(np.array(c1), np.array(c2), np.array(score), np.array(motion), gnorm)
     c1a, c2a, ma, cla = np.array(c1), np.array(c2), np.array(motion), np.array(climb)
     return RemovalCriteria(c1a, c2a, removal_scores(c1a, c2a, cla, ma, gnorm, speed_scale, rule), ma, gnorm)

@@ -25,6 +25,7 @@ GROUPS: dict[str, str] = {
     "vision": "vision.bench:run",
     "zenoh": "hal.transport_bench:run",
     "control": "controller.bench:run",
+    "can": "hal.can.bench:run",
 }
 
 

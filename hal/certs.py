@@ -5,7 +5,9 @@ Writes into ``--out`` (default ``./vservo-certs``): ``ca.pem`` / ``ca.key`` (the
 :data:`hal.access.IDENTITIES` (or those given with ``--identity``). Each certificate has
 its identity as common name (what the access-control rules match) and the host names /
 addresses of ``--host`` as subject alternative names (what a TLS client verifies when it
-connects to ``tls/<host>:<port>``; default ``localhost`` and ``127.0.0.1``).
+connects to ``tls/<host>:<port>``; default ``localhost`` and ``127.0.0.1``). With the
+``router`` identity it also writes ``zenohd-router.json5``, a zenohd configuration with
+the same TLS and access-control rules.
 
 Keys are ECDSA P-256. The work is done by the ``openssl`` command-line tool rather than
 the ``cryptography`` Python package: openssl is present wherever Debian's
@@ -111,16 +113,40 @@ def generate(out: Path, identities: Sequence[str] = IDENTITIES, hosts: Sequence[
     return written
 
 
+def write_router_config(out: Path, robot: str = "arm", listen: str = "tls/0.0.0.0:7447") -> Path:
+    """``out/zenohd-router.json5``: a zenohd configuration with mutual TLS as identity
+    ``router`` and the access-control rules of robot ``robot`` (see :mod:`hal.access`)."""
+    import json
+
+    from hal.access import tls_settings
+
+    settings = tls_settings(out, "router", keys_robot=robot)
+    conf = {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": settings["transport/link/tls"]}},
+        "access_control": settings["access_control"],
+    }
+    path = out / "zenohd-router.json5"
+    path.write_text("// zenohd --config " + path.name + "   (made by vservo certs)\n" + json.dumps(conf, indent=2) + "\n")
+    return path
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", "-o", type=Path, default=Path("vservo-certs"), help="directory to write (default ./vservo-certs)")
     parser.add_argument("--identity", action="append", default=None, help=f"identity to issue (repeatable; default all: {', '.join(IDENTITIES)})")
     parser.add_argument("--host", action="append", default=None, help="host name or IP the certificates are valid for (repeatable; default localhost, 127.0.0.1)")
     parser.add_argument("--new-ca", action="store_true", help="replace an existing CA (invalidates every certificate it signed)")
+    parser.add_argument("--robot", default="arm", help="robot name for the access-control rules of zenohd-router.json5 (default arm)")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        files = generate(args.out, args.identity or IDENTITIES, args.host or DEFAULT_HOSTS, new_ca=args.new_ca)
+        identities = args.identity or IDENTITIES
+        files = generate(args.out, identities, args.host or DEFAULT_HOSTS, new_ca=args.new_ca)
+        if "router" in identities:
+            files.append(write_router_config(args.out, args.robot))
     except CertificateError as exc:
         print(f"vservo certs: {exc}", file=sys.stderr)
         return 1

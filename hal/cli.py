@@ -20,6 +20,8 @@ from hal import __version__
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("hal.doctor", "check this machine: Python, dependencies, offscreen rendering, Zenoh on loopback"),
     "bench": ("hal.benchmark", "run the benchmarks (all, or one group) and print or write a JSON report"),
+    "emulate-arm": ("sim.can_emulator.cli", "an emulated CAN arm (CiA 402 drives or AgileX PiPER) on MuJoCo physics"),
+    "can-monitor": ("hal.can.monitor", "decode a CAN arm's traffic live: states, commands, feedback, faults"),
     "hal": ("hal.hal_node", "the program that owns the arm (sim or CAN backend): joint state, commands, watchdogs"),
     "status": ("hal.status", "list the live vservo programs (Zenoh liveliness), their rates and last errors"),
     "certs": ("hal.certs", "generate a CA and per-program certificates for TLS and access control"),
@@ -28,6 +30,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "teach": ("vision.teach", "record the servoing goal (desired features JSON) from an image or a desired pose"),
     "demo": ("hal.demo", "the whole method as separate programs over Zenoh on loopback, to convergence; writes a run directory"),
     "controller": ("controller.node", "feature sets + joint state -> smoothed joint velocity commands (stack controller)"),
+    "reproduce": ("sim.reproduce", "the paper's experiment on the simulator: four controllers on the gantry and the UR5e, table + figures"),
 }
 
 
@@ -39,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"vservo {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, add_help=False)  # -h: second pass
         p.set_defaults(_module=module_name)
         # add_arguments is imported lazily: only the chosen subcommand's module
         # is needed to parse its options.

@@ -10,9 +10,9 @@
    message (images thinned to 2 Hz) into ``messages.mcap``.
 4. Converged = the controller says so (all tasks stacked, none removed, slow) and the
    feature error ‖s − s*‖ stays under ``--tolerance`` for 0.5 s. Then it stops every
-   process with SIGINT, writes ``summary.json`` and the figures (joint positions
-   normalised between their limits, feature error, a line at each stack event), and
-   prints a summary. Exit code 0 only on convergence.
+   process with SIGINT, writes ``summary.json`` and the reproduction's figures
+   (:mod:`sim.figures`: joint positions normalised between their limits, feature errors, a
+   line at each stack event), and prints a summary. Exit code 0 only on convergence.
 """
 
 from __future__ import annotations
@@ -85,6 +85,7 @@ class Recorder:
         self._last_image = 0.0
         self.lock = threading.Lock()
         self.joint_states: list = []
+        self.features: list = []
         self.statuses: list = []
         self.hal_status = None
         self.t0 = time.time()
@@ -94,6 +95,7 @@ class Recorder:
         from controller.messages import ControllerStatus
         from hal.codec import DecodeError, decode
         from hal.messages import HalStatus, JointStateMsg
+        from vision.messages import FeatureSetMsg
 
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
@@ -110,6 +112,8 @@ class Recorder:
         with self.lock:
             if isinstance(msg, JointStateMsg):
                 self.joint_states.append((now - self.t0, msg.positions.copy()))
+            elif isinstance(msg, FeatureSetMsg):
+                self.features.append((now - self.t0, msg))
             elif isinstance(msg, ControllerStatus):
                 self.statuses.append((now - self.t0, msg))
             elif isinstance(msg, HalStatus):
@@ -124,46 +128,43 @@ class Recorder:
         self.writer.close()
 
 
-def draw_figures(recorder: Recorder, robot, events: list[dict], path: Path) -> Path | None:
-    """Joint positions normalised to [0, 1] between their limits, and the feature error, over
-    time, with a vertical line at each stack event (the reproduction's figure layout)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary: dict, run_dir: Path) -> list[Path]:
+    """The reproduction's figures (:mod:`sim.figures`) of this run: joint positions normalised
+    between their limits and the six feature errors over time, a line at each stack event."""
+    from sim.figures import errors_figure, joints_figure
+    from sim.reproduce import RunRecord, RunResult
+    from vision.features import feature_error
 
     with recorder.lock:
         js = list(recorder.joint_states)
+        feats = list(recorder.features)
         sts = list(recorder.statuses)
     if not js:
-        return None
-    t = np.array([x[0] for x in js])
-    q = np.array([x[1] for x in js])
-    qn = (q - robot.q_min) / (robot.q_max - robot.q_min)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for i, name in enumerate(robot.joint_names):
-        ax1.plot(t, qn[:, i], label=name)
-    ax1.set_ylim(-0.02, 1.02)
-    ax1.set_ylabel("q normalised to [0, 1]")
-    ax1.legend(fontsize=7, ncol=3)
-    ts = [x[0] for x in sts if x[1].feature_error >= 0]
-    es = [x[1].feature_error for x in sts if x[1].feature_error >= 0]
-    ax2.semilogy(ts, es)
-    ax2.set_ylabel("‖s − s*‖")
-    ax2.set_xlabel("time [s]")
-    stack_events = [e for e in events if e["kind"] in ("push", "remove", "reinsert")]
-    for e in stack_events:
-        # events carry the controller's own clock: place each at the first status announcing it
-        t_e = next((x[0] for x in sts if x[1].event_count > e["index"]), None)
-        if t_e is None:
-            continue
-        for ax in (ax1, ax2):
-            ax.axvline(t_e, color="k", lw=0.6, ls="--")
-        ax1.text(t_e, 1.0, f" {e['kind']} {e['task']}", fontsize=7, rotation=90, va="top")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+        return []
+    record = RunRecord()
+    k, err = 0, np.full(6, np.nan)
+    for t, q in js:
+        while k < len(feats) and feats[k][0] <= t:
+            _tf, fs = feats[k]
+            err = np.asarray(feature_error(fs.s, s_star), dtype=float) if fs.valid else np.full(6, np.nan)
+            k += 1
+        record.t.append(t)
+        record.q.append(q)
+        record.error.append(err.copy())
+    timed = []
+    for e in events:  # events carry the controller's clock: place each at the first status announcing it
+        t_e = next((t for t, st in sts if st.event_count > e["index"]), None)
+        if t_e is not None:
+            timed.append({**e, "time_s": t_e})
+    result = RunResult(
+        robot="ur5e demo", variant="full (hal, vision, controller over Zenoh)",
+        outcome="converged" if summary["converged"] else "timeout", failed_task=None, events=timed,
+        final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if summary["converged"] else None,
+        min_limit_margin={}, min_limit_margin_normalised={}, limit_joint=None, limit_time_s=None,
+        detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"], continuity={},
+        joint_names=tuple(robot.joint_names), q_min=robot.q_min, q_max=robot.q_max, rho=0.1, record=record,
+    )  # fmt: skip
+    return [joints_figure([result], run_dir / "demo_joints.png"), errors_figure([result], run_dir / "demo_errors.png")]
 
 
 def _progress_line(elapsed: float, status) -> str:
@@ -287,8 +288,8 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None and not args.no_figures:
         from hal.robot import RobotModel
 
-        fig = draw_figures(recorder, RobotModel.load("ur5e"), summary["events"], run_dir / "figure_demo.png")
-        summary["figures"] = [str(fig)] if fig else []
+        figures = draw_figures(recorder, RobotModel.load("ur5e"), desired.s_star, summary["events"], summary, run_dir)
+        summary["figures"] = [str(f) for f in figures]
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -297,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), {summary['duration_s']} s")
         for e in summary["events"]:
             print(f"  t={e['t']:6.2f} s  {e['kind']:<8} {e['task']:<12} {e['reason']}")
-        print(f"run directory: {summary['run_dir']} (messages.mcap, summary.json, figure_demo.png, logs)")
+        print(f"run directory: {summary['run_dir']} (messages.mcap, summary.json, demo_joints.png, demo_errors.png, logs)")
         if not summary["converged"]:
             for p in programs:
                 print(f"--- {p.name}.log (tail)\n{p.log_tail(8)}")

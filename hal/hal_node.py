@@ -40,8 +40,8 @@ PROGRAM = "hal"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time) or a registered one such as can (default sim)")
-    parser.add_argument("--arm", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
+    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
     parser.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--command-timeout", type=float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
     parser.add_argument("--decel", type=float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
@@ -49,7 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
     parser.add_argument("--camera-rate", type=float, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
-    parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for a non-sim backend (repeatable)")
+    parser.add_argument("--can-protocol", default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
+    parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan)")
+    parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0)")
+    parser.add_argument("--can-bitrate", type=int, default=None, help="can: bitrate [bit/s] (default: the interface's)")
+    parser.add_argument("--can-rate", type=float, default=250.0, help="can: driver cycle rate [Hz] (default 250)")
+    parser.add_argument("--can-emulate", action="store_true", help="can: also run emulated drives on the bus in this process (python-can virtual interface: the whole chain without hardware)")
+    parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
     parser.add_argument("--verbose", "-v", action="store_true")
     add_zenoh_arguments(parser)
 
@@ -153,20 +159,39 @@ def choose_camera_mode(requested: str) -> str:
 
 
 def make_backend(args: argparse.Namespace, camera_mode: str):
+    """(arm, cleanup callable) for the chosen backend."""
+    if args.backend == "can" and args.can_emulate:
+        from sim.can_emulator.setup import EmulatedCanSetup
+
+        channel = args.can_channel if args.can_interface != "virtual" or args.can_channel != "can0" else None
+        pair = EmulatedCanSetup(
+            args.can_protocol, args.robot_model, clock="realtime", rate=args.can_rate,
+            interface=args.can_interface, channel=channel, q_initial=args.q_start,
+        )  # fmt: skip
+        return pair.arm, pair.close
+    if args.backend == "can":
+        from hal.can.driver import CanArm
+
+        arm = CanArm(
+            args.robot_model, protocol=args.can_protocol, interface=args.can_interface, channel=args.can_channel,
+            bitrate=args.can_bitrate, rate=args.can_rate, clock="realtime", **_parse_backend_args(args.backend_arg),
+        )  # fmt: skip
+        return arm, arm.shutdown
     if args.backend == "sim":
         from sim.mujoco_arm import MujocoArm
 
-        # arm watchdog: a little longer than the gate's, so the gate's controlled stop acts first
-        return MujocoArm(
+        arm = MujocoArm(
             args.robot_model,
             clock="realtime",
-            command_timeout=max(2.0 / args.rate, 0.05),
+            command_timeout=max(2.0 / args.rate, 0.05),  # the backend's own watchdog: a few HAL cycles
             q_initial=args.q_start,
             rendering=camera_mode == "rendered",
         )
+        return arm, arm.shutdown
     from hal.backends import make_arm
 
-    return make_arm(args.backend, **_parse_backend_args(args.backend_arg))
+    arm = make_arm(args.backend, **_parse_backend_args(args.backend_arg))
+    return arm, arm.shutdown
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":
         os.environ.setdefault("MUJOCO_GL", "egl")
-    arm = make_backend(args, camera_mode)
+    arm, cleanup = make_backend(args, camera_mode)
     limits = arm.limits
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
     gate = HalLogic(limits.v_max, decel, args.command_timeout)
@@ -201,7 +226,13 @@ def run(args: argparse.Namespace) -> int:
                 now = time.monotonic()
                 while events:
                     gate.on_controller_liveliness(events.popleft(), now)
+                faulted = arm.state.value == "faulted"
+                if faulted:
+                    gate.request_stop(f"arm faulted: {arm.fault}")
                 for _rx, req in requests.drain():
+                    if faulted:
+                        node.record_error(f"arm request from {req.controller_id} refused: arm faulted ({arm.fault}); restart the HAL once the cause is fixed")
+                        continue
                     if gate.on_arm_request(req, now):
                         if arm.state.value == "stopped":
                             arm.reset()
@@ -235,5 +266,5 @@ def run(args: argparse.Namespace) -> int:
         return 1
     finally:
         arm.stop()
-        arm.shutdown()
+        cleanup()
     return 0

@@ -9,10 +9,11 @@ reads the same clock):
 2. **image -> command**: this process plays the HAL (joint state at 100 Hz, an armed gate) and
    the camera (a 640x480 image of the target, drawn once: rendering is excluded, published
    raw at 30 Hz); the real ``vservo vision`` and ``vservo controller`` programs run in their
-   own processes; for each command, latency = receive time - ``source_stamp`` (the stamp of
-   the image it was computed from). The controller computes at its own 100 Hz clock, so
-   this includes the wait for its next cycle (up to one period); ``features_hop`` is the
-   image -> feature-set part, and ``controller_cycle_wait`` what the controller's period adds.
+   own processes; for each image, latency = receive time of the first command computed from
+   it - the image's ``stamp`` (commands carry it as ``source_stamp``). ``features_hop`` is
+   the image -> feature-set part, ``controller_cycle_wait`` what the controller adds. Side by
+   side: the controller with feature sync (default: a fresh feature set starts a cycle) and
+   on its 100 Hz clock only (``--no-feature-sync``: up to one period of waiting).
 
 Targets: under 0.5 ms median per hop; under 5 ms median image -> command.
 """
@@ -103,9 +104,9 @@ def measure_hops(quick: bool) -> dict:
             helper.kill()
     out = {}
     for name, key in (("joint_state", keys.joint_state), ("command", keys.command)):
-        items = w.messages[key]
+        items = w.messages[key][20:]  # the first ones ride on a transport still warming up
         lat = np.array([rx_mono - m.stamp for rx_mono, m in _wall(items)])
-        out[name] = {**timing_summary(lat), "lost": count - len(items)}
+        out[name] = {**timing_summary(lat), "lost": count - len(w.messages[key])}
     return out
 
 
@@ -115,7 +116,7 @@ def _wall(items):
     return [(rx + offset, m) for rx, m in items]
 
 
-def measure_image_to_command(quick: bool) -> dict:
+def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
     import zenoh
 
     from controller.messages import ArmRequest
@@ -147,7 +148,7 @@ def measure_image_to_command(quick: bool) -> dict:
         common = ["--robot", keys.robot, "--connect", endpoint]
         programs = [
             Program("vision", ["vision", "--desired", str(desired), *common], log_dir),
-            Program("controller", ["controller", "--desired", str(desired), "--request-arm", *common], log_dir),
+            Program("controller", ["controller", "--desired", str(desired), "--request-arm", *common, *([] if feature_sync else ["--no-feature-sync"])], log_dir),
         ]
         kw = dict(congestion_control=zenoh.CongestionControl.DROP, express=True)
         state_pub = session.declare_publisher(keys.joint_state, **kw)
@@ -200,11 +201,14 @@ def measure_image_to_command(quick: bool) -> dict:
 
 def run(quick: bool = False) -> dict:
     hops = measure_hops(quick)
-    img = measure_image_to_command(quick)
+    img = measure_image_to_command(quick, feature_sync=True)
+    img_clocked = measure_image_to_command(quick, feature_sync=False)
     return {
         "hop_joint_state": hops["joint_state"],
         "hop_command": hops["command"],
         "image_pipeline": img,
+        "image_pipeline_control_clock_only": img_clocked,
+        "image_to_command_ratio_clock_only_vs_sync": img_clocked["image_to_command"]["median_us"] / img["image_to_command"]["median_us"],
         "targets": {
             "hop_median_us": 500.0,
             "image_to_command_median_us": 5000.0,

@@ -68,7 +68,8 @@ class Scenario:
     """A start and a goal for one robot.
 
     ``robot``: model name in sim/models; ``q_start``, ``q_goal`` (6,) [rad or m]; ``duration``
-    [s] of simulated time before a run is a timeout; ``description``: what was chosen and why.
+    [s] of simulated time before a run is a timeout; ``description``: what was chosen and why;
+    ``scene``: another scene file with this robot (default ``sim/models/<robot>_scene.xml``).
     """
 
     robot: str
@@ -76,6 +77,7 @@ class Scenario:
     q_goal: tuple[float, ...]
     duration: float
     description: str
+    scene: str | None = None
 
 
 #: The paper's displacement as used here, start camera from goal camera (sMd): translation
@@ -111,7 +113,7 @@ AFMA6 = Scenario(
 
 UR5E = Scenario(
     robot="ur5e",
-    q_start=(-0.0849, -1.0339, 1.2644, -0.7758, -2.5336, -2.4883),
+    q_start=(-1.0009, -3.0539, 2.5216, -1.6909, -2.0075, -1.3257),
     # camera above the ur5e scene's target, centred at 0.45 m, tilted 20 deg about its long side
     q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
     duration=90.0,
@@ -283,7 +285,7 @@ class _Simulation:
         from vision.target import TargetModel
 
         rendered = settings.camera == "rendered"
-        self.world = SimWorld(scenario.robot, rendering=rendered)
+        self.world = SimWorld(scenario.robot, scenario.scene, rendering=rendered)
         self.robot = self.world.robot
         self.camera = SimCamera(
             self.world, settings.camera, settings.width, settings.height, rate=settings.camera_rate

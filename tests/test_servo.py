@@ -13,6 +13,8 @@ import pytest
 import control_plant as plant
 from controller.exceptions import ConfigError, ShapeError, StackError
 from controller.servo import ControlInputs, EventKind, ServoConfig, ServoController, Variant
+from controller.smoothing import JointLimits
+from controller.tasks import Task
 
 BASE = dict(control_period=0.01, gain=1.0, push_speed_threshold=0.02, removal_cost_threshold=2e-4, avoidance_gain=10.0)
 
@@ -220,3 +222,55 @@ def test_variant_flags():
     assert not Variant.CLASSICAL.pushes and Variant.STACK.pushes
     assert Variant.STACK_GRADIENT.avoids and not Variant.STACK.avoids
     assert Variant.FULL.removes and not Variant.STACK_GRADIENT.removes
+
+
+class LinearTask(Task):
+    """e = a·q - b (one row), J = a: a joint-space task for constructed situations."""
+
+    def __init__(self, name, a, b, gain=1.0):
+        super().__init__(name, gain)
+        self.a = np.asarray(a, dtype=float).reshape(1, -1)
+        self.b = float(b)
+
+    @property
+    def dim(self):
+        return 1
+
+    def evaluate(self, inputs):
+        return self.a @ inputs.q - self.b, self.a
+
+
+@pytest.mark.parametrize("rule,expected", [("sum", "e3"), ("c1", "e3"), ("c2", "e1")])
+def test_controller_removes_the_task_driving_into_the_limit_like_fig_1(rule, expected):
+    """Three tasks, the robot inside joint 1's avoidance band (g along +q1, "obstacle
+    above").  e1 is nearly along g and almost done, drifting away from the obstacle; e2
+    is nearly orthogonal to g; e3 drives into it, and so does the whole stack (q̇_1 > 0).
+    C2 alone would blame e1 (more aligned with g); the controller's combined rule removes
+    e3, the task driving into the obstacle."""
+    limits = JointLimits(-np.ones(3), np.ones(3), np.ones(3), np.full(3, 10.0), np.full(3, 100.0))
+    q = np.array([0.0, 0.85, 0.0])  # q1 past its threshold 0.8
+    a1, a2, a3 = (0.2, 1.0, 0.0), (1.0, 0.0, 0.05), (0.25, 1.0, 1.0)
+    tasks = [
+        LinearTask("e1", a1, np.dot(a1, q) - 0.001),  # e1 = +0.001: drifts down (-q1)
+        LinearTask("e2", a2, np.dot(a2, q) - 0.02),
+        LinearTask("e3", a3, np.dot(a3, q) + 0.3),  # e3 = -0.3: moves up, into the limit
+    ]
+    cfg = ServoConfig(
+        variant="full", control_period=0.01, gain=1.0, removal_cost_threshold=1e-4, push_speed_threshold=1e-3, removal_rule=rule
+    )
+    controller = ServoController(cfg, limits, tasks)
+    controller.request_push("e2")
+    controller.request_push("e3")
+    removed = None
+    for k in range(200):  # the robot held still: only the decision is under test
+        out = controller.step(ControlInputs(k * 0.01, q, np.zeros(3)))
+        for e in out.events:
+            if e.kind is EventKind.REMOVE:
+                removed = e
+        if removed:
+            break
+    assert removed is not None and removed.task == expected
+    crit = removed.criteria
+    assert min(crit, key=lambda name: crit[name]["c2"]) == "e1"  # C2 alone: the wrong one
+    assert max(crit, key=lambda name: crit[name]["c1"]) == "e3"
+    assert crit["e1"]["c1"] < 0

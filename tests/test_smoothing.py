@@ -121,3 +121,13 @@ def test_from_robot_duck_typing():
 
     lim = JointLimits.from_robot(Robot())
     np.testing.assert_allclose(lim.j_max, LIMITS.j_max)
+
+
+def test_non_finite_target_brakes_instead_of_propagating():
+    smoother = VelocitySmoother(LIMITS, DT)
+    smoother.reset(np.array([0.2, 0, 0, 0.5, 0, 0]))
+    for _ in range(200):
+        v = smoother.step(np.array([np.nan, 0, 0, np.inf, 0, 0]))
+        assert np.all(np.isfinite(v))
+    np.testing.assert_allclose(v, 0.0, atol=1e-12)
+    assert smoother.rejected == 200

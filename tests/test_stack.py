@@ -289,3 +289,19 @@ def test_zero_gradient_gives_zero_scores():
     jacs, errors, _ = figure_situation()
     crit = compute_criteria(jacs, errors, np.zeros(2), [1.0] * 3)
     assert np.all(crit.score == 0.0) and np.all(crit.c1 == 0.0) and np.all(crit.c2 == 0.0)
+
+
+def test_gram_path_on_a_singular_stack_falls_back_without_warnings():
+    import warnings
+
+    j1 = np.array([[1.0, 0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0]])
+    j2 = np.array([[1.0, 1.0, 0, 0, 0, 0]])  # inside task 1's row space: G singular
+    g = np.arange(6.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sol = solve_stack_gram(np.vstack([j1, j2]), (2, 1), np.array([0.1, -0.2, 0.3]), g)
+    assert not sol.fast
+    ref = solve_stack([j1, j2], [np.array([0.1, -0.2]), np.array([0.3])])
+    np.testing.assert_allclose(sol.qdot, ref.qdot, atol=1e-12)
+    np.testing.assert_allclose(sol.projected_gradient, ref.projector @ g, atol=1e-12)
+    assert sol.rank == (2, 0) and sol.sigma_min[1] < 1e-9

@@ -87,3 +87,18 @@ def test_bad_task_definitions():
         FeatureTask("x", (0,), np.zeros(6), gain=0.0)
     with pytest.raises(ConfigError):
         PostureTask("p", np.zeros(3), joints=(3,))
+
+
+def test_feature_task_errors_match_vision_feature_error():
+    """The controller's α wrap and vision's feature_error agree (one convention)."""
+    from vision.features import feature_error
+
+    rng = np.random.default_rng(5)
+    tasks = paper_tasks(np.zeros(6))
+    for _ in range(100):
+        s = rng.uniform(-4, 4, size=6)
+        s_star = rng.uniform(-4, 4, size=6)
+        expected = feature_error(s, s_star)
+        inputs = ControlInputs(0.0, np.zeros(6), features=Feats(s, np.eye(6)), camera_jacobian=np.eye(6))
+        got = np.concatenate([FeatureTask(t.name, t.rows, s_star).evaluate(inputs)[0] for t in tasks])
+        np.testing.assert_allclose(got, expected, atol=1e-12)

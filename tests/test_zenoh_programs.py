@@ -123,7 +123,8 @@ def test_demo_converges_as_separate_processes(tmp_path):
             decode(m.data)  # recorded payloads are the codec's bytes
     assert topics["vservo/demo/hal/state"] > 500 and topics["vservo/demo/controller/command"] > 500
     assert topics["vservo/demo/vision/features"] > 100
-    assert (tmp_path / "run" / "figure_demo.png").stat().st_size > 10_000
+    for name in ("demo_joints.png", "demo_errors.png"):
+        assert (tmp_path / "run" / name).stat().st_size > 10_000
 
 
 @pytest.mark.slow
@@ -205,21 +206,40 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
             assert w.wait_for(lambda: w.latest(keys.hal_status) is not None, 30), hal.log_tail()
             q0 = w.latest(keys.joint_state).positions.copy()
             rng = np.random.default_rng(11)
-            token = session.liveliness().declare_token(keys.alive("controller"))
             good_cmd = JointVelocityCommand(1, 0.0, "fuzzer", np.full(6, 0.2)).encode()
             good_arm = ArmRequest(1, 0.0, "fuzzer").encode()
             payloads = _fuzz_payloads(rng, good_cmd, 100) + _fuzz_payloads(rng, good_arm, 100)
+            # 1. no live controller: whatever decodes is refused, the rest is dropped
             for p in payloads:
                 session.put(keys.command, p)
                 session.put(keys.arm_request, p)
-            time.sleep(1.5)
+            time.sleep(1.0)
             assert hal.alive()
             health = w.latest(keys.health("hal"))
             assert health.dropped > 100, health
-            status = w.latest(keys.hal_status)
-            # a mutation may decode into a valid arm request: then the gate armed, but no valid
-            # command followed and the watchdog stopped it again (nothing moved)
-            assert status.gate in ("disarmed", "stopping"), status
+            assert w.latest(keys.hal_status).arm_count == 0
+            # 2. armed by a live controller that then sends only undecodable commands: the
+            #    watchdog stops it; nothing moved
+            from hal.codec import DecodeError, decode
+
+            def undecodable(p):
+                try:
+                    decode(p)
+                except DecodeError:
+                    return True
+                return False
+
+            garbage = [p for p in payloads if undecodable(p)]
+            token = session.liveliness().declare_token(keys.alive("controller"))
+            time.sleep(0.3)
+            session.put(keys.arm_request, good_arm)
+            assert w.wait_for(lambda: w.latest(keys.hal_status).arm_count == 1, 3.0)
+            for p in garbage:
+                session.put(keys.command, p)
+                time.sleep(0.002)
+            assert w.wait_for(lambda: w.latest(keys.hal_status).gate == "disarmed", 3.0)
+            assert "no command" in w.latest(keys.hal_status).stop_reason
+            assert hal.alive()
             assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) < 1e-3
             token.undeclare()
             # vservo status sees the HAL, its rate and its drop count
@@ -269,16 +289,7 @@ def _access_control_run(tmp_path, acl):
         return conf
 
     def try_to_move(session, cid, seconds=1.5):
-        token = session.liveliness().declare_token(keys.alive("controller"))
-        t_end = time.monotonic() + seconds
-        i = 0
-        while time.monotonic() < t_end:
-            i += 1
-            if i % 20 == 1:
-                session.put(keys.arm_request, ArmRequest(i, 0.0, cid).encode())
-            session.put(keys.command, JointVelocityCommand(i, 0.0, cid, np.full(6, 0.1)).encode())
-            time.sleep(0.01)
-        return token
+        return _arm_and_command(session, keys, cid, np.full(6, 0.1), seconds)
 
     try:
         with zenoh.open(tls_conf("monitor")) as mon:
@@ -319,3 +330,102 @@ def _access_control_run(tmp_path, acl):
             w.close()
     finally:
         assert hal.stop() == 0, hal.log_tail()
+
+
+def _arm_and_command(session, keys, cid, velocity, seconds, until=None):
+    """Act as controller ``cid`` for ``seconds`` (or until ``until()``): liveliness token,
+    arm requests, commands at 100 Hz. Returns the token (undeclare it to "die")."""
+    token = session.liveliness().declare_token(keys.alive("controller"))
+    t_end = time.monotonic() + seconds
+    i = 0
+    while time.monotonic() < t_end and not (until is not None and until()):
+        i += 1
+        if i % 20 == 1:
+            session.put(keys.arm_request, ArmRequest(i, 0.0, cid).encode())
+        session.put(keys.command, JointVelocityCommand(i, 0.0, cid, velocity).encode())
+        time.sleep(0.01)
+    return token
+
+
+def test_hal_with_the_can_backend_on_emulated_drives_moves_on_command(tmp_path):
+    robot = "canhal"
+    keys = Keys(robot)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    hal = Program("hal", ["hal", "--backend", "can", "--can-emulate", "--can-interface", "virtual", "--listen", endpoint, "--robot", robot], tmp_path)
+    try:
+        with zenoh.open(make_config(connect=[endpoint])) as session:
+            w = Watcher(session, [keys.joint_state, keys.hal_status])
+            assert w.wait_for(lambda: w.latest(keys.hal_status) is not None, 30), hal.log_tail()
+            q0 = w.latest(keys.joint_state).positions.copy()
+            v = np.array([0.1, -0.1, 0.1, 0.0, 0.0, 0.1])
+            token = _arm_and_command(session, keys, "can-test", v, 8.0, until=lambda: np.abs(w.latest(keys.joint_state).positions - q0).max() > 0.08)
+            moved = w.latest(keys.joint_state).positions - q0
+            assert w.latest(keys.hal_status).lifecycle == "active", (w.latest(keys.hal_status), hal.log_tail())
+            assert w.latest(keys.hal_status).arm_count == 1
+            assert np.all(np.sign(moved[v != 0]) == np.sign(v[v != 0])) and np.abs(moved).max() > 0.05, (moved, hal.log_tail())
+            token.undeclare()  # the controller "dies": the HAL stops
+            assert w.wait_for(lambda: w.latest(keys.hal_status).gate == "disarmed", 3.0)
+            assert w.wait_for(lambda: np.abs(w.latest(keys.joint_state).velocities).max() < 1e-3, 3.0)
+            w.close()
+    finally:
+        assert hal.stop() == 0, hal.log_tail()
+
+
+@pytest.mark.slow
+def test_through_a_router_with_the_camera_program_as_image_source(tmp_path, desired_file):
+    """Star topology: every program is a client of a router (a zenohd stand-in: a Zenoh
+    session in router mode); images come from `vservo camera` replaying a folder."""
+    import cv2
+
+    from vision.pipeline import DesiredFeatures
+    from vision.synthetic import render_discs
+
+    desired = DesiredFeatures.load(desired_file)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), render_discs(desired.uv + np.array([60.0 + i, -30.0]), 7.0, (640, 480)))
+    robot = "routed"
+    keys = Keys(robot)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router_conf = make_config(mode="peer", listen=[endpoint])
+    router_conf.insert_json5("mode", '"router"')
+    client = ["--mode", "client", "--connect", endpoint, "--robot", robot]
+    with zenoh.open(router_conf) as router:
+        w = Watcher(router, [keys.joint_state, keys.hal_status, keys.features, keys.image])
+        progs = [
+            Program("hal", ["hal", "--camera", "none", "--q-start", *map(str, Q_GOAL), *client], tmp_path),
+            Program("camera", ["camera", str(folder), "--loop", "--rate", "20", "--encoding", "jpeg", *client], tmp_path),
+            Program("vision", ["vision", "--desired", str(desired_file), *client], tmp_path),
+            Program("controller", ["controller", "--desired", str(desired_file), "--request-arm", *client], tmp_path),
+        ]
+        try:
+            ok = w.wait_for(lambda: (w.latest(keys.hal_status) is not None and w.latest(keys.hal_status).gate == "armed"
+                                     and np.abs(w.latest(keys.joint_state).velocities).max() > 0.01), 45)
+            assert ok, "\n".join(p.log_tail() for p in progs)
+            assert w.latest(keys.image).encoding == "jpeg" and w.latest(keys.features).valid
+        finally:
+            codes = {p.name: p.stop() for p in reversed(progs)}
+            w.close()
+    assert all(c == 0 for c in codes.values()), codes
+
+
+@pytest.mark.slow
+def test_frozen_controller_trips_the_command_timeout(stack_factory):
+    """SIGSTOP: the controller's session (and its liveliness token) stays up, but no command
+    comes: the HAL's command watchdog stops the arm."""
+    st = stack_factory("frozen")
+    st.wait_moving()
+    ctl = st.programs["controller"]
+    ctl.signal(signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        assert st.watch.wait_for(lambda: st.gate().gate == "disarmed" and st.speed() < 1e-3, 5.0)
+        assert "no command" in st.gate().stop_reason, st.gate().stop_reason
+        print(f"controller frozen: arm at rest after {time.monotonic() - t0:.3f} s ({st.gate().stop_reason})")
+    finally:
+        ctl.signal(signal.SIGCONT)
+    # the thawed controller is not followed any more: the HAL waits for a re-arm
+    q = st.state().positions.copy()
+    time.sleep(1.0)
+    assert st.gate().gate == "disarmed" and float(np.abs(st.state().positions - q).max()) < 1e-3

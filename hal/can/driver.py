@@ -10,7 +10,8 @@ One cyclic exchange per period (``rate`` [Hz]), the same for every protocol:
    through ``protocol.decode`` (the ``canopen`` notifier is the only bus reader);
 4. supervision, latched as a fault (FAULTED, quick stop of every drive, until ``reset()``):
    EMCY / drive fault / NMT state change reported by the protocol; a joint whose feedback
-   was missing ``stale_limit`` cycles in a row; a heartbeat older than the protocol's
+   was missing ``stale_limit`` cycles in a row (feedback periods, for an arm that
+   streams its feedback at its own rate); a heartbeat older than the protocol's
    liveness timeout; an error frame, a failed send, bus-off.
 
 ``stop()`` and every fault send the drives a quick stop (they brake on their own ramp
@@ -18,7 +19,9 @@ One cyclic exchange per period (``rate`` [Hz]), the same for every protocol:
 target to zero and stays ACTIVE, like the other backends.  Nothing resumes motion by
 itself: after a fault only ``reset()`` + ``activate()`` + a new ``write()`` move the arm.
 
-Clocks: ``clock="realtime"``: a thread runs the cycles at ``rate`` on the wall clock;
+Clocks: ``clock="realtime"``: a thread runs the cycles at ``rate`` on the wall clock
+(and the process's thread switch interval is lowered to 0.5 ms, so that no other Python
+thread holds the cycle off for CPython's default 5 ms);
 ``clock="stepped"``: cycles run only in :meth:`CanArm.advance`, the driver's clock
 advances one period per cycle (deterministic against a stepped emulated arm).
 
@@ -29,8 +32,11 @@ else its config file (``~/.canrc``, ``can.ini``) and ``CAN_INTERFACE``/``CAN_CHA
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
+import struct
+import sys
 import threading
 import time
 from typing import Any
@@ -46,6 +52,8 @@ from hal.interface import ArmInterface, ArmLimits, LifecycleState
 log = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "stepped")
+#: [s] the interpreter's thread switch interval while a real-time cycle runs (default 5 ms)
+REALTIME_SWITCH_INTERVAL = 0.0005
 
 
 def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | None = None, **options) -> can.BusABC:
@@ -139,9 +147,10 @@ class CanArm(ArmInterface):
         self._in_cycle = False
         self._thread: threading.Thread | None = None
         self._stop_thread = threading.Event()
-        self.cycle_times: list[float] = []  # work per cycle [s] (last 10000), for the benchmark
+        self.cycle_times: collections.deque[float] = collections.deque(maxlen=20000)  # work per cycle [s]
+        self.cycle_starts: collections.deque[float] = collections.deque(maxlen=20000)  # monotonic [s]
         self.counters.extra.update(
-            cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, error_frames=0, send_errors=0
+            cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, bad_frames=0, error_frames=0, send_errors=0
         )
 
     # ------------------------------------------------------------------ time
@@ -173,6 +182,7 @@ class CanArm(ArmInterface):
             return
         self._in_cycle = True
         t_work = time.perf_counter()
+        self.cycle_starts.append(time.monotonic())
         try:
             now = self._clock.now()
             command = self._next_command(now)
@@ -192,8 +202,6 @@ class CanArm(ArmInterface):
             self.counters.extra["cycles"] += 1
             work = time.perf_counter() - t_work - t_waited
             self.cycle_times.append(work)
-            if len(self.cycle_times) > 10000:
-                del self.cycle_times[:5000]
         finally:
             self._in_cycle = False
         self._apply_pending_fault()
@@ -224,7 +232,9 @@ class CanArm(ArmInterface):
     def _collect(self, link: CanLink, protocol: CanProtocol) -> None:
         deadline = time.monotonic() + self.feedback_timeout
         frames = link.frames
-        while not protocol.feedback_complete():
+        # a streaming arm (feedback_period set) is not waited for on the real-time clock
+        wait = protocol.feedback_period is None or self.clock_mode == "stepped"
+        while wait and not protocol.feedback_complete():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.counters.extra["late_cycles"] += 1
@@ -248,8 +258,12 @@ class CanArm(ArmInterface):
             self.counters.extra["error_frames"] += 1
             self._latch(ArmCommunicationError("error frame on the CAN bus (bus error)"))
             return
-        if not self.protocol.decode(msg, self._clock.now()):
-            self.counters.extra["foreign_frames"] += 1
+        try:
+            if not self.protocol.decode(msg, self._clock.now()):
+                self.counters.extra["foreign_frames"] += 1
+        except (struct.error, IndexError, ValueError):
+            # a malformed frame is counted and dropped; missing data shows up as stale
+            self.counters.extra["bad_frames"] += 1
 
     def _supervise(self, now: float) -> None:
         protocol = self.protocol
@@ -259,7 +273,7 @@ class CanArm(ArmInterface):
         if cache.received.all():
             self._stale = np.where(cache.fresh, 0, self._stale + 1)
             self.counters.extra["stale_cycles"] += int(np.count_nonzero(~cache.fresh))
-            over = np.flatnonzero(self._stale >= self.stale_limit)
+            over = np.flatnonzero(self._stale >= self._stale_cycles_limit())
             if over.size:
                 i = int(over[0])
                 self._latch(
@@ -280,6 +294,14 @@ class CanArm(ArmInterface):
         state = getattr(self.link.bus, "state", None) if self.link else None
         if state is can.BusState.ERROR:
             self._latch(ArmCommunicationError("CAN controller is bus-off"))
+
+    def _stale_cycles_limit(self) -> int:
+        """``stale_limit`` feedback periods, in cycles (a streaming arm may feed back
+        slower than the cycle rate)."""
+        fp = self.protocol.feedback_period
+        if fp is None or self.clock_mode == "stepped":
+            return self.stale_limit
+        return self.stale_limit * max(1, int(np.ceil(fp / self.period - 1e-9)))
 
     def _latch(self, fault: ArmFault) -> None:
         """Record a fault and quick-stop the drives from the next frames on; the lifecycle
@@ -341,6 +363,10 @@ class CanArm(ArmInterface):
             self._stamp = self._clock.now()
             self._intent = Intent.HOLD
         if self.clock_mode == "realtime":
+            if sys.getswitchinterval() > REALTIME_SWITCH_INTERVAL:
+                # CPython lets a thread hold the GIL 5 ms by default: longer than a cycle.
+                sys.setswitchinterval(REALTIME_SWITCH_INTERVAL)
+                log.info("can arm: sys.setswitchinterval(%g) for the real-time cycle", REALTIME_SWITCH_INTERVAL)
             self._stop_thread.clear()
             self._thread = threading.Thread(target=self._realtime_loop, name="can-arm-cycle", daemon=True)
             self._thread.start()

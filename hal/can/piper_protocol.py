@@ -26,7 +26,7 @@ class PiperProtocol(CanProtocol):
     """``speed_percent``: 0x151 speed rate; ``status_timeout`` [s]: liveness timeout of the
     0x2A1 status stream; ``set_limits``: send the driver's joint limits with 0x474;
     ``max_lead`` [rad]: bound on |target - measured position| at rest (plus three periods
-    of motion at the commanded speed)."""
+    of motion at the commanded speed); ``feedback_rate`` [Hz]: the arm's feedback stream."""
 
     name = "piper"
     supervises_liveness = True
@@ -40,6 +40,7 @@ class PiperProtocol(CanProtocol):
         max_lead: float = 0.01,
         speed_unit: float = pp.SPEED_LIMIT_UNIT,
         bringup_timeout: float = 2.0,
+        feedback_rate: float = 200.0,
     ) -> None:
         if n_joints != 6:
             raise ValueError("the PiPER has 6 joints")
@@ -50,6 +51,7 @@ class PiperProtocol(CanProtocol):
         self.max_lead = float(max_lead)
         self.speed_unit = float(speed_unit)
         self.bringup_timeout = float(bringup_timeout)
+        self.feedback_period = 1.0 / float(feedback_rate)  # the PiPER streams at ~200 Hz
         self.status: pp.PiperStatus | None = None
         self.driver_enabled = np.zeros(6, dtype=bool)
         self._target: np.ndarray | None = None

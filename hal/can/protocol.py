@@ -135,6 +135,7 @@ class CanLink:
 
         self.bus = bus
         self.network = canopen.Network(bus)
+        self.network.NOTIFIER_CYCLE = 0.05  # [s] reader wake-up: fast shutdown
         self.frames: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._listener = _QueueListener(self.frames)
         self.network.listeners.append(self._listener)
@@ -192,10 +193,15 @@ class CanProtocol(abc.ABC):
 
     ``supervises_liveness``: the protocol fills ``FeedbackCache.alive`` (heartbeats), so the
     driver latches a fault when a joint's liveness is older than ``liveness_timeout`` [s].
+    ``feedback_period``: see the attribute.
     """
 
     name: ClassVar[str] = ""
     supervises_liveness: ClassVar[bool] = False
+    #: None: the arm answers every cycle (e.g. TPDOs on SYNC), so the driver waits for the
+    #: feedback; else the period [s] at which the arm streams it on its own (the driver
+    #: does not wait, and counts staleness in units of this period)
+    feedback_period: float | None = None
 
     def __init__(self, n_joints: int = 6) -> None:
         self.n = int(n_joints)
@@ -238,8 +244,8 @@ class CanProtocol(abc.ABC):
         return {"protocol": self.name, "joints": self.n}
 
 
-#: built-in protocols: name -> "module:Class"
-PROTOCOLS: dict[str, str] = {
+#: built-in protocols: name -> "module:Class" (or a class registered at run time)
+PROTOCOLS: dict[str, str | type] = {
     "cia402": "hal.can.cia402_protocol:Cia402Protocol",
     "piper": "hal.can.piper_protocol:PiperProtocol",
 }
@@ -247,14 +253,13 @@ PROTOCOLS: dict[str, str] = {
 
 def register_protocol(name: str, target) -> None:
     """Register (or replace) protocol ``name``: a CanProtocol subclass or "module:Class"."""
-    if not isinstance(target, str):
-        if not (isinstance(target, type) and issubclass(target, CanProtocol)):
-            raise TypeError(f"{target!r} is not a CanProtocol subclass")
-        target = f"{target.__module__}:{target.__qualname__}"
+    if not isinstance(target, str) and not (isinstance(target, type) and issubclass(target, CanProtocol)):
+        raise TypeError(f"{target!r} is not a CanProtocol subclass")
     PROTOCOLS[name] = target
 
 
-def available_protocols() -> dict[str, str]:
+def available_protocols() -> dict[str, str | type]:
+    """Built-in, run-time registered and entry-point protocols."""
     found = dict(PROTOCOLS)
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         found.setdefault(ep.name, ep.value)
@@ -265,6 +270,8 @@ def protocol_class(name: str) -> type[CanProtocol]:
     known = available_protocols()
     if name not in known:
         raise UnknownProtocol(name, sorted(known))
+    if isinstance(known[name], type):
+        return known[name]
     module_name, _, attr = known[name].partition(":")
     obj = importlib.import_module(module_name)
     for part in attr.split("."):

@@ -65,6 +65,7 @@ class EmulatedCanArm(abc.ABC):
         self.frames_out = 0
         self.frames_dropped = 0
         self.network = canopen.Network(bus)
+        self.network.NOTIFIER_CYCLE = 0.05  # [s] reader wake-up: fast shutdown
         self.network.listeners.append(_Listener(self))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

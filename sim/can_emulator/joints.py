@@ -72,6 +72,8 @@ class MujocoJoints:
     ``command`` writes the set-point through the arm interface (validated, guarded,
     ramped at a_max by the MuJoCo arm's own simulated drive); ``advance`` steps physics.
     Set-points over the arm's v_max are clipped to it (a drive clamps at 0x6080 too).
+    The arm's ``command_timeout`` should be short (:meth:`for_robot`: 20 ms): it is the
+    look-ahead of its position guard, and the emulator writes at every physics step.
     """
 
     def __init__(self, arm) -> None:
@@ -90,7 +92,7 @@ class MujocoJoints:
         self._leftover = 0.0
 
     @classmethod
-    def for_robot(cls, robot: str = "ur5e", q_initial=None, command_timeout: float = 1.0) -> MujocoJoints:
+    def for_robot(cls, robot: str = "ur5e", q_initial=None, command_timeout: float = 0.02) -> MujocoJoints:
         from sim.mujoco_arm import MujocoArm
 
         return cls(MujocoArm(robot, clock="stepped", q_initial=q_initial, command_timeout=command_timeout))

@@ -138,6 +138,12 @@ class EmulatedPiperArm(EmulatedCanArm):
             self.send(*pp.high_speed_frame(j + 1, v[j], 0.0, pp.rad_to_millidegrees(q[j])))
             self.send(*pp.low_speed_frame(j + 1, bool(self.enabled[j])))
 
+    def states(self) -> list[str]:
+        with self.lock:
+            if self.emergency_stop:
+                return ["emergency stop"] * 6
+            return ["enabled" if e else "disabled" for e in self.enabled]
+
     def inject_joint_error(self, joint: int) -> None:
         """Joint ``joint`` reports a communication error in the 0x2A1 status."""
         with self.lock:
