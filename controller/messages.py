@@ -82,7 +82,8 @@ class ControllerStatus(Message):
 
     ``mode`` one of :data:`CONTROLLER_MODES`; ``stack`` the task names, highest priority
     first; ``task_errors`` the norm of each stacked task's error (same order);
-    ``feature_error`` the norm of the full visual feature error ‖s − s*‖;
+    ``feature_error`` the norm of the full visual feature error ‖s − s*‖ (-1 before the
+    first valid feature set);
     ``criteria_c1`` / ``criteria_c2`` the removal criteria of each stacked task (eq. 21-23,
     NaN-free: 0 when not computed); ``event_count`` the number of stack events so far and
     ``events_json`` a JSON list of the latest ones (dicts with ``index``, ``t``, ``kind``,

@@ -14,12 +14,12 @@ program needs:
   (mode ``stopping``) and resumes continuously when features come back;
 - joint state older than ``state_timeout`` also holds (mode ``stopping``).
 
-Cycles run at ``--rate``; a fresh valid feature set starts a cycle at once (no sooner than
-half a period after the previous one) and re-phases the clock, so a command follows its
-image by the processing time rather than up to a whole period (``--no-feature-sync``: the
-control clock only). The smoother steps one control period per cycle, so with feature sync
-one interval per camera frame is shorter than the period (never below half of it); the
-HAL's gate bounds the resulting acceleration to its ``decel``.
+Cycles run at ``--rate`` on a fixed grid of ticks; a fresh valid feature set runs the next
+tick's cycle at once (no sooner than 0.3 period after the previous cycle, see
+:meth:`hal.node.NodeRuntime.spin`), so a command follows its image by the processing time
+rather than up to a whole period, while the average rate stays exactly ``--rate`` (the
+smoother steps one period per cycle, so its time keeps up with the real one; single
+intervals vary between 0.3 and 1.7 periods). ``--no-feature-sync``: the ticks only.
 
 Every cycle it publishes a :class:`controller.messages.JointVelocityCommand`, and at 10 Hz a
 :class:`controller.messages.ControllerStatus` (stack, task errors, criteria, events).
@@ -200,7 +200,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gain", type=float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
     parser.add_argument("--feature-timeout", type=float, default=0.25, help="features older than this are stale [s] (default 0.25)")
     parser.add_argument("--request-arm", "--rearm", dest="request_arm", action="store_true", help="ask the HAL to follow this controller as soon as joint state and valid features arrive (else: send SIGUSR1)")
-    parser.add_argument("--no-feature-sync", action="store_true", help="cycle on the control clock only (default: a fresh feature set starts a cycle at once, at least half a period after the previous one)")
+    parser.add_argument("--no-feature-sync", action="store_true", help="cycle on the control clock's ticks only (default: a fresh feature set runs the next tick's cycle at once)")
     parser.add_argument("--verbose", "-v", action="store_true")
     add_zenoh_arguments(parser)
 

@@ -487,10 +487,7 @@ class ServoController:
         cost_pred = self.cost.value(q_pred)
         statuses = self._statuses(law, criteria)
         speed = math.sqrt(float(law.qdot_new @ law.qdot_new))
-        try:
-            self._decide(t, inputs, shared, g, law, qdot_law, cost, cost_pred, criteria, events, speed)
-        except FeaturesUnavailable as exc:  # a task to push could not be evaluated
-            events.append(self._record(StackEvent(t, EventKind.HOLD, "", f"event skipped: {exc.reason}", cost=cost)))
+        self._decide(t, inputs, shared, g, law, qdot_law, cost, cost_pred, criteria, events, speed)
         self._last_law = qdot_law
         converged = not self._pending and not self._removed and speed < self.config.push_speed_threshold
         return ControlOutput(
@@ -652,12 +649,13 @@ class ServoController:
             out.append(TaskStatus(task.name, law.errors[i], law.sigma_min[i], law.rank[i], c1, c2, score))
         return tuple(out)
 
-    def _criteria_map(self, crit: RemovalCriteria | None) -> dict[str, dict[str, float]]:
+    def _criteria_map(self, crit: RemovalCriteria | None, names: Sequence[str]) -> dict[str, dict[str, float]]:
+        """Task name -> {"c1", "c2", "score"} for the tasks ``names`` the criteria were computed on."""
         if crit is None:
             return {}
         return {
-            t.name: {"c1": float(crit.c1[i]), "c2": float(crit.c2[i]), "score": float(crit.score[i])}
-            for i, t in enumerate(self._stack)
+            name: {"c1": float(crit.c1[i]), "c2": float(crit.c2[i]), "score": float(crit.score[i])}
+            for i, name in enumerate(names)
         }
 
     def _cut_joints(self) -> tuple[int, ...]:
@@ -668,17 +666,24 @@ class ServoController:
         return event
 
     def _decide(self, t, inputs, shared, g, law, qdot_law, cost, cost_pred, crit, events, speed) -> None:
-        """Operator requests, then at most one automatic stack event (module doc)."""
+        """Operator requests, then at most one automatic stack event (module doc).
+
+        A task entering the stack is evaluated before the stack changes; if it cannot be
+        evaluated now (FeaturesUnavailable) the change waits for a later cycle."""
         cfg = self.config
         stack_before = self.stack
-        cache = None
+        crit_map = self._criteria_map(crit, stack_before)
+        # (e, J) of every task the new law needs: those of this cycle's law, plus entrants.
+        cache = {name: (law.errors[i], law.jacobians[i]) for i, name in enumerate(stack_before)}
         changed = False
         while self._requests:
-            kind, name, reason = self._requests.pop(0)
+            kind, name, reason = self._requests[0]
             task = self._resolve_request(kind, name)
+            if task is not None and not self._prepare(kind, task, inputs, shared, cache):
+                break  # retried at the next cycle
+            self._requests.pop(0)
             if task is None:  # the state changed since the request: nothing to do
                 continue
-            crit_map = self._criteria_map(crit)
             level = self._level(task, kind)
             self._apply(kind, task)
             events.append(self._record(StackEvent(t, kind, task.name, reason, level, cost, cost_pred, crit_map)))
@@ -709,18 +714,25 @@ class ServoController:
             elif cfg.variant.pushes and self._pending and not self._removed and waited and speed < cfg.push_speed_threshold:
                 kind, task = EventKind.PUSH, self._pending[0]
                 reason = f"‖q̇‖={speed:.4g} < push threshold {cfg.push_speed_threshold:.4g}"
-            if kind is None:
+            if kind is None or not self._prepare(kind, task, inputs, shared, cache):
                 return
-            crit_map = self._criteria_map(crit)
             level = self._level(task, kind)
             self._apply(kind, task)
             events.append(self._record(StackEvent(t, kind, task.name, reason, level, cost, cost_pred, crit_map)))
         # Continuity: the law of the new stack at τ = t, offset from the law just used.
-        # (``law`` was computed for the stack as it was before the events: reuse its tasks.)
-        cache = {name: (law.errors[i], law.jacobians[i]) for i, name in enumerate(stack_before)}
         new_law = self._law(self._stack, inputs, shared, g, cache)
         self._set_offset(t, qdot_law, new_law.qdot_new)
         self._last_event = t
+
+    def _prepare(self, kind: EventKind, task: Task, inputs, shared, cache: dict) -> bool:
+        """Evaluate a task about to enter the stack into ``cache``; False if impossible now."""
+        if kind is EventKind.REMOVE or task.name in cache:
+            return True
+        try:
+            cache[task.name] = self._evaluate(task, inputs, shared)
+        except FeaturesUnavailable:
+            return False
+        return True
 
     def _resolve_request(self, kind: EventKind, name: str | None) -> Task | None:
         if kind is EventKind.PUSH:

@@ -170,6 +170,47 @@ def _as_task_arrays(jacobians: Sequence[np.ndarray], desired_rates: Sequence[np.
     return js, rs, (0 if n is None else n)
 
 
+def _recurse(js, rs, qdot, projector, fresh, damping_threshold, rank_tolerance):
+    """The eq. 6-8 recursion over the levels ``js``/``rs`` from ``qdot``/``projector``
+    (``fresh``: they are 0 and I, which the first level skips).  Returns
+    (qdot, projector, sigma_min list, rank list)."""
+    sigma_min: list[float] = []
+    ranks: list[int] = []
+    sd2 = damping_threshold * damping_threshold
+    for level, (j, rate) in enumerate(zip(js, rs)):
+        jt = j if fresh and level == 0 else j @ projector
+        if jt.shape[0] == 1:  # one row: σ = ‖j̃‖, v = j̃/σ, in floats
+            row = jt[0]
+            sig = math.sqrt(float(row @ row))
+            sigma_min.append(sig)
+            if sig <= rank_tolerance:
+                ranks.append(0)
+                continue
+            ranks.append(1)
+            residual = float(rate[0]) - (0.0 if fresh and level == 0 else float(j[0] @ qdot))
+            gain = 1.0 / (sig * sig) if sig >= damping_threshold else 1.0 / sd2  # f(σ)/σ
+            qdot = qdot + (gain * residual) * row
+            v = row / sig
+            projector = projector - np.outer(v, v)
+            continue
+        svd = row_svd(jt, rank_tolerance)
+        sigma_min.append(svd.sigma_min)
+        r = svd.rank
+        ranks.append(r)
+        if r == 0:
+            continue
+        residual = rate if fresh and level == 0 else rate - j @ qdot
+        if r <= 2:  # J̃⁺ x = V diag(f(σ)) Uᵀ x, gains in floats
+            coef = (svd.u.T @ residual).tolist()
+            sig = svd.sigma.tolist()
+            scaled = [c / s if s >= damping_threshold else c * s / sd2 for c, s in zip(coef, sig)]
+            qdot = qdot + svd.v @ np.array(scaled)
+        else:
+            qdot = qdot + bounded_pinv_apply(svd, residual, damping_threshold)
+        projector = projector - svd.v @ svd.v.T
+    return qdot, projector, sigma_min, ranks
+
+
 def solve_stack(
     jacobians: Sequence[np.ndarray],
     desired_rates: Sequence[np.ndarray],
@@ -197,20 +238,9 @@ def solve_stack(
     else:
         js, rs = jacobians, desired_rates
         n = js[0].shape[1] if len(js) else int(n)
-    qdot = np.zeros(n)
-    projector = np.eye(n)
-    sigma_min: list[float] = []
-    ranks: list[int] = []
-    for level, (j, rate) in enumerate(zip(js, rs)):
-        jt = j if level == 0 else j @ projector
-        svd = row_svd(jt, rank_tolerance)
-        sigma_min.append(svd.sigma_min)
-        ranks.append(svd.rank)
-        if svd.rank == 0:
-            continue
-        residual = rate - j @ qdot if level else rate
-        qdot = qdot + bounded_pinv_apply(svd, residual, damping_threshold)
-        projector = projector - svd.v @ svd.v.T
+    qdot, projector, sigma_min, ranks = _recurse(
+        js, rs, np.zeros(n), np.eye(n), True, damping_threshold, rank_tolerance
+    )
     return StackSolution(qdot, projector, tuple(sigma_min), tuple(ranks))
 
 
@@ -399,8 +429,9 @@ def removal_criteria(
 # Gram-Schmidt on the rows of J in priority order: J̃_i J̃_iᵀ = L_ii L_iiᵀ, so the
 # singular values of J̃_i are those of the diagonal block L_ii.  The fast path
 # factorises the small M x M Gram matrix (one LAPACK call), checks the blocks' σ_min in
-# plain floats, solves with G⁻¹, and falls back to the recursion (solve_stack) as soon
-# as one block is below σ_d: the result is the recursion's in every case.
+# plain floats and solves with G⁻¹.  From the first block below σ_d on, it runs the
+# recursion (starting from the task-space solution of the leading well-conditioned
+# levels): the result is the recursion's in every case.
 
 
 class GramSolution(NamedTuple):
@@ -427,6 +458,7 @@ try:  # numpy's LAPACK gufuncs without the per-call wrappers (about 3x faster on
             return _lapack.cholesky_lo(gram, signature="d->d"), _lapack.solve(gram, rhs, signature="dd->d")
 
 except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
+    _lapack = None
 
     def _cholesky_and_solve(gram: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         try:
@@ -436,9 +468,17 @@ except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
             return nan, np.full_like(rhs, np.nan)
 
 
-def _block_sigma_min(chol: np.ndarray, sizes: Sequence[int], sigma_floor: float) -> list[float] | None:
-    """σ_min of each diagonal block of the Cholesky factor ``chol`` (the σ_min of each
-    J̃_i), or None if a block is under ``sigma_floor`` (or NaN: G not positive definite)."""
+def _solve_pd(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """G⁻¹ rhs for a positive definite G (already checked by its Cholesky factor)."""
+    if _lapack is not None:
+        return _lapack.solve(gram, rhs, signature="dd->d")
+    return np.linalg.solve(gram, rhs)  # pragma: no cover
+
+
+def _block_sigma_min(chol: np.ndarray, sizes: Sequence[int], sigma_floor: float) -> list[float]:
+    """σ_min of the diagonal blocks of the Cholesky factor ``chol`` (the σ_min of each
+    J̃_i), for the leading blocks that are all at or above ``sigma_floor``: the list is
+    shorter than ``sizes`` from the first block below it (or NaN: G not positive definite)."""
     lo = chol.tolist()
     sigma_min = []
     start = 0
@@ -454,7 +494,7 @@ def _block_sigma_min(chol: np.ndarray, sizes: Sequence[int], sigma_floor: float)
         else:
             smin = float(np.linalg.svd(chol[start : start + m, start : start + m], compute_uv=False)[-1])
         if not smin >= sigma_floor:  # also catches NaN
-            return None
+            break
         sigma_min.append(smin)
         start += m
     return sigma_min
@@ -480,20 +520,41 @@ def solve_stack_gram(
     if len(gram) <= n:
         chol, solved = _cholesky_and_solve(gram_m, np.array((desired_rates, jg_v)).T)
         sigma_min = _block_sigma_min(chol, sizes, damping_threshold)
-        if sigma_min is not None:
+        if len(sigma_min) == len(sizes):
             # q̇ = Jᵀ G⁻¹ ė*,  P g = g - Jᵀ G⁻¹ J g
             both = jacobian.T @ solved
             return GramSolution(both[:, 0], gradient - both[:, 1], tuple(sigma_min), tuple(sizes), True, gram, jg)
+    else:
+        sigma_min = []
+    # The well-conditioned leading levels in task space, the recursion from the first
+    # ill-conditioned one on (same result as the recursion throughout).
+    good = len(sigma_min)
+    rows = sum(sizes[:good])
+    if good:
+        head = jacobian[:rows]
+        solved = _solve_pd(gram_m[:rows, :rows], np.column_stack((desired_rates[:rows], head)))
+        qdot0 = head.T @ solved[:, 0]
+        projector0 = np.eye(n) - head.T @ solved[:, 1:]
+    else:
+        qdot0, projector0 = np.zeros(n), np.eye(n)
     jacs, rates = [], []
-    start = 0
-    for m in sizes:
+    start = rows
+    for m in sizes[good:]:
         jacs.append(jacobian[start : start + m])
         rates.append(desired_rates[start : start + m])
         start += m
-    sol = solve_stack(
-        jacs, rates, damping_threshold=damping_threshold, rank_tolerance=rank_tolerance, validate=False
+    qdot, projector, smin_rest, rank_rest = _recurse(
+        jacs, rates, qdot0, projector0, good == 0, damping_threshold, rank_tolerance
     )
-    return GramSolution(sol.qdot, sol.projector @ gradient, sol.sigma_min, sol.rank, False, gram, jg)
+    return GramSolution(
+        qdot,
+        projector @ gradient,
+        tuple(sigma_min) + tuple(smin_rest),
+        tuple(sizes[:good]) + tuple(rank_rest),
+        False,
+        gram,
+        jg,
+    )
 
 
 def criteria_from_gram(

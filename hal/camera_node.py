@@ -41,12 +41,16 @@ def run(args: argparse.Namespace) -> int:
 
     setup_logging(args.verbose)
     keys = Keys(args.robot)
-    source = open_source(args.source)
-    if isinstance(source, FileSource):
-        source.loop = args.loop
-    elif args.width or args.height:
-        source.close()
-        source = open_source(args.source, width=args.width, height=args.height)
+    try:
+        source = open_source(args.source)
+        if isinstance(source, FileSource):
+            source.loop = args.loop
+        elif args.width or args.height:
+            source.close()
+            source = open_source(args.source, width=args.width, height=args.height)
+    except SourceError as exc:
+        log.error("cannot open the image source: %s", exc)
+        return 1
     seq = 0
     with source, NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate) as node:
         node.stop.install()

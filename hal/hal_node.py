@@ -201,7 +201,11 @@ def run(args: argparse.Namespace) -> int:
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":
         os.environ.setdefault("MUJOCO_GL", "egl")
-    arm, cleanup = make_backend(args, camera_mode)
+    try:
+        arm, cleanup = make_backend(args, camera_mode)
+    except Exception as exc:  # a missing bus, an unknown model...: say so, no traceback
+        log.error("cannot open the %s arm: %s: %s", args.backend, type(exc).__name__, exc)
+        return 1
     limits = arm.limits
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
     gate = HalLogic(limits.v_max, decel, args.command_timeout)

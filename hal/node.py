@@ -44,7 +44,7 @@ class LoopClock:
     ``period`` [s]; ``slack`` [s] is how much time was left before the deadline at the
     last :meth:`sleep` (negative when late); a cycle later than ``warn_after`` periods
     is counted in ``late_cycles`` and logged (at most once a second). ``rate_hz_measured``
-    is an exponential average of the achieved rate.
+    is the inverse of an exponential average of the cycle interval.
     """
 
     def __init__(self, rate_hz: float, name: str = "loop", warn_after: float = 0.5, clock: Callable[[], float] = time.perf_counter) -> None:
@@ -61,13 +61,18 @@ class LoopClock:
         self.slack = 0.0
         self.late_cycles = 0
         self.rate_hz_measured = 0.0
+        self._dt_mean = 0.0
 
     def tick(self) -> None:
-        """Record one cycle of an event-driven loop (no sleeping): updates the measured rate."""
-        now = self._clock()
+        """Record one cycle (loops that do their own waiting): updates the measured rate."""
+        self._measure(self._clock())
+
+    def _measure(self, now: float) -> None:
+        # average the interval, not its inverse: 1 / mean(dt) is the rate of an irregular loop
         if self._last_tick is not None and now > self._last_tick:
-            inst = 1.0 / (now - self._last_tick)
-            self.rate_hz_measured = inst if self.rate_hz_measured == 0 else 0.9 * self.rate_hz_measured + 0.1 * inst
+            dt = now - self._last_tick
+            self._dt_mean = dt if self._dt_mean == 0.0 else 0.95 * self._dt_mean + 0.05 * dt
+            self.rate_hz_measured = 1.0 / self._dt_mean
         self._last_tick = now
 
     def sleep(self) -> None:
@@ -85,12 +90,7 @@ class LoopClock:
         now = self._clock()
         if self._next < now - self.period:  # far behind: do not try to catch up in a burst
             self._next = now + self.period
-        if self._last_tick is not None:
-            dt = now - self._last_tick
-            if dt > 0:
-                inst = 1.0 / dt
-                self.rate_hz_measured = inst if self.rate_hz_measured == 0 else 0.9 * self.rate_hz_measured + 0.1 * inst
-        self._last_tick = now
+        self._measure(now)
 
 
 class DropCounters:
@@ -309,14 +309,16 @@ class NodeRuntime:
         )
         self.publish(self.keys.health(self.program), msg)
 
-    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, wake: threading.Event | None = None, min_gap: float = 0.5) -> None:
+    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, wake: threading.Event | None = None, min_gap: float = 0.3) -> None:
         """Call ``step()`` at ``rate_hz`` until SIGINT / SIGTERM / :attr:`stop`.
 
-        With ``wake`` (an event an inbox listener sets when a fresh input arrives), a cycle
-        runs as soon as the input arrives — but never sooner than ``min_gap`` periods after
-        the previous cycle — and the period clock restarts from it: the output then follows
-        its input within a fraction of a period instead of waiting up to a whole one. The
-        interval between cycles stays within [min_gap, 1] period.
+        The cycles follow a fixed grid of ticks, one per period. With ``wake`` (an event an
+        inbox listener sets when a fresh input arrives), the cycle of the next tick runs as
+        soon as the input arrives instead of at the tick — never sooner than ``min_gap``
+        periods after the previous cycle, never more than one tick ahead of the grid — so an
+        output follows its input at once rather than up to a period later, while the
+        average rate stays exactly ``rate_hz`` (one cycle per tick; intervals between
+        ``min_gap`` and ``2 - min_gap`` periods).
 
         A :class:`VservoError` raised by ``step`` is recorded as the last error and the
         loop goes on; any other exception propagates (after the runtime is closed by the
@@ -327,23 +329,21 @@ class NodeRuntime:
         self.target_rate_hz = rate_hz
         self.clock = clock = LoopClock(rate_hz, self.program)
         period = clock.period
-        next_t = time.perf_counter()
+        pc = time.perf_counter
+        next_t = pc() + period  # the grid tick the next cycle stands for
         last = -float("inf")
         while not self.stop.is_set():
-            now = time.perf_counter()
-            if wake is not None:
+            now = pc()
+            if wake is not None and next_t - now <= period:
                 if wake.wait(max(next_t - now, 0.0)):
                     wake.clear()
-                    now = time.perf_counter()
-                    early = last + min_gap * period - now
-                    if early > 0:
-                        time.sleep(early)
-                        now = time.perf_counter()
-                    next_t = now  # re-phase on the fresh input
-                now = time.perf_counter()
+                    earliest = last + min_gap * period
+                    now = pc()
+                    if now < earliest:
+                        time.sleep(min(earliest, next_t) - now)
             elif next_t > now:
                 time.sleep(next_t - now)
-                now = time.perf_counter()
+            now = pc()
             if now - next_t > 0.5 * period:
                 clock.late_cycles += 1
             try:
@@ -354,8 +354,8 @@ class NodeRuntime:
             clock.tick()
             self.publish_health()
             next_t += period
-            if next_t < time.perf_counter() - period:  # far behind: no burst to catch up
-                next_t = time.perf_counter()
+            if next_t < pc() - period:  # far behind: no burst to catch up
+                next_t = pc() + period
 
     def spin_on(self, wake: threading.Event, step: Callable[[], bool], *, expected_rate_hz: float = 0.0, idle_s: float = 0.1, install_signals: bool = True) -> None:
         """Event-driven loop: wait for ``wake`` (set by an inbox listener), call ``step()``

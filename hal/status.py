@@ -2,7 +2,8 @@
 
 Queries the liveliness tokens ``vservo/<robot>/alive/*`` (a program's token disappears
 when it stops or its session is lost) and listens to the programs' health messages
-(:class:`hal.messages.NodeHealth`, published about once a second) for ``--wait`` seconds.
+(:class:`hal.messages.NodeHealth`, published about once a second) for ``--wait`` seconds,
+with the HAL's gate and the controller's mode and stack when they run.
 Prints a table, or JSON with ``--json``; exits 0 when at least one program is alive
 (``--expect NAME`` repeatable: 0 only when all of those are alive).
 """
@@ -18,6 +19,7 @@ import zenoh
 
 from hal.codec import DecodeError, decode
 from hal.keys import Keys
+from controller.messages import ControllerStatus
 from hal.messages import HalStatus, NodeHealth
 from hal.zenoh_config import add_zenoh_arguments, config_from_args
 
@@ -45,13 +47,25 @@ def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
             return
         health[msg.program] = msg
 
+    ctl_status: list[ControllerStatus] = []
+
     def on_hal(sample: zenoh.Sample) -> None:
         try:
             hal_status.append(decode(sample.payload.to_bytes(), HalStatus))
         except DecodeError:
             bad[0] += 1
 
-    subs = [session.declare_subscriber(keys.all_health, on_health), session.declare_subscriber(keys.hal_status, on_hal)]
+    def on_controller(sample: zenoh.Sample) -> None:
+        try:
+            ctl_status.append(decode(sample.payload.to_bytes(), ControllerStatus))
+        except DecodeError:
+            bad[0] += 1
+
+    subs = [
+        session.declare_subscriber(keys.all_health, on_health),
+        session.declare_subscriber(keys.hal_status, on_hal),
+        session.declare_subscriber(keys.controller_status, on_controller),
+    ]
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         time.sleep(0.05)
@@ -78,6 +92,12 @@ def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
     if hal_status:
         hs = hal_status[-1]
         out["hal"] = {"gate": hs.gate, "lifecycle": hs.lifecycle, "controller_id": hs.controller_id, "stop_reason": hs.stop_reason, "rejected_commands": hs.rejected_commands}
+    if ctl_status:
+        cs = ctl_status[-1]
+        out["controller"] = {
+            "mode": cs.mode, "reason": cs.reason, "stack": list(cs.stack),
+            "feature_error": None if cs.feature_error < 0 else cs.feature_error, "events": cs.event_count,
+        }  # fmt: skip
     return out
 
 
@@ -105,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
         if "hal" in report:
             h = report["hal"]
             print(f"hal gate: {h['gate']} (arm {h['lifecycle']})" + (f", {h['stop_reason']}" if h["stop_reason"] else ""))
+        if "controller" in report:
+            c = report["controller"]
+            err = "-" if c["feature_error"] is None else f"{c['feature_error']:.2e}"
+            print(f"controller: {c['mode']} stack [{', '.join(c['stack'])}] |s-s*| {err}, {c['events']} event(s)" + (f" ({c['reason']})" if c["reason"] else ""))
         if missing:
             print(f"missing: {', '.join(missing)}", file=sys.stderr)
     if missing or not alive:

@@ -8,7 +8,7 @@ reads the same clock):
    joint-velocity-command messages (the sizes of the real ones); this process receives them.
 2. **image -> command**: this process plays the HAL (joint state at 100 Hz, an armed gate) and
    the camera (a 640x480 image of the target, drawn once: rendering is excluded, published
-   raw at 30 Hz); the real ``vservo vision`` and ``vservo controller`` programs run in their
+   raw at 30 Hz from its own clock, so frames arrive at any phase of the control clock); the real ``vservo vision`` and ``vservo controller`` programs run in their
    own processes; for each image, latency = receive time of the first command computed from
    it - the image's ``stamp`` (commands carry it as ``source_stamp``). ``features_hop`` is
    the image -> feature-set part, ``controller_cycle_wait`` what the controller adds. Side by
@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -124,7 +125,6 @@ def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
     from hal.node import LoopClock
     from hal.processes import Program, Watcher, free_tcp_port
     from hal.zenoh_config import make_config
-    from vision.messages import FeatureSetMsg
 
     keys = Keys("benchimg")
     image, desired = _target_image()
@@ -155,6 +155,18 @@ def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
         status_pub = session.declare_publisher(keys.hal_status, **kw)
         image_pub = session.declare_publisher(keys.image, **kw)
         clock = LoopClock(100.0, "bench-hal")
+        camera_stop = threading.Event()
+
+        def camera() -> None:  # a 30 Hz camera on its own clock, as a real one is
+            cam_clock = LoopClock(30.0, "bench-camera")
+            k = 0
+            while not camera_stop.is_set():
+                k += 1
+                image_pub.put(ImageMsg.from_array(k, now_stamp(), image).encode())
+                cam_clock.sleep()
+
+        camera_thread = threading.Thread(target=camera, daemon=True)
+        camera_thread.start()
         t_end = None
         i = 0
         t_measure = None
@@ -174,10 +186,10 @@ def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
                 if i % 10 == 0:
                     gate = "armed" if armed_for[0] else "disarmed"
                     status_pub.put(HalStatus(i, now_stamp(), gate, "active", armed_for[0], "", 0, 1 if armed_for[0] else 0).encode())
-                if i % 3 == 0:  # ~33 Hz camera
-                    image_pub.put(ImageMsg.from_array(i, now_stamp(), image).encode())
                 clock.sleep()
         finally:
+            camera_stop.set()
+            camera_thread.join(2.0)
             for p in programs:
                 p.stop()
             w.close()

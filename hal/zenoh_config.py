@@ -1,5 +1,11 @@
 """Zenoh session configuration shared by every vservo program.
 
+:func:`add_zenoh_arguments` gives every program the same options (``--robot --mode
+--connect --listen --config --tls --identity --no-acl``) and :func:`config_from_args` turns
+them into a :class:`zenoh.Config`; with ``--tls`` the links are mutually authenticated TLS
+and the access-control rules of :mod:`hal.access` apply. Example files for three machines,
+with and without a ``zenohd`` router, ship as ``hal/zenoh_*.json5``.
+
 The embedded default is peer-to-peer on loopback with **multicast scouting off**:
 vservo machines must send nothing but the traffic the user asked for, and a
 default Zenoh configuration multicasts to scout for peers.  Other layouts come
@@ -8,6 +14,7 @@ from ``--connect`` / ``--listen`` endpoints or a JSON5 configuration file.
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,8 +65,6 @@ def make_config(
 
 # --------------------------------------------------------------------------------------
 # Command-line options shared by every program, and TLS / access control.
-
-import argparse  # noqa: E402  (kept next to the code that uses it)
 
 #: Default listening endpoint with TLS: an ephemeral port on loopback.
 TLS_LOOPBACK_ANY_PORT = "tls/127.0.0.1:0"

@@ -159,6 +159,8 @@ class ReproduceSettings:
     removal_cost_threshold: float = 2e-3
     reinsert_cost_threshold: float | None = None
     prediction_horizon: float | None = None
+    removal_rule: str = "sum"
+    criterion_speed_scale: float | None = None
     control_period: float | None = None
     camera: str = "analytic"
     width: int = 640
@@ -186,6 +188,8 @@ class ReproduceSettings:
             removal_cost_threshold=self.removal_cost_threshold,
             reinsert_cost_threshold=self.reinsert_cost_threshold,
             prediction_horizon=self.prediction_horizon,
+            removal_rule=self.removal_rule,
+            criterion_speed_scale=self.criterion_speed_scale,
         )
 
 

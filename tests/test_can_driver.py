@@ -281,6 +281,16 @@ def test_error_frame_on_the_bus_latches_a_fault(cia402):
     assert "error frame" in str(arm.fault) and arm.counters.extra["error_frames"] == 1
 
 
+def test_controller_reporting_bus_off_latches_a_fault(cia402, monkeypatch):
+    arm = cia402.arm
+
+    def inject():
+        monkeypatch.setattr(type(arm.link.bus), "state", property(lambda self: can.BusState.ERROR))
+
+    fault_while_moving(cia402, inject, latency=T)
+    assert "bus-off" in str(arm.fault)
+
+
 def test_bus_off_stops_the_driver_and_the_drives_stop_on_their_own(cia402, monkeypatch):
     """Sends fail (bus-off): the driver latches; no SYNC/RPDO reaches the drives any
     more, so their RPDO deadline makes them stop by themselves."""
@@ -378,7 +388,10 @@ def test_piper_arm_holds_when_the_driver_dies(piper):
 # ------------------------------------------------------------------ real-time clocks (threads)
 @pytest.mark.parametrize("protocol", ["cia402", "piper"])
 def test_realtime_driver_and_emulator_on_the_virtual_bus(protocol):
+    # in one process, the pair loosens the supervision deadlines to ~0.25 s (the threads of
+    # both sides share the interpreter and two busy cores): this checks the threaded path
     pair = EmulatedCanSetup(protocol, "ur5e", clock="realtime", rate=RATE)
+    assert pair.arm.stale_limit == 25
     try:
         arm, emu = pair.arm, pair.emulator
         arm.configure()

@@ -91,6 +91,9 @@ def test_every_truncation_raises_decode_error(msg):
     for cut in range(len(data)):
         with pytest.raises(DecodeError):
             decode(data[:cut])
+    with pytest.raises(TruncatedMessage) as exc:
+        decode(data[:-1])
+    assert exc.value.needed == 1 and exc.value.field == msg.FIELDS[-1].name
 
 
 @pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)

@@ -274,3 +274,53 @@ def test_controller_removes_the_task_driving_into_the_limit_like_fig_1(rule, exp
     assert min(crit, key=lambda name: crit[name]["c2"]) == "e1"  # C2 alone: the wrong one
     assert max(crit, key=lambda name: crit[name]["c1"]) == "e3"
     assert crit["e1"]["c1"] < 0
+
+
+def test_target_lost_from_the_start_then_found():
+    controller = make("full")
+    _, _, outs = plant.run(controller, duration=1.0, lost=(0.0, 0.5))
+    assert outs[0].holding and outs[0].stack == () and outs[0].pending[0] == "centre"
+    kinds = [(e.kind, e.task) for e in controller.events]
+    assert kinds[:3] == [(EventKind.HOLD, ""), (EventKind.RESUME, ""), (EventKind.PUSH, "centre")]
+    resume = controller.events[1]
+    assert resume.stamp == pytest.approx(0.5)
+    assert not outs[-1].holding and outs[-1].stack == ("centre",)
+
+
+def test_reset_starts_afresh():
+    controller = make("stack")
+    plant.run(controller, duration=4.0)
+    assert len(controller.stack) >= 2
+    controller.reset()
+    assert controller.stack == () and controller.events == [] and len(controller.pending) == 4
+    out = controller.step(plant.inputs(100.0, plant.Q_START, np.zeros(6)))
+    assert out.stack == ("centre",) and out.events[0].reason == "start"
+
+
+class FlakyTask(LinearTask):
+    """A task that cannot be evaluated while ``available`` is False."""
+
+    available = False
+
+    def evaluate(self, inputs):
+        if not self.available:
+            from controller.tasks import FeaturesUnavailable
+
+            raise FeaturesUnavailable("sensor not ready")
+        return super().evaluate(inputs)
+
+
+def test_a_task_that_cannot_be_evaluated_waits_to_enter_the_stack():
+    limits = JointLimits(-np.ones(2), np.ones(2), np.ones(2), np.full(2, 10.0), np.full(2, 100.0))
+    first = LinearTask("first", (1.0, 0.0), 0.0)
+    flaky = FlakyTask("flaky", (0.0, 1.0), 0.0)
+    cfg = ServoConfig(variant="stack", control_period=0.01, gain=1.0, push_speed_threshold=0.05)
+    controller = ServoController(cfg, limits, [first, flaky])
+    q = np.array([0.02, 0.3])
+    for k in range(100):  # 'first' converges quickly; 'flaky' cannot be pushed yet
+        out = controller.step(ControlInputs(k * 0.01, q, np.zeros(2)))
+        q = q + 0.01 * out.qdot
+    assert controller.stack == ("first",) and controller.pending == ("flaky",) and not out.holding
+    flaky.available = True
+    out = controller.step(ControlInputs(1.0, q, np.zeros(2)))
+    assert controller.stack == ("first", "flaky") and out.events[0].task == "flaky"

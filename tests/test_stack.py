@@ -305,3 +305,20 @@ def test_gram_path_on_a_singular_stack_falls_back_without_warnings():
     np.testing.assert_allclose(sol.qdot, ref.qdot, atol=1e-12)
     np.testing.assert_allclose(sol.projected_gradient, ref.projector @ g, atol=1e-12)
     assert sol.rank == (2, 0) and sol.sigma_min[1] < 1e-9
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_gram_path_near_a_singularity_uses_the_recursion_from_the_bad_level(seed):
+    """Level 3 nearly repeats a row of level 1 (σ(J̃_3) < σ_d, G still positive definite):
+    levels 1-2 in task space, 3-4 by the recursion; the result is the recursion's."""
+    rng = np.random.default_rng(600 + seed)
+    jacs, rates = random_tasks(rng, PAPER_SIZES)
+    jacs[2] = jacs[0][:1] + 1e-5 * rng.normal(size=(1, N))
+    g = rng.normal(size=N)
+    ref = solve_stack(jacs, rates)
+    fast = solve_stack_gram(np.vstack(jacs), PAPER_SIZES, np.concatenate(rates), g)
+    assert not fast.fast and ref.sigma_min[2] < DEFAULT_DAMPING_THRESHOLD
+    np.testing.assert_allclose(fast.qdot, ref.qdot, atol=1e-8)
+    np.testing.assert_allclose(fast.projected_gradient, ref.projector @ g, atol=1e-8)
+    np.testing.assert_allclose(fast.sigma_min, ref.sigma_min, rtol=1e-6, atol=1e-10)
+    assert fast.rank == ref.rank

@@ -257,6 +257,16 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             assert proc.returncode == 1 and "missing: controller" in proc.stderr
+            # vision --teach records the HAL camera's current view as a goal file
+            goal = tmp_path / "goal.json"
+            proc = subprocess.run(
+                [sys.executable, "-m", "hal.cli", "vision", "--teach", str(goal), "--connect", endpoint, "--robot", robot],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert proc.returncode == 0, proc.stdout + proc.stderr
+            from vision.pipeline import DesiredFeatures
+
+            assert DesiredFeatures.load(goal).s_star.shape == (6,)
             w.close()
     finally:
         assert hal.stop() == 0, hal.log_tail()
@@ -429,3 +439,17 @@ def test_frozen_controller_trips_the_command_timeout(stack_factory):
     q = st.state().positions.copy()
     time.sleep(1.0)
     assert st.gate().gate == "disarmed" and float(np.abs(st.state().positions - q).max()) < 1e-3
+
+
+@pytest.mark.slow
+def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
+    """Every program with its own certificate and the access-control rules on: each may
+    publish what it owns, and the whole method still converges."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hal.cli", "demo", "--tls", "--camera", "analytic", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
+        capture_output=True, text=True, timeout=200,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    assert summary["converged"] and all(code == 0 for code in summary["exit_codes"].values())
+    assert (tmp_path / "run" / "certs" / "controller.pem").exists()

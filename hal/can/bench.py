@@ -2,7 +2,8 @@
 
 For each protocol (CiA 402 CSV, PiPER) at 250 and 500 Hz, the real-time driver runs
 against a real-time emulated arm (ideal joints: the physics is not what is measured) on
-python-can's ``virtual`` bus, while a third bus instance records every frame:
+python-can's ``virtual`` bus (supervision deadlines loosened as for every in-process
+real-time pair, see sim.can_emulator.setup), while a third bus instance records every frame:
 
 - achieved period: median / p99 of the intervals between cycle starts [µs];
 - work per cycle: the driver's CPU work of one cycle, waits excluded [µs], and the

@@ -195,13 +195,13 @@ class CanArm(ArmInterface):
                 self.counters.extra["send_errors"] += 1
                 self._latch(ArmCommunicationError(f"CAN send failed (bus error / bus-off?): {exc}"))
             self._clock.tick(self.period)
-            t_wait = time.perf_counter()
-            self._collect(link, protocol)
-            t_waited = time.perf_counter() - t_wait
+            t_sent = time.perf_counter()
+            decode_time = self._collect(link, protocol)
+            t_collected = time.perf_counter()
             self._supervise(self._clock.now())
             self.counters.extra["cycles"] += 1
-            work = time.perf_counter() - t_work - t_waited
-            self.cycle_times.append(work)
+            # work of this thread: command + encode + send, decoding, supervision (no waits)
+            self.cycle_times.append((t_sent - t_work) + decode_time + (time.perf_counter() - t_collected))
         finally:
             self._in_cycle = False
         self._apply_pending_fault()
@@ -229,8 +229,11 @@ class CanArm(ArmInterface):
                 self._setpoint = np.zeros(self.n)
             return CycleCommand(intent, self._setpoint.copy(), self.period)
 
-    def _collect(self, link: CanLink, protocol: CanProtocol) -> None:
+    def _collect(self, link: CanLink, protocol: CanProtocol) -> float:
+        """Feedback of this cycle (see the module docstring); returns the decoding time [s]."""
         deadline = time.monotonic() + self.feedback_timeout
+        clock = time.perf_counter
+        busy = 0.0
         frames = link.frames
         # a streaming arm (feedback_period set) is not waited for on the real-time clock
         wait = protocol.feedback_period is None or self.clock_mode == "stepped"
@@ -244,7 +247,10 @@ class CanArm(ArmInterface):
             except queue.Empty:
                 self.counters.extra["late_cycles"] += 1
                 break
+            t = clock()
             self._handle(msg)
+            busy += clock() - t
+        t = clock()
         for msg in link.drain():  # heartbeats, EMCY, stragglers
             self._handle(msg)
         cache = protocol.cache
@@ -252,6 +258,7 @@ class CanArm(ArmInterface):
             self._positions = cache.positions.copy()
             self._velocities = cache.velocities.copy()
             self._stamp = self._clock.now()
+        return busy + clock() - t
 
     def _handle(self, msg: can.Message) -> None:
         if msg.is_error_frame:
@@ -291,7 +298,10 @@ class CanArm(ArmInterface):
                         i,
                     )
                 )
-        state = getattr(self.link.bus, "state", None) if self.link else None
+        try:
+            state = self.link.bus.state if self.link else None
+        except (NotImplementedError, AttributeError, can.CanError, OSError):
+            state = None  # the interface cannot tell
         if state is can.BusState.ERROR:
             self._latch(ArmCommunicationError("CAN controller is bus-off"))
 

@@ -124,6 +124,8 @@ class EmulatedPiperArm(EmulatedCanArm):
             self.send_feedback()
 
     def send_feedback(self) -> None:
+        """One round of feedback. The joint positions go last: a driver that has them
+        (its "feedback complete") has every other frame of the round too."""
         self._last_feedback = self.time
         q, v = self.joints.positions(), self.joints.velocities()
         if not self.status_silenced:
@@ -132,11 +134,11 @@ class EmulatedPiperArm(EmulatedCanArm):
                 arm_status = 0x09  # joint status error
             status = pp.PiperStatus(self.ctrl_mode, arm_status, pp.MOVE_MODE_J, 0, 0, 0, self.error_code)
             self.send(*pp.status_frame(status))
-        for cid, data in pp.joint_feedback_frames(q):
-            self.send(cid, data)
         for j in range(6):
             self.send(*pp.high_speed_frame(j + 1, v[j], 0.0, pp.rad_to_millidegrees(q[j])))
             self.send(*pp.low_speed_frame(j + 1, bool(self.enabled[j])))
+        for cid, data in pp.joint_feedback_frames(q):
+            self.send(cid, data)
 
     def states(self) -> list[str]:
         with self.lock:

@@ -21,6 +21,16 @@ EMULATORS = {
     "piper": "sim.can_emulator.piper_arm:EmulatedPiperArm",
 }
 _channel_numbers = itertools.count()
+#: With the real-time clock in ONE process, the emulated arm's threads and the driver's
+#: share the interpreter (and here two busy cores): a 20-50 ms hiccup of a thread is not a
+#: dead drive. The pair's defaults loosen the supervision deadlines to ~0.25 s (explicit
+#: driver_options win). Real hardware, or an emulator in its own process, keeps the
+#: driver's tight defaults (3 cycles, 80 ms heartbeat timeout, 50 ms RPDO deadline).
+REALTIME_IN_PROCESS_SUPERVISION = {
+    "stale_limit": 25,
+    "cia402": {"heartbeat_timeout": 0.25, "rpdo_deadline": 0.25},
+    "piper": {"status_timeout": 0.25},
+}
 
 
 def unique_virtual_channel(prefix: str = "vservo") -> str:
@@ -81,6 +91,11 @@ class EmulatedCanSetup:
         )
         self.emulator.start()
         options = dict(driver_options or {})
+        if clock == "realtime":  # see REALTIME_IN_PROCESS_SUPERVISION
+            options.setdefault("stale_limit", REALTIME_IN_PROCESS_SUPERVISION["stale_limit"])
+            loose = dict(REALTIME_IN_PROCESS_SUPERVISION[protocol])
+            loose.update(options.get("protocol_options", {}))
+            options["protocol_options"] = loose
         self.arm = CanArm(
             robot if robot is not None else driver_robot,
             protocol=protocol,

@@ -1,0 +1,149 @@
+"""`vservo reproduce`: the paper's experiment on the simulator (issue 8).
+
+The outcomes asserted are those the command prints (same scenarios, same settings, same
+code path: sim.reproduce.run_variant on the MuJoCo arm with the stepped clock, the analytic
+camera and the vision pipeline, and the controller's ServoController).
+"""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from hal.interface import ArmLimits
+from hal.robot import RobotModel, scene_path
+from sim.reproduce import (
+    AFMA6,
+    AFMA6_DISPLACEMENT_T,
+    AFMA6_DISPLACEMENT_UTHETA_DEG,
+    SCENARIOS,
+    UR5E,
+    VARIANTS,
+    ReproduceSettings,
+    format_table,
+    run_variant,
+)
+
+
+def _rotation_vector(R: np.ndarray) -> np.ndarray:
+    angle = np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return angle * w / (2.0 * np.sin(angle))
+
+
+def test_afma6_start_is_the_documented_displacement_from_the_goal():
+    """sMd (goal camera in the start camera frame) = (uθ, t) of AFMA6_DISPLACEMENT_*."""
+    robot = RobotModel.load("afma6")
+    R_s, p_s = robot.camera_pose(np.array(AFMA6.q_start))
+    R_d, p_d = robot.camera_pose(np.array(AFMA6.q_goal))
+    R = R_s.T @ R_d
+    t = R_s.T @ (p_d - p_s)
+    np.testing.assert_allclose(t, AFMA6_DISPLACEMENT_T, atol=1e-6)
+    np.testing.assert_allclose(np.degrees(_rotation_vector(R)), AFMA6_DISPLACEMENT_UTHETA_DEG, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_scenario_goal_and_start_are_within_limits_and_see_the_target(name):
+    scenario = SCENARIOS[name]
+    robot = RobotModel.load(scenario.robot)
+    model = mujoco.MjModel.from_xml_path(str(scene_path(scenario.robot)))
+    data = mujoco.MjData(model)
+    for q in (scenario.q_start, scenario.q_goal):
+        q = np.asarray(q)
+        assert np.all(q > robot.q_min) and np.all(q < robot.q_max)
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        cam = model.site("camera_optical").id
+        R, p = data.site_xmat[cam].reshape(3, 3), data.site_xpos[cam]
+        for k in range(4):
+            X = R.T @ (data.site_xpos[model.site(f"target_dot{k}").id] - p)
+            assert X[2] > 0.1
+            fy = 0.5 * 480 / np.tan(np.radians(model.cam_fovy[model.camera("eye_in_hand").id] / 2))
+            u, v = 320 + fy * X[0] / X[2], 240 + fy * X[1] / X[2]
+            assert 0 < u < 640 and 0 < v < 480
+
+
+def test_afma6_goal_is_the_scene_home_keyframe():
+    np.testing.assert_allclose(RobotModel.load("afma6").q_home, AFMA6.q_goal, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def gantry_runs():
+    return {v: run_variant(AFMA6, v) for v in VARIANTS}
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_gantry_reproduces_the_paper_outcomes(gantry_runs):
+    classical, stack, gradient, full = (gantry_runs[v] for v in VARIANTS)
+    # 1: classical servoing runs into a joint limit
+    assert classical.outcome == "joint_limit", classical.detail
+    # 2: the stack without avoidance reaches a limit during the third task
+    assert stack.outcome == "joint_limit" and stack.failed_task == "area", stack.detail
+    assert [e["task"] for e in stack.events if e["kind"] == "push"] == ["centre", "alpha", "area"]
+    # 3: + projected gradient: the third task is done, the limit is reached in the fourth
+    assert gradient.outcome == "joint_limit" and gradient.failed_task == "third_order", gradient.detail
+    assert not any(e["kind"] == "remove" for e in stack.events + gradient.events)
+    # 4: the full method removes a task, puts it back and converges, without touching a limit
+    assert full.outcome == "converged", full.detail
+    assert full.final_error < 1e-3
+    removed = [e["task"] for e in full.events if e["kind"] == "remove"]
+    reinserted = [e["task"] for e in full.events if e["kind"] == "reinsert"]
+    assert removed and sorted(removed) == sorted(reinserted)
+    robot = RobotModel.load("afma6")
+    stop = ArmLimits.from_robot(robot).position_margin + ReproduceSettings().limit_tolerance * (robot.q_max - robot.q_min)
+    margins = np.array([full.min_limit_margin[name] for name in robot.joint_names])
+    assert np.all(margins > stop), dict(zip(robot.joint_names, margins))
+    # removal events carry the criteria of every task in the stack at the decision
+    for e in full.events:
+        if e["kind"] == "remove":
+            assert set(e["criteria"]) >= {e["task"]} and e["predicted_cost"] > e["cost"]
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_gantry_velocity_sent_is_continuous_at_the_events(gantry_runs):
+    full = gantry_runs["full"]
+    robot = RobotModel.load("afma6")
+    period = ReproduceSettings().period
+    jump = full.continuity["qdot_jump_at_events"]
+    assert jump is not None
+    # the velocity sent changes by at most a_max · period over the cycle of an event
+    assert jump <= float(np.max(robot.a_max)) * period * (1 + 1e-6)
+    assert full.continuity["qdot_law_jump_at_events"] < 0.2
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_ur5e_full_method_converges_where_classical_does_not():
+    classical = run_variant(UR5E, "classical")
+    full = run_variant(UR5E, "full")
+    assert classical.outcome != "converged"
+    assert full.outcome == "converged" and full.final_error < 1e-3, full.detail
+    assert any(e["kind"] == "remove" for e in full.events)
+    assert any(e["kind"] == "reinsert" for e in full.events)
+    table = format_table([classical, full])
+    assert "ur5e" in table and "converged" in table
+
+
+@pytest.mark.sim
+def test_cli_json_report_and_figures(tmp_path, capsys):
+    from hal.cli import main
+
+    code = main(["reproduce", "--robot", "ur5e", "--variant", "classical", "--variant", "stack",
+                 "--json", "--run-dir", str(tmp_path)])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    runs = data["runs"]
+    assert [r["variant"] for r in runs] == ["classical", "stack"]
+    for r in runs:
+        assert {"robot", "variant", "outcome", "failed_task", "events", "final_error", "converge_time_s",
+                "min_limit_margin"} <= set(r)
+        assert r["outcome"] in ("converged", "joint_limit", "diverged", "timeout")
+        assert set(r["min_limit_margin"]) == set(RobotModel.load("ur5e").joint_names)
+    assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
+    for name in ("ur5e_joints.png", "ur5e_errors.png"):
+        assert (tmp_path / name).stat().st_size > 10_000
