@@ -11,11 +11,9 @@ MuJoCo and vice versa); third-party packages add theirs through the entry-point 
 
 from __future__ import annotations
 
-import importlib
-from importlib.metadata import entry_points
-
 from hal.exceptions import UnknownBackend
 from hal.interface import ArmInterface
+from hal.registry import Registry
 
 ENTRY_POINT_GROUP = "vservo.arm_backends"
 
@@ -25,36 +23,26 @@ BACKENDS: dict[str, str] = {
     "can": "hal.can.driver:CanArm",
 }
 
+_REGISTRY = Registry(BACKENDS, base=ArmInterface, group=ENTRY_POINT_GROUP, kind="backend", unknown=UnknownBackend)
+
 
 def register_backend(name: str, target: str | type[ArmInterface]) -> None:
-    """Register (or replace) backend ``name``: a class or a ``"module:Class"`` string."""
+    """Register (or replace) backend ``name``: a class or a ``"module:Class"`` string
+    (a class is stored as its ``"module:Class"`` path)."""
+    _REGISTRY.check(target)
     if not isinstance(target, str):
-        if not (isinstance(target, type) and issubclass(target, ArmInterface)):
-            raise TypeError(f"{target!r} is not an ArmInterface subclass")
         target = f"{target.__module__}:{target.__qualname__}"
     BACKENDS[name] = target
 
 
 def available_backends() -> dict[str, str]:
     """Built-in, run-time registered and entry-point backends (name -> "module:Class")."""
-    found = dict(BACKENDS)
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep.value)
-    return found
+    return _REGISTRY.available()
 
 
 def backend_class(name: str) -> type[ArmInterface]:
     """The class of backend ``name`` (imports its module). Raises UnknownBackend."""
-    known = available_backends()
-    if name not in known:
-        raise UnknownBackend(name, sorted(known))
-    module_name, _, attr = known[name].partition(":")
-    obj = importlib.import_module(module_name)
-    for part in attr.split("."):
-        obj = getattr(obj, part)
-    if not (isinstance(obj, type) and issubclass(obj, ArmInterface)):
-        raise TypeError(f"backend {name!r} -> {known[name]} is not an ArmInterface subclass")
-    return obj
+    return _REGISTRY.resolve(name)
 
 
 def make_arm(backend: str, /, **kwargs) -> ArmInterface:

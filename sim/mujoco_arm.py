@@ -33,6 +33,7 @@ import numpy as np
 
 from hal.exceptions import ArmError
 from hal.interface import ArmInterface, ArmLimits, LifecycleState
+from hal.watchdog import CommandWatchdog
 from sim.world import SimWorld
 
 log = logging.getLogger(__name__)
@@ -77,10 +78,9 @@ class MujocoArm(ArmInterface):
         self._dt = self.world.timestep
         self._target = np.zeros(self.n)
         self._setpoint = np.zeros(self.n)
-        self._last_write_time = -np.inf
-        self._watchdog_tripped = False
         self._zeros = np.zeros(self.n)
         self.counters.extra.update(watchdog=0, realtime_overruns=0)
+        self._watchdog = CommandWatchdog(self.command_timeout, self.counters.extra, logger=log, name="mujoco arm")
         if q_initial is not None:
             self.world.reset(q=np.asarray(q_initial, dtype=float))
         self._stop_event = threading.Event()
@@ -132,7 +132,7 @@ class MujocoArm(ArmInterface):
         limits that the guard cannot act (conservatively: 2x the distance it covers)."""
         horizon = steps * self._dt
         active = self._state is LifecycleState.ACTIVE
-        if active and self.world.time + horizon - self._last_write_time > self.command_timeout:
+        if active and not self._watchdog.fresh(self.world.time + horizon):
             return False
         target = self._target if active else self._zeros
         sp = self._setpoint
@@ -168,15 +168,7 @@ class MujocoArm(ArmInterface):
         w = self.world
         t = w.time
         if self._state is LifecycleState.ACTIVE:
-            if t - self._last_write_time <= self.command_timeout:
-                target = self._target
-                self._watchdog_tripped = False
-            else:
-                target = np.zeros(self.n)
-                if not self._watchdog_tripped and np.any(self._target != 0.0):
-                    self.counters.extra["watchdog"] += 1
-                    log.info("mujoco arm: no command for %.3f s, braking (watchdog)", self.command_timeout)
-                self._watchdog_tripped = True
+            target = self._watchdog.command(t, self._target)
         else:
             target = np.zeros(self.n)
         dv = self.limits.a_max * self._dt
@@ -216,7 +208,7 @@ class MujocoArm(ArmInterface):
             self.world.reset(keyframe, q=q)
             self._setpoint = np.zeros(self.n)
             self._target = np.zeros(self.n)
-            self._last_write_time = -np.inf
+            self._watchdog.forget()
             self._t0_monotonic = time.monotonic()
             self._t0_sim = self.world.time
 
@@ -229,11 +221,11 @@ class MujocoArm(ArmInterface):
 
     def _enable(self) -> None:
         self._target = np.zeros(self.n)
-        self._last_write_time = self.world.time
+        self._watchdog.feed(self.world.time)
 
     def _send_velocity(self, qdot: np.ndarray) -> None:
         self._target = np.array(qdot, dtype=float)
-        self._last_write_time = self.world.time
+        self._watchdog.feed(self.world.time)
 
     def _brake(self) -> None:
         self._target = np.zeros(self.n)

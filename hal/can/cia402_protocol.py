@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 import numpy as np
@@ -29,6 +29,32 @@ from hal.can import cia402 as co
 from hal.can.protocol import BringUpError, CanLink, CanProtocol, CycleCommand, Intent, ProtocolFault
 
 log = logging.getLogger(__name__)
+
+
+def _write_pdo_mapping(
+    write: Callable[[int, int, str, int], None],
+    comm_index: int,
+    map_index: int,
+    cob_id: int,
+    entries: Sequence[tuple[int, int, int]],
+    *,
+    transmission_type: int,
+    timer: float | None = None,
+) -> None:
+    """Configure one PDO by SDO ``write(index, sub, struct format, value)`` with the CiA 301
+    mapping procedure: disable (COB-ID bit 31), clear the mapping, map ``entries``
+    ((object index, sub-index, bits) each), set their count, the transmission type, the
+    optional ``timer`` [s] (sub 5: RPDO deadline / TPDO event timer, whole ms, at least 1),
+    then enable with ``cob_id``."""
+    write(comm_index, 1, "<L", 0x80000000 | cob_id)
+    write(map_index, 0, "<B", 0)
+    for sub, (index, subindex, bits) in enumerate(entries, start=1):
+        write(map_index, sub, "<L", co.pdo_mapping_entry(index, subindex, bits))
+    write(map_index, 0, "<B", len(entries))
+    write(comm_index, 2, "<B", transmission_type)
+    if timer is not None:
+        write(comm_index, 5, "<H", max(1, round(timer * 1000)))
+    write(comm_index, 1, "<L", cob_id)
 
 
 class Cia402Protocol(CanProtocol):
@@ -128,59 +154,44 @@ class Cia402Protocol(CanProtocol):
         write(co.OD_MAX_MOTOR_SPEED, 0, "<L", int(round(limits.v_max[axis] * c)))
         write(co.OD_MODES_OF_OPERATION, 0, "<b", co.MODE_CSV)
         node_id = node.id
-        # RPDO1: disable, map, set type + deadline, enable (CiA 301 mapping procedure)
-        write(co.OD_RPDO1_COMM, 1, "<L", 0x80000000 | (co.RPDO1_BASE + node_id))
-        write(co.OD_RPDO1_MAP, 0, "<B", 0)
-        write(co.OD_RPDO1_MAP, 1, "<L", co.pdo_mapping_entry(co.OD_CONTROLWORD, 0, 16))
-        write(co.OD_RPDO1_MAP, 2, "<L", co.pdo_mapping_entry(co.OD_TARGET_VELOCITY, 0, 32))
-        write(co.OD_RPDO1_MAP, 0, "<B", 2)
-        write(co.OD_RPDO1_COMM, 2, "<B", 1)
-        write(co.OD_RPDO1_COMM, 5, "<H", max(1, round(self.rpdo_deadline * 1000)))
-        write(co.OD_RPDO1_COMM, 1, "<L", co.RPDO1_BASE + node_id)
-        # TPDO1: position + velocity actual, every SYNC
-        write(co.OD_TPDO1_COMM, 1, "<L", 0x80000000 | (co.TPDO1_BASE + node_id))
-        write(co.OD_TPDO1_MAP, 0, "<B", 0)
-        write(co.OD_TPDO1_MAP, 1, "<L", co.pdo_mapping_entry(co.OD_POSITION_ACTUAL, 0, 32))
-        write(co.OD_TPDO1_MAP, 2, "<L", co.pdo_mapping_entry(co.OD_VELOCITY_ACTUAL, 0, 32))
-        write(co.OD_TPDO1_MAP, 0, "<B", 2)
-        write(co.OD_TPDO1_COMM, 2, "<B", 1)
-        write(co.OD_TPDO1_COMM, 1, "<L", co.TPDO1_BASE + node_id)
-        # TPDO2: statusword + mode display, on change (type 255) + event timer
-        write(co.OD_TPDO2_COMM, 1, "<L", 0x80000000 | (co.TPDO2_BASE + node_id))
-        write(co.OD_TPDO2_MAP, 0, "<B", 0)
-        write(co.OD_TPDO2_MAP, 1, "<L", co.pdo_mapping_entry(co.OD_STATUSWORD, 0, 16))
-        write(co.OD_TPDO2_MAP, 2, "<L", co.pdo_mapping_entry(co.OD_MODES_DISPLAY, 0, 8))
-        write(co.OD_TPDO2_MAP, 0, "<B", 2)
-        write(co.OD_TPDO2_COMM, 2, "<B", 255)
-        write(co.OD_TPDO2_COMM, 5, "<H", max(1, round(self.statusword_event_timer * 1000)))
-        write(co.OD_TPDO2_COMM, 1, "<L", co.TPDO2_BASE + node_id)
+        # (communication, mapping, COB-ID base, mapped objects, transmission type, timer [s])
+        pdos = (
+            # RPDO1: controlword + target velocity, every SYNC, with the RPDO deadline
+            (co.OD_RPDO1_COMM, co.OD_RPDO1_MAP, co.RPDO1_BASE,
+             [(co.OD_CONTROLWORD, 0, 16), (co.OD_TARGET_VELOCITY, 0, 32)], 1, self.rpdo_deadline),
+            # TPDO1: position + velocity actual, every SYNC
+            (co.OD_TPDO1_COMM, co.OD_TPDO1_MAP, co.TPDO1_BASE,
+             [(co.OD_POSITION_ACTUAL, 0, 32), (co.OD_VELOCITY_ACTUAL, 0, 32)], 1, None),
+            # TPDO2: statusword + mode display, on change (type 255) + event timer
+            (co.OD_TPDO2_COMM, co.OD_TPDO2_MAP, co.TPDO2_BASE,
+             [(co.OD_STATUSWORD, 0, 16), (co.OD_MODES_DISPLAY, 0, 8)], 255, self.statusword_event_timer),
+        )
+        for comm_index, map_index, cob_base, entries, transmission_type, timer in pdos:
+            _write_pdo_mapping(
+                write, comm_index, map_index, cob_base + node_id, entries, transmission_type=transmission_type, timer=timer
+            )
 
     def _wait_first_feedback(self, link: CanLink, period: float, clock) -> None:
-        """SYNC until each drive sent TPDO1, TPDO2 and a heartbeat."""
-        import time
-
-        deadline = time.monotonic() + self.bringup_timeout
+        """SYNC (and the master's heartbeat) until each drive sent TPDO1, TPDO2 and a heartbeat."""
         got_status = np.zeros(self.n, dtype=bool)
-        while time.monotonic() < deadline:
-            self.cache.begin_cycle()
-            now = clock.now() if clock else time.monotonic()
-            link.send(*co.heartbeat_frame(self.master_node_id, 0x05))
-            link.send(*co.sync_frame())
-            if clock:
-                clock.tick(period)
-            t_end = time.monotonic() + max(period, 0.01)
-            while time.monotonic() < t_end:
-                try:
-                    msg = link.frames.get(timeout=max(1e-4, t_end - time.monotonic()))
-                except Exception:
-                    break
-                self.decode(msg, clock.now() if clock else time.monotonic())
-                if msg.arbitration_id & 0x780 == co.TPDO2_BASE and msg.arbitration_id & 0x7F in self._axis_of_node:
-                    got_status[self._axis_of_node[msg.arbitration_id & 0x7F]] = True
-            del now
-            if self.cache.received.all() and got_status.all() and np.isfinite(self.cache.alive).all():
-                self.cache.take_faults()  # EMCY reset / boot messages of the bring-up
-                return
+
+        def note_status(msg: can.Message) -> None:
+            if msg.arbitration_id & 0x780 == co.TPDO2_BASE and msg.arbitration_id & 0x7F in self._axis_of_node:
+                got_status[self._axis_of_node[msg.arbitration_id & 0x7F]] = True
+
+        def ready() -> bool:
+            return bool(self.cache.received.all() and got_status.all() and np.isfinite(self.cache.alive).all())
+
+        if self.await_first_feedback(
+            link,
+            period,
+            clock,
+            frames=lambda: [co.heartbeat_frame(self.master_node_id, 0x05), co.sync_frame()],
+            ready=ready,
+            timeout=self.bringup_timeout,
+            on_frame=note_status,
+        ):
+            return
         missing = [self.node_ids[i] for i in range(self.n) if not (self.cache.received[i] and got_status[i])]
         missing += [self.node_ids[i] for i in range(self.n) if not np.isfinite(self.cache.alive[i])]
         raise BringUpError("first feedback", f"no TPDO / heartbeat within {self.bringup_timeout} s", sorted(set(missing))[0])

@@ -48,6 +48,7 @@ from hal.can.clock import MonotonicClock, SteppedClock
 from hal.can.protocol import CanLink, CanProtocol, CycleCommand, Intent, make_protocol
 from hal.exceptions import ArmCommunicationError, ArmError, ArmFault
 from hal.interface import ArmInterface, ArmLimits, LifecycleState
+from hal.watchdog import CommandWatchdog
 
 log = logging.getLogger(__name__)
 
@@ -136,8 +137,6 @@ class CanArm(ArmInterface):
         self._intent = Intent.HOLD
         self._target = np.zeros(self.n)
         self._setpoint = np.zeros(self.n)
-        self._last_write_time = -np.inf
-        self._watchdog_tripped = False
         self._positions = np.zeros(self.n)
         self._velocities = np.zeros(self.n)
         self._stamp = 0.0
@@ -151,6 +150,10 @@ class CanArm(ArmInterface):
         self.cycle_starts: collections.deque[float] = collections.deque(maxlen=20000)  # monotonic [s]
         self.counters.extra.update(
             cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, bad_frames=0, error_frames=0, send_errors=0
+        )
+        # the driver's clock advances in float periods: a command exactly command_timeout old is fresh
+        self._watchdog = CommandWatchdog(
+            self.command_timeout, self.counters.extra, logger=log, name="can arm", tolerance=1e-9
         )
 
     # ------------------------------------------------------------------ time
@@ -210,15 +213,7 @@ class CanArm(ArmInterface):
         with self._data:
             intent = self._intent
             if intent is Intent.RUN:
-                if now - self._last_write_time <= self.command_timeout + 1e-9:
-                    target = self._target
-                    self._watchdog_tripped = False
-                else:
-                    target = np.zeros(self.n)
-                    if not self._watchdog_tripped and np.any(self._target != 0.0):
-                        self.counters.extra["watchdog"] += 1
-                        log.info("can arm: no command for %.3f s, braking (watchdog)", self.command_timeout)
-                    self._watchdog_tripped = True
+                target = self._watchdog.command(now, self._target)
                 if not self.protocol.enabled():
                     self._setpoint = np.zeros(self.n)  # drives not following yet: start from rest
                 dv = self.limits.a_max * self.period
@@ -386,7 +381,7 @@ class CanArm(ArmInterface):
             self._intent = Intent.RUN
             self._target = np.zeros(self.n)
             self._setpoint = np.zeros(self.n)
-            self._last_write_time = self._clock.now()
+            self._watchdog.feed(self._clock.now())
         self._wait_for(self.protocol.enabled, "drives did not reach operation enabled")
 
     def _wait_for(self, condition, what: str, min_cycles: int = 0) -> None:
@@ -428,7 +423,7 @@ class CanArm(ArmInterface):
             else:
                 fault = None
             self._target = np.array(qdot, dtype=float)
-            self._last_write_time = self._clock.now()
+            self._watchdog.feed(self._clock.now())
         if fault is not None:
             raise fault
 

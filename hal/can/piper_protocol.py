@@ -13,8 +13,6 @@ Quick stop = 0x150 emergency stop; reset = 0x150 resume.
 
 from __future__ import annotations
 
-import time
-
 import can
 import numpy as np
 
@@ -62,22 +60,15 @@ class PiperProtocol(CanProtocol):
         if self.set_limits:
             for j in range(6):
                 link.send(*pp.motor_limit_frame(j + 1, limits.q_min[j], limits.q_max[j], limits.v_max[j], self.speed_unit))
-        deadline = time.monotonic() + self.bringup_timeout
-        while time.monotonic() < deadline:
-            self.cache.begin_cycle()
-            link.send(*pp.motion_ctrl_2_frame(self.speed_percent))
-            if clock:
-                clock.tick(period)
-            t_end = time.monotonic() + max(period, 0.01)
-            while time.monotonic() < t_end:
-                try:
-                    msg = link.frames.get(timeout=max(1e-4, t_end - time.monotonic()))
-                except Exception:
-                    break
-                self.decode(msg, clock.now() if clock else time.monotonic())
-            if self.cache.received.all() and self.status is not None:
-                self.cache.take_faults()
-                return
+        if self.await_first_feedback(
+            link,
+            period,
+            clock,
+            frames=lambda: [pp.motion_ctrl_2_frame(self.speed_percent)],
+            ready=lambda: bool(self.cache.received.all()) and self.status is not None,
+            timeout=self.bringup_timeout,
+        ):
+            return
         raise BringUpError("first feedback", f"no PiPER joint feedback / status within {self.bringup_timeout} s")
 
     def encode(self, command: CycleCommand, now: float) -> list[tuple[int, bytes]]:

@@ -17,17 +17,18 @@ from __future__ import annotations
 
 import abc
 import enum
-import importlib
 import queue
 import threading
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from typing import ClassVar
 
 import can
 import numpy as np
 
 from hal.exceptions import ArmError
+from hal.registry import Registry
 
 ENTRY_POINT_GROUP = "vservo.can_protocols"
 
@@ -236,6 +237,46 @@ class CanProtocol(abc.ABC):
         """After a fault reset: no drive reports a fault any more."""
         return not any(state.startswith("fault") for state in self.cache.states)
 
+    def await_first_feedback(
+        self,
+        link: CanLink,
+        period: float,
+        clock,
+        *,
+        frames: Callable[[], Iterable[tuple[int, bytes]]],
+        ready: Callable[[], bool],
+        timeout: float,
+        on_frame: Callable[[can.Message], None] | None = None,
+    ) -> bool:
+        """The end of a bring-up (:meth:`configure`): exchange until the arm's feedback flows.
+
+        Until ``ready()`` or ``timeout`` [s] (wall clock): begin a feedback cycle, send the
+        ``frames()`` of one round, tick the stepped ``clock`` (None: wall time) by ``period``
+        [s], then decode every frame received within ``max(period, 10 ms)``, calling
+        ``on_frame(msg)`` after each.  When ready, the faults decoded meanwhile (boot-up /
+        EMCY-reset messages of the bring-up) are dropped and True returned; False on timeout.
+        """
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.cache.begin_cycle()
+            for arbitration_id, data in frames():
+                link.send(arbitration_id, data)
+            if clock:
+                clock.tick(period)
+            t_end = time.monotonic() + max(period, 0.01)
+            while time.monotonic() < t_end:
+                try:
+                    msg = link.frames.get(timeout=max(1e-4, t_end - time.monotonic()))
+                except queue.Empty:
+                    break
+                self.decode(msg, clock.now() if clock else time.monotonic())
+                if on_frame is not None:
+                    on_frame(msg)
+            if ready():
+                self.cache.take_faults()
+                return True
+        return False
+
     def shutdown(self, link: CanLink) -> None:
         """Best-effort: leave the arm disabled and quiet on the bus (never raises)."""
 
@@ -251,34 +292,22 @@ PROTOCOLS: dict[str, str | type] = {
 }
 
 
+_REGISTRY = Registry(PROTOCOLS, base=CanProtocol, group=ENTRY_POINT_GROUP, kind="CAN protocol", unknown=UnknownProtocol)
+
+
 def register_protocol(name: str, target) -> None:
     """Register (or replace) protocol ``name``: a CanProtocol subclass or "module:Class"."""
-    if not isinstance(target, str) and not (isinstance(target, type) and issubclass(target, CanProtocol)):
-        raise TypeError(f"{target!r} is not a CanProtocol subclass")
-    PROTOCOLS[name] = target
+    _REGISTRY.register(name, target)
 
 
 def available_protocols() -> dict[str, str | type]:
     """Built-in, run-time registered and entry-point protocols."""
-    found = dict(PROTOCOLS)
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep.value)
-    return found
+    return _REGISTRY.available()
 
 
 def protocol_class(name: str) -> type[CanProtocol]:
-    known = available_protocols()
-    if name not in known:
-        raise UnknownProtocol(name, sorted(known))
-    if isinstance(known[name], type):
-        return known[name]
-    module_name, _, attr = known[name].partition(":")
-    obj = importlib.import_module(module_name)
-    for part in attr.split("."):
-        obj = getattr(obj, part)
-    if not (isinstance(obj, type) and issubclass(obj, CanProtocol)):
-        raise TypeError(f"CAN protocol {name!r} -> {known[name]} is not a CanProtocol subclass")
-    return obj
+    """The class of protocol ``name`` (imports its module). Raises UnknownProtocol."""
+    return _REGISTRY.resolve(name)
 
 
 def make_protocol(name: str, **options) -> CanProtocol:
