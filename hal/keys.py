@@ -23,7 +23,6 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-PROGRAMS = ("hal", "camera", "vision", "controller")
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 

@@ -339,8 +339,9 @@ class NodeRuntime:
                     wake.clear()
                     earliest = last + min_gap * period
                     now = pc()
-                    if now < earliest:
-                        time.sleep(min(earliest, next_t) - now)
+                    pause = min(earliest, next_t) - now
+                    if pause > 0:
+                        time.sleep(pause)
             elif next_t > now:
                 time.sleep(next_t - now)
             now = pc()

@@ -238,6 +238,7 @@ class RunResult:
     duration_s: float
     wall_time_s: float
     continuity: dict[str, float | None]
+    depth_fallbacks: int
     joint_names: tuple[str, ...]
     q_min: np.ndarray
     q_max: np.ndarray
@@ -261,6 +262,7 @@ class RunResult:
             "simulated_s": self.duration_s,
             "wall_time_s": self.wall_time_s,
             "velocity_continuity": self.continuity,
+            "depth_prior_fallback_frames": self.depth_fallbacks,
         }
 
 
@@ -354,6 +356,7 @@ def run_variant(
     # the arm's guard stops a joint position_margin inside its range: that is "at the limit"
     stop_distance = np.asarray(sim.arm.limits.position_margin) + settings.limit_tolerance * width
     last_error = np.full(6, np.nan)
+    depth_fallbacks = 0  # frames whose depths are the prior, not PnP's (vision.pose failed)
     try:
         sim.arm.configure()
         sim.arm.activate()
@@ -378,6 +381,8 @@ def run_variant(
             error = np.asarray(features.error, dtype=float) if features.valid else np.full(6, np.nan)
             if features.valid:
                 last_error = error
+                if features.depth_source != "pnp":
+                    depth_fallbacks += 1
             c1, c2, score = _criteria_rows(out)
             record.t.append(t)
             record.q.append(q.copy())
@@ -437,6 +442,7 @@ def run_variant(
         duration_s=float(record.t[-1]) if record.t else 0.0,
         wall_time_s=time.perf_counter() - wall0,
         continuity=continuity,
+        depth_fallbacks=depth_fallbacks,
         joint_names=tuple(names),
         q_min=robot.q_min.copy(),
         q_max=robot.q_max.copy(),

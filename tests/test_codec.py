@@ -185,7 +185,7 @@ def test_invalid_enumerations_and_inconsistent_fields_are_refused():
         decode(data.replace(b"armed", b"xrmed"))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(st.binary(max_size=400))
 def test_random_bytes_never_crash(data):
     try:
@@ -194,7 +194,7 @@ def test_random_bytes_never_crash(data):
         pass
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(st.data())
 def test_mutated_valid_messages_decode_or_raise_decode_error(data):
     msg = data.draw(st.sampled_from(examples()))

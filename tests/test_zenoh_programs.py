@@ -449,7 +449,8 @@ def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
         [sys.executable, "-m", "hal.cli", "demo", "--tls", "--camera", "analytic", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
         capture_output=True, text=True, timeout=200,
     )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted((tmp_path / "run").glob("*.log")))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + logs
     summary = json.loads(proc.stdout)
     assert summary["converged"] and all(code == 0 for code in summary["exit_codes"].values())
     assert (tmp_path / "run" / "certs" / "controller.pem").exists()
