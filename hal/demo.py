@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -156,7 +157,7 @@ def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary:
         t_e = next((t for t, st in sts if st.event_count > e["index"]), None)
         if t_e is not None:
             timed.append({**e, "time_s": t_e})
-    result = RunResult(
+    known = dict(
         robot="ur5e demo", variant="full (hal, vision, controller over Zenoh)",
         outcome="converged" if summary["converged"] else "timeout", failed_task=None, events=timed,
         final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if summary["converged"] else None,
@@ -164,6 +165,12 @@ def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary:
         detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"], continuity={},
         joint_names=tuple(robot.joint_names), q_min=robot.q_min, q_max=robot.q_max, rho=0.1, record=record,
     )  # fmt: skip
+    # fields the reproduction adds later and the figures do not draw: neutral values
+    neutral = {"dict": {}, "list": [], "int": 0, "float": float("nan"), "str": ""}
+    for f in dataclasses.fields(RunResult):
+        if f.name not in known and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            known[f.name] = neutral.get(str(f.type).split("[")[0].split(" ")[0], None)
+    result = RunResult(**{k: v for k, v in known.items() if k in {f.name for f in dataclasses.fields(RunResult)}})
     return [joints_figure([result], run_dir / "demo_joints.png"), errors_figure([result], run_dir / "demo_errors.png")]
 
 
@@ -288,8 +295,12 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None and not args.no_figures:
         from hal.robot import RobotModel
 
-        figures = draw_figures(recorder, RobotModel.load("ur5e"), desired.s_star, summary["events"], summary, run_dir)
-        summary["figures"] = [str(f) for f in figures]
+        try:
+            figures = draw_figures(recorder, RobotModel.load("ur5e"), desired.s_star, summary["events"], summary, run_dir)
+            summary["figures"] = [str(f) for f in figures]
+        except Exception as exc:  # a figure must never turn a converged run into a failure
+            summary["figures"] = []
+            summary["figures_error"] = f"{type(exc).__name__}: {exc}"
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary, indent=2))

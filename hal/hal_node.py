@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
     limits = arm.limits
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
     gate = HalLogic(limits.v_max, decel, args.command_timeout)
-    events: deque = deque()  # (kind, payload) from Zenoh callbacks, applied by the loop
+    events: deque = deque()  # controller liveliness changes (bool) from a Zenoh callback, applied by the loop
     try:
         arm.configure()
         arm.activate()
@@ -217,10 +217,8 @@ def run(args: argparse.Namespace) -> int:
             commands = node.inbox(keys.command, JointVelocityCommand, queue_len=16)
             requests = node.inbox(keys.arm_request, ArmRequest, queue_len=16)
             node.watch_liveliness("controller", lambda alive: events.append(alive))
-            camera = None
             if camera_mode in ("rendered", "analytic"):
-                camera = SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding)
-                camera.start()
+                SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding).start()
             node.state = "running"
             seq = 0
             last_status = -1.0

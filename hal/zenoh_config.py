@@ -111,17 +111,3 @@ def config_from_args(args: argparse.Namespace, program: str) -> zenoh.Config:
             conf.insert_json5(key, json.dumps(value))
         return conf
     return make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)
-
-
-def loopback_args(robot: str = "arm", *, listen: Sequence[str] = (), connect: Sequence[str] = (), tls: Path | None = None, identity: str | None = None) -> list[str]:
-    """Command-line options (a list for subprocess) for a program on loopback."""
-    out = ["--robot", robot]
-    for e in listen:
-        out += ["--listen", e]
-    for e in connect:
-        out += ["--connect", e]
-    if tls is not None:
-        out += ["--tls", str(tls)]
-    if identity is not None:
-        out += ["--identity", identity]
-    return out

@@ -500,9 +500,11 @@ def run_all(
 
 
 # ---------------------------------------------------------------------------- reporting
-def _event_sequence(events: Sequence[dict]) -> str:
+def _event_sequence(events: Sequence[dict], limit: int = 7) -> str:
     short = {"push": "+", "remove": "-", "reinsert": "^"}
-    return " ".join(f"{short[e['kind']]}{e['task']}@{e['time_s']:.1f}" for e in events if e["time_s"] > 0.0)
+    later = [e for e in events if e["time_s"] > 0.0]
+    text = " ".join(f"{short[e['kind']]}{e['task']}@{e['time_s']:.1f}" for e in later[:limit])
+    return text + (f" ... (+{len(later) - limit} more)" if len(later) > limit else "")
 
 
 def format_table(results: Sequence[RunResult]) -> str:
