@@ -119,11 +119,10 @@ UR5E = Scenario(
     duration=90.0,
     description=(
         "UR5e with the cell-restricted joint ranges of sim/models/ur5e.xml. Goal: target centred "
-        "at 0.45 m, tilted 20 deg about its long side. Start: the camera far to the side with the "
-        "target seen obliquely and turned by about 140 deg in the image, wrist 3 near its lower "
-        "limit; chosen (among random starts that see the target) so that classical servoing "
-        "drives wrist 1 into its limit while the incomplete stacks fail in the fourth task on "
-        "wrist 3, like on the gantry."
+        "at 0.45 m, tilted 20 deg about its long side. Start: the target seen obliquely in the upper "
+        "right of the image, turned by about 85 deg, the shoulder lift 3 % of its range from its "
+        "lower limit (inside its avoidance zone); chosen among random starts that see the target "
+        "so that the full method has to remove and re-insert a task and classical servoing fails."
     ),
 )
 
