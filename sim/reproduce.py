@@ -105,8 +105,8 @@ AFMA6 = Scenario(
         "of its last two components is the only reading of the published numbers (64 sign "
         "patterns x 12 conventions) that keeps the target in view at both ends (11.5 deg off "
         "axis at the start for a goal depth of 0.55 m). The goal joints were then chosen, among "
-        "goals from which this start is reachable within the limits, so that the runs show the "
-        "paper's phenomena; the start lies near the upper limits of q1 and q3 (the avoidance zone "
+        "goals from which this start is reachable within the limits, so that the first three runs "
+        "show the paper's outcomes; the start lies near the upper limits of q1 and q3 (the avoidance zone "
         "of q3 is active from the first task, as in the paper's Fig. 7)."
     ),
 )

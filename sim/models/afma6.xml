@@ -103,7 +103,7 @@
                         rgba="0.1 0.1 0.12 1"/>
                   <geom name="camera_lens" type="cylinder" pos="0 0 -0.005" size="0.015 0.005"
                         rgba="0.05 0.05 0.05 1"/>
-                  <site name="camera_optical" pos="0 0 0" size="0.006" rgba="1 0 0 1"/>
+                  <site name="camera_optical" pos="0 0 0" size="0.006" rgba="1 0 0 1" group="5"/>
                   <camera name="eye_in_hand" mode="fixed" pos="0 0 0" quat="0 1 0 0" fovy="60"/>
                 </body>
               </body>

@@ -30,19 +30,19 @@
   </asset>
 
   <worldbody>
-    <light name="top" pos="0 0 3" dir="0 0 -1" directional="true" diffuse="0.6 0.6 0.6" specular="0 0 0"/>
+    <light name="top" pos="0 0 3" dir="0 0 -1" directional="true" diffuse="0.6 0.6 0.6" specular="0 0 0" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.05" material="floor_mat" contype="0" conaffinity="0"/>
     <body name="target" pos="0.010589 -0.454454 0.958591" quat="0.1472319 0.1311076 0.9800792 -0.0240506">
-      <site name="target" pos="0 0 0" size="0.005"/>
+      <site name="target" pos="0 0 0" size="0.005" group="5"/>
       <geom name="target_plate" type="box" size="0.2 0.15 0.005" pos="0 0 0.005" material="plate_mat" contype="0" conaffinity="0"/>
       <geom name="target_dot0" type="cylinder" size="0.012 0.0001" pos="-0.10 -0.07 -0.0001" material="dot_mat" contype="0" conaffinity="0"/>
       <geom name="target_dot1" type="cylinder" size="0.012 0.0001" pos="0.10 -0.07 -0.0001" material="dot_mat" contype="0" conaffinity="0"/>
       <geom name="target_dot2" type="cylinder" size="0.012 0.0001" pos="0.10 0.07 -0.0001" material="dot_mat" contype="0" conaffinity="0"/>
       <geom name="target_dot3" type="cylinder" size="0.012 0.0001" pos="-0.10 0.07 -0.0001" material="dot_mat" contype="0" conaffinity="0"/>
-      <site name="target_dot0" pos="-0.10 -0.07 0" size="0.002"/>
-      <site name="target_dot1" pos="0.10 -0.07 0" size="0.002"/>
-      <site name="target_dot2" pos="0.10 0.07 0" size="0.002"/>
-      <site name="target_dot3" pos="-0.10 0.07 0" size="0.002"/>
+      <site name="target_dot0" pos="-0.10 -0.07 0" size="0.002" group="5"/>
+      <site name="target_dot1" pos="0.10 -0.07 0" size="0.002" group="5"/>
+      <site name="target_dot2" pos="0.10 0.07 0" size="0.002" group="5"/>
+      <site name="target_dot3" pos="-0.10 0.07 0" size="0.002" group="5"/>
     </body>
   </worldbody>
 
