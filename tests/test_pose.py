@@ -56,3 +56,34 @@ def test_mirrored_or_crossed_labels_are_rejected():
         pnp_depths(xy[[0, 2, 1, 3]], TARGET)  # crossed quadrilateral
     with pytest.raises(PoseEstimationError):
         estimate_pose(xy[:3], TARGET)
+
+
+def test_a_non_finite_ippe_solution_falls_back_to_sqpnp(monkeypatch):
+    """OpenCV's IPPE returns ok with NaN for some clean views: the pose must still be found."""
+    import cv2
+
+    real_solve = cv2.solvePnP
+    calls = []
+
+    def solve(obj, img, K, dist, flags):
+        calls.append(flags)
+        if flags == cv2.SOLVEPNP_IPPE:
+            return True, np.full((3, 1), np.nan), np.full((3, 1), np.nan)
+        return real_solve(obj, img, K, dist, flags=flags)
+
+    monkeypatch.setattr(cv2, "solvePnP", solve)
+    R, t = POSES[1]
+    xy, z = normalised(R, t)
+    depths, est = pnp_depths(xy, TARGET)
+    assert calls == [cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP]
+    np.testing.assert_allclose(est.R, R, atol=1e-6)
+    np.testing.assert_allclose(depths, z, rtol=1e-6)
+
+
+def test_no_finite_solution_from_any_solver_is_a_clear_error(monkeypatch):
+    import cv2
+
+    monkeypatch.setattr(cv2, "solvePnP", lambda *a, **k: (True, np.full((3, 1), np.nan), np.zeros((3, 1))))
+    xy, _ = normalised(*POSES[0])
+    with pytest.raises(PoseEstimationError, match="IPPE: no finite solution; SQPnP: no finite solution"):
+        estimate_pose(xy, TARGET)

@@ -53,12 +53,22 @@ def estimate_pose(xy, target: TargetModel) -> TargetPose:
     object_points = target.points
     if image_points.shape[0] != len(object_points):
         raise PoseEstimationError(f"{image_points.shape[0]} image points for {len(object_points)} target points")
-    try:
-        ok, rvec, tvec = cv2.solvePnP(object_points, image_points, _EYE3, None, flags=cv2.SOLVEPNP_IPPE)
-    except cv2.error as exc:
-        raise PoseEstimationError(f"cv2.solvePnP: {exc}") from exc
-    if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
-        raise PoseEstimationError("cv2.solvePnP found no solution (points crossed or degenerate?)")
+    # IPPE is exact for coplanar points, but OpenCV's implementation returns ok with NaN for
+    # some clean views; SQPnP (a global solver) then solves the same input.
+    failures = []
+    for flag, name in ((cv2.SOLVEPNP_IPPE, "IPPE"), (cv2.SOLVEPNP_SQPNP, "SQPnP")):
+        try:
+            ok, rvec, tvec = cv2.solvePnP(object_points, image_points, _EYE3, None, flags=flag)
+        except cv2.error as exc:
+            failures.append(f"{name}: {exc}")
+            continue
+        if ok and np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec)):
+            break
+        failures.append(f"{name}: no finite solution")
+    else:
+        raise PoseEstimationError(
+            "cv2.solvePnP found no solution (points crossed or degenerate?): " + "; ".join(failures)
+        )
     R, _ = cv2.Rodrigues(rvec)
     t = tvec.reshape(3).astype(float)
     cam = object_points @ R.T + t
