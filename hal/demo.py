@@ -289,6 +289,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         codes = {p.name: p.stop() for p in reversed(programs)}  # controller first: the HAL sees it go
         summary["exit_codes"] = codes
+        unclean = {name: code for name, code in codes.items() if code != 0}
+        summary["clean_stop"] = not unclean
+        if unclean and not summary.get("failure"):
+            summary["failure"] = f"program(s) did not stop cleanly: {unclean}"
     summary["duration_s"] = round(time.monotonic() - t_start, 2)
     summary["camera"] = camera_mode
     summary["mcap_messages"] = recorder.writer.count if recorder else 0
@@ -305,12 +309,15 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        verdict = "CONVERGED" if summary["converged"] else f"FAILED ({summary.get('failure', '')})"
+        verdict = "CONVERGED" if summary["converged"] else "FAILED"
+        if summary.get("failure"):
+            verdict += f" ({summary['failure']})"
         print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), {summary['duration_s']} s")
         for e in summary["events"]:
             print(f"  t={e['t']:6.2f} s  {e['kind']:<8} {e['task']:<12} {e['reason']}")
         print(f"run directory: {summary['run_dir']} (messages.mcap, summary.json, demo_joints.png, demo_errors.png, logs)")
-        if not summary["converged"]:
+        if not (summary["converged"] and summary["clean_stop"]):
             for p in programs:
                 print(f"--- {p.name}.log (tail)\n{p.log_tail(8)}")
-    return 0 if summary["converged"] else 1
+    # 0 only on convergence with every program stopped cleanly (a crash on exit is a bug).
+    return 0 if summary["converged"] and summary["clean_stop"] else 1

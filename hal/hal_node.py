@@ -84,6 +84,15 @@ class SimCameraPublisher:
     def start(self) -> None:
         self._thread.start()
 
+    def join(self, timeout: float = 2.0) -> None:
+        """Wait for the thread to release its renderer (after ``node.stop`` is set).
+
+        The GL context and the MuJoCo world must outlive the last frame: tearing them
+        down under a thread that is still rendering crashes the process.
+        """
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
     def _loop(self) -> None:
         from sim.camera import SimCamera
 
@@ -210,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
     gate = HalLogic(limits.v_max, decel, args.command_timeout)
     events: deque = deque()  # controller liveliness changes (bool) from a Zenoh callback, applied by the loop
+    camera_publisher: SimCameraPublisher | None = None
     try:
         arm.configure()
         arm.activate()
@@ -218,7 +228,8 @@ def run(args: argparse.Namespace) -> int:
             requests = node.inbox(keys.arm_request, ArmRequest, queue_len=16)
             node.watch_liveliness("controller", lambda alive: events.append(alive))
             if camera_mode in ("rendered", "analytic"):
-                SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding).start()
+                camera_publisher = SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding)
+                camera_publisher.start()
             node.state = "running"
             seq = 0
             last_status = -1.0
@@ -263,10 +274,15 @@ def run(args: argparse.Namespace) -> int:
 
             node.spin(step, args.rate)
             log.info("stopping (%s): braking the arm", node.stop.signal_name or "stop requested")
+            if camera_publisher is not None:
+                camera_publisher.join()  # before the session closes under its last publication
     except ArmError as exc:
         log.error("arm error: %s", exc)
         return 1
     finally:
+        if camera_publisher is not None:
+            camera_publisher.node.stop.set()
+            camera_publisher.join()
         arm.stop()
         cleanup()
     return 0

@@ -444,9 +444,10 @@ def test_frozen_controller_trips_the_command_timeout(stack_factory):
 @pytest.mark.slow
 def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
     """Every program with its own certificate and the access-control rules on: each may
-    publish what it owns, and the whole method still converges."""
+    publish what it owns, and the whole method still converges (camera "auto": rendered
+    images where offscreen GL works, so the rendered path runs end to end too)."""
     proc = subprocess.run(
-        [sys.executable, "-m", "hal.cli", "demo", "--tls", "--camera", "analytic", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
+        [sys.executable, "-m", "hal.cli", "demo", "--tls", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
         capture_output=True, text=True, timeout=200,
     )  # fmt: skip
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted((tmp_path / "run").glob("*.log")))
