@@ -292,24 +292,9 @@ class _Reader:
             raise InvalidField(self.schema, field, f"invalid UTF-8: {exc.reason}") from None
 
 
-def peek_schema(payload: bytes | bytearray | memoryview) -> tuple[str, int]:
-    """(schema name, version) of a payload, checking only the header."""
-    r = _Reader(memoryview(payload))
-    if bytes(r.take(2, "magic")) != MAGIC:
-        raise UnknownSchema("not a vservo message (bad magic)")
-    codec = r.unpack(_U8, "codec version")
-    if codec != CODEC_VERSION:
-        raise UnsupportedVersion("vservo codec", codec, CODEC_VERSION)
-    name = r.text(r.unpack(_U8, "schema length"), "schema")
-    version = r.unpack(_U16, "schema version")
-    return name, version
-
-
-def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
-    """Parse ``payload`` into its message dataclass; raise :class:`DecodeError` if it is not
-    exactly a valid message (of type ``expected`` when given)."""
-    buf = memoryview(payload).cast("B") if not isinstance(payload, memoryview) else payload.cast("B")
-    r = _Reader(buf)
+def _read_header(r: _Reader) -> tuple[str, int]:
+    """Read magic, codec version, schema name and schema version; the reader then points
+    at the first field."""
     if bytes(r.take(2, "magic")) != MAGIC:
         raise UnknownSchema("not a vservo message (bad magic)")
     codec = r.unpack(_U8, "codec version")
@@ -317,6 +302,20 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
         raise UnsupportedVersion("vservo codec", codec, CODEC_VERSION)
     name = r.text(r.unpack(_U8, "schema length"), "schema")
     r.schema = name
+    return name, r.unpack(_U16, "schema version")
+
+
+def peek_schema(payload: bytes | bytearray | memoryview) -> tuple[str, int]:
+    """(schema name, version) of a payload, checking only the header."""
+    return _read_header(_Reader(memoryview(payload)))
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
+    """Parse ``payload`` into its message dataclass; raise :class:`DecodeError` if it is not
+    exactly a valid message (of type ``expected`` when given)."""
+    buf = memoryview(payload).cast("B") if not isinstance(payload, memoryview) else payload.cast("B")
+    r = _Reader(buf)
+    name, version = _read_header(r)
     cls = _REGISTRY.get(name)
     if cls is None and not _loaded:
         load_message_modules()
@@ -325,7 +324,6 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
         raise UnknownSchema(f"unknown schema {name!r}", name)
     if expected is not None and cls is not expected:
         raise WrongMessageType(name, expected.SCHEMA)
-    version = r.unpack(_U16, "schema version")
     if version != cls.VERSION:
         raise UnsupportedVersion(name, version, cls.VERSION)
     values: dict[str, Any] = {}
