@@ -21,11 +21,11 @@ import numpy as np
 
 #: group name -> "module:function".  A group is listed once it exists.
 GROUPS: dict[str, str] = {
-    "sim": "sim.bench:run",
-    "vision": "vision.bench:run",
-    "zenoh": "hal.transport_bench:run",
     "control": "controller.bench:run",
+    "vision": "vision.bench:run",
+    "sim": "sim.bench:run",
     "can": "hal.can.bench:run",
+    "zenoh": "hal.transport_bench:run",
 }
 
 
