@@ -40,8 +40,22 @@ What one :meth:`ServoController.step` does (sections 1-4 of METHOD.md):
      (V(q(t + Δt)) > V(q)); the task removed has the largest combined score
      (:func:`controller.stack.removal_scores`);
    - **reinsert** (variant "full"): the last removed task goes back at its priority
-     level when the danger has passed — V(q) <= ``reinsert_cost_threshold`` — and the
-     remaining stack has converged, ‖q̇_new‖ < ``reinsert_speed_threshold``;
+     level when the danger has passed — V(q) <= ``reinsert_cost_threshold`` — the
+     remaining stack has converged, ‖q̇_new‖ < ``reinsert_speed_threshold`` (while a
+     band is widened: the stack's own motion, without the avoidance term), and a
+     look-ahead of the law *with the task back*, q + H q̇_with (H =
+     ``reinsert_horizon``), keeps V — counted on the joints and sides whose limit made
+     the task leave — under the re-insertion threshold.  While that look-ahead fails,
+     the avoidance band of the joint that caused the removal (the largest term of g)
+     widens at ``band_growth_rate`` (up to ``max_rho``): the projected gradient moves
+     the robot further from the limit along the free directions until putting the
+     task back no longer drives into it.  If the task's level would then be nearly
+     singular (σ_min of its J̃ < ``exchange_sigma``: it conflicts with the stack), it
+     goes back *in exchange* for the stack task that blocks the least of the limit
+     direction (largest C2 of eq. 23 against the removal's gradient): a "remove" event
+     (reason "exchange with ...") and the "reinsert" event at the same stamp, with one
+     continuity term; the exchanged task goes back by the plain rule.  Every task
+     back, the band of ``rho`` applies again;
    - **push** (variants other than "classical"): the next task of the push order, when
      no task is removed and ‖q̇_new‖ < ``push_speed_threshold`` (every task of the stack
      is done as well as it can be).
@@ -74,6 +88,7 @@ from controller.stack import (
     REMOVAL_RULES,
     GramSolution,
     RemovalCriteria,
+    compute_criteria,
     criteria_from_gram,
     solve_stack_gram,
 )
@@ -248,6 +263,13 @@ class ServoConfig:
       ``synchronization``: Ruckig's ("time", "phase", "none").
     - ``continuity``: add the continuity term at stack events (section 2); False only
       to show the jumps it removes.
+    - ``band_growth_rate`` [fraction of the joint range per s], ``max_rho``: while a
+      removed task would drive back into the limit it left if re-inserted, the avoidance
+      threshold of the joint that caused the removal moves inward at this rate (from
+      ``rho`` up to ``max_rho``); 0 disables.  ``reinsert_horizon`` H [s]: the
+      look-ahead q + H q̇_with of the re-insertion test.  ``exchange_sigma`` [units of
+      J]: a task whose level would be nearly singular when re-inserted (σ_min of J̃
+      below it) goes back in exchange for another task (module doc); 0 disables.
     """
 
     variant: Variant | str = Variant.FULL
@@ -270,6 +292,10 @@ class ServoConfig:
     limit_margin: float = 0.0
     synchronization: str = "time"
     continuity: bool = True
+    band_growth_rate: float = 0.02
+    reinsert_horizon: float = 1.0
+    max_rho: float = 0.45
+    exchange_sigma: float = 0.05
 
     def __post_init__(self) -> None:
         try:
@@ -298,6 +324,14 @@ class ServoConfig:
             raise ConfigError("avoidance_gain", self.avoidance_gain, "must be >= 0 and finite")
         if not 0.0 <= self.rho <= 0.5:
             raise ConfigError("rho", self.rho, "must lie in [0, 0.5]")
+        if not (self.band_growth_rate >= 0.0 and math.isfinite(self.band_growth_rate)):
+            raise ConfigError("band_growth_rate", self.band_growth_rate, "must be >= 0 and finite [1/s]")
+        if not self.rho <= self.max_rho <= 0.5:
+            raise ConfigError("max_rho", self.max_rho, "must lie in [rho, 0.5]")
+        if not (self.exchange_sigma >= 0.0 and math.isfinite(self.exchange_sigma)):
+            raise ConfigError("exchange_sigma", self.exchange_sigma, "must be >= 0 and finite")
+        if not (self.reinsert_horizon >= 0.0 and math.isfinite(self.reinsert_horizon)):
+            raise ConfigError("reinsert_horizon", self.reinsert_horizon, "must be >= 0 and finite [s]")
         if self.removal_rule not in REMOVAL_RULES:
             raise ConfigError("removal_rule", self.removal_rule, f"one of {REMOVAL_RULES}")
         for name, g in self.gains.items():
@@ -354,6 +388,8 @@ class ServoController:
         self.reinsert_cost = config.reinsert_cost_threshold or 0.25 * config.removal_cost_threshold
         self.reinsert_speed = config.reinsert_speed_threshold or config.push_speed_threshold
         self.speed_scale = config.criterion_speed_scale or config.push_speed_threshold
+        #: while a band grows, the re-insertion look-ahead runs every 10 cycles (0.1 s at 100 Hz)
+        self._check_period = 10.0 * config.control_period
         self.cost = JointLimitCost(limits.q_min, limits.q_max, config.rho)
         self.smoother = VelocitySmoother(
             limits, config.control_period, margin=config.limit_margin, synchronization=config.synchronization
@@ -384,6 +420,19 @@ class ServoController:
         self._pending: list[Task] = list(self.tasks)
         self._stack_changed()
         self._offset: np.ndarray | None = None
+        # Stack controller state while tasks are out (variant full, see _reinsertion):
+        # the direction of the cost gradient that made each task leave (unit, (n,)),
+        # whether a task left by exchange, and the avoidance band of the joints that
+        # caused the first removal, widened while re-inserting would drive back.
+        self._removal_direction: dict[str, np.ndarray] = {}
+        self._exchanged: set[str] = set()
+        self._band_rho: np.ndarray | None = None  # per joint, (n,)
+        self._band_joints: np.ndarray | None = None  # bool (n,): joints whose band grows
+        self._band_growing = False
+        self._q = np.zeros(self.n)
+        self._g_cost = np.zeros(self.n)
+        self._last_stamp: float | None = None
+        self._last_check = -math.inf
         self._tau = 0.0
         self._last_event = -math.inf
         self._last_law = np.zeros(self.n)
@@ -468,6 +517,9 @@ class ServoController:
         if not math.isfinite(float(q.sum()) + t):
             return self._hold(t, None, "non-finite joint positions or stamp")
         cost, g = self.cost(q)
+        self._q, self._g_cost = q, g
+        self._grow_band(t)
+        g = self._law_gradient(q, g)  # g, or that of the widened band while a task is out
         try:
             shared = self._shared_features(inputs)
             law = self._law(self._stack, inputs, shared, g)
@@ -688,6 +740,9 @@ class ServoController:
             self._apply(kind, task)
             events.append(self._record(StackEvent(t, kind, task.name, reason, level, cost, cost_pred, crit_map)))
             changed = True
+        if not changed and self._band_growing and self._removed and t - self._last_check >= self._check_period - 1e-12:
+            # while the band grows, the look-ahead every few cycles (it stops the growth)
+            self._direction_check(inputs, shared, cache)
         if not changed:
             waited = t - self._last_event >= self.min_interval - 1e-12
             kind = task = None
@@ -705,12 +760,31 @@ class ServoController:
                     f"V(q+Δt·q̇)={cost_pred:.4g} > threshold {cfg.removal_cost_threshold:.4g} and rising "
                     f"(V(q)={cost:.4g}); largest {cfg.removal_rule} score"
                 )
-            elif cfg.variant.removes and self._removed and waited and cost <= self.reinsert_cost and speed < self.reinsert_speed:
-                kind, task = EventKind.REINSERT, self._removed[-1]
+            elif (
+                cfg.variant.removes
+                and self._removed
+                and waited
+                and cost <= self.reinsert_cost
+                and (remaining := self._stack_speed(law) if self._band_rho is not None else speed) < self.reinsert_speed
+            ):
+                found = self._reinsertion(inputs, shared, cache)
+                if found is None:
+                    return
+                task, partner, detail = found
+                kind = EventKind.REINSERT
                 reason = (
                     f"danger passed: V(q)={cost:.4g} <= {self.reinsert_cost:.4g} and "
-                    f"‖q̇‖={speed:.4g} < {self.reinsert_speed:.4g}"
+                    f"‖q̇‖={remaining:.4g} < {self.reinsert_speed:.4g}; {detail}"
                 )
+                if partner is not None:  # exchange: the partner leaves, the task goes back
+                    level = self._level(partner, EventKind.REMOVE)
+                    self._apply(EventKind.REMOVE, partner)
+                    # the partner goes back by the plain rule (its removal is not the limit's)
+                    self._removal_direction.pop(partner.name, None)
+                    self._band_growing = False
+                    events.append(self._record(StackEvent(
+                        t, EventKind.REMOVE, partner.name, f"exchange with {task.name}: {detail}",
+                        level, cost, cost_pred, crit_map)))
             elif cfg.variant.pushes and self._pending and not self._removed and waited and speed < cfg.push_speed_threshold:
                 kind, task = EventKind.PUSH, self._pending[0]
                 reason = f"‖q̇‖={speed:.4g} < push threshold {cfg.push_speed_threshold:.4g}"
@@ -720,7 +794,7 @@ class ServoController:
             self._apply(kind, task)
             events.append(self._record(StackEvent(t, kind, task.name, reason, level, cost, cost_pred, crit_map)))
         # Continuity: the law of the new stack at τ = t, offset from the law just used.
-        new_law = self._law(self._stack, inputs, shared, g, cache)
+        new_law = self._law(self._stack, inputs, shared, self._law_gradient(self._q, self._g_cost), cache)
         self._set_offset(t, qdot_law, new_law.qdot_new)
         self._last_event = t
 
@@ -755,8 +829,128 @@ class ServoController:
                 return i
         return len(self._stack)
 
+    def _law_gradient(self, q: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The avoidance gradient of the law: g of eq. 38, or while a task is out that of
+        the band of ``_band_rho`` (the same g until the band has grown)."""
+        if self._band_rho is None or not self._band_growing and not np.any(self._band_rho != self.config.rho):
+            return g
+        c = self.cost
+        lower = c.q_min + self._band_rho * c.width
+        upper = c.q_max - self._band_rho * c.width
+        return (np.minimum(q - lower, 0.0) + np.maximum(q - upper, 0.0)) * c.inv_width
+
+    def _grow_band(self, t: float) -> None:
+        """Widen the band of the joints that caused the removal while re-inserting the
+        task would drive them back (``band_growth_rate``, up to ``max_rho``)."""
+        last, self._last_stamp = self._last_stamp, t
+        if not (self._band_growing and self._removed and self._band_rho is not None and last is not None):
+            return
+        cfg = self.config
+        step = cfg.band_growth_rate * max(t - last, 0.0)
+        self._band_rho = np.where(self._band_joints, np.minimum(self._band_rho + step, cfg.max_rho), self._band_rho)
+
+    @staticmethod
+    def _stack_speed(law: _Law) -> float:
+        """‖q̇‖ of the stack alone (without the avoidance term): the remaining tasks' own motion."""
+        if law.solution is None:
+            return 0.0
+        v = law.solution.qdot
+        return math.sqrt(float(v @ v))
+
+    def _direction_check(self, inputs, shared, cache: dict):
+        """Test 1 of :meth:`_reinsertion` for the last removed task: None if the law with
+        it back would drive into the limit it left (the band then grows, until it does
+        not) or the task cannot be evaluated now, else (V ahead, stack_with, level,
+        law_with).  Run every cycle while the band grows, so that it stops growing as
+        soon as the look-ahead passes."""
+        cfg = self.config
+        task = self._removed[-1]
+        direction = self._removal_direction.get(task.name)
+        if direction is None or not self._prepare(EventKind.REINSERT, task, inputs, shared, cache):
+            return None
+        stack_with = list(self._stack)
+        level = self._insertion_index(task)
+        stack_with.insert(level, task)
+        g_after = self._g_cost if len(self._removed) == 1 else self._law_gradient(self._q, self._g_cost)
+        law_with = self._law(stack_with, inputs, shared, g_after, cache)
+        self._last_check = self._last_stamp if self._last_stamp is not None else 0.0
+        # V of eq. 37 restricted to the joints and sides that made the task leave, at the
+        # look-ahead q + H q̇_with
+        q_ahead = self._q + cfg.reinsert_horizon * law_with.qdot_new
+        c = self.cost
+        over = np.where(direction > 0.0, np.maximum(q_ahead - c.upper, 0.0), 0.0) + np.where(
+            direction < 0.0, np.minimum(q_ahead - c.lower, 0.0), 0.0)
+        climb = 0.5 * float(over @ (over * c.inv_width))
+        if climb > self.reinsert_cost:
+            self._band_growing = cfg.band_growth_rate > 0.0 and self._band_rho is not None
+            return None
+        self._band_growing = False
+        return climb, stack_with, level, law_with
+
+    def _reinsertion(self, inputs, shared, cache: dict):
+        """The re-insertion test of the last removed task (the remaining stack has
+        converged and V(q) is low; module doc): ``None`` (not now) or
+        ``(task, partner, detail)``, ``partner`` the task to exchange it with (or None).
+
+        1. *Look-ahead*: the law with the task back, q̇_with, must not drive back into
+           the limit that made it leave: V at q + H q̇_with, counted on the joints and
+           sides of ĝ_removal (the unit cost gradient at the removal), stays <= the
+           re-insertion threshold.  Otherwise the band of the joint that caused the
+           removal widens (``band_growth_rate``): the projected gradient moves the robot
+           further from the limit, along the free directions, until it does not.
+        2. *Exchange*: if the task's level would then be near an algorithmic singularity
+           (σ_min of its J̃ < ``exchange_sigma``: it conflicts with the stack), it goes
+           back in exchange for the stack task that blocks the least of the limit
+           direction (largest C2 = ‖(I − J_k⁺ J_k) ĝ_removal‖, eq. 23): the freedom given
+           to the re-inserted task does not reopen the way into the limit.
+        """
+        cfg = self.config
+        task = self._removed[-1]
+        if self._removal_direction.get(task.name) is None:
+            return task, None, "no limit direction to check"
+        check = self._direction_check(inputs, shared, cache)
+        if check is None:
+            return None
+        climb, stack_with, level, law_with = check
+        direction = self._removal_direction[task.name]
+        detail = (
+            f"look-ahead with it back: V(q+{cfg.reinsert_horizon:g}s·q̇_with) towards the limit it left "
+            f"= {climb:.3g} <= {self.reinsert_cost:.3g}"
+        )
+        sigma = law_with.sigma_min[level]
+        if sigma >= cfg.exchange_sigma or task.name in self._exchanged or len(stack_with) < 2:
+            return task, None, detail
+        others = [i for i in range(len(stack_with)) if i != level]
+        crit = compute_criteria(
+            [law_with.jacobians[i] for i in others],
+            [law_with.errors[i] for i in others],
+            direction,
+            [stack_with[i].gain for i in others],
+            speed_scale=self.speed_scale,
+            damping_threshold=cfg.damping_threshold,
+            rank_tolerance=cfg.rank_tolerance,
+        )
+        k = int(np.argmax(crit.c2))
+        partner = stack_with[others[k]]
+        self._exchanged.add(partner.name)
+        detail += (
+            f"; σ_min(J̃_{task.name})={sigma:.3g} < {cfg.exchange_sigma:.3g}: exchanged with "
+            f"{partner.name}, the task blocking the least of the limit direction (C2={float(crit.c2[k]):.3g})"
+        )
+        return task, partner, detail
+
     def _apply(self, kind: EventKind, task: Task) -> None:
         if kind is EventKind.REMOVE:
+            g = self._g_cost
+            gn = math.sqrt(float(g @ g))
+            if gn > 0.0 and self.config.variant.removes:
+                self._removal_direction[task.name] = g / gn
+                if self._band_rho is None:
+                    self._band_rho = np.full(self.n, self.config.rho)
+                    # the joint that triggered the removal: the largest term of g
+                    self._band_joints = np.abs(g) == np.max(np.abs(g))
+                # until the law with it back no longer climbs (checked every cycle)
+                self._band_growing = self.config.band_growth_rate > 0.0
             self._stack.remove(task)
             self._removed.append(task)
         else:
@@ -764,6 +958,11 @@ class ServoController:
                 self._pending.remove(task)
             if task in self._removed:
                 self._removed.remove(task)
+                self._removal_direction.pop(task.name, None)
+                self._exchanged.discard(task.name)
+                if not self._removed:  # every task back: the band of the paper again
+                    self._band_rho = self._band_joints = None
+                    self._band_growing = False
             self._stack.insert(self._insertion_index(task), task)
         self._stack_changed()
 

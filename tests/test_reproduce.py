@@ -101,23 +101,26 @@ def test_gantry_full_method_removes_and_reinserts_without_touching_a_limit(gantr
     stop = ArmLimits.from_robot(robot).position_margin + ReproduceSettings().limit_tolerance * (robot.q_max - robot.q_min)
     margins = np.array([full.min_limit_margin[name] for name in robot.joint_names])
     assert full.outcome != "joint_limit" and np.all(margins > stop), dict(zip(robot.joint_names, margins))
-    # removal events carry the criteria of every task in the stack at the decision
+    # removals for the limit carry the criteria of every task in the stack at the decision;
+    # an exchange removal happens at the same stamp as the re-insertion it makes room for
     for e in removed:
+        if e["reason"].startswith("exchange with"):
+            assert any(r["time_s"] == e["time_s"] for r in reinserted)
+            continue
         assert e["task"] in e["criteria"] and e["predicted_cost"] > e["cost"]
         assert e["criteria"][e["task"]]["score"] == max(c["score"] for c in e["criteria"].values())
 
 
 @pytest.mark.sim
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limit cycle: the stack controller removes the task that drives into the limit "
-    "(third_order), re-inserts it once the gradient has brought the joint back to its avoidance "
-    "threshold, and the same motion drives it back in (README 'Reproducing the paper')",
-)
 def test_gantry_full_method_converges(gantry_runs):
     full = gantry_runs["full"]
     assert full.outcome == "converged" and full.final_error < 1e-3, full.detail
+    # the paper's sequence: third_order leaves for the q3 limit, goes back in exchange for
+    # alpha once the law with it back no longer drives into the limit, then alpha goes back
+    kinds = [(e["kind"], e["task"]) for e in full.events if e["time_s"] > 0.0]
+    assert ("remove", "third_order") in kinds and ("reinsert", "third_order") in kinds
+    assert ("remove", "alpha") in kinds and kinds[-1] == ("reinsert", "alpha")
 
 
 @pytest.mark.sim

@@ -51,6 +51,8 @@ def test_full_pushes_in_order_removes_and_reinserts_then_converges(full_run):
     assert set(removal.criteria) == {"centre", "alpha", "area", "third_order"}
     assert max(removal.criteria, key=lambda k: removal.criteria[k]["score"]) == "area"
     assert "V(q+Δt·q̇)" in removal.reason
+    reinsertion = next(e for e in controller.events if e.kind is I)
+    assert "look-ahead with it back" in reinsertion.reason  # the law with area back leaves the limit
     final = outs[-1]
     assert final.converged and final.stack == ("centre", "alpha", "area", "third_order")
     for status in final.tasks:
@@ -210,7 +212,8 @@ def test_bad_inputs_hold_or_raise_specific_errors():
 
 @pytest.mark.parametrize(
     "field,value",
-    [("variant", "bogus"), ("control_period", 0.0), ("rho", 0.8), ("removal_rule", "max"), ("gains", {"alpha": -1.0}), ("avoidance_gain", -1.0)],
+    [("variant", "bogus"), ("control_period", 0.0), ("rho", 0.8), ("removal_rule", "max"), ("gains", {"alpha": -1.0}), ("avoidance_gain", -1.0),
+     ("band_growth_rate", -0.1), ("max_rho", 0.6), ("exchange_sigma", -1.0), ("reinsert_horizon", -1.0)],
 )
 def test_bad_config_raises_config_error(field, value):
     with pytest.raises(ConfigError) as err:
