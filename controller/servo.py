@@ -197,8 +197,8 @@ class ControlOutput(NamedTuple):
     - ``events``: the events decided at this cycle;
     - ``cost`` V(q), ``predicted_cost`` V(q + Δt q̇_sent), ``gradient_norm`` ‖g‖;
     - ``holding`` / ``hold_reason``: the target is lost and the command ramps to zero;
-    - ``converged``: every task is in the stack, none removed, ‖q̇_new‖ under the push
-      threshold;
+    - ``converged``: every task is in the stack (and this cycle's law was made of them),
+      none removed, ‖q̇_new‖ under the push threshold;
     - ``cut``: joints whose velocity was cut before a joint limit;
     - ``transient`` (n,): the continuity term e^{-μ(t-τ)} (q̇(τ⁻) - q̇_new(τ)) included in
       ``qdot_law`` (zeros when none is active).
@@ -541,7 +541,9 @@ class ServoController:
         speed = math.sqrt(float(law.qdot_new @ law.qdot_new))
         self._decide(t, inputs, shared, g, law, qdot_law, cost, cost_pred, criteria, events, speed)
         self._last_law = qdot_law
-        converged = not self._pending and not self._removed and speed < self.config.push_speed_threshold
+        # a law with no task (the first cycle, before the initial pushes apply) has q̇_new = 0
+        # but has converged to nothing: convergence needs the stack this law was made of
+        converged = bool(statuses) and not self._pending and not self._removed and speed < self.config.push_speed_threshold
         return ControlOutput(
             stamp=t,
             qdot=qdot.copy(),

@@ -136,6 +136,14 @@ def test_classical_variant_pushes_everything_at_once():
     np.testing.assert_allclose(qs[-1][2:4], plant.polar(0.85, 70.0), atol=0.02)
 
 
+@pytest.mark.parametrize("variant", ["classical", "stack", "full"])
+def test_not_converged_before_any_task_has_acted(variant):
+    """The first cycle's law has no task yet (q̇_new = 0): that is not convergence."""
+    controller = make(variant)
+    _, _, outs = plant.run(controller, duration=0.05)
+    assert not any(out.converged for out in outs)
+
+
 def test_stack_variant_has_no_avoidance():
     q = plant.Q_START.copy()
     q[4] = 0.95  # joint 4 deep in its band; it is free until the last task is pushed
