@@ -45,7 +45,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -134,14 +134,12 @@ SCENARIOS: dict[str, Scenario] = {"afma6": AFMA6, "ur5e": UR5E}
 class ReproduceSettings:
     """Settings shared by every run (units in brackets).
 
-    Controller (the same for the four variants; see :class:`controller.servo.ServoConfig`):
-    ``gain`` λ [1/s], ``avoidance_gain`` κ, ``rho``, ``push_speed_threshold`` [‖q̇‖],
-    ``removal_cost_threshold`` [units of V]: 2e-3 is reached when one joint of range Δq is
-    sqrt(4e-3 Δq) past its avoidance threshold, about 6 % of the range for Δq ≈ 1, so a task
-    is removed only when the projected gradient no longer holds the joint in its avoidance
-    zone (the controller's default, 1e-4, removes a task as soon as a joint enters the zone,
-    which makes the stack controller remove and re-insert in a loop while the gradient still
-    copes).
+    ``controller``: the stack controller's configuration, the same for the four variants
+    (each run replaces only its ``variant`` and the control period); its defaults are the
+    controller's own (:class:`controller.servo.ServoConfig`: λ = 0.5 /s, κ = 1, ρ = 0.1,
+    removal when the predicted V exceeds 2e-3 — one joint of range Δq about 6 % of its
+    range past its avoidance threshold, so a task leaves only when the projected gradient no
+    longer holds the joint — re-insertion after a safe look-ahead, ...).
 
     Loop: ``control_period`` [s] (default 0.01 with the analytic camera, the frame period
     with the rendered one), ``camera`` "analytic" or "rendered", ``width``/``height`` [px],
@@ -151,15 +149,7 @@ class ReproduceSettings:
     (fraction of each joint's range, beyond the arm's own stop margin), ``lost_timeout`` [s].
     """
 
-    gain: float = 0.5
-    avoidance_gain: float = 1.0
-    rho: float = 0.1
-    push_speed_threshold: float = 0.01
-    removal_cost_threshold: float = 2e-3
-    reinsert_cost_threshold: float | None = None
-    prediction_horizon: float | None = None
-    removal_rule: str = "sum"
-    criterion_speed_scale: float | None = None
+    controller: ServoConfig = field(default_factory=ServoConfig)
     control_period: float | None = None
     camera: str = "analytic"
     width: int = 640
@@ -177,19 +167,7 @@ class ReproduceSettings:
         return 0.01 if self.camera == "analytic" else 1.0 / self.camera_rate
 
     def servo_config(self, variant: str) -> ServoConfig:
-        return ServoConfig(
-            variant=variant,
-            control_period=self.period,
-            gain=self.gain,
-            avoidance_gain=self.avoidance_gain,
-            rho=self.rho,
-            push_speed_threshold=self.push_speed_threshold,
-            removal_cost_threshold=self.removal_cost_threshold,
-            reinsert_cost_threshold=self.reinsert_cost_threshold,
-            prediction_horizon=self.prediction_horizon,
-            removal_rule=self.removal_rule,
-            criterion_speed_scale=self.criterion_speed_scale,
-        )
+        return replace(self.controller, variant=variant, control_period=self.period)
 
 
 # ---------------------------------------------------------------------------- results
@@ -445,7 +423,7 @@ def run_variant(
         joint_names=tuple(names),
         q_min=robot.q_min.copy(),
         q_max=robot.q_max.copy(),
-        rho=settings.rho,
+        rho=settings.controller.rho,
         record=record,
     )
 
