@@ -13,7 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.codec import Field, Message, register
+from hal.codec import Message, register, wire
 
 #: Modes of the controller program (see :class:`controller.node.ControllerLogic`).
 CONTROLLER_MODES = ("waiting", "running", "stopping", "stopped", "converged")
@@ -31,19 +31,12 @@ class JointVelocityCommand(Message):
 
     SCHEMA: ClassVar[str] = "vservo.controller.JointVelocityCommand"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("controller_id", "str"),
-        Field("velocities", "f64[]", (None,)),
-        Field("source_stamp", "f64"),
-    )
 
-    seq: int
-    stamp: float
-    controller_id: str
-    velocities: np.ndarray
-    source_stamp: float = 0.0
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    controller_id: str = wire("str")
+    velocities: np.ndarray = wire("f64[]", (None,))
+    source_stamp: float = wire("f64", default=0.0)
 
     def validate(self) -> None:
         if not self.controller_id:
@@ -60,15 +53,10 @@ class ArmRequest(Message):
 
     SCHEMA: ClassVar[str] = "vservo.controller.ArmRequest"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("controller_id", "str"),
-    )
 
-    seq: int
-    stamp: float
-    controller_id: str
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    controller_id: str = wire("str")
 
     def validate(self) -> None:
         if not self.controller_id:
@@ -92,35 +80,20 @@ class ControllerStatus(Message):
 
     SCHEMA: ClassVar[str] = "vservo.controller.ControllerStatus"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("controller_id", "str"),
-        Field("mode", "str"),
-        Field("reason", "str"),
-        Field("stack", "str[]"),
-        Field("task_errors", "f64[]", ("k",)),
-        Field("criteria_c1", "f64[]", ("k",)),
-        Field("criteria_c2", "f64[]", ("k",)),
-        Field("feature_error", "f64"),
-        Field("command_norm", "f64"),
-        Field("event_count", "u64"),
-        Field("events_json", "json"),
-    )
 
-    seq: int
-    stamp: float
-    controller_id: str
-    mode: str
-    reason: str
-    stack: tuple[str, ...]
-    task_errors: np.ndarray
-    criteria_c1: np.ndarray
-    criteria_c2: np.ndarray
-    feature_error: float
-    command_norm: float
-    event_count: int
-    events_json: str = "[]"
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    controller_id: str = wire("str")
+    mode: str = wire("str")
+    reason: str = wire("str")
+    stack: tuple[str, ...] = wire("str[]")
+    task_errors: np.ndarray = wire("f64[]", ("k",))
+    criteria_c1: np.ndarray = wire("f64[]", ("k",))
+    criteria_c2: np.ndarray = wire("f64[]", ("k",))
+    feature_error: float = wire("f64")
+    command_norm: float = wire("f64")
+    event_count: int = wire("u64")
+    events_json: str = wire("json", default="[]")
 
     def validate(self) -> None:
         if self.mode not in CONTROLLER_MODES:

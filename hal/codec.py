@@ -2,8 +2,10 @@
 
 Every message type is a frozen dataclass (owned by the program that publishes it) that
 declares ``SCHEMA`` (a dotted name), ``VERSION`` (an int, bumped on any layout change) and
-``FIELDS`` (a tuple of :class:`Field`).  :func:`encode` and :func:`decode` turn it into
-bytes and back without pickle: a decoder never executes anything the sender chose.
+its fields once each, with their wire kind: ``seq: int = wire("u64")``.  :func:`register`
+derives ``FIELDS`` (a tuple of :class:`Field`, in dataclass field order) from them.
+:func:`encode` and :func:`decode` turn a message into bytes and back without pickle: a
+decoder never executes anything the sender chose.
 
 Layout (little endian)::
 
@@ -120,8 +122,33 @@ class Field:
             raise ValueError(f"field {self.name!r}: shape is given for f64[] fields and only them")
 
 
+#: Key of the dataclass field metadata holding a field's wire declaration (see :func:`wire`).
+WIRE_METADATA = "vservo.wire"
+
+
+def wire(
+    kind: str,
+    shape: Sequence[int | str | None] | None = None,
+    *,
+    finite: bool = True,
+    default: Any = dataclasses.MISSING,
+) -> Any:
+    """Declare a message dataclass field and its wire layout in one go::
+
+        seq: int = wire("u64")
+        positions: np.ndarray = wire("f64[]", ("n",))
+        source_stamp: float = wire("f64", default=0.0)
+
+    ``kind``, ``shape`` and ``finite`` are those of :class:`Field` (checked by
+    :func:`register`, which builds the class's ``FIELDS`` from them); ``default`` is the
+    dataclass default, if any."""
+    spec = {"kind": kind, "shape": None if shape is None else tuple(shape), "finite": finite}
+    return dataclasses.field(default=default, metadata={WIRE_METADATA: spec})
+
+
 class Message:
-    """Mixin of every message dataclass: ``SCHEMA``, ``VERSION``, ``FIELDS``, and a
+    """Mixin of every message dataclass: ``SCHEMA``, ``VERSION``, ``FIELDS`` (set by
+    :func:`register` from the fields declared with :func:`wire`), and a
     ``validate()`` hook (called by :func:`decode` and by ``__post_init__``) raising
     ``ValueError`` on values the message does not allow."""
 
@@ -154,18 +181,30 @@ M = TypeVar("M", bound=Message)
 
 
 def register(cls: type[M]) -> type[M]:
-    """Class decorator: make ``cls`` decodable by :func:`decode` under ``cls.SCHEMA``."""
+    """Class decorator (applied above ``@dataclass``): set ``cls.FIELDS`` from the fields
+    declared with :func:`wire`, in dataclass field order, and make ``cls`` decodable by
+    :func:`decode` under ``cls.SCHEMA``."""
     if not dataclasses.is_dataclass(cls):
-        raise TypeError(f"{cls.__name__} must be a dataclass")
+        raise TypeError(f"{cls.__name__} must be a dataclass (put @register above @dataclass)")
+    if "FIELDS" in vars(cls):
+        raise TypeError(f"{cls.__name__}: FIELDS is derived from the fields declared with wire(); do not set it")
     other = _REGISTRY.get(cls.SCHEMA)
     if other is not None and other.__qualname__ != cls.__qualname__:
         raise ValueError(f"schema {cls.SCHEMA!r} already registered by {other.__qualname__}")
-    names = [f.name for f in dataclasses.fields(cls)]
-    declared = [f.name for f in cls.FIELDS]
-    if names != declared:
-        raise TypeError(f"{cls.__name__}: FIELDS {declared} must list the dataclass fields {names} in order")
     if len(cls.SCHEMA.encode()) > 255:
         raise ValueError("schema name longer than 255 bytes")
+    fields: list[Field] = []
+    for f in dataclasses.fields(cls):
+        spec = f.metadata.get(WIRE_METADATA)
+        if spec is None:
+            raise TypeError(
+                f"{cls.__name__}.{f.name}: message field without a wire kind; declare it as {f.name}: ... = wire(kind)"
+            )
+        try:
+            fields.append(Field(f.name, **spec))
+        except ValueError as exc:
+            raise TypeError(f"{cls.__name__}.{f.name}: {exc}") from None
+    cls.FIELDS = tuple(fields)
     _REGISTRY[cls.SCHEMA] = cls
     return cls
 

@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.codec import Field, Message, register
+from hal.codec import Message, register, wire
 
 #: Image encodings of :class:`ImageMsg`: raw pixels on one host, compressed across machines.
 IMAGE_ENCODINGS = ("raw", "jpeg", "png")
@@ -34,17 +34,11 @@ class JointStateMsg(Message):
 
     SCHEMA: ClassVar[str] = "vservo.hal.JointState"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("positions", "f64[]", ("n",)),
-        Field("velocities", "f64[]", ("n",)),
-    )
 
-    seq: int
-    stamp: float
-    positions: np.ndarray
-    velocities: np.ndarray
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    positions: np.ndarray = wire("f64[]", ("n",))
+    velocities: np.ndarray = wire("f64[]", ("n",))
 
     def validate(self) -> None:
         if self.positions.size == 0:
@@ -65,25 +59,15 @@ class HalStatus(Message):
 
     SCHEMA: ClassVar[str] = "vservo.hal.HalStatus"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("gate", "str"),
-        Field("lifecycle", "str"),
-        Field("controller_id", "str"),
-        Field("stop_reason", "str"),
-        Field("rejected_commands", "u64"),
-        Field("arm_count", "u64"),
-    )
 
-    seq: int
-    stamp: float
-    gate: str
-    lifecycle: str
-    controller_id: str
-    stop_reason: str
-    rejected_commands: int
-    arm_count: int
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    gate: str = wire("str")
+    lifecycle: str = wire("str")
+    controller_id: str = wire("str")
+    stop_reason: str = wire("str")
+    rejected_commands: int = wire("u64")
+    arm_count: int = wire("u64")
 
     def validate(self) -> None:
         if self.gate not in GATE_STATES:
@@ -98,23 +82,14 @@ class ImageMsg(Message):
 
     SCHEMA: ClassVar[str] = "vservo.camera.Image"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("width", "u64"),
-        Field("height", "u64"),
-        Field("channels", "u64"),
-        Field("encoding", "str"),
-        Field("data", "bytes"),
-    )
 
-    seq: int
-    stamp: float
-    width: int
-    height: int
-    channels: int
-    encoding: str
-    data: bytes
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    width: int = wire("u64")
+    height: int = wire("u64")
+    channels: int = wire("u64")
+    encoding: str = wire("str")
+    data: bytes = wire("bytes")
 
     def validate(self) -> None:
         if self.encoding not in IMAGE_ENCODINGS:
@@ -176,21 +151,13 @@ class DotPixelsMsg(Message):
 
     SCHEMA: ClassVar[str] = "vservo.camera.DotPixels"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("width", "u64"),
-        Field("height", "u64"),
-        Field("visible", "bool"),
-        Field("uv", "f64[]", (None, 2)),
-    )
 
-    seq: int
-    stamp: float
-    width: int
-    height: int
-    visible: bool
-    uv: np.ndarray
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    width: int = wire("u64")
+    height: int = wire("u64")
+    visible: bool = wire("bool")
+    uv: np.ndarray = wire("f64[]", (None, 2))
 
 
 @register
@@ -206,28 +173,15 @@ class NodeHealth(Message):
 
     SCHEMA: ClassVar[str] = "vservo.node.Health"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("program", "str"),
-        Field("session_id", "str"),
-        Field("state", "str"),
-        Field("rate_hz", "f64"),
-        Field("target_rate_hz", "f64"),
-        Field("late_cycles", "u64"),
-        Field("dropped", "u64"),
-        Field("last_error", "str"),
-        Field("uptime_s", "f64"),
-    )
 
-    seq: int
-    stamp: float
-    program: str
-    session_id: str
-    state: str
-    rate_hz: float
-    target_rate_hz: float
-    late_cycles: int
-    dropped: int
-    last_error: str
-    uptime_s: float
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    program: str = wire("str")
+    session_id: str = wire("str")
+    state: str = wire("str")
+    rate_hz: float = wire("f64")
+    target_rate_hz: float = wire("f64")
+    late_cycles: int = wire("u64")
+    dropped: int = wire("u64")
+    last_error: str = wire("str")
+    uptime_s: float = wire("f64")

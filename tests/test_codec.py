@@ -2,7 +2,10 @@
 (random bytes, truncated, wrong version, NaN/inf, wrong shapes) — never a crash, always
 a DecodeError, and a consumer that counts and drops."""
 
+import dataclasses
 import struct
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -13,13 +16,16 @@ from controller.messages import ArmRequest, ControllerStatus, JointVelocityComma
 from hal.codec import (
     DecodeError,
     InvalidField,
+    Message,
     TruncatedMessage,
     UnknownSchema,
     UnsupportedVersion,
     WrongMessageType,
     decode,
     encode,
+    register,
     registered_schemas,
+    wire,
 )
 from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg, NodeHealth
 from hal.node import DropCounters, Inbox
@@ -68,6 +74,31 @@ def test_round_trip(msg):
 
 def test_every_registered_schema_has_an_example():
     assert {m.SCHEMA for m in examples()} == set(registered_schemas())
+
+
+def test_fields_are_declared_once_with_wire_and_register_refuses_others():
+    for cls in registered_schemas().values():
+        assert [f.name for f in cls.FIELDS] == [f.name for f in dataclasses.fields(cls)]
+
+    @dataclass(frozen=True)
+    class NoWire(Message):
+        SCHEMA: ClassVar[str] = "vservo.test.NoWire"
+        VERSION: ClassVar[int] = 1
+        seq: int = wire("u64")
+        stamp: float
+
+    with pytest.raises(TypeError, match=r"NoWire\.stamp"):
+        register(NoWire)
+
+    @dataclass(frozen=True)
+    class BadKind(Message):
+        SCHEMA: ClassVar[str] = "vservo.test.BadKind"
+        VERSION: ClassVar[int] = 1
+        seq: int = wire("u65")
+
+    with pytest.raises(TypeError, match=r"BadKind\.seq"):
+        register(BadKind)
+    assert "vservo.test.NoWire" not in registered_schemas() and "vservo.test.BadKind" not in registered_schemas()
 
 
 def test_image_pixels_survive_raw_and_png_and_jpeg_keeps_size():

@@ -11,7 +11,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.codec import Field, Message, register
+from hal.codec import Message, register, wire
 
 N_FEATURES = 6
 
@@ -29,29 +29,17 @@ class FeatureSetMsg(Message):
 
     SCHEMA: ClassVar[str] = "vservo.vision.FeatureSet"
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("seq", "u64"),
-        Field("stamp", "f64"),
-        Field("image_seq", "u64"),
-        Field("image_stamp", "f64"),
-        Field("valid", "bool"),
-        Field("lost_reason", "str"),
-        Field("s", "f64[]", (N_FEATURES,)),
-        Field("L", "f64[]", (N_FEATURES, N_FEATURES)),
-        Field("uv", "f64[]", ("k", 2)),
-        Field("depths", "f64[]", ("k",)),
-    )
 
-    seq: int
-    stamp: float
-    image_seq: int
-    image_stamp: float
-    valid: bool
-    lost_reason: str
-    s: np.ndarray
-    L: np.ndarray
-    uv: np.ndarray
-    depths: np.ndarray
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    image_seq: int = wire("u64")
+    image_stamp: float = wire("f64")
+    valid: bool = wire("bool")
+    lost_reason: str = wire("str")
+    s: np.ndarray = wire("f64[]", (N_FEATURES,))
+    L: np.ndarray = wire("f64[]", (N_FEATURES, N_FEATURES))
+    uv: np.ndarray = wire("f64[]", ("k", 2))
+    depths: np.ndarray = wire("f64[]", ("k",))
 
     def validate(self) -> None:
         if self.valid and self.lost_reason:
