@@ -36,9 +36,28 @@ from hal.keys import Keys
 UR5E_GOAL = (-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 UR5E_START_OFFSET = (0.3, 0.15, -0.25, 0.2, -0.15, 0.8)
 
+#: ``--scenario``: "offset" (the default: home, offset on every joint; the four tasks are
+#: pushed, no removal is needed) or "joint-limits" (the reproduction's UR5e start and goal,
+#: :data:`sim.reproduce.UR5E`: the shoulder lift starts in its avoidance zone, and the stack
+#: controller removes alpha and puts it back on the way).
+SCENARIOS = ("offset", "joint-limits")
+
+
+def scenario_joints(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(q_start, q_goal) [rad] of a demo scenario."""
+    if name == "offset":
+        q_goal = np.array(UR5E_GOAL)
+        return q_goal + np.array(UR5E_START_OFFSET), q_goal
+    if name == "joint-limits":
+        from sim.reproduce import UR5E
+
+        return np.array(UR5E.q_start), np.array(UR5E.q_goal)
+    raise ValueError(f"unknown demo scenario {name!r}; known: {SCENARIOS}")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="auto", help="simulated camera (default auto: rendered if offscreen GL works)")
+    parser.add_argument("--scenario", choices=SCENARIOS, default="offset", help="start and goal (default offset; joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task)")
     parser.add_argument("--timeout", type=float, default=90.0, help="give up after this long [s] (default 90)")
     parser.add_argument("--tolerance", type=float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
     parser.add_argument("--gain", type=float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
@@ -205,8 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 return 1
             say(f"offscreen rendering unavailable ({why}): analytic camera")
         camera_mode = "rendered" if ok else "analytic"
-    q_goal = np.array(UR5E_GOAL)
-    q_start = q_goal + np.array(UR5E_START_OFFSET)
+    q_start, q_goal = scenario_joints(args.scenario)
     desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
     say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
 
