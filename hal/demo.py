@@ -2,7 +2,7 @@
 
 1. Teaches the goal: the simulated camera's view at the goal pose gives the desired
    features (:meth:`vision.pipeline.VisionPipeline.teach`), saved as ``desired.json``.
-2. Starts ``vservo hal`` (sim backend, ur5e, at the start pose; rendered camera if offscreen
+2. Starts ``vservo hal`` (sim backend, ur5e, at the start pose of ``--scenario``; rendered camera if offscreen
    GL works, analytic otherwise), ``vservo vision`` and ``vservo controller --request-arm``
    (the full method: stack of tasks, projected-gradient avoidance, stack controller), each
    in its own process, peers on ``tcp/127.0.0.1`` with multicast scouting off.
@@ -36,11 +36,11 @@ from hal.keys import Keys
 UR5E_GOAL = (-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 UR5E_START_OFFSET = (0.3, 0.15, -0.25, 0.2, -0.15, 0.8)
 
-#: ``--scenario``: "offset" (the default: home, offset on every joint; the four tasks are
-#: pushed, no removal is needed) or "joint-limits" (the reproduction's UR5e start and goal,
-#: :data:`sim.reproduce.UR5E`: the shoulder lift starts in its avoidance zone, and the stack
-#: controller removes alpha and puts it back on the way).
-SCENARIOS = ("offset", "joint-limits")
+#: ``--scenario``: "joint-limits" (the default: the reproduction's UR5e start and goal,
+#: :data:`sim.reproduce.UR5E`: the target seen obliquely and turned by ~85°, the shoulder
+#: lift in its avoidance zone; the stack controller removes alpha and puts it back on the
+#: way) or "offset" (home, offset on every joint: the four tasks are pushed, no removal).
+SCENARIOS = ("joint-limits", "offset")
 
 
 def scenario_joints(name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +57,7 @@ def scenario_joints(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="auto", help="simulated camera (default auto: rendered if offscreen GL works)")
-    parser.add_argument("--scenario", choices=SCENARIOS, default="offset", help="start and goal (default offset; joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task)")
+    parser.add_argument("--scenario", choices=SCENARIOS, default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task; offset: home offset on every joint, no removal)")
     parser.add_argument("--timeout", type=float, default=90.0, help="give up after this long [s] (default 90)")
     parser.add_argument("--tolerance", type=float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
     parser.add_argument("--gain", type=float, default=1.0, help="task gain lambda [1/s] (default 1.0)")

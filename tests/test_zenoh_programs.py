@@ -114,6 +114,10 @@ def test_demo_converges_as_separate_processes(tmp_path):
     assert set(summary) >= {"converged", "final_error", "events", "duration_s", "run_dir"}
     pushes = [e["task"] for e in summary["events"] if e["kind"] == "push"]
     assert pushes == ["centre", "alpha", "area", "third_order"]
+    # the default scenario starts in a joint's avoidance zone: the stack controller removes
+    # a task over Zenoh and puts it back before the end
+    kinds = [(e["kind"], e["task"]) for e in summary["events"] if e["kind"] in ("remove", "reinsert")]
+    assert kinds and kinds[0][0] == "remove" and kinds[-1][0] == "reinsert", kinds
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
     topics = {}
     for m in read_messages(tmp_path / "run" / "messages.mcap"):
@@ -447,7 +451,7 @@ def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
     publish what it owns, and the whole method still converges (camera "auto": rendered
     images where offscreen GL works, so the rendered path runs end to end too)."""
     proc = subprocess.run(
-        [sys.executable, "-m", "hal.cli", "demo", "--tls", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
+        [sys.executable, "-m", "hal.cli", "demo", "--tls", "--scenario", "offset", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
         capture_output=True, text=True, timeout=200,
     )  # fmt: skip
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted((tmp_path / "run").glob("*.log")))
