@@ -6,7 +6,7 @@
 - :mod:`controller.smoothing`: the Ruckig stage (jerk-limited joint velocities);
 - :mod:`controller.servo`: :class:`~controller.servo.ServoController`, the object a loop
   steps (usage example at the top of that module);
-- :mod:`controller.bench`: ``vservo bench control``.
+- :mod:`hal.tools.bench.control`: ``vservo bench control``.
 
 Pure numpy, no I/O: the same objects run in the simulation loop, the tests and the node.
 """

@@ -7,7 +7,7 @@ carries the data that explains it (which argument, which shape, which value).
 
 from __future__ import annotations
 
-from hal.exceptions import VservoError
+from hal.errors import VservoError
 
 
 class ControllerError(VservoError):

@@ -1,8 +1,10 @@
-"""Messages published by the controller program: joint velocity commands, re-arm requests
-and the controller's status (stack content, task errors, events, removal criteria).
+"""The message the controller program publishes besides its commands: its status (stack
+content, task errors, events, removal criteria).  The commands it sends the HAL
+(:class:`hal.messages.JointVelocityCommand`, :class:`hal.messages.ArmRequest`) are the HAL's
+interface, declared in :mod:`hal.messages`.
 
 Frozen dataclasses with a schema name and version, ``seq`` and ``stamp`` (publisher's
-wall clock [s]); they round-trip through :mod:`hal.codec`.
+wall clock [s]); they round-trip through :mod:`hal.runtime.codec`.
 """
 
 from __future__ import annotations
@@ -13,54 +15,10 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.codec import Message, register, wire
+from hal.runtime.codec import Message, register, wire
 
 #: Modes of the controller program (see :class:`controller.node.ControllerLogic`).
 CONTROLLER_MODES = ("waiting", "running", "stopping", "stopped", "converged")
-
-
-@register
-@dataclass(frozen=True)
-class JointVelocityCommand(Message):
-    """Joint velocities to apply now, ``velocities`` (n,) [rad/s or m/s].
-
-    ``controller_id`` identifies the controller session (the HAL follows only the one
-    that armed it); ``source_stamp`` is the ``stamp`` of the image the command was computed
-    from (0 when none), for end-to-end latency measurement.
-    """
-
-    SCHEMA: ClassVar[str] = "vservo.controller.JointVelocityCommand"
-    VERSION: ClassVar[int] = 1
-
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
-    controller_id: str = wire("str")
-    velocities: np.ndarray = wire("f64[]", (None,))
-    source_stamp: float = wire("f64", default=0.0)
-
-    def validate(self) -> None:
-        if not self.controller_id:
-            raise ValueError("controller_id is empty")
-
-
-@register
-@dataclass(frozen=True)
-class ArmRequest(Message):
-    """A controller's explicit request that the HAL follow its commands from now on.
-
-    The HAL grants it only while that controller's liveliness token is present.
-    """
-
-    SCHEMA: ClassVar[str] = "vservo.controller.ArmRequest"
-    VERSION: ClassVar[int] = 1
-
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
-    controller_id: str = wire("str")
-
-    def validate(self) -> None:
-        if not self.controller_id:
-            raise ValueError("controller_id is empty")
 
 
 @register

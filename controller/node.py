@@ -16,7 +16,7 @@ program needs:
 
 Cycles run at ``--rate`` on a fixed grid of ticks; a fresh valid feature set runs the next
 tick's cycle at once (no sooner than 0.3 period after the previous cycle, see
-:meth:`hal.node.NodeRuntime.spin`), so a command follows its image by the processing time
+:meth:`hal.runtime.node.NodeRuntime.spin`), so a command follows its image by the processing time
 rather than up to a whole period, while the average rate stays exactly ``--rate`` (the
 smoother steps one period per cycle, so its time keeps up with the real one; single
 intervals vary between 0.3 and 1.7 periods). ``--no-feature-sync``: the ticks only.
@@ -38,10 +38,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.inputs import ControlInputs
-from controller.messages import ArmRequest, ControllerStatus, JointVelocityCommand
+from controller.messages import ControllerStatus
 from controller.servo import ControlOutput, ServoConfig, ServoController
 from controller.smoothing import JointLimits
-from hal.messages import HalStatus, JointStateMsg, now_stamp
+from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
+from hal.runtime.health import now_stamp
 from vision.messages import FeatureSetMsg
 
 log = logging.getLogger("vservo.controller")
@@ -191,7 +192,7 @@ def _feature_error(s: np.ndarray, s_star: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------- program
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hal.zenoh_config import add_zenoh_arguments
+    from hal.runtime.config import add_zenoh_arguments
 
     parser.add_argument("--desired", required=True, help="desired features JSON (made by `vservo vision --teach`)")
     parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
@@ -211,10 +212,11 @@ def build_servo(robot, variant: str, rate: float, gain: float, s_star) -> ServoC
 
 
 def run(args: argparse.Namespace) -> int:
-    from hal.keys import Keys
-    from hal.node import NodeRuntime, setup_logging
+    from hal.errors import VservoError
     from hal.robot import RobotModel
-    from hal.zenoh_config import config_from_args
+    from hal.runtime.config import config_from_args
+    from hal.runtime.keys import Keys
+    from hal.runtime.node import NodeRuntime, setup_logging
     from vision.pipeline import DesiredFeatures
 
     setup_logging(args.verbose)
@@ -222,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
     desired = DesiredFeatures.load(args.desired)
     robot = RobotModel.load(args.robot_model)
     servo = build_servo(robot, args.variant, args.rate, args.gain, desired.s_star)
-    with NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate) as node:
+    with NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
         logic = ControllerLogic(servo, robot.camera_jacobian, node.session_id, desired.s_star, feature_timeout=args.feature_timeout)
         states = node.inbox(keys.joint_state, JointStateMsg, queue_len=4)
         features = node.inbox(keys.features, FeatureSetMsg, queue_len=4)

@@ -2,7 +2,8 @@
 platform plumbing shared by every program (command line, environment checks,
 benchmark helpers)."""
 
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
     __version__ = _version("vservo")

@@ -14,10 +14,12 @@ import argparse
 import logging
 import time
 
-from hal.keys import Keys
-from hal.messages import ImageMsg, now_stamp
-from hal.node import LoopClock, NodeRuntime, setup_logging
-from hal.zenoh_config import add_zenoh_arguments, config_from_args
+from hal.errors import VservoError
+from hal.messages import ImageMsg
+from hal.runtime.config import add_zenoh_arguments, config_from_args
+from hal.runtime.health import now_stamp
+from hal.runtime.keys import Keys
+from hal.runtime.node import LoopClock, NodeRuntime, setup_logging
 
 log = logging.getLogger("vservo.camera")
 PROGRAM = "camera"
@@ -52,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         log.error("cannot open the image source: %s", exc)
         return 1
     seq = 0
-    with source, NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate) as node:
+    with source, NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
         node.stop.install()
         node.state = "running"
         clock = LoopClock(args.rate, PROGRAM) if args.rate > 0 else None

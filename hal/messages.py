@@ -1,30 +1,27 @@
-"""Messages published by the HAL program and the camera, and the health message of every program.
+"""The HAL's interface over Zenoh: what the HAL and the camera publish (joint state, HAL
+status, images, dot pixels) and what the HAL accepts (velocity commands, arm requests).
 
 Each is a frozen dataclass with a schema name and version, a sequence number ``seq``
 and a timestamp ``stamp`` (publisher's wall clock, ``time.time()`` [s]; consumers judge
 staleness by their own receive time, never by comparing clocks of two machines).
-They round-trip through :mod:`hal.codec`.
+They round-trip through :mod:`hal.runtime.codec`.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
-from hal.codec import Message, register, wire
+from hal.runtime.codec import Message, register, wire
 
 #: Image encodings of :class:`ImageMsg`: raw pixels on one host, compressed across machines.
 IMAGE_ENCODINGS = ("raw", "jpeg", "png")
-#: States of the HAL's command gate (see :class:`hal.hal_node.HalLogic`).
+#: States of the HAL's command gate (see :class:`hal.node.HalLogic`).
 GATE_STATES = ("disarmed", "armed", "stopping")
 
 
-def now_stamp() -> float:
-    """Wall-clock timestamp for ``stamp`` fields [s since the epoch]."""
-    return time.time()
 
 
 @register
@@ -53,7 +50,7 @@ class HalStatus(Message):
     ``gate``: ``disarmed`` (holding still, waiting for a controller's :class:`ArmRequest`),
     ``armed`` (following the commands of controller ``controller_id``), ``stopping``
     (decelerating to rest after ``stop_reason``). ``lifecycle`` is the arm's
-    :class:`hal.interface.LifecycleState` name. ``rejected_commands`` counts commands
+    :class:`hal.arm.interface.LifecycleState` name. ``rejected_commands`` counts commands
     refused (wrong controller, wrong size, over a limit, while disarmed).
     """
 
@@ -159,29 +156,44 @@ class DotPixelsMsg(Message):
     visible: bool = wire("bool")
     uv: np.ndarray = wire("f64[]", (None, 2))
 
-
 @register
 @dataclass(frozen=True)
-class NodeHealth(Message):
-    """Health of one program, published about once a second by every program.
+class JointVelocityCommand(Message):
+    """Joint velocities to apply now, ``velocities`` (n,) [rad/s or m/s].
 
-    ``rate_hz`` is the measured loop rate, ``target_rate_hz`` the asked one;
-    ``late_cycles`` counts cycles that overran their period; ``dropped`` counts input
-    messages dropped (failed to decode, unknown version, refused); ``last_error`` is the
-    latest error message (empty if none); ``state`` a one-word state of the program.
+    ``controller_id`` identifies the controller session (the HAL follows only the one
+    that armed it); ``source_stamp`` is the ``stamp`` of the image the command was computed
+    from (0 when none), for end-to-end latency measurement.
     """
 
-    SCHEMA: ClassVar[str] = "vservo.node.Health"
+    SCHEMA: ClassVar[str] = "vservo.controller.JointVelocityCommand"
     VERSION: ClassVar[int] = 1
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    program: str = wire("str")
-    session_id: str = wire("str")
-    state: str = wire("str")
-    rate_hz: float = wire("f64")
-    target_rate_hz: float = wire("f64")
-    late_cycles: int = wire("u64")
-    dropped: int = wire("u64")
-    last_error: str = wire("str")
-    uptime_s: float = wire("f64")
+    controller_id: str = wire("str")
+    velocities: np.ndarray = wire("f64[]", (None,))
+    source_stamp: float = wire("f64", default=0.0)
+
+    def validate(self) -> None:
+        if not self.controller_id:
+            raise ValueError("controller_id is empty")
+
+@register
+@dataclass(frozen=True)
+class ArmRequest(Message):
+    """A controller's explicit request that the HAL follow its commands from now on.
+
+    The HAL grants it only while that controller's liveliness token is present.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.controller.ArmRequest"
+    VERSION: ClassVar[int] = 1
+
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    controller_id: str = wire("str")
+
+    def validate(self) -> None:
+        if not self.controller_id:
+            raise ValueError("controller_id is empty")

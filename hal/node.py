@@ -1,384 +1,296 @@
-"""The small runtime shared by every vservo program: loop clock, inboxes, health, signals.
+"""``vservo hal``: the program that owns the arm.
 
-A program is a transport-free *logic* object whose ``step`` takes inputs and returns
-outputs (testable in one process with fake inputs, like a dora node under its test
-mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
+Every control period (``--rate``, default 100 Hz) it
 
-- ``with NodeRuntime(program, keys, conf) as node:`` opens the session
-  (``with zenoh.open(conf)``), declares the liveliness token ``vservo/<robot>/alive/<program>``
-  and a health publisher;
-- :meth:`NodeRuntime.inbox` subscribes to a key and decodes each sample into a typed
-  message; a payload that fails to decode (or has an unknown version) is counted in
-  :class:`DropCounters` and dropped, never raised into the loop;
-- :meth:`NodeRuntime.spin` runs ``step()`` at a fixed rate with a :class:`LoopClock`,
-  publishes :class:`hal.messages.NodeHealth` about once a second, records the last
-  error of a step (a :class:`hal.exceptions.VservoError` does not stop the loop), and
-  returns on SIGINT / SIGTERM.
+1. applies the re-arm requests, the controller liveliness changes and the commands received
+   since the last cycle to the command gate (:class:`hal.node_logic.HalLogic`: watchdogs,
+   controlled deceleration, re-arm only on request);
+2. writes the gate's velocity target to the arm (:class:`hal.arm.interface.ArmInterface`);
+3. reads the arm and publishes :class:`hal.messages.JointStateMsg` on ``vservo/<robot>/hal/state``,
+   and :class:`hal.messages.HalStatus` (10 Hz) on ``vservo/<robot>/hal/status``.
+
+With ``--backend sim`` it also owns the MuJoCo world (a real-time clock) and publishes the
+eye-in-hand camera (``--camera rendered`` images on ``camera/image`` when offscreen GL
+works, ``analytic`` dot pixels on ``camera/dots`` otherwise, ``--camera auto`` chooses),
+from a thread at ``--camera-rate``. On SIGINT / SIGTERM, or any error, the arm is braked to
+rest before the program exits.
 """
 
 from __future__ import annotations
 
-import collections
+import argparse
 import logging
-import signal
-import sys
+import os
 import threading
 import time
-from collections.abc import Callable
-from typing import Generic, TypeVar
+from collections import deque
 
-import zenoh
+import numpy as np
 
-from hal.codec import DecodeError, Message, UnsupportedVersion, decode
-from hal.exceptions import VservoError
-from hal.keys import Keys
-from hal.messages import NodeHealth, now_stamp
+from hal.arm.errors import ArmError, CommandRejected
+from hal.errors import VservoError
+from hal.messages import (
+    ArmRequest,
+    DotPixelsMsg,
+    HalStatus,
+    ImageMsg,
+    JointStateMsg,
+    JointVelocityCommand,
+)
+from hal.node_logic import HalLogic
+from hal.runtime.config import add_zenoh_arguments, config_from_args
+from hal.runtime.health import now_stamp
+from hal.runtime.keys import Keys
+from hal.runtime.node import NodeRuntime, setup_logging
 
-log = logging.getLogger("vservo")
-M = TypeVar("M", bound=Message)
+log = logging.getLogger("vservo.hal")
+PROGRAM = "hal"
 
 
-class LoopClock:
-    """Keeps a loop at ``rate_hz`` [Hz] (after loop-rate-limiters' RateLimiter).
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
+    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    parser.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
+    parser.add_argument("--command-timeout", type=float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
+    parser.add_argument("--decel", type=float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
+    parser.add_argument("--q-start", type=float, nargs="+", default=None, metavar="Q", help="sim: initial joint positions [rad] (default the home keyframe)")
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
+    parser.add_argument("--camera-rate", type=float, default=30.0, help="sim: camera rate [Hz] (default 30)")
+    parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
+    parser.add_argument("--can-protocol", default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
+    parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan)")
+    parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0)")
+    parser.add_argument("--can-bitrate", type=int, default=None, help="can: bitrate [bit/s] (default: the interface's)")
+    parser.add_argument("--can-rate", type=float, default=250.0, help="can: driver cycle rate [Hz] (default 250)")
+    parser.add_argument("--can-emulate", action="store_true", help="can: also run emulated drives on the bus in this process (python-can virtual interface: the whole chain without hardware)")
+    parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
+    parser.add_argument("--verbose", "-v", action="store_true")
+    add_zenoh_arguments(parser)
 
-    ``period`` [s]; ``slack`` [s] is how much time was left before the deadline at the
-    last :meth:`sleep` (negative when late); a cycle later than ``warn_after`` periods
-    is counted in ``late_cycles`` and logged (at most once a second). ``rate_hz_measured``
-    is the inverse of an exponential average of the cycle interval.
+
+class SimCameraPublisher:
+    """Thread publishing the simulated eye-in-hand camera of ``world`` at ``rate_hz``.
+
+    The :class:`sim.camera.SimCamera` is built inside the thread: an offscreen GL context
+    belongs to the thread that made it. Rendered frames (RGB) go out as BGR images
+    (OpenCV's order, :class:`hal.messages.ImageMsg`); analytic frames as dot pixels.
     """
 
-    def __init__(self, rate_hz: float, name: str = "loop", warn_after: float = 0.5, clock: Callable[[], float] = time.perf_counter) -> None:
-        if not rate_hz > 0:
-            raise ValueError(f"loop rate must be positive, got {rate_hz!r} Hz")
-        self.rate_hz = float(rate_hz)
-        self.period = 1.0 / self.rate_hz
-        self.name = name
-        self.warn_after = warn_after
-        self._clock = clock
-        self._next = clock() + self.period
-        self._last_tick = None
-        self._last_warn = -1e9
-        self.slack = 0.0
-        self.late_cycles = 0
-        self.rate_hz_measured = 0.0
-        self._dt_mean = 0.0
+    def __init__(self, node: NodeRuntime, world, mode: str, rate_hz: float, encoding: str = "raw", size: tuple[int, int] = (640, 480)) -> None:
+        self.node = node
+        self.world = world
+        self.requested_mode = mode
+        self.encoding = encoding
+        self.rate_hz = rate_hz
+        self.size = size
+        self.period = 1.0 / rate_hz
+        self.seq = 0
+        self.mode = ""
+        self.ready = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="sim-camera", daemon=True)
 
-    def tick(self) -> None:
-        """Record one cycle (loops that do their own waiting): updates the measured rate."""
-        self._measure(self._clock())
+    def start(self) -> None:
+        self._thread.start()
 
-    def _measure(self, now: float) -> None:
-        # average the interval, not its inverse: 1 / mean(dt) is the rate of an irregular loop
-        if self._last_tick is not None and now > self._last_tick:
-            dt = now - self._last_tick
-            self._dt_mean = dt if self._dt_mean == 0.0 else 0.95 * self._dt_mean + 0.05 * dt
-            self.rate_hz_measured = 1.0 / self._dt_mean
-        self._last_tick = now
+    def join(self, timeout: float = 2.0) -> None:
+        """Wait for the thread to release its renderer (after ``node.stop`` is set).
 
-    def sleep(self) -> None:
-        """Sleep until the next deadline (or return at once, counting the cycle late)."""
-        now = self._clock()
-        self.slack = self._next - now
-        if self.slack > 0:
-            time.sleep(self.slack)
-        elif -self.slack > self.warn_after * self.period:
-            self.late_cycles += 1
-            if now - self._last_warn > 1.0:
-                log.warning("%s: cycle late by %.1f ms (period %.1f ms)", self.name, -self.slack * 1e3, self.period * 1e3)
-                self._last_warn = now
-        self._next += self.period
-        now = self._clock()
-        if self._next < now - self.period:  # far behind: do not try to catch up in a burst
-            self._next = now + self.period
-        self._measure(now)
-
-
-class DropCounters:
-    """Counts of input messages dropped, by reason (``decode``, ``version``, ``refused``...)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self.by_reason: dict[str, int] = collections.Counter()
-        self.last_error = ""
-
-    def count(self, reason: str, error: str = "") -> None:
-        with self._lock:
-            self.by_reason[reason] += 1
-            if error:
-                self.last_error = error
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.by_reason.values())
-
-
-class Inbox(Generic[M]):
-    """Received messages of one type on one key: the latest (with its receive time on the
-    monotonic clock [s]) and a bounded queue of all of them.
-
-    :meth:`offer` is what the Zenoh subscriber calls with each payload; it decodes it and
-    counts a bad one in ``drops`` instead of raising.
-    """
-
-    def __init__(self, message_type: type[M], drops: DropCounters, queue_len: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
-        self.message_type = message_type
-        self.drops = drops
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._latest: M | None = None
-        self._latest_rx = -float("inf")
-        self._queue: collections.deque[tuple[float, M]] = collections.deque(maxlen=queue_len)
-        self.received = 0
-        self.listeners: list[Callable[[M, float], None]] = []
-
-    def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
-        try:
-            msg = decode(payload, self.message_type)
-        except UnsupportedVersion as exc:
-            self.drops.count("version", str(exc))
-            return None
-        except DecodeError as exc:
-            self.drops.count("decode", str(exc))
-            return None
-        rx = self._clock()
-        with self._lock:
-            self._latest = msg
-            self._latest_rx = rx
-            self._queue.append((rx, msg))
-            self.received += 1
-        for listener in self.listeners:
-            listener(msg, rx)
-        return msg
-
-    def latest(self) -> tuple[M | None, float]:
-        """(latest message or None, its receive time [s, monotonic])."""
-        with self._lock:
-            return self._latest, self._latest_rx
-
-    def drain(self) -> list[tuple[float, M]]:
-        """All messages queued since the last call, oldest first, as (receive time, message)."""
-        with self._lock:
-            out = list(self._queue)
-            self._queue.clear()
-            return out
-
-
-class StopFlag:
-    """Set by SIGINT / SIGTERM (when installed in the main thread) or by :meth:`set`."""
-
-    def __init__(self) -> None:
-        self._event = threading.Event()
-        self.signal_name = ""
-
-    def set(self, reason: str = "") -> None:
-        self.signal_name = self.signal_name or reason
-        self._event.set()
-
-    def is_set(self) -> bool:
-        return self._event.is_set()
-
-    def wait(self, timeout: float) -> bool:
-        return self._event.wait(timeout)
-
-    def install(self) -> None:
-        if threading.current_thread() is not threading.main_thread():
-            return
-
-        def handler(signum, _frame):
-            self.set(signal.Signals(signum).name)
-
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
-
-
-class NodeRuntime:
-    """The Zenoh side of one program (see the module docstring).
-
-    :param program: the program's name (``hal``, ``vision``, ...), used for its liveliness
-        token and health key.
-    :param keys: key expressions of the robot.
-    :param conf: the session's configuration (see :func:`hal.zenoh_config.config_from_args`).
-    """
-
-    def __init__(self, program: str, keys: Keys, conf: zenoh.Config, *, target_rate_hz: float = 0.0) -> None:
-        self.program = program
-        self.keys = keys
-        self.conf = conf
-        self.drops = DropCounters()
-        self.stop = StopFlag()
-        self.state = "starting"
-        self.last_error = ""
-        self.target_rate_hz = target_rate_hz
-        self.clock: LoopClock | None = None
-        self._session: zenoh.Session | None = None
-        self._publishers: dict[str, zenoh.Publisher] = {}
-        self._undeclare: list = []
-        self._health_seq = 0
-        self._t_start = time.monotonic()
-        self._last_health = -1e9
-
-    # -- session -----------------------------------------------------------------
-    def __enter__(self) -> NodeRuntime:
-        self._session = zenoh.open(self.conf)
-        self.session_id = str(self._session.zid())
-        self._token = self._session.liveliness().declare_token(self.keys.alive(self.program))
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self._session is None:
-            return
-        try:
-            self.state = "stopped"
-            self.publish_health(force=True)
-        except Exception:  # pragma: no cover - best effort on the way out
-            pass
-        for obj in reversed(self._undeclare):
-            try:
-                obj.undeclare()
-            except Exception:  # pragma: no cover
-                pass
-        try:
-            self._token.undeclare()
-        except Exception:  # pragma: no cover
-            pass
-        self._session.close()
-        self._session = None
-
-    @property
-    def session(self) -> zenoh.Session:
-        if self._session is None:
-            raise RuntimeError("the node's session is not open (use `with NodeRuntime(...) as node:`)")
-        return self._session
-
-    # -- messages ----------------------------------------------------------------
-    def publisher(self, key: str) -> zenoh.Publisher:
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True)
-            self._publishers[key] = pub
-            self._undeclare.append(pub)
-        return pub
-
-    def publish(self, key: str, msg: Message) -> None:
-        self.publisher(key).put(msg.encode())
-
-    def inbox(self, key: str, message_type: type[M], queue_len: int = 64) -> Inbox[M]:
-        box: Inbox[M] = Inbox(message_type, self.drops, queue_len)
-        sub = self.session.declare_subscriber(key, lambda sample: box.offer(sample.payload.to_bytes()))
-        self._undeclare.append(sub)
-        return box
-
-    def watch_liveliness(self, program: str, on_change: Callable[[bool], None]) -> None:
-        """Call ``on_change(alive)`` when ``program``'s token appears or disappears (with
-        the current state first)."""
-
-        def cb(sample: zenoh.Sample) -> None:
-            on_change(sample.kind == zenoh.SampleKind.PUT)
-
-        sub = self.session.liveliness().declare_subscriber(self.keys.alive(program), cb, history=True)
-        self._undeclare.append(sub)
-
-    # -- health and loop ---------------------------------------------------------
-    def record_error(self, error: BaseException | str) -> None:
-        self.last_error = str(error)
-        log.warning("%s: %s", self.program, self.last_error)
-
-    def publish_health(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last_health < 1.0:
-            return
-        self._last_health = now
-        self._health_seq += 1
-        clock = self.clock
-        msg = NodeHealth(
-            seq=self._health_seq,
-            stamp=now_stamp(),
-            program=self.program,
-            session_id=self.session_id,
-            state=self.state,
-            rate_hz=clock.rate_hz_measured if clock else 0.0,
-            target_rate_hz=self.target_rate_hz,
-            late_cycles=clock.late_cycles if clock else 0,
-            dropped=self.drops.total,
-            last_error=self.last_error or self.drops.last_error,
-            uptime_s=now - self._t_start,
-        )
-        self.publish(self.keys.health(self.program), msg)
-
-    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, wake: threading.Event | None = None, min_gap: float = 0.3) -> None:
-        """Call ``step()`` at ``rate_hz`` until SIGINT / SIGTERM / :attr:`stop`.
-
-        The cycles follow a fixed grid of ticks, one per period. With ``wake`` (an event an
-        inbox listener sets when a fresh input arrives), the cycle of the next tick runs as
-        soon as the input arrives instead of at the tick — never sooner than ``min_gap``
-        periods after the previous cycle, never more than one tick ahead of the grid — so an
-        output follows its input at once rather than up to a period later, while the
-        average rate stays exactly ``rate_hz`` (one cycle per tick; intervals between
-        ``min_gap`` and ``2 - min_gap`` periods).
-
-        A :class:`VservoError` raised by ``step`` is recorded as the last error and the
-        loop goes on; any other exception propagates (after the runtime is closed by the
-        ``with`` block, which the caller's finally-code must follow with a safe stop).
+        The GL context and the MuJoCo world must outlive the last frame: tearing them
+        down under a thread that is still rendering crashes the process.
         """
-        if install_signals:
-            self.stop.install()
-        self.target_rate_hz = rate_hz
-        self.clock = clock = LoopClock(rate_hz, self.program)
-        period = clock.period
-        pc = time.perf_counter
-        next_t = pc() + period  # the grid tick the next cycle stands for
-        last = -float("inf")
-        while not self.stop.is_set():
-            now = pc()
-            if wake is not None and next_t - now <= period:
-                if wake.wait(max(next_t - now, 0.0)):
-                    wake.clear()
-                    earliest = last + min_gap * period
-                    now = pc()
-                    pause = min(earliest, next_t) - now
-                    if pause > 0:
-                        time.sleep(pause)
-            elif next_t > now:
-                time.sleep(next_t - now)
-            now = pc()
-            if now - next_t > 0.5 * period:
-                clock.late_cycles += 1
-            try:
-                step()
-            except VservoError as exc:
-                self.record_error(exc)
-            last = now
-            clock.tick()
-            self.publish_health()
-            next_t += period
-            if next_t < pc() - period:  # far behind: no burst to catch up
-                next_t = pc() + period
+        if self._thread.is_alive():
+            self._thread.join(timeout)
 
-    def spin_on(self, wake: threading.Event, step: Callable[[], bool], *, expected_rate_hz: float = 0.0, idle_s: float = 0.1, install_signals: bool = True) -> None:
-        """Event-driven loop: wait for ``wake`` (set by an inbox listener), call ``step()``
-        (returns whether it did work, for the measured rate), until SIGINT / SIGTERM."""
-        if install_signals:
-            self.stop.install()
-        self.target_rate_hz = expected_rate_hz
-        self.clock = LoopClock(expected_rate_hz or 1.0, self.program)
-        while not self.stop.is_set():
-            if wake.wait(idle_s):
-                wake.clear()
+    def _loop(self) -> None:
+        from sim.camera import SimCamera
+
+        try:
+            camera = SimCamera(self.world, self.requested_mode, self.size[0], self.size[1], self.rate_hz)
+        except Exception as exc:
+            self.node.record_error(f"camera: {exc!r}")
+            self.ready.set()
+            return
+        self.mode = camera.mode
+        if camera.fallback_reason:
+            self.node.record_error(f"camera: rendering unavailable ({camera.fallback_reason}), analytic camera")
+        self.ready.set()
+        stop = self.node.stop
+        next_t = time.monotonic()
+        try:
+            while not stop.is_set():
                 try:
-                    if step():
-                        self.clock.tick()
-                except VservoError as exc:
-                    self.record_error(exc)
-            self.publish_health()
+                    self.publish_one(camera)
+                except Exception as exc:  # the camera failing must not kill the arm's loop
+                    self.node.record_error(f"camera: {exc!r}")
+                next_t += self.period
+                delay = next_t - time.monotonic()
+                if delay < 0:
+                    next_t = time.monotonic()
+                elif stop.wait(delay):
+                    break
+        finally:
+            camera.close()
+
+    def publish_one(self, camera) -> None:
+        self.seq += 1
+        frame = camera.capture()
+        stamp = now_stamp()
+        if frame.image is None:
+            dots = frame.dots
+            visible = dots.all_visible
+            uv = dots.uv if visible else dots.uv[dots.visible]
+            msg = DotPixelsMsg(self.seq, stamp, camera.width, camera.height, bool(visible), np.asarray(uv, dtype=float).reshape(-1, 2))
+            self.node.publish(self.node.keys.dots, msg)
+        else:
+            import cv2
+
+            bgr = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
+            self.node.publish(self.node.keys.image, ImageMsg.from_array(self.seq, stamp, bgr, self.encoding))
 
 
-def setup_logging(verbose: bool = False) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+def _parse_backend_args(items: list[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"vservo hal: --backend-arg {item!r}: expected KEY=VALUE")
+        for cast in (int, float):
+            try:
+                out[key] = cast(value)
+                break
+            except ValueError:
+                continue
+        else:
+            out[key] = value
+    return out
+
+
+def choose_camera_mode(requested: str) -> str:
+    """``auto`` -> ``rendered`` when offscreen GL works in this process, else ``analytic``."""
+    if requested != "auto":
+        return requested
+    from sim.gl import rendering_available
+
+    ok, _why = rendering_available()
+    return "rendered" if ok else "analytic"
+
+
+def make_backend(args: argparse.Namespace, camera_mode: str):
+    """(arm, cleanup callable) for the chosen backend."""
+    if args.backend == "can" and args.can_emulate:
+        from sim.can_emulator.setup import EmulatedCanSetup
+
+        channel = args.can_channel if args.can_interface != "virtual" or args.can_channel != "can0" else None
+        pair = EmulatedCanSetup(
+            args.can_protocol, args.robot_model, clock="realtime", rate=args.can_rate,
+            interface=args.can_interface, channel=channel, q_initial=args.q_start,
+        )  # fmt: skip
+        return pair.arm, pair.close
+    if args.backend == "can":
+        from hal.can.driver import CanArm
+
+        arm = CanArm(
+            args.robot_model, protocol=args.can_protocol, interface=args.can_interface, channel=args.can_channel,
+            bitrate=args.can_bitrate, rate=args.can_rate, clock="realtime", **_parse_backend_args(args.backend_arg),
+        )  # fmt: skip
+        return arm, arm.shutdown
+    if args.backend == "sim":
+        from sim.mujoco_arm import MujocoArm
+
+        arm = MujocoArm(
+            args.robot_model,
+            clock="realtime",
+            command_timeout=max(2.0 / args.rate, 0.05),  # the backend's own watchdog: a few HAL cycles
+            q_initial=args.q_start,
+            rendering=camera_mode == "rendered",
+        )
+        return arm, arm.shutdown
+    from hal.arm.backends import make_arm
+
+    arm = make_arm(args.backend, **_parse_backend_args(args.backend_arg))
+    return arm, arm.shutdown
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    keys = Keys(args.robot)
+    conf = config_from_args(args, PROGRAM)
+    camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
+    if camera_mode == "rendered":
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        arm, cleanup = make_backend(args, camera_mode)
+    except Exception as exc:  # a missing bus, an unknown model...: say so, no traceback
+        log.error("cannot open the %s arm: %s: %s", args.backend, type(exc).__name__, exc)
+        return 1
+    limits = arm.limits
+    decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
+    gate = HalLogic(limits.v_max, decel, args.command_timeout)
+    events: deque = deque()  # controller liveliness changes (bool) from a Zenoh callback, applied by the loop
+    camera_publisher: SimCameraPublisher | None = None
+    try:
+        arm.configure()
+        arm.activate()
+        with NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
+            commands = node.inbox(keys.command, JointVelocityCommand, queue_len=16)
+            requests = node.inbox(keys.arm_request, ArmRequest, queue_len=16)
+            node.watch_liveliness("controller", lambda alive: events.append(alive))
+            if camera_mode in ("rendered", "analytic"):
+                camera_publisher = SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding)
+                camera_publisher.start()
+            node.state = "running"
+            seq = 0
+            last_status = -1.0
+
+            def step() -> None:
+                nonlocal seq, last_status
+                now = time.monotonic()
+                while events:
+                    gate.on_controller_liveliness(events.popleft(), now)
+                faulted = arm.state.value == "faulted"
+                if faulted:
+                    gate.request_stop(f"arm faulted: {arm.fault}")
+                for _rx, req in requests.drain():
+                    if faulted:
+                        node.record_error(f"arm request from {req.controller_id} refused: arm faulted ({arm.fault}); restart the HAL once the cause is fixed")
+                        continue
+                    if gate.on_arm_request(req, now):
+                        if arm.state.value == "stopped":
+                            arm.reset()
+                            arm.activate()
+                        log.info("armed by controller %s", req.controller_id)
+                for _rx, cmd in commands.drain():
+                    gate.on_command(cmd, now)
+                target = gate.step(now)
+                if arm.state.value == "active":
+                    try:
+                        arm.write(target)
+                    except CommandRejected as exc:
+                        gate.request_stop(str(exc))
+                        node.record_error(exc)
+                state = arm.read()
+                seq += 1
+                node.publish(keys.joint_state, JointStateMsg(seq, now_stamp(), state.positions, state.velocities))
+                node.state = gate.gate
+                if now - last_status >= 0.1:
+                    last_status = now
+                    st = gate.status()
+                    node.publish(
+                        keys.hal_status,
+                        HalStatus(seq, now_stamp(), st.gate, arm.state.value, st.controller_id, st.stop_reason, st.rejected_commands, st.arm_count),
+                    )
+
+            node.spin(step, args.rate)
+            log.info("stopping (%s): braking the arm", node.stop.signal_name or "stop requested")
+            if camera_publisher is not None:
+                camera_publisher.join()  # before the session closes under its last publication
+    except ArmError as exc:
+        log.error("arm error: %s", exc)
+        return 1
+    finally:
+        if camera_publisher is not None:
+            camera_publisher.node.stop.set()
+            camera_publisher.join()
+        arm.stop()
+        cleanup()
+    return 0

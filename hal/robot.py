@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hal.exceptions import ModelError
+from hal.errors import ModelError
 
 #: directory of the MJCF models (override with $VSERVO_MODELS_DIR)
 MODELS_DIR = Path(os.environ.get("VSERVO_MODELS_DIR", Path(__file__).resolve().parents[1] / "sim" / "models"))

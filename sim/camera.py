@@ -28,8 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.exceptions import RenderingUnavailable
-from sim.gl import rendering_available
+from sim.gl import RenderingUnavailable, rendering_available
 from sim.world import SimWorld
 from vision.camera import CameraIntrinsics
 from vision.exceptions import SourceError

@@ -14,6 +14,8 @@ import os
 import sys
 import threading
 
+from hal.errors import VservoError
+
 DEFAULT_GL_BACKEND = "egl"
 
 _lock = threading.Lock()
@@ -65,3 +67,11 @@ def rendering_available() -> tuple[bool, str]:
         except Exception as exc:
             _probe = (False, f"MUJOCO_GL={backend}: cannot create a Renderer ({type(exc).__name__}: {exc})")
         return _probe
+
+
+class RenderingUnavailable(VservoError):
+    """Offscreen rendering cannot be used in this process: ``reason`` says why."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(f"offscreen rendering unavailable: {reason}")

@@ -6,7 +6,7 @@ The simulated drive, run at every physics step (dt = the model's timestep, 2 ms)
    (watchdog), else zero (CONFIGURED, STOPPED, FAULTED, or no fresh command);
 2. the set-point ramps towards the target by at most ``a_max · dt`` per step (so the arm
    accelerates and brakes within a_max);
-3. the position guard (:meth:`hal.interface.ArmLimits.guard` with a one-step look-ahead)
+3. the position guard (:meth:`hal.arm.interface.ArmLimits.guard` with a one-step look-ahead)
    clips the set-point of a joint heading into a position limit;
 4. the set-point goes to the MuJoCo velocity actuator of the joint (torque
    kv (set-point - qdot), saturated; gravity compensated by the model), and mj_step.
@@ -31,9 +31,9 @@ import time
 
 import numpy as np
 
-from hal.exceptions import ArmError
-from hal.interface import ArmInterface, ArmLimits, LifecycleState
-from hal.watchdog import CommandWatchdog
+from hal.arm.errors import ArmError
+from hal.arm.gate import CommandWatchdog
+from hal.arm.interface import ArmInterface, ArmLimits, LifecycleState
 from sim.world import SimWorld
 
 log = logging.getLogger(__name__)

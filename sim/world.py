@@ -13,8 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from hal.exceptions import ModelError
-from hal.robot import CAMERA_SITE, HOME_KEYFRAME, MUJOCO_CAMERA, RobotModel, robot_path, scene_path
+from hal.errors import ModelError
+from hal.robot import (
+    CAMERA_SITE,
+    HOME_KEYFRAME,
+    MUJOCO_CAMERA,
+    RobotModel,
+    robot_path,
+    scene_path,
+)
 from sim.gl import import_mujoco
 
 TARGET_DOT_SITES = tuple(f"target_dot{i}" for i in range(4))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from hal.interface import ArmInterface
+from hal.arm.interface import ArmInterface
 from hal.robot import available_robots
 
 

@@ -1,4 +1,4 @@
-"""Contract of hal.interface.ArmInterface, run against every backend of tests/arm_backends.py.
+"""Contract of hal.arm.interface.ArmInterface, run against every backend of tests/arm_backends.py.
 
 Lifecycle (no motion before ACTIVE, refused after stop, reset required after a fault),
 limits (random command streams never pass the position limits; NaN / inf / oversized /
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from arm_backends import BACKENDS, ArmHarness, backend_params
 
-from hal.exceptions import ArmError, CommandRejected, LifecycleError
-from hal.interface import JointState, LifecycleState
+from hal.arm.errors import ArmError, CommandRejected, LifecycleError
+from hal.arm.interface import JointState, LifecycleState
 
 
 @pytest.fixture(params=backend_params())

@@ -21,10 +21,10 @@ import can
 import numpy as np
 import pytest
 
+from hal.arm.errors import ArmCommunicationError, ArmFault, LifecycleError
+from hal.arm.interface import LifecycleState
 from hal.can import cia402 as co
 from hal.can.protocol import BringUpError
-from hal.exceptions import ArmCommunicationError, ArmFault, LifecycleError
-from hal.interface import LifecycleState
 from sim.can_emulator.setup import EmulatedCanSetup, unique_virtual_channel
 
 pytestmark = pytest.mark.hil
@@ -428,7 +428,7 @@ needs_socketcan = pytest.mark.skipif(
 @pytest.fixture
 def emulator_process():
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hal.cli", "emulate-arm", "--protocol", "cia402", "--interface", "socketcan",
+        [sys.executable, "-m", "hal.tools.cli", "emulate-arm", "--protocol", "cia402", "--interface", "socketcan",
          "--channel", CHANNEL, "--robot", "ur5e", "--rate", str(RATE)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )

@@ -89,7 +89,7 @@ def test_monitor_decodes_live_traffic_and_faults(capsys):
 
 @pytest.mark.hil
 def test_programs_start_and_stop_as_commands():
-    base = [sys.executable, "-m", "hal.cli"]
+    base = [sys.executable, "-m", "hal.tools.cli"]
     emu = subprocess.run(base + ["emulate-arm", "--protocol", "piper", "--kinematic", "--interface", "virtual",
                                  "--channel", "cmdtest", "--duration", "0.3", "--status", "0.1"],
                          capture_output=True, text=True, timeout=60)

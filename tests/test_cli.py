@@ -7,12 +7,12 @@ import sys
 import pytest
 
 from hal import __version__
-from hal.cli import SUBCOMMANDS, main
-from hal.doctor import check_dependency, run_checks
+from hal.tools.cli import SUBCOMMANDS, main
+from hal.tools.doctor import check_dependency, run_checks
 
 
 def run_vservo(*args, prelude=""):
-    code = f"{prelude}\nimport sys\nfrom hal.cli import main\nsys.exit(main({list(args)!r}))"
+    code = f"{prelude}\nimport sys\nfrom hal.tools.cli import main\nsys.exit(main({list(args)!r}))"
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
 
 
@@ -58,7 +58,7 @@ def test_doctor_reports_a_missing_dependency_with_a_fix():
 
 def test_doctor_reports_missing_rendering_as_a_warning_not_a_failure():
     proc = subprocess.run(
-        [sys.executable, "-c", "import sys; from hal.cli import main; sys.exit(main(['doctor']))"],
+        [sys.executable, "-c", "import sys; from hal.tools.cli import main; sys.exit(main(['doctor']))"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -12,8 +12,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.messages import ArmRequest, ControllerStatus, JointVelocityCommand
-from hal.codec import (
+from controller.messages import ControllerStatus
+from hal.messages import (
+    ArmRequest,
+    DotPixelsMsg,
+    HalStatus,
+    ImageMsg,
+    JointStateMsg,
+    JointVelocityCommand,
+)
+from hal.runtime.codec import (
     DecodeError,
     InvalidField,
     Message,
@@ -27,8 +35,8 @@ from hal.codec import (
     registered_schemas,
     wire,
 )
-from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg, NodeHealth
-from hal.node import DropCounters, Inbox
+from hal.runtime.health import NodeHealth
+from hal.runtime.node import DropCounters, Inbox
 from vision.messages import FeatureSetMsg
 
 rng = np.random.default_rng(7)

@@ -6,7 +6,13 @@ import pytest
 
 from vision.camera import CameraIntrinsics
 from vision.detect import DetectorConfig, DotDetector, detect_dots, to_grey
-from vision.exceptions import AmbiguousDots, DetectionError, DotsOutOfImage, TooFewDots, TooManyDots
+from vision.exceptions import (
+    AmbiguousDots,
+    DetectionError,
+    DotsOutOfImage,
+    TooFewDots,
+    TooManyDots,
+)
 from vision.geometry import transform, viewing_pose
 from vision.synthetic import render_discs, render_target
 from vision.target import TargetModel

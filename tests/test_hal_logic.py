@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from controller.messages import ArmRequest, JointVelocityCommand
-from hal.hal_logic import HalLogic
+from hal.messages import ArmRequest, JointVelocityCommand
+from hal.node_logic import HalLogic
 
 N = 6
 DT = 0.01

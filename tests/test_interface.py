@@ -8,9 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hal.backends import available_backends, backend_class, register_backend
-from hal.exceptions import CommandRejected, LifecycleError, UnknownBackend, VservoError
-from hal.interface import ArmInterface, ArmLimits
+from hal.arm.backends import available_backends, backend_class, register_backend
+from hal.arm.errors import CommandRejected, LifecycleError, UnknownBackend
+from hal.arm.interface import ArmInterface, ArmLimits
+from hal.errors import VservoError
 
 LIMITS = ArmLimits(
     q_min=[-1.0, -2.0, 0.3], q_max=[1.0, 0.5, 2.8], v_max=[1.0, 2.0, 3.0], a_max=[2.0, 4.0, 6.0], position_margin=0.01

@@ -7,7 +7,12 @@ from vision.camera import CameraIntrinsics
 from vision.detect import detect_dots
 from vision.exceptions import InvalidPoints
 from vision.geometry import rotation_about, transform, viewing_pose
-from vision.labelling import PointLabeller, initial_permutation, nearest_permutation, order_by_angle
+from vision.labelling import (
+    PointLabeller,
+    initial_permutation,
+    nearest_permutation,
+    order_by_angle,
+)
 from vision.synthetic import render_target
 from vision.target import TargetModel
 

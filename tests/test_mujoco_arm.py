@@ -8,9 +8,9 @@ import time
 import numpy as np
 import pytest
 
-from hal.backends import make_arm
-from hal.exceptions import ArmError
-from hal.interface import LifecycleState
+from hal.arm.backends import make_arm
+from hal.arm.errors import ArmError
+from hal.arm.interface import LifecycleState
 from sim.mujoco_arm import MujocoArm
 
 pytestmark = pytest.mark.sim

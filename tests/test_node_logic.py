@@ -10,9 +10,9 @@ import pytest
 
 from controller.messages import ControllerStatus
 from controller.node import ControllerLogic, build_servo
-from hal.codec import decode
 from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg
-from hal.node import LoopClock
+from hal.runtime.codec import decode
+from hal.runtime.node import LoopClock
 from vision.messages import FeatureSetMsg
 
 Q_GOAL = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
@@ -20,9 +20,9 @@ Q_GOAL = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    from hal.demo import teach_goal
     from hal.robot import RobotModel
     from sim.camera import SimCamera
+    from sim.experiments.demo import teach_goal
     from sim.world import SimWorld
 
     desired, _ = teach_goal(Q_GOAL, "analytic", tmp_path_factory.mktemp("d"))
@@ -145,7 +145,7 @@ def test_loop_clock_counts_late_cycles_and_measures_rate():
 
 
 def _args(**kw):
-    from hal.zenoh_config import add_zenoh_arguments
+    from hal.runtime.config import add_zenoh_arguments
 
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p)
@@ -157,7 +157,7 @@ def _args(**kw):
 
 
 def test_config_from_args_keeps_multicast_off_and_uses_endpoints(tmp_path):
-    from hal.zenoh_config import config_from_args
+    from hal.runtime.config import config_from_args
 
     conf = config_from_args(_args(connect="tcp/127.0.0.1:7447", listen="tcp/127.0.0.1:7448"), "hal")
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
@@ -172,7 +172,7 @@ def test_config_from_args_keeps_multicast_off_and_uses_endpoints(tmp_path):
 def test_shipped_example_configs_load_with_multicast_off():
     from pathlib import Path
 
-    from hal.zenoh_config import make_config
+    from hal.runtime.config import make_config
 
     files = sorted((Path(__file__).resolve().parents[1] / "hal").glob("zenoh_*.json5"))
     assert len(files) >= 4
@@ -182,8 +182,8 @@ def test_shipped_example_configs_load_with_multicast_off():
 
 
 def test_tls_needs_tls_endpoints_and_certificates(tmp_path):
-    from hal.access import MissingCertificate
-    from hal.zenoh_config import ZenohConfigError, config_from_args
+    from hal.runtime.access import MissingCertificate
+    from hal.runtime.config import ZenohConfigError, config_from_args
 
     with pytest.raises(ZenohConfigError, match="tls/"):
         config_from_args(_args(tls=tmp_path, connect="tcp/127.0.0.1:7447"), "hal")
@@ -192,8 +192,8 @@ def test_tls_needs_tls_endpoints_and_certificates(tmp_path):
 
 
 def test_access_control_rules_grant_each_key_to_its_owner_only():
-    from hal.access import access_control_rules
-    from hal.keys import Keys
+    from hal.runtime.access import access_control_rules
+    from hal.runtime.keys import Keys
 
     keys = Keys("r")
     acl = access_control_rules(keys)
@@ -229,7 +229,7 @@ def test_access_control_rules_grant_each_key_to_its_owner_only():
 
 
 def test_certs_are_signed_by_the_ca_with_the_identity_as_common_name(tmp_path):
-    from hal.certs import generate
+    from hal.runtime.certs import generate
 
     files = generate(tmp_path, ["controller", "hal"])
     assert all(f.exists() for f in files)
@@ -242,7 +242,12 @@ def test_certs_are_signed_by_the_ca_with_the_identity_as_common_name(tmp_path):
 
 
 def test_mcap_round_trip_and_format(tmp_path):
-    from hal.mcap import MAGIC, McapFormatError, McapWriter, read_messages
+    from sim.experiments.recording import (
+        MAGIC,
+        McapFormatError,
+        McapWriter,
+        read_messages,
+    )
 
     path = tmp_path / "x.mcap"
     with McapWriter(path) as w:

@@ -10,7 +10,13 @@ from vision.camera import CameraIntrinsics
 from vision.exceptions import SourceError, SourceExhausted, TooFewDots, VisionError
 from vision.features import feature_error, moment_features
 from vision.geometry import rotation_about, transform, viewing_pose
-from vision.pipeline import LOST_REASONS, DesiredFeatures, DesiredFormatError, TargetLost, VisionPipeline
+from vision.pipeline import (
+    LOST_REASONS,
+    DesiredFeatures,
+    DesiredFormatError,
+    TargetLost,
+    VisionPipeline,
+)
 from vision.sources import FileSource, VideoCaptureSource, open_source
 from vision.synthetic import render_discs, render_target
 from vision.target import TargetModel

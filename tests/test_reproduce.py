@@ -1,7 +1,7 @@
 """`vservo reproduce`: the paper's experiment on the simulator (issue 8).
 
 The outcomes asserted are those the command prints (same scenarios, same settings, same
-code path: sim.reproduce.run_variant on the MuJoCo arm with the stepped clock, the analytic
+code path: sim.experiments.reproduce.run_variant on the MuJoCo arm with the stepped clock, the analytic
 camera and the vision pipeline, and the controller's ServoController).
 """
 
@@ -13,9 +13,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from hal.interface import ArmLimits
+from hal.arm.interface import ArmLimits
 from hal.robot import RobotModel, scene_path
-from sim.reproduce import (
+from sim.experiments.reproduce import (
     AFMA6,
     AFMA6_DISPLACEMENT_T,
     AFMA6_DISPLACEMENT_UTHETA_DEG,
@@ -151,7 +151,7 @@ def test_ur5e_full_method_converges_where_classical_does_not():
 
 @pytest.mark.sim
 def test_cli_json_report_and_figures(tmp_path, capsys):
-    from hal.cli import main
+    from hal.tools.cli import main
 
     code = main(["reproduce", "--robot", "ur5e", "--variant", "classical", "--variant", "stack",
                  "--json", "--run-dir", str(tmp_path)])

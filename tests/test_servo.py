@@ -7,12 +7,18 @@ situation of the paper's fourth task.
 
 import math
 
+import control_plant as plant
 import numpy as np
 import pytest
 
-import control_plant as plant
 from controller.exceptions import ConfigError, ShapeError, StackError
-from controller.servo import ControlInputs, EventKind, ServoConfig, ServoController, Variant
+from controller.servo import (
+    ControlInputs,
+    EventKind,
+    ServoConfig,
+    ServoController,
+    Variant,
+)
 from controller.smoothing import JointLimits
 from controller.tasks import Task
 

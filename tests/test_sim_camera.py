@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 import sim.camera as sim_camera
-from hal.exceptions import RenderingUnavailable
 from hal.robot import available_robots
 from sim.camera import SimCamera
-from sim.gl import rendering_available
+from sim.gl import RenderingUnavailable, rendering_available
 from sim.world import SimWorld
 from vision.exceptions import SourceError
 

@@ -5,7 +5,12 @@ import pytest
 import ruckig
 
 from controller.exceptions import ConfigError, ShapeError
-from controller.smoothing import JointLimits, VelocitySmoother, braking_distance, stoppable_speed
+from controller.smoothing import (
+    JointLimits,
+    VelocitySmoother,
+    braking_distance,
+    stoppable_speed,
+)
 
 DT = 0.004
 LIMITS = JointLimits(

@@ -5,7 +5,7 @@ import json
 import cv2
 import numpy as np
 
-from hal.cli import main
+from hal.tools.cli import main
 from vision.camera import CameraIntrinsics
 from vision.features import feature_error
 from vision.geometry import viewing_pose

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from controller.messages import ArmRequest, JointVelocityCommand
-from hal.keys import Keys
-from hal.processes import Program, Watcher, free_tcp_port
-from hal.zenoh_config import make_config
+from hal.messages import ArmRequest, JointVelocityCommand
+from hal.runtime.config import make_config
+from hal.runtime.keys import Keys
+from hal.runtime.processes import Program, Watcher, free_tcp_port
 
 pytestmark = pytest.mark.multiproc
 
@@ -27,7 +27,7 @@ COMMAND_TIMEOUT = 0.2
 
 @pytest.fixture(scope="module")
 def desired_file(tmp_path_factory):
-    from hal.demo import teach_goal
+    from sim.experiments.demo import teach_goal
 
     d = tmp_path_factory.mktemp("desired")
     teach_goal(Q_GOAL, "analytic", d)
@@ -101,11 +101,11 @@ def stack_factory(tmp_path, desired_file):
 
 @pytest.mark.slow
 def test_demo_converges_as_separate_processes(tmp_path):
-    from hal.codec import decode
-    from hal.mcap import read_messages
+    from hal.runtime.codec import decode
+    from sim.experiments.recording import read_messages
 
     proc = subprocess.run(
-        [sys.executable, "-m", "hal.cli", "demo", "--camera", "analytic", "--json", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
+        [sys.executable, "-m", "hal.tools.cli", "demo", "--camera", "analytic", "--json", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
         capture_output=True, text=True, timeout=200,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -224,7 +224,7 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
             assert w.latest(keys.hal_status).arm_count == 0
             # 2. armed by a live controller that then sends only undecodable commands: the
             #    watchdog stops it; nothing moved
-            from hal.codec import DecodeError, decode
+            from hal.runtime.codec import DecodeError, decode
 
             def undecodable(p):
                 try:
@@ -248,7 +248,7 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
             token.undeclare()
             # vservo status sees the HAL, its rate and its drop count
             proc = subprocess.run(
-                [sys.executable, "-m", "hal.cli", "status", "--json", "--connect", endpoint, "--robot", robot, "--expect", "hal"],
+                [sys.executable, "-m", "hal.tools.cli", "status", "--json", "--connect", endpoint, "--robot", robot, "--expect", "hal"],
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -257,14 +257,14 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
             assert 80 < report["programs"]["hal"]["rate_hz"] < 120
             assert report["programs"]["hal"]["dropped"] > 100
             proc = subprocess.run(
-                [sys.executable, "-m", "hal.cli", "status", "--connect", endpoint, "--robot", robot, "--expect", "controller"],
+                [sys.executable, "-m", "hal.tools.cli", "status", "--connect", endpoint, "--robot", robot, "--expect", "controller"],
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             assert proc.returncode == 1 and "missing: controller" in proc.stderr
             # vision --teach records the HAL camera's current view as a goal file
             goal = tmp_path / "goal.json"
             proc = subprocess.run(
-                [sys.executable, "-m", "hal.cli", "vision", "--teach", str(goal), "--connect", endpoint, "--robot", robot],
+                [sys.executable, "-m", "hal.tools.cli", "vision", "--teach", str(goal), "--connect", endpoint, "--robot", robot],
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -286,8 +286,8 @@ def test_access_control_only_the_controller_identity_moves_the_arm(tmp_path):
 
 
 def _access_control_run(tmp_path, acl):
-    from hal.access import tls_settings
-    from hal.certs import generate
+    from hal.runtime.access import tls_settings
+    from hal.runtime.certs import generate
 
     certs = tmp_path / "certs"
     generate(certs)
@@ -451,7 +451,7 @@ def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
     publish what it owns, and the whole method still converges (camera "auto": rendered
     images where offscreen GL works, so the rendered path runs end to end too)."""
     proc = subprocess.run(
-        [sys.executable, "-m", "hal.cli", "demo", "--tls", "--scenario", "offset", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
+        [sys.executable, "-m", "hal.tools.cli", "demo", "--tls", "--scenario", "offset", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
         capture_output=True, text=True, timeout=200,
     )  # fmt: skip
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted((tmp_path / "run").glob("*.log")))

@@ -33,7 +33,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from vision.exceptions import AmbiguousDots, DotsOutOfImage, TooFewDots, TooManyDots, VisionError
+from vision.exceptions import (
+    AmbiguousDots,
+    DotsOutOfImage,
+    TooFewDots,
+    TooManyDots,
+    VisionError,
+)
 
 THRESHOLD_MODES = ("otsu", "adaptive")
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from hal.exceptions import VservoError
+from hal.errors import VservoError
 
 
 class VisionError(VservoError):

@@ -1,7 +1,7 @@
 """Messages published by the vision program: one feature set per processed image.
 
 A frozen dataclass with a schema name and version, ``seq`` and ``stamp`` (publisher's wall
-clock [s]); it round-trips through :mod:`hal.codec`.
+clock [s]); it round-trips through :mod:`hal.runtime.codec`.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.codec import Message, register, wire
+from hal.runtime.codec import Message, register, wire
 
 N_FEATURES = 6
 

@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from hal.messages import DotPixelsMsg, ImageMsg, now_stamp
+from hal.messages import DotPixelsMsg, ImageMsg
+from hal.runtime.health import now_stamp
 from vision.messages import N_FEATURES, FeatureSetMsg
 
 log = logging.getLogger("vservo.vision")
@@ -75,7 +76,7 @@ class VisionLogic:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hal.zenoh_config import add_zenoh_arguments
+    from hal.runtime.config import add_zenoh_arguments
 
     parser.add_argument("--desired", default=None, help="desired features JSON (for the feature error; made by --teach)")
     parser.add_argument("--teach", default=None, metavar="FILE", help="record the next frame as the goal into FILE and exit")
@@ -100,9 +101,10 @@ def default_intrinsics(robot: str, width: int = 640, height: int = 480):
 
 
 def run(args: argparse.Namespace) -> int:
-    from hal.keys import Keys
-    from hal.node import NodeRuntime, setup_logging
-    from hal.zenoh_config import config_from_args
+    from hal.errors import VservoError
+    from hal.runtime.config import config_from_args
+    from hal.runtime.keys import Keys
+    from hal.runtime.node import NodeRuntime, setup_logging
     from vision.camera import CameraIntrinsics
     from vision.pipeline import DesiredFeatures, VisionPipeline
 
@@ -112,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     desired = DesiredFeatures.load(args.desired) if args.desired else None
     pipeline = VisionPipeline(intrinsics, desired=desired, depth_mode=args.depth_mode)
     logic = VisionLogic(pipeline)
-    with NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM)) as node:
+    with NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), recoverable=(VservoError,)) as node:
         latest: list = [None]
         lock = threading.Lock()
         wake = threading.Event()

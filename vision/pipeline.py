@@ -33,7 +33,13 @@ from vision.exceptions import (
     PoseEstimationError,
     VisionError,
 )
-from vision.features import FEATURE_NAMES, METHODS, feature_error, moment_features, task_rows
+from vision.features import (
+    FEATURE_NAMES,
+    METHODS,
+    feature_error,
+    moment_features,
+    task_rows,
+)
 from vision.geometry import transform
 from vision.labelling import PointLabeller, initial_permutation
 from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths

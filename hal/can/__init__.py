@@ -1,9 +1,9 @@
-"""The CAN arm: a driver behind :class:`hal.interface.ArmInterface` (backend ``"can"``)
+"""The CAN arm: a driver behind :class:`hal.arm.interface.ArmInterface` (backend ``"can"``)
 with pluggable protocols (CANopen CiA 402 CSV, AgileX PiPER).
 
 Modules: :mod:`hal.can.driver` (CanArm), :mod:`hal.can.protocol` (base class, registry),
 :mod:`hal.can.cia402` / :mod:`hal.can.piper` (pure frame codecs),
 :mod:`hal.can.cia402_protocol` / :mod:`hal.can.piper_protocol` (protocols),
-:mod:`hal.can.monitor` (``vservo can-monitor``), :mod:`hal.can.bench` (``vservo bench can``).
+:mod:`hal.can.monitor` (``vservo can-monitor``), :mod:`hal.tools.bench.can` (``vservo bench can``).
 Imported lazily: ``import hal.can`` does not import python-can or canopen.
 """

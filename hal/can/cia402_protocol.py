@@ -26,7 +26,14 @@ import can
 import numpy as np
 
 from hal.can import cia402 as co
-from hal.can.protocol import BringUpError, CanLink, CanProtocol, CycleCommand, Intent, ProtocolFault
+from hal.can.protocol import (
+    BringUpError,
+    CanLink,
+    CanProtocol,
+    CycleCommand,
+    Intent,
+    ProtocolFault,
+)
 
 log = logging.getLogger(__name__)
 

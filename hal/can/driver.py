@@ -4,7 +4,7 @@ One cyclic exchange per period (``rate`` [Hz]), the same for every protocol:
 
 1. the command: the last ``write()`` target while ACTIVE and fresh (else zero: the
    command watchdog, ``command_timeout``), ramped at a_max, clipped by the position guard
-   (:meth:`hal.interface.ArmLimits.guard`, one-period look-ahead) with the last feedback;
+   (:meth:`hal.arm.interface.ArmLimits.guard`, one-period look-ahead) with the last feedback;
 2. ``protocol.encode`` -> raw python-can frames, sent (CiA 402: RPDOs, heartbeat, SYNC);
 3. feedback collected until every joint answered or ``feedback_timeout``, each frame
    through ``protocol.decode`` (the ``canopen`` notifier is the only bus reader);
@@ -44,11 +44,11 @@ from typing import Any
 import can
 import numpy as np
 
+from hal.arm.errors import ArmCommunicationError, ArmError, ArmFault
+from hal.arm.gate import CommandWatchdog
+from hal.arm.interface import ArmInterface, ArmLimits, LifecycleState
 from hal.can.clock import MonotonicClock, SteppedClock
 from hal.can.protocol import CanLink, CanProtocol, CycleCommand, Intent, make_protocol
-from hal.exceptions import ArmCommunicationError, ArmError, ArmFault
-from hal.interface import ArmInterface, ArmLimits, LifecycleState
-from hal.watchdog import CommandWatchdog
 
 log = logging.getLogger(__name__)
 

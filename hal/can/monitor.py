@@ -239,8 +239,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hal.arm.errors import ArmCommunicationError
     from hal.can.driver import open_bus
-    from hal.exceptions import ArmCommunicationError
 
     try:
         node_ids = tuple(int(x, 0) for x in args.node_ids.split(","))

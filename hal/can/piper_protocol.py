@@ -17,7 +17,14 @@ import can
 import numpy as np
 
 from hal.can import piper as pp
-from hal.can.protocol import BringUpError, CanLink, CanProtocol, CycleCommand, Intent, ProtocolFault
+from hal.can.protocol import (
+    BringUpError,
+    CanLink,
+    CanProtocol,
+    CycleCommand,
+    Intent,
+    ProtocolFault,
+)
 
 
 class PiperProtocol(CanProtocol):

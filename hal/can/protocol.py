@@ -27,8 +27,8 @@ from typing import ClassVar
 import can
 import numpy as np
 
-from hal.exceptions import ArmError
-from hal.registry import Registry
+from hal.arm.errors import ArmError
+from hal.arm.registry import Registry
 
 ENTRY_POINT_GROUP = "vservo.can_protocols"
 
@@ -213,7 +213,7 @@ class CanProtocol(abc.ABC):
     def configure(self, link: CanLink, limits, period: float) -> None:
         """Blocking bring-up: after it, feedback flows and the drives are not enabled.
 
-        ``limits`` is a :class:`hal.interface.ArmLimits`, ``period`` the cycle period [s].
+        ``limits`` is a :class:`hal.arm.interface.ArmLimits`, ``period`` the cycle period [s].
         Raise :class:`BringUpError` on failure."""
 
     @abc.abstractmethod

@@ -77,7 +77,7 @@ class MujocoJoints:
     """
 
     def __init__(self, arm) -> None:
-        from hal.interface import LifecycleState
+        from hal.arm.interface import LifecycleState
 
         if getattr(arm, "clock", None) != "stepped":
             raise ValueError("MujocoJoints needs a MujocoArm with clock='stepped'")
@@ -107,7 +107,7 @@ class MujocoJoints:
         self._pending = np.clip(np.asarray(velocities, dtype=float), -self._v_max, self._v_max)
 
     def advance(self, dt: float) -> None:
-        from hal.interface import LifecycleState
+        from hal.arm.interface import LifecycleState
 
         if self.arm.state is LifecycleState.ACTIVE:
             self.arm.write(self._pending)

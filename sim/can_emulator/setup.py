@@ -15,7 +15,6 @@ import os
 
 import can
 
-
 EMULATORS = {
     "cia402": "sim.can_emulator.cia402_drives:EmulatedCia402Arm",
     "piper": "sim.can_emulator.piper_arm:EmulatedPiperArm",

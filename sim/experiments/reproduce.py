@@ -26,7 +26,7 @@ A run ends (:class:`RunResult` ``outcome``) when
 - ``converged``: every task is in the stack (none pending or removed) and every feature error
   is below ``convergence_tolerance``;
 - ``joint_limit``: a joint reaches one of its limits, where the arm's position guard stops it
-  (``hal.interface.ArmLimits.position_margin`` inside the range, plus ``limit_tolerance`` of
+  (``hal.arm.interface.ArmLimits.position_margin`` inside the range, plus ``limit_tolerance`` of
   the range), as the real robot's stop would (``limit_joint``, ``limit_time_s`` say which and
   when);
 - ``diverged``: the target is lost for longer than ``lost_timeout`` (out of the image,
@@ -52,7 +52,7 @@ import numpy as np
 
 from controller.servo import ControlInputs, ServoConfig, ServoController, Variant
 from controller.smoothing import JointLimits
-from hal.exceptions import ArmError
+from hal.arm.errors import ArmError
 
 #: the four controllers, in the paper's order
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
@@ -574,7 +574,7 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "results.json").write_text(json.dumps(data, indent=2) + "\n")
     figures: list[Path] = []
     if not args.no_figures:
-        from sim.figures import draw_all
+        from sim.experiments.figures import draw_all
 
         figures = draw_all(results, run_dir)
     if args.json:

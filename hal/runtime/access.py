@@ -1,6 +1,6 @@
 """TLS with mutual authentication, and Zenoh access-control rules for vservo.
 
-``vservo certs`` (:mod:`hal.certs`) writes a certificate authority and one certificate per
+``vservo certs`` (:mod:`hal.runtime.certs`) writes a certificate authority and one certificate per
 program identity, with the identity as the certificate's common name (CN). With
 ``--tls DIR`` every program:
 
@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hal.keys import Keys
+from hal.runtime.keys import Keys
 
 #: identity -> key suffixes (under vservo/<robot>/) its program may publish on
 PUBLISHERS: dict[str, tuple[str, ...]] = {

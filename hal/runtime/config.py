@@ -3,7 +3,7 @@
 :func:`add_zenoh_arguments` gives every program the same options (``--robot --mode
 --connect --listen --config --tls --identity --no-acl``) and :func:`config_from_args` turns
 them into a :class:`zenoh.Config`; with ``--tls`` the links are mutually authenticated TLS
-and the access-control rules of :mod:`hal.access` apply. Example files for three machines,
+and the access-control rules of :mod:`hal.runtime.access` apply. Example files for three machines,
 with and without a ``zenohd`` router, ship as ``hal/zenoh_*.json5``.
 
 The embedded default is peer-to-peer on loopback with **multicast scouting off**:
@@ -98,7 +98,7 @@ def config_from_args(args: argparse.Namespace, program: str) -> zenoh.Config:
     listen = list(args.listen)
     connect = list(args.connect)
     if tls_dir is not None:
-        from hal.access import tls_settings
+        from hal.runtime.access import tls_settings
 
         identity = args.identity or program
         for endpoint in listen + connect:

@@ -35,7 +35,7 @@ from controller.servo import ServoConfig, ServoController
 from controller.smoothing import JointLimits, VelocitySmoother
 from controller.stack import criteria_from_gram, solve_stack, solve_stack_gram
 from controller.tasks import paper_tasks
-from hal.benchmark import time_calls, timing_summary
+from hal.tools.bench import time_calls, timing_summary
 
 N_JOINTS = 6
 SIZES = (2, 1, 1, 2)

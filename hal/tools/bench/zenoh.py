@@ -30,18 +30,18 @@ from pathlib import Path
 
 import numpy as np
 
-from hal.benchmark import timing_summary
-from hal.keys import Keys
+from hal.runtime.keys import Keys
+from hal.tools.bench import timing_summary
 
 
 def _publisher_main(argv: list[str]) -> int:
     """Helper process: publish joint states and commands at ``--rate`` for ``--count`` cycles."""
     import zenoh
 
-    from controller.messages import JointVelocityCommand
-    from hal.messages import JointStateMsg, now_stamp
-    from hal.node import LoopClock
-    from hal.zenoh_config import make_config
+    from hal.messages import JointStateMsg, JointVelocityCommand
+    from hal.runtime.config import make_config
+    from hal.runtime.health import now_stamp
+    from hal.runtime.node import LoopClock
 
     p = argparse.ArgumentParser()
     p.add_argument("--listen", required=True)
@@ -73,7 +73,7 @@ def _publisher_main(argv: list[str]) -> int:
 
 def _target_image(robot: str = "ur5e") -> tuple[np.ndarray, Path]:
     """A 640x480 image of the target at the demo's goal pose, and the desired-features file."""
-    from hal.demo import UR5E_GOAL, teach_goal
+    from sim.experiments.demo import UR5E_GOAL, teach_goal
     from vision.synthetic import render_discs
 
     tmp = Path(tempfile.mkdtemp(prefix="vservo-bench-"))
@@ -85,14 +85,14 @@ def _target_image(robot: str = "ur5e") -> tuple[np.ndarray, Path]:
 def measure_hops(quick: bool) -> dict:
     import zenoh
 
-    from hal.processes import Watcher, free_tcp_port
-    from hal.zenoh_config import make_config
+    from hal.runtime.config import make_config
+    from hal.runtime.processes import Watcher, free_tcp_port
 
     keys = Keys("benchhop")
     count = 300 if quick else 2000
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     helper = __import__("subprocess").Popen(
-        [sys.executable, "-m", "hal.transport_bench", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count)]
+        [sys.executable, "-m", "hal.tools.bench.zenoh", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count)]
     )
     try:
         with zenoh.open(make_config(connect=[endpoint])) as session:
@@ -120,11 +120,11 @@ def _wall(items):
 def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
     import zenoh
 
-    from controller.messages import ArmRequest
-    from hal.messages import HalStatus, ImageMsg, JointStateMsg, now_stamp
-    from hal.node import LoopClock
-    from hal.processes import Program, Watcher, free_tcp_port
-    from hal.zenoh_config import make_config
+    from hal.messages import ArmRequest, HalStatus, ImageMsg, JointStateMsg
+    from hal.runtime.config import make_config
+    from hal.runtime.health import now_stamp
+    from hal.runtime.node import LoopClock
+    from hal.runtime.processes import Program, Watcher, free_tcp_port
 
     keys = Keys("benchimg")
     image, desired = _target_image()
@@ -136,7 +136,7 @@ def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
         armed_for = [""]
 
         def on_arm(sample) -> None:
-            from hal.codec import DecodeError, decode
+            from hal.runtime.codec import DecodeError, decode
 
             try:
                 armed_for[0] = decode(sample.payload.to_bytes(), ArmRequest).controller_id

@@ -1,6 +1,6 @@
 """Start vservo programs as separate processes and stop them cleanly (demo, tests, bench).
 
-Each program runs as ``python -m hal.cli <program> ...`` with its output in a log file;
+Each program runs as ``python -m hal.tools.cli <program> ...`` with its output in a log file;
 :meth:`Program.stop` sends SIGINT (like Ctrl-C: the program brakes the arm, undeclares its
 liveliness token and closes its Zenoh session), waits, then SIGTERM, then SIGKILL.
 """
@@ -39,7 +39,7 @@ class Program:
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hal.cli", *self.argv],
+            [sys.executable, "-m", "hal.tools.cli", *self.argv],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -100,7 +100,7 @@ class Watcher:
         self._subs = [session.declare_subscriber(k, self._callback(k)) for k in keys]
 
     def _callback(self, key: str):
-        from hal.codec import DecodeError, decode
+        from hal.runtime.codec import DecodeError, decode
 
         def cb(sample) -> None:
             rx = time.monotonic()

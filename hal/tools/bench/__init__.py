@@ -21,11 +21,11 @@ import numpy as np
 
 #: group name -> "module:function".  A group is listed once it exists.
 GROUPS: dict[str, str] = {
-    "control": "controller.bench:run",
-    "vision": "vision.bench:run",
-    "sim": "sim.bench:run",
-    "can": "hal.can.bench:run",
-    "zenoh": "hal.transport_bench:run",
+    "control": "hal.tools.bench.control:run",
+    "vision": "hal.tools.bench.vision:run",
+    "sim": "hal.tools.bench.sim:run",
+    "can": "hal.tools.bench.can:run",
+    "zenoh": "hal.tools.bench.zenoh:run",
 }
 
 

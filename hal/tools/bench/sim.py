@@ -4,7 +4,7 @@ Each case runs the stepped MuJoCo arm (physics at the model's 2 ms step) under a
 control loop writing smooth joint velocity commands, with the eye-in-hand camera polled at
 30 Hz: analytic (projected dots), rendered at 320x240, rendered at 640x480; plus physics
 alone. real_time_factor = simulated seconds / wall-clock seconds (> 1: faster than real
-time). Per-frame camera costs are medians / p99 in µs (hal.benchmark.timing_summary).
+time). Per-frame camera costs are medians / p99 in µs (hal.tools.bench.timing_summary).
 Rendering uses MuJoCo's offscreen Renderer (MUJOCO_GL=egl: software Mesa on this kind of
 machine); when GL is unavailable the rendered cases say why instead of a figure.
 """
@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from hal.benchmark import timing_summary
 from hal.robot import available_robots
+from hal.tools.bench import timing_summary
 from sim.gl import import_mujoco, rendering_available
 
 CONTROL_PERIOD = 0.01  # [s]

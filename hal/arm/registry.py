@@ -1,6 +1,6 @@
 """A name registry of plug-in classes, with an entry-point group for third-party ones.
 
-Serves the arm backends (:mod:`hal.backends`) and the CAN protocols
+Serves the arm backends (:mod:`hal.arm.backends`) and the CAN protocols
 (:mod:`hal.can.protocol`): built-ins are listed in a plain dict as ``"module:Class"``
 strings (imported only when used) or classes; installed packages add theirs through an
 entry-point group (``name = "package.module:Class"``); the built-ins win a name clash.

@@ -51,7 +51,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from hal.exceptions import ArmFault, CommandRejected, LifecycleError
+from hal.arm.errors import ArmFault, CommandRejected, LifecycleError
 
 if TYPE_CHECKING:  # pinocchio is only needed by backends that build a RobotModel
     from hal.robot import RobotModel
@@ -181,7 +181,7 @@ class ArmInterface(abc.ABC):
     exception) stops the arm before anything else and shuts it down.
     """
 
-    #: registry name of the backend (see :mod:`hal.backends`)
+    #: registry name of the backend (see :mod:`hal.arm.backends`)
     backend_name: ClassVar[str] = ""
 
     def __init__(

@@ -20,8 +20,8 @@ import time
 import can
 import numpy as np
 
-from hal.benchmark import time_calls, timing_summary
 from hal.can.bits import frame_bits, frame_bits_unstuffed, frame_bits_worst_case
+from hal.tools.bench import time_calls, timing_summary
 
 BITRATE = 1_000_000
 SANE_LOAD = 0.7

@@ -2,7 +2,7 @@
 
 Writes into ``--out`` (default ``./vservo-certs``): ``ca.pem`` / ``ca.key`` (the CA; keep
 ``ca.key`` off the robots), and ``<identity>.pem`` / ``<identity>.key`` for each identity of
-:data:`hal.access.IDENTITIES` (or those given with ``--identity``). Each certificate has
+:data:`hal.runtime.access.IDENTITIES` (or those given with ``--identity``). Each certificate has
 its identity as common name (what the access-control rules match) and the host names /
 addresses of ``--host`` as subject alternative names (what a TLS client verifies when it
 connects to ``tls/<host>:<port>``; default ``localhost`` and ``127.0.0.1``). With the
@@ -25,13 +25,13 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from hal.access import IDENTITIES
-from hal.exceptions import VservoError
+from hal.runtime.access import IDENTITIES
+from hal.runtime.errors import RuntimeFault
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 
 
-class CertificateError(VservoError):
+class CertificateError(RuntimeFault):
     """openssl failed while ``step``: ``stderr`` is its message."""
 
     def __init__(self, step: str, stderr: str) -> None:
@@ -115,10 +115,10 @@ def generate(out: Path, identities: Sequence[str] = IDENTITIES, hosts: Sequence[
 
 def write_router_config(out: Path, robot: str = "arm", listen: str = "tls/0.0.0.0:7447") -> Path:
     """``out/zenohd-router.json5``: a zenohd configuration with mutual TLS as identity
-    ``router`` and the access-control rules of robot ``robot`` (see :mod:`hal.access`)."""
+    ``router`` and the access-control rules of robot ``robot`` (see :mod:`hal.runtime.access`)."""
     import json
 
-    from hal.access import tls_settings
+    from hal.runtime.access import tls_settings
 
     settings = tls_settings(out, "router", keys_robot=robot)
     conf = {

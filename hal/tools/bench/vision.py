@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hal.benchmark import time_calls, timing_summary
+from hal.tools.bench import time_calls, timing_summary
 from vision.camera import CameraIntrinsics
 from vision.detect import DotDetector
 from vision.features import moment_features

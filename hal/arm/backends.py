@@ -1,4 +1,4 @@
-"""Registry of arm backends: name -> class implementing :class:`hal.interface.ArmInterface`.
+"""Registry of arm backends: name -> class implementing :class:`hal.arm.interface.ArmInterface`.
 
 Like python-can's ``can.interfaces.BACKENDS``: the built-in backends are listed here as
 ``"module:Class"`` strings (imported only when used, so the CAN arm does not import
@@ -11,9 +11,9 @@ MuJoCo and vice versa); third-party packages add theirs through the entry-point 
 
 from __future__ import annotations
 
-from hal.exceptions import UnknownBackend
-from hal.interface import ArmInterface
-from hal.registry import Registry
+from hal.arm.errors import UnknownBackend
+from hal.arm.interface import ArmInterface
+from hal.arm.registry import Registry
 
 ENTRY_POINT_GROUP = "vservo.arm_backends"
 

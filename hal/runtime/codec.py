@@ -20,7 +20,7 @@ Decoding is strict: unknown schema, other version, truncated or trailing bytes,
 wrong array rank or shape, non-finite floats (unless the field allows them),
 invalid UTF-8 or JSON, or a value the message's own ``__post_init__`` refuses all
 raise a subclass of :class:`DecodeError`.  Consumers catch that one class, count the
-message as dropped and carry on (see :class:`hal.node.DropCounters`).
+message as dropped and carry on (see :class:`hal.runtime.node.DropCounters`).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from hal.exceptions import VservoError
+from hal.runtime.errors import RuntimeFault
 
 MAGIC = b"VS"
 CODEC_VERSION = 1
@@ -49,7 +49,7 @@ MAX_BYTES = 64 << 20
 KINDS = ("u64", "i64", "f64", "bool", "str", "json", "bytes", "str[]", "f64[]")
 
 
-class DecodeError(VservoError):
+class DecodeError(RuntimeFault):
     """A payload that is not a valid vservo message; ``schema`` names the type when known."""
 
     def __init__(self, reason: str, schema: str | None = None) -> None:
@@ -209,24 +209,27 @@ def register(cls: type[M]) -> type[M]:
     return cls
 
 
-#: Modules defining the message types of vservo (imported by :func:`load_message_modules`).
-MESSAGE_MODULES = ("hal.messages", "controller.messages", "vision.messages")
+#: Entry-point group through which packages declare their message modules
+#: (``name = "package.messages"``).  The runtime names no message module itself: each
+#: package owns its messages, which register themselves with :func:`register` on import.
+MESSAGE_ENTRY_POINT_GROUP = "vservo.messages"
 _loaded = False
 
 
 def load_message_modules() -> None:
-    """Import every module of :data:`MESSAGE_MODULES` so that all schemas are registered."""
+    """Import every module declared in the ``vservo.messages`` entry-point group, so that
+    a generic reader (status, recorder) can decode every installed package's messages."""
     global _loaded
     if not _loaded:
-        import importlib
+        from importlib.metadata import entry_points
 
-        for name in MESSAGE_MODULES:
-            importlib.import_module(name)
+        for ep in entry_points(group=MESSAGE_ENTRY_POINT_GROUP):
+            ep.load()
         _loaded = True
 
 
 def registered_schemas() -> dict[str, type[Message]]:
-    """Schema name -> message class, for every vservo message type."""
+    """Schema name -> message class, for every message module declared in the entry points."""
     load_message_modules()
     return dict(_REGISTRY)
 

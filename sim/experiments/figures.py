@@ -105,7 +105,7 @@ def joints_figure(results: Sequence, path: Path) -> Path:
 def criteria_figure(result, path: Path) -> Path:
     """Removal criteria of the full method (paper Fig. 8): score, C1, C2 per task."""
     plt = _pyplot()
-    from sim.reproduce import TASK_NAMES
+    from sim.experiments.reproduce import TASK_NAMES
 
     a = result.record.arrays()
     fig, axes = plt.subplots(4, 1, figsize=(11, 10), sharex=True,

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.messages import ArmRequest, JointVelocityCommand
+from hal.messages import ArmRequest, JointVelocityCommand
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class GateStatus:
 
 
 class HalLogic:
-    """The command gate of :mod:`hal.hal_logic`.
+    """The command gate of :mod:`hal.node_logic`.
 
     :param v_max: per-joint velocity limits (n,) [rad/s or m/s].
     :param decel: per-joint deceleration (n,) [rad/s² or m/s²] of a watchdog stop, also

@@ -11,7 +11,7 @@
 4. Converged = the controller says so (all tasks stacked, none removed, slow) and the
    feature error ‖s − s*‖ stays under ``--tolerance`` for 0.5 s. Then it stops every
    process with SIGINT, writes ``summary.json`` and the reproduction's figures
-   (:mod:`sim.figures`: joint positions normalised between their limits, feature errors, a
+   (:mod:`sim.experiments.figures`: joint positions normalised between their limits, feature errors, a
    line at each stack event), and prints a summary. Exit code 0 only on convergence.
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hal.keys import Keys
+from hal.runtime.keys import Keys
 
 #: Goal and start of the demo on the ur5e [rad]: the goal is the home pose (the target
 #: centred in view); the start is offset on every joint so that all four tasks have work
@@ -37,7 +37,7 @@ UR5E_GOAL = (-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 UR5E_START_OFFSET = (0.3, 0.15, -0.25, 0.2, -0.15, 0.8)
 
 #: ``--scenario``: "joint-limits" (the default: the reproduction's UR5e start and goal,
-#: :data:`sim.reproduce.UR5E`: the target seen obliquely and turned by ~85°, the shoulder
+#: :data:`sim.experiments.reproduce.UR5E`: the target seen obliquely and turned by ~85°, the shoulder
 #: lift in its avoidance zone; the stack controller removes alpha and puts it back on the
 #: way) or "offset" (home, offset on every joint: the four tasks are pushed, no removal).
 SCENARIOS = ("joint-limits", "offset")
@@ -49,7 +49,7 @@ def scenario_joints(name: str) -> tuple[np.ndarray, np.ndarray]:
         q_goal = np.array(UR5E_GOAL)
         return q_goal + np.array(UR5E_START_OFFSET), q_goal
     if name == "joint-limits":
-        from sim.reproduce import UR5E
+        from sim.experiments.reproduce import UR5E
 
         return np.array(UR5E.q_start), np.array(UR5E.q_goal)
     raise ValueError(f"unknown demo scenario {name!r}; known: {SCENARIOS}")
@@ -97,7 +97,7 @@ class Recorder:
     joint states and controller statuses in memory for the summary and the figures."""
 
     def __init__(self, session, keys: Keys, path: Path, image_period_s: float = 0.5) -> None:
-        from hal.mcap import McapWriter
+        from sim.experiments.recording import McapWriter
 
         self.keys = keys
         self.writer = McapWriter(path, profile="", library="vservo demo")
@@ -113,8 +113,8 @@ class Recorder:
 
     def _on_sample(self, sample) -> None:
         from controller.messages import ControllerStatus
-        from hal.codec import DecodeError, decode
         from hal.messages import HalStatus, JointStateMsg
+        from hal.runtime.codec import DecodeError, decode
         from vision.messages import FeatureSetMsg
 
         key = str(sample.key_expr)
@@ -149,10 +149,10 @@ class Recorder:
 
 
 def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary: dict, run_dir: Path) -> list[Path]:
-    """The reproduction's figures (:mod:`sim.figures`) of this run: joint positions normalised
+    """The reproduction's figures (:mod:`sim.experiments.figures`) of this run: joint positions normalised
     between their limits and the six feature errors over time, a line at each stack event."""
-    from sim.figures import errors_figure, joints_figure
-    from sim.reproduce import RunRecord, RunResult
+    from sim.experiments.figures import errors_figure, joints_figure
+    from sim.experiments.reproduce import RunRecord, RunResult
     from vision.features import feature_error
 
     with recorder.lock:
@@ -205,8 +205,8 @@ def _progress_line(elapsed: float, status) -> str:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from hal.processes import Program, free_tcp_port
-    from hal.zenoh_config import make_config
+    from hal.runtime.config import make_config
+    from hal.runtime.processes import Program, free_tcp_port
 
     t_start = time.monotonic()
     run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%dT%H%M%SZ", time.gmtime())
@@ -235,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     common = ["--robot", keys.robot]
     tls_args: dict[str, list[str]] = {p: [] for p in ("hal", "vision", "controller", "monitor")}
     if args.tls:
-        from hal.certs import generate
+        from hal.runtime.certs import generate
 
         certs = run_dir / "certs"
         generate(certs)
@@ -251,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
         programs.append(Program("vision", ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]], run_dir))
         programs.append(Program("controller", ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--connect", hal_endpoint, *common, *tls_args["controller"]], run_dir))
         if args.tls:
-            from hal.access import tls_settings
+            from hal.runtime.access import tls_settings
 
             conf = make_config(connect=[hal_endpoint], listen=["tls/127.0.0.1:0"])
             for k, v in tls_settings(run_dir / "certs", "monitor", keys_robot=keys.robot).items():

@@ -1,25 +1,18 @@
-"""Exceptions of vservo: one root, specific subclasses carrying the data that explains them.
-
-Every error raised on purpose by vservo code derives from :class:`VservoError`, so a
-program loop can catch that one class, log the message (which always says what was
-wrong, with the values involved) and keep running.  The arm errors follow the arm
-interface's lifecycle (see :mod:`hal.interface`):
+"""Errors of the arm interface (:mod:`hal.arm.interface`), following its lifecycle:
 
 - :class:`LifecycleError`: an operation that the current lifecycle state does not allow
   (e.g. ``write()`` before ``activate()``); the arm does not move.
 - :class:`CommandRejected`: a velocity command that was refused (not finite, over the
   velocity limit, wrong shape); the arm brakes to rest.
 - :class:`ArmFault`: the arm (backend) faulted; it brakes to rest and stays faulted until
-  :meth:`hal.interface.ArmInterface.reset`.
+  :meth:`hal.arm.interface.ArmInterface.reset`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-
-class VservoError(Exception):
-    """Root of every error raised on purpose by vservo."""
+from hal.errors import VservoError
 
 
 class ArmError(VservoError):
@@ -100,23 +93,3 @@ class UnknownBackend(ArmError):
         self.name = name
         self.known = tuple(known)
         super().__init__(f"unknown arm backend {name!r}; known: {', '.join(self.known) or 'none'}")
-
-
-class ModelError(VservoError):
-    """A robot or scene model is missing or does not follow the model conventions.
-
-    ``path`` is the file concerned (or ``None``), ``reason`` what is wrong with it.
-    """
-
-    def __init__(self, reason: str, path: str | None = None) -> None:
-        self.reason = reason
-        self.path = path
-        super().__init__(f"{path}: {reason}" if path else reason)
-
-
-class RenderingUnavailable(VservoError):
-    """Offscreen rendering cannot be used in this process: ``reason`` says why."""
-
-    def __init__(self, reason: str) -> None:
-        self.reason = reason
-        super().__init__(f"offscreen rendering unavailable: {reason}")

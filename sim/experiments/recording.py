@@ -6,7 +6,7 @@ an *unindexed, unchunked* file, which the format allows and every reader accepts
     magic  Header  Channel*  Message*  DataEnd  Footer  magic
 
 A channel per key expression, with ``message_encoding`` ``vservo`` (the payload is the
-:mod:`hal.codec` bytes exactly as they travelled on Zenoh) and the schema name and
+:mod:`hal.runtime.codec` bytes exactly as they travelled on Zenoh) and the schema name and
 version in the channel's metadata (schema id 0: the codec is self-describing).
 About 100 lines of the specification are needed, so this avoids a dependency.
 

@@ -18,19 +18,19 @@ from hal import __version__
 #: name -> (module implementing add_arguments/run, one-line help).  A subcommand
 #: is listed here only once its module exists and works end to end.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "doctor": ("hal.doctor", "check this machine: Python, dependencies, offscreen rendering, Zenoh on loopback"),
-    "bench": ("hal.benchmark", "run the benchmarks (all, or one group) and print or write a JSON report"),
+    "doctor": ("hal.tools.doctor", "check this machine: Python, dependencies, offscreen rendering, Zenoh on loopback"),
+    "bench": ("hal.tools.bench", "run the benchmarks (all, or one group) and print or write a JSON report"),
     "emulate-arm": ("sim.can_emulator.cli", "an emulated CAN arm (CiA 402 drives or AgileX PiPER) on MuJoCo physics"),
     "can-monitor": ("hal.can.monitor", "decode a CAN arm's traffic live: states, commands, feedback, faults"),
-    "hal": ("hal.hal_node", "the program that owns the arm (sim or CAN backend): joint state, commands, watchdogs"),
-    "status": ("hal.status", "list the live vservo programs (Zenoh liveliness), their rates and last errors"),
-    "certs": ("hal.certs", "generate a CA and per-program certificates for TLS and access control"),
+    "hal": ("hal.node", "the program that owns the arm (sim or CAN backend): joint state, commands, watchdogs"),
+    "status": ("hal.tools.status", "list the live vservo programs (Zenoh liveliness), their rates and last errors"),
+    "certs": ("hal.runtime.certs", "generate a CA and per-program certificates for TLS and access control"),
     "camera": ("hal.camera_node", "a camera (OpenCV VideoCapture) or a folder of images -> image messages over Zenoh"),
     "vision": ("vision.node", "camera images (or simulated dot pixels) -> visual feature sets, over Zenoh"),
     "teach": ("vision.teach", "record the servoing goal (desired features JSON) from an image or a desired pose"),
-    "demo": ("hal.demo", "the whole method as separate programs over Zenoh on loopback, to convergence; writes a run directory"),
+    "demo": ("sim.experiments.demo", "the whole method as separate programs over Zenoh on loopback, to convergence; writes a run directory"),
     "controller": ("controller.node", "feature sets + joint state -> smoothed joint velocity commands (stack controller)"),
-    "reproduce": ("sim.reproduce", "the paper's experiment on the simulator: four controllers on the gantry and the UR5e, table + figures"),
+    "reproduce": ("sim.experiments.reproduce", "the paper's experiment on the simulator: four controllers on the gantry and the UR5e, table + figures"),
 }
 
 

@@ -17,11 +17,12 @@ import time
 
 import zenoh
 
-from hal.codec import DecodeError, decode
-from hal.keys import Keys
 from controller.messages import ControllerStatus
-from hal.messages import HalStatus, NodeHealth
-from hal.zenoh_config import add_zenoh_arguments, config_from_args
+from hal.messages import HalStatus
+from hal.runtime.codec import DecodeError, decode
+from hal.runtime.config import add_zenoh_arguments, config_from_args
+from hal.runtime.health import NodeHealth
+from hal.runtime.keys import Keys
 
 PROGRAM = "status"
 

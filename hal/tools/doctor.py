@@ -69,7 +69,8 @@ def check_dependency(distribution: str, import_name: str) -> CheckResult:
         )
     version = getattr(module, "__version__", None)
     if version is None:
-        from importlib.metadata import PackageNotFoundError, version as dist_version
+        from importlib.metadata import PackageNotFoundError
+        from importlib.metadata import version as dist_version
 
         try:
             version = dist_version(distribution)
@@ -129,7 +130,7 @@ def check_zenoh_loopback(timeout_s: float = 5.0) -> CheckResult:
     try:
         import zenoh
 
-        from hal.zenoh_config import make_config
+        from hal.runtime.config import make_config
 
         conf = make_config()
         received: list[bytes] = []

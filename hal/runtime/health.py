@@ -1,0 +1,43 @@
+"""The health message every program publishes, and the wall-clock stamp of every message.
+
+Owned by the runtime (:mod:`hal.runtime.node` publishes it); registered with the codec on import.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+from hal.runtime.codec import Message, register, wire
+
+
+def now_stamp() -> float:
+    """Wall-clock timestamp for ``stamp`` fields [s since the epoch]."""
+    return time.time()
+
+@register
+@dataclass(frozen=True)
+class NodeHealth(Message):
+    """Health of one program, published about once a second by every program.
+
+    ``rate_hz`` is the measured loop rate, ``target_rate_hz`` the asked one;
+    ``late_cycles`` counts cycles that overran their period; ``dropped`` counts input
+    messages dropped (failed to decode, unknown version, refused); ``last_error`` is the
+    latest error message (empty if none); ``state`` a one-word state of the program.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.node.Health"
+    VERSION: ClassVar[int] = 1
+
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
+    program: str = wire("str")
+    session_id: str = wire("str")
+    state: str = wire("str")
+    rate_hz: float = wire("f64")
+    target_rate_hz: float = wire("f64")
+    late_cycles: int = wire("u64")
+    dropped: int = wire("u64")
+    last_error: str = wire("str")
+    uptime_s: float = wire("f64")

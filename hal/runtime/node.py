@@ -1,0 +1,397 @@
+"""The small runtime shared by every vservo program: loop clock, inboxes, health, signals.
+
+A program is a transport-free *logic* object whose ``step`` takes inputs and returns
+outputs (testable in one process with fake inputs, like a dora node under its test
+mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
+
+- ``with NodeRuntime(program, keys, conf) as node:`` opens the session
+  (``with zenoh.open(conf)``), declares the liveliness token ``vservo/<robot>/alive/<program>``
+  and a health publisher;
+- :meth:`NodeRuntime.inbox` subscribes to a key and decodes each sample into a typed
+  message; a payload that fails to decode (or has an unknown version) is counted in
+  :class:`DropCounters` and dropped, never raised into the loop;
+- :meth:`NodeRuntime.spin` runs ``step()`` at a fixed rate with a :class:`LoopClock`,
+  publishes :class:`hal.runtime.health.NodeHealth` about once a second, records the last
+  error of a step (an exception of ``recoverable``, by default vservo's and the runtime's
+  roots, does not stop the loop), and
+  returns on SIGINT / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+import zenoh
+
+from hal.runtime.codec import DecodeError, Message, UnsupportedVersion, decode
+from hal.runtime.errors import RuntimeFault
+from hal.runtime.health import NodeHealth, now_stamp
+from hal.runtime.keys import Keys
+
+log = logging.getLogger("vservo")
+M = TypeVar("M", bound=Message)
+
+
+class LoopClock:
+    """Keeps a loop at ``rate_hz`` [Hz] (after loop-rate-limiters' RateLimiter).
+
+    ``period`` [s]; ``slack`` [s] is how much time was left before the deadline at the
+    last :meth:`sleep` (negative when late); a cycle later than ``warn_after`` periods
+    is counted in ``late_cycles`` and logged (at most once a second). ``rate_hz_measured``
+    is the inverse of an exponential average of the cycle interval.
+    """
+
+    def __init__(self, rate_hz: float, name: str = "loop", warn_after: float = 0.5, clock: Callable[[], float] = time.perf_counter) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"loop rate must be positive, got {rate_hz!r} Hz")
+        self.rate_hz = float(rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.name = name
+        self.warn_after = warn_after
+        self._clock = clock
+        self._next = clock() + self.period
+        self._last_tick = None
+        self._last_warn = -1e9
+        self.slack = 0.0
+        self.late_cycles = 0
+        self.rate_hz_measured = 0.0
+        self._dt_mean = 0.0
+
+    def tick(self) -> None:
+        """Record one cycle (loops that do their own waiting): updates the measured rate."""
+        self._measure(self._clock())
+
+    def _measure(self, now: float) -> None:
+        # average the interval, not its inverse: 1 / mean(dt) is the rate of an irregular loop
+        if self._last_tick is not None and now > self._last_tick:
+            dt = now - self._last_tick
+            self._dt_mean = dt if self._dt_mean == 0.0 else 0.95 * self._dt_mean + 0.05 * dt
+            self.rate_hz_measured = 1.0 / self._dt_mean
+        self._last_tick = now
+
+    def sleep(self) -> None:
+        """Sleep until the next deadline (or return at once, counting the cycle late)."""
+        now = self._clock()
+        self.slack = self._next - now
+        if self.slack > 0:
+            time.sleep(self.slack)
+        elif -self.slack > self.warn_after * self.period:
+            self.late_cycles += 1
+            if now - self._last_warn > 1.0:
+                log.warning("%s: cycle late by %.1f ms (period %.1f ms)", self.name, -self.slack * 1e3, self.period * 1e3)
+                self._last_warn = now
+        self._next += self.period
+        now = self._clock()
+        if self._next < now - self.period:  # far behind: do not try to catch up in a burst
+            self._next = now + self.period
+        self._measure(now)
+
+
+class DropCounters:
+    """Counts of input messages dropped, by reason (``decode``, ``version``, ``refused``...)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.by_reason: dict[str, int] = collections.Counter()
+        self.last_error = ""
+
+    def count(self, reason: str, error: str = "") -> None:
+        with self._lock:
+            self.by_reason[reason] += 1
+            if error:
+                self.last_error = error
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.by_reason.values())
+
+
+class Inbox(Generic[M]):
+    """Received messages of one type on one key: the latest (with its receive time on the
+    monotonic clock [s]) and a bounded queue of all of them.
+
+    :meth:`offer` is what the Zenoh subscriber calls with each payload; it decodes it and
+    counts a bad one in ``drops`` instead of raising.
+    """
+
+    def __init__(self, message_type: type[M], drops: DropCounters, queue_len: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
+        self.message_type = message_type
+        self.drops = drops
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._latest: M | None = None
+        self._latest_rx = -float("inf")
+        self._queue: collections.deque[tuple[float, M]] = collections.deque(maxlen=queue_len)
+        self.received = 0
+        self.listeners: list[Callable[[M, float], None]] = []
+
+    def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
+        try:
+            msg = decode(payload, self.message_type)
+        except UnsupportedVersion as exc:
+            self.drops.count("version", str(exc))
+            return None
+        except DecodeError as exc:
+            self.drops.count("decode", str(exc))
+            return None
+        rx = self._clock()
+        with self._lock:
+            self._latest = msg
+            self._latest_rx = rx
+            self._queue.append((rx, msg))
+            self.received += 1
+        for listener in self.listeners:
+            listener(msg, rx)
+        return msg
+
+    def latest(self) -> tuple[M | None, float]:
+        """(latest message or None, its receive time [s, monotonic])."""
+        with self._lock:
+            return self._latest, self._latest_rx
+
+    def drain(self) -> list[tuple[float, M]]:
+        """All messages queued since the last call, oldest first, as (receive time, message)."""
+        with self._lock:
+            out = list(self._queue)
+            self._queue.clear()
+            return out
+
+
+class StopFlag:
+    """Set by SIGINT / SIGTERM (when installed in the main thread) or by :meth:`set`."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal_name = ""
+
+    def set(self, reason: str = "") -> None:
+        self.signal_name = self.signal_name or reason
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum, _frame):
+            self.set(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+
+class NodeRuntime:
+    """The Zenoh side of one program (see the module docstring).
+
+    :param program: the program's name (``hal``, ``vision``, ...), used for its liveliness
+        token and health key.
+    :param keys: key expressions of the robot.
+    :param conf: the session's configuration (see :func:`hal.runtime.config.config_from_args`).
+    """
+
+    def __init__(
+        self,
+        program: str,
+        keys: Keys,
+        conf: zenoh.Config,
+        *,
+        target_rate_hz: float = 0.0,
+        recoverable: tuple[type[BaseException], ...] = (),
+    ) -> None:
+        self.program = program
+        #: exceptions of a step that are recorded as the last error without stopping the
+        #: loop: the runtime's :class:`RuntimeFault` and the program's own roots (the
+        #: programs pass :class:`hal.errors.VservoError`).
+        self.recoverable = (RuntimeFault, *recoverable)
+        self.keys = keys
+        self.conf = conf
+        self.drops = DropCounters()
+        self.stop = StopFlag()
+        self.state = "starting"
+        self.last_error = ""
+        self.target_rate_hz = target_rate_hz
+        self.clock: LoopClock | None = None
+        self._session: zenoh.Session | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._undeclare: list = []
+        self._health_seq = 0
+        self._t_start = time.monotonic()
+        self._last_health = -1e9
+
+    # -- session -----------------------------------------------------------------
+    def __enter__(self) -> NodeRuntime:
+        self._session = zenoh.open(self.conf)
+        self.session_id = str(self._session.zid())
+        self._token = self._session.liveliness().declare_token(self.keys.alive(self.program))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._session is None:
+            return
+        try:
+            self.state = "stopped"
+            self.publish_health(force=True)
+        except Exception:  # pragma: no cover - best effort on the way out
+            pass
+        for obj in reversed(self._undeclare):
+            try:
+                obj.undeclare()
+            except Exception:  # pragma: no cover
+                pass
+        try:
+            self._token.undeclare()
+        except Exception:  # pragma: no cover
+            pass
+        self._session.close()
+        self._session = None
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("the node's session is not open (use `with NodeRuntime(...) as node:`)")
+        return self._session
+
+    # -- messages ----------------------------------------------------------------
+    def publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            self._publishers[key] = pub
+            self._undeclare.append(pub)
+        return pub
+
+    def publish(self, key: str, msg: Message) -> None:
+        self.publisher(key).put(msg.encode())
+
+    def inbox(self, key: str, message_type: type[M], queue_len: int = 64) -> Inbox[M]:
+        box: Inbox[M] = Inbox(message_type, self.drops, queue_len)
+        sub = self.session.declare_subscriber(key, lambda sample: box.offer(sample.payload.to_bytes()))
+        self._undeclare.append(sub)
+        return box
+
+    def watch_liveliness(self, program: str, on_change: Callable[[bool], None]) -> None:
+        """Call ``on_change(alive)`` when ``program``'s token appears or disappears (with
+        the current state first)."""
+
+        def cb(sample: zenoh.Sample) -> None:
+            on_change(sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(self.keys.alive(program), cb, history=True)
+        self._undeclare.append(sub)
+
+    # -- health and loop ---------------------------------------------------------
+    def record_error(self, error: BaseException | str) -> None:
+        self.last_error = str(error)
+        log.warning("%s: %s", self.program, self.last_error)
+
+    def publish_health(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_health < 1.0:
+            return
+        self._last_health = now
+        self._health_seq += 1
+        clock = self.clock
+        msg = NodeHealth(
+            seq=self._health_seq,
+            stamp=now_stamp(),
+            program=self.program,
+            session_id=self.session_id,
+            state=self.state,
+            rate_hz=clock.rate_hz_measured if clock else 0.0,
+            target_rate_hz=self.target_rate_hz,
+            late_cycles=clock.late_cycles if clock else 0,
+            dropped=self.drops.total,
+            last_error=self.last_error or self.drops.last_error,
+            uptime_s=now - self._t_start,
+        )
+        self.publish(self.keys.health(self.program), msg)
+
+    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, wake: threading.Event | None = None, min_gap: float = 0.3) -> None:
+        """Call ``step()`` at ``rate_hz`` until SIGINT / SIGTERM / :attr:`stop`.
+
+        The cycles follow a fixed grid of ticks, one per period. With ``wake`` (an event an
+        inbox listener sets when a fresh input arrives), the cycle of the next tick runs as
+        soon as the input arrives instead of at the tick — never sooner than ``min_gap``
+        periods after the previous cycle, never more than one tick ahead of the grid — so an
+        output follows its input at once rather than up to a period later, while the
+        average rate stays exactly ``rate_hz`` (one cycle per tick; intervals between
+        ``min_gap`` and ``2 - min_gap`` periods).
+
+        An exception of ``recoverable`` raised by ``step`` is recorded as the last error and the
+        loop goes on; any other exception propagates (after the runtime is closed by the
+        ``with`` block, which the caller's finally-code must follow with a safe stop).
+        """
+        if install_signals:
+            self.stop.install()
+        self.target_rate_hz = rate_hz
+        self.clock = clock = LoopClock(rate_hz, self.program)
+        period = clock.period
+        pc = time.perf_counter
+        next_t = pc() + period  # the grid tick the next cycle stands for
+        last = -float("inf")
+        while not self.stop.is_set():
+            now = pc()
+            if wake is not None and next_t - now <= period:
+                if wake.wait(max(next_t - now, 0.0)):
+                    wake.clear()
+                    earliest = last + min_gap * period
+                    now = pc()
+                    pause = min(earliest, next_t) - now
+                    if pause > 0:
+                        time.sleep(pause)
+            elif next_t > now:
+                time.sleep(next_t - now)
+            now = pc()
+            if now - next_t > 0.5 * period:
+                clock.late_cycles += 1
+            try:
+                step()
+            except self.recoverable as exc:
+                self.record_error(exc)
+            last = now
+            clock.tick()
+            self.publish_health()
+            next_t += period
+            if next_t < pc() - period:  # far behind: no burst to catch up
+                next_t = pc() + period
+
+    def spin_on(self, wake: threading.Event, step: Callable[[], bool], *, expected_rate_hz: float = 0.0, idle_s: float = 0.1, install_signals: bool = True) -> None:
+        """Event-driven loop: wait for ``wake`` (set by an inbox listener), call ``step()``
+        (returns whether it did work, for the measured rate), until SIGINT / SIGTERM."""
+        if install_signals:
+            self.stop.install()
+        self.target_rate_hz = expected_rate_hz
+        self.clock = LoopClock(expected_rate_hz or 1.0, self.program)
+        while not self.stop.is_set():
+            if wake.wait(idle_s):
+                wake.clear()
+                try:
+                    if step():
+                        self.clock.tick()
+                except self.recoverable as exc:
+                    self.record_error(exc)
+            self.publish_health()
+
+
+def setup_logging(verbose: bool = False) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
