@@ -30,51 +30,12 @@ Example::
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import ruckig
 
-from controller.exceptions import ConfigError, ShapeError
-
-
-@dataclass(frozen=True)
-class JointLimits:
-    """Per-joint limits (all (n,)): positions ``q_min``/``q_max`` [rad or m], velocity
-    ``v_max`` [rad/s or m/s], acceleration ``a_max`` [/s²], jerk ``j_max`` [/s³]."""
-
-    q_min: np.ndarray
-    q_max: np.ndarray
-    v_max: np.ndarray
-    a_max: np.ndarray
-    j_max: np.ndarray
-
-    def __post_init__(self) -> None:
-        names = ("q_min", "q_max", "v_max", "a_max", "j_max")
-        arrays = {k: np.asarray(getattr(self, k), dtype=float).reshape(-1) for k in names}
-        n = arrays["q_min"].shape[0]
-        for k, a in arrays.items():
-            if a.shape != (n,):
-                raise ShapeError(k, f"({n},)", a.shape, "all limits have one value per joint")
-            if not np.all(np.isfinite(a)):
-                raise ConfigError(k, a.tolist(), "limits must be finite")
-            object.__setattr__(self, k, a)
-        bad = np.flatnonzero(~(arrays["q_max"] > arrays["q_min"]))
-        if bad.size:
-            raise ConfigError("q_max", arrays["q_max"].tolist(), f"must exceed q_min at joints {bad.tolist()}")
-        for k in ("v_max", "a_max", "j_max"):
-            bad = np.flatnonzero(~(arrays[k] > 0.0))
-            if bad.size:
-                raise ConfigError(k, arrays[k].tolist(), f"must be positive at joints {bad.tolist()}")
-
-    @property
-    def n(self) -> int:
-        return self.q_min.shape[0]
-
-    @classmethod
-    def from_robot(cls, robot) -> "JointLimits":
-        """From an object with q_min, q_max, v_max, a_max, j_max (e.g. hal.robot.RobotModel)."""
-        return cls(robot.q_min, robot.q_max, robot.v_max, robot.a_max, robot.j_max)
+from controller.exceptions import ConfigError
+from hal.arm.limits import JointLimits
 
 
 _SYNC = {
@@ -139,7 +100,7 @@ def _stopping_distance_1(v: float, acc: float, a: float, j: float) -> float:
 class VelocitySmoother:
     """Jerk-limited velocity command at a fixed period (module doc).
 
-    ``limits``: :class:`JointLimits`; ``period`` [s] the control period; ``margin``
+    ``limits``: :class:`hal.arm.limits.JointLimits` (with ``j_max``); ``period`` [s] the control period; ``margin``
     [rad or m] kept between a joint and its limit when cutting; ``synchronization``
     "time" (Ruckig's default: all joints reach their target velocity together),
     "phase" or "none".
@@ -159,6 +120,7 @@ class VelocitySmoother:
             raise ConfigError("synchronization", synchronization, f"one of {sorted(_SYNC)}")
         if margin < 0.0:
             raise ConfigError("margin", margin, "must be >= 0")
+        j_max = limits.jerk()  # InvalidLimits when the arm states no jerk limit
         self.limits = limits
         self.period = float(period)
         self.margin = float(margin)
@@ -171,16 +133,16 @@ class VelocitySmoother:
         inp.synchronization = _SYNC[synchronization]
         inp.max_velocity = limits.v_max.tolist()
         inp.max_acceleration = limits.a_max.tolist()
-        inp.max_jerk = limits.j_max.tolist()
+        inp.max_jerk = j_max.tolist()
         inp.target_acceleration = [0.0] * n
         self.cut_joints: tuple[int, ...] = ()
         # Joints farther than this from both limits can never need a cut this cycle.
         worst = limits.v_max + limits.a_max * self.period
-        reach = stopping_distance(worst, limits.a_max, limits.a_max, limits.j_max) + limits.v_max * self.period + self.margin
+        reach = stopping_distance(worst, limits.a_max, limits.a_max, j_max) + limits.v_max * self.period + self.margin
         self._centre = 0.5 * (limits.q_min + limits.q_max)
         self._free_half_width = 0.5 * (limits.q_max - limits.q_min) - reach
         self._q_min, self._q_max = limits.q_min.tolist(), limits.q_max.tolist()
-        self._a_max, self._j_max = limits.a_max.tolist(), limits.j_max.tolist()
+        self._a_max, self._j_max = limits.a_max.tolist(), j_max.tolist()
         self._v_max = limits.v_max.tolist()
         self._centre_list, self._free_list = self._centre.tolist(), self._free_half_width.tolist()
         self.result = ruckig.Result.Finished

@@ -1,15 +1,18 @@
-"""Kinematic model of an arm, built by Pinocchio from the SAME MJCF file as the simulator.
+"""Kinematic model of an arm, built by Pinocchio from the SAME MJCF file as the simulator,
+without the simulator: importing or loading it never imports MuJoCo (a CAN-only deployment
+does not need it).
 
-``RobotModel.load("ur5e")`` reads ``sim/models/ur5e.xml`` (the robot alone) twice: with
-MuJoCo, for what Pinocchio's MJCF parser does not keep (the joint limits as the simulator
-uses them, the ``vservo/...`` custom numerics, the fixed placement of the root body in the
-world), and with ``pinocchio.buildModelFromMJCF`` for the kinematics and Jacobians.  The
-``home`` keyframe of ``sim/models/ur5e_scene.xml`` gives ``q_home``.  The file conventions
-are in ``sim/models/README.md``.
+``RobotModel.load("ur5e")`` reads ``sim/models/ur5e.xml`` (the robot alone) with
+``pinocchio.buildModelFromMJCF`` for the kinematics, the Jacobians and the joint ranges,
+and as plain XML for what Pinocchio's parser does not keep: the ``vservo/...`` custom
+numerics (velocity, acceleration, jerk limits) and the fixed placement of the root body
+in the world.  The ``home`` keyframe of ``sim/models/ur5e_scene.xml`` gives ``q_home``.
+The file conventions are in ``sim/models/README.md``; tests/test_models.py checks every
+value against MuJoCo's own reading of the same files.
 
 Frames: the world frame is MuJoCo's.  Pinocchio 4.1 drops the placement of the root body
 of an MJCF tree (its "universe" is the root body's frame), so this class re-applies it:
-``world_from_universe = T_mujoco(root body) · T_pinocchio(root body)^-1`` (checked against
+``world_from_universe = T_xml(root body) · T_pinocchio(root body)^-1`` (checked against
 MuJoCo in tests/test_models.py).  MJCF sites become Pinocchio operational frames of the same
 name; the camera's is ``camera_optical`` (OpenCV optical frame: z forward, x right, y down).
 
@@ -19,11 +22,13 @@ Not thread-safe: one instance per thread (it holds one ``pinocchio.Data``).
 from __future__ import annotations
 
 import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hal.arm.limits import JointLimits
 from hal.errors import ModelError
 
 #: directory of the MJCF models (override with $VSERVO_MODELS_DIR)
@@ -56,10 +61,35 @@ def available_robots() -> list[str]:
     )
 
 
-def _se3_from(R: np.ndarray, p: np.ndarray):
+def _parse_xml(path: Path) -> ET.Element:
+    try:
+        return ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise ModelError(f"not valid XML: {exc}", str(path)) from exc
+
+
+def _floats(text: str) -> np.ndarray:
+    return np.array([float(v) for v in text.split()], dtype=float)
+
+
+def _numerics(root: ET.Element) -> dict[str, np.ndarray]:
+    """``<custom><numeric name=... data=...>`` of an MJCF file: name -> values."""
+    return {n.get("name"): _floats(n.get("data", "")) for n in root.iter("numeric") if n.get("name")}
+
+
+def _placement(body: ET.Element, path: Path):
+    """The body's ``pos`` + ``quat`` (w x y z) as a pinocchio.SE3 (sim/models/README.md:
+    bodies are placed with pos and quat only)."""
     import pinocchio as pin
 
-    return pin.SE3(np.asarray(R, dtype=float), np.asarray(p, dtype=float))
+    for attr in ("euler", "axisangle", "xyaxes", "zaxis"):
+        if body.get(attr) is not None:
+            raise ModelError(f"body {body.get('name')!r}: place the root body with pos + quat, not {attr}", str(path))
+    pos = _floats(body.get("pos", "0 0 0"))
+    w, x, y, z = _floats(body.get("quat", "1 0 0 0"))
+    quat = pin.Quaternion(w, x, y, z)
+    quat.normalize()
+    return pin.SE3(quat.matrix(), pos)
 
 
 @dataclass(frozen=True)
@@ -83,65 +113,58 @@ class RobotModel:
     def __init__(self, path: str | Path, scene: str | Path | None = None, camera_site: str = CAMERA_SITE) -> None:
         import pinocchio as pin
 
-        from sim.gl import import_mujoco  # survives a MUJOCO_GL that cannot load
-
-        mujoco = import_mujoco()
-
         self.path = Path(path)
         self.scene = Path(scene) if scene is not None else None
         if not self.path.exists():
             raise ModelError("robot MJCF file not found", str(self.path))
-        try:
-            mj = mujoco.MjModel.from_xml_path(str(self.path))
-        except ValueError as exc:
-            raise ModelError(f"MuJoCo cannot compile it: {exc}", str(self.path)) from exc
+        root_xml = _parse_xml(self.path)
         self.name = self.path.stem
-
-        kinds = {int(mujoco.mjtJoint.mjJNT_HINGE): "revolute", int(mujoco.mjtJoint.mjJNT_SLIDE): "prismatic"}
-        joints = []
-        for j in range(mj.njnt):
-            kind = kinds.get(int(mj.jnt_type[j]))
-            if kind is None:
-                raise ModelError(f"joint {mj.joint(j).name!r} is not a hinge or slide joint", str(self.path))
-            if not mj.jnt_limited[j]:
-                raise ModelError(f"joint {mj.joint(j).name!r} has no range", str(self.path))
-            joints.append(JointInfo(mj.joint(j).name, kind, j))
-        self.joints = tuple(joints)
-        self.joint_names = tuple(j.name for j in joints)
-        self.n = len(joints)
-        self.q_min = mj.jnt_range[:, 0].copy()
-        self.q_max = mj.jnt_range[:, 1].copy()
-        self.v_max = self._numeric(mj, NUMERIC_VELOCITY)
-        self.a_max = self._numeric(mj, NUMERIC_ACCELERATION)
-        self.j_max = self._numeric(mj, NUMERIC_JERK)
-        self.q_home = self._home(mj)
-
-        # root body placement in the world (constant: the root body has no joint)
-        roots = [b for b in range(1, mj.nbody) if mj.body_parentid[b] == 0]
-        if len(roots) != 1:
-            raise ModelError(f"expected exactly one body under <worldbody>, found {len(roots)}", str(self.path))
-        root = roots[0]
-        if mj.body_jntnum[root] != 0:
-            raise ModelError("the root body must be fixed (no joint)", str(self.path))
-        mjd = mujoco.MjData(mj)
-        mujoco.mj_kinematics(mj, mjd)
-        world_from_root = _se3_from(mjd.xmat[root].reshape(3, 3), mjd.xpos[root])
-        root_name = mj.body(root).name
-        #: name of the robot's fixed root body, and its (constant) placement in the world
-        self.base_body = root_name
-        self.world_from_base = world_from_root
-
         try:
             self.model = pin.buildModelFromMJCF(str(self.path))
         except Exception as exc:  # pinocchio raises plain RuntimeError / ValueError
             raise ModelError(f"pinocchio.buildModelFromMJCF failed: {exc}", str(self.path)) from exc
         self.data = self.model.createData()
-        pin_names = tuple(self.model.names[i] for i in range(1, self.model.njoints))
-        if pin_names != self.joint_names or self.model.nq != self.n or self.model.nv != self.n:
-            raise ModelError(
-                f"Pinocchio joints {pin_names} (nq={self.model.nq}) differ from MuJoCo's {self.joint_names}",
-                str(self.path),
-            )
+
+        joints = []
+        for i in range(1, self.model.njoints):
+            name, short = self.model.names[i], self.model.joints[i].shortname()
+            kind = "revolute" if short.startswith("JointModelR") else "prismatic" if short.startswith("JointModelP") else None
+            if kind is None or self.model.joints[i].nq != 1:
+                raise ModelError(f"joint {name!r} is not a hinge or slide joint ({short})", str(self.path))
+            joints.append(JointInfo(name, kind, i - 1))
+        self.joints = tuple(joints)
+        self.joint_names = tuple(j.name for j in joints)
+        self.n = len(joints)
+        q_min = self.model.lowerPositionLimit.copy()
+        q_max = self.model.upperPositionLimit.copy()
+        unlimited = [j.name for j, lo, hi in zip(joints, q_min, q_max) if not (np.isfinite(lo) and np.isfinite(hi) and abs(lo) < 1e9 and abs(hi) < 1e9 and hi > lo)]
+        if unlimited:
+            raise ModelError(f"joints {unlimited} have no range", str(self.path))
+        numerics = _numerics(root_xml)
+        #: the arm's one joint-limit model (positions, velocity, acceleration, jerk)
+        self.limits = JointLimits(
+            q_min,
+            q_max,
+            self._numeric(numerics, NUMERIC_VELOCITY),
+            self._numeric(numerics, NUMERIC_ACCELERATION),
+            self._numeric(numerics, NUMERIC_JERK),
+        )
+        self.q_home = self._home(numerics)
+
+        # root body placement in the world (constant: the root body has no joint)
+        worldbody = root_xml.find("worldbody")
+        roots = [] if worldbody is None else worldbody.findall("body")
+        if len(roots) != 1:
+            raise ModelError(f"expected exactly one body under <worldbody>, found {len(roots)}", str(self.path))
+        root = roots[0]
+        if root.find("joint") is not None or root.find("freejoint") is not None:
+            raise ModelError("the root body must be fixed (no joint)", str(self.path))
+        world_from_root = _placement(root, self.path)
+        root_name = root.get("name", "")
+        #: name of the robot's fixed root body, and its (constant) placement in the world
+        self.base_body = root_name
+        self.world_from_base = world_from_root
+
         if not self.model.existFrame(camera_site):
             raise ModelError(f"no site {camera_site!r} (the camera optical frame)", str(self.path))
         self.camera_frame_id = self.model.getFrameId(camera_site)
@@ -152,6 +175,13 @@ class RobotModel:
             raise ModelError(f"Pinocchio has no frame for the root body {root_name!r}", str(self.path))
         universe_from_root = self.data.oMf[self.model.getFrameId(root_name)]
         self.world_from_universe = world_from_root * universe_from_root.inverse()
+
+    # the limits, by name (one model: :attr:`limits`)
+    q_min = property(lambda self: self.limits.q_min, doc="lower position limits (n,) [rad or m]")
+    q_max = property(lambda self: self.limits.q_max, doc="upper position limits (n,) [rad or m]")
+    v_max = property(lambda self: self.limits.v_max, doc="velocity limits (n,) [rad/s or m/s]")
+    a_max = property(lambda self: self.limits.a_max, doc="acceleration limits (n,) [rad/s² or m/s²]")
+    j_max = property(lambda self: self.limits.j_max, doc="jerk limits (n,) [rad/s³ or m/s³]")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -169,32 +199,27 @@ class RobotModel:
         """A robot from any MJCF file following sim/models/README.md."""
         return cls(path, scene)
 
-    def _numeric(self, mj, name: str) -> np.ndarray:
-        try:
-            values = np.array(mj.numeric(name).data, dtype=float)
-        except KeyError:
-            raise ModelError(f"missing <custom><numeric name={name!r}>", str(self.path)) from None
+    def _numeric(self, numerics: dict[str, np.ndarray], name: str) -> np.ndarray:
+        values = numerics.get(name)
+        if values is None:
+            raise ModelError(f"missing <custom><numeric name={name!r}>", str(self.path))
         if values.shape != (self.n,) or not np.all(values > 0):
             raise ModelError(f"numeric {name!r} must hold {self.n} values > 0, got {values}", str(self.path))
         return values
 
-    def _home(self, mj) -> np.ndarray:
-        from sim.gl import import_mujoco
-
-        mujoco = import_mujoco()
+    def _home(self, numerics: dict[str, np.ndarray]) -> np.ndarray:
+        """The scene's ``home`` keyframe (the robot is the scene's only thing with dofs, so its
+        qpos is in joint order), else the ``vservo/q_home`` numeric, else mid-range."""
         if self.scene is not None and self.scene.exists():
-            scene = mujoco.MjModel.from_xml_path(str(self.scene))
-            try:
-                key = scene.keyframe(HOME_KEYFRAME)
-            except KeyError:
-                key = None
-            if key is not None:
-                adr = [scene.jnt_qposadr[scene.joint(n).id] for n in self.joint_names]
-                return np.array(key.qpos, dtype=float)[adr]
-        try:
-            return np.array(mj.numeric(NUMERIC_HOME).data, dtype=float)
-        except KeyError:
-            return 0.5 * (self.q_min + self.q_max)
+            for key in _parse_xml(self.scene).iter("key"):
+                if key.get("name") == HOME_KEYFRAME and key.get("qpos"):
+                    qpos = _floats(key.get("qpos"))
+                    if qpos.shape != (self.n,):
+                        raise ModelError(f"keyframe {HOME_KEYFRAME!r} has {qpos.size} qpos, expected {self.n}", str(self.scene))
+                    return qpos
+        if NUMERIC_HOME in numerics:
+            return numerics[NUMERIC_HOME]
+        return 0.5 * (self.q_min + self.q_max)
 
     # ------------------------------------------------------------------ kinematics
     def _check_q(self, q) -> np.ndarray:

@@ -6,7 +6,7 @@ The simulated drive, run at every physics step (dt = the model's timestep, 2 ms)
    (watchdog), else zero (CONFIGURED, STOPPED, FAULTED, or no fresh command);
 2. the set-point ramps towards the target by at most ``a_max · dt`` per step (so the arm
    accelerates and brakes within a_max);
-3. the position guard (:meth:`hal.arm.interface.ArmLimits.guard` with a one-step look-ahead)
+3. the position guard (:meth:`hal.arm.interface.JointLimits.guard` with a one-step look-ahead)
    clips the set-point of a joint heading into a position limit;
 4. the set-point goes to the MuJoCo velocity actuator of the joint (torque
    kv (set-point - qdot), saturated; gravity compensated by the model), and mj_step.
@@ -32,8 +32,9 @@ import time
 import numpy as np
 
 from hal.arm.errors import ArmError
-from hal.arm.gate import CommandWatchdog
-from hal.arm.interface import ArmInterface, ArmLimits, LifecycleState
+from hal.arm.watchdog import CommandWatchdog
+from hal.arm.interface import ArmInterface, LifecycleState
+from hal.arm.limits import JointLimits
 from sim.world import SimWorld
 
 log = logging.getLogger(__name__)
@@ -61,7 +62,7 @@ class MujocoArm(ArmInterface):
         world: SimWorld | None = None,
         clock: str = "stepped",
         command_timeout: float = 0.1,
-        limits: ArmLimits | None = None,
+        limits: JointLimits | None = None,
         q_initial=None,
         realtime_factor: float = 1.0,
         rendering: bool = False,
@@ -171,10 +172,7 @@ class MujocoArm(ArmInterface):
             target = self._watchdog.command(t, self._target)
         else:
             target = np.zeros(self.n)
-        dv = self.limits.a_max * self._dt
-        sp = self._setpoint + np.clip(target - self._setpoint, -dv, dv)
-        q = w.data.qpos[w.qpos_adr]
-        sp = self.limits.guard(q, sp, self._dt)
+        sp = self.limits.next_setpoint(self._setpoint, target, w.data.qpos[w.qpos_adr], self._dt)
         self._setpoint = sp
         w.data.ctrl[w.actuator_ids] = sp
         w.step(1)

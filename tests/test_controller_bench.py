@@ -3,7 +3,7 @@
 
 import numpy as np
 
-from controller import bench
+from hal.tools.bench import control as bench
 from controller.stack import solve_stack_gram
 
 

@@ -1,4 +1,4 @@
-"""Pure parts of the arm interface: the braking envelope and position guard of ArmLimits,
+"""Pure parts of the arm interface: the braking envelope and position guard of JointLimits,
 the exception data, and the backend registry."""
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ from hypothesis import strategies as st
 
 from hal.arm.backends import available_backends, backend_class, register_backend
 from hal.arm.errors import CommandRejected, LifecycleError, UnknownBackend
-from hal.arm.interface import ArmInterface, ArmLimits
+from hal.arm.interface import ArmInterface
+from hal.arm.limits import JointLimits
 from hal.errors import VservoError
 
-LIMITS = ArmLimits(
+LIMITS = JointLimits(
     q_min=[-1.0, -2.0, 0.3], q_max=[1.0, 0.5, 2.8], v_max=[1.0, 2.0, 3.0], a_max=[2.0, 4.0, 6.0], position_margin=0.01
 )
 
@@ -55,9 +56,9 @@ def test_guard_leaves_motion_away_from_limits():
 
 def test_limits_validation():
     with pytest.raises(ValueError):
-        ArmLimits([0.0], [0.001], [1.0], [1.0])  # range smaller than twice the margin
+        JointLimits([0.0], [0.001], [1.0], [1.0])  # range smaller than twice the margin
     with pytest.raises(ValueError):
-        ArmLimits([0.0], [1.0], [0.0], [1.0])
+        JointLimits([0.0], [1.0], [0.0], [1.0])
     assert LIMITS.q_min.flags.writeable is False
 
 

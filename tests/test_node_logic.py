@@ -174,7 +174,7 @@ def test_shipped_example_configs_load_with_multicast_off():
 
     from hal.runtime.config import make_config
 
-    files = sorted((Path(__file__).resolve().parents[1] / "hal").glob("zenoh_*.json5"))
+    files = sorted((Path(__file__).resolve().parents[1] / "hal" / "runtime").glob("zenoh_*.json5"))
     assert len(files) >= 4
     for f in files:
         conf = make_config(mode="client" if "client" in f.name else "peer", config_file=f)

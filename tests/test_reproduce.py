@@ -13,19 +13,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from hal.arm.interface import ArmLimits
+from hal.arm.limits import JointLimits
 from hal.robot import RobotModel, scene_path
-from sim.experiments.reproduce import (
-    AFMA6,
-    AFMA6_DISPLACEMENT_T,
-    AFMA6_DISPLACEMENT_UTHETA_DEG,
-    SCENARIOS,
-    UR5E,
-    VARIANTS,
-    ReproduceSettings,
-    format_table,
-    run_variant,
-)
+from sim.experiments.reproduce import VARIANTS, ReproduceSettings, format_table, run_variant
+from sim.experiments.scenario import AFMA6, AFMA6_DISPLACEMENT_T, AFMA6_DISPLACEMENT_UTHETA_DEG, SCENARIOS, UR5E
 
 
 def _rotation_vector(R: np.ndarray) -> np.ndarray:
@@ -98,7 +89,7 @@ def test_gantry_full_method_removes_and_reinserts_without_touching_a_limit(gantr
     assert removed and reinserted
     assert removed[0]["time_s"] > [e for e in full.events if e["task"] == "third_order"][0]["time_s"]
     robot = RobotModel.load("afma6")
-    stop = ArmLimits.from_robot(robot).position_margin + ReproduceSettings().limit_tolerance * (robot.q_max - robot.q_min)
+    stop = JointLimits.from_robot(robot).position_margin + ReproduceSettings().limit_tolerance * (robot.q_max - robot.q_min)
     margins = np.array([full.min_limit_margin[name] for name in robot.joint_names])
     assert full.outcome != "joint_limit" and np.all(margins > stop), dict(zip(robot.joint_names, margins))
     # removals for the limit carry the criteria of every task in the stack at the decision;

@@ -5,6 +5,8 @@ import pytest
 import ruckig
 
 from controller.exceptions import ConfigError, ShapeError
+from hal.arm.errors import InvalidLimits
+from hal.arm.limits import JointLimits
 from controller.smoothing import (
     JointLimits,
     VelocitySmoother,
@@ -107,12 +109,14 @@ def test_target_crossing_a_limit_within_braking_distance_is_cut(joint, sign):
 
 
 def test_bad_limits_and_arguments():
-    with pytest.raises(ConfigError):
+    with pytest.raises(InvalidLimits, match="q_max"):
         JointLimits(np.zeros(2), np.zeros(2), np.ones(2), np.ones(2), np.ones(2))
-    with pytest.raises(ConfigError):
+    with pytest.raises(InvalidLimits, match="v_max"):
         JointLimits(-np.ones(2), np.ones(2), np.array([1.0, -1.0]), np.ones(2), np.ones(2))
-    with pytest.raises(ShapeError):
+    with pytest.raises(InvalidLimits, match="q_max"):
         JointLimits(-np.ones(2), np.ones(3), np.ones(2), np.ones(2), np.ones(2))
+    with pytest.raises(InvalidLimits, match="j_max"):
+        VelocitySmoother(JointLimits(-np.ones(2), np.ones(2), np.ones(2), np.ones(2)), DT)
     with pytest.raises(ConfigError):
         VelocitySmoother(LIMITS, 0.0)
     with pytest.raises(ConfigError):

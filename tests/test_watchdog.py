@@ -1,10 +1,10 @@
-"""The command watchdog shared by the arm backends (hal.arm.gate), with a fake clock."""
+"""The command watchdog shared by the arm backends (hal.arm.watchdog), with a fake clock."""
 
 import logging
 
 import numpy as np
 
-from hal.arm.gate import CommandWatchdog
+from hal.arm.watchdog import CommandWatchdog
 
 
 def test_watchdog_brakes_once_per_expiry_and_rearms(caplog):

@@ -93,3 +93,14 @@ class UnknownBackend(ArmError):
         self.name = name
         self.known = tuple(known)
         super().__init__(f"unknown arm backend {name!r}; known: {', '.join(self.known) or 'none'}")
+
+
+class InvalidLimits(ArmError, ValueError):
+    """Joint limits that cannot be used: ``field`` (e.g. ``"v_max"``) holds ``value``, which
+    breaks ``reason``."""
+
+    def __init__(self, field: str, value, reason: str) -> None:
+        self.field = field
+        self.value = value
+        self.reason = reason
+        super().__init__(f"joint limits: {field} = {value!r}: {reason}")

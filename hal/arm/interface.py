@@ -24,7 +24,7 @@ Lifecycle (:class:`LifecycleState`)::
 
 Command rules, enforced by :meth:`ArmInterface.write` before anything reaches the backend:
 
-- REJECTED (raises :class:`~hal.exceptions.CommandRejected`, the arm brakes to rest at
+- REJECTED (raises :class:`~hal.arm.errors.CommandRejected`, the arm brakes to rest at
   ``a_max`` and stays ACTIVE, so a loop that catches the error can go on with the next good
   command): a command of the wrong shape, with a NaN or infinite entry, or with any
   ``|qdot_i| > v_max_i`` (over-speed is never silently clipped: it is a bug upstream).
@@ -34,7 +34,7 @@ Command rules, enforced by :meth:`ArmInterface.write` before anything reaches th
   limit minus ``limits.position_margin``, ``a = a_max`` and ``T`` the command look-ahead
   (``command_timeout``: the longest a command persists before the watchdog brakes). Within
   ``position_margin`` of a limit the motion towards it is zero; motion away is untouched.
-  Backends that servo faster than ``write()`` is called re-apply :meth:`ArmLimits.guard`
+  Backends that servo faster than ``write()`` is called re-apply :meth:`JointLimits.guard`
   at their own period (the MuJoCo arm does at every physics step).
 - The backend ramps its velocity towards the target at no more than ``a_max``; a backend
   brakes on its own when no command arrived for ``command_timeout`` [s] (watchdog).
@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from hal.arm.errors import ArmFault, CommandRejected, LifecycleError
+from hal.arm.limits import JointLimits
 
 if TYPE_CHECKING:  # pinocchio is only needed by backends that build a RobotModel
     from hal.robot import RobotModel
@@ -76,6 +77,14 @@ class LifecycleState(enum.Enum):
         return self.value
 
 
+def _as_vector(name: str, value, n: int) -> np.ndarray:
+    a = np.array(value, dtype=float).reshape(-1)
+    if a.shape != (n,):
+        raise ValueError(f"{name} must have {n} entries, got shape {np.shape(value)}")
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True)
 class JointState:
     """Measured joint state.
@@ -88,74 +97,6 @@ class JointState:
     velocities: np.ndarray
     stamp: float
     seq: int
-
-
-def _as_vector(name: str, value, n: int | None = None) -> np.ndarray:
-    a = np.array(value, dtype=float).reshape(-1)
-    if n is not None and a.shape != (n,):
-        raise ValueError(f"{name} must have {n} entries, got shape {np.shape(value)}")
-    a.setflags(write=False)
-    return a
-
-
-@dataclass(frozen=True)
-class ArmLimits:
-    """Per-joint limits: q_min, q_max [rad or m], v_max [rad/s or m/s] (> 0),
-    a_max [rad/s^2 or m/s^2] (> 0), j_max [rad/s^3 or m/s^3] (informative, > 0 or None),
-    position_margin [rad or m]: the guard stops this far inside the position limits."""
-
-    q_min: np.ndarray
-    q_max: np.ndarray
-    v_max: np.ndarray
-    a_max: np.ndarray
-    j_max: np.ndarray | None = None
-    position_margin: np.ndarray | float = 2e-3
-
-    def __post_init__(self) -> None:
-        n = np.size(self.q_min)
-        for name in ("q_min", "q_max", "v_max", "a_max"):
-            object.__setattr__(self, name, _as_vector(name, getattr(self, name), n))
-        if self.j_max is not None:
-            object.__setattr__(self, "j_max", _as_vector("j_max", self.j_max, n))
-        margin = np.broadcast_to(np.asarray(self.position_margin, dtype=float), (n,)).copy()
-        object.__setattr__(self, "position_margin", _as_vector("position_margin", margin, n))
-        if not np.all(self.q_max - self.q_min > 2 * self.position_margin):
-            raise ValueError(f"q_max - q_min must exceed twice the margin: {self.q_min} .. {self.q_max}")
-        if not (np.all(self.v_max > 0) and np.all(self.a_max > 0)):
-            raise ValueError("v_max and a_max must be > 0")
-
-    @property
-    def n(self) -> int:
-        return int(self.q_min.size)
-
-    @classmethod
-    def from_robot(cls, robot: RobotModel, position_margin: float = 2e-3) -> ArmLimits:
-        return cls(robot.q_min, robot.q_max, robot.v_max, robot.a_max, robot.j_max, position_margin)
-
-    def braking_envelope(self, distance: np.ndarray, lookahead: float) -> np.ndarray:
-        """Largest speed [rad/s or m/s] towards a limit ``distance`` away [rad or m] such that
-        holding it for ``lookahead`` [s] then braking at a_max stops before the limit:
-        solves ``v T + v^2 / (2 a) = d`` for v (0 when d <= 0)."""
-        d = np.maximum(np.asarray(distance, dtype=float), 0.0)
-        a = self.a_max
-        t = max(float(lookahead), 0.0)
-        return np.maximum(a * (np.sqrt(t * t + 2.0 * d / a) - t), 0.0)
-
-    def guard(self, q: np.ndarray, qdot: np.ndarray, lookahead: float) -> np.ndarray:
-        """``qdot`` with, per joint, the speed towards a position limit clipped to the braking
-        envelope (see the module docstring). Motion away from a limit is never changed."""
-        q = np.asarray(q, dtype=float)
-        out = np.array(qdot, dtype=float)
-        up = self.braking_envelope(self.q_max - self.position_margin - q, lookahead)
-        down = self.braking_envelope(q - (self.q_min + self.position_margin), lookahead)
-        np.minimum(out, up, out=out, where=out > 0)
-        np.maximum(out, -down, out=out, where=out < 0)
-        return out
-
-    def contains(self, q: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
-        """Per joint: is q within [q_min - tolerance, q_max + tolerance]?"""
-        q = np.asarray(q, dtype=float)
-        return (q >= self.q_min - tolerance) & (q <= self.q_max + tolerance)
 
 
 @dataclass
@@ -175,7 +116,7 @@ class ArmInterface(abc.ABC):
     optionally ``_open``, ``_enable``, ``_brake``, ``_clear_fault``, ``_close``. The hooks
     are called with the instance lock held, in a lifecycle state where they make sense;
     a backend that detects a fault on its own (in a thread, in ``_read_state``, ...) calls
-    :meth:`_enter_fault` or raises :class:`~hal.exceptions.ArmFault` from a hook.
+    :meth:`_enter_fault` or raises :class:`~hal.arm.errors.ArmFault` from a hook.
 
     Use as a context manager: ``with make_arm(...) as arm:``; leaving the block (also on an
     exception) stops the arm before anything else and shuts it down.
@@ -187,7 +128,7 @@ class ArmInterface(abc.ABC):
     def __init__(
         self,
         robot: RobotModel,
-        limits: ArmLimits | None = None,
+        limits: JointLimits | None = None,
         *,
         command_timeout: float = 0.1,
     ) -> None:
@@ -197,7 +138,7 @@ class ArmInterface(abc.ABC):
         if command_timeout <= 0:
             raise ValueError(f"command_timeout must be > 0 s, got {command_timeout}")
         self._robot = robot
-        self._limits = limits if limits is not None else ArmLimits.from_robot(robot)
+        self._limits = limits if limits is not None else JointLimits.from_robot(robot)
         if self._limits.n != len(robot.joint_names):
             raise ValueError(f"limits for {self._limits.n} joints, robot has {len(robot.joint_names)}")
         self.command_timeout = float(command_timeout)
@@ -215,7 +156,7 @@ class ArmInterface(abc.ABC):
         return self._robot
 
     @property
-    def limits(self) -> ArmLimits:
+    def limits(self) -> JointLimits:
         return self._limits
 
     @property

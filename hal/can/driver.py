@@ -4,7 +4,7 @@ One cyclic exchange per period (``rate`` [Hz]), the same for every protocol:
 
 1. the command: the last ``write()`` target while ACTIVE and fresh (else zero: the
    command watchdog, ``command_timeout``), ramped at a_max, clipped by the position guard
-   (:meth:`hal.arm.interface.ArmLimits.guard`, one-period look-ahead) with the last feedback;
+   (:meth:`hal.arm.interface.JointLimits.guard`, one-period look-ahead) with the last feedback;
 2. ``protocol.encode`` -> raw python-can frames, sent (CiA 402: RPDOs, heartbeat, SYNC);
 3. feedback collected until every joint answered or ``feedback_timeout``, each frame
    through ``protocol.decode`` (the ``canopen`` notifier is the only bus reader);
@@ -45,8 +45,9 @@ import can
 import numpy as np
 
 from hal.arm.errors import ArmCommunicationError, ArmError, ArmFault
-from hal.arm.gate import CommandWatchdog
-from hal.arm.interface import ArmInterface, ArmLimits, LifecycleState
+from hal.arm.watchdog import CommandWatchdog
+from hal.arm.interface import ArmInterface, LifecycleState
+from hal.arm.limits import JointLimits
 from hal.can.clock import MonotonicClock, SteppedClock
 from hal.can.protocol import CanLink, CanProtocol, CycleCommand, Intent, make_protocol
 
@@ -100,7 +101,7 @@ class CanArm(ArmInterface):
         rate: float = 250.0,
         clock: str = "realtime",
         command_timeout: float = 0.1,
-        limits: ArmLimits | None = None,
+        limits: JointLimits | None = None,
         stale_limit: int = 3,
         feedback_timeout: float | None = None,
         enable_timeout: float = 1.0,
@@ -216,10 +217,7 @@ class CanArm(ArmInterface):
                 target = self._watchdog.command(now, self._target)
                 if not self.protocol.enabled():
                     self._setpoint = np.zeros(self.n)  # drives not following yet: start from rest
-                dv = self.limits.a_max * self.period
-                sp = self._setpoint + np.clip(target - self._setpoint, -dv, dv)
-                sp = self.limits.guard(self._positions, sp, self.period)
-                self._setpoint = sp
+                self._setpoint = self.limits.next_setpoint(self._setpoint, target, self._positions, self.period)
             else:
                 self._setpoint = np.zeros(self.n)
             return CycleCommand(intent, self._setpoint.copy(), self.period)

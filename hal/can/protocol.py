@@ -213,7 +213,7 @@ class CanProtocol(abc.ABC):
     def configure(self, link: CanLink, limits, period: float) -> None:
         """Blocking bring-up: after it, feedback flows and the drives are not enabled.
 
-        ``limits`` is a :class:`hal.arm.interface.ArmLimits`, ``period`` the cycle period [s].
+        ``limits`` is a :class:`hal.arm.limits.JointLimits`, ``period`` the cycle period [s].
         Raise :class:`BringUpError` on failure."""
 
     @abc.abstractmethod

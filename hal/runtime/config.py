@@ -4,7 +4,7 @@
 --connect --listen --config --tls --identity --no-acl``) and :func:`config_from_args` turns
 them into a :class:`zenoh.Config`; with ``--tls`` the links are mutually authenticated TLS
 and the access-control rules of :mod:`hal.runtime.access` apply. Example files for three machines,
-with and without a ``zenohd`` router, ship as ``hal/zenoh_*.json5``.
+with and without a ``zenohd`` router, ship as ``hal/runtime/zenoh_*.json5``.
 
 The embedded default is peer-to-peer on loopback with **multicast scouting off**:
 vservo machines must send nothing but the traffic the user asked for, and a

@@ -18,7 +18,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -29,35 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from hal.runtime.keys import Keys
-
-#: Goal and start of the demo on the ur5e [rad]: the goal is the home pose (the target
-#: centred in view); the start is offset on every joint so that all four tasks have work
-#: to do, with the target still in view.
-UR5E_GOAL = (-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
-UR5E_START_OFFSET = (0.3, 0.15, -0.25, 0.2, -0.15, 0.8)
-
-#: ``--scenario``: "joint-limits" (the default: the reproduction's UR5e start and goal,
-#: :data:`sim.experiments.reproduce.UR5E`: the target seen obliquely and turned by ~85°, the shoulder
-#: lift in its avoidance zone; the stack controller removes alpha and puts it back on the
-#: way) or "offset" (home, offset on every joint: the four tasks are pushed, no removal).
-SCENARIOS = ("joint-limits", "offset")
-
-
-def scenario_joints(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """(q_start, q_goal) [rad] of a demo scenario."""
-    if name == "offset":
-        q_goal = np.array(UR5E_GOAL)
-        return q_goal + np.array(UR5E_START_OFFSET), q_goal
-    if name == "joint-limits":
-        from sim.experiments.reproduce import UR5E
-
-        return np.array(UR5E.q_start), np.array(UR5E.q_goal)
-    raise ValueError(f"unknown demo scenario {name!r}; known: {SCENARIOS}")
-
+from sim.experiments.scenario import DEMO_SCENARIOS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="auto", help="simulated camera (default auto: rendered if offscreen GL works)")
-    parser.add_argument("--scenario", choices=SCENARIOS, default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task; offset: home offset on every joint, no removal)")
+    parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task; offset: home offset on every joint, no removal)")
     parser.add_argument("--timeout", type=float, default=90.0, help="give up after this long [s] (default 90)")
     parser.add_argument("--tolerance", type=float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
     parser.add_argument("--gain", type=float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
@@ -152,7 +127,7 @@ def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary:
     """The reproduction's figures (:mod:`sim.experiments.figures`) of this run: joint positions normalised
     between their limits and the six feature errors over time, a line at each stack event."""
     from sim.experiments.figures import errors_figure, joints_figure
-    from sim.experiments.reproduce import RunRecord, RunResult
+    from sim.experiments.trace import RunRecord, RunResult
     from vision.features import feature_error
 
     with recorder.lock:
@@ -176,20 +151,14 @@ def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary:
         t_e = next((t for t, st in sts if st.event_count > e["index"]), None)
         if t_e is not None:
             timed.append({**e, "time_s": t_e})
-    known = dict(
+    converged = bool(summary["converged"])
+    result = RunResult(
         robot="ur5e demo", variant="full (hal, vision, controller over Zenoh)",
-        outcome="converged" if summary["converged"] else "timeout", failed_task=None, events=timed,
-        final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if summary["converged"] else None,
-        min_limit_margin={}, min_limit_margin_normalised={}, limit_joint=None, limit_time_s=None,
-        detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"], continuity={},
         joint_names=tuple(robot.joint_names), q_min=robot.q_min, q_max=robot.q_max, rho=0.1, record=record,
+        outcome="converged" if converged else "timeout", events=timed,
+        final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if converged else None,
+        detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"],
     )  # fmt: skip
-    # fields the reproduction adds later and the figures do not draw: neutral values
-    neutral = {"dict": {}, "list": [], "int": 0, "float": float("nan"), "str": ""}
-    for f in dataclasses.fields(RunResult):
-        if f.name not in known and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            known[f.name] = neutral.get(str(f.type).split("[")[0].split(" ")[0], None)
-    result = RunResult(**{k: v for k, v in known.items() if k in {f.name for f in dataclasses.fields(RunResult)}})
     return [joints_figure([result], run_dir / "demo_joints.png"), errors_figure([result], run_dir / "demo_errors.png")]
 
 
@@ -224,7 +193,8 @@ def run(args: argparse.Namespace) -> int:
                 return 1
             say(f"offscreen rendering unavailable ({why}): analytic camera")
         camera_mode = "rendered" if ok else "analytic"
-    q_start, q_goal = scenario_joints(args.scenario)
+    scenario = DEMO_SCENARIOS[args.scenario]
+    q_start, q_goal = np.array(scenario.q_start), np.array(scenario.q_goal)
     desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
     say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
 

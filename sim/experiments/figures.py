@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.experiments.trace import TASK_NAMES
+
 #: line colours per joint and per task, fixed so that the figures read alike
 JOINT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 TASK_COLOURS = {"centre": "tab:blue", "alpha": "tab:orange", "area": "tab:green", "third_order": "tab:red"}
@@ -105,8 +107,6 @@ def joints_figure(results: Sequence, path: Path) -> Path:
 def criteria_figure(result, path: Path) -> Path:
     """Removal criteria of the full method (paper Fig. 8): score, C1, C2 per task."""
     plt = _pyplot()
-    from sim.experiments.reproduce import TASK_NAMES
-
     a = result.record.arrays()
     fig, axes = plt.subplots(4, 1, figsize=(11, 10), sharex=True,
                              gridspec_kw={"height_ratios": [2.2, 1.3, 1.3, 1.0]})

@@ -26,7 +26,7 @@ A run ends (:class:`RunResult` ``outcome``) when
 - ``converged``: every task is in the stack (none pending or removed) and every feature error
   is below ``convergence_tolerance``;
 - ``joint_limit``: a joint reaches one of its limits, where the arm's position guard stops it
-  (``hal.arm.interface.ArmLimits.position_margin`` inside the range, plus ``limit_tolerance`` of
+  (``hal.arm.limits.JointLimits.position_margin`` inside the range, plus ``limit_tolerance`` of
   the range), as the real robot's stop would (``limit_joint``, ``limit_time_s`` say which and
   when);
 - ``diverged``: the target is lost for longer than ``lost_timeout`` (out of the image,
@@ -51,82 +51,14 @@ from pathlib import Path
 import numpy as np
 
 from controller.servo import ControlInputs, ServoConfig, ServoController, Variant
-from controller.smoothing import JointLimits
 from hal.arm.errors import ArmError
+from hal.arm.limits import JointLimits
+from sim.experiments.scenario import SCENARIOS, Scenario
+from sim.experiments.trace import TASK_NAMES, RunRecord, RunResult, velocity_continuity
 
 #: the four controllers, in the paper's order
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
-#: push order of the paper's tasks (controller.tasks.PAPER_TASK_ROWS)
-TASK_NAMES: tuple[str, ...] = ("centre", "alpha", "area", "third_order")
 CLASSICAL_TASK = "all_features"
-OUTCOMES = ("converged", "joint_limit", "diverged", "timeout")
-
-
-# ---------------------------------------------------------------------------- scenarios
-@dataclass(frozen=True)
-class Scenario:
-    """A start and a goal for one robot.
-
-    ``robot``: model name in sim/models; ``q_start``, ``q_goal`` (6,) [rad or m]; ``duration``
-    [s] of simulated time before a run is a timeout; ``description``: what was chosen and why;
-    ``scene``: another scene file with this robot (default ``sim/models/<robot>_scene.xml``).
-    """
-
-    robot: str
-    q_start: tuple[float, ...]
-    q_goal: tuple[float, ...]
-    duration: float
-    description: str
-    scene: str | None = None
-
-
-#: The paper's displacement as used here, start camera from goal camera (sMd): translation
-#: [m] and rotation vector u·θ [deg].  The translation and the rotation's magnitudes are the
-#: published ones; the signs of the last two rotation components are flipped, see AFMA6.
-AFMA6_DISPLACEMENT_T = (-0.491, -0.120, 0.340)
-AFMA6_DISPLACEMENT_UTHETA_DEG = (-70.0, 35.0, -110.0)
-
-AFMA6 = Scenario(
-    robot="afma6",
-    # start = goal camera pose composed with the inverse of the displacement, by the
-    # gantry's closed-form inverse kinematics (tests/test_reproduce.py checks it)
-    q_start=(0.50562781, 0.19707999, 0.41521878, 0.78087435, 0.30116244, 0.46768579),
-    # = the home keyframe of sim/models/afma6_scene.xml, where the target is centred at
-    # 0.55 m and tilted 20 deg about its long side
-    q_goal=(-0.02193758, 0.20156024, 0.14918914, -0.40292197, 1.10831017, -0.84869685),
-    duration=90.0,
-    description=(
-        "Afma6 gantry. Goal: target centred on the optical axis at 0.55 m, tilted 20 deg about its "
-        "long-side axis (well conditioned; about the short side the stacked matrix is singular near "
-        "20.8 deg). Start: the goal camera displaced by t = (-491, -120, 340) mm, u.theta = "
-        "(-70, +35, -110) deg (start-from-goal). Read literally, the published u.theta = "
-        "(-70, -35, 110) deg puts the target 59 deg off the start camera's axis (out of any "
-        "usual field of view) or behind it, in every frame convention tried; flipping the signs "
-        "of its last two components is the only reading of the published numbers (64 sign "
-        "patterns x 12 conventions) that keeps the target in view at both ends (11.5 deg off "
-        "axis at the start for a goal depth of 0.55 m). The goal joints were then chosen, among "
-        "goals from which this start is reachable within the limits, so that the first three runs "
-        "show the paper's outcomes; the start lies near the upper limits of q1 and q3 (the avoidance zone "
-        "of q3 is active from the first task, as in the paper's Fig. 7)."
-    ),
-)
-
-UR5E = Scenario(
-    robot="ur5e",
-    q_start=(-1.0009, -3.0539, 2.5216, -1.6909, -2.0075, -1.3257),
-    # camera above the ur5e scene's target, centred at 0.45 m, tilted 20 deg about its long side
-    q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
-    duration=90.0,
-    description=(
-        "UR5e with the cell-restricted joint ranges of sim/models/ur5e.xml. Goal: target centred "
-        "at 0.45 m, tilted 20 deg about its long side. Start: the target seen obliquely in the upper "
-        "right of the image, turned by about 85 deg, the shoulder lift 3 % of its range from its "
-        "lower limit (inside its avoidance zone); chosen among random starts that see the target "
-        "so that the full method has to remove and re-insert a task and classical servoing fails."
-    ),
-)
-
-SCENARIOS: dict[str, Scenario] = {"afma6": AFMA6, "ur5e": UR5E}
 
 
 # ---------------------------------------------------------------------------- settings
@@ -170,79 +102,7 @@ class ReproduceSettings:
         return replace(self.controller, variant=variant, control_period=self.period)
 
 
-# ---------------------------------------------------------------------------- results
-@dataclass
-class RunRecord:
-    """Time series of one run, one row per control cycle.
-
-    ``t`` (N,) [s]; ``q`` (N, n); ``qdot`` (N, n) the velocity sent (jerk-limited);
-    ``qdot_law`` (N, n) the law before smoothing; ``error`` (N, 6) e = s - s* (NaN when the
-    target is lost); ``cost`` (N,) V(q); ``c1``, ``c2``, ``score`` (N, 4): the removal
-    criteria of each paper task (columns in :data:`TASK_NAMES`, NaN when not in the stack
-    or when the gradient is zero).
-    """
-
-    t: list = field(default_factory=list)
-    q: list = field(default_factory=list)
-    qdot: list = field(default_factory=list)
-    qdot_law: list = field(default_factory=list)
-    error: list = field(default_factory=list)
-    cost: list = field(default_factory=list)
-    c1: list = field(default_factory=list)
-    c2: list = field(default_factory=list)
-    score: list = field(default_factory=list)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v, dtype=float) for k, v in asdict(self).items()}
-
-
-@dataclass
-class RunResult:
-    """Outcome of one run (module doc); :meth:`summary` is its JSON form."""
-
-    robot: str
-    variant: str
-    outcome: str
-    failed_task: str | None
-    events: list[dict]
-    final_error: float
-    converge_time_s: float | None
-    min_limit_margin: dict[str, float]
-    min_limit_margin_normalised: dict[str, float]
-    limit_joint: str | None
-    limit_time_s: float | None
-    detail: str
-    duration_s: float
-    wall_time_s: float
-    continuity: dict[str, float | None]
-    depth_fallbacks: int
-    joint_names: tuple[str, ...]
-    q_min: np.ndarray
-    q_max: np.ndarray
-    rho: float
-    record: RunRecord
-
-    def summary(self) -> dict:
-        return {
-            "robot": self.robot,
-            "variant": self.variant,
-            "outcome": self.outcome,
-            "failed_task": self.failed_task,
-            "events": self.events,
-            "final_error": self.final_error,
-            "converge_time_s": self.converge_time_s,
-            "min_limit_margin": self.min_limit_margin,
-            "min_limit_margin_normalised": self.min_limit_margin_normalised,
-            "limit_joint": self.limit_joint,
-            "limit_time_s": self.limit_time_s,
-            "detail": self.detail,
-            "simulated_s": self.duration_s,
-            "wall_time_s": self.wall_time_s,
-            "velocity_continuity": self.continuity,
-            "depth_prior_fallback_frames": self.depth_fallbacks,
-        }
-
-
+# ---------------------------------------------------------------------------- one run
 def _event_dict(event) -> dict:
     return {
         "time_s": round(float(event.stamp), 6),
@@ -256,7 +116,6 @@ def _event_dict(event) -> dict:
     }
 
 
-# ---------------------------------------------------------------------------- one run
 class _Simulation:
     """The simulated arm, camera and vision pipeline of one scenario (built once per run)."""
 
@@ -401,7 +260,7 @@ def run_variant(
         sim.close()
 
     events = [_event_dict(e) for e in controller.events if e.kind.is_stack_event]
-    continuity = _velocity_continuity(record, events)
+    continuity = velocity_continuity(record, events)
     names = robot.joint_names
     return RunResult(
         robot=scenario.robot,
@@ -426,36 +285,6 @@ def run_variant(
         rho=settings.controller.rho,
         record=record,
     )
-
-
-def _velocity_continuity(record: RunRecord, events: Sequence[dict]) -> dict[str, float | None]:
-    """Continuity of the joint velocity at the stack events (METHOD.md section 2).
-
-    For the law (``qdot_law``, stack + gradient + continuity term, before smoothing) and the
-    velocity sent (``qdot``, after the jerk-limited smoother): the largest change over one
-    control cycle around a stack event (an event decided at cycle k takes effect from cycle
-    k + 1; the initial pushes at t = 0 start from rest and are skipped), and the 99th
-    percentile of the per-cycle change over the whole run, both the max over joints
-    [rad/s or m/s]."""
-    out: dict[str, float | None] = {}
-    t = np.asarray(record.t)
-    for key in ("qdot_law", "qdot"):
-        v = np.asarray(getattr(record, key))
-        if len(v) < 2:
-            out[f"{key}_jump_at_events"], out[f"{key}_change_p99"] = None, 0.0
-            continue
-        change = np.max(np.abs(np.diff(v, axis=0)), axis=1)  # change[k] = |v[k+1] - v[k]|
-        jumps = []
-        for ev in events:
-            if ev["time_s"] <= t[0] + 1e-9:
-                continue
-            k = int(np.searchsorted(t, ev["time_s"] - 1e-9))
-            window = change[max(k - 1, 0) : min(k + 2, len(change))]
-            if window.size:
-                jumps.append(float(window.max()))
-        out[f"{key}_jump_at_events"] = max(jumps) if jumps else None
-        out[f"{key}_change_p99"] = float(np.percentile(change, 99))
-    return out
 
 
 def run_all(

@@ -73,7 +73,8 @@ def _publisher_main(argv: list[str]) -> int:
 
 def _target_image(robot: str = "ur5e") -> tuple[np.ndarray, Path]:
     """A 640x480 image of the target at the demo's goal pose, and the desired-features file."""
-    from sim.experiments.demo import UR5E_GOAL, teach_goal
+    from sim.experiments.demo import teach_goal
+    from sim.experiments.scenario import UR5E_GOAL
     from vision.synthetic import render_discs
 
     tmp = Path(tempfile.mkdtemp(prefix="vservo-bench-"))

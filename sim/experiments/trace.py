@@ -1,0 +1,128 @@
+"""The trace of one run, shared by every experiment (``vservo reproduce``, ``vservo demo``):
+its time series (:class:`RunRecord`) and its outcome (:class:`RunResult`), which the figures
+(:mod:`sim.experiments.figures`) draw."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from controller.tasks import PAPER_TASK_ROWS
+
+#: push order of the paper's tasks (:data:`controller.tasks.PAPER_TASK_ROWS`): the columns of
+#: the per-task series of :class:`RunRecord`
+TASK_NAMES: tuple[str, ...] = tuple(name for name, _rows in PAPER_TASK_ROWS)
+#: how a run ends
+OUTCOMES = ("converged", "joint_limit", "diverged", "timeout")
+
+
+@dataclass
+class RunRecord:
+    """Time series of one run, one row per control cycle.
+
+    ``t`` (N,) [s]; ``q`` (N, n); ``qdot`` (N, n) the velocity sent (jerk-limited);
+    ``qdot_law`` (N, n) the law before smoothing; ``error`` (N, 6) e = s - s* (NaN when the
+    target is lost); ``cost`` (N,) V(q); ``c1``, ``c2``, ``score`` (N, 4): the removal
+    criteria of each paper task (columns in :data:`TASK_NAMES`, NaN when not in the stack
+    or when the gradient is zero).
+    """
+
+    t: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    qdot: list = field(default_factory=list)
+    qdot_law: list = field(default_factory=list)
+    error: list = field(default_factory=list)
+    cost: list = field(default_factory=list)
+    c1: list = field(default_factory=list)
+    c2: list = field(default_factory=list)
+    score: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v, dtype=float) for k, v in asdict(self).items()}
+
+
+@dataclass
+class RunResult:
+    """One run: which robot and controller, its time series (``record``) and how it ended.
+
+    ``outcome`` is one of :data:`OUTCOMES` (``vservo reproduce``'s module doc says when);
+    ``events`` the stack events as records (:meth:`controller.servo.StackEvent` records);
+    ``continuity`` the velocity jumps at the events (:func:`velocity_continuity`).
+    The figures (:mod:`sim.experiments.figures`) draw it; :meth:`summary` is its JSON form.
+    A run that does not measure something (the demo measures no limit margins) leaves the
+    default."""
+
+    robot: str
+    variant: str
+    joint_names: tuple[str, ...]
+    q_min: np.ndarray
+    q_max: np.ndarray
+    rho: float
+    record: RunRecord
+    outcome: str = "timeout"
+    events: list[dict] = field(default_factory=list)
+    failed_task: str | None = None
+    final_error: float = math.nan
+    converge_time_s: float | None = None
+    min_limit_margin: dict[str, float] = field(default_factory=dict)
+    min_limit_margin_normalised: dict[str, float] = field(default_factory=dict)
+    limit_joint: str | None = None
+    limit_time_s: float | None = None
+    detail: str = ""
+    duration_s: float = 0.0
+    wall_time_s: float = 0.0
+    continuity: dict[str, float | None] = field(default_factory=dict)
+    depth_fallbacks: int = 0
+
+    def summary(self) -> dict:
+        return {
+            "robot": self.robot,
+            "variant": self.variant,
+            "outcome": self.outcome,
+            "failed_task": self.failed_task,
+            "events": self.events,
+            "final_error": self.final_error,
+            "converge_time_s": self.converge_time_s,
+            "min_limit_margin": self.min_limit_margin,
+            "min_limit_margin_normalised": self.min_limit_margin_normalised,
+            "limit_joint": self.limit_joint,
+            "limit_time_s": self.limit_time_s,
+            "detail": self.detail,
+            "simulated_s": self.duration_s,
+            "wall_time_s": self.wall_time_s,
+            "velocity_continuity": self.continuity,
+            "depth_prior_fallback_frames": self.depth_fallbacks,
+        }
+
+
+def velocity_continuity(record: RunRecord, events: Sequence[dict]) -> dict[str, float | None]:
+    """Continuity of the joint velocity at the stack events (METHOD.md section 2).
+
+    For the law (``qdot_law``, stack + gradient + continuity term, before smoothing) and the
+    velocity sent (``qdot``, after the jerk-limited smoother): the largest change over one
+    control cycle around a stack event (an event decided at cycle k takes effect from cycle
+    k + 1; the initial pushes at t = 0 start from rest and are skipped), and the 99th
+    percentile of the per-cycle change over the whole run, both the max over joints
+    [rad/s or m/s]."""
+    out: dict[str, float | None] = {}
+    t = np.asarray(record.t)
+    for key in ("qdot_law", "qdot"):
+        v = np.asarray(getattr(record, key))
+        if len(v) < 2:
+            out[f"{key}_jump_at_events"], out[f"{key}_change_p99"] = None, 0.0
+            continue
+        change = np.max(np.abs(np.diff(v, axis=0)), axis=1)  # change[k] = |v[k+1] - v[k]|
+        jumps = []
+        for ev in events:
+            if ev["time_s"] <= t[0] + 1e-9:
+                continue
+            k = int(np.searchsorted(t, ev["time_s"] - 1e-9))
+            window = change[max(k - 1, 0) : min(k + 2, len(change))]
+            if window.size:
+                jumps.append(float(window.max()))
+        out[f"{key}_jump_at_events"] = max(jumps) if jumps else None
+        out[f"{key}_change_p99"] = float(np.percentile(change, 99))
+    return out
