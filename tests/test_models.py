@@ -73,6 +73,10 @@ def test_robot_model_follows_conventions(world):
     np.testing.assert_array_equal(robot.q_max, m.jnt_range[ids, 1])
     for values in (robot.v_max, robot.a_max, robot.j_max):
         assert values.shape == (6,) and np.all(values > 0)
+    # RobotModel reads the MJCF without MuJoCo: the same numerics and home keyframe as MuJoCo's
+    for values, name in ((robot.v_max, "velocity_limit"), (robot.a_max, "acceleration_limit"), (robot.j_max, "jerk_limit")):
+        np.testing.assert_array_equal(values, m.numeric(f"vservo/{name}").data)
+    np.testing.assert_allclose(robot.q_home, m.keyframe("home").qpos[[m.jnt_qposadr[i] for i in ids]], atol=1e-12)
     assert np.all(robot.q_home >= robot.q_min) and np.all(robot.q_home <= robot.q_max)
     np.testing.assert_allclose(world.joint_positions(), robot.q_home)  # world starts at home
     # the actuators cover the velocity limits

@@ -3,6 +3,7 @@ the loop clock, the Zenoh configuration, the access-control rules, certificates,
 
 import argparse
 import json
+import shutil
 import subprocess
 
 import numpy as np
@@ -229,16 +230,39 @@ def test_access_control_rules_grant_each_key_to_its_owner_only():
 
 
 def test_certs_are_signed_by_the_ca_with_the_identity_as_common_name(tmp_path):
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
     from hal.runtime.certs import generate
 
-    files = generate(tmp_path, ["controller", "hal"])
+    files = generate(tmp_path, ["controller", "hal"], ["localhost", "127.0.0.1", "10.0.0.2"])
     assert all(f.exists() for f in files)
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
     for name in ("controller", "hal"):
-        proc = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"), str(tmp_path / f"{name}.pem")], capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr
-        subject = subprocess.run(["openssl", "x509", "-noout", "-subject", "-ext", "subjectAltName", "-in", str(tmp_path / f"{name}.pem")], capture_output=True, text=True).stdout
-        assert f"CN = {name}" in subject and "127.0.0.1" in subject
+        cert = x509.load_pem_x509_certificate((tmp_path / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)  # raises if the CA did not sign it
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert san.get_values_for_type(x509.DNSName) == ["localhost"]
+        assert set(san.get_values_for_type(x509.IPAddress)) == {ipaddress.ip_address("127.0.0.1"), ipaddress.ip_address("10.0.0.2")}
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert ExtendedKeyUsageOID.SERVER_AUTH in usage and ExtendedKeyUsageOID.CLIENT_AUTH in usage
         assert (tmp_path / f"{name}.key").stat().st_mode & 0o077 == 0
+    if shutil.which("openssl"):  # and a second opinion, where the command exists
+        proc = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"), str(tmp_path / "hal.pem")], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+
+
+def test_certs_refuse_an_output_path_that_is_a_file(tmp_path):
+    from hal.runtime.certs import CertificateError, generate
+
+    target = tmp_path / "not-a-dir"
+    target.write_text("x")
+    with pytest.raises(CertificateError, match="not a directory"):
+        generate(target, ["hal"])
 
 
 def test_mcap_round_trip_and_format(tmp_path):

@@ -9,19 +9,17 @@ connects to ``tls/<host>:<port>``; default ``localhost`` and ``127.0.0.1``). Wit
 ``router`` identity it also writes ``zenohd-router.json5``, a zenohd configuration with
 the same TLS and access-control rules.
 
-Keys are ECDSA P-256. The work is done by the ``openssl`` command-line tool rather than
-the ``cryptography`` Python package: openssl is present wherever Debian's
-``ca-certificates`` is (so on every machine that runs pip), and it adds no dependency.
+Keys are ECDSA P-256, made with the ``cryptography`` package (pyca, the library behind
+most Python TLS tooling), in-process: no ``openssl`` command is needed, and the files are
+PEM (certificates) and unencrypted PKCS#8 (keys, mode 0600), as Zenoh's TLS reads them.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import ipaddress
-import shutil
-import subprocess
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -29,81 +27,148 @@ from hal.runtime.access import IDENTITIES
 from hal.runtime.errors import RuntimeFault
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
+#: validity of the certificates [days] (825: the longest that Apple's TLS stack accepts)
+DEFAULT_DAYS = 825
 
 
 class CertificateError(RuntimeFault):
-    """openssl failed while ``step``: ``stderr`` is its message."""
+    """Certificates could not be made while ``step``: ``reason`` says why."""
 
-    def __init__(self, step: str, stderr: str) -> None:
+    def __init__(self, step: str, reason: str) -> None:
         self.step = step
-        self.stderr = stderr
-        super().__init__(f"openssl failed while {step}: {stderr.strip()}")
+        self.reason = reason
+        super().__init__(f"cannot make certificates while {step}: {reason.strip()}")
 
 
-def _openssl(step: str, *args: str) -> None:
-    exe = shutil.which("openssl")
-    if exe is None:
-        raise CertificateError(step, "the openssl command is not installed (apt-get install openssl)")
-    proc = subprocess.run([exe, *args], capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise CertificateError(step, proc.stderr)
+def _san(hosts: Sequence[str]):
+    from cryptography import x509
 
-
-def _san(hosts: Sequence[str]) -> str:
-    entries = []
+    names = []
     for host in hosts:
         try:
-            ipaddress.ip_address(host)
-            entries.append(f"IP:{host}")
+            names.append(x509.IPAddress(ipaddress.ip_address(host)))
         except ValueError:
-            entries.append(f"DNS:{host}")
-    return ",".join(entries)
+            names.append(x509.DNSName(host))
+    return x509.SubjectAlternativeName(names)
 
 
-def make_ca(out: Path, days: int = 825) -> None:
-    """Write ``out/ca.pem`` and ``out/ca.key`` (a self-signed CA)."""
-    out.mkdir(parents=True, exist_ok=True)
-    _openssl(
-        "creating the CA",
-        "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"), "-days", str(days),
-        "-subj", "/CN=vservo-ca",
-        "-addext", "basicConstraints=critical,CA:TRUE",
-        "-addext", "keyUsage=critical,keyCertSign,cRLSign",
-    )  # fmt: skip
-    (out / "ca.key").chmod(0o600)
+def _out_dir(out: Path) -> Path:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise CertificateError(f"writing into {out}", f"{out} exists and is not a directory; choose another --out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CertificateError(f"creating {out}", str(exc)) from None
+    return out
 
 
-def make_identity(out: Path, identity: str, hosts: Sequence[str] = DEFAULT_HOSTS, days: int = 825) -> None:
-    """Write ``out/<identity>.pem`` / ``.key``, signed by the CA in ``out``, CN = ``identity``."""
+def _write_key(path: Path, key) -> None:
+    from cryptography.hazmat.primitives import serialization
+
+    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    path.write_bytes(pem)
+    path.chmod(0o600)
+
+
+def _write_cert(path: Path, cert) -> None:
+    from cryptography.hazmat.primitives import serialization
+
+    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+
+
+def _builder(subject_cn: str, issuer_cn: str, public_key, days: int):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+    return (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject_cn)]))
+        .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer_cn)]))
+        .public_key(public_key)
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
+    )
+
+
+def make_ca(out: Path, days: int = DEFAULT_DAYS) -> None:
+    """Write ``out/ca.pem`` and ``out/ca.key`` (a self-signed CA, CN ``vservo-ca``)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    out = _out_dir(out)
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (
+        _builder("vservo-ca", "vservo-ca", key.public_key(), days)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False, content_commitment=False, key_encipherment=False, data_encipherment=False,
+                key_agreement=False, key_cert_sign=True, crl_sign=True, encipher_only=False, decipher_only=False,
+            ),
+            critical=True,
+        )  # fmt: skip
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    _write_key(out / "ca.key", key)
+    _write_cert(out / "ca.pem", cert)
+
+
+def _load_ca(out: Path, identity: str):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
     if not (out / "ca.pem").is_file() or not (out / "ca.key").is_file():
         raise CertificateError(f"signing {identity!r}", f"no CA in {out}: run `vservo certs --out {out}` first")
-    with tempfile.TemporaryDirectory() as tmp:
-        csr = Path(tmp) / "req.csr"
-        ext = Path(tmp) / "ext.cnf"
-        ext.write_text(
-            "basicConstraints=CA:FALSE\n"
-            "keyUsage=critical,digitalSignature\n"
-            "extendedKeyUsage=serverAuth,clientAuth\n"
-            f"subjectAltName={_san(hosts)}\n"
-        )
-        _openssl(
-            f"creating the key of {identity!r}",
-            "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-            "-keyout", str(out / f"{identity}.key"), "-out", str(csr), "-subj", f"/CN={identity}",
+    try:
+        ca_cert = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+        ca_key = serialization.load_pem_private_key((out / "ca.key").read_bytes(), password=None)
+    except (ValueError, TypeError) as exc:
+        raise CertificateError(f"reading the CA in {out}", f"{exc} (make a new one with --new-ca)") from None
+    return ca_cert, ca_key
+
+
+def make_identity(out: Path, identity: str, hosts: Sequence[str] = DEFAULT_HOSTS, days: int = DEFAULT_DAYS) -> None:
+    """Write ``out/<identity>.pem`` / ``.key``, signed by the CA in ``out``, CN = ``identity``,
+    valid for ``hosts`` (subject alternative names), for both TLS server and client use."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out = _out_dir(out)
+    ca_cert, ca_key = _load_ca(out, identity)
+    if not hosts:
+        raise CertificateError(f"signing {identity!r}", "at least one --host is needed")
+    key = ec.generate_private_key(ec.SECP256R1())
+    issuer = ca_cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+    cert = (
+        _builder(identity, str(issuer), key.public_key(), days)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True, content_commitment=False, key_encipherment=False, data_encipherment=False,
+                key_agreement=False, key_cert_sign=False, crl_sign=False, encipher_only=False, decipher_only=False,
+            ),
+            critical=True,
         )  # fmt: skip
-        _openssl(
-            f"signing the certificate of {identity!r}",
-            "x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey", str(out / "ca.key"),
-            "-CAcreateserial", "-out", str(out / f"{identity}.pem"), "-days", str(days), "-extfile", str(ext),
-        )  # fmt: skip
-    (out / f"{identity}.key").chmod(0o600)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+        .add_extension(_san(hosts), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    _write_key(out / f"{identity}.key", key)
+    _write_cert(out / f"{identity}.pem", cert)
 
 
 def generate(out: Path, identities: Sequence[str] = IDENTITIES, hosts: Sequence[str] = DEFAULT_HOSTS, *, new_ca: bool = False) -> list[Path]:
     """Create the CA (unless one exists and not ``new_ca``) and each identity's certificate;
     return the files written."""
-    out = Path(out)
+    out = _out_dir(out)
     if new_ca or not (out / "ca.pem").is_file():
         make_ca(out)
     written = [out / "ca.pem", out / "ca.key"]
@@ -147,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
         files = generate(args.out, identities, args.host or DEFAULT_HOSTS, new_ca=args.new_ca)
         if "router" in identities:
             files.append(write_router_config(args.out, args.robot))
-    except CertificateError as exc:
+    except (CertificateError, OSError) as exc:
         print(f"vservo certs: {exc}", file=sys.stderr)
         return 1
     for f in files:

@@ -1,1 +1,4 @@
-"""sim/experiments."""
+"""The experiments: :mod:`~sim.experiments.reproduce` (the paper's experiment, in one
+process), :mod:`~sim.experiments.demo` (the method as separate programs over Zenoh), their
+:mod:`~sim.experiments.scenario` and :mod:`~sim.experiments.trace` types, the
+:mod:`~sim.experiments.figures` and the :mod:`~sim.experiments.recording` of a demo."""

@@ -1,7 +1,7 @@
 """Benchmark harness: ``vservo bench [GROUP ...] [--json] [--output FILE]``.
 
-Each group is a function ``run(quick: bool) -> dict`` in the package it
-measures; it returns plain JSON-able data.  Timings are reported as medians and
+Each group is a function ``run(quick: bool) -> dict`` in a module of this package
+(``control``, ``vision``, ``sim``, ``can``, ``zenoh``); it returns plain JSON-able data.  Timings are reported as medians and
 99th percentiles, and comparisons are made side by side in the same run: these
 machines are shared and noisy, so a single wall-clock figure means little.
 """
@@ -92,16 +92,64 @@ def run_groups(names: Sequence[str], quick: bool = False) -> dict:
     return report
 
 
-def _print_table(data, indent: int = 0) -> None:
-    pad = "  " * indent
-    for key, value in data.items():
-        if isinstance(value, dict):
-            print(f"{pad}{key}:")
-            _print_table(value, indent + 1)
-        elif isinstance(value, float):
-            print(f"{pad}{key}: {value:.4g}")
-        else:
-            print(f"{pad}{key}: {value}")
+def table_rows(report: dict) -> list[tuple[str, str, float, float | None, float | None, bool | None]]:
+    """The report as rows (group, measurement, median, p99, target, pass).
+
+    A measurement is a timing summary (a dict with ``median_us``, see :func:`timing_summary`;
+    median and p99 in [µs]) or a number in a ``ratios`` dict (median = the value, no p99).
+    Its name is the dotted path of keys inside the group.  A group states its targets as
+    ``"targets": {measurement: upper bound}`` (on the median, or on the value of a ratio);
+    ``pass`` is None for a measurement without a target."""
+    rows = []
+    for group, data in report.get("groups", {}).items():
+        targets = data.get("targets", {}) if isinstance(data, dict) else {}
+
+        def walk(d: dict, prefix: str, in_ratios: bool = False) -> None:
+            for key, value in d.items():
+                path = f"{prefix}{key}"
+                if key == "targets" and not prefix:
+                    continue
+                if isinstance(value, dict) and "median_us" in value:
+                    rows.append(_row(group, path, value["median_us"], value.get("p99_us"), targets.get(path)))
+                elif isinstance(value, dict):
+                    walk(value, path + ".", in_ratios=key == "ratios")
+                elif in_ratios and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    rows.append(_row(group, path, float(value), None, targets.get(path)))
+
+        walk(data, "")
+    return rows
+
+
+def _row(group, name, median, p99, target):
+    target = None if not isinstance(target, (int, float)) or isinstance(target, bool) else float(target)
+    passed = None if target is None else bool(median <= target)
+    return group, name, float(median), None if p99 is None else float(p99), target, passed
+
+
+def format_table(report: dict) -> str:
+    """The report as a plain-text table: group, measurement, median, p99, target, pass."""
+
+    def num(v: float | None) -> str:
+        return "-" if v is None else f"{v:.4g}"
+
+    header = ("group", "measurement", "median", "p99", "target", "pass")
+    body = [
+        (g, m, num(med), num(p99), num(tgt), "-" if ok is None else ("yes" if ok else "NO"))
+        for g, m, med, p99, tgt, ok in table_rows(report)
+    ]
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+    line = lambda r: "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    machine = report.get("machine", {})
+    lines = [
+        f"vservo bench on {machine.get('machine', '?')}, {machine.get('cpus', '?')} CPUs, Python "
+        f"{machine.get('python', '?')}, {machine.get('time', '')}; timings in µs, ratios plain",
+        line(header),
+        line(tuple("-" * w for w in widths)),
+        *(line(r) for r in body),
+    ]
+    failed = [f"{g}.{m}" for g, m, *_rest, ok in table_rows(report) if ok is False]
+    lines.append(f"{len(body)} measurements; " + (f"{len(failed)} over target: {', '.join(failed)}" if failed else "all within their targets"))
+    return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,5 +165,5 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(text)
     else:
-        _print_table(report)
+        print(format_table(report))
     return 0

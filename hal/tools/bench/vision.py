@@ -131,10 +131,13 @@ def run(quick: bool = False) -> dict:
         "full_image_search_median_us": out["pipeline_grey_full_image"]["total"]["median_us"],
         "window_speedup": out["pipeline_grey_full_image"]["total"]["median_us"] / median,
         "paper_over_exact_features": out["features_paper"]["median_us"] / out["features_exact"]["median_us"],
-        "target_median_us": 2000.0,
-        "meets_target": bool(median < 2000.0),
         "max_centroid_error_px": float(max(errors)),
     }
+    out["ratios"] = {
+        "window_speedup": out["summary"]["window_speedup"],
+        "paper_over_exact_features": out["summary"]["paper_over_exact_features"],
+    }
+    out["targets"] = {"pipeline_grey_window.total": 2000.0}
     sv = moment_features(K.pixel_to_normalized(desired.uv), transform(*DESIRED_POSE, target.points)[:, 2],
                          area_ref=desired.area_ref, depth_ref=desired.depth_ref).singular_values()
     out["desired_pose"] = {"pose": "centred, 0.6 m, tilted 20 deg about the long-side axis",

@@ -221,12 +221,13 @@ def run(quick: bool = False) -> dict:
         "hop_command": hops["command"],
         "image_pipeline": img,
         "image_pipeline_control_clock_only": img_clocked,
-        "image_to_command_ratio_clock_only_vs_sync": img_clocked["image_to_command"]["median_us"] / img["image_to_command"]["median_us"],
+        "ratios": {
+            "image_to_command_clock_only_over_sync": img_clocked["image_to_command"]["median_us"] / img["image_to_command"]["median_us"],
+        },
         "targets": {
-            "hop_median_us": 500.0,
-            "image_to_command_median_us": 5000.0,
-            "hop_ok": bool(max(hops["joint_state"]["median_us"], hops["command"]["median_us"]) < 500.0),
-            "image_to_command_ok": bool(img["image_to_command"]["median_us"] < 5000.0),
+            "hop_joint_state": 500.0,
+            "hop_command": 500.0,
+            "image_pipeline.image_to_command": 5000.0,
         },
     }
 

@@ -1,0 +1,43 @@
+"""``vservo bench``'s table: one row per measurement (timing summaries and ratios), with its
+target and whether it passes."""
+
+from __future__ import annotations
+
+from hal.tools.bench import format_table, table_rows, timing_summary
+
+REPORT = {
+    "machine": {"python": "3.11", "machine": "x86_64", "cpus": "2", "time": "t"},
+    "groups": {
+        "control": {
+            "workload": "4 tasks",
+            "controller_step": timing_summary([50e-6, 60e-6, 70e-6]),
+            "stack_law": {"gram": timing_summary([20e-6] * 3)},
+            "ratios": {"cycle_over_pinv_law": 3.5, "flag": True},
+            "cycles": 10000,
+            "targets": {"controller_step": 100.0, "ratios.cycle_over_pinv_law": 3.0},
+        },
+        "zenoh": {"hop_command": timing_summary([300e-6] * 5)},
+    },
+}
+
+
+def test_rows_are_the_timings_and_ratios_with_their_targets():
+    rows = {(g, m): (med, p99, tgt, ok) for g, m, med, p99, tgt, ok in table_rows(REPORT)}
+    assert set(rows) == {
+        ("control", "controller_step"),
+        ("control", "stack_law.gram"),
+        ("control", "ratios.cycle_over_pinv_law"),
+        ("zenoh", "hop_command"),
+    }
+    assert rows[("control", "controller_step")][2:] == (100.0, True)
+    assert abs(rows[("control", "controller_step")][0] - 60.0) < 1e-9
+    assert rows[("control", "ratios.cycle_over_pinv_law")] == (3.5, None, 3.0, False)
+    assert rows[("zenoh", "hop_command")][2:] == (None, None)
+
+
+def test_table_has_the_columns_and_names_what_missed_its_target():
+    text = format_table(REPORT)
+    lines = text.splitlines()
+    assert lines[1].split() == ["group", "measurement", "median", "p99", "target", "pass"]
+    assert any(line.split()[:2] == ["control", "ratios.cycle_over_pinv_law"] and line.split()[-1] == "NO" for line in lines)
+    assert "1 over target: control.ratios.cycle_over_pinv_law" in lines[-1]
