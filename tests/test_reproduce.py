@@ -16,6 +16,7 @@ import pytest
 from hal.arm.limits import JointLimits
 from hal.robot import RobotModel, scene_path
 from sim.experiments.reproduce import VARIANTS, ReproduceSettings, format_table, run_variant
+from sim.experiments.trace import OUTCOMES
 from sim.experiments.scenario import AFMA6, AFMA6_DISPLACEMENT_T, AFMA6_DISPLACEMENT_UTHETA_DEG, SCENARIOS, UR5E
 
 
@@ -59,6 +60,39 @@ def test_scenario_goal_and_start_are_within_limits_and_see_the_target(name):
 
 def test_afma6_goal_is_the_scene_home_keyframe():
     np.testing.assert_allclose(RobotModel.load("afma6").q_home, AFMA6.q_goal, atol=1e-6)
+
+
+def test_afma6_scenario_and_scene_follow_the_stated_rule():
+    """The goal joints, the start and the target's placement come from sim/experiments/gantry.py's
+    rule (corner to corner, feasibility only), not from a hand pick."""
+    from sim.experiments.gantry import scene_values
+
+    values = scene_values()
+    np.testing.assert_allclose(values["q_goal"], AFMA6.q_goal, atol=1e-7)
+    np.testing.assert_allclose(values["q_start"], AFMA6.q_start, atol=1e-7)
+    model = mujoco.MjModel.from_xml_path(str(scene_path("afma6")))
+    np.testing.assert_allclose(model.body("target").pos, values["pos"], atol=1e-6)
+    np.testing.assert_allclose(np.abs(model.body("target").quat @ values["quat"]), 1.0, atol=1e-6)
+    robot = RobotModel.load("afma6")
+    qn_start = (np.asarray(AFMA6.q_start) - robot.q_min) / (robot.q_max - robot.q_min)
+    qn_goal = (np.asarray(AFMA6.q_goal) - robot.q_min) / (robot.q_max - robot.q_min)
+    assert np.all((qn_goal > 0.1) & (qn_goal < 0.9)) and np.all((qn_start > 0.02) & (qn_start < 0.98))
+
+
+def test_gantry_inverse_kinematics_inverts_the_model():
+    from sim.experiments.gantry import inverse_kinematics
+
+    robot = RobotModel.load("afma6")
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.uniform(robot.q_min, robot.q_max)
+        R, p = robot.camera_pose(q)
+        solutions = inverse_kinematics(R, p)
+        assert any(np.allclose(s, q, atol=1e-7) for s in solutions)
+        for s in solutions:
+            R_s, p_s = robot.camera_pose(s)
+            np.testing.assert_allclose(R_s, R, atol=1e-8)
+            np.testing.assert_allclose(p_s, p, atol=1e-8)
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +187,8 @@ def test_cli_json_report_and_figures(tmp_path, capsys):
     for r in runs:
         assert {"robot", "variant", "outcome", "failed_task", "events", "final_error", "converge_time_s",
                 "min_limit_margin"} <= set(r)
-        assert r["outcome"] in ("converged", "joint_limit", "diverged", "timeout")
+        assert r["outcome"] in OUTCOMES
+        assert r["pose_error_m"] >= 0.0 and r["pose_error_rad"] >= 0.0
         assert set(r["min_limit_margin"]) == set(RobotModel.load("ur5e").joint_names)
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
     for name in ("ur5e_joints.png", "ur5e_errors.png"):

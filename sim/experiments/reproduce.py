@@ -23,15 +23,22 @@ configuration (as an operator would teach them), then the arm is put at the star
 
 A run ends (:class:`RunResult` ``outcome``) when
 
-- ``converged``: every task is in the stack (none pending or removed) and every feature error
-  is below ``convergence_tolerance``;
+- ``converged``: every task is in the stack (none pending or removed), every feature error
+  is below ``convergence_tolerance`` AND the camera is at the taught pose: within
+  ``pose_tolerance_m`` and ``pose_tolerance_rad`` of the camera pose at the goal joints
+  (known in simulation).  Judged on what the user cares about, the arm at the goal;
+- ``wrong_pose``: the features are at the goal but the camera is not (a pose that gives the
+  same image, e.g. the twin turned 180 deg about the target normal);
 - ``joint_limit``: a joint reaches one of its limits, where the arm's position guard stops it
   (``hal.arm.limits.JointLimits.position_margin`` inside the range, plus ``limit_tolerance`` of
   the range), as the real robot's stop would (``limit_joint``, ``limit_time_s`` say which and
   when);
-- ``diverged``: the target is lost for longer than ``lost_timeout`` (out of the image,
-  degenerate view) or the arm faults;
+- ``target_lost``: the target is out of sight for longer than ``lost_timeout`` (out of the
+  image, degenerate view);
+- ``diverged``: the arm faults (an arm error);
 - ``timeout``: none of these within the scenario's duration.
+
+Every run reports its final pose error (``pose_error_m``, ``pose_error_rad``).
 
 The displacement, the goal and the controller settings, and why they were chosen, are in the
 README section "Reproducing the paper" and in :data:`SCENARIOS` / :class:`ReproduceSettings`.
@@ -54,7 +61,7 @@ from controller.servo import ControlInputs, ServoConfig, ServoController, Varian
 from hal.arm.errors import ArmError
 from hal.arm.limits import JointLimits
 from sim.experiments.scenario import SCENARIOS, Scenario
-from sim.experiments.trace import TASK_NAMES, RunRecord, RunResult, velocity_continuity
+from sim.experiments.trace import TASK_NAMES, RunRecord, RunResult, pose_error, velocity_continuity
 
 #: the four controllers, in the paper's order
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
@@ -77,7 +84,8 @@ class ReproduceSettings:
     with the rendered one), ``camera`` "analytic" or "rendered", ``width``/``height`` [px],
     ``camera_rate`` [Hz] for the rendered camera.
 
-    Outcome: ``convergence_tolerance`` on max |e| (feature units), ``limit_tolerance``
+    Outcome: ``convergence_tolerance`` on max |e| (feature units), ``pose_tolerance_m`` [m] and
+    ``pose_tolerance_rad`` [rad] on the camera pose at convergence, ``limit_tolerance``
     (fraction of each joint's range, beyond the arm's own stop margin), ``lost_timeout`` [s].
     """
 
@@ -88,6 +96,8 @@ class ReproduceSettings:
     height: int = 480
     camera_rate: float = 25.0
     convergence_tolerance: float = 1e-4
+    pose_tolerance_m: float = 5e-3
+    pose_tolerance_rad: float = 0.02
     limit_tolerance: float = 1e-3
     lost_timeout: float = 0.5
 
@@ -192,6 +202,8 @@ def run_variant(
     # the arm's guard stops a joint position_margin inside its range: that is "at the limit"
     stop_distance = np.asarray(sim.arm.limits.position_margin) + settings.limit_tolerance * width
     last_error = np.full(6, np.nan)
+    goal_pose = robot.camera_pose(np.asarray(scenario.q_goal, dtype=float))
+    q = np.asarray(scenario.q_start, dtype=float)  # the last measured joints [rad or m]
     depth_fallbacks = 0  # frames whose depths are the prior, not PnP's (vision.pose failed)
     try:
         sim.arm.configure()
@@ -241,15 +253,21 @@ def run_variant(
             if not features.valid:
                 lost_since = t if lost_since is None else lost_since
                 if t - lost_since >= settings.lost_timeout:
-                    outcome, failed_task = "diverged", active
+                    outcome, failed_task = "target_lost", active
                     detail = f"target lost for {t - lost_since:.2f} s: {features.lost_reason} ({features.lost_detail})"
                     break
             else:
                 lost_since = None
                 complete = not out.pending and not out.removed and len(out.stack) > 0
                 if complete and np.max(np.abs(error)) < settings.convergence_tolerance:
-                    outcome, converge_time = "converged", t
-                    detail = f"max |e| = {np.max(np.abs(error)):.2e} < {settings.convergence_tolerance:g} at t = {t:.2f} s"
+                    dp, dr = pose_error(robot.camera_pose(q), goal_pose)
+                    at_goal = dp <= settings.pose_tolerance_m and dr <= settings.pose_tolerance_rad
+                    outcome, converge_time = ("converged", t) if at_goal else ("wrong_pose", None)
+                    detail = (
+                        f"max |e| = {np.max(np.abs(error)):.2e} < {settings.convergence_tolerance:g} at t = {t:.2f} s, "
+                        f"camera {dp * 1e3:.1f} mm and {np.degrees(dr):.1f} deg from the taught pose"
+                        + ("" if at_goal else " (another pose with the same image)")
+                    )
                     break
             sim.arm.write(out.qdot)
             sim.arm.advance(period)
@@ -259,6 +277,7 @@ def run_variant(
     finally:
         sim.close()
 
+    final_pose_error = pose_error(robot.camera_pose(q), goal_pose)
     events = [_event_dict(e) for e in controller.events if e.kind.is_stack_event]
     continuity = velocity_continuity(record, events)
     names = robot.joint_names
@@ -279,6 +298,8 @@ def run_variant(
         wall_time_s=time.perf_counter() - wall0,
         continuity=continuity,
         depth_fallbacks=depth_fallbacks,
+        pose_error_m=float(final_pose_error[0]),
+        pose_error_rad=float(final_pose_error[1]),
         joint_names=tuple(names),
         q_min=robot.q_min.copy(),
         q_max=robot.q_max.copy(),
@@ -343,14 +364,27 @@ def format_table(results: Sequence[RunResult]) -> str:
     return "\n".join(out)
 
 
+def _jsonable(value):
+    """Plain JSON types for a report: sets become sorted lists, enums their values."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (set, frozenset)):
+        return sorted(_jsonable(v) for v in value)
+    if hasattr(value, "value") and not isinstance(value, (int, float, str, bool)):
+        return value.value
+    return value
+
+
 def report(results: Sequence[RunResult], settings: ReproduceSettings) -> dict:
     """The JSON report: {"runs": [...], "scenarios": {...}, "settings": {...}}."""
     robots = sorted({r.robot for r in results}, key=list(SCENARIOS).index)
-    return {
+    return _jsonable({
         "runs": [r.summary() for r in results],
         "scenarios": {name: asdict(SCENARIOS[name]) for name in robots},
         "settings": {**asdict(settings), "control_period": settings.period},
-    }
+    })
 
 
 # ---------------------------------------------------------------------------- CLI
@@ -375,7 +409,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", type=Path, help="directory for the figures and results.json "
                         "(default ./vservo-reproduce/<UTC time>)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    sweep = parser.add_argument_group("sweep: every variant from many starts around the scenario's (sim/experiments/sweep.py)")
+    sweep.add_argument("--sweep", type=int, metavar="N", help="run the sweep with N starts (one robot: --robot, default afma6)")
+    sweep.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
+    sweep.add_argument("--rotation-deg", type=float, default=20.0, help="rotation R: magnitude uniform in [R/2, R] [deg] (default 20)")
+    sweep.add_argument("--translation-m", type=float, default=0.05, help="translation T: uniform in ±T per axis [m] (default 0.05)")
+    sweep.add_argument("--near-limits", action="store_true", help="every start has a joint inside its avoidance zone")
+    sweep.add_argument("--workers", type=int, default=2, help="processes running the sweep's runs (default 2)")
     parser.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
+
+
+def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, variants: list[str]) -> int:
+    """``--sweep N``: the table of outcome counts (or the JSON report) of one robot's sweep."""
+    from sim.experiments.sweep import SweepSettings, StartsUnavailable, format_sweep, run_sweep
+
+    robot = "afma6" if args.robot == "all" else args.robot
+    try:
+        sweep = SweepSettings(
+            n=args.sweep, seed=args.seed, rotation_deg=args.rotation_deg, translation_m=args.translation_m,
+            near_limits=args.near_limits, workers=args.workers,
+        )  # fmt: skip
+    except ValueError as exc:
+        print(f"vservo reproduce: {exc}", file=sys.stderr)
+        return 2
+    total = sweep.n * len(variants)
+    done = []
+
+    def progress(record: dict) -> None:
+        done.append(record)
+        print(f"  [{len(done):3d}/{total}] start {record['start_index']:3d} {record['variant']:15s} {record['outcome']}",
+              file=sys.stderr)
+
+    print(f"vservo reproduce --sweep {sweep.n}: {robot}, {total} runs on {sweep.workers} processes", file=sys.stderr)
+    try:
+        data = run_sweep(SCENARIOS[robot], sweep, variants, settings, progress=progress)
+    except StartsUnavailable as exc:
+        print(f"vservo reproduce: {exc}", file=sys.stderr)
+        return 1
+    if args.run_dir:
+        args.run_dir.mkdir(parents=True, exist_ok=True)
+        (args.run_dir / "sweep.json").write_text(json.dumps(data, indent=2) + "\n")
+    print(json.dumps(data, indent=2) if args.json else format_sweep(data))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -386,6 +461,8 @@ def run(args: argparse.Namespace) -> int:
     robots = list(SCENARIOS) if args.robot == "all" else [args.robot]
     variants = args.variant or list(VARIANTS)
     settings = ReproduceSettings(camera=args.camera, camera_rate=args.camera_rate, control_period=args.period)
+    if args.sweep is not None:
+        return run_sweep_command(args, settings, variants)
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
 

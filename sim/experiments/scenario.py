@@ -5,6 +5,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from sim.experiments.gantry import DISPLACEMENT_T as AFMA6_DISPLACEMENT_T
+from sim.experiments.gantry import DISPLACEMENT_UTHETA_DEG as AFMA6_DISPLACEMENT_UTHETA_DEG
+
+__all__ = [
+    "AFMA6", "AFMA6_DISPLACEMENT_T", "AFMA6_DISPLACEMENT_UTHETA_DEG", "DEMO_SCENARIOS", "SCENARIOS", "UR5E",
+    "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario",
+]
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -23,34 +31,24 @@ class Scenario:
     scene: str | None = None
 
 
-#: The paper's displacement as used here, start camera from goal camera (sMd): translation
-#: [m] and rotation vector u·θ [deg].  The translation and the rotation's magnitudes are the
-#: published ones; the signs of the last two rotation components are flipped, see AFMA6.
-AFMA6_DISPLACEMENT_T = (-0.491, -0.120, 0.340)
-AFMA6_DISPLACEMENT_UTHETA_DEG = (-70.0, 35.0, -110.0)
-
 AFMA6 = Scenario(
     robot="afma6",
-    # start = goal camera pose composed with the inverse of the displacement, by the
-    # gantry's closed-form inverse kinematics (tests/test_reproduce.py checks it)
-    q_start=(0.50562781, 0.19707999, 0.41521878, 0.78087435, 0.30116244, 0.46768579),
-    # = the home keyframe of sim/models/afma6_scene.xml, where the target is centred at
-    # 0.55 m and tilted 20 deg about its long side
-    q_goal=(-0.02193758, 0.20156024, 0.14918914, -0.40292197, 1.10831017, -0.84869685),
+    # both by the rule of sim/experiments/gantry.py (python -m sim.experiments.gantry writes the
+    # scene's target and home keyframe; tests/test_reproduce.py checks that they agree)
+    q_start=(0.09459279, -0.48212782, 0.14588967, -2.3065083, 2.40230727, 0.14711011),
+    q_goal=(-0.24330791, 0.06571331, 0.00306461, 1.24872963, 1.89130107, -1.26850974),
     duration=90.0,
     description=(
-        "Afma6 gantry. Goal: target centred on the optical axis at 0.55 m, tilted 20 deg about its "
-        "long-side axis (well conditioned; about the short side the stacked matrix is singular near "
-        "20.8 deg). Start: the goal camera displaced by t = (-491, -120, 340) mm, u.theta = "
-        "(-70, +35, -110) deg (start-from-goal). Read literally, the published u.theta = "
-        "(-70, -35, 110) deg puts the target 59 deg off the start camera's axis (out of any "
-        "usual field of view) or behind it, in every frame convention tried; flipping the signs "
-        "of its last two components is the only reading of the published numbers (64 sign "
-        "patterns x 12 conventions) that keeps the target in view at both ends (11.5 deg off "
-        "axis at the start for a goal depth of 0.55 m). The goal joints were then chosen, among "
-        "goals from which this start is reachable within the limits, so that the first three runs "
-        "show the paper's outcomes; the start lies near the upper limits of q1 and q3 (the avoidance zone "
-        "of q3 is active from the first task, as in the paper's Fig. 7)."
+        "Afma6 gantry. Goal: target centred on the optical axis at 0.55 m, tilted 20 deg about its long "
+        "side. Start: the goal camera displaced by the paper's sMd, t = (+491, -120, 340) mm, u.theta = "
+        "(-70, -35, 110) deg: the published values with one sign fix, t_x negated (read literally the "
+        "target is 60 deg off the start camera's axis; of the four sign patterns that keep it in view "
+        "this is the only one that changes a single sign); the image turns by about 128 deg. Goal "
+        "joints: among 20000 goals drawn uniformly inside the ranges (seed 0), the one whose start is "
+        "farthest in the joint space (sum of |dq| in fractions of each range: corner to corner), with "
+        "the start 2 % and the goal 10 % (outside the avoidance zones) inside every limit and the "
+        "target 0.1-1.2 m above the floor; nothing in the rule looks at a controller's behaviour. The "
+        "start has q4 and q5 inside their avoidance zones, as in the paper's Fig. 7."
     ),
 )
 

@@ -10,13 +10,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from controller.tasks import PAPER_TASK_ROWS
+from vision.features import TASK_NAMES
 
-#: push order of the paper's tasks (:data:`controller.tasks.PAPER_TASK_ROWS`): the columns of
-#: the per-task series of :class:`RunRecord`
-TASK_NAMES: tuple[str, ...] = tuple(name for name, _rows in PAPER_TASK_ROWS)
+#: the paper's tasks in push order (:data:`vision.features.TASK_NAMES`) are the columns of the
+#: per-task series of :class:`RunRecord`
+__all__ = ["OUTCOMES", "TASK_NAMES", "RunRecord", "RunResult", "pose_error", "velocity_continuity"]
 #: how a run ends
-OUTCOMES = ("converged", "joint_limit", "diverged", "timeout")
+OUTCOMES = ("converged", "joint_limit", "wrong_pose", "target_lost", "timeout", "diverged")
 
 
 @dataclass
@@ -76,6 +76,8 @@ class RunResult:
     wall_time_s: float = 0.0
     continuity: dict[str, float | None] = field(default_factory=dict)
     depth_fallbacks: int = 0
+    pose_error_m: float = math.nan
+    pose_error_rad: float = math.nan
 
     def summary(self) -> dict:
         return {
@@ -95,7 +97,16 @@ class RunResult:
             "wall_time_s": self.wall_time_s,
             "velocity_continuity": self.continuity,
             "depth_prior_fallback_frames": self.depth_fallbacks,
+            "pose_error_m": self.pose_error_m,
+            "pose_error_rad": self.pose_error_rad,
         }
+
+
+def pose_error(pose, reference) -> tuple[float, float]:
+    """(distance [m], rotation angle [rad]) between two poses given as (R (3, 3), p (3,))."""
+    (R, p), (R_ref, p_ref) = pose, reference
+    cos = (np.trace(np.asarray(R_ref).T @ np.asarray(R)) - 1.0) / 2.0
+    return float(np.linalg.norm(np.asarray(p) - np.asarray(p_ref))), float(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def velocity_continuity(record: RunRecord, events: Sequence[dict]) -> dict[str, float | None]:

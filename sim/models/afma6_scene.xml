@@ -32,7 +32,7 @@
   <worldbody>
     <light name="top" pos="0 0 3" dir="0 0 -1" directional="true" diffuse="0.6 0.6 0.6" specular="0 0 0" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.05" material="floor_mat" contype="0" conaffinity="0"/>
-    <body name="target" pos="0.010589 -0.454454 0.958591" quat="0.1472319 0.1311076 0.9800792 -0.0240506">
+    <body name="target" pos="-0.1008584 0.05481296 1.074943" quat="0.04839084 -0.6932378 -0.7188704 -0.01746646">
       <site name="target" pos="0 0 0" size="0.005" group="5"/>
       <geom name="target_plate" type="box" size="0.2 0.15 0.005" pos="0 0 0.005" material="plate_mat" contype="0" conaffinity="0"/>
       <geom name="target_dot0" type="cylinder" size="0.012 0.0001" pos="-0.10 -0.07 -0.0001" material="dot_mat" contype="0" conaffinity="0"/>
@@ -47,6 +47,6 @@
   </worldbody>
 
   <keyframe>
-    <key name="home" qpos="-0.0219376 0.20156 0.149189 -0.402922 1.10831 -0.848697"/>
+    <key name="home" qpos="-0.2433079 0.06571331 0.003064608 1.24873 1.891301 -1.26851"/>
   </keyframe>
 </mujoco>

@@ -1,0 +1,251 @@
+"""``vservo reproduce --sweep N``: every variant from N starts around a scenario's start.
+
+One hand-picked start proves little (README "Reproducing the paper"): the sweep draws N starts
+near the scenario's, deterministically from ``--seed``, and runs every controller from each.
+
+A start (:func:`draw_starts`): the nominal start camera pose, rotated about a random axis
+through the target's centre by an angle uniform in [R/2, R] and translated by a vector
+uniform in [-T, T] on each world axis; its joints by inverse kinematics from the nominal
+start joints (:func:`inverse_kinematics`, Pinocchio).  A start is drawn again when the
+inverse kinematics does not converge, when the joints land on another branch of the solutions
+(a joint more than a quarter of its range from the nominal start's), when a joint is
+outside its limits (or within 1 % of its range of one), when a dot is out of the image, or, with ``near_limits``, when
+no joint lies inside its avoidance zone (the band ρ of eq. 37 at either end of its range,
+as in the paper's Fig. 7).
+
+The runs are independent and deterministic; they are spread over ``workers`` processes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import Counter
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, replace
+from multiprocessing import get_context
+
+import numpy as np
+
+from hal.errors import VservoError
+from sim.experiments.scenario import Scenario
+from sim.experiments.trace import OUTCOMES
+
+
+#: a start whose joints differ from the nominal start's by more than this fraction of a
+#: joint's range is on another branch of the inverse kinematics (not "near" it): drawn again
+MAX_BRANCH_JUMP = 0.25
+
+
+class StartsUnavailable(VservoError):
+    """No valid start could be drawn: ``attempts`` tries around ``scenario``, ``reasons``
+    counts why each was refused."""
+
+    def __init__(self, scenario: str, attempts: int, reasons: dict[str, int]) -> None:
+        self.scenario = scenario
+        self.attempts = attempts
+        self.reasons = dict(reasons)
+        super().__init__(
+            f"no valid start around the {scenario} scenario in {attempts} draws (refused: {self.reasons}); "
+            "use a smaller --rotation-deg / --translation-m"
+        )
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """``n`` starts, drawn from ``seed``; rotation magnitude uniform in [``rotation_deg``/2,
+    ``rotation_deg``] [deg] about a random axis through the target's centre; translation
+    uniform in ±``translation_m`` [m] on each axis; ``near_limits``: every start has a joint
+    in its avoidance zone; ``workers``: processes running the runs."""
+
+    n: int = 20
+    seed: int = 0
+    rotation_deg: float = 20.0
+    translation_m: float = 0.05
+    near_limits: bool = False
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if self.n < 1:
+            raise ValueError(f"--sweep needs at least one start, got {self.n}")
+        if not (self.rotation_deg >= 0.0 and self.translation_m >= 0.0):
+            raise ValueError("--rotation-deg and --translation-m must be >= 0")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+
+def inverse_kinematics(
+    robot, pose, q0, *, iterations: int = 400, tolerance: float = 1e-10, damping: float = 1e-6, max_step: float = 0.1
+):
+    """Joints [rad or m] putting the camera at ``pose`` = (R (3, 3), p (3,)) world-from-optical,
+    by damped Gauss-Newton from ``q0`` on the camera's body twist error (Pinocchio log6), each
+    step at most ``max_step`` [rad or m] per joint so that it stays on ``q0``'s branch of the
+    solutions; ``None`` when it does not converge within ``iterations``.  Joint limits are
+    not enforced here (the caller checks them)."""
+    import pinocchio as pin
+
+    R_goal, p_goal = (np.asarray(a, dtype=float) for a in pose)
+    q = np.array(q0, dtype=float)
+    for _ in range(iterations):
+        R, p = robot.camera_pose(q)
+        error = pin.log6(pin.SE3(R.T @ R_goal, R.T @ (p_goal - p))).vector  # (v, ω) in the camera frame
+        if float(error @ error) < tolerance:
+            return q
+        J = robot.camera_jacobian(q)
+        step = np.linalg.solve(J.T @ J + damping * np.eye(robot.n), J.T @ error)
+        q = q + step * min(1.0, max_step / max(float(np.max(np.abs(step))), 1e-300))
+    return None
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    import pinocchio as pin
+
+    return pin.exp3(np.asarray(axis, dtype=float) * angle)
+
+
+def draw_starts(
+    scenario: Scenario, settings: SweepSettings, *, rho: float, stop_distance: np.ndarray | None = None,
+    max_attempts_per_start: int = 200,
+) -> list[tuple[float, ...]]:
+    """``settings.n`` start joint vectors around ``scenario.q_start`` (module doc), in draw order.
+
+    ``rho``: the avoidance band (fraction of each range) for ``near_limits``;
+    ``stop_distance`` (n,) [rad or m]: how far inside its limits a start joint must be
+    (default 1 % of each range).  Raises :class:`StartsUnavailable`."""
+    from sim.camera import SimCamera
+    from sim.world import SimWorld
+
+    world = SimWorld(scenario.robot, scenario.scene)
+    robot = world.robot
+    camera = SimCamera(world, "analytic")
+    q_nominal = np.asarray(scenario.q_start, dtype=float)
+    width = robot.q_max - robot.q_min
+    stop = 0.01 * width if stop_distance is None else np.asarray(stop_distance, dtype=float)
+    world.reset(q=q_nominal)
+    world.sync_kinematics()
+    centre = world.dot_positions().mean(axis=0)
+    R0, p0 = robot.camera_pose(q_nominal)
+    rng = np.random.default_rng(settings.seed)
+    starts: list[tuple[float, ...]] = []
+    refused: Counter = Counter()
+    attempts = 0
+    while len(starts) < settings.n:
+        attempts += 1
+        if attempts > max_attempts_per_start * settings.n:
+            camera.close()
+            raise StartsUnavailable(scenario.robot, attempts - 1, refused)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = math.radians(rng.uniform(settings.rotation_deg / 2.0, settings.rotation_deg))
+        shift = rng.uniform(-settings.translation_m, settings.translation_m, size=3)
+        Rd = _rotation(axis, angle)
+        pose = (Rd @ R0, Rd @ (p0 - centre) + centre + shift)
+        q = inverse_kinematics(robot, pose, q_nominal)
+        if q is None:
+            refused["no inverse kinematics"] += 1
+            continue
+        if np.max(np.abs(q - q_nominal) / width) > MAX_BRANCH_JUMP:
+            refused["another inverse-kinematics branch"] += 1
+            continue
+        if np.any(q < robot.q_min + stop) or np.any(q > robot.q_max - stop):
+            refused["outside the joint limits"] += 1
+            continue
+        qn = (q - robot.q_min) / width
+        if settings.near_limits and not np.any((qn < rho) | (qn > 1.0 - rho)):
+            refused["no joint in its avoidance zone"] += 1
+            continue
+        world.reset(q=q)
+        dots = camera.project()
+        if not dots.all_visible:
+            refused["a dot out of view"] += 1
+            continue
+        starts.append(tuple(float(v) for v in q))
+    camera.close()
+    return starts
+
+
+def _one_run(args) -> dict:
+    """Worker: one run of the sweep, as its JSON record."""
+    from sim.experiments.reproduce import run_variant
+
+    index, scenario, variant, settings = args
+    result = run_variant(scenario, variant, settings)
+    return {
+        "start_index": index,
+        "variant": result.variant,
+        "outcome": result.outcome,
+        "final_error": result.final_error,
+        "pose_error_m": result.pose_error_m,
+        "pose_error_rad": result.pose_error_rad,
+        "converge_time_s": result.converge_time_s,
+        "limit_joint": result.limit_joint,
+        "failed_task": result.failed_task,
+        "detail": result.detail,
+        "events": result.events,
+        "wall_time_s": result.wall_time_s,
+    }
+
+
+def run_sweep(
+    scenario: Scenario,
+    sweep: SweepSettings,
+    variants: Sequence[str],
+    settings,
+    *,
+    progress: Callable[[dict], None] | None = None,
+) -> dict:
+    """Every variant from every start (module doc); the ``{"sweep": {...}}`` report of
+    ``vservo reproduce --sweep --json``.  ``settings``: the runs' ReproduceSettings."""
+    starts = draw_starts(scenario, sweep, rho=settings.controller.rho)
+    jobs = [(i, replace(scenario, q_start=q), v, settings) for i, q in enumerate(starts) for v in variants]
+    runs: list[dict] = []
+    if sweep.workers == 1:
+        for job in jobs:
+            runs.append(_one_run(job))
+            if progress:
+                progress(runs[-1])
+    else:
+        # spawn: a fresh interpreter per worker (MuJoCo and threads do not like fork)
+        env_threads = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        try:
+            with ProcessPoolExecutor(max_workers=sweep.workers, mp_context=get_context("spawn")) as pool:
+                for record in pool.map(_one_run, jobs):
+                    runs.append(record)
+                    if progress:
+                        progress(record)
+        finally:
+            for k, v in env_threads.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    summary = {v: {o: 0 for o in OUTCOMES} for v in variants}
+    for r in runs:
+        summary[r["variant"]][r["outcome"]] += 1
+    return {
+        "sweep": {
+            **{k: v for k, v in asdict(sweep).items() if k != "workers"},
+            "robot": scenario.robot,
+            "starts": [list(q) for q in starts],
+            "summary": summary,
+            "runs": runs,
+        }
+    }
+
+
+def format_sweep(report: dict) -> str:
+    """The table of outcome counts per variant of a sweep report."""
+    s = report["sweep"]
+    header = ("variant", *OUTCOMES)
+    rows = [(v, *(str(counts[o]) for o in OUTCOMES)) for v, counts in s["summary"].items()]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))  # noqa: E731
+    title = (
+        f"sweep: {s['n']} starts around the {s['robot']} start, seed {s['seed']}, rotation "
+        f"[{s['rotation_deg'] / 2:g}, {s['rotation_deg']:g}] deg about a random axis through the target, "
+        f"translation ±{s['translation_m']:g} m" + (", a joint in its avoidance zone" if s["near_limits"] else "")
+    )
+    return "\n".join([title, line(header), line(tuple("-" * w for w in widths)), *(line(r) for r in rows)])
