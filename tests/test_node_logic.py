@@ -1,5 +1,5 @@
 """The programs' logic without any transport (dora-style: fake inputs in, outputs checked),
-the loop clock, the Zenoh configuration, the access-control rules, certificates, MCAP."""
+the loop clock, the Zenoh configuration, the access-control rules, certificates, the recorder."""
 
 import argparse
 import json
@@ -265,25 +265,60 @@ def test_certs_refuse_an_output_path_that_is_a_file(tmp_path):
         generate(target, ["hal"])
 
 
-def test_mcap_round_trip_and_format(tmp_path):
-    from sim.experiments.recording import (
-        MAGIC,
-        McapFormatError,
-        McapWriter,
-        read_messages,
-    )
+def test_recorder_decodes_every_sample_into_the_foxglove_view_and_never_raises(setup):
+    """The demo's recorder without Zenoh: fake samples in, the view's channels and the
+    in-memory history out; undecodable payloads and view failures are counted, not raised."""
+    import foxglove
 
-    path = tmp_path / "x.mcap"
-    with McapWriter(path) as w:
-        for i in range(5):
-            w.write("a/b", bytes([i]) * i, 1000 + i, metadata={"k": "v"})
-        w.write("c", b"xyz", 2000)
-    msgs = list(read_messages(path))
-    assert [m.topic for m in msgs] == ["a/b"] * 5 + ["c"]
-    assert msgs[3].data == b"\x03\x03\x03" and msgs[3].log_time_ns == 1003 and msgs[3].sequence == 4
-    assert msgs[0].metadata == {"k": "v"}
-    raw = path.read_bytes()
-    assert raw.startswith(MAGIC) and raw.endswith(MAGIC)
-    path.write_bytes(raw[:-4])
-    with pytest.raises(McapFormatError):
-        list(read_messages(path))
+    from hal.runtime.keys import Keys
+    from sim.experiments.foxglove_view import FoxgloveView, RobotInfo
+    from sim.experiments.record import ZenohRecorder
+    from vision.node import default_intrinsics
+
+    desired, robot, uv = setup
+
+    class Payload:
+        def __init__(self, data):
+            self.data = data
+
+        def to_bytes(self):
+            return self.data
+
+    class Sample:
+        def __init__(self, data):
+            self.payload = Payload(data)
+
+    class Session:
+        def declare_subscriber(self, key, callback):
+            self.key, self.callback = key, callback
+            return self
+
+        def undeclare(self):
+            self.undeclared = True
+
+    session = Session()
+    view = FoxgloveView(foxglove.Context(), RobotInfo.from_model(robot), default_intrinsics("ur5e"), desired)
+    rec = ZenohRecorder(session, Keys("t"), view)
+    assert session.key == "vservo/t/**"
+    q = np.asarray(robot.q_min) + 0.5 * (np.asarray(robot.q_max) - np.asarray(robot.q_min))
+    status = ControllerStatus(1, 1.0, "c", "running", "", ("centre",), np.array([0.1]), np.zeros(1), np.zeros(1), 0.1, 0.0, 0, "[]")
+    for msg in (JointStateMsg(1, 1.0, q, np.zeros(6)), status, HalStatus(1, 1.0, "armed", "active", "c", "", 0, 1)):
+        session.callback(Sample(msg.encode()))
+    session.callback(Sample(b"not a vservo message"))
+    session.callback(Sample(JointStateMsg(2, 1.0, np.zeros(7), np.zeros(7)).encode()))  # 7 joints: no normalised / tf
+    assert rec.received == 4 and rec.undecodable == 1 and rec.view_errors == 0
+    assert len(rec.joint_states) == 2 and rec.latest_status() == status and rec.hal_status.gate == "armed"
+    assert view.counts["/joints/state"] == 2 and view.counts["/joints/normalised"] == 1 and view.counts["/tf"] == 1
+    assert view.counts["/controller/stack"] == 1 and view.counts["/hal/status"] == 1
+
+    def broken(msg, t_ns):
+        raise RuntimeError("mapping bug")
+
+    view.handle = broken
+    session.callback(Sample(status.encode()))  # the callback swallows it and says so
+    assert rec.view_errors == 1 and rec.last_view_error == "RuntimeError: mapping bug"
+    rec.close()
+    rec.close()
+    assert session.undeclared
+    session.callback(Sample(status.encode()))
+    assert rec.received == 5  # nothing taken after close

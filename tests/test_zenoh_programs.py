@@ -101,8 +101,7 @@ def stack_factory(tmp_path, desired_file):
 
 @pytest.mark.slow
 def test_demo_converges_as_separate_processes(tmp_path):
-    from hal.runtime.codec import decode
-    from sim.experiments.recording import read_messages
+    from sim.experiments.replay import check
 
     proc = subprocess.run(
         [sys.executable, "-m", "hal.tools.cli", "demo", "--camera", "analytic", "--json", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
@@ -119,14 +118,17 @@ def test_demo_converges_as_separate_processes(tmp_path):
     kinds = [(e["kind"], e["task"]) for e in summary["events"] if e["kind"] in ("remove", "reinsert")]
     assert kinds and kinds[0][0] == "remove" and kinds[-1][0] == "reinsert", kinds
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
-    topics = {}
-    for m in read_messages(tmp_path / "run" / "messages.mcap"):
-        topics.setdefault(m.topic, 0)
-        topics[m.topic] += 1
-        if topics[m.topic] == 1:
-            decode(m.data)  # recorded payloads are the codec's bytes
-    assert topics["vservo/demo/hal/state"] > 500 and topics["vservo/demo/controller/command"] > 500
-    assert topics["vservo/demo/vision/features"] > 100
+    # the recording: the official reader finds a summary, a schema on every channel, and
+    # every message decodes with it (protobuf or JSON)
+    info, problems = check(tmp_path / "run")
+    assert problems == [], problems
+    topics = {t: c["messages"] for t, c in info["channels"].items()}
+    assert topics["/joints/state"] > 500 and topics["/joints/command"] > 500 and topics["/tf"] == topics["/joints/state"]
+    assert topics["/vision/features"] > 100 and topics["/camera/dots"] == topics["/vision/features"]
+    assert topics["/controller/events"] == len(summary["events"]) and topics["/log"] >= len(summary["events"])
+    assert topics["/camera/image"] > 30 and topics["/camera/calibration"] == topics["/camera/image"]  # the analytic camera, drawn
+    assert info["bytes"] <= 10_000_000 and summary["recording"]["bytes"] == info["bytes"]
+    assert summary["figures"] == [str(tmp_path / "run" / n) for n in ("demo_joints.png", "demo_errors.png")]
     for name in ("demo_joints.png", "demo_errors.png"):
         assert (tmp_path / "run" / name).stat().st_size > 10_000
 
@@ -450,6 +452,8 @@ def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
     """Every program with its own certificate and the access-control rules on: each may
     publish what it owns, and the whole method still converges (camera "auto": rendered
     images where offscreen GL works, so the rendered path runs end to end too)."""
+    from sim.experiments.replay import check
+
     proc = subprocess.run(
         [sys.executable, "-m", "hal.tools.cli", "demo", "--tls", "--scenario", "offset", "--json", "--no-figures", "--run-dir", str(tmp_path / "run"), "--timeout", "80"],
         capture_output=True, text=True, timeout=200,
@@ -459,3 +463,6 @@ def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
     summary = json.loads(proc.stdout)
     assert summary["converged"] and all(code == 0 for code in summary["exit_codes"].values())
     assert (tmp_path / "run" / "certs" / "controller.pem").exists()
+    # the recorder's "monitor" identity may read everything: a complete recording, camera included
+    info, problems = check(tmp_path / "run")
+    assert problems == [] and info["channels"]["/camera/image"]["messages"] > 10, problems

@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("hal.tools.doctor", "check this machine: Python, dependencies, offscreen rendering, Zenoh on loopback"),
     "bench": ("hal.tools.bench", "run the benchmarks (all, or one group) and print or write a JSON report"),
     "emulate-arm": ("sim.can_emulator.cli", "an emulated CAN arm (CiA 402 drives or AgileX PiPER) on MuJoCo physics"),
+    "can-bus": ("hal.can.virtual_bus", "a virtual CAN bus shared by processes on loopback (or machines), without vcan: python-can's remote interface"),
     "can-monitor": ("hal.can.monitor", "decode a CAN arm's traffic live: states, commands, feedback, faults"),
     "hal": ("hal.node", "the program that owns the arm (sim or CAN backend): joint state, commands, watchdogs"),
     "status": ("hal.tools.status", "list the live vservo programs (Zenoh liveliness), their rates and last errors"),
@@ -29,6 +30,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "vision": ("vision.node", "camera images (or simulated dot pixels) -> visual feature sets, over Zenoh"),
     "teach": ("vision.teach", "record the servoing goal (desired features JSON) from an image or a desired pose"),
     "demo": ("sim.experiments.demo", "the whole method as separate programs over Zenoh on loopback, to convergence; writes a run directory"),
+    "viz": ("sim.experiments.viz", "the live view: a robot's messages on a Foxglove WebSocket (camera, dots, stack, joints, errors, criteria, logs)"),
+    "replay": ("sim.experiments.replay", "read a recording back (a run directory's messages.mcap): channels, --check, --topic, --serve to Foxglove"),
     "controller": ("controller.node", "feature sets + joint state -> smoothed joint velocity commands (stack controller)"),
     "reproduce": ("sim.experiments.reproduce", "the paper's experiment on the simulator: four controllers on the gantry and the UR5e, table + figures"),
 }

@@ -6,13 +6,21 @@
    GL works, analytic otherwise), ``vservo vision`` and ``vservo controller --request-arm``
    (the full method: stack of tasks, projected-gradient avoidance, stack controller), each
    in its own process, peers on ``tcp/127.0.0.1`` with multicast scouting off.
-3. Shows live progress (stack content, feature error, events) while it records every
-   message (images thinned to 2 Hz) into ``messages.mcap``.
+3. Shows live progress (stack content, feature error, events) while it records the run into
+   ``messages.mcap`` with Foxglove's schemas (:mod:`sim.experiments.foxglove_view`: images as
+   JPEG at 5 Hz with the calibration, detected and desired dots, joint states and commands,
+   the camera pose, features, errors, criteria, stack and events, the programs' logs);
+   ``--viz`` serves the same channels live on a Foxglove WebSocket (``ws://127.0.0.1:8765``).
 4. Converged = the controller says so (all tasks stacked, none removed, slow) and the
    feature error ‖s − s*‖ stays under ``--tolerance`` for 0.5 s. Then it stops every
-   process with SIGINT, writes ``summary.json`` and the reproduction's figures
+   process with SIGINT, finishes the recording, writes ``summary.json`` and the reproduction's figures
    (:mod:`sim.experiments.figures`: joint positions normalised between their limits, feature errors, a
-   line at each stack event), and prints a summary. Exit code 0 only on convergence.
+   line at each stack event, the target-lost intervals shaded), and prints a summary.
+
+Exit code: 0 only on convergence with every program stopped cleanly; 130 when SIGINT
+(Ctrl-C) or SIGTERM interrupted it, whenever the signal lands: the signal only sets a flag,
+the run then takes the same way out (programs stopped, recording finished, ``summary.json``
+with ``"interrupted"``, figures, the list of files left); 1 otherwise.
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import signal
 import sys
 import threading
 import time
@@ -29,6 +39,15 @@ import numpy as np
 
 from hal.runtime.keys import Keys
 from sim.experiments.scenario import DEMO_SCENARIOS
+
+#: exit code of a run stopped by SIGINT or SIGTERM (the shell's code for Ctrl-C)
+EXIT_INTERRUPTED = 130
+#: after SIGINT, how long the programs get to stop by themselves (they got it too when it
+#: came from a terminal) before the demo stops them [s]
+SIGINT_GRACE_S = 5.0
+#: files of a run directory, in the order they are listed
+RUN_FILES = ("messages.mcap", "summary.json", "demo_joints.png", "demo_errors.png", "desired.json", "foxglove_layout.json")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="auto", help="simulated camera (default auto: rendered if offscreen GL works)")
@@ -42,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=0, help="HAL's TCP port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--tls", action="store_true", help="run over mutual TLS with access control (certificates made in the run directory)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    parser.add_argument("--viz", action="store_true", help="serve the live view on a Foxglove WebSocket (ws://127.0.0.1:--viz-port; layout: foxglove_layout.json in the run directory)")
+    parser.add_argument("--viz-port", type=int, default=8765, help="port of the live view's WebSocket on 127.0.0.1 (default 8765; 0: a free one)")
+    parser.add_argument("--image-rate", type=float, default=5.0, help="camera images recorded (and served) per second [Hz] (default 5)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -67,63 +89,7 @@ def teach_goal(q_goal, camera_mode: str, run_dir: Path):
     return desired, mode
 
 
-class Recorder:
-    """Subscribes to everything under ``vservo/<robot>/`` and records it to MCAP; keeps the
-    joint states and controller statuses in memory for the summary and the figures."""
-
-    def __init__(self, session, keys: Keys, path: Path, image_period_s: float = 0.5) -> None:
-        from sim.experiments.recording import McapWriter
-
-        self.keys = keys
-        self.writer = McapWriter(path, profile="", library="vservo demo")
-        self.image_period_s = image_period_s
-        self._last_image = 0.0
-        self.lock = threading.Lock()
-        self.joint_states: list = []
-        self.features: list = []
-        self.statuses: list = []
-        self.hal_status = None
-        self.t0 = time.time()
-        self.sub = session.declare_subscriber(f"{keys.root}/**", self._on_sample)
-
-    def _on_sample(self, sample) -> None:
-        from controller.messages import ControllerStatus
-        from hal.messages import HalStatus, JointStateMsg
-        from hal.runtime.codec import DecodeError, decode
-        from vision.messages import FeatureSetMsg
-
-        key = str(sample.key_expr)
-        data = sample.payload.to_bytes()
-        now = time.time()
-        if key == self.keys.image:
-            if now - self._last_image < self.image_period_s:
-                return
-            self._last_image = now
-        self.writer.write(key, data, int(now * 1e9))
-        try:
-            msg = decode(data)
-        except DecodeError:
-            return
-        with self.lock:
-            if isinstance(msg, JointStateMsg):
-                self.joint_states.append((now - self.t0, msg.positions.copy()))
-            elif isinstance(msg, FeatureSetMsg):
-                self.features.append((now - self.t0, msg))
-            elif isinstance(msg, ControllerStatus):
-                self.statuses.append((now - self.t0, msg))
-            elif isinstance(msg, HalStatus):
-                self.hal_status = msg
-
-    def latest_status(self):
-        with self.lock:
-            return self.statuses[-1][1] if self.statuses else None
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        self.writer.close()
-
-
-def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary: dict, run_dir: Path) -> list[Path]:
+def draw_figures(recorder, robot, s_star, events: list[dict], summary: dict, run_dir: Path) -> list[Path]:
     """The reproduction's figures (:mod:`sim.experiments.figures`) of this run: joint positions normalised
     between their limits and the six feature errors over time, a line at each stack event."""
     from sim.experiments.figures import errors_figure, joints_figure
@@ -152,10 +118,11 @@ def draw_figures(recorder: Recorder, robot, s_star, events: list[dict], summary:
         if t_e is not None:
             timed.append({**e, "time_s": t_e})
     converged = bool(summary["converged"])
+    outcome = "converged" if converged else ("interrupted" if summary.get("interrupted") else "timeout")
     result = RunResult(
         robot="ur5e demo", variant="full (hal, vision, controller over Zenoh)",
         joint_names=tuple(robot.joint_names), q_min=robot.q_min, q_max=robot.q_max, rho=0.1, record=record,
-        outcome="converged" if converged else "timeout", events=timed,
+        outcome=outcome, events=timed,
         final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if converged else None,
         detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"],
     )  # fmt: skip
@@ -171,32 +138,142 @@ def _progress_line(elapsed: float, status) -> str:
     return f"[{elapsed:5.1f} s] {status.mode:<9} stack [{stack}] ‖s−s*‖ {err} events {status.event_count}{reason}"
 
 
+class Interrupts:
+    """SIGINT and SIGTERM set a flag instead of raising: ``with Interrupts() as stop:`` then
+    ``stop.signal_name`` is "" or the first signal's name (``SIGINT``, ``SIGTERM``); the
+    previous handlers come back on exit. Outside the main thread it installs nothing."""
+
+    def __init__(self) -> None:
+        self.signal_name = ""
+        self.event = threading.Event()
+        self._previous: dict[int, object] = {}
+
+    def _handler(self, signum, _frame) -> None:
+        self.signal_name = self.signal_name or signal.Signals(signum).name
+        self.event.set()
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+    def __enter__(self) -> Interrupts:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _files_left(run_dir: Path) -> list[str]:
+    """The files of ``run_dir``: the run's own (:data:`RUN_FILES`) first, then the logs and the rest."""
+    present = sorted(p.name for p in run_dir.iterdir() if p.is_file()) if run_dir.is_dir() else []
+    return [n for n in RUN_FILES if n in present] + [n for n in present if n not in RUN_FILES]
+
+
+def _choose_camera(requested: str, say) -> str | None:
+    """The camera to use: rendered when asked or when "auto" finds offscreen GL; None if
+    "rendered" was asked and cannot work."""
+    if requested not in ("auto", "rendered"):
+        return requested
+    from sim.gl import rendering_available
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    ok, why = rendering_available()
+    if not ok:
+        if requested == "rendered":
+            say(f"vservo demo: offscreen rendering unavailable ({why}); use --camera analytic")
+            return None
+        say(f"offscreen rendering unavailable ({why}): analytic camera")
+    return "rendered" if ok else "analytic"
+
+
 def run(args: argparse.Namespace) -> int:
-    import zenoh
+    with Interrupts() as stop:
+        return _run(args, stop)
 
-    from hal.runtime.config import make_config
-    from hal.runtime.processes import Program, free_tcp_port
 
+def _run(args: argparse.Namespace, stop: Interrupts) -> int:
     t_start = time.monotonic()
     run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%dT%H%M%SZ", time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
-    say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
+    say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else (lambda *a: print(*a, flush=True))
+    summary: dict = {"converged": False, "final_error": None, "events": [], "duration_s": 0.0, "run_dir": str(run_dir.resolve())}
+    programs: list = []
+    live = None
+    session = None
     camera_mode = args.camera
-    if camera_mode in ("auto", "rendered"):
-        from sim.gl import rendering_available
+    desired = None
+    try:
+        camera_mode = _choose_camera(args.camera, say)
+        if camera_mode is None:
+            summary["failure"] = "offscreen rendering unavailable"
+            return 1
+        scenario = DEMO_SCENARIOS[args.scenario]
+        q_start, q_goal = np.array(scenario.q_start), np.array(scenario.q_goal)
+        if not stop:
+            desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
+            say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
+        if not stop:
+            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say)
+        if live is not None and not stop:
+            _supervise(args, programs, live, summary, stop, say)
+    except Exception as exc:
+        summary["failure"] = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        # whatever happened (a signal, an error): stop the programs (controller first: the HAL
+        # sees it go), then take their last log lines and finish the recording
+        if stop.signal_name == "SIGINT":
+            _let_them_stop(programs, SIGINT_GRACE_S)
+        codes = {p.name: p.stop() for p in reversed(programs)}
+        try:
+            if live is not None:
+                live.close()
+        finally:
+            if live is not None:
+                _collect(live, summary)
+            if session is not None:
+                session.close()
+        summary["exit_codes"] = codes
+        unclean = {name: code for name, code in codes.items() if code != 0}
+        summary["clean_stop"] = not unclean
+        if stop:
+            summary["interrupted"] = stop.signal_name
+            summary["failure"] = f"interrupted by {stop.signal_name}"
+        elif unclean and not summary.get("failure"):
+            summary["failure"] = f"program(s) did not stop cleanly: {unclean}"
+        _finish(args, summary, live, desired, camera_mode, run_dir, t_start, programs, say)
+    if stop:
+        return EXIT_INTERRUPTED
+    # 0 only on convergence with every program stopped cleanly (a crash on exit is a bug).
+    return 0 if summary["converged"] and summary["clean_stop"] else 1
 
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        ok, why = rendering_available()
-        if not ok:
-            if camera_mode == "rendered":
-                say(f"vservo demo: offscreen rendering unavailable ({why}); use --camera analytic")
-                return 1
-            say(f"offscreen rendering unavailable ({why}): analytic camera")
-        camera_mode = "rendered" if ok else "analytic"
-    scenario = DEMO_SCENARIOS[args.scenario]
-    q_start, q_goal = np.array(scenario.q_start), np.array(scenario.q_goal)
-    desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
-    say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
+
+def _let_them_stop(programs: list, grace_s: float) -> None:
+    """Wait up to ``grace_s`` [s] for the programs to exit by themselves. Ctrl-C in a terminal
+    sends SIGINT to the whole process group, the programs included: each is already stopping,
+    and a second SIGINT from :meth:`Program.stop` could land while Python finalises, when
+    the default handler is back, and kill it (exit code -2) instead of letting it finish."""
+    deadline = time.monotonic() + grace_s
+    while any(p.alive() for p in programs) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say):
+    """Start hal, vision and controller (appended to ``programs`` as they start, for the
+    caller to stop whatever happens), open the demo's Zenoh session and the recording (and
+    the live view with ``--viz``); returns (session, live), (None, None) when ``stop`` was
+    set before they opened."""
+    import zenoh
+
+    from hal.robot import RobotModel
+    from hal.runtime.config import make_config
+    from hal.runtime.processes import Program, free_tcp_port
+    from sim.experiments.foxglove_view import layout_path
+    from sim.experiments.record import LiveSession
+    from vision.node import default_intrinsics
 
     keys = Keys(args.robot)
     port = args.port or free_tcp_port()
@@ -213,13 +290,17 @@ def run(args: argparse.Namespace) -> int:
             tls_args[p] = ["--tls", str(certs), "--identity", p]
     desired_path = str(run_dir / "desired.json")
     env = {"MUJOCO_GL": "egl"} if camera_mode == "rendered" else {}
-    programs: list[Program] = []
-    summary: dict = {"converged": False, "final_error": None, "events": [], "duration_s": 0.0, "run_dir": str(run_dir.resolve())}
-    recorder = None
+    argvs = {
+        "hal": ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]],
+        "vision": ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]],
+        "controller": ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--connect", hal_endpoint, *common, *tls_args["controller"]],
+    }  # fmt: skip
+    for name, argv in argvs.items():
+        if stop:
+            return None, None
+        programs.append(Program(name, argv, run_dir, env if name == "hal" else None))
+    session = None
     try:
-        programs.append(Program("hal", ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]], run_dir, env))
-        programs.append(Program("vision", ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]], run_dir))
-        programs.append(Program("controller", ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--connect", hal_endpoint, *common, *tls_args["controller"]], run_dir))
         if args.tls:
             from hal.runtime.access import tls_settings
 
@@ -228,84 +309,117 @@ def run(args: argparse.Namespace) -> int:
                 conf.insert_json5(k, json.dumps(v))
         else:
             conf = make_config(connect=[hal_endpoint])
-        with zenoh.open(conf) as session:
-            recorder = Recorder(session, keys, run_dir / "messages.mcap")
-            tty = sys.stdout.isatty() and not args.json
-            t_run = time.monotonic()
-            below_since = None
-            last_print = 0.0
-            failure = ""
-            while True:
-                now = time.monotonic()
-                dead = [p.name for p in programs if not p.alive()]
-                if dead:
-                    failure = f"program(s) exited early: {', '.join(dead)}"
-                    break
-                if now - t_run > args.timeout:
-                    failure = f"no convergence within {args.timeout:.0f} s"
-                    break
-                status = recorder.latest_status()
-                if status is not None and status.mode == "converged" and 0 <= status.feature_error < args.tolerance:
-                    below_since = below_since or now
-                    if now - below_since >= 0.5:
-                        summary["converged"] = True
-                        break
-                else:
-                    below_since = None
-                if now - last_print >= (0.2 if tty else 1.0):
-                    last_print = now
-                    line = _progress_line(now - t_run, status)
-                    if tty:
-                        print("\r" + line[:150].ljust(150), end="", flush=True)
-                    else:
-                        say(line)
-                time.sleep(0.05)
-            if tty:
-                print()
+        session = zenoh.open(conf)
+        shutil.copyfile(layout_path(), run_dir / "foxglove_layout.json")
+        metadata = {"scenario": args.scenario, "camera": camera_mode, "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        live = LiveSession(
+            session, keys, RobotModel.load("ur5e"), default_intrinsics("ur5e"), desired,
+            mcap_path=run_dir / "messages.mcap", ws_port=args.viz_port if args.viz else None,
+            log_paths={p.name: p.log_path for p in programs}, image_rate_hz=args.image_rate, metadata=metadata, allow_overwrite=True,
+        )  # fmt: skip
+    except BaseException:
+        if session is not None:
+            session.close()
+        raise
+    if live.ws_port is not None:
+        say(f"live view: ws://127.0.0.1:{live.ws_port} (Foxglove: Open connection → Foxglove WebSocket; layout: {run_dir / 'foxglove_layout.json'})")
+    return session, live
+
+
+def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say) -> None:
+    """Watch the run until convergence, an early exit, the timeout or a signal; show progress."""
+    recorder = live.recorder
+    tty = sys.stdout.isatty() and not args.json
+    t_run = time.monotonic()
+    below_since = None
+    last_print = last_logs = 0.0
+    try:
+        while not stop:
+            now = time.monotonic()
+            dead = [p.name for p in programs if not p.alive()]
+            if dead:
+                if not stop.event.wait(0.3):  # Ctrl-C reaches the programs too: not an early exit
+                    summary["failure"] = f"program(s) exited early: {', '.join(dead)}"
+                break
+            if now - t_run > args.timeout:
+                summary["failure"] = f"no convergence within {args.timeout:.0f} s"
+                break
             status = recorder.latest_status()
-            # events: the full list, from every status seen (each carries the latest ones)
-            events: dict[int, dict] = {}
-            with recorder.lock:
-                for _t, st in recorder.statuses:
-                    for e in st.events:
-                        events[e["index"]] = e
-            summary["events"] = [events[i] for i in sorted(events)]
-            summary["final_error"] = None if status is None or status.feature_error < 0 else float(status.feature_error)
-            if failure:
-                summary["failure"] = failure
-            recorder.close()
+            if status is not None and status.mode == "converged" and 0 <= status.feature_error < args.tolerance:
+                below_since = below_since or now
+                if now - below_since >= 0.5:
+                    summary["converged"] = True
+                    break
+            else:
+                below_since = None
+            if now - last_logs >= 0.25:
+                last_logs = now
+                live.poll_logs()
+            if now - last_print >= (0.2 if tty else 1.0):
+                last_print = now
+                line = _progress_line(now - t_run, status)
+                if tty:
+                    print("\r" + line[:150].ljust(150), end="", flush=True)
+                else:
+                    say(line)
+            stop.event.wait(0.05)
     finally:
-        codes = {p.name: p.stop() for p in reversed(programs)}  # controller first: the HAL sees it go
-        summary["exit_codes"] = codes
-        unclean = {name: code for name, code in codes.items() if code != 0}
-        summary["clean_stop"] = not unclean
-        if unclean and not summary.get("failure"):
-            summary["failure"] = f"program(s) did not stop cleanly: {unclean}"
+        if tty:
+            print()
+
+
+def _collect(live, summary: dict) -> None:
+    """Events (every one seen, from every status) and the final error into the summary."""
+    status = live.recorder.latest_status()
+    summary["events"] = live.view.events
+    summary["final_error"] = None if status is None or status.feature_error < 0 else float(status.feature_error)
+
+
+def _finish(args, summary: dict, live, desired, camera_mode, run_dir: Path, t_start: float, programs: list, say) -> None:
+    """Recording facts, figures, ``summary.json`` and the printed summary; never raises for a
+    figure (a figure must not turn a converged run into a failure)."""
     summary["duration_s"] = round(time.monotonic() - t_start, 2)
     summary["camera"] = camera_mode
-    summary["mcap_messages"] = recorder.writer.count if recorder else 0
-    if recorder is not None and not args.no_figures:
+    mcap = run_dir / "messages.mcap"
+    if live is not None:
+        counts = {t: n for t, n in live.view.counts.items() if n}
+        summary["recording"] = {"path": str(mcap), "bytes": mcap.stat().st_size if mcap.exists() else 0, "messages": sum(counts.values()), "channels": counts}
+        summary["mcap_messages"] = sum(counts.values())
+        if live.recorder is not None and (live.recorder.undecodable or live.recorder.view_errors):
+            summary["recording"]["undecodable"] = live.recorder.undecodable
+            summary["recording"]["view_errors"] = live.recorder.view_errors
+            summary["recording"]["last_view_error"] = live.recorder.last_view_error
+    from sim.experiments.foxglove_view import event_time
+
+    figures: list[str] = []
+    if live is not None and desired is not None and not args.no_figures:
         from hal.robot import RobotModel
 
         try:
-            figures = draw_figures(recorder, RobotModel.load("ur5e"), desired.s_star, summary["events"], summary, run_dir)
-            summary["figures"] = [str(f) for f in figures]
-        except Exception as exc:  # a figure must never turn a converged run into a failure
-            summary["figures"] = []
+            drawn = draw_figures(live.recorder, RobotModel.load("ur5e"), desired.s_star, summary["events"], summary, run_dir)
+            figures = [str(f) for f in drawn if Path(f).is_file()]
+        except Exception as exc:  # noqa: BLE001 - reported in the summary, never fatal
             summary["figures_error"] = f"{type(exc).__name__}: {exc}"
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary["figures"] = figures
+    summary_path = run_dir / "summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2), flush=True)
     else:
-        verdict = "CONVERGED" if summary["converged"] else "FAILED"
-        if summary.get("failure"):
-            verdict += f" ({summary['failure']})"
+        if summary.get("interrupted"):
+            verdict = f"INTERRUPTED ({summary['interrupted']})"
+        else:
+            verdict = "CONVERGED" if summary["converged"] else "FAILED"
+            if summary.get("failure"):
+                verdict += f" ({summary['failure']})"
         print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), {summary['duration_s']} s")
         for e in summary["events"]:
-            print(f"  t={e['t']:6.2f} s  {e['kind']:<8} {e['task']:<12} {e['reason']}")
-        print(f"run directory: {summary['run_dir']} (messages.mcap, summary.json, demo_joints.png, demo_errors.png, logs)")
-        if not (summary["converged"] and summary["clean_stop"]):
+            print(f"  t={event_time(e):6.2f} s  {e['kind']:<8} {e.get('task') or '-':<12} {e.get('reason', '')}")
+        if summary.get("figures_error"):
+            print(f"figures not drawn: {summary['figures_error']}")
+        print(f"run directory: {summary['run_dir']} ({', '.join(_files_left(run_dir))})")
+        if not (summary["converged"] and summary["clean_stop"]) and not summary.get("interrupted"):
             for p in programs:
                 print(f"--- {p.name}.log (tail)\n{p.log_tail(8)}")
-    # 0 only on convergence with every program stopped cleanly (a crash on exit is a bug).
-    return 0 if summary["converged"] and summary["clean_stop"] else 1
+    if args.json and summary.get("interrupted"):
+        say(f"interrupted by {summary['interrupted']}: left {', '.join(_files_left(run_dir))} in {summary['run_dir']}")

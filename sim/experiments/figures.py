@@ -4,6 +4,7 @@ For each robot (files ``<robot>_<name>.png`` in the run directory):
 
 - ``joints``: joint positions normalised to [0, 1] between their limits, one panel per
   variant, a vertical line at every stack event (push / remove / reinsert, labelled), the
+  intervals where the target was lost (hold to resume events) shaded, the
   avoidance thresholds ρ and 1 - ρ dotted, and a cross where a joint reached its limit
   (the paper's Fig. 5-7);
 - ``criteria``: the removal criteria of the full method over time: the combined score of
@@ -30,6 +31,8 @@ FEATURE_LABELS = ("$x_g$", "$y_g$", r"$\alpha$", "$a_n$", "$s_x$", "$s_y$")
 EVENT_STYLE = {"push": ("0.35", "-"), "remove": ("tab:red", "--"), "reinsert": ("tab:green", "--")}
 EVENT_SYMBOL = {"push": "+", "remove": "−", "reinsert": "↑"}
 TASK_SHORT = {"centre": "centre", "alpha": "α", "area": "area", "third_order": "3rd", "all_features": "all"}
+#: shading of the intervals where the controller held (target lost, "hold" to "resume")
+HOLD_COLOUR = "tab:orange"
 
 
 def _pyplot():
@@ -42,11 +45,38 @@ def _pyplot():
 
 
 def _events_after_start(result) -> list[dict]:
-    return [e for e in result.events if e["time_s"] > 0.0]
+    """The stack events (push / remove / reinsert) after t = 0; hold / resume are not stack
+    events (:func:`_hold_spans` draws them) and unknown kinds are left out."""
+    return [e for e in result.events if e.get("kind") in EVENT_STYLE and e["time_s"] > 0.0]
+
+
+def _hold_spans(result) -> list[tuple[float, float]]:
+    """(start, end) [s] of the intervals where the controller held (target lost): from each
+    "hold" event to the next "resume" (or to the end of the record)."""
+    t = result.record.t
+    t_end = float(t[-1]) if len(t) else 0.0
+    spans: list[tuple[float, float]] = []
+    start = None
+    for ev in sorted(result.events, key=lambda e: e["time_s"]):
+        if ev.get("kind") == "hold" and start is None:
+            start = float(ev["time_s"])
+        elif ev.get("kind") == "resume" and start is not None:
+            spans.append((start, float(ev["time_s"])))
+            start = None
+    if start is not None:
+        spans.append((start, max(start, t_end)))
+    return spans
 
 
 def _draw_events(ax, result, *, label: bool = True, y_text: float = 1.0) -> None:
-    """Vertical lines at the stack events; labels like "+α" on top of the axes."""
+    """Vertical lines at the stack events, labels like "+α" on top of the axes; the
+    intervals where the target was lost (hold to resume) shaded."""
+    previous_end = -np.inf
+    for t0, t1 in _hold_spans(result):
+        ax.axvspan(t0, t1, color=HOLD_COLOUR, alpha=0.35, zorder=0, linewidth=0)
+        if label and t0 - previous_end > 2.0:  # one label for holds in quick succession; at the bottom, below the event labels
+            ax.text(t0, 0.02, " target lost", transform=ax.get_xaxis_transform(), ha="left", va="bottom", fontsize=8, color="tab:brown")
+        previous_end = t1
     for i, ev in enumerate(_events_after_start(result)):
         colour, style = EVENT_STYLE[ev["kind"]]
         ax.axvline(ev["time_s"], color=colour, linestyle=style, linewidth=1.1, zorder=1)
@@ -95,7 +125,8 @@ def joints_figure(results: Sequence, path: Path) -> Path:
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle(
         f"{results[0].robot}: joint positions between their limits (0 and 1); grey bands: avoidance zones "
-        f"(ρ = {results[0].rho:g}); lines: stack events (+push −remove ↑reinsert)",
+        f"(ρ = {results[0].rho:g}); lines: stack events (+push −remove ↑reinsert)"
+        + ("\norange: target lost (the controller held until the features came back)" if any(_hold_spans(r) for r in results) else ""),
         fontsize=10,
     )
     fig.tight_layout()
@@ -123,7 +154,7 @@ def criteria_figure(result, path: Path) -> Path:
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ev in result.events:
-        if ev["kind"] == "remove" and ev["criteria"]:
+        if ev.get("kind") == "remove" and ev.get("criteria"):
             for name, values in ev["criteria"].items():
                 axes[0].plot(ev["time_s"], values["score"], "o", color=TASK_COLOURS.get(name, "k"), markersize=7,
                              markeredgecolor="k")
@@ -160,7 +191,8 @@ def errors_figure(results: Sequence, path: Path) -> Path:
         ax.grid(alpha=0.3, which="both")
     axes[0, 0].legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=9, title="feature")
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(f"{results[0].robot}: feature errors (dotted: 1e-3)", fontsize=10)
+    holds = "; orange: target lost" if any(_hold_spans(r) for r in results) else ""
+    fig.suptitle(f"{results[0].robot}: feature errors (dotted: 1e-3){holds}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,0 +1,187 @@
+"""``vservo demo`` ends cleanly however it ends: SIGINT (Ctrl-C: the whole process group, as a
+terminal sends it) or SIGTERM at any moment stops every program, finishes the recording,
+writes ``summary.json``, says what it left and exits 130; a hold (the target lost for a
+while) shows in the events and the figures."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow]
+
+
+class Demo:
+    """``vservo demo`` in its own session (process group), its output read line by line."""
+
+    def __init__(self, run_dir: Path, *extra: str) -> None:
+        self.run_dir = run_dir
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "hal.tools.cli", "demo", "--camera", "analytic", "--scenario", "offset", "--run-dir", str(run_dir), "--timeout", "80", *extra],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        )  # fmt: skip
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            if self.proc.poll() is not None:
+                return bool(predicate())
+            time.sleep(0.02)
+        return bool(predicate())
+
+    def line_with(self, text: str, timeout: float) -> bool:
+        return self.wait_for(lambda: any(text in ln for ln in self.lines), timeout)
+
+    def programs(self) -> dict[str, int]:
+        """name -> pid of the demo's live children (``python -m hal.tools.cli NAME ...``)."""
+        out = {}
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+                if int(fields[1]) != self.proc.pid:
+                    continue
+                argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+            except (OSError, IndexError, ValueError):
+                continue
+            if len(argv) > 3 and argv[2] == b"hal.tools.cli":
+                out[argv[3].decode()] = int(stat.parent.name)
+        return out
+
+    def finish(self, timeout: float = 90) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            self._reader.join(5)
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+
+
+@pytest.fixture
+def demo(tmp_path):
+    made: list[Demo] = []
+
+    def start(*extra: str) -> Demo:
+        d = Demo(tmp_path / f"run{len(made)}", *extra)
+        made.append(d)
+        return d
+
+    yield start
+    for d in made:
+        d.kill()
+
+
+def _group_members(pgid: int) -> list[int]:
+    """Live (not zombie) processes of process group ``pgid``."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def _check_interrupted(d: Demo, rc: int, signame: str, children: dict[str, int]) -> dict:
+    out = d.output()
+    assert rc == 130, out[-3000:]
+    summary = json.loads((d.run_dir / "summary.json").read_text())
+    assert summary["interrupted"] == signame and summary["converged"] is False, summary
+    assert f"INTERRUPTED ({signame})" in out and "run directory:" in out and "summary.json" in out, out[-2000:]
+    # every program the demo started is gone (they all share its process group)
+    assert d.wait_for(lambda: not _group_members(d.proc.pid), 5), f"programs outlived the demo: {_group_members(d.proc.pid)}"
+    assert set(children) <= set(summary["exit_codes"]), (summary["exit_codes"], children)
+    for f in summary["figures"]:  # only figures that exist are listed
+        assert Path(f).stat().st_size > 10_000
+    if (d.run_dir / "messages.mcap").exists():
+        from sim.experiments.replay import check
+
+        _info, problems = check(d.run_dir)  # a complete recording: summary, footer, every message decodes
+        assert problems == [], problems
+    return summary
+
+
+def test_ctrl_c_in_the_middle_of_a_run_stops_everything_and_leaves_a_complete_run(demo):
+    d = demo()
+    assert d.line_with("running", 60), d.output()
+    children = d.programs()
+    assert set(children) == {"hal", "vision", "controller"}, children
+    time.sleep(1.0)
+    os.killpg(d.proc.pid, signal.SIGINT)  # like Ctrl-C in a terminal: the demo and its programs
+    summary = _check_interrupted(d, d.finish(), "SIGINT", children)
+    assert summary["clean_stop"] is True, summary["exit_codes"]  # each program stopped on its SIGINT
+    assert summary["recording"]["messages"] > 100 and summary["recording"]["channels"]["/joints/state"] > 50
+    assert len(summary["figures"]) == 2
+    assert "messages.mcap" in d.output().split("run directory:")[-1]
+
+
+@pytest.mark.parametrize("moment", ["teaching", "starting"])
+def test_ctrl_c_early_still_writes_the_summary(demo, moment):
+    d = demo()
+    if moment == "teaching":  # the run directory is made as the signals are caught, before teaching
+        assert d.wait_for(lambda: d.run_dir.is_dir(), 30), d.output()
+    else:  # the goal is taught, the programs are starting
+        assert d.line_with("goal taught", 60), d.output()
+    children = d.programs()
+    os.killpg(d.proc.pid, signal.SIGINT)
+    summary = _check_interrupted(d, d.finish(), "SIGINT", children)
+    if moment == "teaching":
+        assert summary["exit_codes"] == {} and summary["figures"] == [] and not (d.run_dir / "messages.mcap").exists()
+
+
+def test_sigterm_to_the_demo_alone_stops_its_programs_with_sigint(demo):
+    d = demo()
+    assert d.line_with("running", 60), d.output()
+    children = d.programs()
+    d.proc.send_signal(signal.SIGTERM)  # `kill PID`: only the demo gets it
+    summary = _check_interrupted(d, d.finish(), "SIGTERM", children)
+    assert summary["exit_codes"] == {"controller": 0, "vision": 0, "hal": 0} and summary["clean_stop"] is True
+
+
+def test_a_hold_and_resume_shows_in_the_events_and_the_figures(demo):
+    """Vision frozen for a second (SIGSTOP): the features go stale, the controller holds (its
+    command ramps to zero) and resumes when they come back; the run still converges and the
+    figures are drawn with the hold shaded (figures_error: KeyError: 'hold' before)."""
+    d = demo("--json")
+    assert d.line_with("running", 60), d.output()
+    vision = d.programs()["vision"]
+    time.sleep(1.5)
+    os.kill(vision, signal.SIGSTOP)
+    try:
+        time.sleep(1.2)
+    finally:
+        os.kill(vision, signal.SIGCONT)
+    rc = d.finish(120)
+    out = d.output()
+    summary = json.loads(out[out.index("{\n"):])  # --json: the summary follows the progress lines
+    kinds = [e["kind"] for e in summary["events"]]
+    assert "hold" in kinds and "resume" in kinds[kinds.index("hold"):], kinds
+    assert rc == 0 and summary["converged"], out[-3000:]
+    assert "figures_error" not in summary, summary["figures_error"]
+    assert [Path(f).name for f in summary["figures"]] == ["demo_joints.png", "demo_errors.png"]
+    for f in summary["figures"]:
+        assert Path(f).stat().st_size > 10_000
