@@ -58,11 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-rate", type=float, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
     parser.add_argument("--can-protocol", default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
-    parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan)")
-    parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0)")
+    parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan; remote: the shared virtual bus of `vservo can-bus`)")
+    parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0; remote: ws://127.0.0.1:54701/)")
     parser.add_argument("--can-bitrate", type=int, default=None, help="can: bitrate [bit/s] (default: the interface's)")
     parser.add_argument("--can-rate", type=float, default=250.0, help="can: driver cycle rate [Hz] (default 250)")
     parser.add_argument("--can-emulate", action="store_true", help="can: also run emulated drives on the bus in this process (python-can virtual interface: the whole chain without hardware)")
+    parser.add_argument("--can-supervision", choices=("auto", "strict", "relaxed"), default="auto", help="can: supervision deadlines: strict (hardware: 3 cycles, 80 ms heartbeat, 50 ms RPDO deadline), relaxed (frames through other processes: 10 cycles, 250 ms), auto: relaxed on the remote interface (default)")
+    parser.add_argument("--can-protocol-option", action="append", default=[], metavar="KEY=VALUE", help="can: a protocol option, e.g. heartbeat_period=0.05 or node_ids=1,2,3,4,5,6 (repeatable)")
+    parser.add_argument("--can-switch-interval", type=float, default=None, metavar="S", help="can: the thread switch interval [s] while the arm runs (e.g. 0.0005; default: the interpreter's, 5 ms)")
     parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
     parser.add_argument("--verbose", "-v", action="store_true")
     add_zenoh_arguments(parser)
@@ -165,6 +168,33 @@ def _parse_backend_args(items: list[str]) -> dict[str, object]:
     return out
 
 
+def _can_options(args: argparse.Namespace) -> dict:
+    """CanArm keyword arguments from the --can-* options and --backend-arg (a bad value:
+    SystemExit with one line)."""
+    from hal.can.driver import relaxed_supervision
+
+    options = _parse_backend_args(args.backend_arg)
+    proto = {}
+    for key, value in _parse_backend_args(args.can_protocol_option).items():
+        if key == "node_ids":
+            try:
+                value = [int(x, 0) for x in str(value).split(",")]
+            except ValueError:
+                raise SystemExit(f"vservo hal: --can-protocol-option node_ids={value}: expected comma-separated ids") from None
+        proto[key] = value
+    if proto:
+        options["protocol_options"] = {**options.get("protocol_options", {}), **proto}
+    if args.can_switch_interval is not None:
+        options["switch_interval"] = args.can_switch_interval
+    supervision = args.can_supervision
+    if supervision == "auto":
+        supervision = "relaxed" if args.can_interface == "remote" else "strict"
+    if supervision == "relaxed" and not args.can_emulate:  # the in-process pair loosens its own
+        options = relaxed_supervision(args.can_protocol, options)
+        log.info("CAN supervision relaxed for a bus through other processes: %s", options)
+    return options
+
+
 def choose_camera_mode(requested: str) -> str:
     """``auto`` -> ``rendered`` when offscreen GL works in this process, else ``analytic``."""
     if requested != "auto":
@@ -177,6 +207,10 @@ def choose_camera_mode(requested: str) -> str:
 
 def make_backend(args: argparse.Namespace, camera_mode: str):
     """(arm, cleanup callable) for the chosen backend."""
+    if args.backend == "can":
+        from hal.can.logs import configure_can_logging
+
+        configure_can_logging(getattr(args, "verbose", False))  # canopen logs every SDO transfer at INFO
     if args.backend == "can" and args.can_emulate:
         from sim.can_emulator.setup import EmulatedCanSetup
 
@@ -184,6 +218,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
         pair = EmulatedCanSetup(
             args.can_protocol, args.robot_model, clock="realtime", rate=args.can_rate,
             interface=args.can_interface, channel=channel, q_initial=args.q_start,
+            driver_options=_can_options(args),
         )  # fmt: skip
         return pair.arm, pair.close
     if args.backend == "can":
@@ -191,7 +226,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
 
         arm = CanArm(
             args.robot_model, protocol=args.can_protocol, interface=args.can_interface, channel=args.can_channel,
-            bitrate=args.can_bitrate, rate=args.can_rate, clock="realtime", **_parse_backend_args(args.backend_arg),
+            bitrate=args.can_bitrate, rate=args.can_rate, clock="realtime", **_can_options(args),
         )  # fmt: skip
         return arm, arm.shutdown
     if args.backend == "sim":

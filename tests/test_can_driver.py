@@ -6,8 +6,9 @@ cycle's SYNC advances the emulated physics by one period).
 Every fault test asserts how far the arm moved after the fault, against the bound
 ``|v| (latency + 2 periods) + v^2 / (2 a_max) + tolerance`` per joint.
 
-With ``VSERVO_CAN_CHANNEL`` naming a SocketCAN channel (e.g. ``vcan0``), the tests at the
-end run the emulator as a separate process (``vservo emulate-arm``) and the driver here.
+The tests at the end run the emulator as a separate process (``vservo emulate-arm``) and the
+driver here, on the shared virtual bus of ``vservo can-bus`` (and on SocketCAN as well where
+``VSERVO_CAN_CHANNEL`` names a channel, e.g. ``vcan0``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from hal.arm.errors import ArmCommunicationError, ArmFault, LifecycleError
 from hal.arm.interface import LifecycleState
 from hal.can import cia402 as co
 from hal.can.protocol import BringUpError
+from hal.robot import RobotModel
 from sim.can_emulator.setup import EmulatedCanSetup, unique_virtual_channel
 
 pytestmark = pytest.mark.hil
@@ -416,20 +418,39 @@ def test_realtime_driver_and_emulator_on_the_virtual_bus(protocol):
         pair.close()
 
 
-# ------------------------------------------------------------------ two processes on SocketCAN
+# ------------------------------------------------------------------ two processes
+# On the shared virtual bus of `vservo can-bus` (python-can's remote interface) always, and on
+# SocketCAN where VSERVO_CAN_CHANNEL names one (e.g. vcan0: modprobe vcan; ip link add dev vcan0
+# type vcan; ip link set up vcan0). tests/test_can_two_process.py has the fault drills.
 CHANNEL = os.environ.get("VSERVO_CAN_CHANNEL")
-needs_socketcan = pytest.mark.skipif(
-    not CHANNEL,
-    reason="set VSERVO_CAN_CHANNEL to a SocketCAN channel (e.g. vcan0: modprobe vcan; ip link add dev vcan0 "
-    "type vcan; ip link set up vcan0) to run the driver and the emulator as two processes",
-)
+BUSES = ["remote"] + (["socketcan"] if CHANNEL else [])
+
+
+@pytest.fixture(params=BUSES)
+def two_process_bus(request):
+    """(interface, channel, CanArm options) of a bus another process can reach (through the
+    virtual bus's server, at 100 Hz with the relaxed deadlines: the machine is shared)."""
+    from hal.can.driver import relaxed_supervision
+
+    if request.param == "socketcan":
+        yield "socketcan", CHANNEL, {"rate": RATE}
+        return
+    server = subprocess.Popen([sys.executable, "-m", "hal.tools.cli", "can-bus", "--port", "0"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    first = server.stdout.readline()
+    assert first.startswith("# vservo can-bus"), first
+    yield "remote", first.split()[3], {"rate": 100.0, **relaxed_supervision("cia402")}
+    server.terminate()
+    server.wait(timeout=5)
 
 
 @pytest.fixture
-def emulator_process():
+def emulator_process(two_process_bus):
+    interface, channel, _ = two_process_bus
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hal.tools.cli", "emulate-arm", "--protocol", "cia402", "--interface", "socketcan",
-         "--channel", CHANNEL, "--robot", "ur5e", "--rate", str(RATE)],
+        [sys.executable, "-m", "hal.tools.cli", "emulate-arm", "--protocol", "cia402", "--interface", interface,
+         "--channel", channel, "--kinematic", "--q-start", *map(str, RobotModel.load("ur5e").q_home),
+         "--rate", str(two_process_bus[2]["rate"])],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     first = proc.stdout.readline()  # "# emulated cia402 arm on ..." once the drives booted
@@ -441,11 +462,11 @@ def emulator_process():
 
 
 @pytest.mark.multiproc
-@needs_socketcan
-def test_two_processes_move_and_emulator_death_latches(emulator_process):
+def test_two_processes_move_and_emulator_death_latches(two_process_bus, emulator_process):
     from hal.can.driver import CanArm
 
-    arm = CanArm("ur5e", interface="socketcan", channel=CHANNEL, clock="realtime", rate=RATE)
+    interface, channel, options = two_process_bus
+    arm = CanArm("ur5e", interface=interface, channel=channel, clock="realtime", **options)
     try:
         arm.configure()
         arm.activate()
@@ -454,28 +475,29 @@ def test_two_processes_move_and_emulator_death_latches(emulator_process):
         for _ in range(50):
             arm.write(cmd)
             time.sleep(0.01)
-        assert arm.state is LifecycleState.ACTIVE
+        assert arm.state is LifecycleState.ACTIVE, arm.fault
         assert np.all(np.sign(arm.read().positions - q0) == np.sign(cmd))
         emulator_process.kill()  # the arm disappears from the bus
-        time.sleep(0.5)
+        time.sleep(1.0)
         assert arm.state is LifecycleState.FAULTED
+        assert "heartbeat" in str(arm.fault) or "no feedback" in str(arm.fault), arm.fault
     finally:
         arm.shutdown()
 
 
 @pytest.mark.multiproc
-@needs_socketcan
-def test_two_processes_drives_stop_when_the_driver_process_dies(emulator_process):
+def test_two_processes_drives_stop_when_the_driver_process_dies(two_process_bus, emulator_process):
+    interface, channel, options = two_process_bus
     code = (
         "import numpy as np, time, os\n"
         "from hal.can.driver import CanArm\n"
-        f"arm = CanArm('ur5e', interface='socketcan', channel={CHANNEL!r}, rate={RATE})\n"
+        f"arm = CanArm('ur5e', interface={interface!r}, channel={channel!r}, **{options!r})\n"
         "arm.configure(); arm.activate()\n"
         "for _ in range(50):\n"
         "    arm.write(0.1 * arm.limits.v_max); time.sleep(0.01)\n"
         "os._exit(0)\n"  # dies without stop or shutdown
     )
-    sniffer = can.Bus(interface="socketcan", channel=CHANNEL)
+    sniffer = can.Bus(interface=interface, channel=channel)
     try:
         driver = subprocess.Popen([sys.executable, "-c", code])
         emcy = set()

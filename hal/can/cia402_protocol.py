@@ -27,15 +27,23 @@ import numpy as np
 
 from hal.can import cia402 as co
 from hal.can.protocol import (
+    BadFrame,
     BringUpError,
     CanLink,
     CanProtocol,
     CycleCommand,
     Intent,
     ProtocolFault,
+    frame_flaw,
 )
 
 log = logging.getLogger(__name__)
+
+#: the frames a drive transmits, by service, and their length [bytes] with this mapping
+#: (EMCY: 8, a shorter one is a fault of its own, not a bad frame)
+DRIVE_FRAME_DLC = {"tpdo1": 8, "tpdo2": 3, "heartbeat": 1, "emcy": 8}
+_TPDO1 = struct.Struct("<ii")
+_RPDO1 = struct.Struct("<Hi")
 
 
 def _write_pdo_mapping(
@@ -104,6 +112,7 @@ class Cia402Protocol(CanProtocol):
             scaling = co.AxisScaling()
         self.scaling = tuple(scaling) if isinstance(scaling, Sequence) else (scaling,) * self.n
         self.counts = np.array([s.counts_per_unit for s in self.scaling], dtype=float)
+        self.position_resolution = 1.0 / self.counts
         self.master_node_id = int(master_node_id)
         self.heartbeat_period = float(heartbeat_period)
         self.heartbeat_timeout = float(heartbeat_timeout if heartbeat_timeout is not None else 4 * heartbeat_period)
@@ -116,7 +125,7 @@ class Cia402Protocol(CanProtocol):
         self.drive_states = [co.DriveState.NOT_READY_TO_SWITCH_ON] * self.n
         self.statuswords = np.zeros(self.n, dtype=int)
         self.nmt_states = [None] * self.n
-        self._controlwords = np.zeros(self.n, dtype=int)
+        self._controlwords = [0] * self.n  # the last controlword sent to each drive
         self._last_master_heartbeat = -np.inf
         self._intent = Intent.HOLD
         self._was_enabled = np.zeros(self.n, dtype=bool)
@@ -205,25 +214,30 @@ class Cia402Protocol(CanProtocol):
 
     # ------------------------------------------------------------------ cyclic
     def encode(self, command: CycleCommand, now: float) -> list[tuple[int, bytes]]:
-        self._intent = command.intent
+        intent = self._intent = command.intent
         frames = []
         S = co.DriveState
+        enabled = S.OPERATION_ENABLED
+        pack = _RPDO1.pack
+        # whole velocity units [counts/s], as Python ints (numpy scalars cost µs each here)
+        targets = np.rint(np.asarray(command.velocities, dtype=float) * self.counts).astype(np.int64).tolist()
+        controlwords = self._controlwords
         for i, node_id in enumerate(self.node_ids):
             state = self.drive_states[i]
-            prev = int(self._controlwords[i])
+            prev = controlwords[i]
             velocity = 0
-            if command.intent is Intent.RUN:
+            if intent is Intent.RUN:
                 cw = co.controlword_towards_enabled(state, prev)
-                if state is S.OPERATION_ENABLED:
-                    velocity = int(round(float(command.velocities[i]) * self.counts[i]))
-            elif command.intent is Intent.QUICK_STOP:
+                if state is enabled:
+                    velocity = targets[i]
+            elif intent is Intent.QUICK_STOP:
                 cw = co.CW_QUICK_STOP
-            elif command.intent is Intent.FAULT_RESET:  # rising edge of bit 7 while in FAULT
+            elif intent is Intent.FAULT_RESET:  # rising edge of bit 7 while in FAULT
                 cw = (co.CW_DISABLE_VOLTAGE if prev & 0x80 else co.CW_FAULT_RESET) if state is S.FAULT else co.CW_DISABLE_VOLTAGE
             else:  # HOLD: voltage on, no torque (brakes hold)
                 cw = co.CW_SHUTDOWN if state is not S.FAULT else co.CW_DISABLE_VOLTAGE
-            self._controlwords[i] = cw
-            frames.append(co.rpdo1_frame(node_id, cw, velocity))
+            controlwords[i] = cw
+            frames.append((co.RPDO1_BASE + node_id, pack(cw, velocity)))
         if now - self._last_master_heartbeat >= self.heartbeat_period - 1e-9:
             frames.append(co.heartbeat_frame(self.master_node_id, 0x05))
             self._last_master_heartbeat = now
@@ -231,14 +245,24 @@ class Cia402Protocol(CanProtocol):
         return frames
 
     def decode(self, msg: can.Message, now: float) -> bool:
-        service, node_id = co.classify(msg.arbitration_id)
+        cid = msg.arbitration_id
+        service, node_id = co.classify(cid & 0x7FF)
         axis = self._axis_of_node.get(node_id)
         if axis is None:
+            if msg.is_extended_id:
+                return False
             return service in ("sync", "nmt") or node_id == self.master_node_id
+        expected = DRIVE_FRAME_DLC.get(service)
+        if expected is not None:  # a frame on a drive's transmit ids: it must be one
+            flaw = frame_flaw(msg, None if service == "emcy" else expected)
+            if flaw is not None:
+                raise BadFrame(cid, f"{flaw} on drive {node_id}'s {service.upper()} id", axis)
+        elif msg.is_extended_id:
+            return False
         cache = self.cache
         cache.frames_in += 1
         if service == "tpdo1":
-            pos, vel = co.decode_tpdo1(msg.data)
+            pos, vel = _TPDO1.unpack(msg.data)
             cache.positions[axis] = pos / self.counts[axis]
             cache.velocities[axis] = vel / self.counts[axis]
             cache.fresh[axis] = True
@@ -264,16 +288,21 @@ class Cia402Protocol(CanProtocol):
             self._was_enabled[axis] = enabled and self._intent is Intent.RUN
             cache.enabled[axis] = enabled
         elif service == "heartbeat":
-            nmt_state = msg.data[0] & 0x7F if len(msg.data) else None
+            nmt_state = msg.data[0] & 0x7F
             self.nmt_states[axis] = nmt_state
             cache.alive[axis] = now
             if self._operational and nmt_state != 0x05:
                 name = co.NMT_STATE_NAMES.get(nmt_state, str(nmt_state))
                 cache.faults.append(ProtocolFault("nmt", axis, f"drive {node_id} reports NMT state {name}", nmt_state))
         elif service == "emcy":
-            emcy = co.decode_emcy(node_id, msg.data)
-            if not emcy.is_reset:
-                cache.faults.append(ProtocolFault("emcy", axis, emcy.describe(), emcy.error_code))
+            if len(msg.data) < 8:  # CiA 301: 8 bytes; a drive that cannot say what is wrong is faulty
+                cache.faults.append(ProtocolFault(
+                    "emcy", axis, f"{'empty' if not msg.data else 'short'} EMCY ({len(msg.data)} bytes, expected 8) "
+                    f"from node {node_id}: an error that cannot be read", None))
+            else:
+                emcy = co.decode_emcy(node_id, msg.data)
+                if not emcy.is_reset:
+                    cache.faults.append(ProtocolFault("emcy", axis, emcy.describe(), emcy.error_code))
         elif service in ("sdo_tx", "sdo_rx", "rpdo1"):
             pass
         else:

@@ -12,7 +12,11 @@ One cyclic exchange per period (``rate`` [Hz]), the same for every protocol:
    EMCY / drive fault / NMT state change reported by the protocol; a joint whose feedback
    was missing ``stale_limit`` cycles in a row (feedback periods, for an arm that
    streams its feedback at its own rate); a heartbeat older than the protocol's
-   liveness timeout; an error frame, a failed send, bus-off.
+   liveness timeout; an error frame, a failed send, bus-off; more than ``bad_frame_limit``
+   frames on the arm's ids that cannot be feedback (extended id, FD, remote, wrong DLC)
+   within ``bad_frame_window``; a following error (the measured motion no longer follows
+   the commanded one for ``following_timeout``) or stalled feedback
+   (:mod:`hal.can.supervision`).
 
 ``stop()`` and every fault send the drives a quick stop (they brake on their own ramp
 0x6085 = a_max, even if the driver dies right after); a rejected command ramps the
@@ -20,8 +24,9 @@ target to zero and stays ACTIVE, like the other backends.  Nothing resumes motio
 itself: after a fault only ``reset()`` + ``activate()`` + a new ``write()`` move the arm.
 
 Clocks: ``clock="realtime"``: a thread runs the cycles at ``rate`` on the wall clock
-(and the process's thread switch interval is lowered to 0.5 ms, so that no other Python
-thread holds the cycle off for CPython's default 5 ms);
+(with ``switch_interval`` [s] set, the process's thread switch interval is lowered while
+the arm is open, so that no other Python thread holds the cycle off for CPython's default
+5 ms, and restored on shutdown; by default the process is left alone);
 ``clock="stepped"``: cycles run only in :meth:`CanArm.advance`, the driver's clock
 advances one period per cycle (deterministic against a stepped emulated arm).
 
@@ -39,6 +44,7 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import can
@@ -48,29 +54,67 @@ from hal.arm.errors import ArmCommunicationError, ArmError, ArmFault
 from hal.arm.watchdog import CommandWatchdog
 from hal.arm.interface import ArmInterface, LifecycleState
 from hal.arm.limits import JointLimits
+from hal.can.bus import CanBusError, open_bus  # noqa: F401  (open_bus: re-exported)
 from hal.can.clock import MonotonicClock, SteppedClock
-from hal.can.protocol import CanLink, CanProtocol, CycleCommand, Intent, make_protocol
+from hal.can.protocol import READER_ERROR, BadFrame, CanLink, CanProtocol, CycleCommand, Intent, make_protocol
+from hal.can.supervision import BadFrameCounter, BadFrames, FollowingError, FollowingMonitor, StalledFeedback
 
 log = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "stepped")
-#: [s] the interpreter's thread switch interval while a real-time cycle runs (default 5 ms)
+#: [s] a thread switch interval short enough for a real-time cycle (CPython's default: 5 ms)
 REALTIME_SWITCH_INTERVAL = 0.0005
+#: SocketCAN error class "bus-off" in an error frame's id (linux/can/error.h CAN_ERR_BUSOFF)
+CAN_ERR_BUSOFF = 0x40
+
+#: Supervision deadlines for a bus whose frames cross other processes on a shared machine
+#: (``vservo can-bus``, python-can-remote): a frame there takes 0.3-3 ms and a process may
+#: not run for tens of ms, which the hardware defaults (3 cycles, 80 ms heartbeat, 50 ms
+#: RPDO deadline, 20 ms following time-out) would take for dead drives.  CanArm keyword
+#: arguments; "protocol_options" per protocol.  Detection takes longer, by these figures.
+RELAXED_SUPERVISION: dict = {
+    "stale_limit": 10,
+    "following_timeout": 0.1,
+    "protocol_options": {
+        "cia402": {"heartbeat_timeout": 0.25, "rpdo_deadline": 0.25},
+        "piper": {"status_timeout": 0.25},
+    },
+}
 
 
-def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | None = None, **options) -> can.BusABC:
-    """A python-can bus; unset arguments come from python-can's config file / CAN_* env."""
-    kwargs = dict(options)
-    if interface is not None:
-        kwargs["interface"] = interface
-    if channel is not None:
-        kwargs["channel"] = channel
-    if bitrate is not None:
-        kwargs["bitrate"] = int(bitrate)
-    try:
-        return can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        raise ArmCommunicationError(f"cannot open CAN bus {kwargs or '(python-can configuration)'}: {exc}") from exc
+def relaxed_supervision(protocol: str, options: dict | None = None) -> dict:
+    """CanArm keyword arguments: ``options`` over :data:`RELAXED_SUPERVISION` for ``protocol``
+    (explicit options win, also inside ``protocol_options``)."""
+    out = {k: v for k, v in RELAXED_SUPERVISION.items() if k != "protocol_options"}
+    proto = dict(RELAXED_SUPERVISION["protocol_options"].get(protocol, {}))
+    options = dict(options or {})
+    proto.update(options.pop("protocol_options", {}) or {})
+    out.update(options)
+    out["protocol_options"] = proto
+    return out
+
+
+_switch_lock = threading.Lock()
+_switch_users: list[float] = []  # the interval each open arm asked for
+_switch_saved: list[float] = []  # the process's own, restored when the last arm closes
+
+
+def _acquire_switch_interval(interval: float) -> None:
+    with _switch_lock:
+        if not _switch_users:
+            _switch_saved[:] = [sys.getswitchinterval()]
+        _switch_users.append(interval)
+        sys.setswitchinterval(min(_switch_saved[0], *_switch_users))
+
+
+def _release_switch_interval(interval: float) -> None:
+    with _switch_lock:
+        if interval in _switch_users:
+            _switch_users.remove(interval)
+        if _switch_saved:
+            sys.setswitchinterval(min(_switch_saved[0], *_switch_users) if _switch_users else _switch_saved[0])
+        if not _switch_users:
+            _switch_saved.clear()
 
 
 class CanArm(ArmInterface):
@@ -82,7 +126,13 @@ class CanArm(ArmInterface):
     ``bitrate``, ``bus_options`` or an open ``bus`` (not closed by shutdown);
     ``rate`` [Hz]: cycle rate; ``stale_limit``: missing feedback cycles in a row that fault;
     ``feedback_timeout`` [s]: wait for a cycle's feedback (default 0.8 period realtime,
-    0.25 s stepped); ``enable_timeout`` [s]: activate() waits this long for the drives.
+    0.25 s stepped); ``enable_timeout`` [s]: activate() waits this long for the drives;
+    ``bad_frame_limit`` frames on the arm's ids that cannot be feedback are tolerated within
+    ``bad_frame_window`` [s], one more faults; ``following_window`` [rad] (scalar or per
+    joint; default the protocol's) and ``following_timeout`` [s]: the following-error check,
+    ``stall_cycles``: identical feedbacks in a row of a moving joint that fault (see
+    :mod:`hal.can.supervision`); ``switch_interval`` [s]: the thread switch interval while
+    the real-time arm is open (None: unchanged; restored on shutdown).
     """
 
     backend_name = "can"
@@ -105,6 +155,12 @@ class CanArm(ArmInterface):
         stale_limit: int = 3,
         feedback_timeout: float | None = None,
         enable_timeout: float = 1.0,
+        bad_frame_limit: int = 2,
+        bad_frame_window: float = 1.0,
+        following_window: float | Sequence[float] | None = None,
+        following_timeout: float = 0.02,
+        stall_cycles: int = 3,
+        switch_interval: float | None = None,
     ) -> None:
         from hal.robot import RobotModel
 
@@ -114,6 +170,8 @@ class CanArm(ArmInterface):
             raise ValueError(f"rate must be > 0 Hz, got {rate}")
         if stale_limit < 1:
             raise ValueError(f"stale_limit must be >= 1, got {stale_limit}")
+        if switch_interval is not None and not 0 < switch_interval <= 0.1:
+            raise ValueError(f"switch_interval must be in (0, 0.1] s or None, got {switch_interval}")
         model = RobotModel.load(robot) if isinstance(robot, str) else robot
         super().__init__(model, limits, command_timeout=command_timeout)
         if isinstance(protocol, str):
@@ -152,6 +210,20 @@ class CanArm(ArmInterface):
         self.counters.extra.update(
             cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, bad_frames=0, error_frames=0, send_errors=0
         )
+        self.bad_frames = BadFrameCounter(bad_frame_limit, bad_frame_window)
+        self.last_bad_frame: BadFrame | None = None
+        feedback_period = protocol.feedback_period or self.period
+        self.following = FollowingMonitor(
+            self.n,
+            protocol.following_window if following_window is None else following_window,
+            following_timeout,
+            protocol.position_resolution,
+            feedback_period,
+            stall_cycles,
+        )
+        self.switch_interval = switch_interval
+        self._switch_held = False
+        self._sent_velocity = np.zeros(self.n)
         # the driver's clock advances in float periods: a command exactly command_timeout old is fresh
         self._watchdog = CommandWatchdog(
             self.command_timeout, self.counters.extra, logger=log, name="can arm", tolerance=1e-9
@@ -190,6 +262,7 @@ class CanArm(ArmInterface):
         try:
             now = self._clock.now()
             command = self._next_command(now)
+            self._sent_velocity = command.velocities
             frames = protocol.encode(command, now)
             protocol.cache.begin_cycle()
             try:
@@ -256,14 +329,31 @@ class CanArm(ArmInterface):
     def _handle(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self.counters.extra["error_frames"] += 1
-            self._latch(ArmCommunicationError("error frame on the CAN bus (bus error)"))
+            errors = self.link._listener.errors if self.link is not None else []
+            if errors and msg.channel == READER_ERROR:
+                self._latch(ArmCommunicationError(f"the CAN bus reader stopped ({type(errors[-1]).__name__}: "
+                                                  f"{errors[-1]}): bus-off, or the bus is gone"))
+            elif msg.arbitration_id & CAN_ERR_BUSOFF:
+                self._latch(ArmCommunicationError("the CAN controller reports bus-off (error frame CAN_ERR_BUSOFF)"))
+            else:
+                self._latch(ArmCommunicationError("error frame on the CAN bus (bus error)"))
             return
         try:
             if not self.protocol.decode(msg, self._clock.now()):
                 self.counters.extra["foreign_frames"] += 1
-        except (struct.error, IndexError, ValueError):
-            # a malformed frame is counted and dropped; missing data shows up as stale
-            self.counters.extra["bad_frames"] += 1
+        except BadFrame as bad:
+            self._bad_frame(bad)
+        except (struct.error, IndexError, ValueError) as exc:
+            # a malformed frame the protocol did not foresee: counted and dropped the same way
+            self._bad_frame(BadFrame(msg.arbitration_id, f"undecodable: {exc}"))
+
+    def _bad_frame(self, bad: BadFrame) -> None:
+        """Count a frame that cannot be feedback; past ``bad_frame_limit`` within the window, fault."""
+        self.counters.extra["bad_frames"] += 1
+        self.last_bad_frame = bad
+        count = self.bad_frames.add(self._clock.now())
+        if self.bad_frames.over(count):
+            self._latch(BadFrames(count, self.bad_frames.window, str(bad), bad.joint))
 
     def _supervise(self, now: float) -> None:
         protocol = self.protocol
@@ -271,19 +361,33 @@ class CanArm(ArmInterface):
         for fault in cache.take_faults():
             self._latch(ArmFault(f"{fault.kind}: {fault.detail}", fault.joint))
         if cache.received.all():
-            self._stale = np.where(cache.fresh, 0, self._stale + 1)
-            self.counters.extra["stale_cycles"] += int(np.count_nonzero(~cache.fresh))
-            over = np.flatnonzero(self._stale >= self._stale_cycles_limit())
-            if over.size:
-                i = int(over[0])
-                self._latch(
-                    ArmCommunicationError(f"no feedback from joint {self.joint_names[i]} for {self._stale[i]} cycles", i)
-                )
+            fresh = cache.fresh
+            if fresh.all():
+                self._stale[:] = 0
+            else:
+                self._stale = np.where(fresh, 0, self._stale + 1)
+                self.counters.extra["stale_cycles"] += int(np.count_nonzero(~fresh))
+                over = np.flatnonzero(self._stale >= self._stale_cycles_limit())
+                if over.size:
+                    i = int(over[0])
+                    self._latch(
+                        ArmCommunicationError(f"no feedback from joint {self.joint_names[i]} for {self._stale[i]} cycles", i)
+                    )
+            if self._intent is Intent.RUN and protocol.enabled():
+                verdict = self.following.update(now, cache.positions, cache.velocities, fresh, self._sent_velocity)
+                if verdict is not None:
+                    i = verdict.joint
+                    if verdict.kind == "stalled feedback":
+                        self._latch(StalledFeedback(i, self.joint_names[i], cache.positions[i], verdict.count, verdict.velocity))
+                    else:
+                        self._latch(FollowingError(i, self.joint_names[i], verdict.error,
+                                                   self.following.window[i], verdict.duration))
+            else:
+                self.following.stop()
         if protocol.supervises_liveness:
             age = now - cache.alive
-            lost = np.flatnonzero(~(age <= protocol.liveness_timeout))
-            if lost.size:
-                i = int(lost[0])
+            if not (age <= protocol.liveness_timeout).all():
+                i = int(np.flatnonzero(~(age <= protocol.liveness_timeout))[0])
                 self._latch(
                     ArmCommunicationError(
                         f"heartbeat of joint {self.joint_names[i]} lost ({age[i] * 1e3:.0f} ms old, "
@@ -366,10 +470,10 @@ class CanArm(ArmInterface):
             self._stamp = self._clock.now()
             self._intent = Intent.HOLD
         if self.clock_mode == "realtime":
-            if sys.getswitchinterval() > REALTIME_SWITCH_INTERVAL:
-                # CPython lets a thread hold the GIL 5 ms by default: longer than a cycle.
-                sys.setswitchinterval(REALTIME_SWITCH_INTERVAL)
-                log.info("can arm: sys.setswitchinterval(%g) for the real-time cycle", REALTIME_SWITCH_INTERVAL)
+            if self.switch_interval is not None and not self._switch_held:
+                # CPython lets a thread hold the GIL 5 ms by default: longer than a cycle
+                _acquire_switch_interval(self.switch_interval)
+                self._switch_held = True
             self._stop_thread.clear()
             self._thread = threading.Thread(target=self._realtime_loop, name="can-arm-cycle", daemon=True)
             self._thread.start()
@@ -445,6 +549,7 @@ class CanArm(ArmInterface):
             self._intent = Intent.FAULT_RESET
             self._pending_fault = None
             self._stale[:] = 0
+            self.bad_frames.clear()
         self._wait_for(self.protocol.faults_cleared, "drive faults did not clear", min_cycles=3)
         with self._data:
             self._intent = Intent.HOLD
@@ -458,6 +563,9 @@ class CanArm(ArmInterface):
         if link is not None:
             self.protocol.shutdown(link)
             self._shutdown_link(link)
+        if self._switch_held:
+            self._switch_held = False
+            _release_switch_interval(self.switch_interval)
 
     def _shutdown_link(self, link: CanLink) -> None:
         if self._external_bus is not None:
@@ -476,6 +584,8 @@ class CanArm(ArmInterface):
                 "intent": self._intent.value,
                 "drive_states": list(cache.states),
                 "stale": self._stale.tolist(),
+                "following_error": self.following.error.tolist(),
+                "last_bad_frame": str(self.last_bad_frame) if self.last_bad_frame else None,
                 "frames_out": self.link.frames_out if self.link else 0,
                 "frames_in": cache.frames_in,
                 **self.counters.extra,

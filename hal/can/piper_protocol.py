@@ -18,13 +18,23 @@ import numpy as np
 
 from hal.can import piper as pp
 from hal.can.protocol import (
+    BadFrame,
     BringUpError,
     CanLink,
     CanProtocol,
     CycleCommand,
     Intent,
     ProtocolFault,
+    frame_flaw,
 )
+
+#: the arm's feedback ids -> the (first) joint they concern (None: the whole arm)
+ARM_FEEDBACK_JOINT: dict[int, int | None] = {
+    pp.STATUS_FEEDBACK_ID: None,
+    **{cid: 2 * k for k, cid in enumerate(pp.JOINT_FEEDBACK_IDS)},
+    **{pp.HIGH_SPEED_FEEDBACK_BASE + j + 1: j for j in range(6)},
+    **{pp.LOW_SPEED_FEEDBACK_BASE + j + 1: j for j in range(6)},
+}
 
 
 class PiperProtocol(CanProtocol):
@@ -35,6 +45,9 @@ class PiperProtocol(CanProtocol):
 
     name = "piper"
     supervises_liveness = True
+    #: [rad] the arm's own position servo lags a full-speed reversal by ~0.1 rad (emulated):
+    #: frozen joint feedback is caught first by the stall check (its 0x251 speeds go on)
+    following_window = 0.25
 
     def __init__(
         self,
@@ -57,6 +70,7 @@ class PiperProtocol(CanProtocol):
         self.speed_unit = float(speed_unit)
         self.bringup_timeout = float(bringup_timeout)
         self.feedback_period = 1.0 / float(feedback_rate)  # the PiPER streams at ~200 Hz
+        self.position_resolution = np.full(6, pp.MILLIDEGREE)
         self.status: pp.PiperStatus | None = None
         self.driver_enabled = np.zeros(6, dtype=bool)
         self._target: np.ndarray | None = None
@@ -110,6 +124,13 @@ class PiperProtocol(CanProtocol):
     def decode(self, msg: can.Message, now: float) -> bool:
         cid = msg.arbitration_id
         cache = self.cache
+        std = cid & 0x7FF
+        if std in ARM_FEEDBACK_JOINT:  # the arm's own feedback ids: 8-byte classic frames only
+            flaw = frame_flaw(msg, 8)
+            if flaw is not None:
+                raise BadFrame(cid, f"{flaw} on the PiPER's feedback id 0x{std:03X}", ARM_FEEDBACK_JOINT[std])
+        elif msg.is_extended_id:
+            return False
         if cid in pp.JOINT_FEEDBACK_IDS:
             k = pp.JOINT_FEEDBACK_IDS.index(cid)
             a, b = pp.decode_joint_pair(msg.data)

@@ -31,6 +31,8 @@ from hal.arm.errors import ArmError
 from hal.arm.registry import Registry
 
 ENTRY_POINT_GROUP = "vservo.can_protocols"
+#: the channel of the error frame the link's listener queues when the bus reader fails
+READER_ERROR = "vservo: bus reader error"
 
 
 class UnknownProtocol(ArmError):
@@ -51,6 +53,33 @@ class BringUpError(ArmError):
         self.node = node
         where = f" (node {node})" if node is not None else ""
         super().__init__(f"CAN bring-up failed at {step}{where}: {reason}")
+
+
+class BadFrame(ValueError):
+    """A frame on one of the arm's own ids that cannot be its feedback: ``reason`` (e.g.
+    "extended id", "CAN FD", "remote frame", "DLC 5, expected 8"), ``arbitration_id``,
+    ``joint`` (index, or None for the whole arm).  Raised by :meth:`CanProtocol.decode`;
+    the driver counts it, drops the frame, and faults past ``bad_frame_limit``."""
+
+    def __init__(self, arbitration_id: int, reason: str, joint: int | None = None) -> None:
+        self.arbitration_id = arbitration_id
+        self.reason = reason
+        self.joint = joint
+        where = "" if joint is None else f" (joint {joint})"
+        super().__init__(f"bad frame 0x{arbitration_id:X}{where}: {reason}")
+
+
+def frame_flaw(msg: can.Message, dlc: int | None) -> str | None:
+    """Why ``msg`` cannot be an arm's classic 11-bit data frame of ``dlc`` bytes (None: it can)."""
+    if msg.is_extended_id:
+        return "extended (29-bit) id"
+    if msg.is_fd:
+        return f"CAN FD frame ({len(msg.data)} bytes)"
+    if msg.is_remote_frame:
+        return "remote frame"
+    if dlc is not None and len(msg.data) != dlc:
+        return f"DLC {len(msg.data)}, expected {dlc}"
+    return None
 
 
 class Intent(enum.Enum):
@@ -165,8 +194,8 @@ class CanLink:
         except Exception:
             try:
                 self.bus.shutdown()
-            except Exception:
-                pass
+            except Exception:  # the bus is gone (e.g. a remote bus whose server died)
+                can.BusABC.shutdown(self.bus)  # marks it shut down: no second attempt at exit
 
 
 class _QueueListener(can.Listener):
@@ -182,7 +211,7 @@ class _QueueListener(can.Listener):
         # driver an error frame (it latches a bus fault); returning False lets the
         # reader stop, so the driver also sees the feedback go stale.
         self.errors.append(exc)
-        self.frames.put(can.Message(is_error_frame=True, data=b""))
+        self.frames.put(can.Message(is_error_frame=True, data=b"", channel=READER_ERROR))
         return False
 
     def stop(self) -> None:
@@ -199,6 +228,9 @@ class CanProtocol(abc.ABC):
 
     name: ClassVar[str] = ""
     supervises_liveness: ClassVar[bool] = False
+    #: [rad] default following-error window of the driver (CiA 402 0x6065 semantics): the
+    #: largest |integrated command - measured position| that is still "following"
+    following_window: float = 0.05
     #: None: the arm answers every cycle (e.g. TPDOs on SYNC), so the driver waits for the
     #: feedback; else the period [s] at which the arm streams it on its own (the driver
     #: does not wait, and counts staleness in units of this period)
@@ -208,6 +240,10 @@ class CanProtocol(abc.ABC):
         self.n = int(n_joints)
         self.cache = FeedbackCache(self.n)
         self.liveness_timeout = float("inf")
+        #: (n,) [rad or m] one unit of the position feedback (0: unknown): a joint moving
+        #: faster than a few units per feedback period that reports the very same position
+        #: again is stalled feedback
+        self.position_resolution = np.zeros(self.n)
 
     @abc.abstractmethod
     def configure(self, link: CanLink, limits, period: float) -> None:
@@ -223,7 +259,8 @@ class CanProtocol(abc.ABC):
     @abc.abstractmethod
     def decode(self, msg: can.Message, now: float) -> bool:
         """Update the cache from one received frame; False if the frame is not this
-        protocol's (the driver counts it as foreign)."""
+        protocol's (the driver counts it as foreign).  Raise :class:`BadFrame` for a frame
+        on the arm's ids that is malformed (extended id, FD, remote, wrong DLC)."""
 
     def feedback_complete(self) -> bool:
         """All joints' cyclic feedback arrived since ``cache.begin_cycle()``."""
@@ -269,7 +306,10 @@ class CanProtocol(abc.ABC):
                     msg = link.frames.get(timeout=max(1e-4, t_end - time.monotonic()))
                 except queue.Empty:
                     break
-                self.decode(msg, clock.now() if clock else time.monotonic())
+                try:
+                    self.decode(msg, clock.now() if clock else time.monotonic())
+                except BadFrame:
+                    continue  # not feedback: the bring-up waits for good frames
                 if on_frame is not None:
                     on_frame(msg)
             if ready():

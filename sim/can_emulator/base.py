@@ -15,6 +15,12 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 CLOCKS = ("stepped", "realtime")
+#: SocketCAN error class "bus-off" (linux/can/error.h CAN_ERR_BUSOFF), in an error frame's id
+CAN_ERR_BUSOFF = 0x40
+#: the 29-bit id of the extended-frame spoof: its low 11 bits are the feedback COB-ID
+SPOOF_EXTENDED_BASE = 0x1ABCD000
+#: faults of the outgoing feedback an emulated arm can inject (see :meth:`EmulatedCanArm.inject`)
+FEEDBACK_FAULTS = ("drop", "freeze", "spoof", "fd")
 #: the real-time thread drops lag beyond this [s] instead of racing to catch up
 MAX_REALTIME_LAG = 0.25
 
@@ -42,7 +48,9 @@ class EmulatedCanArm(abc.ABC):
     :class:`~sim.can_emulator.joints.JointModel`; ``clock``: "stepped" (physics advances
     by ``period`` [s] per cycle trigger, and by :meth:`advance`) or "realtime" (a thread
     follows the wall clock); ``physics_dt`` [s]: physics sub-step.
-    ``drop_filter(arbitration_id) -> bool``: drop that outgoing frame (fault injection).
+    ``drop_filter(arbitration_id) -> bool``: drop that outgoing frame (fault injection);
+    :meth:`set_feedback_fault`: a joint's feedback dropped, frozen (the last frame repeated),
+    or doubled by an extended-id spoof or a 12-byte FD frame on its id.
     The bus reader is a ``canopen`` network's notifier (subclasses may add nodes to it).
     """
 
@@ -64,6 +72,7 @@ class EmulatedCanArm(abc.ABC):
         self.drop_filter: Callable[[int], bool] | None = None
         self.frames_out = 0
         self.frames_dropped = 0
+        self.send_errors = 0
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = 0.05  # [s] reader wake-up: fast shutdown
         self.network.listeners.append(_Listener(self))
@@ -71,6 +80,9 @@ class EmulatedCanArm(abc.ABC):
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self._started = False
+        #: per fault kind of FEEDBACK_FAULTS, the joints it applies to
+        self.feedback_faults: dict[str, set[int]] = {kind: set() for kind in FEEDBACK_FAULTS}
+        self._last_feedback_frame: dict[int, bytes] = {}
 
     # ------------------------------------------------------------------ to implement
     @abc.abstractmethod
@@ -108,8 +120,9 @@ class EmulatedCanArm(abc.ABC):
             self._started = False
             try:
                 self.network.disconnect()
-            except Exception:  # pragma: no cover
-                log.exception("emulator disconnect")
+            except Exception as exc:  # the bus is gone already (e.g. the can-bus server died)
+                log.info("emulator disconnect: %s", exc)
+                can.BusABC.shutdown(self.bus)
 
     def __enter__(self):
         return self.start()
@@ -126,12 +139,60 @@ class EmulatedCanArm(abc.ABC):
         try:
             self.network.send_message(arbitration_id, data)
             self.frames_out += 1
-        except can.CanError as exc:
-            log.warning("emulator send failed: %s", exc)
+        except (can.CanError, OSError) as exc:  # the bus is gone: the drives go on (and time out)
+            self.send_errors += 1
+            if self.send_errors == 1:
+                log.warning("emulator send failed: %s", exc)
 
-    def send_error_frame(self) -> None:
-        """Put an error frame on the bus (what a CAN controller reports on a bus error)."""
-        self.bus.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
+    def send_error_frame(self, bus_off: bool = False) -> None:
+        """Put an error frame on the bus: what a CAN controller reports on a bus error, or
+        with ``bus_off`` the SocketCAN error class CAN_ERR_BUSOFF (the controller went bus-off)."""
+        self.send_frame(can.Message(is_error_frame=True, arbitration_id=CAN_ERR_BUSOFF if bus_off else 0,
+                                    data=bytes(8) if bus_off else b""))
+
+    def send_frame(self, msg: can.Message) -> None:
+        """Send a raw frame as built (fault injection: extended, FD, malformed frames)."""
+        try:
+            self.bus.send(msg)
+            self.frames_out += 1
+        except (can.CanError, OSError):
+            self.send_errors += 1
+
+    # ------------------------------------------------------------------ feedback faults
+    def feedback_axes(self, arbitration_id: int) -> tuple[int, ...]:
+        """The joints whose position feedback frame ``arbitration_id`` carries (none: not one)."""
+        return ()
+
+    def set_feedback_fault(self, kind: str, axis: int, on: bool = True) -> None:
+        """Joint ``axis``'s feedback: ``"drop"`` (not sent), ``"freeze"`` (its last frame
+        repeated: the old position), ``"spoof"`` (each frame followed by an extended-id
+        frame whose low 11 bits are its id, position 0), ``"fd"`` (each frame followed by
+        a 12-byte CAN FD frame on its id, position 0); ``on=False`` ends it."""
+        if kind not in self.feedback_faults:
+            raise ValueError(f"feedback fault must be one of {FEEDBACK_FAULTS}, got {kind!r}")
+        if not 0 <= axis < self.n:
+            raise ValueError(f"joint index must be 0..{self.n - 1}, got {axis}")
+        with self.lock:
+            (self.feedback_faults[kind].add if on else self.feedback_faults[kind].discard)(axis)
+
+    def send_feedback_frame(self, arbitration_id: int, data: bytes) -> None:
+        """Send a position feedback frame through the injected feedback faults."""
+        axes = set(self.feedback_axes(arbitration_id))
+        faults = self.feedback_faults
+        if axes & faults["drop"]:
+            self.frames_dropped += 1
+            return
+        if axes & faults["freeze"]:
+            data = self._last_feedback_frame.setdefault(arbitration_id, data)
+        else:
+            self._last_feedback_frame[arbitration_id] = data
+        self.send(arbitration_id, data)
+        if axes & faults["spoof"]:
+            self.send_frame(can.Message(arbitration_id=SPOOF_EXTENDED_BASE | arbitration_id, is_extended_id=True,
+                                        data=bytes(len(data))))
+        if axes & faults["fd"]:
+            self.send_frame(can.Message(arbitration_id=arbitration_id, is_extended_id=False, is_fd=True,
+                                        data=bytes(12)))
 
     # ------------------------------------------------------------------ time
     def advance(self, duration: float) -> None:
@@ -148,16 +209,22 @@ class EmulatedCanArm(abc.ABC):
         for _ in range(steps):
             self.physics_step(h)
 
+    def catch_up_locked(self) -> None:
+        """Real-time clock: advance the physics to the wall clock now (lock held), so that
+        what is sampled (e.g. at a SYNC) is the joints' state of this instant, however late
+        the physics thread was scheduled (a real drive's encoder is always current)."""
+        lag = (time.monotonic() - self._t0) - self.time
+        if lag > MAX_REALTIME_LAG:
+            self._t0 += lag - self.physics_dt
+            lag = self.physics_dt
+        while lag >= self.physics_dt * 0.5:
+            self.physics_step(self.physics_dt)
+            lag -= self.physics_dt
+
     def _realtime_loop(self) -> None:
         while not self._stop.is_set():
             with self.lock:
-                lag = (time.monotonic() - self._t0) - self.time
-                if lag > MAX_REALTIME_LAG:
-                    self._t0 += lag - self.physics_dt
-                    lag = self.physics_dt
-                while lag >= self.physics_dt * 0.5:
-                    self.physics_step(self.physics_dt)
-                    lag -= self.physics_dt
+                self.catch_up_locked()
             self._stop.wait(self.physics_dt / 2)
 
     # ------------------------------------------------------------------ inspection

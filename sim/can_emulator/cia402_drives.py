@@ -400,6 +400,8 @@ class EmulatedCia402Arm(EmulatedCanArm):
                 d.latch()
         if self.clock == "stepped":
             self.advance_locked(self.period)
+        elif self._started:
+            self.catch_up_locked()
         self._send_tpdos(sync=True)
 
     def _send_tpdos(self, sync: bool) -> None:
@@ -414,7 +416,7 @@ class EmulatedCia402Arm(EmulatedCanArm):
             for d in operational:
                 enabled, cob = d.pdo_enabled(0x1800)
                 if enabled and d.get(0x1800, 2) in range(1, 241):
-                    self.send(cob, d.pack_pdo(0x1A00))
+                    self.send_feedback_frame(cob, d.pack_pdo(0x1A00))
 
     def physics_step(self, h: float) -> None:
         now = self.time
@@ -433,6 +435,15 @@ class EmulatedCia402Arm(EmulatedCanArm):
         self._send_tpdos(sync=False)
 
     # ------------------------------------------------------------------ fault injection
+    def feedback_axes(self, arbitration_id: int) -> tuple[int, ...]:
+        drive = self._drive_of_node.get(arbitration_id - co.TPDO1_BASE)
+        return (drive.axis,) if drive is not None and arbitration_id & 0x780 == co.TPDO1_BASE else ()
+
+    def send_empty_emcy(self, axis: int) -> None:
+        """Drive ``axis`` sends an EMCY frame without data (a drive that signals an error it
+        cannot describe; CiA 301 EMCY frames are 8 bytes)."""
+        self.send_frame(can.Message(arbitration_id=co.EMCY_BASE + self.drives[axis].node_id, is_extended_id=False, data=b""))
+
     def inject_emcy(self, axis: int, code: int = co.EMCY_CONTINUOUS_OVERCURRENT) -> None:
         """Drive ``axis`` faults with EMCY ``code`` (fault reaction: quick-stop ramp, FAULT)."""
         with self.lock:

@@ -1,5 +1,7 @@
 """``vservo emulate-arm``: an emulated CAN arm on a bus, for a CAN arm driver to talk to.
 
+    vservo can-bus &                                  # the shared virtual bus (no vcan needed)
+    vservo emulate-arm --interface remote --channel ws://127.0.0.1:54701/
     vservo emulate-arm --protocol cia402 --interface socketcan --channel vcan0
     vservo emulate-arm --protocol piper --channel vcan0 --robot ur5e --status 2
 
@@ -8,62 +10,195 @@ are the MuJoCo arm (``--robot``; ``--kinematic`` for ideal joints without MuJoCo
 real-time clock follows the wall clock; ``--clock stepped`` advances one ``1/--rate`` per
 SYNC (CiA 402) or per 0x151 frame (PiPER), for a stepped driver in another process.
 Runs until Ctrl-C / SIGTERM (or ``--duration``).  python-can's ``virtual`` interface only
-reaches the same process: across processes use SocketCAN (e.g. vcan0) or real hardware.
+reaches the same process: across processes use ``vservo can-bus`` (``--interface remote``),
+SocketCAN (e.g. vcan0) or real hardware.
+
+``--control``: fault drills.  Commands are read from standard input, one a line, and each
+is answered by one JSON line on standard output (``{"ok": true, "t": ..., "q": [...],
+"v": [...], "states": [...]}``, or ``{"ok": false, "error": "..."}``); end of input or
+``quit`` ends the program.  Joints are indices 0..5:
+
+=============================  =====================================================
+``state``                      time [s], positions [rad], velocities [rad/s], states
+``emcy J [CODE]``              drive J faults with EMCY CODE (default 0x2310) (CiA 402)
+``empty-emcy J``               drive J sends an EMCY frame without data (CiA 402)
+``heartbeat J on|off``         drive J's heartbeat (CiA 402); PiPER: the 0x2A1 status
+``joint-error J``              the PiPER reports a communication error of joint J
+``drop J on|off``              joint J's position feedback is not sent
+``freeze J on|off``            joint J's position feedback repeats its last frame
+``spoof J on|off``             each feedback of J is followed by an extended-id frame
+                               (0x1ABCD000 | its id) reporting position 0
+``fd J on|off``                each feedback of J is followed by a 12-byte FD frame
+``error-frame``                an error frame (bus error)
+``bus-off``                    an error frame of class CAN_ERR_BUSOFF
+=============================  =====================================================
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
 import numpy as np
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _node_ids(text: str) -> list[int]:
+    try:
+        ids = [int(x, 0) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated node ids (e.g. 1,2,3,4,5,6), got {text!r}") from None
+    if not all(1 <= i <= 127 for i in ids) or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"CANopen node ids are distinct, 1..127; got {text!r}")
+    return ids
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", choices=("cia402", "piper"), default="cia402")
-    parser.add_argument("--interface", help="python-can interface (default: python-can configuration)")
-    parser.add_argument("--channel", help="channel, e.g. vcan0 (default: python-can configuration)")
+    parser.add_argument("--interface", help="python-can interface: remote (with `vservo can-bus`), socketcan, ... "
+                        "(default: python-can configuration)")
+    parser.add_argument("--channel", help="channel: ws://127.0.0.1:54701/ (remote), vcan0, can0 ... "
+                        "(default: python-can configuration)")
     parser.add_argument("--bitrate", type=int)
     parser.add_argument("--robot", default="ur5e", help="MuJoCo robot model of the joints (default ur5e)")
     parser.add_argument("--kinematic", action="store_true", help="ideal joints instead of MuJoCo physics")
+    parser.add_argument("--q-start", type=float, nargs="+", metavar="Q", help="initial joint positions [rad]")
     parser.add_argument("--clock", choices=("realtime", "stepped"), default="realtime")
-    parser.add_argument("--rate", type=float, default=250.0, help="driver cycle rate [Hz] (stepped clock period)")
-    parser.add_argument("--node-ids", default="1,2,3,4,5,6", help="CiA 402 node ids in joint order")
+    parser.add_argument("--rate", type=_positive, default=250.0, help="driver cycle rate [Hz] (stepped clock period)")
+    parser.add_argument("--node-ids", type=_node_ids, default=[1, 2, 3, 4, 5, 6], help="CiA 402 node ids in joint order")
     parser.add_argument("--status", type=float, default=1.0, help="print the drive states every this many s (0: never)")
-    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration", type=_positive, help="stop after this many seconds")
+    parser.add_argument("--control", action="store_true", help="read fault-drill commands from standard input (see the module doc)")
+    parser.add_argument("--verbose", "-v", action="store_true", help="canopen's and python-can's logs too")
+
+
+def _on(word: str) -> bool:
+    if word not in ("on", "off"):
+        raise ValueError(f"expected on or off, got {word!r}")
+    return word == "on"
+
+
+def snapshot(emulator) -> dict:
+    with emulator.lock:
+        return {
+            "t": round(float(emulator.time), 6),
+            "q": [float(x) for x in emulator.joints.positions()],
+            "v": [float(x) for x in emulator.joints.velocities()],
+            "states": emulator.states(),
+        }
+
+
+def control(emulator, protocol: str, line: str) -> dict:
+    """Carry out one ``--control`` command line; the JSON-able answer."""
+    words = line.split()
+    if not words:
+        raise ValueError("empty command")
+    cmd, rest = words[0].lower(), words[1:]
+
+    def joint(k: int = 0) -> int:
+        if len(rest) <= k:
+            raise ValueError(f"{cmd}: which joint? (0..{emulator.n - 1})")
+        j = int(rest[k])
+        if not 0 <= j < emulator.n:
+            raise ValueError(f"{cmd}: joint index must be 0..{emulator.n - 1}, got {j}")
+        return j
+
+    def switch(k: int = 1) -> bool:
+        if len(rest) <= k:
+            raise ValueError(f"{cmd}: on or off?")
+        return _on(rest[k].lower())
+
+    if cmd == "state":
+        pass
+    elif cmd in ("drop", "freeze", "spoof", "fd"):
+        emulator.set_feedback_fault(cmd, joint(), switch())
+    elif cmd == "error-frame":
+        emulator.send_error_frame()
+    elif cmd == "bus-off":
+        emulator.send_error_frame(bus_off=True)
+    elif protocol == "cia402" and cmd == "emcy":
+        code = int(rest[1], 0) if len(rest) > 1 else 0x2310
+        emulator.inject_emcy(joint(), code)
+    elif protocol == "cia402" and cmd == "empty-emcy":
+        emulator.send_empty_emcy(joint())
+    elif protocol == "cia402" and cmd == "heartbeat":
+        emulator.silence_heartbeat(joint(), not switch())
+    elif protocol == "piper" and cmd == "heartbeat":
+        emulator.status_silenced = not switch()
+    elif protocol == "piper" and cmd == "joint-error":
+        emulator.inject_joint_error(joint())
+    else:
+        raise ValueError(f"unknown command {cmd!r} for the {protocol} emulator (see `vservo emulate-arm --help`)")
+    return {"ok": True, "cmd": cmd, **snapshot(emulator)}
+
+
+def _control_loop(emulator, protocol: str) -> None:
+    for line in sys.stdin:
+        line = line.strip()
+        if line in ("quit", "exit"):
+            return
+        if not line:
+            continue
+        try:
+            answer = control(emulator, protocol, line)
+        except (ValueError, IndexError) as exc:
+            answer = {"ok": False, "error": str(exc)}
+        print(json.dumps(answer), flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
-    import can
+    import logging
 
+    from hal.can.bus import CanBusError, open_bus
+    from hal.can.logs import configure_can_logging
     from hal.can.monitor import sigterm_as_interrupt
     from sim.can_emulator.setup import make_emulator, make_joints
 
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s %(levelname)s %(message)s")
+    configure_can_logging(args.verbose)
     if args.interface == "virtual":
-        print("vservo emulate-arm: note: the 'virtual' interface only reaches this process", file=sys.stderr)
+        print("vservo emulate-arm: note: the 'virtual' interface only reaches this process "
+              "(across processes: `vservo can-bus` and --interface remote)", file=sys.stderr)
     options: dict = {"clock": args.clock, "period": 1.0 / args.rate}
+    if args.protocol == "cia402":
+        options["node_ids"] = args.node_ids
     try:
-        if args.protocol == "cia402":
-            options["node_ids"] = [int(x, 0) for x in args.node_ids.split(",")]
-        joints = make_joints(None if args.kinematic else args.robot)
-        kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate)) if v}
-        bus = can.Bus(**kwargs)
-    except (ValueError, OSError, can.CanError, ImportError) as exc:
+        bus = open_bus(args.interface, args.channel, args.bitrate)
+    except CanBusError as exc:
         print(f"vservo emulate-arm: {exc}", file=sys.stderr)
         return 1
-    emulator = make_emulator(args.protocol, bus, joints, **options)
+    try:
+        joints = make_joints(None if args.kinematic else args.robot, q_initial=args.q_start)
+        emulator = make_emulator(args.protocol, bus, joints, **options)
+    except Exception as exc:  # an unknown model, a wrong number of node ids or joints...
+        bus.shutdown()
+        print(f"vservo emulate-arm: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
     sigterm_as_interrupt()
     emulator.start()
     print(f"# emulated {args.protocol} arm on {bus.channel_info} ({args.clock} clock); Ctrl-C to stop", flush=True)
     t0 = time.monotonic()
     try:
-        while args.duration is None or time.monotonic() - t0 < args.duration:
-            time.sleep(args.status if args.status > 0 else 0.2)
-            if args.status > 0:
-                states = emulator.states() if hasattr(emulator, "states") else None
-                q = np.round(emulator.positions(), 4).tolist()
-                print(f"t={emulator.time:8.3f} s states={states} q={q}", flush=True)
+        if args.control:
+            _control_loop(emulator, args.protocol)
+        else:
+            while args.duration is None or time.monotonic() - t0 < args.duration:
+                time.sleep(args.status if args.status > 0 else 0.2)
+                if args.status > 0:
+                    states = emulator.states() if hasattr(emulator, "states") else None
+                    q = np.round(emulator.positions(), 4).tolist()
+                    print(f"t={emulator.time:8.3f} s states={states} q={q}", flush=True)
     except KeyboardInterrupt:
         pass
     finally:

@@ -138,7 +138,13 @@ class EmulatedPiperArm(EmulatedCanArm):
             self.send(*pp.high_speed_frame(j + 1, v[j], 0.0, pp.rad_to_millidegrees(q[j])))
             self.send(*pp.low_speed_frame(j + 1, bool(self.enabled[j])))
         for cid, data in pp.joint_feedback_frames(q):
-            self.send(cid, data)
+            self.send_feedback_frame(cid, data)
+
+    def feedback_axes(self, arbitration_id: int) -> tuple[int, ...]:
+        if arbitration_id in pp.JOINT_FEEDBACK_IDS:
+            k = pp.JOINT_FEEDBACK_IDS.index(arbitration_id)
+            return (2 * k, 2 * k + 1)
+        return ()
 
     def states(self) -> list[str]:
         with self.lock:

@@ -27,6 +27,7 @@ _channel_numbers = itertools.count()
 #: driver's tight defaults (3 cycles, 80 ms heartbeat timeout, 50 ms RPDO deadline).
 REALTIME_IN_PROCESS_SUPERVISION = {
     "stale_limit": 25,
+    "following_timeout": 0.25,
     "cia402": {"heartbeat_timeout": 0.25, "rpdo_deadline": 0.25},
     "piper": {"status_timeout": 0.25},
 }
@@ -92,6 +93,7 @@ class EmulatedCanSetup:
         options = dict(driver_options or {})
         if clock == "realtime":  # see REALTIME_IN_PROCESS_SUPERVISION
             options.setdefault("stale_limit", REALTIME_IN_PROCESS_SUPERVISION["stale_limit"])
+            options.setdefault("following_timeout", REALTIME_IN_PROCESS_SUPERVISION["following_timeout"])
             loose = dict(REALTIME_IN_PROCESS_SUPERVISION[protocol])
             loose.update(options.get("protocol_options", {}))
             options["protocol_options"] = loose

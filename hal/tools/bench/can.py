@@ -10,7 +10,11 @@ real-time pair, see sim.can_emulator.setup), while a third bus instance records 
   protocol's pure encode + decode of one cycle (``time_calls``) [µs];
 - frames per cycle (sent, received) and bits per cycle on a real bus: exact stuffed
   length of the recorded frames, and the unstuffed / worst-case stuffing bounds;
-- bus load at 1 Mbit/s, and the highest cycle rate at 100 % and at a sane 70 % load.
+- bus load at 1 Mbit/s, and the highest cycle rate at 100 % and at a sane 70 % load;
+- the round trip of one frame and of a burst of 7 (a CiA 402 cycle's) through each bus
+  that links processes without vcan (:func:`round_trip`): python-can's in-process
+  ``virtual`` bus, and its ``remote`` interface through ``vservo can-bus`` (the relay) and
+  through python-can-remote's own server.
 """
 
 from __future__ import annotations
@@ -61,13 +65,13 @@ def _pure_cycle_work(protocol_name: str, n: int) -> dict:
     v = np.full(6, 0.1)
     if protocol_name == "cia402":
         proto.drive_states = [co.DriveState.OPERATION_ENABLED] * 6
-        feedback = [can.Message(arbitration_id=a, data=d) for a, d in (co.tpdo1_frame(i, 1000 * i, 10) for i in range(1, 7))]
+        feedback = [can.Message(arbitration_id=a, data=d, is_extended_id=False) for a, d in (co.tpdo1_frame(i, 1000 * i, 10) for i in range(1, 7))]
     else:
         proto.driver_enabled[:] = True
         proto.status = pp.PiperStatus(1, 0, 1, 0, 0, 0, 0)
         proto._update_enabled()
-        feedback = [can.Message(arbitration_id=a, data=d) for a, d in pp.joint_feedback_frames(np.zeros(6))]
-        feedback += [can.Message(arbitration_id=a, data=d) for a, d in (pp.high_speed_frame(j, 0.1, 0.2) for j in range(1, 7))]
+        feedback = [can.Message(arbitration_id=a, data=d, is_extended_id=False) for a, d in pp.joint_feedback_frames(np.zeros(6))]
+        feedback += [can.Message(arbitration_id=a, data=d, is_extended_id=False) for a, d in (pp.high_speed_frame(j, 0.1, 0.2) for j in range(1, 7))]
     command = CycleCommand(Intent.RUN, v, 0.004)
     clock = [0.0]
 
@@ -80,34 +84,57 @@ def _pure_cycle_work(protocol_name: str, n: int) -> dict:
     return timing_summary(time_calls(one_cycle, n))
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
-    frames = []
-    while (m := bus.recv(timeout=0)) is not None:
-        frames.append(m)
-    return frames
+class _Recorder(can.Listener):
+    """Every frame on the bus, seen from the emulated arm's side: what it receives (the
+    driver's frames) and what it sends (wrapped), without a third bus instance (a sniffer
+    on python-can's virtual bus would cost the driver one more copy per frame sent)."""
+
+    def __init__(self, emulator) -> None:
+        self.frames: list[can.Message] = []
+        self.recording = False
+        send = emulator.send
+
+        def recorded_send(arbitration_id: int, data: bytes) -> None:
+            if self.recording:
+                self.frames.append(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+            send(arbitration_id, data)
+
+        emulator.send = recorded_send
+        emulator.network.notifier.add_listener(self)  # the network is connected already
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.recording:
+            self.frames.append(msg)
+
+    def stop(self) -> None:
+        pass
 
 
 def measure(protocol: str, rate: float, duration: float) -> dict:
     """Run the real-time pair for ``duration`` [s] at ``rate`` [Hz]; the figures."""
     from sim.can_emulator.setup import EmulatedCanSetup
 
-    pair = EmulatedCanSetup(protocol, robot=None, clock="realtime", rate=rate)
-    sniffer = can.Bus(interface="virtual", channel=pair.channel)
+    from hal.robot import RobotModel
+
+    # ideal joints at the home pose (inside the limits the driver and the PiPER enforce)
+    pair = EmulatedCanSetup(protocol, robot=None, clock="realtime", rate=rate, q_initial=RobotModel.load("ur5e").q_home)
+    recorder = _Recorder(pair.emulator)
     try:
         arm = pair.arm
         arm.configure()
         arm.activate()
         cmd = np.full(arm.n, 0.05)
-        _drain(sniffer)  # bring-up traffic is not cyclic
         cycles0 = arm.counters.extra["cycles"]
         late0 = arm.counters.extra["late_cycles"]
+        recorder.recording = True  # bring-up traffic is not cyclic
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration:
             if arm.state.value == "active":
                 arm.write(cmd)  # a fault (e.g. feedback late on a loaded machine) is reported
             time.sleep(0.01)
+        recorder.recording = False
         cycles = arm.counters.extra["cycles"] - cycles0
-        frames = _drain(sniffer)
+        frames = list(recorder.frames)
         window = time.monotonic() - t0
         starts = np.array(arm.cycle_starts)[-cycles:]
         work = np.array(arm.cycle_times)[-cycles:]
@@ -115,7 +142,6 @@ def measure(protocol: str, rate: float, duration: float) -> dict:
         late = arm.counters.extra["late_cycles"] - late0
         arm.stop()
     finally:
-        sniffer.shutdown()
         pair.close()
     cycles = max(int(cycles), 1)
     tx = sum(1 for m in frames if _sent_by_driver(protocol, m))
@@ -131,6 +157,95 @@ def measure(protocol: str, rate: float, duration: float) -> dict:
     }
     out.update(_bus_figures(frames, cycles, window, rate, lambda m: _cyclic(protocol, m)))
     return out
+
+
+_ECHO = """
+import sys, can
+from hal.can.bus import open_bus
+bus = open_bus(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None)
+print("ready", flush=True)
+while True:
+    m = bus.recv(1.0)
+    if m is None:
+        continue
+    if m.arbitration_id == 0x7FF:
+        break
+    bus.send(can.Message(arbitration_id=m.arbitration_id + 1, data=m.data, is_extended_id=False))
+bus.shutdown()
+"""
+
+
+def _round_trips(send_bus: can.BusABC, n: int, burst: int) -> np.ndarray:
+    """[s] ``n`` times: send ``burst`` frames, receive the ``burst`` echoes."""
+    out = []
+    frames = [can.Message(arbitration_id=0x100 + 2 * k, data=bytes(8), is_extended_id=False) for k in range(burst)]
+    for _ in range(n):
+        t0 = time.perf_counter()
+        for m in frames:
+            send_bus.send(m)
+        for _ in frames:
+            if send_bus.recv(1.0) is None:
+                break
+        out.append(time.perf_counter() - t0)
+        time.sleep(0.002)
+    return np.array(out)
+
+
+def round_trip(n: int = 300) -> dict:
+    """One frame's (and a CiA 402 cycle's 7 frames') round trip [µs] through each bus that
+    connects a driver and an emulated arm without vcan: python-can's in-process ``virtual``
+    bus (a thread echoes), and python-can's ``remote`` interface across three processes (this
+    one, the bus server, an echo process) through the vservo relay and through
+    python-can-remote's own server."""
+    import subprocess
+    import sys
+    import threading
+
+    from hal.can.bus import open_bus
+
+    report: dict = {}
+    # in-process virtual bus: an echo thread
+    a, b = can.Bus(interface="virtual", channel="vservo-bench-rt"), can.Bus(interface="virtual", channel="vservo-bench-rt")
+    stop = threading.Event()
+
+    def echo() -> None:
+        while not stop.is_set():
+            m = b.recv(0.05)
+            if m is not None:
+                b.send(can.Message(arbitration_id=m.arbitration_id + 1, data=m.data, is_extended_id=False))
+
+    thread = threading.Thread(target=echo, daemon=True)
+    thread.start()
+    try:
+        report["virtual_in_process"] = {f"burst_{k}": timing_summary(_round_trips(a, n, k)) for k in (1, 7)}
+    finally:
+        stop.set()
+        thread.join()
+        a.shutdown()
+        b.shutdown()
+    for server in ("vservo", "python-can-remote"):
+        bus_proc = subprocess.Popen([sys.executable, "-m", "hal.tools.cli", "can-bus", "--port", "0", "--server", server],
+                                    stdout=subprocess.PIPE, text=True)
+        echo_proc = None
+        try:
+            url = bus_proc.stdout.readline().split()[3]
+            echo_proc = subprocess.Popen([sys.executable, "-c", _ECHO, "remote", url], stdout=subprocess.PIPE, text=True)
+            echo_proc.stdout.readline()
+            client = open_bus("remote", url)
+            try:
+                report[f"remote_{server.replace('-', '_')}_3_processes"] = {
+                    f"burst_{k}": timing_summary(_round_trips(client, n, k)) for k in (1, 7)
+                }
+                client.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+                echo_proc.wait(timeout=5)
+            finally:
+                client.shutdown()
+        finally:
+            for proc in (echo_proc, bus_proc):
+                if proc is not None and proc.poll() is None:
+                    proc.terminate()
+                    proc.wait(timeout=5)
+    return report
 
 
 def _sent_by_driver(protocol: str, m: can.Message) -> bool:
@@ -159,6 +274,7 @@ def run(quick: bool = False) -> dict:
         "bus": "python-can virtual (one process), real-time driver and emulated arm (ideal joints), 6 axes",
         "bitrate_for_load": BITRATE,
         "duration_s_per_case": duration,
+        "round_trip_us": round_trip(100 if quick else 300),
     }
     for protocol in ("cia402", "piper"):
         report[protocol] = {"pure_encode_decode_per_cycle": _pure_cycle_work(protocol, 500 if quick else 5000)}
