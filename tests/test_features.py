@@ -6,11 +6,12 @@ import pytest
 from vision.exceptions import DegenerateFeatures, InvalidPoints
 from vision.features import (
     FEATURE_NAMES,
+    TASK_NAMES,
     TASK_ROWS,
     feature_error,
     moment_features,
     point_interaction_matrices,
-    wrap_half_turn,
+    wrap_alpha,
 )
 from vision.geometry import move_camera, rotation_about, transform, viewing_pose
 from vision.target import TargetModel
@@ -175,20 +176,27 @@ def test_area_feature_equals_reference_depth_at_reference_area():
     assert f2.s[3] == pytest.approx(0.6)
 
 
-def test_alpha_error_wraps_to_half_turn():
+def test_alpha_error_wraps_to_a_full_turn():
+    """α is the angle of the oriented diagonal: its error lives on (-π, π] (METHOD §5.2), so a
+    half turn is a real error of π, never read as none (which would servo to the twin)."""
     s = np.zeros(6)
     s_star = np.zeros(6)
-    for a, expected in [(0.1, 0.1), (np.pi / 2, np.pi / 2), (-np.pi / 2, np.pi / 2), (np.pi - 0.1, -0.1),
-                        (-np.pi + 0.2, 0.2), (3 * np.pi / 2 + 0.1, -np.pi / 2 + 0.1), (2 * np.pi + 0.1, 0.1)]:
+    for a, expected in [(0.1, 0.1), (np.pi / 2, np.pi / 2), (-np.pi / 2, -np.pi / 2), (np.pi - 0.1, np.pi - 0.1),
+                        (np.pi, np.pi), (-np.pi, np.pi), (np.pi + 0.1, -np.pi + 0.1), (3 * np.pi / 2 + 0.1, -np.pi / 2 + 0.1),
+                        (2 * np.pi + 0.1, 0.1), (np.radians(134.0), np.radians(134.0))]:
         s[2] = a
         assert feature_error(s, s_star)[2] == pytest.approx(expected)
     e = feature_error(np.ones((3, 6)) * 2.0, np.zeros(6))
     assert e.shape == (3, 6) and np.all(e[:, [0, 1, 3, 4, 5]] == 2.0)
-    assert np.all((wrap_half_turn(np.linspace(-10, 10, 1001)) > -np.pi / 2 - 1e-15))
+    w = wrap_alpha(np.linspace(-10, 10, 1001))
+    assert np.all(w > -np.pi) and np.all(w <= np.pi)
+    np.testing.assert_allclose(np.exp(1j * w), np.exp(1j * np.linspace(-10, 10, 1001)), atol=1e-12)
+    assert isinstance(wrap_alpha(3.0), float) and wrap_alpha(np.pi) == np.pi
 
 
 def test_task_rows_cover_all_features_in_push_order():
-    rows = [r for name in ("centre", "alpha", "area", "moments3") for r in TASK_ROWS[name]]
+    assert TASK_NAMES == ("centre", "alpha", "area", "third_order")
+    rows = [r for name in TASK_NAMES for r in TASK_ROWS[name]]
     assert rows == list(range(len(FEATURE_NAMES)))
 
 

@@ -13,8 +13,8 @@ from controller.tasks import (
     PostureTask,
     classical_task,
     paper_tasks,
-    wrap_half_turn,
 )
+from vision.features import wrap_alpha
 
 
 class Feats:
@@ -22,15 +22,18 @@ class Feats:
         self.s, self.L, self.valid, self.lost_reason = s, L, valid, lost_reason
 
 
-def test_wrap_half_turn_range_and_identity():
+def test_wrap_alpha_range_and_identity():
+    """The controller's α wrapping is vision's (one function): (-π, π] (the oriented diagonal)."""
     a = np.linspace(-10, 10, 4001)
-    w = wrap_half_turn(a)
-    assert np.all(w > -math.pi / 2 - 1e-12) and np.all(w <= math.pi / 2 + 1e-12)
-    np.testing.assert_allclose(np.sin(2 * w), np.sin(2 * a), atol=1e-12)  # same angle mod π
-    assert wrap_half_turn(math.pi / 2) == pytest.approx(math.pi / 2)
-    assert wrap_half_turn(-math.pi / 2) == pytest.approx(math.pi / 2)
-    assert wrap_half_turn(0.3) == pytest.approx(0.3)
-    assert wrap_half_turn(math.pi - 0.1) == pytest.approx(-0.1)
+    w = wrap_alpha(a)
+    assert np.all(w > -math.pi - 1e-12) and np.all(w <= math.pi + 1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)  # the same angle mod 2π
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+    assert wrap_alpha(math.pi) == pytest.approx(math.pi)
+    assert wrap_alpha(-math.pi) == pytest.approx(math.pi)
+    assert wrap_alpha(0.3) == pytest.approx(0.3)
+    assert wrap_alpha(math.pi - 0.1) == pytest.approx(math.pi - 0.1)
+    assert wrap_alpha(math.pi + 0.1) == pytest.approx(-math.pi + 0.1)
 
 
 def test_feature_task_error_and_jacobian():
@@ -38,7 +41,7 @@ def test_feature_task_error_and_jacobian():
     L = rng.normal(size=(6, 6))
     jc = rng.normal(size=(6, 7))
     s = rng.normal(size=6)
-    s[2] = 3.0  # α near π: its error wraps
+    s[2] = 3.5  # α beyond π: its error wraps
     s_star = rng.normal(size=6)
     s_star[2] = -0.1
     inputs = ControlInputs(0.0, np.zeros(7), features=Feats(s, L), camera_jacobian=jc)
@@ -50,11 +53,11 @@ def test_feature_task_error_and_jacobian():
         np.testing.assert_allclose(J, L[list(r)] @ jc)
         expected = s[list(r)] - s_star[list(r)]
         if 2 in r:
-            expected = np.array([3.0 + 0.1 - math.pi])
+            expected = np.array([3.5 + 0.1 - 2 * math.pi])
         np.testing.assert_allclose(e, expected, atol=1e-12)
         assert task.gain == 0.4 and task.dim == len(r)
     e, J = classical_task(s_star).evaluate(inputs)
-    assert e.shape == (6,) and J.shape == (6, 7) and abs(e[2]) <= math.pi / 2
+    assert e.shape == (6,) and J.shape == (6, 7) and abs(e[2]) <= math.pi
     # non-contiguous rows
     e, J = FeatureTask("odd", (0, 3), s_star).evaluate(inputs)
     np.testing.assert_allclose(J, L[[0, 3]] @ jc)

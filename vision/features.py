@@ -38,13 +38,26 @@ import numpy as np
 
 from vision.exceptions import DegenerateFeatures, InvalidPoints
 
+#: The features, in the order of s and of the rows of L (the one definition: the controller
+#: imports it).
 FEATURE_NAMES: tuple[str, ...] = ("x_g", "y_g", "alpha", "a_n", "s_x", "s_y")
 
-#: task name -> rows of s / L (push order: centre, alpha, area, moments3)
-TASK_ROWS: dict[str, tuple[int, ...]] = {"centre": (0, 1), "alpha": (2,), "area": (3,), "moments3": (4, 5)}
+#: The paper's four visual tasks: name -> rows of s / L, in push (= priority) order
+#: (centre, alpha, area, third_order); the controller's tasks are built from it.
+TASK_ROWS: dict[str, tuple[int, ...]] = {"centre": (0, 1), "alpha": (2,), "area": (3,), "third_order": (4, 5)}
+
+#: The task names in push order.
+TASK_NAMES: tuple[str, ...] = tuple(TASK_ROWS)
 
 #: index of alpha in s
 ALPHA_INDEX = 2
+
+#: Period P [rad] of the alpha error: :func:`wrap_alpha` wraps it to (-P/2, P/2].  2π: alpha is
+#: the angle of the *oriented* diagonal from dot 0 to dot 2 (physical identities, fixed at
+#: acquisition and tracked: :mod:`vision.correspondence`), so its error lives on (-π, π]
+#: (METHOD §5.2).  A period of π would read a half turn as no error and servo to the twin
+#: pose turned 180° about the target normal, which gives the same image.
+ALPHA_WRAP_PERIOD = 2.0 * math.pi
 
 METHODS = ("exact", "paper")
 
@@ -80,18 +93,24 @@ def task_rows(task: str) -> tuple[int, ...]:
         raise KeyError(f"unknown visual task {task!r}; known: {sorted(TASK_ROWS)}") from None
 
 
-def wrap_half_turn(angle):
-    """Wrap an angle [rad] to (-pi/2, pi/2] (the rectangle is symmetric under a half turn)."""
-    return angle - np.pi * np.ceil((np.asarray(angle) - np.pi / 2) / np.pi)
+def wrap_alpha(angle):
+    """An alpha error [rad] (float or array) wrapped to (-P/2, P/2], P = :data:`ALPHA_WRAP_PERIOD`:
+    the one alpha wrapping of vservo (features, controller tasks, controller node).
+
+    angle - P ceil(angle / P - 1/2); a float gives a float (plain ``math``: the control loop)."""
+    period = ALPHA_WRAP_PERIOD
+    if isinstance(angle, (float, int)):
+        return angle - period * math.ceil(angle / period - 0.5)
+    return angle - period * np.ceil(np.asarray(angle) / period - 0.5)
 
 
 def feature_error(s, s_star) -> np.ndarray:
-    """e = s - s*, with the alpha component wrapped to (-pi/2, pi/2].  Works on (..., 6) arrays."""
+    """e = s - s*, with the alpha component wrapped by :func:`wrap_alpha`.  Works on (..., 6) arrays."""
     e = np.asarray(s, dtype=float) - np.asarray(s_star, dtype=float)
     if e.shape[-1] != len(FEATURE_NAMES):
         raise ValueError(f"feature vectors must have {len(FEATURE_NAMES)} components, got shape {e.shape}")
     e = np.array(e, copy=True)
-    e[..., ALPHA_INDEX] = wrap_half_turn(e[..., ALPHA_INDEX])
+    e[..., ALPHA_INDEX] = wrap_alpha(e[..., ALPHA_INDEX])
     return e
 
 

@@ -62,7 +62,8 @@ class VisionLogic:
             if not frame.visible:
                 self.pipeline.reset()
                 return _lost(frame.stamp, "out_of_image", f"only {frame.uv.shape[0]} dot(s) in front of the camera and inside the image")
-            return self.pipeline.process_pixels(frame.uv, frame.stamp)
+            # the simulator's dots come in the target's physical order: no labelling from the image
+            return self.pipeline.process_pixels(frame.uv, frame.stamp, labelled=True)
         try:
             image = frame.to_array()
         except ValueError as exc:
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             frame = latest[0]
             try:
                 if isinstance(frame, DotPixelsMsg):
-                    taught = pipeline.teach(uv=frame.uv)
+                    taught = pipeline.teach(uv=frame.uv, labelled=True)
                 else:
                     taught = pipeline.teach(image=frame.to_array())
             except Exception as exc:

@@ -3,8 +3,13 @@
 Transport-free: :class:`VisionPipeline` runs in-process for the simulation and the tests, and
 inside the vision node over Zenoh.  Per frame::
 
-    image --detect--> uv (4, 2) --label--> uv in model order --intrinsics--> xy (normalised)
+    image --detect--> uv (4, 2) --label--> uv in physical order --intrinsics--> xy (normalised)
           --depths (PnP or prior)--> Z (4,) --moment_features--> s (6,), L (6, 6), e = s - s*
+
+Labels are the dots' physical identities: fixed once when the target is acquired
+(:meth:`VisionPipeline._acquire`, :mod:`vision.correspondence`) and then tracked frame to frame
+(:class:`vision.labelling.PointLabeller`), never re-derived from one image; α's error is
+wrapped to (-π, π] (:func:`vision.features.wrap_alpha`).
 
 A lost target (dots missing, too many, merged, out of the image, degenerate) is *reported*:
 ``FeatureSet.valid`` is False, ``lost_reason`` one of :data:`LOST_REASONS` and ``lost_detail``
@@ -41,6 +46,7 @@ from vision.features import (
     task_rows,
 )
 from vision.geometry import transform
+from vision.correspondence import NoConsistentLabelling, assign_to_reference, pose_consistent_permutation
 from vision.labelling import PointLabeller, initial_permutation
 from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
 from vision.target import TargetModel
@@ -76,7 +82,7 @@ class FeatureSet:
 
     stamp [s]; valid; lost_reason (None or one of LOST_REASONS) and lost_detail (message);
     s (6,) features (x_g, y_g, alpha [rad], a_n [m], s_x, s_y); L (6, 6) interaction matrix
-    (camera twist in the camera frame); error = s - s* with alpha wrapped to (-pi/2, pi/2]
+    (camera twist in the camera frame); error = s - s* with alpha wrapped (vision.features.wrap_alpha)
     (None when no desired features are set); uv (4, 2) labelled pixels [px]; xy (4, 2)
     normalised coordinates; depths (4,) [m]; depth_source "pnp", "prior" or "prior_fallback"
     (PnP failed); target_pose camera-from-target (TargetPose) or None; timings [s] per stage
@@ -99,7 +105,8 @@ class FeatureSet:
     timings: dict = field(default_factory=dict)
 
     def task(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """(error[rows], L[rows]) of a visual task ("centre", "alpha", "area", "moments3").
+        """(error[rows], L[rows]) of a visual task (vision.features.TASK_NAMES: "centre", "alpha",
+        "area", "third_order").
 
         Raises TargetLost when the set is not valid or has no desired features."""
         if not self.valid or self.error is None:
@@ -269,6 +276,8 @@ class VisionPipeline:
         self.roi_margin_px = float(roi_margin_px)
         self.border_margin_px = float(border_margin_px)
         self.labeller = PointLabeller()
+        #: how the labels of the last acquisition were fixed: "reference", "pose" or "image"
+        self.last_acquisition: str | None = None
         self._roi: tuple[int, int, int, int] | None = None
         self.desired: DesiredFeatures | None = None
         if desired is not None:
@@ -292,8 +301,11 @@ class VisionPipeline:
         self._roi = None
 
     # ------------------------------------------------------------------ frames
-    def process_image(self, image, stamp: float) -> FeatureSet:
-        """Detect the dots in ``image`` (grey or colour) and compute the feature set."""
+    def process_image(self, image, stamp: float, *, reference_uv=None) -> FeatureSet:
+        """Detect the dots in ``image`` (grey or colour) and compute the feature set.
+
+        ``reference_uv`` (4, 2) [px], optional: where the physical dots 0..3 are expected (a
+        model's projection); used only when the target is acquired (:meth:`_acquire`)."""
         t0 = time.perf_counter()
         try:
             detection = None
@@ -312,28 +324,36 @@ class VisionPipeline:
             return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": time.perf_counter() - t0})
         t_detect = time.perf_counter() - t0
         result = self._features(detection.uv, stamp, labelled=False, check_bounds=False, t_start=t0,
-                                timings={"detect": t_detect})
+                                timings={"detect": t_detect}, reference_uv=reference_uv)
         if result.valid and self.roi_search:
             self._roi = self._search_window(result.uv, detection.areas)
         return result
 
-    def process_pixels(self, uv, stamp: float, *, labelled: bool = False) -> FeatureSet:
+    def process_pixels(self, uv, stamp: float, *, labelled: bool = False, reference_uv=None) -> FeatureSet:
         """Feature set from the dots' pixels (u, v) [px] (e.g. the simulator's analytic camera).
 
-        ``uv`` (4, 2) in any order (labelled here) or, with ``labelled=True``, already in the
-        model's order.  Non-finite values (a dot behind the camera) or pixels outside the image
-        give a lost feature set, not an exception."""
+        ``uv`` (4, 2) in any order (labelled at acquisition, then tracked) or, with
+        ``labelled=True``, in physical order (the simulator's model gives each dot's identity).
+        ``reference_uv``: as for :meth:`process_image`.  Non-finite values (a dot behind the
+        camera) or pixels outside the image give a lost feature set, not an exception."""
         return self._features(uv, stamp, labelled=labelled, check_bounds=True, t_start=time.perf_counter(),
-                              timings={"detect": 0.0})
+                              timings={"detect": 0.0}, reference_uv=reference_uv)
 
-    def teach(self, image=None, uv=None, *, labelled: bool = False) -> DesiredFeatures:
+    def teach(self, image=None, uv=None, *, labelled: bool = False, reference_uv=None) -> DesiredFeatures:
         """Record the current view (an image, or the dots' pixels) as the goal, set it, return it.
 
-        Raises the detection error (or VisionError) if the view cannot serve as a goal."""
+        The taught pixels are stored in physical order: ``uv`` as given with ``labelled``, the
+        nearest assignment to ``reference_uv`` (a model's projection of the dots 0..3), or
+        else the image rule (:func:`vision.labelling.initial_permutation`), which then defines
+        the physical order.  Raises the detection error (or VisionError) if the view cannot
+        serve as a goal."""
         if (image is None) == (uv is None):
             raise VisionError("teach needs exactly one of image or uv")
         if image is not None:
             uv = self.detector.detect(image).uv
+        if reference_uv is not None:
+            uv = np.asarray(uv, dtype=float)[assign_to_reference(uv, reference_uv)]
+            labelled = True
         desired = DesiredFeatures.from_pixels(uv, self.intrinsics, self.target, depth_mode=self.depth_mode,
                                               depth_prior=self.depth_prior, labelled=labelled)
         self.set_desired(desired)
@@ -352,7 +372,28 @@ class VisionPipeline:
             return None
         return int(x0), int(y0), int(x1), int(y1)
 
-    def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict) -> FeatureSet:
+    def _acquire(self, uv: np.ndarray, xy: np.ndarray, reference_uv) -> np.ndarray:
+        """The dots' physical identities when the target is first seen (or seen again after a
+        loss): the permutation putting ``uv`` in physical order (:mod:`vision.correspondence`).
+
+        - ``reference_uv`` given (a model's projection): the nearest assignment to it;
+        - else, with desired features taught (their pixels are in physical order) and PnP: the
+          pose-consistent labelling nearest the taught orientation;
+        - else the image rule (:func:`vision.labelling.initial_permutation`), which is what
+          defines the physical order at teach time.
+        ``last_acquisition`` says which was used."""
+        if reference_uv is not None:
+            self.last_acquisition = "reference"
+            return assign_to_reference(uv, reference_uv)
+        if self.desired is not None and self.depth_mode == "pnp" and len(self.desired.uv) == len(uv):
+            self.last_acquisition = "pose"
+            taught = self.intrinsics.pixel_to_normalized(self.desired.uv)
+            return pose_consistent_permutation(xy, self.target, taught)
+        self.last_acquisition = "image"
+        return _acquisition_permutation(xy, self.target, self.depth_mode)
+
+    def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict,
+                  reference_uv=None) -> FeatureSet:
         clock = time.perf_counter
         uv = np.asarray(uv, dtype=float)
         expected = self.target.count
@@ -374,7 +415,7 @@ class VisionPipeline:
             if labelled:
                 perm = np.arange(expected)
             elif self.labeller.previous is None:
-                perm = _acquisition_permutation(xy_raw, self.target, self.depth_mode)
+                perm = self._acquire(uv, xy_raw, reference_uv)
             else:
                 perm = None
             if perm is None:
@@ -382,6 +423,9 @@ class VisionPipeline:
             else:
                 uv_l = uv[perm]
                 self.labeller.previous = uv_l
+        except NoConsistentLabelling as exc:  # no labelling fits the model: a degenerate view
+            self.reset()
+            return lost_feature_set(stamp, "degenerate", str(exc), uv=uv, timings=timings)
         except InvalidPoints as exc:
             self.reset()
             return lost_feature_set(stamp, "invalid_pixels", str(exc), uv=uv, timings=timings)

@@ -17,6 +17,13 @@
    (:mod:`sim.experiments.figures`: joint positions normalised between their limits, feature errors, a
    line at each stack event, the target-lost intervals shaded), and prints a summary.
 
+``--backend can``: the same run on the CAN path, hardware-in-the-loop style, every piece in
+its own process: ``vservo can-bus`` (the shared virtual bus, python-can's ``remote``
+interface), ``vservo emulate-arm --camera ...`` (the emulated drives, ``--can-protocol``,
+on the MuJoCo joints at the start pose; this process owns the simulated world, so it
+publishes the eye-in-hand camera over Zenoh), then ``vservo hal --backend can
+--can-interface remote`` (the CAN driver at ``--can-rate``), vision and the controller.
+
 Exit code: 0 only on convergence with every program stopped cleanly; 130 when SIGINT
 (Ctrl-C) or SIGTERM interrupted it, whenever the signal lands: the signal only sets a flag,
 the run then takes the same way out (programs stopped, recording finished, ``summary.json``
@@ -65,6 +72,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--viz-port", type=int, default=8765, help="port of the live view's WebSocket on 127.0.0.1 (default 8765; 0: a free one)")
     parser.add_argument("--image-rate", type=float, default=5.0, help="camera images recorded (and served) per second [Hz] (default 5)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    can = parser.add_argument_group("CAN hardware-in-the-loop (--backend can)")
+    can.add_argument("--backend", choices=("sim", "can"), default="sim", help="sim: the HAL owns the MuJoCo arm; can: the HAL drives emulated CAN drives "
+                     "through a shared virtual bus, each in its own process (vservo can-bus, vservo emulate-arm --camera, vservo hal --backend can); default sim")
+    can.add_argument("--can-protocol", choices=("cia402", "piper"), default="cia402", help="protocol of the emulated drives (default cia402)")
+    can.add_argument("--can-rate", type=float, default=100.0, help="the CAN driver's cycle rate [Hz] (default 100)")
+    can.add_argument("--can-port", type=int, default=0, help="TCP port of the virtual bus on 127.0.0.1 (default: a free one)")
 
 
 def teach_goal(q_goal, camera_mode: str, run_dir: Path):
@@ -81,9 +94,9 @@ def teach_goal(q_goal, camera_mode: str, run_dir: Path):
         if frame.image is not None:
             import cv2
 
-            desired = pipeline.teach(image=cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
+            desired = pipeline.teach(image=cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR), reference_uv=frame.dots.uv)
         else:
-            desired = pipeline.teach(uv=frame.dots.uv)
+            desired = pipeline.teach(uv=frame.dots.uv, labelled=True)  # the model's dots 0..3, in order
         mode = cam.mode
     desired.save(run_dir / "desired.json")
     return desired, mode
@@ -219,6 +232,9 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
             session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say)
         if live is not None and not stop:
             _supervise(args, programs, live, summary, stop, say)
+    except DemoStartupError as exc:  # a program that did not come up: said in the summary, with its log
+        summary["failure"] = str(exc)
+        say(f"vservo demo: {exc}\n--- {exc.program}.log (tail)\n{exc.log_tail}")
     except Exception as exc:
         summary["failure"] = f"{type(exc).__name__}: {exc}"
         raise
@@ -280,7 +296,7 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     scheme = "tls" if args.tls else "tcp"
     hal_endpoint = f"{scheme}/127.0.0.1:{port}"
     common = ["--robot", keys.robot]
-    tls_args: dict[str, list[str]] = {p: [] for p in ("hal", "vision", "controller", "monitor")}
+    tls_args: dict[str, list[str]] = {p: [] for p in ("hal", "vision", "controller", "monitor", "camera")}
     if args.tls:
         from hal.runtime.certs import generate
 
@@ -290,15 +306,21 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
             tls_args[p] = ["--tls", str(certs), "--identity", p]
     desired_path = str(run_dir / "desired.json")
     env = {"MUJOCO_GL": "egl"} if camera_mode == "rendered" else {}
+    hal_argv = ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]]
+    if args.backend == "can":
+        if not _start_can_world(args, run_dir, camera_mode, q_start, hal_endpoint, common, tls_args["camera"], env, programs, stop, say):
+            return None, None
+        hal_argv = ["hal", "--backend", "can", "--can-protocol", args.can_protocol, "--can-interface", "remote", "--can-channel", programs[0].url,
+                    "--can-rate", str(args.can_rate), "--rate", str(args.rate), "--listen", hal_endpoint, *common, *tls_args["hal"]]  # fmt: skip
     argvs = {
-        "hal": ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]],
+        "hal": hal_argv,
         "vision": ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]],
         "controller": ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--connect", hal_endpoint, *common, *tls_args["controller"]],
     }  # fmt: skip
     for name, argv in argvs.items():
         if stop:
             return None, None
-        programs.append(Program(name, argv, run_dir, env if name == "hal" else None))
+        programs.append(Program(name, argv, run_dir, env if name == "hal" and args.backend == "sim" else None))
     session = None
     try:
         if args.tls:
@@ -311,7 +333,9 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
             conf = make_config(connect=[hal_endpoint])
         session = zenoh.open(conf)
         shutil.copyfile(layout_path(), run_dir / "foxglove_layout.json")
-        metadata = {"scenario": args.scenario, "camera": camera_mode, "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        metadata = {"scenario": args.scenario, "camera": camera_mode, "backend": args.backend, "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        if args.backend == "can":
+            metadata["can"] = f"{args.can_protocol} at {args.can_rate:g} Hz on {programs[0].url}"
         live = LiveSession(
             session, keys, RobotModel.load("ur5e"), default_intrinsics("ur5e"), desired,
             mcap_path=run_dir / "messages.mcap", ws_port=args.viz_port if args.viz else None,
@@ -324,6 +348,65 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     if live.ws_port is not None:
         say(f"live view: ws://127.0.0.1:{live.ws_port} (Foxglove: Open connection → Foxglove WebSocket; layout: {run_dir / 'foxglove_layout.json'})")
     return session, live
+
+
+#: how long a CAN-mode program may take to come up (a loaded 2-core machine, MuJoCo import) [s]
+CAN_STARTUP_TIMEOUT_S = 60.0
+
+
+class DemoStartupError(RuntimeError):
+    """A program of the demo did not come up: ``program`` (its name), ``reason``, ``log_tail``."""
+
+    def __init__(self, program: str, reason: str, log_tail: str) -> None:
+        self.program, self.reason, self.log_tail = program, reason, log_tail
+        super().__init__(f"{program}: {reason}")
+
+
+def _wait_for_log_line(program, prefix: str, timeout_s: float, stop: Interrupts) -> str | None:
+    """The first line of ``program``'s log that starts with ``prefix``; None if ``stop`` was
+    set first; :class:`DemoStartupError` if the program exits or ``timeout_s`` [s] passes."""
+    deadline = time.monotonic() + timeout_s
+    while not stop:
+        try:
+            text = program.log_path.read_text(errors="replace")
+        except OSError:
+            text = ""
+        for line in text.splitlines():
+            if line.startswith(prefix):
+                return line
+        if not program.alive():
+            raise DemoStartupError(program.name, f"exited with code {program.proc.returncode} before it was ready", program.log_tail(15))
+        if time.monotonic() > deadline:
+            raise DemoStartupError(program.name, f"not ready within {timeout_s:.0f} s (no {prefix!r} line)", program.log_tail(15))
+        stop.event.wait(0.1)
+    return None
+
+
+def _start_can_world(args, run_dir: Path, camera_mode: str, q_start, hal_endpoint: str, common: list, tls: list, env: dict,
+                     programs: list, stop: Interrupts, say) -> bool:
+    """``--backend can``: start ``vservo can-bus`` (``programs[0]``, its ``url`` set) and
+    ``vservo emulate-arm`` (the drives on MuJoCo joints at ``q_start``, publishing the camera
+    over Zenoh to the HAL's endpoint), each waited for until ready, so that the HAL's
+    bring-up finds the drives; False when ``stop`` was set meanwhile."""
+    from hal.runtime.processes import Program, free_tcp_port
+
+    port = args.can_port or free_tcp_port()
+    bus = Program("can-bus", ["can-bus", "--host", "127.0.0.1", "--port", str(port)], run_dir)
+    programs.append(bus)
+    line = _wait_for_log_line(bus, "# vservo can-bus:", CAN_STARTUP_TIMEOUT_S, stop)
+    if line is None:
+        return False
+    bus.url = f"ws://127.0.0.1:{port}/"
+    emulator = Program("emulate-arm", [
+        "emulate-arm", "--protocol", args.can_protocol, "--interface", "remote", "--channel", bus.url,
+        "--rate", str(args.can_rate), "--q-start", *map(str, q_start), "--status", "5",
+        "--camera", camera_mode, "--connect", hal_endpoint, *common, *tls,
+    ], run_dir, env)  # fmt: skip
+    programs.append(emulator)
+    if _wait_for_log_line(emulator, "# emulated", CAN_STARTUP_TIMEOUT_S, stop) is None:
+        return False
+    say(f"CAN: {args.can_protocol} drives emulated on {bus.url} ({camera_mode} camera from the emulator), driver at {args.can_rate:g} Hz")
+    return True
 
 
 def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say) -> None:
@@ -380,6 +463,7 @@ def _finish(args, summary: dict, live, desired, camera_mode, run_dir: Path, t_st
     figure (a figure must not turn a converged run into a failure)."""
     summary["duration_s"] = round(time.monotonic() - t_start, 2)
     summary["camera"] = camera_mode
+    summary["backend"] = args.backend
     mcap = run_dir / "messages.mcap"
     if live is not None:
         counts = {t: n for t, n in live.view.counts.items() if n}

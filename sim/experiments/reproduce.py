@@ -146,17 +146,19 @@ class _Simulation:
         # teach the goal from the camera's own view at the goal configuration
         self.world.reset(q=np.asarray(scenario.q_goal, dtype=float))
         frame = self.camera.capture()
+        # the dots' identities come from the model (the simulator projects dots 0..3 in order)
         if self.camera.mode == "rendered":
-            self.desired = self.pipeline.teach(image=frame.image)
+            self.desired = self.pipeline.teach(image=frame.image, reference_uv=frame.dots.uv)
         else:
-            self.desired = self.pipeline.teach(uv=frame.dots.uv)
+            self.desired = self.pipeline.teach(uv=frame.dots.uv, labelled=True)
         self.arm = MujocoArm(world=self.world, clock="stepped", q_initial=np.asarray(scenario.q_start, dtype=float))
         self.pipeline.reset()
 
     def features(self, frame):
         if frame.image is not None:
-            return self.pipeline.process_image(frame.image, frame.stamp)
-        return self.pipeline.process_pixels(frame.dots.uv, frame.stamp)
+            # labels fixed from the model at acquisition, then tracked in the image
+            return self.pipeline.process_image(frame.image, frame.stamp, reference_uv=frame.dots.uv)
+        return self.pipeline.process_pixels(frame.dots.uv, frame.stamp, labelled=True)
 
     def close(self) -> None:
         self.arm.shutdown()
