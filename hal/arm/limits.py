@@ -13,6 +13,7 @@ Pure numpy: importing it loads neither the simulator nor the transport.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import sqrt
 
 import numpy as np
 
@@ -74,6 +75,11 @@ class JointLimits:
             bad = np.flatnonzero(~(a > 0.0))
             if bad.size:
                 raise InvalidLimits(name, a.tolist(), f"must be positive at joints {bad.tolist()}")
+        # next_setpoint's per-joint constants as Python floats: at n = 6 a scalar loop is
+        # ~5x faster than numpy's per-call overhead (same IEEE operations, same results)
+        object.__setattr__(self, "_step_constants", tuple(zip(
+            (self.q_max - self.position_margin).tolist(), (self.q_min + self.position_margin).tolist(), self.a_max.tolist()
+        )))  # fmt: skip
 
     @property
     def n(self) -> int:
@@ -122,9 +128,31 @@ class JointLimits:
         """The ramp-and-guard step every backend runs once per servo period [s]: move the
         velocity set-point towards ``target`` by at most a_max·period, then clip it with
         :meth:`guard` (look-ahead one period) at the measured positions ``q``."""
-        dv = self.a_max * period
-        sp = setpoint + np.clip(target - setpoint, -dv, dv)
-        return self.guard(q, sp, period)
+        # the operations of ``guard(q, setpoint + clip(target - setpoint, ±a_max·period), period)``
+        # in the same order, joint by joint (see _step_constants)
+        t = max(float(period), 0.0)
+        tt = t * t
+        out = []
+        for (hi, lo, a), s0, g, qi in zip(
+            self._step_constants,
+            np.asarray(setpoint, dtype=float).tolist(),
+            np.asarray(target, dtype=float).tolist(),
+            np.asarray(q, dtype=float).tolist(),
+        ):
+            dv = a * period
+            s = s0 + min(max(g - s0, -dv), dv)
+            if s > 0.0:
+                d = hi - qi
+                env = a * (sqrt(tt + 2.0 * (d if d > 0.0 else 0.0) / a) - t)
+                if env < s:
+                    s = env if env > 0.0 else 0.0
+            elif s < 0.0:
+                d = qi - lo
+                env = a * (sqrt(tt + 2.0 * (d if d > 0.0 else 0.0) / a) - t)
+                if -env > s:
+                    s = -env if env > 0.0 else 0.0
+            out.append(s)
+        return np.array(out)
 
     def contains(self, q: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
         """Per joint: is q within [q_min - tolerance, q_max + tolerance]?"""

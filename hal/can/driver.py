@@ -207,6 +207,9 @@ class CanArm(ArmInterface):
         self._stop_thread = threading.Event()
         self.cycle_times: collections.deque[float] = collections.deque(maxlen=20000)  # work per cycle [s]
         self.cycle_starts: collections.deque[float] = collections.deque(maxlen=20000)  # monotonic [s]
+        #: CPU time of the cycling thread per cycle [s] (time.thread_time: what other threads of
+        #: the process, e.g. in-process emulated drives holding the interpreter, do not count)
+        self.cycle_cpu_times: collections.deque[float] = collections.deque(maxlen=20000)
         self.counters.extra.update(
             cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, bad_frames=0, error_frames=0, send_errors=0
         )
@@ -258,6 +261,7 @@ class CanArm(ArmInterface):
             return
         self._in_cycle = True
         t_work = time.perf_counter()
+        cpu0 = time.thread_time()
         self.cycle_starts.append(time.monotonic())
         try:
             now = self._clock.now()
@@ -266,8 +270,7 @@ class CanArm(ArmInterface):
             frames = protocol.encode(command, now)
             protocol.cache.begin_cycle()
             try:
-                for arbitration_id, data in frames:
-                    link.send(arbitration_id, data)
+                link.send_many(frames)
             except (can.CanError, OSError) as exc:
                 self.counters.extra["send_errors"] += 1
                 self._latch(ArmCommunicationError(f"CAN send failed (bus error / bus-off?): {exc}"))
@@ -279,6 +282,7 @@ class CanArm(ArmInterface):
             self.counters.extra["cycles"] += 1
             # work of this thread: command + encode + send, decoding, supervision (no waits)
             self.cycle_times.append((t_sent - t_work) + decode_time + (time.perf_counter() - t_collected))
+            self.cycle_cpu_times.append(time.thread_time() - cpu0)
         finally:
             self._in_cycle = False
         self._apply_pending_fault()

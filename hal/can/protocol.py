@@ -155,6 +155,23 @@ class FeedbackCache:
         return out
 
 
+def _virtual_receivers(bus):
+    """(receiving queues, channel id) of a python-can VirtualBus whose send the fast path of
+    :meth:`CanLink.send_many` may stand in for (open, its class's own send, no own messages,
+    unbounded queues, no preserved timestamps); None for any other bus."""
+    try:
+        from can.interfaces.virtual import VirtualBus
+    except ImportError:  # pragma: no cover - python-can always has it
+        return None
+    if type(bus) is not VirtualBus or "send" in vars(bus) or bus.receive_own_messages or bus.preserve_timestamps or not bus._open:
+        return None  # (a send replaced on the instance, e.g. a test's failing bus, is honoured)
+    own = bus.queue
+    queues = [q for q in bus.channel if q is not own]
+    if any(getattr(q, "maxsize", 0) for q in queues):
+        return None  # a bounded receiver: python-can's own send reports a full queue
+    return queues, bus.channel_id
+
+
 class CanLink:
     """The driver's end of the bus: a python-can bus, the ``canopen`` network around it
     (its notifier is the only reader of the bus) and a queue of received frames for the
@@ -179,6 +196,30 @@ class CanLink:
         with self.send_lock:
             self.bus.send(msg)
         self.frames_out += 1
+
+    def send_many(self, frames) -> None:
+        """Send ``frames`` ((arbitration id, data) each, in order) under one lock: a cycle's.
+
+        On python-can's in-process ``virtual`` bus the frames are handed to the other
+        buses of the channel directly, as :meth:`can.interfaces.virtual.VirtualBus.send`
+        does (timestamp, channel, is_rx per receiver) but with a new Message per receiver
+        instead of a deep copy (~5x cheaper); every other bus gets ``bus.send``."""
+        bus = self.bus
+        with self.send_lock:
+            fast = _virtual_receivers(bus)
+            if fast is None:
+                for arbitration_id, data in frames:
+                    bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+                    self.frames_out += 1
+                return
+            queues, channel_id = fast
+            Message = can.Message
+            for arbitration_id, data in frames:
+                stamp = time.time()
+                for q in queues:
+                    q.put(Message(timestamp=stamp, arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                                  channel=channel_id, is_rx=True))
+                self.frames_out += 1
 
     def drain(self) -> list[can.Message]:
         out = []

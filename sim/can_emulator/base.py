@@ -23,6 +23,8 @@ SPOOF_EXTENDED_BASE = 0x1ABCD000
 FEEDBACK_FAULTS = ("drop", "freeze", "spoof", "fd")
 #: the real-time thread drops lag beyond this [s] instead of racing to catch up
 MAX_REALTIME_LAG = 0.25
+#: the real-time clock, behind: physics steps of up to this many ``physics_dt`` at once
+MAX_CATCH_UP_STEPS = 5
 
 
 class _Listener(can.Listener):
@@ -217,9 +219,14 @@ class EmulatedCanArm(abc.ABC):
         if lag > MAX_REALTIME_LAG:
             self._t0 += lag - self.physics_dt
             lag = self.physics_dt
-        while lag >= self.physics_dt * 0.5:
-            self.physics_step(self.physics_dt)
-            lag -= self.physics_dt
+        dt = self.physics_dt
+        while lag >= dt * 0.5:
+            # behind by several steps (a busy machine): fewer, longer steps of whole dt (the
+            # joint model sub-steps its physics), so that a late emulator catches up at once
+            # instead of holding the lock for the drives' bookkeeping of every 2 ms
+            h = dt * max(1, min(MAX_CATCH_UP_STEPS, int(lag / dt + 1e-9)))
+            self.physics_step(h)
+            lag -= h
 
     def _realtime_loop(self) -> None:
         while not self._stop.is_set():

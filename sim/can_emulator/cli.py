@@ -3,15 +3,25 @@
     vservo can-bus &                                  # the shared virtual bus (no vcan needed)
     vservo emulate-arm --interface remote --channel ws://127.0.0.1:54701/
     vservo emulate-arm --protocol cia402 --interface socketcan --channel vcan0
-    vservo emulate-arm --protocol piper --channel vcan0 --robot ur5e --status 2
+    vservo emulate-arm --protocol piper --channel vcan0 --model ur5e --status 2
+    vservo emulate-arm --interface remote --channel ws://127.0.0.1:54701/ \
+        --camera analytic --robot demo --connect tcp/127.0.0.1:7447      # + the camera over Zenoh
 
 CiA 402 (six drives, node ids ``--node-ids``) or the AgileX PiPER controller, whose joints
-are the MuJoCo arm (``--robot``; ``--kinematic`` for ideal joints without MuJoCo).  The
+are the MuJoCo arm (``--model``; ``--kinematic`` for ideal joints without MuJoCo).  The
 real-time clock follows the wall clock; ``--clock stepped`` advances one ``1/--rate`` per
 SYNC (CiA 402) or per 0x151 frame (PiPER), for a stepped driver in another process.
 Runs until Ctrl-C / SIGTERM (or ``--duration``).  python-can's ``virtual`` interface only
 reaches the same process: across processes use ``vservo can-bus`` (``--interface remote``),
 SocketCAN (e.g. vcan0) or real hardware.
+
+``--camera analytic|rendered|auto``: the process owns the simulated world, so it also
+publishes its eye-in-hand camera over Zenoh as the camera program would (analytic dot
+pixels on ``vservo/<robot>/camera/dots``, rendered images on ``camera/image``; program name
+``camera``), for ``vservo vision`` and the controller to see the arm the CAN driver moves
+(:mod:`sim.can_emulator.camera`).  The Zenoh options are the programs' usual ones
+(``--robot`` = the robot name in the keys, ``--connect``, ``--listen``, ``--tls``...);
+the MuJoCo model is ``--model``.
 
 ``--control``: fault drills.  Commands are read from standard input, one a line, and each
 is answered by one JSON line on standard output (``{"ok": true, "t": ..., "q": [...],
@@ -38,10 +48,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
 import numpy as np
+
+from hal.runtime.config import add_zenoh_arguments
+from sim.can_emulator.camera import CAMERA_MODES
 
 
 def _positive(text: str) -> float:
@@ -71,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel", help="channel: ws://127.0.0.1:54701/ (remote), vcan0, can0 ... "
                         "(default: python-can configuration)")
     parser.add_argument("--bitrate", type=int)
-    parser.add_argument("--robot", default="ur5e", help="MuJoCo robot model of the joints (default ur5e)")
+    parser.add_argument("--model", default="ur5e", help="MuJoCo robot model of the joints (default ur5e)")
     parser.add_argument("--kinematic", action="store_true", help="ideal joints instead of MuJoCo physics")
     parser.add_argument("--q-start", type=float, nargs="+", metavar="Q", help="initial joint positions [rad]")
     parser.add_argument("--clock", choices=("realtime", "stepped"), default="realtime")
@@ -81,6 +95,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=_positive, help="stop after this many seconds")
     parser.add_argument("--control", action="store_true", help="read fault-drill commands from standard input (see the module doc)")
     parser.add_argument("--verbose", "-v", action="store_true", help="canopen's and python-can's logs too")
+    parser.add_argument("--switch-interval", type=_positive, default=0.0005, metavar="S",
+                        help="this process's thread switch interval [s] (default 0.0005: the bus reader gets the "
+                             "interpreter within 0.5 ms of a frame, not the 5 ms of CPython's default, while the "
+                             "physics and the camera threads run)")
+    cam = parser.add_argument_group("camera (over Zenoh; see the Zenoh options)")
+    cam.add_argument("--camera", choices=CAMERA_MODES, default="none",
+                     help="publish the simulated eye-in-hand camera: analytic dot pixels, rendered images, "
+                          "auto (rendered if offscreen GL works); default none (no Zenoh session)")
+    cam.add_argument("--camera-rate", type=_positive, default=30.0, help="camera frames per second [Hz] (default 30)")
+    cam.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw",
+                     help="rendered camera: image encoding (raw on one host)")
+    add_zenoh_arguments(parser)
 
 
 def _on(word: str) -> bool:
@@ -167,6 +193,17 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s %(levelname)s %(message)s")
     configure_can_logging(args.verbose)
+    problem = _camera_problem(args)
+    if problem:
+        print(f"vservo emulate-arm: {problem}", file=sys.stderr)
+        return 2
+    camera_mode = args.camera
+    if camera_mode != "none":
+        from hal.node import choose_camera_mode
+
+        camera_mode = choose_camera_mode(camera_mode)
+        if camera_mode == "rendered":
+            os.environ.setdefault("MUJOCO_GL", "egl")
     if args.interface == "virtual":
         print("vservo emulate-arm: note: the 'virtual' interface only reaches this process "
               "(across processes: `vservo can-bus` and --interface remote)", file=sys.stderr)
@@ -179,31 +216,73 @@ def run(args: argparse.Namespace) -> int:
         print(f"vservo emulate-arm: {exc}", file=sys.stderr)
         return 1
     try:
-        joints = make_joints(None if args.kinematic else args.robot, q_initial=args.q_start)
+        joints = make_joints(None if args.kinematic else args.model, q_initial=args.q_start, rendering=camera_mode == "rendered")
         emulator = make_emulator(args.protocol, bus, joints, **options)
     except Exception as exc:  # an unknown model, a wrong number of node ids or joints...
         bus.shutdown()
         print(f"vservo emulate-arm: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     sigterm_as_interrupt()
-    emulator.start()
-    print(f"# emulated {args.protocol} arm on {bus.channel_info} ({args.clock} clock); Ctrl-C to stop", flush=True)
-    t0 = time.monotonic()
+    sys.setswitchinterval(args.switch_interval)  # this program's own process: the drives' reader must not wait
+    camera = None
     try:
+        emulator.start()
+        if camera_mode != "none":
+            camera = _open_camera(args, joints, camera_mode)
+        cam_note = f"; camera {camera.mode} on vservo/{args.robot}/camera/*" if camera is not None else ""
+        print(f"# emulated {args.protocol} arm on {bus.channel_info} ({args.clock} clock){cam_note}; Ctrl-C to stop", flush=True)
+        t0 = time.monotonic()
+        last_status = time.monotonic()
         if args.control:
             _control_loop(emulator, args.protocol)
         else:
             while args.duration is None or time.monotonic() - t0 < args.duration:
-                time.sleep(args.status if args.status > 0 else 0.2)
-                if args.status > 0:
+                time.sleep(0.2)
+                if camera is not None:
+                    camera.tick()
+                if args.status > 0 and time.monotonic() - last_status >= args.status:
+                    last_status = time.monotonic()
                     states = emulator.states() if hasattr(emulator, "states") else None
                     q = np.round(emulator.positions(), 4).tolist()
-                    print(f"t={emulator.time:8.3f} s states={states} q={q}", flush=True)
+                    frames = f" camera frames={camera.frames}" if camera is not None else ""
+                    late = getattr(emulator, "sync_late_max", None)
+                    if late is not None:
+                        frames += f" SYNC handled late by up to {late * 1e3:.1f} ms"
+                        emulator.sync_late_max = 0.0
+                    print(f"t={emulator.time:8.3f} s states={states} q={q}{frames}", flush=True)
     except KeyboardInterrupt:
         pass
+    except Exception as exc:  # the camera's Zenoh session could not open, ...: one line, drives stopped
+        print(f"vservo emulate-arm: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
     finally:
+        if camera is not None:
+            camera.close()  # before the world goes: its thread reads it
         emulator.close()
         close = getattr(joints, "close", None)
         if close:
             close()
     return 0
+
+
+def _camera_problem(args: argparse.Namespace) -> str:
+    """Why the camera options cannot work ("" when they can)."""
+    if args.camera == "none":
+        from hal.robot import available_robots
+
+        if args.robot in available_robots() and args.robot != args.model:
+            return (f"--robot {args.robot} names the Zenoh robot (keys vservo/<robot>/...); "
+                    f"the MuJoCo model of the joints is --model {args.robot}")
+        return ""
+    if args.kinematic:
+        return "--camera needs the MuJoCo joints: drop --kinematic"
+    return ""
+
+
+def _open_camera(args: argparse.Namespace, joints, mode: str):
+    from hal.runtime.config import config_from_args
+    from hal.runtime.keys import Keys
+    from sim.can_emulator.camera import PROGRAM, EmulatorCamera, world_of
+
+    return EmulatorCamera(world_of(joints), Keys(args.robot), config_from_args(args, PROGRAM), mode,
+                          args.camera_rate, args.image_encoding)

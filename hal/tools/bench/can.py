@@ -127,6 +127,7 @@ def measure(protocol: str, rate: float, duration: float) -> dict:
         cycles0 = arm.counters.extra["cycles"]
         late0 = arm.counters.extra["late_cycles"]
         recorder.recording = True  # bring-up traffic is not cyclic
+        cpu_process0 = time.process_time()
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration:
             if arm.state.value == "active":
@@ -138,6 +139,9 @@ def measure(protocol: str, rate: float, duration: float) -> dict:
         window = time.monotonic() - t0
         starts = np.array(arm.cycle_starts)[-cycles:]
         work = np.array(arm.cycle_times)[-cycles:]
+        cpu = np.array(arm.cycle_cpu_times)[-cycles:]
+        process_cpu = time.process_time() - cpu_process0
+        driver_cpu = float(np.sum(cpu))
         state = arm.state.value if arm.fault is None else f"{arm.state.value}: {arm.fault}"
         late = arm.counters.extra["late_cycles"] - late0
         arm.stop()
@@ -151,7 +155,13 @@ def measure(protocol: str, rate: float, duration: float) -> dict:
         "late_cycles": int(late),
         "target_period_us": round(1e6 / rate, 1),
         "achieved_period": timing_summary(np.diff(starts)) if starts.size > 2 else {},
+        # wall time of the driver's work (waits excluded): includes what the emulator's threads
+        # did while holding the interpreter in the middle of a cycle (they share the process)
         "work_per_cycle": timing_summary(work) if work.size else {},
+        # the driver thread's own CPU per cycle (time.thread_time): its work alone
+        "driver_cpu_per_cycle": timing_summary(cpu) if cpu.size else {},
+        # the rest of the process's CPU per cycle: the emulated arm's threads, the bus reader
+        "emulator_and_reader_cpu_per_cycle_us": round((process_cpu - driver_cpu) / cycles * 1e6, 1),
         "frames_per_cycle_sent": round(tx / cycles, 2),
         "frames_per_cycle_received": round((len(frames) - tx) / cycles, 2),
     }
@@ -275,6 +285,8 @@ def run(quick: bool = False) -> dict:
         "bitrate_for_load": BITRATE,
         "duration_s_per_case": duration,
         "round_trip_us": round_trip(100 if quick else 300),
+        # issue 15: the driver's own work per cycle, six CiA 402 axes at 500 Hz [µs, median]
+        "targets": {"cia402.500hz.driver_cpu_per_cycle": 150.0},
     }
     for protocol in ("cia402", "piper"):
         report[protocol] = {"pure_encode_decode_per_cycle": _pure_cycle_work(protocol, 500 if quick else 5000)}
