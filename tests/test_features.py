@@ -235,3 +235,21 @@ def test_degenerate_and_invalid_inputs_raise_specific_errors():
         moment_features(good * np.nan, np.ones(4), area_ref=1, depth_ref=1)
     with pytest.raises(ValueError):
         moment_features(good, np.ones(4), area_ref=1, depth_ref=1, method="nope")
+
+
+@pytest.mark.parametrize("method", ["exact", "paper"])
+def test_scalar_implementation_reproduces_the_numpy_reference(method):
+    """moment_features (Python floats, one matmul) against its former vectorised version."""
+    from features_reference import moment_features_reference
+
+    rng = np.random.default_rng(7)
+    for n in (3, 4, 5, 9):
+        for _ in range(200):
+            xy = rng.uniform(-0.5, 0.5, (n, 2))
+            z = rng.uniform(0.3, 2.0, n)
+            new = moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF, method=method)
+            ref = moment_features_reference(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF, method=method)
+            if n < 8:  # same operations in the same order: the same bits
+                assert np.array_equal(new.s, ref.s) and new.area == ref.area and new.depth == ref.depth
+            np.testing.assert_allclose(new.s, ref.s, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(new.L, ref.L, rtol=0, atol=1e-13 * np.abs(ref.L).max())

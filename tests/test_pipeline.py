@@ -114,8 +114,8 @@ def test_process_image_matches_truth_and_tracks_over_a_sequence(desired):
     """Rendered frames along a path that turns 150 deg about the optical axis: features close
     to the truth from the exact projection, alpha continuous (tracked labels), window search
     giving the same answer as the full-image search."""
-    tracked = VisionPipeline(K, TARGET, desired)
-    full = VisionPipeline(K, TARGET, desired, roi_search=False)
+    tracked = VisionPipeline(K, TARGET, desired, tracking=False)  # window detection (tracker: test_tracking)
+    full = VisionPipeline(K, TARGET, desired, roi_search=False, tracking=False)
     R0, t0 = CURRENT_POSE
     alphas = []
     for k in range(12):

@@ -107,6 +107,9 @@ def wrap_alpha(angle):
 def feature_error(s, s_star) -> np.ndarray:
     """e = s - s*, with the alpha component wrapped by :func:`wrap_alpha`.  Works on (..., 6) arrays."""
     e = np.asarray(s, dtype=float) - np.asarray(s_star, dtype=float)
+    if e.shape == (6,):  # one vector (the control loop): the scalar wrap, same values
+        e[ALPHA_INDEX] = wrap_alpha(float(e[ALPHA_INDEX]))
+        return e
     if e.shape[-1] != len(FEATURE_NAMES):
         raise ValueError(f"feature vectors must have {len(FEATURE_NAMES)} components, got shape {e.shape}")
     e = np.array(e, copy=True)
@@ -152,9 +155,10 @@ def _validate(xy, depths, diagonal) -> tuple[np.ndarray, np.ndarray, int, int]:
         z = np.full(p.shape[0], z[0])
     if z.shape[0] != p.shape[0]:
         raise InvalidPoints(f"{z.shape[0]} depths for {p.shape[0]} points", tuple(p.shape))
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+    # one reduction each: a sum is finite iff every term is (barring overflow, re-checked)
+    if not (math.isfinite(p.sum()) and math.isfinite(z.sum())) and not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
         raise InvalidPoints("non-finite coordinates or depths", tuple(p.shape))
-    if np.any(z <= 0):
+    if not z.min() > 0:
         raise InvalidPoints(f"depths must be > 0 [m], got {z.tolist()}", tuple(p.shape))
     i, j = int(diagonal[0]), int(diagonal[1])
     if not (0 <= i < p.shape[0] and 0 <= j < p.shape[0] and i != j):
@@ -170,6 +174,9 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     (or one value for all); area_ref: a* = mu20 + mu02 at the desired pose; depth_ref: Z* [m];
     diagonal: the two point indices whose segment defines alpha; method: "exact" or "paper".
     Raises InvalidPoints on bad input and DegenerateFeatures when a feature is undefined.
+
+    N is small (4 dots): the moments and the gradient are computed on Python floats, the
+    only array operation is L = G @ [L_x; L_y] (per-call cost, not per-point cost, dominates).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -177,20 +184,27 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
         raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
     p, z, i, j = _validate(xy, depths, diagonal)
     n = p.shape[0]
-    x, y = p[:, 0], p[:, 1]
+    xs, ys = p[:, 0].tolist(), p[:, 1].tolist()
+    zs = z.tolist()
 
-    # ---- moments (centred, not normalised by N); scalars as Python floats (N is small)
-    xg, yg = float(x.mean()), float(y.mean())
-    xt, yt = x - xg, y - yg
-    xt2, yt2, xtyt = xt * xt, yt * yt, xt * yt
-    mu20, mu02, mu11, mu30, mu03, mu21, mu12 = np.stack(
-        (xt2, yt2, xtyt, xt2 * xt, yt2 * yt, xt2 * yt, xt * yt2)).sum(axis=1).tolist()
+    # ---- moments (centred, not normalised by N)
+    xg, yg = sum(xs) / n, sum(ys) / n
+    xt = [x - xg for x in xs]
+    yt = [y - yg for y in ys]
+    xt2 = [v * v for v in xt]
+    yt2 = [v * v for v in yt]
+    xtyt = [u * v for u, v in zip(xt, yt)]
+    mu20, mu02, mu11 = sum(xt2), sum(yt2), sum(xtyt)
+    mu30 = sum([u2 * u for u2, u in zip(xt2, xt)])
+    mu03 = sum([v2 * v for v2, v in zip(yt2, yt)])
+    mu21 = sum([u2 * v for u2, v in zip(xt2, yt)])
+    mu12 = sum([u * v2 for u, v2 in zip(xt, yt2)])
     a = mu20 + mu02
-    scale2 = max(float(np.max(np.abs(p))) ** 2, 1e-300)
+    scale2 = max(max(max(map(abs, xs)), max(map(abs, ys))) ** 2, 1e-300)
     if not a > 1e-18 * scale2:
         raise DegenerateFeatures("area mu20 + mu02", float(a))
 
-    dx, dy = float(x[j] - x[i]), float(y[j] - y[i])
+    dx, dy = xs[j] - xs[i], ys[j] - ys[i]
     l2 = dx * dx + dy * dy
     if not l2 > 0:
         raise DegenerateFeatures("diagonal length", math.sqrt(l2))
@@ -209,42 +223,49 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     s = np.array([xg, yg, alpha, a_n, sx, sy])
 
     # ---- gradient G = [ds/dx_1..N, ds/dy_1..N], shape (6, 2N)
-    G = np.zeros((6, 2 * n))
     inv_n = 1.0 / n
-    G[0, :n] = inv_n
-    G[1, n:] = inv_n
-    G[2, j], G[2, i] = -dy / l2, dy / l2
-    G[2, n + j], G[2, n + i] = dx / l2, -dx / l2
+    zeros = [0.0] * n
+    g2 = [0.0] * (2 * n)
+    g2[j], g2[i] = -dy / l2, dy / l2
+    g2[n + j], g2[n + i] = dx / l2, -dx / l2
     k_an = -a_n / a  # d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k
-    G[3, :n] = k_an * xt
-    G[3, n:] = k_an * yt
     # third order: partials of (c1, s1, c2, s2, I3) w.r.t. every x_k then y_k (sum x~ = sum y~ = 0)
-    px2 = xt2 - mu20 * inv_n
-    py2 = yt2 - mu02 * inv_n
-    pxy = xtyt - mu11 * inv_n
-    basis = np.empty((5, 2 * n))
-    basis[0, :n], basis[0, n:] = 2.0 * xt, -2.0 * yt          # c1 = mu20 - mu02
-    basis[1, :n], basis[1, n:] = 2.0 * yt, 2.0 * xt           # s1 = 2 mu11
-    basis[2, :n], basis[2, n:] = -6.0 * pxy, 3.0 * (py2 - px2)  # c2 = mu03 - 3 mu21
-    basis[3, :n], basis[3, n:] = 3.0 * (px2 - py2), -6.0 * pxy  # s2 = mu30 - 3 mu12
-    basis[4, :n], basis[4, n:] = 2.0 * xt, 2.0 * yt           # I3 = mu20 + mu02
+    px2 = [v - mu20 * inv_n for v in xt2]
+    py2 = [v - mu02 * inv_n for v in yt2]
+    pxy = [v - mu11 * inv_n for v in xtyt]
+    b_c1 = [2.0 * v for v in xt] + [-2.0 * v for v in yt]                       # c1 = mu20 - mu02
+    b_s1 = [2.0 * v for v in yt] + [2.0 * v for v in xt]                        # s1 = 2 mu11
+    b_c2 = [-6.0 * v for v in pxy] + [3.0 * (v - u) for u, v in zip(px2, py2)]  # c2 = mu03 - 3 mu21
+    b_s2 = [3.0 * (u - v) for u, v in zip(px2, py2)] + [-6.0 * v for v in pxy]  # s2 = mu30 - 3 mu12
+    b_i3 = [2.0 * v for v in xt] + [2.0 * v for v in yt]                        # I3 = mu20 + mu02
     inv_k = 1.0 / K
     # partial derivatives of s_x, s_y w.r.t. (c1, s1, c2, s2, I3)
-    D = np.array((
-        ((2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1,
-         (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1,
-         c3 * inv_k, s3 * inv_k, -1.5 * sx / I3),
-        ((2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1,
-         (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1,
-         -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3)))
-    G[4:6] = D @ basis
+    dx1 = (2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1
+    dx2 = (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1
+    dx3, dx4, dx5 = c3 * inv_k, s3 * inv_k, -1.5 * sx / I3
+    dy1 = (2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1
+    dy2 = (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1
+    dy3, dy4, dy5 = -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3
+    cols = list(zip(b_c1, b_s1, b_c2, b_s2, b_i3))
+    G = [
+        [inv_n] * n + zeros,
+        zeros + [inv_n] * n,
+        g2,
+        [k_an * v for v in xt] + [k_an * v for v in yt],
+        [dx1 * q1 + dx2 * q2 + dx3 * q3 + dx4 * q4 + dx5 * q5 for q1, q2, q3, q4, q5 in cols],
+        [dy1 * q1 + dy2 * q2 + dy3 * q3 + dy4 * q4 + dy5 * q5 for q1, q2, q3, q4, q5 in cols],
+    ]
 
-    inv_z_bar = float(np.mean(1.0 / z))
+    inv_zs = [1.0 / v for v in zs]
+    inv_z_bar = sum(inv_zs) / n
     z_bar = 1.0 / inv_z_bar
-    if method == "exact":
-        L = G @ _stacked_point_matrices(p, 1.0 / z)
-    else:
-        L = G @ _stacked_point_matrices(p, np.full(n, inv_z_bar))
+    if method != "exact":
+        inv_zs = [inv_z_bar] * n
+    # per-point matrices, the N rows L_x then the N rows L_y (see _stacked_point_matrices)
+    rows = [(-iz, 0.0, x * iz, x * y, -(1.0 + x * x), y) for x, y, iz in zip(xs, ys, inv_zs)]
+    rows += [(0.0, -iz, y * iz, 1.0 + y * y, -(x * y), -x) for x, y, iz in zip(xs, ys, inv_zs)]
+    L = np.array(G) @ np.array(rows)
+    if method != "exact":
         _paper_rows(L, s, inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12), p[i], p[j])
     return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
 

@@ -11,6 +11,16 @@ Labels are the dots' physical identities: fixed once when the target is acquired
 (:class:`vision.labelling.PointLabeller`), never re-derived from one image; α's error is
 wrapped to (-π, π] (:func:`vision.features.wrap_alpha`).
 
+Tracked frames (:meth:`VisionPipeline.process_image`): once the dots are detected and
+labelled, each next frame measures each dot in a small window around its predicted position
+(:class:`vision.tracking.DotTracker`); a tracked dot keeps its label, so labelling is trivial.
+Full-image detection runs only at the start and when the tracker loses a dot (it left the
+image, faded, moved faster than predicted, merged with another): that frame falls back to the
+detector (window around the previous dots, then the full image) and the labels are kept by
+the labeller from the previous frame, as without tracking.  ``FeatureSet.tracked`` and
+``FeatureSet.track_lost`` (one of :data:`vision.tracking.TRACK_LOSS_REASONS`) say which path
+a frame took and why; :attr:`VisionPipeline.track_counts` counts them.
+
 A lost target (dots missing, too many, merged, out of the image, degenerate) is *reported*:
 ``FeatureSet.valid`` is False, ``lost_reason`` one of :data:`LOST_REASONS` and ``lost_detail``
 the explanation; nothing is raised, so a control loop never crashes on a bad frame.
@@ -30,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from vision.camera import CameraIntrinsics
-from vision.detect import DetectorConfig, DotDetector
+from vision.detect import DetectorConfig, DotDetector, to_grey
 from vision.exceptions import (
     DegenerateFeatures,
     DetectionError,
@@ -50,6 +60,7 @@ from vision.correspondence import NoConsistentLabelling, assign_to_reference, po
 from vision.labelling import PointLabeller, initial_permutation
 from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
 from vision.target import TargetModel
+from vision.tracking import TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
 
 #: values of FeatureSet.lost_reason
 LOST_REASONS = (
@@ -86,7 +97,10 @@ class FeatureSet:
     (None when no desired features are set); uv (4, 2) labelled pixels [px]; xy (4, 2)
     normalised coordinates; depths (4,) [m]; depth_source "pnp", "prior" or "prior_fallback"
     (PnP failed); target_pose camera-from-target (TargetPose) or None; timings [s] per stage
-    ("detect", "label", "pose", "features", "total").  When not valid, s, L, error, xy, depths
+    ("detect" (on tracked frames: the tracker's measurement), "label", "pose", "features",
+    "total"); tracked: the dots were measured by the tracker (no detection); track_lost: why
+    the tracker gave up on this frame (one of vision.tracking.TRACK_LOSS_REASONS; the frame
+    then went through detection), else None.  When not valid, s, L, error, xy, depths
     are None (uv holds the raw pixels if there were any).
     """
 
@@ -103,6 +117,8 @@ class FeatureSet:
     depth_source: str | None = None
     target_pose: TargetPose | None = None
     timings: dict = field(default_factory=dict)
+    tracked: bool = False
+    track_lost: str | None = None
 
     def task(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(error[rows], L[rows]) of a visual task (vision.features.TASK_NAMES: "centre", "alpha",
@@ -115,10 +131,12 @@ class FeatureSet:
         return self.error[rows], self.L[rows]
 
 
-def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None) -> FeatureSet:
-    """A FeatureSet reporting a lost target (reason: one of LOST_REASONS)."""
+def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None, *, track_lost: str | None = None) -> FeatureSet:
+    """A FeatureSet reporting a lost target (reason: one of LOST_REASONS; track_lost: why the
+    tracker gave up first, if it was tracking)."""
     return FeatureSet(stamp=float(stamp), valid=False, lost_reason=reason, lost_detail=detail,
-                      uv=None if uv is None else np.asarray(uv, dtype=float), timings=timings or {})
+                      uv=None if uv is None else np.asarray(uv, dtype=float), timings=timings or {},
+                      track_lost=track_lost)
 
 
 # ---------------------------------------------------------------------------- desired features
@@ -254,14 +272,17 @@ class VisionPipeline:
     "exact" (chain rule) or "paper" (approximations, for comparison); detector_config:
     detection settings; roi_search: look for the dots in a window around the previous ones
     first (full image on failure); border_margin_px: pixels closer than this to the image edge
-    (process_pixels) count as out of the image.
+    (process_pixels) count as out of the image; tracking: measure the dots of the next frames
+    in small windows around their predicted positions (:class:`vision.tracking.DotTracker`,
+    settings ``tracker_config``), detection only at the start and after a loss.
     """
 
     def __init__(self, intrinsics: CameraIntrinsics, target: TargetModel | None = None,
                  desired: DesiredFeatures | None = None, *, depth_mode: str = "pnp",
                  depth_prior: float | None = None, feature_method: str = "exact",
                  detector_config: DetectorConfig | None = None, roi_search: bool = True,
-                 roi_margin_px: float = 40.0, border_margin_px: float = 0.0):
+                 roi_margin_px: float = 40.0, border_margin_px: float = 0.0, tracking: bool = True,
+                 tracker_config: TrackerConfig | None = None):
         if depth_mode not in DEPTH_MODES:
             raise VisionError(f"depth_mode must be one of {DEPTH_MODES}, got {depth_mode!r}")
         if feature_method not in METHODS:
@@ -279,6 +300,20 @@ class VisionPipeline:
         #: how the labels of the last acquisition were fixed: "reference", "pose" or "image"
         self.last_acquisition: str | None = None
         self._roi: tuple[int, int, int, int] | None = None
+        #: the tracked-dot fast path of process_image (None: detection on every frame)
+        self.tracker: DotTracker | None = DotTracker(tracker_config) if tracking else None
+        #: frames by path since construction: "tracked", "detected" (detection ran), and per
+        #: tracker loss reason (vision.tracking.TRACK_LOSS_REASONS) the frames that fell back;
+        #: "not_trackable": detected frames whose dots the tracker could not start on
+        self.track_counts: dict[str, int] = dict.fromkeys(("tracked", "detected", *TRACK_LOSS_REASONS, "not_trackable"), 0)
+        #: why the tracker last gave up or could not start (TrackLost), for logs
+        self.last_track_loss: TrackLost | None = None
+        self._last_perm: np.ndarray | None = None
+        if intrinsics.distortion is None:  # pixel_to_normalized's arithmetic, without its checks
+            self._principal = np.array([intrinsics.cx, intrinsics.cy])
+            self._focal = np.array([intrinsics.fx, intrinsics.fy])
+        else:
+            self._principal = self._focal = None
         self.desired: DesiredFeatures | None = None
         if desired is not None:
             self.set_desired(desired)
@@ -299,34 +334,71 @@ class VisionPipeline:
         """Forget the previous frame: next labels are assigned afresh, the search is full-image."""
         self.labeller.reset()
         self._roi = None
+        if self.tracker is not None:
+            self.tracker.reset()
 
     # ------------------------------------------------------------------ frames
     def process_image(self, image, stamp: float, *, reference_uv=None) -> FeatureSet:
-        """Detect the dots in ``image`` (grey or colour) and compute the feature set.
+        """Detect (or track) the dots in ``image`` (grey or colour) and compute the feature set.
 
+        With tracking on and a track held, the dots are measured around their predicted
+        positions (:class:`vision.tracking.DotTracker`) and keep their labels; when the tracker
+        loses a dot, the frame falls back to detection (``FeatureSet.track_lost`` says why).
         ``reference_uv`` (4, 2) [px], optional: where the physical dots 0..3 are expected (a
         model's projection); used only when the target is acquired (:meth:`_acquire`)."""
-        t0 = time.perf_counter()
+        clock = time.perf_counter
+        t0 = clock()
+        tracker = self.tracker
+        track_lost = None
+        try:
+            grey = to_grey(image)
+        except VisionError as exc:
+            self.reset()
+            return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": clock() - t0})
+        if tracker is not None and tracker.active:
+            try:
+                uv = tracker.track(grey)
+            except TrackLost as exc:
+                track_lost = exc.reason
+                self.track_counts[track_lost] += 1
+                self.last_track_loss = exc
+                if self.roi_search and tracker.lost_at is not None:  # search around the last tracked dots
+                    self._roi = self._search_window(*tracker.lost_at)
+            else:
+                self.track_counts["tracked"] += 1
+                return self._features(uv, stamp, labelled=True, check_bounds=False, t_start=t0,
+                                      timings={"detect": clock() - t0}, tracked=True)
+        self.track_counts["detected"] += 1
         try:
             detection = None
             if self.roi_search and self._roi is not None:
                 try:
-                    detection = self.detector.detect(image, roi=self._roi)
+                    detection = self.detector.detect(grey, roi=self._roi)
                 except DetectionError:
                     detection = None
             if detection is None:
-                detection = self.detector.detect(image)
+                detection = self.detector.detect(grey)
         except DetectionError as exc:
             self.reset()
-            return lost_feature_set(stamp, exc.reason, str(exc), timings={"detect": time.perf_counter() - t0})
+            return lost_feature_set(stamp, exc.reason, str(exc), timings={"detect": clock() - t0}, track_lost=track_lost)
         except VisionError as exc:
             self.reset()
-            return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": time.perf_counter() - t0})
-        t_detect = time.perf_counter() - t0
+            return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": clock() - t0},
+                                    track_lost=track_lost)
+        t_detect = clock() - t0
+        previous = self.labeller.previous  # labelled dots of the previous frame, if it was valid
         result = self._features(detection.uv, stamp, labelled=False, check_bounds=False, t_start=t0,
-                                timings={"detect": t_detect}, reference_uv=reference_uv)
-        if result.valid and self.roi_search:
-            self._roi = self._search_window(result.uv, detection.areas)
+                                timings={"detect": t_detect}, reference_uv=reference_uv, track_lost=track_lost)
+        if result.valid:
+            if self.roi_search:
+                self._roi = self._search_window(result.uv, detection.areas)
+            if tracker is not None:
+                try:
+                    velocity = None if previous is None or previous.shape != result.uv.shape else result.uv - previous
+                    tracker.start(grey, result.uv, detection.areas[self._last_perm], velocity)
+                except TrackLost as exc:
+                    self.track_counts["not_trackable"] += 1
+                    self.last_track_loss = exc
         return result
 
     def process_pixels(self, uv, stamp: float, *, labelled: bool = False, reference_uv=None) -> FeatureSet:
@@ -392,57 +464,72 @@ class VisionPipeline:
         self.last_acquisition = "image"
         return _acquisition_permutation(xy, self.target, self.depth_mode)
 
+    def _normalized(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) normalised coordinates of checked (finite, (N, 2)) pixels [px]."""
+        if self._focal is None:
+            return self.intrinsics.pixel_to_normalized(uv)
+        return (uv - self._principal) / self._focal
+
     def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict,
-                  reference_uv=None) -> FeatureSet:
+                  reference_uv=None, tracked: bool = False, track_lost: str | None = None) -> FeatureSet:
+        """Labels, depths and features of the dots' pixels ``uv``; ``tracked``: they come from
+        the tracker (finite, (N, 2), in label order already)."""
         clock = time.perf_counter
         uv = np.asarray(uv, dtype=float)
         expected = self.target.count
-        if uv.shape != (expected, 2) or not np.all(np.isfinite(uv)):
-            self.reset()
-            timings["total"] = clock() - t_start
-            reason = "invalid_pixels" if uv.shape == (expected, 2) else "detection_failed"
-            return lost_feature_set(stamp, reason, f"need {expected} finite pixels, got shape {uv.shape}", timings=timings)
-        if check_bounds:
-            inside = self.intrinsics.contains(uv, self.border_margin_px)
-            if not np.all(inside):
+        if not tracked:
+            if uv.shape != (expected, 2) or not np.all(np.isfinite(uv)):
                 self.reset()
                 timings["total"] = clock() - t_start
-                return lost_feature_set(stamp, "out_of_image", f"dot(s) {np.flatnonzero(~inside).tolist()} outside the image",
-                             uv=uv, timings=timings)
+                reason = "invalid_pixels" if uv.shape == (expected, 2) else "detection_failed"
+                return lost_feature_set(stamp, reason, f"need {expected} finite pixels, got shape {uv.shape}", timings=timings,
+                                        track_lost=track_lost)
+            if check_bounds:
+                inside = self.intrinsics.contains(uv, self.border_margin_px)
+                if not np.all(inside):
+                    self.reset()
+                    timings["total"] = clock() - t_start
+                    return lost_feature_set(stamp, "out_of_image", f"dot(s) {np.flatnonzero(~inside).tolist()} outside the image",
+                                            uv=uv, timings=timings, track_lost=track_lost)
         t0 = clock()
-        xy_raw = self.intrinsics.pixel_to_normalized(uv)
-        try:
-            if labelled:
-                perm = np.arange(expected)
-            elif self.labeller.previous is None:
-                perm = self._acquire(uv, xy_raw, reference_uv)
-            else:
-                perm = None
-            if perm is None:
-                uv_l, perm = self.labeller.label(uv)
-            else:
-                uv_l = uv[perm]
-                self.labeller.previous = uv_l
-        except NoConsistentLabelling as exc:  # no labelling fits the model: a degenerate view
-            self.reset()
-            return lost_feature_set(stamp, "degenerate", str(exc), uv=uv, timings=timings)
-        except InvalidPoints as exc:
-            self.reset()
-            return lost_feature_set(stamp, "invalid_pixels", str(exc), uv=uv, timings=timings)
-        xy = xy_raw[perm]
+        xy_raw = self._normalized(uv)
+        if tracked:  # a tracked dot keeps its label
+            uv_l, xy, perm = uv, xy_raw, None
+            self.labeller.previous = uv
+        else:
+            try:
+                if labelled:
+                    perm = np.arange(expected)
+                elif self.labeller.previous is None:
+                    perm = self._acquire(uv, xy_raw, reference_uv)
+                else:
+                    perm = None
+                if perm is None:
+                    uv_l, perm = self.labeller.label(uv)
+                else:
+                    uv_l = uv[perm]
+                    self.labeller.previous = uv_l
+            except NoConsistentLabelling as exc:  # no labelling fits the model: a degenerate view
+                self.reset()
+                return lost_feature_set(stamp, "degenerate", str(exc), uv=uv, timings=timings, track_lost=track_lost)
+            except InvalidPoints as exc:
+                self.reset()
+                return lost_feature_set(stamp, "invalid_pixels", str(exc), uv=uv, timings=timings, track_lost=track_lost)
+            xy = xy_raw[perm]
+        self._last_perm = perm
         t1 = clock()
         timings["label"] = t1 - t0
 
         pose, source = None, self.depth_mode
         depths = None
-        if self.depth_mode == "pnp":
+        if source == "pnp":
             try:
                 depths, pose = pnp_depths(xy, self.target)
             except PoseEstimationError as exc:
                 if self.depth_prior is None:
                     self.reset()
                     timings["pose"] = clock() - t1
-                    return lost_feature_set(stamp, "pose_failed", str(exc), uv=uv_l, timings=timings)
+                    return lost_feature_set(stamp, "pose_failed", str(exc), uv=uv_l, timings=timings, track_lost=track_lost)
                 source = "prior_fallback"
         if depths is None:
             depths = np.full(expected, self.depth_prior)
@@ -463,12 +550,13 @@ class VisionPipeline:
         except (DegenerateFeatures, InvalidPoints) as exc:
             self.reset()
             timings["features"] = clock() - t2
-            return lost_feature_set(stamp, "degenerate", str(exc), uv=uv_l, timings=timings)
+            return lost_feature_set(stamp, "degenerate", str(exc), uv=uv_l, timings=timings, track_lost=track_lost)
         t3 = clock()
         timings["features"] = t3 - t2
         timings["total"] = t3 - t_start
         return FeatureSet(stamp=float(stamp), valid=True, s=f.s, L=f.L, error=error, uv=uv_l, xy=xy,
-                          depths=depths, depth_source=source, target_pose=pose, timings=timings)
+                          depths=depths, depth_source=source, target_pose=pose, timings=timings,
+                          tracked=tracked, track_lost=track_lost)
 
 
 #: former private name, used by vision/node.py

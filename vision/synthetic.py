@@ -69,3 +69,24 @@ def render_target(intrinsics: CameraIntrinsics, target: TargetModel, R, t, *, su
         cv2.fillPoly(canvas, [np.rint(hi * 2**_SHIFT).astype(np.int32)], 255, cv2.LINE_AA, _SHIFT)
     return _finish(canvas, (width, height), S, background=background, foreground=foreground,
                    blur_sigma=blur_sigma, noise_sigma=noise_sigma, lighting=lighting, rng=rng)
+
+
+def random_dot_sequence(seed: int, *, frames: int = 4, count: int = 4, radius_px=(6.0, 15.0), max_step_px: float = 3.0,
+                        noise_sigma: float = 2.0, size=(640, 480)):
+    """A seeded sequence of ``frames`` images of ``count`` anti-aliased discs (radii uniform in
+    ``radius_px`` [px], fixed over the sequence) at random sub-pixel centres, moved by up to
+    ``max_step_px`` [px] along each axis from one frame to the next, with Gaussian noise of
+    ``noise_sigma`` grey levels: the tracker's accuracy case (tests, ``vservo bench vision``).
+
+    Returns (images, centres (frames, count, 2) [px], radii (count,) [px]); the dots sit near
+    the corners of a rectangle, well apart and inside the image."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    radii = rng.uniform(*radius_px, size=count)
+    angles = 2 * np.pi * (np.arange(count) + 0.5) / count
+    base = np.column_stack((width / 2 + 0.3 * width * np.cos(angles), height / 2 + 0.3 * height * np.sin(angles)))
+    centres = [base + rng.uniform(-20.0, 20.0, size=(count, 2))]
+    for _ in range(frames - 1):
+        centres.append(centres[-1] + rng.uniform(-max_step_px, max_step_px, size=(count, 2)))
+    images = [render_discs(c, radii, size, noise_sigma=noise_sigma, rng=rng) for c in centres]
+    return images, np.array(centres), radii

@@ -6,6 +6,18 @@ previous dots), labelling, pose (PnP), features (exact and paper), the whole pip
 and BGR frames with and without the window search, and the pipeline's own per-stage split.
 Also the detection accuracy on these frames and the singular values of the stacked 6x6 at
 the reference desired pose.
+
+The tracked-dot fast path (issue 16), beside the window-detection pipeline of the same run:
+
+- ``tracked_frame``: one tracked frame, image to features and L (the pipeline with
+  ``tracking=True``; the same 24 frames played forth and back, so the motion stays smooth;
+  only the frames the tracker measured count, ``tracking_counts`` says how many fell back);
+  ``tracked_frame_split`` its stages; the window pipeline (``pipeline_grey_window``, tracking
+  off: detection in the window around the previous dots on every frame) is its baseline;
+- ``centroid_error_px``: worst tracked centroid error [px] on anti-aliased discs of radius
+  6-15 px at random sub-pixel centres, noise sigma = 2 grey levels
+  (:func:`vision.synthetic.random_dot_sequence`, seeds 0..39, 3 tracked frames of 4 dots
+  each), ``detector_centroid_error_px`` the detector's on the same frames.
 """
 
 from __future__ import annotations
@@ -20,8 +32,9 @@ from vision.geometry import rotation_about, transform, viewing_pose
 from vision.labelling import PointLabeller
 from vision.pipeline import DesiredFeatures, VisionPipeline
 from vision.pose import pnp_depths
-from vision.synthetic import render_target
+from vision.synthetic import random_dot_sequence, render_target
 from vision.target import TargetModel
+from vision.tracking import DotTracker
 
 #: the reference desired pose used in tests and docs: centred at 0.6 m, tilted 20 deg about the
 #: target's long-side axis (about the short-side axis the stacked 6x6 is singular near 20.8 deg)
@@ -47,6 +60,47 @@ def _cycle(items):
         return items[state["i"]]
 
     return nxt
+
+
+def centroid_errors(seeds) -> tuple[float, float]:
+    """(tracker's, detector's) worst centroid error [px] on the random dot sequences of ``seeds``."""
+    detector = DotDetector()
+    worst_track = worst_detect = 0.0
+    for seed in seeds:
+        images, centres, radii = random_dot_sequence(seed)
+        tracker = DotTracker()
+        tracker.start(images[0], centres[0], np.pi * radii**2)
+        for img, truth in zip(images[1:], centres[1:]):
+            worst_track = max(worst_track, float(np.linalg.norm(tracker.track(img) - truth, axis=1).max()))
+            uv = detector.detect(img).uv
+            worst_detect = max(worst_detect, float(np.linalg.norm(uv[:, None] - truth[None], axis=2).min(axis=0).max()))
+    return worst_track, worst_detect
+
+
+def tracked_case(K, target, desired, frames, n: int) -> dict:
+    """Time the tracking pipeline frame by frame over ``frames`` (cycled); only tracked frames
+    count in ``total`` and ``split``; ``counts`` are the pipeline's track counts over the run."""
+    import time
+
+    pipe = VisionPipeline(K, target, desired)
+    nxt_img = _cycle(frames)
+    clock = time.perf_counter
+    totals, stages = [], {"detect": [], "label": [], "pose": [], "features": []}
+    for i in range(n + 100):
+        image = nxt_img()
+        t0 = clock()
+        fs = pipe.process_image(image, 0.0)
+        dt = clock() - t0
+        if not fs.valid:
+            raise RuntimeError(f"benchmark frame lost: {fs.lost_reason}: {fs.lost_detail}")
+        if i >= 100 and fs.tracked:
+            totals.append(dt)
+            for key in stages:
+                stages[key].append(fs.timings[key])
+    if not totals:
+        raise RuntimeError(f"no frame was tracked: {pipe.track_counts}, last loss {pipe.last_track_loss}")
+    return {"total": timing_summary(totals), "split": {key: timing_summary(v) for key, v in stages.items()},
+            "counts": dict(pipe.track_counts)}
 
 
 def run(quick: bool = False) -> dict:
@@ -102,7 +156,7 @@ def run(quick: bool = False) -> dict:
         out[f"features_{method}"] = timing_summary(time_calls(feats, n))
 
     def pipeline_case(frames, **options):
-        pipe = VisionPipeline(K, target, desired, **options)
+        pipe = VisionPipeline(K, target, desired, tracking=False, **options)
         nxt_img = _cycle(frames)
         stages = {"detect": [], "label": [], "pose": [], "features": []}
 
@@ -117,6 +171,11 @@ def run(quick: bool = False) -> dict:
         split = {key: timing_summary(v[-n:]) for key, v in stages.items()}
         return {"total": total, "split": split}
 
+    forth_and_back = images + images[-2:0:-1]
+    tracked = tracked_case(K, target, desired, forth_and_back, n)
+    out["tracked_frame"] = tracked["total"]
+    out["tracked_frame_split"] = tracked["split"]
+    out["tracking_counts"] = tracked["counts"]
     out["pipeline_grey_window"] = pipeline_case(images)
     out["pipeline_grey_full_image"] = pipeline_case(images, roi_search=False)
     out["pipeline_bgr_window"] = pipeline_case(bgr)
@@ -133,11 +192,17 @@ def run(quick: bool = False) -> dict:
         "paper_over_exact_features": out["features_paper"]["median_us"] / out["features_exact"]["median_us"],
         "max_centroid_error_px": float(max(errors)),
     }
+    worst_track, worst_detect = centroid_errors(range(10 if quick else 40))
+    out["centroid_error_px"] = worst_track
+    out["detector_centroid_error_px"] = worst_detect
+    out["summary"]["tracked_frame_median_us"] = out["tracked_frame"]["median_us"]
     out["ratios"] = {
+        "window_over_tracked_frame": median / out["tracked_frame"]["median_us"],
+        "tracked_over_detector_centroid_error": worst_track / worst_detect,
         "window_speedup": out["summary"]["window_speedup"],
         "paper_over_exact_features": out["summary"]["paper_over_exact_features"],
     }
-    out["targets"] = {"pipeline_grey_window.total": 2000.0}
+    out["targets"] = {"pipeline_grey_window.total": 2000.0, "tracked_frame": 100.0, "features_exact": 30.0}
     sv = moment_features(K.pixel_to_normalized(desired.uv), transform(*DESIRED_POSE, target.points)[:, 2],
                          area_ref=desired.area_ref, depth_ref=desired.depth_ref).singular_values()
     out["desired_pose"] = {"pose": "centred, 0.6 m, tilted 20 deg about the long-side axis",

@@ -2,10 +2,16 @@
 
 Two measurements, both with the real codec and Zenoh peers on ``tcp/127.0.0.1`` (multicast
 scouting off); latency = receive time - the message's ``stamp`` (one host: every process
-reads the same clock):
+reads the same clock, ``time.time()``):
 
 1. **one hop** at the control rate (100 Hz): a helper process publishes joint-state and
    joint-velocity-command messages (the sizes of the real ones); this process receives them.
+   ``hop_*`` = stamp (taken before the message is built and encoded) to the end of ``decode``
+   in the subscriber's callback.  Its **bare baseline**, in the same two processes, sessions
+   and run, interleaved half a period later: bare zenoh-python ``put`` of a payload of the
+   same size without the codec (the stamp packed in its first 8 bytes) to the callback
+   (``bare_*``).  ``ratios.hop_over_bare``: the larger of the two message types' ratios of
+   medians.
 2. **image -> command**: this process plays the HAL (joint state at 100 Hz, an armed gate) and
    the camera (a 640x480 image of the target, drawn once: rendering is excluded, published
    raw at 30 Hz from its own clock, so frames arrive at any phase of the control clock); the real ``vservo vision`` and ``vservo controller`` programs run in their
@@ -52,23 +58,87 @@ def _publisher_main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     keys = Keys(a.robot)
     rng = np.random.default_rng(0)
+    q0 = np.zeros(6)
+    sizes = (len(JointStateMsg(0, 0.0, q0, q0).encode()), len(JointVelocityCommand(0, 0.0, "bench", q0, 0.0).encode()))
+    bare_state, bare_cmd = (bytearray(n) for n in sizes)
+    pack_stamp = _STAMP.pack_into
     with zenoh.open(make_config(listen=[a.listen])) as session:
         kw = dict(congestion_control=zenoh.CongestionControl.DROP, express=True)
         state_pub = session.declare_publisher(keys.joint_state, **kw)
         cmd_pub = session.declare_publisher(keys.command, **kw)
+        bare_state_pub = session.declare_publisher(_bare_key(keys, "joint_state"), **kw)
+        bare_cmd_pub = session.declare_publisher(_bare_key(keys, "command"), **kw)
         ready = session.declare_subscriber(f"{keys.root}/bench/ready", lambda s: None)
         deadline = time.monotonic() + a.wait
-        while not state_pub.matching_status.matching and time.monotonic() < deadline:
+        pubs = (state_pub, cmd_pub, bare_state_pub, bare_cmd_pub)
+        while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.5)
-        clock = LoopClock(a.rate, "bench-publisher")
+        clock = LoopClock(2 * a.rate, "bench-publisher")  # codec and bare in turn, each at the rate
         for i in range(a.count):
             q = rng.normal(size=6)
             state_pub.put(JointStateMsg(i, now_stamp(), q, q).encode())
             cmd_pub.put(JointVelocityCommand(i, now_stamp(), "bench", q * 0.1, 0.0).encode())
             clock.sleep()
+            pack_stamp(bare_state, 0, time.time())
+            bare_state_pub.put(bytes(bare_state))
+            pack_stamp(bare_cmd, 0, time.time())
+            bare_cmd_pub.put(bytes(bare_cmd))
+            clock.sleep()
         ready.undeclare()
     return 0
+
+
+#: the bare payloads' stamp: float64 [s, time.time()] in their first 8 bytes
+_STAMP = __import__("struct").Struct("<d")
+
+
+def _bare_key(keys: Keys, name: str) -> str:
+    return f"{keys.root}/bench/bare/{name}"
+
+
+class _HopReceiver:
+    """Subscribers of the hop benchmark: codec messages (latency to the end of ``decode``) and
+    bare payloads (latency to the callback, stamp unpacked), as [s] lists per name."""
+
+    def __init__(self, session, keys: Keys) -> None:
+        from hal.messages import JointStateMsg, JointVelocityCommand
+
+        self.latencies: dict[str, list[float]] = {n: [] for n in ("joint_state", "command", "bare_joint_state", "bare_command")}
+        self.bad = 0
+        self._subs = [
+            session.declare_subscriber(keys.joint_state, self._codec("joint_state", JointStateMsg)),
+            session.declare_subscriber(keys.command, self._codec("command", JointVelocityCommand)),
+            session.declare_subscriber(_bare_key(keys, "joint_state"), self._bare("bare_joint_state")),
+            session.declare_subscriber(_bare_key(keys, "command"), self._bare("bare_command")),
+        ]
+
+    def _codec(self, name: str, cls):
+        from hal.runtime.codec import DecodeError, decode
+
+        out, clock = self.latencies[name], time.time
+
+        def cb(sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), cls)
+            except DecodeError:
+                self.bad += 1
+                return
+            out.append(clock() - msg.stamp)
+
+        return cb
+
+    def _bare(self, name: str):
+        out, clock, unpack = self.latencies[name], time.time, _STAMP.unpack_from
+
+        def cb(sample) -> None:
+            out.append(clock() - unpack(sample.payload.to_bytes())[0])
+
+        return cb
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
 
 
 def _target_image(robot: str = "ur5e") -> tuple[np.ndarray, Path]:
@@ -87,7 +157,7 @@ def measure_hops(quick: bool) -> dict:
     import zenoh
 
     from hal.runtime.config import make_config
-    from hal.runtime.processes import Watcher, free_tcp_port
+    from hal.runtime.processes import free_tcp_port
 
     keys = Keys("benchhop")
     count = 300 if quick else 2000
@@ -97,18 +167,18 @@ def measure_hops(quick: bool) -> dict:
     )
     try:
         with zenoh.open(make_config(connect=[endpoint])) as session:
-            w = Watcher(session, [keys.joint_state, keys.command])
+            receiver = _HopReceiver(session, keys)
             helper.wait(timeout=count / 100 + 60)
             time.sleep(0.2)
-            w.close()
+            receiver.close()
     finally:
         if helper.poll() is None:
             helper.kill()
     out = {}
-    for name, key in (("joint_state", keys.joint_state), ("command", keys.command)):
-        items = w.messages[key][20:]  # the first ones ride on a transport still warming up
-        lat = np.array([rx_mono - m.stamp for rx_mono, m in _wall(items)])
-        out[name] = {**timing_summary(lat), "lost": count - len(w.messages[key])}
+    for name, lat in receiver.latencies.items():
+        # the first ones ride on a transport still warming up
+        out[name] = {**timing_summary(np.array(lat[20:])), "lost": count - len(lat)}
+    out["undecodable"] = receiver.bad
     return out
 
 
@@ -216,17 +286,25 @@ def run(quick: bool = False) -> dict:
     hops = measure_hops(quick)
     img = measure_image_to_command(quick, feature_sync=True)
     img_clocked = measure_image_to_command(quick, feature_sync=False)
+    ratio = {name: hops[name]["median_us"] / hops[f"bare_{name}"]["median_us"] for name in ("joint_state", "command")}
     return {
         "hop_joint_state": hops["joint_state"],
         "hop_command": hops["command"],
+        "bare_joint_state": hops["bare_joint_state"],
+        "bare_command": hops["bare_command"],
+        "undecodable": hops["undecodable"],
         "image_pipeline": img,
         "image_pipeline_control_clock_only": img_clocked,
         "ratios": {
+            "hop_over_bare": max(ratio.values()),
+            "hop_joint_state_over_bare": ratio["joint_state"],
+            "hop_command_over_bare": ratio["command"],
             "image_to_command_clock_only_over_sync": img_clocked["image_to_command"]["median_us"] / img["image_to_command"]["median_us"],
         },
         "targets": {
             "hop_joint_state": 500.0,
             "hop_command": 500.0,
+            "ratios.hop_over_bare": 1.5,
             "image_pipeline.image_to_command": 5000.0,
         },
     }

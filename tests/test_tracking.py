@@ -1,0 +1,179 @@
+"""Tracked-dot fast path (vision.tracking) and its use by the pipeline (fallback on loss)."""
+
+import numpy as np
+import pytest
+
+from vision.camera import CameraIntrinsics
+from vision.detect import DotDetector
+from vision.exceptions import VisionError
+from vision.geometry import rotation_about, transform, viewing_pose
+from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.synthetic import random_dot_sequence, render_discs, render_target
+from vision.target import TargetModel
+from vision.tracking import TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
+
+K = CameraIntrinsics.from_fovy(640, 480, 50.0)
+TARGET = TargetModel()
+DESIRED_POSE = viewing_pose(0.6, (1, 0, 0), 20.0)
+
+
+def tracked_errors(seed: int) -> np.ndarray:
+    """Errors [px] of the tracker's centres on the frames after the first of a random sequence
+    (started from the true centres of the first frame, as a detection would give them)."""
+    images, centres, radii = random_dot_sequence(seed)
+    tracker = DotTracker()
+    tracker.start(images[0], centres[0], np.pi * radii**2)
+    errors = [np.linalg.norm(tracker.track(img) - c, axis=1) for img, c in zip(images[1:], centres[1:])]
+    return np.concatenate(errors)
+
+
+def test_centroid_error_under_five_hundredths_of_a_pixel():
+    """Radius 6-15 px, random sub-pixel centres, noise sigma = 2 grey levels: worst case <= 0.05 px."""
+    errors = np.concatenate([tracked_errors(seed) for seed in range(60)])
+    assert errors.size == 60 * 3 * 4
+    print(f"tracked centroid error: worst {errors.max():.4f} px, median {np.median(errors):.4f} px")
+    assert errors.max() <= 0.05
+
+
+def test_tracker_is_more_accurate_than_the_detector_on_the_same_frames():
+    worst_track, worst_detect = 0.0, 0.0
+    detector = DotDetector()
+    for seed in range(10):
+        images, centres, _ = random_dot_sequence(seed)
+        worst_track = max(worst_track, tracked_errors(seed).max())
+        for img, c in zip(images[1:], centres[1:]):
+            uv = detector.detect(img).uv
+            worst_detect = max(worst_detect, np.linalg.norm(uv[:, None] - c[None], axis=2).min(axis=0).max())
+    assert worst_track < worst_detect
+
+
+def test_each_loss_reason_is_raised_and_stops_the_track():
+    c = np.array([[200.3, 150.6], [420.1, 160.2], [410.7, 330.4], [210.2, 320.9]])
+    r = 9.0
+    area = np.full(4, np.pi * r * r)
+    base = render_discs(c, r, noise_sigma=2.0, rng=0)
+
+    def lost_on(image, start_uv=c, config=None):
+        tracker = DotTracker(config)
+        tracker.start(base, start_uv, area, np.zeros_like(start_uv))  # known to be still
+        with pytest.raises(TrackLost) as info:
+            tracker.track(image)
+        assert not tracker.active and tracker.lost_at is not None
+        return info.value
+
+    hidden = lost_on(render_discs(c[[0, 1, 3]], r, noise_sigma=2.0, rng=1))
+    assert hidden.reason == "lost" and hidden.dot == 2
+    jumped = c.copy()
+    jumped[1] += (14.0, 0.0)
+    assert lost_on(render_discs(jumped, r, noise_sigma=2.0, rng=2)).reason == "window_edge"
+    # a second disc overlapping dot 3: one blob 1.55 times larger, inside a window made large enough
+    # (with the default margin such a neighbour reaches the window's edge first)
+    doubled = np.vstack([c, [c[3] + (0.0, 8.0)]])
+    merged = lost_on(render_discs(doubled, r, noise_sigma=2.0, rng=3), config=TrackerConfig(margin_px=10.0))
+    assert merged.reason == "merged" and merged.dot == 3
+    shrunk = lost_on(render_discs(c, [r, r, r, 0.6 * r], noise_sigma=2.0, rng=4))
+    assert shrunk.reason == "lost" and shrunk.dot == 3
+    near_edge = c.copy()
+    near_edge[0] = (12.0, 150.0)
+    tracker = DotTracker()
+    with pytest.raises(TrackLost) as info:
+        tracker.start(render_discs(near_edge, r), near_edge, area)
+    assert info.value.reason == "image_border" and info.value.dot == 0 and not tracker.active
+
+
+def test_tracker_follows_a_smooth_motion_and_rejects_bad_use():
+    tracker = DotTracker()
+    with pytest.raises(VisionError):
+        tracker.track(np.zeros((480, 640), np.uint8))
+    with pytest.raises(VisionError):
+        tracker.start(np.zeros((480, 640), np.uint8), np.zeros((4, 2)), np.ones(3))
+    with pytest.raises(VisionError):
+        TrackerConfig(threshold_fraction=0.7)
+    with pytest.raises(ValueError):
+        TrackLost("gone", 0, "not a reason")
+    assert set(TRACK_LOSS_REASONS) == {"image_border", "lost", "window_edge", "merged"}
+    c0 = np.array([[200.0, 150.0], [420.0, 160.0], [410.0, 330.0], [210.0, 320.0]])
+    velocity = np.array([6.3, -4.1])  # [px/frame]: more than the fixed margin, kept by the prediction
+    tracker.start(render_discs(c0, 8.0, noise_sigma=2.0, rng=0), c0, np.full(4, np.pi * 64))
+    for k in range(1, 15):
+        c = c0 + k * velocity
+        uv = tracker.track(render_discs(c, 8.0, noise_sigma=2.0, rng=k))
+        assert np.abs(uv - c).max() < 0.05
+    with pytest.raises(VisionError):
+        tracker.track(np.zeros((480, 640), np.float32))
+
+
+# ---------------------------------------------------------------------------- pipeline
+@pytest.fixture
+def desired():
+    return DesiredFeatures.from_pose(*DESIRED_POSE, K, TARGET)
+
+
+def path_pose(s: float):
+    R = rotation_about((0, 0, 1), 0.5 * s) @ rotation_about((1, 0.4, 0), 0.3 + 0.2 * s)
+    return R, np.array([0.03 * np.sin(3 * s), 0.02 * s, 0.75 - 0.1 * s])
+
+
+def test_pipeline_tracks_with_the_labels_and_features_of_detection(desired):
+    tracking = VisionPipeline(K, TARGET, desired)
+    detecting = VisionPipeline(K, TARGET, desired, tracking=False)
+    for k in range(20):
+        R, t = path_pose(k / 20)
+        image = render_target(K, TARGET, R, t, blur_sigma=0.8, noise_sigma=2.0, rng=k)
+        fs, ref = tracking.process_image(image, float(k)), detecting.process_image(image, float(k))
+        assert fs.valid and ref.valid
+        assert fs.tracked == (k > 0) and fs.track_lost is None and not ref.tracked
+        assert set(fs.timings) == {"detect", "label", "pose", "features", "total"}
+        truth = K.project(transform(R, t, TARGET.points))
+        assert np.abs(fs.uv - truth).max() < 0.1  # same labels as the model's order
+        np.testing.assert_allclose(fs.uv, ref.uv, atol=0.15)
+        np.testing.assert_allclose(fs.s, ref.s, atol=2e-3)
+    assert tracking.track_counts["tracked"] == 19 and tracking.track_counts["detected"] == 1
+    assert detecting.track_counts["tracked"] == 0
+
+
+def test_pipeline_falls_back_to_detection_and_reports_why(desired):
+    pipe = VisionPipeline(K, TARGET, desired)
+    c = desired.uv
+    assert pipe.process_image(render_discs(c, 8.0, noise_sigma=2.0, rng=0), 0.0).valid
+    first = pipe.process_image(render_discs(c, 8.0, noise_sigma=2.0, rng=1), 1.0)
+    assert first.tracked
+    # a jump the prediction cannot follow: detection takes over, the labels are kept
+    jumped = pipe.process_image(render_discs(c + (10.0, -6.0), 8.0, noise_sigma=2.0, rng=2), 2.0)
+    assert jumped.valid and not jumped.tracked and jumped.track_lost == "window_edge"
+    np.testing.assert_allclose(jumped.uv, c + (10.0, -6.0), atol=0.1)
+    assert pipe.process_image(render_discs(c + (10.0, -6.0), 8.0, noise_sigma=2.0, rng=3), 3.0).tracked
+    # a dot hidden: the tracker loses it, detection finds three dots: the frame is lost
+    hidden = pipe.process_image(render_discs((c + (10.0, -6.0))[:3], 8.0, noise_sigma=2.0, rng=4), 4.0)
+    assert not hidden.valid and hidden.lost_reason == "too_few_dots" and hidden.track_lost == "lost"
+    # after a lost frame: detection (and acquisition) again, then tracking
+    again = pipe.process_image(render_discs(c, 8.0, noise_sigma=2.0, rng=5), 5.0)
+    assert again.valid and not again.tracked and again.track_lost is None
+    assert pipe.process_image(render_discs(c, 8.0, noise_sigma=2.0, rng=6), 6.0).tracked
+    counts = pipe.track_counts
+    assert counts["window_edge"] == 1 and counts["lost"] == 1 and counts["detected"] == 4 and counts["tracked"] == 3
+
+
+def test_merging_dots_fall_back_and_end_ambiguous(desired):
+    pipe = VisionPipeline(K, TARGET, desired)
+    c = desired.uv.copy()
+    assert pipe.process_image(render_discs(c, 8.0, noise_sigma=2.0, rng=0), 0.0).valid
+    reasons = []
+    for k in range(1, 60):  # dot 3 walks onto dot 0
+        c[3] += (c[0] - c[3]) / max(np.linalg.norm(c[0] - c[3]), 1e-9) * min(4.0, np.linalg.norm(c[0] - c[3]))
+        fs = pipe.process_image(render_discs(c, 8.0, noise_sigma=2.0, rng=k), float(k))
+        reasons.append((fs.tracked, fs.track_lost, fs.lost_reason))
+        if not fs.valid:
+            break
+    assert not fs.valid and fs.lost_reason in ("ambiguous_dots", "too_few_dots")
+    assert any(lost in ("window_edge", "merged") for _, lost, _ in reasons)
+    assert sum(tracked for tracked, _, _ in reasons) > 10  # tracked while apart
+
+
+def test_dots_too_close_to_track_are_counted_and_detected_each_frame(desired):
+    pipe = VisionPipeline(K, TARGET, desired, tracker_config=TrackerConfig(margin_px=20.0))
+    far = desired.uv.mean(axis=0) + 0.3 * (desired.uv - desired.uv.mean(axis=0))  # the target farther away
+    for k in range(3):  # each dot's window holds part of a neighbour
+        fs = pipe.process_image(render_discs(far, 6.0, noise_sigma=2.0, rng=k), float(k))
+        assert fs.valid and not fs.tracked
+    assert pipe.track_counts["not_trackable"] == 3 and pipe.last_track_loss is not None

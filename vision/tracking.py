@@ -1,0 +1,223 @@
+"""Tracked-dot fast path: each dot measured in a small window around its predicted position.
+
+Once the dots are detected and labelled (:class:`vision.detect.DotDetector`, acquisition in
+:class:`vision.pipeline.VisionPipeline`), :class:`DotTracker` follows them frame to frame
+without any full-image step, and a tracked dot keeps its identity (its row), so labelling
+is trivial on tracked frames.  Per frame and per dot k:
+
+1. prediction: constant velocity from the two previous frames, p_k = c_k + (c_k - c_k^prev);
+2. window: a (2h + 1)^2 square centred on the pixel nearest p_k, h = ceil(r_k + pad_px +
+   margin_px + 2 |v_k|) [px] (r_k the dot's radius from its area, v_k its last displacement:
+   a reversal of the motion at full speed still fits; on the first frame after a start
+   without a known velocity, ``start_margin_px`` instead of 2 |v_k|);
+3. background b: the mean grey level of the window's outer ring (one pixel wide); peak: its
+   maximum; threshold t = b + threshold_fraction (max - b), rounded to a grey level;
+4. centroid: grey-level weights w = max(I - t, 0) (background-subtracted; the small
+   threshold keeps the background's noise out, so the window's size does not add noise), sub-
+   pixel centroid (u, v) = window origin + (m10, m01) / m00 (pixel centres at integers).
+   Measured on anti-aliased synthetic dots of radius 6-15 px at random sub-pixel centres
+   with Gaussian noise sigma = 2 grey levels: worst error < 0.03 px (tests/test_tracking.py).
+
+A dot is *lost* (:class:`TrackLost`, ``reason`` one of :data:`TRACK_LOSS_REASONS`) when:
+
+- ``"image_border"``: its window leaves the image (full detection applies the border rules);
+- ``"lost"``: contrast max - b below ``min_contrast`` (hidden, gone dark), or its area fell
+  below 1 / ``area_jump`` of the previous frame's (partly hidden);
+- ``"window_edge"``: weight on the window's outer ring over ``edge_fraction`` of the dot's (noise
+  alone stays under it): the dot moved faster than predicted,
+  or another blob (a neighbouring dot: a merge in the making, clutter) enters the window;
+- ``"merged"``: its area grew by more than ``area_jump`` since the previous frame (two dots
+  in one window).
+
+The caller (the pipeline) then falls back to full detection.  Areas here are the weights'
+sum over the peak weight, m00 / (max - t) [px], an estimate of the dot's area in pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.exceptions import VisionError
+
+#: values of :attr:`TrackLost.reason`
+TRACK_LOSS_REASONS = ("image_border", "lost", "window_edge", "merged")
+
+
+class TrackLost(VisionError):
+    """The tracker cannot measure dot ``dot`` (its label) this frame: ``reason`` one of
+    :data:`TRACK_LOSS_REASONS`, ``detail`` the numbers behind it."""
+
+    def __init__(self, reason: str, dot: int, detail: str):
+        if reason not in TRACK_LOSS_REASONS:
+            raise ValueError(f"unknown track loss reason {reason!r}; known: {TRACK_LOSS_REASONS}")
+        self.reason = reason
+        self.dot = dot
+        self.detail = detail
+        super().__init__(f"dot {dot} lost by the tracker ({reason}): {detail}")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker settings.  pad_px [px]: room for the dot's anti-aliased and blurred edge beyond
+    its radius; margin_px [px]: room for the prediction's error (plus twice the last
+    displacement); threshold_fraction: t = b + fraction (max - b), b the background (above the
+    background's noise: 0.05 of a 210 grey-level contrast is 5 sigma of a sigma = 2 noise; small
+    enough to keep the edge's linear weights); min_contrast [grey levels]: max - b of a window
+    holding a dot; edge_fraction: largest weight on the window's outer ring, as a fraction of
+    the dot's total weight; area_jump: a frame-to-frame area ratio above this (or below
+    its inverse) loses the dot; max_half_px [px]: largest window half-size (faster dots are
+    lost, reason "window_edge"); start_margin_px [px]: extra room on the first frame tracked
+    after a start without a velocity."""
+
+    pad_px: float = 3.0
+    margin_px: float = 3.0
+    threshold_fraction: float = 0.05
+    min_contrast: float = 30.0
+    edge_fraction: float = 0.003
+    area_jump: float = 1.5
+    max_half_px: int = 60
+    start_margin_px: float = 12.0
+
+    def __post_init__(self) -> None:
+        if not (self.pad_px >= 0 and self.margin_px >= 0):
+            raise VisionError(f"pad_px and margin_px must be >= 0 [px], got {self.pad_px}, {self.margin_px}")
+        if not 0.0 < self.threshold_fraction < 0.5:
+            raise VisionError(f"threshold_fraction must be in (0, 0.5), got {self.threshold_fraction}")
+        if not self.area_jump > 1.0:
+            raise VisionError(f"area_jump must be > 1, got {self.area_jump}")
+        if self.max_half_px < 2:
+            raise VisionError(f"max_half_px must be >= 2 [px], got {self.max_half_px}")
+
+
+class DotTracker:
+    """Follows labelled dots from frame to frame (see the module docstring).
+
+    :meth:`start` with the dots' centres [px] in label order and their areas [px] (from a
+    detection); then :meth:`track` on each new grey uint8 image returns the centres (n, 2)
+    [px] in the same order, or raises :class:`TrackLost` (the tracker then stops: start it
+    again from a detection).  ``active`` says whether it holds a track."""
+
+    def __init__(self, config: TrackerConfig | None = None):
+        self.config = config or TrackerConfig()
+        self._centres: list[tuple[float, float]] | None = None
+        self._velocity: list[tuple[float, float]] = []
+        self._areas: list[float] = []
+        self._extra = 0.0  # extra window margin [px] for the next frame
+        #: (u0, v0, side) [px] of each dot's window in the last measurement (tests, debugging)
+        self.last_windows: list[tuple[int, int, int]] = []
+        #: (centres (n, 2) [px], areas (n,) [px]) held when the last track was lost, or None
+        self.lost_at: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def active(self) -> bool:
+        return self._centres is not None
+
+    @property
+    def centres(self) -> np.ndarray | None:
+        """(n, 2) last measured centres [px] in label order, or None."""
+        return None if self._centres is None else np.array(self._centres)
+
+    @property
+    def areas(self) -> np.ndarray | None:
+        """(n,) last area estimates [px], or None."""
+        return None if self._centres is None else np.array(self._areas)
+
+    def reset(self) -> None:
+        self._centres = None
+        self._velocity = []
+        self._areas = []
+
+    def start(self, grey: np.ndarray, uv, areas, velocity=None) -> np.ndarray:
+        """Start tracking the dots at ``uv`` (n, 2) [px] (label order) of area ``areas`` (n,)
+        [px] in ``grey`` (the image they were detected in): each is measured once here.
+        ``velocity`` (n, 2) [px/frame]: their last displacement if known (the caller saw the
+        previous frame), else the next frame gets ``start_margin_px``.  Returns the measured centres (n, 2) [px]; raises :class:`TrackLost`
+        if a dot cannot be tracked (e.g. a neighbour inside its window), leaving the tracker
+        inactive."""
+        self.reset()
+        uv = np.asarray(uv, dtype=float)
+        areas = np.asarray(areas, dtype=float).reshape(-1)
+        if uv.ndim != 2 or uv.shape[1] != 2 or areas.shape != (len(uv),):
+            raise VisionError(f"start needs (n, 2) centres and (n,) areas, got {uv.shape} and {areas.shape}")
+        still = [(0.0, 0.0)] * len(uv)
+        centres, measured = self._measure(grey, uv.tolist(), still, areas.tolist(), check_area=False, extra=0.0)
+        self._centres = centres
+        if velocity is None:
+            self._velocity, self._extra = still, self.config.start_margin_px
+        else:
+            v = np.asarray(velocity, dtype=float)
+            if v.shape != uv.shape or not np.all(np.isfinite(v)):
+                raise VisionError(f"start needs a finite {uv.shape} velocity, got {v.shape}")
+            self._velocity, self._extra = [tuple(row) for row in v.tolist()], 0.0
+        self._areas = measured
+        return np.array(centres)
+
+    def track(self, grey: np.ndarray) -> np.ndarray:
+        """Centres (n, 2) [px] of the tracked dots in ``grey`` (uint8, the image's size), in
+        label order.  Raises :class:`TrackLost` (and stops tracking) when a dot is lost."""
+        if self._centres is None:
+            raise VisionError("DotTracker.track before start (no dots to track)")
+        prev, vel = self._centres, self._velocity
+        predicted = [(u + du, v + dv) for (u, v), (du, dv) in zip(prev, vel)]
+        try:
+            centres, areas = self._measure(grey, predicted, vel, self._areas, check_area=True, extra=self._extra)
+        except TrackLost:
+            self.lost_at = (np.array(prev), np.array(self._areas))
+            self.reset()
+            raise
+        self._velocity = [(u - pu, v - pv) for (u, v), (pu, pv) in zip(centres, prev)]
+        self._centres = centres
+        self._areas = areas
+        self._extra = 0.0
+        return np.array(centres)
+
+    # ------------------------------------------------------------------ internals
+    def _measure(self, grey, predicted, velocity, ref_areas, *, check_area: bool, extra: float):
+        """Measure each dot in its window; (centres, areas) as lists, or raise TrackLost."""
+        cfg = self.config
+        if grey.dtype != np.uint8 or grey.ndim != 2:
+            raise VisionError(f"the tracker needs a grey uint8 image, got {grey.dtype} {grey.shape}")
+        height, width = grey.shape
+        base = cfg.pad_px + cfg.margin_px + extra
+        frac, min_contrast, jump, edge = cfg.threshold_fraction, cfg.min_contrast, cfg.area_jump, cfg.edge_fraction
+        subtract, moments, min_max, sum_elems = cv2.subtract, cv2.moments, cv2.minMaxLoc, cv2.sumElems
+        centres, areas, windows = [], [], []
+        for k, ((pu, pv), (du, dv), area) in enumerate(zip(predicted, velocity, ref_areas)):
+            radius = math.sqrt(max(area, 1.0) / math.pi)
+            h = math.ceil(radius + base + 2.0 * math.hypot(du, dv))
+            if h > cfg.max_half_px:
+                raise TrackLost("window_edge", k, f"window half-size {h} px over max_half_px {cfg.max_half_px} (too fast)")
+            cu, cv_ = math.floor(pu + 0.5), math.floor(pv + 0.5)
+            x0, y0, x1, y1 = cu - h, cv_ - h, cu + h + 1, cv_ + h + 1
+            if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
+                raise TrackLost("image_border", k, f"window [{x0}, {x1}) x [{y0}, {y1}) leaves the {width}x{height} image")
+            patch = grey[y0:y1, x0:x1]
+            _, hi, _, _ = min_max(patch)
+            bg = (sum_elems(patch)[0] - sum_elems(patch[1:-1, 1:-1])[0]) / (8 * h)  # ring of 8h pixels
+            if hi - bg < min_contrast:
+                raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
+            t = math.floor(bg + frac * (hi - bg) + 0.5)
+            w = subtract(patch, t)  # max(I - t, 0): uint8 saturation
+            m = moments(w)
+            m00 = m["m00"]
+            inner = sum_elems(w[1:-1, 1:-1])[0]
+            if not m00 > 0:
+                raise TrackLost("lost", k, "no pixel above the threshold")
+            if m00 - inner > edge * m00:
+                raise TrackLost("window_edge", k, f"weight {m00 - inner:.0f} on the edge of the {2 * h + 1} px window "
+                                                  f"(dot moved faster than predicted, or a neighbour is entering)")
+            a = m00 / (hi - t)
+            if check_area:
+                if a > jump * area:
+                    raise TrackLost("merged", k, f"area {a:.1f} px up from {area:.1f} px (two dots in one window?)")
+                if a * jump < area:
+                    raise TrackLost("lost", k, f"area {a:.1f} px down from {area:.1f} px (partly hidden?)")
+            centres.append((x0 + m["m10"] / m00, y0 + m["m01"] / m00))
+            areas.append(a)
+            windows.append((x0, y0, 2 * h + 1))
+        self.last_windows = windows
+        return centres, areas
