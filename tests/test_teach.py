@@ -46,3 +46,18 @@ def test_teach_refuses_a_singular_goal_and_reports_errors(tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "blank.png"), np.zeros((480, 640), np.uint8))
     assert main(["teach", "--fovy", "45", "--image", str(tmp_path / "blank.png"), "-o", str(out)]) == 1
     assert "found 0 dot(s)" in capsys.readouterr().err
+
+
+def test_the_shipped_sample_goal_image_teaches_a_goal(tmp_path):
+    """vision/samples/: an intrinsics file and a goal image to try `vservo teach` on (README)."""
+    from pathlib import Path
+
+    from hal.tools.cli import main
+    from vision.pipeline import DesiredFeatures
+
+    samples = Path(__file__).resolve().parents[1] / "vision" / "samples"
+    out = tmp_path / "desired.json"
+    code = main(["teach", "--image", str(samples / "goal.png"), "--intrinsics", str(samples / "intrinsics.json"), "-o", str(out)])
+    assert code == 0
+    desired = DesiredFeatures.load(out)
+    assert abs(desired.depth_ref - 0.6) < 0.01  # the sample is the target at 0.6 m, tilted 20°
