@@ -79,6 +79,15 @@ def test_afma6_scenario_and_scene_follow_the_stated_rule():
     assert np.all((qn_goal > 0.1) & (qn_goal < 0.9)) and np.all((qn_start > 0.02) & (qn_start < 0.98))
 
 
+@pytest.mark.slow
+def test_ur5e_start_is_the_unique_displaced_solution_inside_the_ranges():
+    from sim.experiments.scenario import ur5e_start_by_rule
+
+    starts = ur5e_start_by_rule()
+    assert len(starts) == 1
+    np.testing.assert_allclose(starts[0], UR5E.q_start, atol=1e-4)
+
+
 def test_gantry_inverse_kinematics_inverts_the_model():
     from sim.experiments.gantry import inverse_kinematics
 

@@ -10,7 +10,7 @@ from sim.experiments.gantry import DISPLACEMENT_UTHETA_DEG as AFMA6_DISPLACEMENT
 
 __all__ = [
     "AFMA6", "AFMA6_DISPLACEMENT_T", "AFMA6_DISPLACEMENT_UTHETA_DEG", "DEMO_SCENARIOS", "SCENARIOS", "UR5E",
-    "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario",
+    "UR5E_DEMO", "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario", "ur5e_start_by_rule",
 ]
 
 
@@ -54,17 +54,30 @@ AFMA6 = Scenario(
 
 UR5E = Scenario(
     robot="ur5e",
-    q_start=(-1.0009, -3.0539, 2.5216, -1.6909, -2.0075, -1.3257),
+    # the unique inverse-kinematics solution inside the ranges (tests/test_reproduce.py checks it)
+    q_start=(-2.86469457, -1.55834042, 1.96424629, -1.33995331, -0.94002354, 2.52140806),
     # camera above the ur5e scene's target, centred at 0.45 m, tilted 20 deg about its long side
     q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
     duration=90.0,
     description=(
         "UR5e with the cell-restricted joint ranges of sim/models/ur5e.xml. Goal: target centred "
-        "at 0.45 m, tilted 20 deg about its long side. Start: the target seen obliquely in the upper "
-        "right of the image, turned by about 85 deg, the shoulder lift 3 % of its range from its "
-        "lower limit (inside its avoidance zone); chosen among random starts that see the target "
-        "so that the full method has to remove and re-insert a task and classical servoing fails."
+        "at 0.45 m, tilted 20 deg about its long side. Start: the goal camera displaced by the same "
+        "sMd as the gantry's (the paper's displacement with t_x negated); of 300 inverse-kinematics "
+        "runs from random joints, every one that ends inside the ranges finds the same solution. "
+        "The shoulder pan starts inside its avoidance zone; nothing was chosen for an outcome."
     ),
+)
+
+#: The demo's joint-limits start [rad] (``vservo demo``, the default): the target seen obliquely,
+#: turned by about 85 deg, the shoulder lift 3 % of its range from its lower limit, so that the
+#: demo shows a removal and a re-insertion; picked for the demo among random starts that see the
+#: target (a demonstration of the programs, not evidence about the method: that is the sweep's).
+UR5E_DEMO = Scenario(
+    robot="ur5e",
+    q_start=(-1.0009, -3.0539, 2.5216, -1.6909, -2.0075, -1.3257),
+    q_goal=UR5E.q_goal,
+    duration=90.0,
+    description="UR5e demo start: the target seen obliquely and turned by about 85 deg, the shoulder lift in its avoidance zone.",
 )
 
 #: the reproduction's scenarios, by robot (``vservo reproduce --robot``)
@@ -87,4 +100,28 @@ UR5E_OFFSET = Scenario(
 #: ``vservo demo --scenario``: "joint-limits" (the default: the reproduction's UR5e start and
 #: goal, the shoulder lift in its avoidance zone, so the stack controller removes a task and
 #: puts it back on the way) or "offset" (:data:`UR5E_OFFSET`).
-DEMO_SCENARIOS: dict[str, Scenario] = {"joint-limits": UR5E, "offset": UR5E_OFFSET}
+DEMO_SCENARIOS: dict[str, Scenario] = {"joint-limits": UR5E_DEMO, "offset": UR5E_OFFSET}
+
+
+def ur5e_start_by_rule(attempts: int = 300, seed: int = 0) -> list[tuple[float, ...]]:
+    """The UR5e starts by the rule of :data:`UR5E`: the goal camera displaced by the gantry's
+    sMd, solved by inverse kinematics from ``attempts`` random joint vectors (``seed``); the
+    distinct solutions at least 2 % of each range inside the limits [rad]."""
+    import numpy as np
+
+    from hal.robot import RobotModel
+    from sim.experiments.gantry import start_from_goal
+    from sim.experiments.sweep import inverse_kinematics
+
+    robot = RobotModel.load("ur5e")
+    width = robot.q_max - robot.q_min
+    R_s, p_s = start_from_goal(*robot.camera_pose(np.asarray(UR5E.q_goal)))
+    rng = np.random.default_rng(seed)
+    found: list[np.ndarray] = []
+    for _ in range(attempts):
+        q = inverse_kinematics(robot, (R_s, p_s), rng.uniform(robot.q_min, robot.q_max), iterations=300, max_step=0.3)
+        if q is None or np.any(q < robot.q_min + 0.02 * width) or np.any(q > robot.q_max - 0.02 * width):
+            continue
+        if not any(np.allclose(q, f, atol=1e-4) for f in found):
+            found.append(q)
+    return [tuple(float(v) for v in q) for q in found]
