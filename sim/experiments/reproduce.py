@@ -66,6 +66,12 @@ from sim.experiments.trace import TASK_NAMES, RunRecord, RunResult, pose_error, 
 #: the four controllers, in the paper's order
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
 CLASSICAL_TASK = "all_features"
+#: the stack controller's rules in the reproduction's ``full`` variant: the paper's plain policy
+#: (push; remove when the predicted cost crosses the threshold, the task of the largest score;
+#: re-insert when the danger has passed; hold when the target is lost).  The extensions
+#: (``rising``, ``lookahead``, ``band_growth``, ``exchange``, ``min_interval``) are options:
+#: ``--rules`` (README "Reproducing the paper", the ablation table).
+PAPER_POLICY: tuple[str, ...] = ("push", "remove", "reinsert", "hold")
 
 
 # ---------------------------------------------------------------------------- settings
@@ -89,7 +95,7 @@ class ReproduceSettings:
     (fraction of each joint's range, beyond the arm's own stop margin), ``lost_timeout`` [s].
     """
 
-    controller: ServoConfig = field(default_factory=ServoConfig)
+    controller: ServoConfig = field(default_factory=lambda: ServoConfig(rules=PAPER_POLICY))
     control_period: float | None = None
     camera: str = "analytic"
     width: int = 640
@@ -411,6 +417,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", type=Path, help="directory for the figures and results.json "
                         "(default ./vservo-reproduce/<UTC time>)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    parser.add_argument("--rules", help="the stack controller's rules in the full variant, comma-separated "
+                        f"(default the paper's plain policy: {','.join(PAPER_POLICY)}; 'all' for every extension too)")
     sweep = parser.add_argument_group("sweep: every variant from many starts around the scenario's (sim/experiments/sweep.py)")
     sweep.add_argument("--sweep", type=int, metavar="N", help="run the sweep with N starts (one robot: --robot, default afma6)")
     sweep.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
@@ -463,6 +471,16 @@ def run(args: argparse.Namespace) -> int:
     robots = list(SCENARIOS) if args.robot == "all" else [args.robot]
     variants = args.variant or list(VARIANTS)
     settings = ReproduceSettings(camera=args.camera, camera_rate=args.camera_rate, control_period=args.period)
+    if args.rules:
+        from controller.supervisor import RULE_NAMES
+        from controller.exceptions import ConfigError
+
+        rules = RULE_NAMES if args.rules == "all" else tuple(r.strip() for r in args.rules.split(",") if r.strip())
+        try:
+            settings = replace(settings, controller=replace(settings.controller, rules=rules))
+        except ConfigError as exc:
+            print(f"vservo reproduce: --rules: {exc}", file=sys.stderr)
+            return 2
     if args.sweep is not None:
         return run_sweep_command(args, settings, variants)
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
