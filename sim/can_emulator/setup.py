@@ -16,7 +16,7 @@ import os
 import can
 
 EMULATORS = {
-    "cia402": "sim.can_emulator.cia402_drives:EmulatedCia402Arm",
+    "cia402": "sim.can_emulator.cia402_arm:EmulatedCia402Arm",
     "piper": "sim.can_emulator.piper_arm:EmulatedPiperArm",
 }
 _channel_numbers = itertools.count()
