@@ -1,12 +1,20 @@
 """The control core: stack of tasks, continuity, joint-limit avoidance, stack controller.
 
-- :mod:`controller.stack`: the stack law (eq. 6-8) and the removal criteria (eq. 21-27);
+One module per concern:
+
+- :mod:`controller.tasks`: tasks (feature rows, posture) and their stacked layout;
+- :mod:`controller.task_stack`: the stack as data (in the stack, removed, pending);
+- :mod:`controller.law`: the stack law (eq. 6-8) and the removal criteria (eq. 21-27);
 - :mod:`controller.avoidance`: the joint-limit cost and its gradient (eq. 37-38);
-- :mod:`controller.tasks`: tasks (feature rows, posture);
+- :mod:`controller.continuity`: the continuity term at stack events (eq. 12-16);
+- :mod:`controller.supervisor`: the stack controller's rules (push, remove, re-insert,
+  look-ahead, band growth, exchange, minimum interval, hold), each switchable;
 - :mod:`controller.smoothing`: the Ruckig stage (jerk-limited joint velocities);
+- :mod:`controller.config` / :mod:`controller.events`: the settings and the reports;
 - :mod:`controller.servo`: :class:`~controller.servo.ServoController`, the object a loop
-  steps (usage example at the top of that module);
+  steps, composing the above (usage example at the top of that module);
 - :mod:`hal.tools.bench.control`: ``vservo bench control``.
 
-Pure numpy, no I/O: the same objects run in the simulation loop, the tests and the node.
+Pure numpy (and ``scipy.linalg.lapack`` for the stack law's Cholesky), no I/O: the same
+objects run in the simulation loop, the tests and the node.
 """

@@ -22,7 +22,10 @@ from controller.exceptions import ConfigError, ShapeError
 class JointLimitCost:
     """V(q) and its gradient for fixed limits; precomputes the thresholds (fast path).
 
-    ``q_min``, ``q_max`` (n,) [rad or m], ``rho`` ∈ [0, ½].
+    ``q_min``, ``q_max`` (n,) [rad or m], ``rho`` ∈ [0, ½].  The one implementation of
+    eq. 37-38 in vservo: the controller's law, its prediction (eq. 20), the widened band
+    of the stack controller (:meth:`gradient` with a per-joint ρ) and the re-insertion
+    look-ahead (:meth:`directed_value`) all call it.
     """
 
     def __init__(self, q_min: np.ndarray, q_max: np.ndarray, rho: float = 0.1) -> None:
@@ -43,24 +46,73 @@ class JointLimitCost:
         self.inv_width = 1.0 / width
         self.lower = q_min + rho * width
         self.upper = q_max - rho * width
+        # the same thresholds as floats, for the per-cycle calls (n is small)
+        self._lo, self._up = self.lower.tolist(), self.upper.tolist()
+        self._iw, self._w = self.inv_width.tolist(), width.tolist()
+        self._zeros = [0.0] * q_min.shape[0]
 
     @property
     def n(self) -> int:
         return self.q_min.shape[0]
 
+    @staticmethod
+    def _offsets(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """δ of eq. 37 for the thresholds ``lower``/``upper`` (n,)."""
+        return np.minimum(q - lower, 0.0) + np.maximum(q - upper, 0.0)
+
     def offsets(self, q: np.ndarray) -> np.ndarray:
         """δ (n,): how far each joint is beyond its avoidance threshold (0 inside) [rad or m]."""
-        return np.minimum(q - self.lower, 0.0) + np.maximum(q - self.upper, 0.0)
+        return self._offsets(q, self.lower, self.upper)
 
-    def value(self, q: np.ndarray) -> float:
-        """V(q), eq. 37."""
-        d = self.offsets(q)
-        return 0.5 * float(d @ (d * self.inv_width))
+    def value(self, q) -> float:
+        """V(q), eq. 37 (``q`` (n,): an array or a list of floats)."""
+        return self.value_ahead(q, self._zeros, 0.0)
 
-    def __call__(self, q: np.ndarray) -> tuple[float, np.ndarray]:
-        """(V(q), g(q)), eq. 37-38."""
-        g = self.offsets(q) * self.inv_width
-        return 0.5 * float(g @ (g * self.width)), g
+    def value_ahead(self, q, qdot, horizon: float) -> float:
+        """V(q + Δt q̇) of eq. 37 at the prediction of eq. 20 (``q``, ``qdot`` (n,) arrays or
+        lists of floats, ``horizon`` Δt [s])."""
+        if isinstance(q, np.ndarray):
+            q = q.tolist()
+        if isinstance(qdot, np.ndarray):
+            qdot = qdot.tolist()
+        total = 0.0
+        for x, v, lo, up, iw in zip(q, qdot, self._lo, self._up, self._iw):
+            x = x + horizon * v
+            if lo <= x <= up:  # inside both thresholds
+                continue
+            d = x - lo if x < lo else x - up if x > up else x  # (a NaN propagates)
+            total += d * (d * iw)
+        return 0.5 * total
+
+    def __call__(self, q) -> tuple[float, np.ndarray]:
+        """(V(q), g(q)), eq. 37-38 (``q`` (n,): an array or a list of floats)."""
+        total = 0.0
+        g = []
+        for x, lo, up, iw, w in zip(q.tolist() if isinstance(q, np.ndarray) else q, self._lo, self._up, self._iw, self._w):
+            if lo <= x <= up:  # inside both thresholds
+                g.append(0.0)
+                continue
+            gi = (x - lo) * iw if x < lo else (x - up) * iw if x > up else x  # (a NaN propagates)
+            g.append(gi)
+            total += gi * (gi * w)
+        return 0.5 * total, np.array(g)
+
+    def gradient(self, q: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        """g(q) of eq. 38 with a per-joint band ``rho`` (n,) instead of the fixed ρ (the
+        stack controller widens the band of a joint while a task is out)."""
+        rho = np.asarray(rho, dtype=float)
+        lower = self.q_min + rho * self.width
+        upper = self.q_max - rho * self.width
+        return self._offsets(q, lower, upper) * self.inv_width
+
+    def directed_value(self, q: np.ndarray, direction: np.ndarray) -> float:
+        """V(q) of eq. 37 counted only on the joints and sides that ``direction`` (n,)
+        points to: the upper threshold where direction_i > 0, the lower one where
+        direction_i < 0, nothing where it is 0 [units of V]."""
+        over = np.where(direction > 0.0, np.maximum(q - self.upper, 0.0), 0.0) + np.where(
+            direction < 0.0, np.minimum(q - self.lower, 0.0), 0.0
+        )
+        return 0.5 * float(over.dot(over * self.inv_width))
 
 
 def joint_limit_cost(q, q_min, q_max, rho: float = 0.1) -> tuple[float, np.ndarray]:

@@ -12,7 +12,20 @@ program needs:
 - feature sets older than ``feature_timeout`` (vision stopped or slow), or invalid (target
   lost), make the servo *hold*: its command ramps to zero through the jerk-limited smoother
   (mode ``stopping``) and resumes continuously when features come back;
-- joint state older than ``state_timeout`` also holds (mode ``stopping``).
+- joint state older than ``state_timeout`` also holds (mode ``stopping``);
+- every input is checked before it can move anything (:func:`check_features`,
+  :func:`check_joint_state`): a feature set marked valid but not finite, out of the image,
+  with implausible depths or an interaction matrix inconsistent with its features, or a
+  joint state outside the limits plus :data:`JOINT_MARGIN`, makes the servo hold with the
+  reason in the status, never move;
+- after the HAL re-arms it for this controller again (the recovery rule after a transient
+  stop, or an explicit re-arm), the stack goes on where it was, the smoother restarting
+  from the measured velocity; only the first arming starts the stack afresh.
+
+The controller's liveliness token is its own, ``alive/controller/<id>`` (its Zenoh session
+id): the HAL follows that token, not any controller's. ``--takeover`` sends the arm request
+as a deliberate handover (``controller/takeover``): the only way to take an arm whose owner
+is alive (refused under TLS unless the access rules allow it).
 
 Cycles run at ``--rate`` on a fixed grid of ticks; a fresh valid feature set runs the next
 tick's cycle at once (no sooner than 0.3 period after the previous cycle, see
@@ -30,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import threading
 import time
@@ -39,16 +53,99 @@ import numpy as np
 
 from controller.inputs import ControlInputs
 from controller.messages import ControllerStatus
-from controller.servo import ControlOutput, ServoConfig, ServoController
-from controller.smoothing import JointLimits
+from controller.servo import ControlOutput, ServoConfig, ServoController, StackEvent
+from hal.arm.limits import JointLimits
 from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
 from hal.runtime.health import now_stamp
+from vision.features import feature_error
 from vision.messages import FeatureSetMsg
 
 log = logging.getLogger("vservo.controller")
 PROGRAM = "controller"
 #: number of latest events carried by each status message
 STATUS_EVENTS = 32
+#: a joint state further than this outside the joint limits is refused [rad or m]
+JOINT_MARGIN = 0.05
+#: plausible depths of the target's dots [m]
+DEPTH_RANGE = (0.02, 20.0)
+#: largest |x_g|, |y_g| of a plausible image centroid (normalised coordinates: 1.5 is
+#: 56° off the optical axis, outside the image of any ordinary lens)
+MAX_IMAGE_COORDINATE = 1.5
+#: largest |s_x|, |s_y| (third-order moment invariants) of a plausible feature set
+MAX_MOMENT_FEATURE = 10.0
+#: largest |L_ij| of a plausible interaction matrix
+MAX_INTERACTION = 1e4
+#: a waiting program says why after this long [s]
+WAITING_NOTICE_S = 5.0
+
+
+@dataclass(frozen=True)
+class RejectedFeatures:
+    """A feature set the controller refused (:func:`check_features`): handed to the servo
+    as an invalid one, so that it holds and says why."""
+
+    s: np.ndarray
+    L: np.ndarray
+    lost_reason: str
+    image_stamp: float = 0.0
+    valid: bool = False
+
+
+def check_features(fs: FeatureSetMsg) -> str:
+    """Why a feature set marked valid cannot be used ("" when it can).
+
+    Checks: ``s`` (6,) and ``L`` (6, 6) finite; the centroid inside the image
+    (|x_g|, |y_g| ≤ :data:`MAX_IMAGE_COORDINATE`), |α| ≤ π, a_n [m] and every depth [m]
+    within :data:`DEPTH_RANGE`, |s_x|, |s_y| ≤ :data:`MAX_MOMENT_FEATURE`; every |L_ij| ≤
+    :data:`MAX_INTERACTION`; and L consistent with s and the depths, by identities every
+    moment interaction matrix satisfies: L[x_g, ω_z] = y_g, L[y_g, ω_z] = −x_g,
+    L[α, ω_z] = −1, L[a_n, ω_z] = 0, L[x_g, v_x] = −mean(1/Z).
+    """
+    s, lmat, depths = np.asarray(fs.s, float), np.asarray(fs.L, float), np.asarray(fs.depths, float)
+    if s.shape != (6,) or lmat.shape != (6, 6):
+        return f"invalid_features: s {s.shape}, L {lmat.shape}; (6,) and (6, 6) expected"
+    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(lmat)) and np.all(np.isfinite(depths))):
+        return "invalid_features: non-finite values"
+    xg, yg, alpha, an, sx, sy = (float(v) for v in s)
+    if max(abs(xg), abs(yg)) > MAX_IMAGE_COORDINATE:
+        return f"invalid_features: centroid ({xg:.3g}, {yg:.3g}) outside the image (|x|, |y| <= {MAX_IMAGE_COORDINATE:g})"
+    if abs(alpha) > math.pi + 1e-9:
+        return f"invalid_features: alpha {alpha:.3g} rad outside [-pi, pi]"
+    lo, hi = DEPTH_RANGE
+    if not lo <= an <= hi:
+        return f"invalid_features: a_n {an:.3g} m outside [{lo:g}, {hi:g}] m"
+    if max(abs(sx), abs(sy)) > MAX_MOMENT_FEATURE:
+        return f"invalid_features: s_x, s_y ({sx:.3g}, {sy:.3g}) beyond {MAX_MOMENT_FEATURE:g}"
+    if depths.size == 0:
+        return "invalid_features: a valid feature set without depths"
+    if depths.min() < lo or depths.max() > hi:
+        return f"invalid_features: depths {depths.min():.3g}..{depths.max():.3g} m outside [{lo:g}, {hi:g}] m"
+    big = float(np.abs(lmat).max())
+    if big > MAX_INTERACTION:
+        return f"invalid_features: |L| up to {big:.3g} (> {MAX_INTERACTION:g})"
+    expected = ((0, 5, yg), (1, 5, -xg), (2, 5, -1.0), (3, 5, 0.0), (0, 0, -float(np.mean(1.0 / depths))))
+    for i, j, want in expected:
+        got = float(lmat[i, j])
+        if abs(got - want) > 1e-6 * (1.0 + abs(want)):
+            return f"invalid_features: L[{i},{j}] = {got:.6g} inconsistent with s and the depths (expected {want:.6g})"
+    return ""
+
+
+def check_joint_state(state: JointStateMsg, q_min: np.ndarray, q_max: np.ndarray, v_max: np.ndarray, margin: float = JOINT_MARGIN) -> str:
+    """Why a joint state cannot be used ("" when it can): not finite, a position further
+    than ``margin`` [rad or m] outside [q_min, q_max], or a speed over twice v_max."""
+    q, v = np.asarray(state.positions, float), np.asarray(state.velocities, float)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+        return "invalid joint state: non-finite values"
+    out = np.flatnonzero((q < q_min - margin) | (q > q_max + margin))
+    if out.size:
+        i = int(out[0])
+        return f"invalid joint state: joint {i} at {q[i]:.4g} outside its limits [{q_min[i]:.4g}, {q_max[i]:.4g}] + {margin:g}"
+    fast = np.flatnonzero(np.abs(v) > 2.0 * v_max)
+    if fast.size:
+        i = int(fast[0])
+        return f"invalid joint state: joint {i} at {v[i]:.4g}/s, over twice its velocity limit {v_max[i]:.4g}"
+    return ""
 
 
 @dataclass
@@ -63,18 +160,10 @@ class ControllerCycle:
     new_events: list[dict] = field(default_factory=list)
 
 
-def event_dict(index: int, event) -> dict:
-    return {
-        "index": index,
-        "t": float(event.stamp),
-        "kind": event.kind.value,
-        "task": event.task,
-        "reason": event.reason,
-        "level": int(event.level),
-        "cost": float(event.cost),
-        "predicted_cost": float(event.predicted_cost),
-        "criteria": {k: {kk: float(vv) for kk, vv in v.items()} for k, v in event.criteria.items()},
-    }
+def event_dict(index: int, event: StackEvent) -> dict:
+    """The status record of the controller's ``index``-th event: ``index`` then
+    :meth:`StackEvent.as_record`."""
+    return {"index": index, **event.as_record()}
 
 
 class ControllerLogic:
@@ -86,9 +175,21 @@ class ControllerLogic:
     :param s_star: desired features (6,), for the reported feature error.
     :param feature_timeout: [s] features older than this are stale.
     :param state_timeout: [s] joint state older than this is stale.
+    :param limits: joint limits (``q_min``, ``q_max``, ``v_max``) for :func:`check_joint_state`
+        (default the servo's).
     """
 
-    def __init__(self, servo: ServoController, camera_jacobian, controller_id: str, s_star, *, feature_timeout: float = 0.25, state_timeout: float = 0.1) -> None:
+    def __init__(self, servo: ServoController, camera_jacobian, controller_id: str, s_star, *, feature_timeout: float = 0.25, state_timeout: float = 0.1, limits=None) -> None:
+        if not (feature_timeout > 0 and state_timeout > 0):
+            raise ValueError(f"timeouts must be > 0 s: feature_timeout {feature_timeout}, state_timeout {state_timeout}")
+        lim = servo.limits if limits is None else limits
+        self.q_min = np.asarray(lim.q_min, float)
+        self.q_max = np.asarray(lim.q_max, float)
+        self.v_max = np.asarray(lim.v_max, float)
+        self.hal: HalStatus | None = None
+        self.rejected_features = 0
+        self.rejected_states = 0
+        self._ever_armed = False
         self.servo = servo
         self.camera_jacobian = camera_jacobian
         self.controller_id = controller_id
@@ -105,14 +206,37 @@ class ControllerLogic:
         self._running = False
         self._t0: float | None = None
 
-    def on_hal_status(self, status: HalStatus) -> None:
+    def on_hal_status(self, status: HalStatus, measured_velocity: np.ndarray | None = None) -> None:
+        """The HAL's latest status; ``measured_velocity`` (n,) [rad/s]: where the smoother
+        restarts when the HAL re-arms for this controller."""
+        self.hal = status
         armed = status.gate == "armed" and status.controller_id == self.controller_id
         if armed and not self.armed:
-            self.servo.reset()
+            if not self._ever_armed:
+                self.servo.reset()  # the first arming: the stack starts afresh
+            else:  # re-armed (recovery rule, explicit re-arm): the stack goes on, from the velocity measured
+                v = None if measured_velocity is None or np.shape(measured_velocity) != (self.n,) else measured_velocity
+                self.servo.smoother.reset(v)
+            self._ever_armed = True
             self._running = True
         if not armed and self.armed:
             self._running = False
         self.armed = armed
+
+    def hal_summary(self) -> str:
+        """What the HAL says about the gate, for a controller that is not armed."""
+        h = self.hal
+        if h is None:
+            return "no HAL status received"
+        owner = "" if not h.controller_id else (" (this controller)" if h.controller_id == self.controller_id else f" (owner {h.controller_id})")
+        text = f"HAL {h.gate}{owner}"
+        if h.stop_reason:
+            text += f": {h.stop_reason}"
+        if h.recovery:
+            text += f"; {h.recovery}"
+        elif h.latched:
+            text += "; latched (re-arm: SIGUSR1)"
+        return text
 
     def step(self, now: float, state: JointStateMsg | None, state_rx: float, features: FeatureSetMsg | None, features_rx: float) -> ControllerCycle:
         """One control cycle at ``now`` [s, monotonic, same clock as the receive times]."""
@@ -124,11 +248,17 @@ class ControllerLogic:
                 cmd = self._ramp_down()
                 return ControllerCycle(cmd, self.mode, self.reason, None, 0.0)
             return ControllerCycle(zero, self.mode, self.reason, None, 0.0)
-        if state.positions.shape != (self.n,):
+        if state.positions.shape != (self.n,) or state.velocities.shape != (self.n,):
             self.mode, self.reason = "waiting", f"joint state has {state.positions.size} joints, the controller {self.n}"
-            return ControllerCycle(zero, self.mode, self.reason, None, 0.0)
+            self.rejected_states += 1
+            return ControllerCycle(self._ramp_down() if self.armed and self.last_output is not None else zero, self.mode, self.reason, None, 0.0)
+        bad_state = check_joint_state(state, self.q_min, self.q_max, self.v_max)
+        if bad_state:
+            self.rejected_states += 1
+            self.mode, self.reason = "stopping", bad_state
+            return ControllerCycle(self._ramp_down() if self.armed and self.last_output is not None else zero, self.mode, self.reason, None, 0.0)
         if not self.armed:
-            self.mode, self.reason = "waiting", "HAL not armed for this controller (re-arm: --request-arm or SIGUSR1)"
+            self.mode, self.reason = "waiting", f"not armed for this controller: {self.hal_summary()}"
             return ControllerCycle(zero, self.mode, self.reason, None, 0.0)
         if self._t0 is None:
             self._t0 = now
@@ -138,6 +268,11 @@ class ControllerLogic:
         elif now - features_rx > self.feature_timeout:
             stale_reason = f"features are {now - features_rx:.3f} s old (timeout {self.feature_timeout} s)"
             fs = None
+        elif features.valid:
+            bad = check_features(features)
+            if bad:
+                self.rejected_features += 1
+                fs = RejectedFeatures(features.s, features.L, bad, features.image_stamp)
         q = state.positions
         inputs = ControlInputs(stamp=now - self._t0, q=q, qdot_measured=state.velocities, features=fs, camera_jacobian=self.camera_jacobian(q))
         out = self.servo.step(inputs)
@@ -148,7 +283,7 @@ class ControllerLogic:
             self.events.append(d)
             new_events.append(d)
         if fs is not None and fs.valid:
-            self.feature_error = float(np.linalg.norm(_feature_error(fs.s, self.s_star)))
+            self.feature_error = float(np.linalg.norm(feature_error(fs.s, self.s_star)))
         if out.holding:
             self.mode = "stopping"
             self.reason = stale_reason or (fs.lost_reason if fs is not None and not fs.valid else (out.hold_reason or "holding"))
@@ -160,6 +295,7 @@ class ControllerLogic:
         return ControllerCycle(np.asarray(out.qdot, dtype=float), self.mode, self.reason, out, source, new_events)
 
     def _ramp_down(self) -> np.ndarray:
+        """One jerk-limited step of the command towards zero, without the law."""
         smoother = self.servo.smoother
         return np.asarray(smoother.step(np.zeros(self.n)), dtype=float)
 
@@ -179,30 +315,25 @@ class ControllerLogic:
         )  # fmt: skip
 
 
-def _feature_error(s: np.ndarray, s_star: np.ndarray) -> np.ndarray:
-    try:
-        from vision.features import feature_error
-
-        return np.asarray(feature_error(s, s_star), dtype=float)
-    except ImportError:  # pragma: no cover - vision is part of the package
-        e = s - s_star
-        e[2] = (e[2] + np.pi / 2) % np.pi - np.pi / 2
-        return e
-
-
 # ----------------------------------------------------------------------------------- program
+VARIANTS = ("classical", "stack", "stack+gradient", "full")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.cli_args import positive_float, rate_hz
     from hal.runtime.config import add_zenoh_arguments
 
     parser.add_argument("--desired", required=True, help="desired features JSON (made by `vservo vision --teach`)")
     parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
-    parser.add_argument("--variant", default="full", help="classical, stack, stack+gradient or full (default full)")
-    parser.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
-    parser.add_argument("--gain", type=float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
-    parser.add_argument("--feature-timeout", type=float, default=0.25, help="features older than this are stale [s] (default 0.25)")
+    parser.add_argument("--variant", choices=VARIANTS, default="full", help="classical, stack, stack+gradient or full (default full)")
+    parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
+    parser.add_argument("--gain", type=positive_float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
+    parser.add_argument("--feature-timeout", type=positive_float, default=0.25, help="features older than this are stale [s] (default 0.25)")
     parser.add_argument("--request-arm", "--rearm", dest="request_arm", action="store_true", help="ask the HAL to follow this controller as soon as joint state and valid features arrive (else: send SIGUSR1)")
+    parser.add_argument("--takeover", action="store_true", help="ask as a deliberate handover: the only way to take an arm whose owner is alive (refused under TLS unless the HAL's access rules allow it)")
     parser.add_argument("--no-feature-sync", action="store_true", help="cycle on the control clock's ticks only (default: a fresh feature set runs the next tick's cycle at once)")
     parser.add_argument("--verbose", "-v", action="store_true")
+    _add_priority(parser)
     add_zenoh_arguments(parser)
 
 
@@ -211,52 +342,98 @@ def build_servo(robot, variant: str, rate: float, gain: float, s_star) -> ServoC
     return ServoController.for_features(config, JointLimits.from_robot(robot), s_star)
 
 
+class WaitingNotices:
+    """Says once what a program has been waiting for, after :data:`WAITING_NOTICE_S`, and
+    again when it comes ("waiting for the HAL: no joint state on <key> for 5 s")."""
+
+    def __init__(self, t0: float, delay: float = WAITING_NOTICE_S) -> None:
+        self.t0 = t0
+        self.delay = delay
+        self._said: set[str] = set()
+
+    def check(self, now: float, name: str, missing: bool, text: str) -> None:
+        if missing and name not in self._said and now - self.t0 >= self.delay:
+            self._said.add(name)
+            log.warning("%s", text)
+        elif not missing and name in self._said:
+            self._said.discard(name)
+            log.info("%s: no longer waiting", name)
+
+
 def run(args: argparse.Namespace) -> int:
+    from hal.runtime.cli_args import guarded
+
+    return guarded(PROGRAM, lambda: _run(args), verbose=args.verbose, log=log)
+
+
+def _run(args: argparse.Namespace) -> int:
     from hal.errors import VservoError
     from hal.robot import RobotModel
+    from hal.runtime.cli_args import ProgramError, UsageError
     from hal.runtime.config import config_from_args
     from hal.runtime.keys import Keys
     from hal.runtime.node import NodeRuntime, setup_logging
-    from vision.pipeline import DesiredFeatures
+    from vision.node import load_desired
 
     setup_logging(args.verbose)
+    _apply_priority(args.nice)
     keys = Keys(args.robot)
-    desired = DesiredFeatures.load(args.desired)
-    robot = RobotModel.load(args.robot_model)
-    servo = build_servo(robot, args.variant, args.rate, args.gain, desired.s_star)
-    with NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
+    conf = config_from_args(args, PROGRAM)
+    desired = load_desired(args.desired)
+    try:
+        robot = RobotModel.load(args.robot_model)
+    except Exception as exc:  # noqa: BLE001 - an unknown model: one line
+        raise UsageError("--model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
+    try:
+        servo = build_servo(robot, args.variant, args.rate, args.gain, desired.s_star)
+    except VservoError as exc:
+        raise ProgramError(f"cannot build the controller: {exc}") from None
+    with NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,), instance_token=True) as node:
         logic = ControllerLogic(servo, robot.camera_jacobian, node.session_id, desired.s_star, feature_timeout=args.feature_timeout)
+        log.info("controller %s: liveliness token %s", node.session_id, keys.instance_alive(PROGRAM, node.session_id))
         states = node.inbox(keys.joint_state, JointStateMsg, queue_len=4)
         features = node.inbox(keys.features, FeatureSetMsg, queue_len=4)
         hal_status = node.inbox(keys.hal_status, HalStatus, queue_len=16)
         arm_wanted = threading.Event()
-        if args.request_arm:
+        if args.request_arm or args.takeover:
             arm_wanted.set()
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGUSR1, lambda *_: arm_wanted.set())
+        arm_key = keys.takeover_request if args.takeover else keys.arm_request
         seq = 0
         arm_seq = 0
         last_status = -1.0
         last_arm_request = -1.0
+        last_mode = ""
+        notices = WaitingNotices(time.monotonic())
 
         def step() -> None:
-            nonlocal seq, arm_seq, last_status, last_arm_request
+            nonlocal seq, arm_seq, last_status, last_arm_request, last_mode
             now = time.monotonic()
-            for _rx, st in hal_status.drain():
-                logic.on_hal_status(st)
             state, state_rx = states.latest()
+            for _rx, st in hal_status.drain():
+                was = logic.armed
+                logic.on_hal_status(st, None if state is None else state.velocities)
+                if logic.armed != was:
+                    log.info("%s", "the HAL follows this controller" if logic.armed else f"the HAL stopped following this controller: {logic.hal_summary()}")
             fs, fs_rx = features.latest()
+            notices.check(now, "waiting for the HAL", state is None, f"waiting for the HAL: no joint state on {keys.joint_state} for {WAITING_NOTICE_S:.0f} s")
+            notices.check(now, "waiting for vision", fs is None, f"waiting for vision: no feature set on {keys.features} for {WAITING_NOTICE_S:.0f} s")
             if arm_wanted.is_set():
                 if logic.armed:
                     arm_wanted.clear()
                 elif state is not None and fs is not None and fs.valid and now - last_arm_request > 0.5:
                     arm_seq += 1
                     last_arm_request = now
-                    node.publish(keys.arm_request, ArmRequest(arm_seq, now_stamp(), node.session_id))
-                    log.info("asked the HAL to arm for controller %s", node.session_id)
+                    node.publish(arm_key, ArmRequest(arm_seq, now_stamp(), node.session_id))
+                    if arm_seq == 1 or arm_seq % 20 == 0:
+                        log.info("asked the HAL to arm for controller %s%s (%s)", node.session_id, " as a takeover" if args.takeover else "", logic.hal_summary())
             cycle = logic.step(now, state, state_rx, fs, fs_rx)
             for e in cycle.new_events:
                 log.info("event %s %s: %s", e["kind"], e["task"], e["reason"])
+            if cycle.mode != last_mode and cycle.mode in ("stopping", "waiting") and cycle.reason:
+                log.info("%s: %s", cycle.mode, cycle.reason)
+            last_mode = cycle.mode
             seq += 1
             node.publish(keys.command, JointVelocityCommand(seq, now_stamp(), node.session_id, cycle.command, cycle.source_stamp))
             node.state = cycle.mode
@@ -270,3 +447,15 @@ def run(args: argparse.Namespace) -> int:
             features.listeners.append(lambda msg, _rx: wake.set() if msg.valid else None)
         node.spin(step, args.rate, wake=wake)
     return 0
+
+
+def _add_priority(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.cli_args import add_priority_argument
+
+    add_priority_argument(parser)
+
+
+def _apply_priority(nice: int) -> None:
+    from hal.runtime.cli_args import apply_priority
+
+    apply_priority(nice, log)

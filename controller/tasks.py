@@ -5,8 +5,9 @@ A task is a small object with a ``name``, a gain λ [1/s] (its desired rate is
 ``evaluate(inputs) -> (e, J)`` on a :class:`controller.inputs.ControlInputs`.
 
 - :class:`FeatureTask`: rows of the visual features, e = s[rows] - s*[rows] and
-  J = L[rows] · camera_jacobian (the paper's L · cVe · eJe); the error of α (row 2) is
-  wrapped to (-π/2, π/2] because the target rectangle is symmetric under a half turn.
+  J = L[rows] · camera_jacobian (the paper's L · cVe · eJe); the error of α is wrapped by
+  :func:`vision.features.wrap_alpha` (the one α wrapping; its interval is
+  :data:`vision.features.ALPHA_WRAP_PERIOD`).
 - :class:`PostureTask`: joints towards a reference posture, e = q[joints] - q*[joints].
 
 Example::
@@ -25,18 +26,26 @@ import numpy as np
 
 from controller.exceptions import ConfigError, ControllerError, ShapeError
 from controller.inputs import ControlInputs
+from vision.features import ALPHA_INDEX, FEATURE_NAMES, TASK_ROWS, wrap_alpha
 
-#: Feature order of a feature set (vision.features.FEATURE_NAMES).
-FEATURE_NAMES = ("x_g", "y_g", "alpha", "a_n", "s_x", "s_y")
-#: Row of the angle α, whose error is wrapped to (-π/2, π/2].
-ALPHA_ROW = 2
-#: The paper's push order: name -> rows of the feature set.
-PAPER_TASK_ROWS: tuple[tuple[str, tuple[int, ...]], ...] = (
-    ("centre", (0, 1)),
-    ("alpha", (2,)),
-    ("area", (3,)),
-    ("third_order", (4, 5)),
-)
+__all__ = [
+    "ALPHA_INDEX",
+    "FEATURE_NAMES",
+    "N_FEATURES",
+    "FeatureTask",
+    "FeaturesUnavailable",
+    "PostureTask",
+    "StackedTasks",
+    "Task",
+    "classical_task",
+    "feature_arrays",
+    "paper_tasks",
+]
+
+
+#: Number of visual features (:data:`vision.features.FEATURE_NAMES`).
+N_FEATURES = len(FEATURE_NAMES)
+_S_SHAPE, _L_SHAPE = (N_FEATURES,), (N_FEATURES, N_FEATURES)
 
 
 class FeaturesUnavailable(ControllerError):
@@ -45,13 +54,6 @@ class FeaturesUnavailable(ControllerError):
     def __init__(self, reason: str) -> None:
         self.reason = str(reason)
         super().__init__(f"visual features unavailable: {self.reason}")
-
-
-def wrap_half_turn(angle):
-    """Wrap an angle [rad] (scalar or array) to (-π/2, π/2]."""
-    if isinstance(angle, (float, int)):
-        return angle - math.pi * math.ceil(angle / math.pi - 0.5)
-    return angle - math.pi * np.ceil(np.asarray(angle) / math.pi - 0.5)
 
 
 class Task(ABC):
@@ -81,61 +83,65 @@ class Task(ABC):
         return f"{type(self).__name__}({self.name!r}, gain={self.gain})"
 
 
-def _feature_arrays(inputs: ControlInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def feature_arrays(inputs: ControlInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s (6,), L (6, 6), camera_jacobian (6, n)) of ``inputs`` as float arrays; raises
+    :class:`FeaturesUnavailable` (with the reason) when they cannot be used."""
     feats = inputs.features
     if feats is None:
         raise FeaturesUnavailable("no feature set")
     if not getattr(feats, "valid", True):
         raise FeaturesUnavailable(getattr(feats, "lost_reason", None) or "feature set marked invalid")
-    if inputs.camera_jacobian is None:
+    jc = inputs.camera_jacobian
+    if jc is None:
         raise FeaturesUnavailable("no camera Jacobian")
-    s = np.asarray(feats.s, dtype=float)
-    lmat = np.asarray(feats.L, dtype=float)
-    jc = np.asarray(inputs.camera_jacobian, dtype=float)
-    if s.shape != (6,) or lmat.shape != (6, 6) or jc.ndim != 2 or jc.shape[0] != 6:
+    s = np.asarray(feats.s, float)
+    lmat = np.asarray(feats.L, float)
+    jc = np.asarray(jc, float)
+    if s.shape != _S_SHAPE or lmat.shape != _L_SHAPE or jc.ndim != 2 or jc.shape[0] != 6:
+        k = N_FEATURES
         raise FeaturesUnavailable(
-            f"bad shapes: s {s.shape} (want (6,)), L {lmat.shape} (want (6, 6)), "
+            f"bad shapes: s {s.shape} (want ({k},)), L {lmat.shape} (want ({k}, {k})), "
             f"camera_jacobian {jc.shape} (want (6, n))"
         )
     return s, lmat, jc
 
 
 class FeatureTask(Task):
-    """Rows ``rows`` of the visual features towards ``s_star`` (6,).
+    """Rows ``rows`` of the visual features (:data:`FEATURE_NAMES`) towards ``s_star`` (6,).
 
-    e = s[rows] - s*[rows] (α wrapped to (-π/2, π/2]); J = L[rows] @ camera_jacobian
-    (m, n).  Units: those of the features (normalised image coordinates, [rad] for α,
-    [m] for a_n).
+    e = s[rows] - s*[rows] (α wrapped, :func:`vision.features.wrap_alpha`);
+    J = L[rows] @ camera_jacobian (m, n).  Units: those of the features (normalised image
+    coordinates, [rad] for α, [m] for a_n).
     """
 
     def __init__(self, name: str, rows: Sequence[int], s_star: Sequence[float], gain: float = 0.5) -> None:
         super().__init__(name, gain)
         rows = tuple(int(r) for r in rows)
-        if not rows or any(r < 0 or r > 5 for r in rows) or len(set(rows)) != len(rows):
-            raise ConfigError(f"{name}.rows", rows, "rows must be distinct indices in 0..5")
+        if not rows or any(r < 0 or r >= N_FEATURES for r in rows) or len(set(rows)) != len(rows):
+            raise ConfigError(f"{name}.rows", rows, f"rows must be distinct indices in 0..{N_FEATURES - 1}")
         s_star = np.asarray(s_star, dtype=float).reshape(-1)
-        if s_star.shape != (6,):
-            raise ShapeError(f"{name}.s_star", "(6,)", s_star.shape)
+        if s_star.shape != (N_FEATURES,):
+            raise ShapeError(f"{name}.s_star", f"({N_FEATURES},)", s_star.shape)
         self.rows = rows
         self.s_star = s_star
         contiguous = rows == tuple(range(rows[0], rows[0] + len(rows)))
         self._index = slice(rows[0], rows[0] + len(rows)) if contiguous else list(rows)
-        self._alpha_pos = rows.index(ALPHA_ROW) if ALPHA_ROW in rows else None
+        self._alpha_pos = rows.index(ALPHA_INDEX) if ALPHA_INDEX in rows else None
 
     @property
     def dim(self) -> int:
         return len(self.rows)
 
     def evaluate(self, inputs: ControlInputs) -> tuple[np.ndarray, np.ndarray]:
-        s, lmat, jc = _feature_arrays(inputs)
-        return self.error_and_jacobian(s, lmat @ jc)
+        s, lmat, jc = feature_arrays(inputs)
+        return self.error_and_jacobian(s, lmat.dot(jc))
 
     def error_and_jacobian(self, s: np.ndarray, feature_jacobian: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(e, J) from the features ``s`` (6,) and ``feature_jacobian`` = L @ camera_jacobian (6, n)."""
         idx = self._index
         e = s[idx] - self.s_star[idx]
         if self._alpha_pos is not None:
-            e[self._alpha_pos] = wrap_half_turn(float(e[self._alpha_pos]))
+            e[self._alpha_pos] = wrap_alpha(float(e[self._alpha_pos]))
         return e, feature_jacobian[idx]
 
 
@@ -169,12 +175,58 @@ class PostureTask(Task):
 
 
 def paper_tasks(s_star: Sequence[float], gain: float = 0.5, gains: dict[str, float] | None = None) -> list[FeatureTask]:
-    """The paper's four visual tasks in push order: centre (x_g, y_g), alpha, area (a_n),
-    third_order (s_x, s_y); ``gains`` overrides λ per task name."""
+    """The paper's four visual tasks in push order (:data:`vision.features.TASK_ROWS`):
+    centre (x_g, y_g), alpha, area (a_n), third_order (s_x, s_y); ``gains`` overrides λ
+    [1/s] per task name."""
     gains = gains or {}
-    return [FeatureTask(name, rows, s_star, gains.get(name, gain)) for name, rows in PAPER_TASK_ROWS]
+    return [FeatureTask(name, rows, s_star, gains.get(name, gain)) for name, rows in TASK_ROWS.items()]
 
 
 def classical_task(s_star: Sequence[float], gain: float = 0.5, name: str = "all_features") -> FeatureTask:
     """Classical visual servoing: the six feature rows as one task."""
-    return FeatureTask(name, range(6), s_star, gain)
+    return FeatureTask(name, range(N_FEATURES), s_star, gain)
+
+
+def _bounds(sizes: Sequence[int]) -> tuple[slice, ...]:
+    out, start = [], 0
+    for m in sizes:
+        out.append(slice(start, start + m))
+        start += m
+    return tuple(out)
+
+
+class StackedTasks:
+    """The layout of a stack of tasks (priority order): ``names``, ``sizes`` m_i,
+    ``bounds`` (the rows of each task in the stacked e and J), ``gains`` λ_i [1/s] and
+    ``neg_row_gains`` (M,) -λ of each row (ė* = -λ e, stacked).
+
+    When every task is a :class:`FeatureTask`, :meth:`gather` makes the stacked e and J
+    at once from the features (one index of s and of L @ camera_jacobian, α wrapped):
+    the same values as the tasks' own :meth:`FeatureTask.error_and_jacobian`."""
+
+    def __init__(self, tasks: Sequence[Task]) -> None:
+        self.names = tuple(t.name for t in tasks)
+        self.sizes = tuple(t.dim for t in tasks)
+        self.bounds = _bounds(self.sizes)
+        self.gains = tuple(t.gain for t in tasks)
+        self.neg_row_gains = -np.repeat(self.gains, self.sizes) if tasks else np.zeros(0)
+        self.features = bool(tasks) and all(isinstance(t, FeatureTask) for t in tasks)
+        if self.features:
+            rows = [r for t in tasks for r in t.rows]
+            contiguous = rows == list(range(rows[0], rows[0] + len(rows)))
+            whole = contiguous and rows[0] == 0 and len(rows) == N_FEATURES  # every row, in order
+            self._index = None if whole else slice(rows[0], rows[0] + len(rows)) if contiguous else np.array(rows)
+            self._s_star = np.concatenate([t.s_star[list(t.rows)] for t in tasks])
+            self._alpha = tuple(k for k, r in enumerate(rows) if r == ALPHA_INDEX)
+
+    def gather(self, s: np.ndarray, feature_jacobian: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(e (M,), J (M, n)) of a stack of FeatureTasks from the features ``s`` (6,) and
+        ``feature_jacobian`` = L @ camera_jacobian (6, n)."""
+        idx = self._index
+        if idx is None:
+            err, jac = s - self._s_star, feature_jacobian
+        else:
+            err, jac = s[idx] - self._s_star, feature_jacobian[idx]
+        for k in self._alpha:
+            err[k] = wrap_alpha(float(err[k]))
+        return err, jac

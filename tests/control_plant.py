@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.inputs import ControlInputs
-from controller.smoothing import JointLimits
+from hal.arm.limits import JointLimits
 
 LIMITS = JointLimits(
     q_min=np.array([-1.0, -1.0, -1.0, -2.0, -1.0, -1.0]),

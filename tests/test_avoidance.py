@@ -71,3 +71,27 @@ def test_bad_arguments_raise_specific_errors():
         joint_limit_cost(np.zeros(6), Q_MAX, Q_MIN)
     with pytest.raises(ShapeError):
         joint_limit_cost(np.zeros(5), Q_MIN, Q_MAX)
+
+
+def test_non_finite_positions_propagate():
+    cost = JointLimitCost(Q_MIN, Q_MAX, 0.1)
+    q = 0.5 * (Q_MIN + Q_MAX)
+    q[3] = np.nan
+    v, g = cost(q)
+    assert np.isnan(v) and np.isnan(g[3]) and np.all(g[[0, 1, 2, 4, 5]] == 0.0)
+    assert np.isnan(cost.value(q))
+
+
+def test_band_gradient_and_directed_value_are_eq_37_38():
+    """The widened band of the stack controller and the look-ahead's one-sided cost use the
+    same formula: a band of ρ everywhere is g itself; the directed value counts only the
+    sides the direction points to."""
+    rng = np.random.default_rng(9)
+    cost = JointLimitCost(Q_MIN, Q_MAX, 0.1)
+    for q in random_configurations(rng, 30):
+        v, g = cost(q)
+        np.testing.assert_allclose(cost.gradient(q, np.full(6, 0.1)), g, atol=1e-15)
+        assert cost.directed_value(q, g) == pytest.approx(v)  # g points to the sides q is beyond
+        assert cost.directed_value(q, -g) == 0.0
+        wide = cost.gradient(q, np.full(6, 0.3))
+        assert np.all(np.abs(wide) >= np.abs(g) - 1e-15)

@@ -19,7 +19,7 @@ from controller.servo import (
     ServoController,
     Variant,
 )
-from controller.smoothing import JointLimits
+from hal.arm.limits import JointLimits
 from controller.tasks import Task
 
 BASE = dict(control_period=0.01, gain=1.0, push_speed_threshold=0.02, removal_cost_threshold=2e-4, avoidance_gain=10.0)
@@ -341,3 +341,17 @@ def test_a_task_that_cannot_be_evaluated_waits_to_enter_the_stack():
     flaky.available = True
     out = controller.step(ControlInputs(1.0, q, np.zeros(2)))
     assert controller.stack == ("first", "flaky") and out.events[0].task == "flaky"
+
+
+def test_event_records_round_trip(full_run):
+    """StackEvent.as_record is the one record format (logs, status messages, results)."""
+    controller, *_ = full_run
+    from controller.servo import StackEvent
+
+    removal = next(e for e in controller.events if e.kind is EventKind.REMOVE)
+    record = removal.as_record()
+    assert set(record) == {"time_s", "kind", "task", "level", "reason", "cost", "predicted_cost", "criteria"}
+    assert record["kind"] == "remove" and record["task"] == "area" and record["time_s"] == pytest.approx(removal.stamp, abs=1e-6)
+    back = StackEvent.from_record({"index": 7, **record})  # extra keys (the node's index) ignored
+    assert back.kind is EventKind.REMOVE and back.task == removal.task and back.criteria == record["criteria"]
+    assert back.as_record() == record

@@ -1,26 +1,41 @@
-"""The stack of tasks (eq. 6-8) and the removal criteria (eq. 21-27): pure math."""
+"""The stack law (eq. 6-8) and the removal criteria (eq. 21-27) of controller.law:
+pure math, against the plain reference of tests/stack_reference.py."""
 
 import math
 
 import numpy as np
 import pytest
+import stack_reference as ref
 
 from controller.exceptions import ShapeError
-from controller.stack import (
+from controller.law import (
     DEFAULT_DAMPING_THRESHOLD,
     bounded_pinv_apply,
-    compute_criteria,
-    criteria_from_gram,
     inverse_gains,
     removal_criteria,
     row_svd,
     solve_stack,
-    solve_stack_gram,
-    stack_velocity,
+    stack_tasks,
 )
 
 N = 6
 PAPER_SIZES = (2, 1, 1, 2)
+
+
+def stack_velocity(jacobians, rates):
+    """(q̇, P) of the stack given per task, through the one solver."""
+    sol = solve(jacobians, rates)
+    return sol.qdot, sol.projector
+
+
+def solve(jacobians, rates, g=None):
+    jac, sizes, stacked = stack_tasks(jacobians, rates)
+    return solve_stack(jac, sizes, stacked, g, projector=True)
+
+
+def criteria(jacobians, errors, g, gains=None, speed_scale=1e-2):
+    jac, sizes, err = stack_tasks(jacobians, errors)
+    return removal_criteria(jac, sizes, err, np.asarray(g, dtype=float), gains, speed_scale=speed_scale)
 
 
 def random_tasks(rng, sizes, n=N):
@@ -63,7 +78,7 @@ def test_independent_full_rank_tasks_equal_stacked_pinv(seed):
 def _check_priority(jacs, rates):
     """J_j q̇_k == J_j q̇_j for every j whose J̃_j has full row rank."""
     q_levels = [stack_velocity(jacs[: i + 1], rates[: i + 1])[0] for i in range(len(jacs))]
-    sol = solve_stack(jacs, rates)
+    sol = solve(jacs, rates)
     q_all = q_levels[-1]
     np.testing.assert_allclose(sol.qdot, q_all, atol=1e-12)
     checked = 0
@@ -92,7 +107,7 @@ def test_lower_task_never_perturbs_higher_rank_deficient_and_conflicting(seed):
     sizes = [PAPER_SIZES, (2, 2, 2), (1, 2, 2, 1)][seed % 3]
     jacs, rates = conflicting_tasks(rng, sizes)
     _check_priority(jacs, rates)
-    sol = solve_stack(jacs, rates)
+    sol = solve(jacs, rates)
     assert min(sol.rank) < max(sizes)  # the construction really is rank deficient
 
 
@@ -155,7 +170,8 @@ def test_rank_deficient_row_svd_and_bounded_inverse():
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_gram_fast_path_equals_the_recursion(seed):
+def test_solver_equals_the_reference_recursion(seed):
+    """Task space when well conditioned, the recursion otherwise: the reference's result."""
     rng = np.random.default_rng(300 + seed)
     kind = seed % 4
     sizes = [PAPER_SIZES, (2, 1, 1), (2, 2, 2, 2), PAPER_SIZES][kind]
@@ -164,25 +180,37 @@ def test_gram_fast_path_equals_the_recursion(seed):
     else:
         jacs, rates = random_tasks(rng, sizes)
     g = rng.normal(size=N)
-    ref = solve_stack(jacs, rates)
-    fast = solve_stack_gram(np.vstack(jacs), sizes, np.concatenate(rates), g)
-    np.testing.assert_allclose(fast.qdot, ref.qdot, atol=1e-8)
-    np.testing.assert_allclose(fast.projected_gradient, ref.projector @ g, atol=1e-8)
-    np.testing.assert_allclose(fast.sigma_min, ref.sigma_min, atol=1e-8)
+    q_ref, p_ref, smin_ref, rank_ref = ref.recursion(jacs, rates)
+    sol = solve(jacs, rates, g)
+    np.testing.assert_allclose(sol.qdot, q_ref, atol=1e-8)
+    np.testing.assert_allclose(sol.projected_gradient, p_ref @ g, atol=1e-8)
+    np.testing.assert_allclose(sol.projector, p_ref, atol=1e-8)
+    np.testing.assert_allclose(sol.sigma_min, smin_ref, atol=1e-8)
+    assert sol.rank == rank_ref
     if kind in (0, 1):
-        assert fast.fast  # well-conditioned random tasks take the task-space path
+        assert sol.fast  # well-conditioned random tasks take the task-space path
     if kind in (2, 3):
-        assert not fast.fast  # more rows than joints, or conflicts: the recursion
+        assert not sol.fast  # more rows than joints, or conflicts: the recursion
 
 
 def test_shape_errors_are_specific():
     with pytest.raises(ShapeError) as err:
-        stack_velocity([np.zeros((2, 6)), np.zeros((1, 5))], [np.zeros(2), np.zeros(1)])
+        stack_tasks([np.zeros((2, 6)), np.zeros((1, 5))], [np.zeros(2), np.zeros(1)])
     assert err.value.name == "jacobians[1]"
     with pytest.raises(ShapeError):
-        stack_velocity([np.zeros((2, 6))], [np.zeros(3)])
+        stack_tasks([np.zeros((2, 6))], [np.zeros(3)])
     with pytest.raises(ShapeError):
-        stack_velocity([np.zeros((2, 6))], [])
+        stack_tasks([np.zeros((2, 6))], [])
+    with pytest.raises(ShapeError):
+        solve_stack(np.zeros((3, 6)), (2, 2), np.zeros(3))  # sizes do not add up to M
+
+
+def test_empty_stack_leaves_the_gradient_whole():
+    g = np.arange(6.0)
+    sol = solve_stack(np.zeros((0, 6)), (), np.zeros(0), g, projector=True)
+    assert not sol.qdot.any() and sol.sigma_min == () and sol.rank == ()
+    np.testing.assert_array_equal(sol.projected_gradient, g)
+    np.testing.assert_array_equal(sol.projector, np.eye(6))
 
 
 # ---------------------------------------------------------------- removal criteria
@@ -196,7 +224,8 @@ def test_c2_equals_the_svd_forms_of_eq_24_to_27(seed):
     jacs[1] = np.vstack([jacs[0][0] * 0.5])  # a task repeating another's row
     jacs[4][2] = jacs[4][0] + jacs[4][1]  # a rank-deficient task
     g = rng.normal(size=N)
-    c1, c2 = removal_criteria(jacs, errors, g)
+    crit = criteria(jacs, errors, g)
+    c1, c2 = crit.c1, crit.c2
     for i, j in enumerate(jacs):
         u, s, vt = np.linalg.svd(j)
         r = int(np.sum(s > 1e-9))
@@ -210,26 +239,28 @@ def test_c2_equals_the_svd_forms_of_eq_24_to_27(seed):
 
 
 def test_c1_is_zero_for_a_task_already_done():
-    c1, c2 = removal_criteria([np.eye(2, 6)], [np.zeros(2)], np.ones(6))
-    assert c1[0] == 0.0 and c2[0] == pytest.approx(2.0)
+    crit = criteria([np.eye(2, 6)], [np.zeros(2)], np.ones(6))
+    assert crit.c1[0] == 0.0 and crit.c2[0] == pytest.approx(2.0)
 
 
 @pytest.mark.parametrize("seed", range(10))
-def test_criteria_from_gram_equal_compute_criteria(seed):
+def test_criteria_equal_the_reference(seed):
+    """The closed forms from G = J Jᵀ and J g, and the SVD path of an ill-conditioned task,
+    give the reference values (given G and J g or not)."""
     rng = np.random.default_rng(500 + seed)
     sizes = PAPER_SIZES if seed % 2 else (2, 1, 3)
     jacs, errors = random_tasks(rng, sizes)
     if seed % 3 == 0:
-        jacs[0][1] = jacs[0][0]  # ill-conditioned block: SVD fallback inside
+        jacs[0][1] = jacs[0][0]  # ill-conditioned block: SVD path inside
     g = rng.normal(size=N)
     gains = rng.uniform(0.2, 2.0, size=len(sizes))
-    ref = compute_criteria(jacs, errors, g, gains, speed_scale=0.05)
-    j_all = np.vstack(jacs)
-    fast = criteria_from_gram(
-        j_all, sizes, np.concatenate(errors), g, gains, (j_all @ j_all.T).tolist(), (j_all @ g).tolist(), speed_scale=0.05
-    )
-    for name in ("c1", "c2", "score", "motion"):
-        np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), atol=1e-8, err_msg=name)
+    expected = dict(zip(("c1", "c2", "score", "motion"), ref.criteria(jacs, errors, g, gains, speed_scale=0.05)))
+    j_all, _, e_all = stack_tasks(jacs, errors)
+    given = removal_criteria(j_all, sizes, e_all, g, gains, gram=(j_all @ j_all.T).tolist(), jg=(j_all @ g).tolist(), speed_scale=0.05)
+    computed = removal_criteria(j_all, sizes, e_all, g, gains, speed_scale=0.05)
+    for crit in (given, computed):
+        for name, value in expected.items():
+            np.testing.assert_allclose(getattr(crit, name), value, atol=1e-8, err_msg=name)
 
 
 def figure_situation(e1_alignment: float = 0.3, e3_alignment: float = 0.25):
@@ -251,7 +282,7 @@ def figure_situation(e1_alignment: float = 0.3, e3_alignment: float = 0.25):
 
 def test_figure_1_c1_marks_the_task_driving_into_the_obstacle():
     jacs, errors, g = figure_situation()
-    c1, _ = removal_criteria(jacs, errors, g)
+    c1 = criteria(jacs, errors, g).c1
     assert c1[0] < 0  # e1 moves away from the obstacle
     assert abs(c1[1]) < 0.1 * abs(c1[2])  # e2 almost orthogonal
     assert int(np.argmax(c1)) == 2
@@ -259,7 +290,7 @@ def test_figure_1_c1_marks_the_task_driving_into_the_obstacle():
 
 def test_figure_2_c2_smallest_for_the_task_driving_into_the_obstacle():
     jacs, errors, g = figure_situation()
-    _, c2 = removal_criteria(jacs, errors, g)
+    c2 = criteria(jacs, errors, g).c2
     assert int(np.argmin(c2)) == 2
     assert c2[0] < 1.5 * c2[2]  # e1 blocks the avoidance almost as much (Fig. 2's remark)
 
@@ -268,7 +299,7 @@ def test_figure_2_c2_smallest_for_the_task_driving_into_the_obstacle():
 def test_combined_rule_picks_the_task_driving_into_the_obstacle(e1_alignment):
     """The "sum" rule picks e3 even where C2 alone would pick e1 (e1 more aligned with g)."""
     jacs, errors, g = figure_situation(e1_alignment=e1_alignment, e3_alignment=0.25)
-    crit = compute_criteria(jacs, errors, g, [1.0, 1.0, 1.0], speed_scale=0.01)
+    crit = criteria(jacs, errors, g, [1.0, 1.0, 1.0], speed_scale=0.01)
     assert crit.culprit() == 2
     if e1_alignment < 0.25:
         assert int(np.argmin(crit.c2)) == 0  # C2 alone would remove the wrong task
@@ -280,18 +311,18 @@ def test_combined_rule_ignores_the_direction_of_a_task_already_done():
     jacs, errors, g = figure_situation(e1_alignment=0.3, e3_alignment=0.25)
     errors[2] = np.array([-0.5])
     errors[0] = np.array([-1e-7])  # e1 done; its normalised C1 would say "into the obstacle"
-    crit = compute_criteria(jacs, errors, g, [1.0, 1.0, 1.0], speed_scale=0.01)
+    crit = criteria(jacs, errors, g, [1.0, 1.0, 1.0], speed_scale=0.01)
     assert crit.c1[0] > 0  # eq. 22 alone would be fooled (its sign flipped with a 1e-7 error)
     assert crit.culprit() == 2
 
 
 def test_zero_gradient_gives_zero_scores():
     jacs, errors, _ = figure_situation()
-    crit = compute_criteria(jacs, errors, np.zeros(2), [1.0] * 3)
+    crit = criteria(jacs, errors, np.zeros(2), [1.0] * 3)
     assert np.all(crit.score == 0.0) and np.all(crit.c1 == 0.0) and np.all(crit.c2 == 0.0)
 
 
-def test_gram_path_on_a_singular_stack_falls_back_without_warnings():
+def test_singular_stack_falls_back_to_the_recursion_without_warnings():
     import warnings
 
     j1 = np.array([[1.0, 0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0]])
@@ -299,26 +330,26 @@ def test_gram_path_on_a_singular_stack_falls_back_without_warnings():
     g = np.arange(6.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        sol = solve_stack_gram(np.vstack([j1, j2]), (2, 1), np.array([0.1, -0.2, 0.3]), g)
+        sol = solve_stack(np.vstack([j1, j2]), (2, 1), np.array([0.1, -0.2, 0.3]), g)
     assert not sol.fast
-    ref = solve_stack([j1, j2], [np.array([0.1, -0.2]), np.array([0.3])])
-    np.testing.assert_allclose(sol.qdot, ref.qdot, atol=1e-12)
-    np.testing.assert_allclose(sol.projected_gradient, ref.projector @ g, atol=1e-12)
+    q_ref, p_ref, _, _ = ref.recursion([j1, j2], [np.array([0.1, -0.2]), np.array([0.3])])
+    np.testing.assert_allclose(sol.qdot, q_ref, atol=1e-12)
+    np.testing.assert_allclose(sol.projected_gradient, p_ref @ g, atol=1e-12)
     assert sol.rank == (2, 0) and sol.sigma_min[1] < 1e-9
 
 
 @pytest.mark.parametrize("seed", range(10))
-def test_gram_path_near_a_singularity_uses_the_recursion_from_the_bad_level(seed):
+def test_near_a_singularity_the_recursion_takes_over_from_the_bad_level(seed):
     """Level 3 nearly repeats a row of level 1 (σ(J̃_3) < σ_d, G still positive definite):
-    levels 1-2 in task space, 3-4 by the recursion; the result is the recursion's."""
+    levels 1-2 in task space, 3-4 by the recursion; the result is the reference's."""
     rng = np.random.default_rng(600 + seed)
     jacs, rates = random_tasks(rng, PAPER_SIZES)
     jacs[2] = jacs[0][:1] + 1e-5 * rng.normal(size=(1, N))
     g = rng.normal(size=N)
-    ref = solve_stack(jacs, rates)
-    fast = solve_stack_gram(np.vstack(jacs), PAPER_SIZES, np.concatenate(rates), g)
-    assert not fast.fast and ref.sigma_min[2] < DEFAULT_DAMPING_THRESHOLD
-    np.testing.assert_allclose(fast.qdot, ref.qdot, atol=1e-8)
-    np.testing.assert_allclose(fast.projected_gradient, ref.projector @ g, atol=1e-8)
-    np.testing.assert_allclose(fast.sigma_min, ref.sigma_min, rtol=1e-6, atol=1e-10)
-    assert fast.rank == ref.rank
+    q_ref, p_ref, smin_ref, rank_ref = ref.recursion(jacs, rates)
+    sol = solve(jacs, rates, g)
+    assert not sol.fast and smin_ref[2] < DEFAULT_DAMPING_THRESHOLD
+    np.testing.assert_allclose(sol.qdot, q_ref, atol=1e-8)
+    np.testing.assert_allclose(sol.projected_gradient, p_ref @ g, atol=1e-8)
+    np.testing.assert_allclose(sol.sigma_min, smin_ref, rtol=1e-6, atol=1e-10)
+    assert sol.rank == rank_ref

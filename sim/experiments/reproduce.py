@@ -57,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.servo import ControlInputs, ServoConfig, ServoController, Variant
+from controller.servo import PAPER_RULES, ControlInputs, ServoConfig, ServoController, Variant
 from hal.arm.errors import ArmError
 from hal.arm.limits import JointLimits
 from sim.experiments.scenario import SCENARIOS, Scenario
@@ -67,11 +67,11 @@ from sim.experiments.trace import TASK_NAMES, RunRecord, RunResult, pose_error, 
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
 CLASSICAL_TASK = "all_features"
 #: the stack controller's rules in the reproduction's ``full`` variant: the paper's plain policy
-#: (push; remove when the predicted cost crosses the threshold, the task of the largest score;
-#: re-insert when the danger has passed; hold when the target is lost).  The extensions
-#: (``rising``, ``lookahead``, ``band_growth``, ``exchange``, ``min_interval``) are options:
-#: ``--rules`` (README "Reproducing the paper", the ablation table).
-PAPER_POLICY: tuple[str, ...] = ("push", "remove", "reinsert", "hold")
+#: (:data:`controller.supervisor.PAPER_RULES`: push; remove when the predicted cost crosses the
+#: threshold, the task of the largest score; re-insert when the danger has passed; hold when
+#: the target is lost).  The extensions (``rising``, ``lookahead``, ``band_growth``,
+#: ``exchange``, ``min_interval``) are options: ``--rules`` (docs/reproduction.md, the ablation).
+PAPER_POLICY: tuple[str, ...] = PAPER_RULES
 
 
 # ---------------------------------------------------------------------------- settings
@@ -119,19 +119,6 @@ class ReproduceSettings:
 
 
 # ---------------------------------------------------------------------------- one run
-def _event_dict(event) -> dict:
-    return {
-        "time_s": round(float(event.stamp), 6),
-        "kind": event.kind.value,
-        "task": event.task,
-        "level": int(event.level),
-        "reason": event.reason,
-        "cost": float(event.cost),
-        "predicted_cost": float(event.predicted_cost),
-        "criteria": {name: {k: float(v) for k, v in values.items()} for name, values in event.criteria.items()},
-    }
-
-
 class _Simulation:
     """The simulated arm, camera and vision pipeline of one scenario (built once per run)."""
 
@@ -286,7 +273,7 @@ def run_variant(
         sim.close()
 
     final_pose_error = pose_error(robot.camera_pose(q), goal_pose)
-    events = [_event_dict(e) for e in controller.events if e.kind.is_stack_event]
+    events = [e.as_record() for e in controller.events if e.kind.is_stack_event]
     continuity = velocity_continuity(record, events)
     names = robot.joint_names
     return RunResult(

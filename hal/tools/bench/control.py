@@ -10,31 +10,37 @@ Measured, side by side in the same run (median and p99 [µs]):
 
 - ``controller_step``: :meth:`controller.servo.ServoController.step`, variant "full",
   everything a cycle does: task evaluation, stack law (eq. 6-8), projected gradient,
-  continuity term, both removal criteria, Ruckig, prediction (eq. 20), the stack
-  controller's decisions and the status.  (Thresholds set so that no event fires.)
-- ``kernel``: the same computations without the controller object (the functions of
-  controller.stack / avoidance / smoothing called directly).
+  continuity term, both removal criteria, Ruckig, prediction (eq. 20), the supervisor's
+  decision and the status.  (Thresholds set so that no event fires.)
+- ``controller_step_near_singularity``: the same with J̃_3 near an algorithmic
+  singularity (the law leaves task space for the recursion from that level on).
+- ``kernel``: the same computations without the controller object (the public functions
+  of controller.law / avoidance / smoothing called directly).
 - ``naive_kernel``: the same cycle computed naively: each level's projector from the
   augmented Jacobian by a fresh ``np.linalg.pinv`` (eq. 6 used directly), the
   projected pseudo-inverse by ``pinv``, the criteria by ``pinv`` per task.
-- ``stack_law``: the stack law alone, three ways: ``gram`` (the controller's
-  task-space path), ``recursion`` (eq. 6-8 with the closed-form small SVDs) and
-  ``naive``; ``criteria``: both criteria, ``gram`` vs ``naive``; ``ruckig``: the
-  smoother's step.
+- ``pinv_law``: the one-task law of classical servoing, ``np.linalg.pinv(J) @ (-λ e)``
+  for a 6x6 J: the yardstick of ``ratios.cycle_over_pinv_law`` (the whole cycle over it).
+- ``stack_law``: :func:`controller.law.solve_stack` on well-conditioned stacks
+  (``fast``: task space), near a singularity (``near_singularity``: the recursion from
+  the bad level) and ``naive``; ``criteria``: :func:`controller.law.removal_criteria`
+  vs ``naive``; ``ruckig``: the smoother's step.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from controller.avoidance import JointLimitCost
 from controller.inputs import ControlInputs
+from controller.law import removal_criteria, solve_stack
 from controller.servo import ServoConfig, ServoController
-from controller.smoothing import JointLimits, VelocitySmoother
-from controller.stack import criteria_from_gram, solve_stack, solve_stack_gram
+from controller.smoothing import VelocitySmoother
 from controller.tasks import paper_tasks
+from hal.arm.limits import JointLimits
 from hal.tools.bench import time_calls, timing_summary
 
 N_JOINTS = 6
@@ -137,7 +143,7 @@ class _Kernel:
 
     def __call__(self, inp: ControlInputs) -> float:
         q = inp.q
-        cost, g = self.cost(q)
+        _, g = self.cost(q)
         s = inp.features.s
         fj = inp.features.L @ inp.camera_jacobian
         errors, jacobians = [], []
@@ -152,9 +158,9 @@ class _Kernel:
         else:
             jac = np.concatenate(jacobians)
             err = np.concatenate(errors)
-            sol = solve_stack_gram(jac, SIZES, -self.gains * err, g)
+            sol = solve_stack(jac, SIZES, -self.gains * err, g)
             qdot = sol.qdot - self.kappa * sol.projected_gradient
-            criteria_from_gram(jac, SIZES, err, g, [t.gain for t in self.tasks], sol.gram, sol.jg)
+            removal_criteria(jac, SIZES, err, g, [t.gain for t in self.tasks], gram=sol.gram, jg=sol.jg)
         qdot = qdot + math.exp(-self.mu * 0.05) * self.offset  # continuity term
         sent = self.smoother.step(qdot, q)
         return self.cost.value(q + PERIOD * sent)  # prediction, eq. 20
@@ -170,6 +176,24 @@ def _cycler(items):
         return items[k % count]
 
     return next_item
+
+
+def _alternating(fa, fb, n: int, block: int = 500, warmup: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """Durations [s] of ``n`` calls of ``fa`` and of ``fb``, timed in alternating blocks of
+    ``block`` calls: both see the same machine load over the run, each with its own
+    working set in the caches (calling them in turn would time each one with the other's)."""
+    for _ in range(warmup):
+        fa()
+        fb()
+    a, b = np.empty(n), np.empty(n)
+    clock = time.perf_counter
+    for start in range(0, n, block):
+        for out, fn in ((a, fa), (b, fb)):
+            for i in range(start, min(start + block, n)):
+                t0 = clock()
+                fn()
+                out[i] = clock() - t0
+    return a, b
 
 
 def run(quick: bool = False) -> dict:
@@ -189,8 +213,18 @@ def run(quick: bool = False) -> dict:
     def controller_step():
         ctrl.step(nxt())
 
+    # The one-task pseudo-inverse law of classical servoing (6x6 J), the yardstick, timed
+    # in alternating blocks with the cycle (the same machine load for both).
+    pinv_cases = _cycler([(inp.features.L @ inp.camera_jacobian, inp.features.s.copy()) for inp in inputs])
+
+    def pinv_law():
+        jac, e = pinv_cases()
+        return np.linalg.pinv(jac) @ (-0.5 * e)
+
     results: dict = {"workload": "4 tasks (2+1+1+2 rows), 6 joints, variant full, all in the stack", "cycles": cycles}
-    results["controller_step"] = timing_summary(time_calls(controller_step, cycles))
+    step_times, pinv_times = _alternating(controller_step, pinv_law, cycles)
+    results["controller_step"] = timing_summary(step_times)
+    results["pinv_law"] = timing_summary(pinv_times)
     assert not ctrl.removed and len(ctrl.stack) == 4
 
     # Near an algorithmic singularity: the task-space path declines, the recursion runs.
@@ -215,46 +249,49 @@ def run(quick: bool = False) -> dict:
     results["kernel"] = timing_summary(time_calls(lambda: ours(nxt_a()), cycles))
     results["naive_kernel"] = timing_summary(time_calls(lambda: naive(nxt_b()), cycles))
 
-    # The stack law alone, three ways, on the same tasks.
-    per = []
-    for inp in inputs:
-        fj = inp.features.L @ inp.camera_jacobian
-        ej = [t.error_and_jacobian(inp.features.s, fj) for t in tasks]
-        jacs = [j for _, j in ej]
-        errs = [e for e, _ in ej]
-        _, g = ours.cost(inp.q)
-        per.append((jacs, errs, [-0.5 * e for e in errs], np.concatenate(jacs), np.concatenate(errs), g))
+    # The stack law alone on the same tasks: well conditioned, near a singularity, naive.
+    def cases(batch):
+        out = []
+        for inp in batch:
+            fj = inp.features.L @ inp.camera_jacobian
+            ej = [t.error_and_jacobian(inp.features.s, fj) for t in tasks]
+            jacs = [j for _, j in ej]
+            errs = [e for e, _ in ej]
+            _, g = ours.cost(inp.q)
+            out.append((jacs, errs, [-0.5 * e for e in errs], np.concatenate(jacs), np.concatenate(errs), g))
+        return out
+
+    per, per_hard = cases(inputs), cases(hard)
     sub = max(cycles // 2, 2000)
-    c1, c2, c3, c4, c5 = (_cycler(per) for _ in range(5))
+    c1, c2, c3, c4, c5 = _cycler(per), _cycler(per_hard), _cycler(per), _cycler(per), _cycler(per)
 
-    def gram():
-        jacs, errs, rates, jac, err, g = c1()
-        return solve_stack_gram(jac, SIZES, -0.5 * err, g)
+    def law_fast():
+        *_, jac, err, g = c1()
+        return solve_stack(jac, SIZES, -0.5 * err, g)
 
-    def recursion():
-        jacs, errs, rates, jac, err, g = c2()
-        return solve_stack(jacs, rates, validate=False)
+    def law_near_singularity():
+        *_, jac, err, g = c2()
+        return solve_stack(jac, SIZES, -0.5 * err, g)
 
     def naive_law():
-        jacs, errs, rates, jac, err, g = c3()
+        jacs, _, rates, *_ = c3()
         return naive_stack(jacs, rates)
 
-    def crit_gram():
-        jacs, errs, rates, jac, err, g = c4()
-        gram_m = (jac @ jac.T).tolist()
-        return criteria_from_gram(jac, SIZES, err, g, (0.5,) * 4, gram_m, (jac @ g).tolist())
+    def crit_ours():
+        *_, jac, err, g = c4()
+        return removal_criteria(jac, SIZES, err, g, (0.5,) * 4)
 
     def crit_naive():
-        jacs, errs, rates, jac, err, g = c5()
+        jacs, errs, *_, g = c5()
         return naive_criteria(jacs, errs, g)
 
     results["stack_law"] = {
-        "gram": timing_summary(time_calls(gram, sub)),
-        "recursion": timing_summary(time_calls(recursion, sub)),
+        "fast": timing_summary(time_calls(law_fast, sub)),
+        "near_singularity": timing_summary(time_calls(law_near_singularity, sub)),
         "naive": timing_summary(time_calls(naive_law, sub)),
     }
     results["criteria"] = {
-        "gram": timing_summary(time_calls(crit_gram, sub)),
+        "ours": timing_summary(time_calls(crit_ours, sub)),
         "naive": timing_summary(time_calls(crit_naive, sub)),
     }
     smoother = VelocitySmoother(LIMITS, PERIOD)
@@ -262,21 +299,24 @@ def run(quick: bool = False) -> dict:
     q_mid = 0.5 * (LIMITS.q_min + LIMITS.q_max)
     results["ruckig"] = timing_summary(time_calls(lambda: smoother.step(targets(), q_mid), sub))
 
-    # Agreement: the fast paths give the recursion's and the naive values.
-    jacs, errs, rates, jac, err, g = per[0]
-    fast = solve_stack_gram(jac, SIZES, -0.5 * err, g)
+    # Agreement with the naive values where they are right (well conditioned; near the
+    # singularity the naive exact pseudo-inverse spikes, the solver's bounded one does not).
+    jacs, _, rates, jac, err, g = per[0]
+    sol = solve_stack(jac, SIZES, -0.5 * err, g)
     ref_q, ref_p = naive_stack(jacs, rates)
-    results["max_abs_difference_vs_naive"] = float(
-        max(np.abs(fast.qdot - ref_q).max(), np.abs(fast.projected_gradient - ref_p @ g).max())
-    )
+    results["max_abs_difference_vs_naive"] = float(max(np.abs(sol.qdot - ref_q).max(), np.abs(sol.projected_gradient - ref_p @ g).max()))
 
-    med = lambda key: results[key]["median_us"]  # noqa: E731
+    def med(key: str) -> float:
+        return results[key]["median_us"]
+
+    law, crit = results["stack_law"], results["criteria"]
     results["ratios"] = {
+        "cycle_over_pinv_law": med("controller_step") / med("pinv_law"),
         "naive_kernel_over_kernel": med("naive_kernel") / med("kernel"),
         "naive_kernel_over_controller_step": med("naive_kernel") / med("controller_step"),
-        "naive_stack_over_gram_stack": results["stack_law"]["naive"]["median_us"] / results["stack_law"]["gram"]["median_us"],
-        "naive_stack_over_recursion": results["stack_law"]["naive"]["median_us"] / results["stack_law"]["recursion"]["median_us"],
-        "naive_criteria_over_gram": results["criteria"]["naive"]["median_us"] / results["criteria"]["gram"]["median_us"],
+        "naive_stack_over_stack_law": law["naive"]["median_us"] / law["fast"]["median_us"],
+        "naive_stack_over_stack_law_near_singularity": law["naive"]["median_us"] / law["near_singularity"]["median_us"],
+        "naive_criteria_over_criteria": crit["naive"]["median_us"] / crit["ours"]["median_us"],
     }
     results["target_median_us"] = 100.0
     results["meets_target"] = bool(med("controller_step") < 100.0 and med("controller_step") < med("naive_kernel"))

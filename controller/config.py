@@ -1,0 +1,185 @@
+"""The settings of :class:`controller.servo.ServoController`: :class:`Variant` and
+:class:`ServoConfig`."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+
+from controller.exceptions import ConfigError
+from controller.law import (
+    DEFAULT_DAMPING_THRESHOLD,
+    DEFAULT_RANK_TOLERANCE,
+    REMOVAL_RULES,
+)
+from controller.supervisor import RULE_NAMES, SupervisorSettings, check_rules
+from controller.tasks import Task
+
+
+class Variant(str, Enum):
+    """The four controllers of the paper's experiment (section 5)."""
+
+    CLASSICAL = "classical"  #: every task in the stack from the start, no avoidance
+    STACK = "stack"  #: tasks pushed one by one, no avoidance
+    STACK_GRADIENT = "stack+gradient"  #: pushed one by one + projected gradient
+    FULL = "full"  #: + stack controller: removal and re-insertion
+
+    @property
+    def pushes(self) -> bool:
+        return self is not Variant.CLASSICAL
+
+    @property
+    def avoids(self) -> bool:
+        return self in (Variant.STACK_GRADIENT, Variant.FULL)
+
+    @property
+    def removes(self) -> bool:
+        return self is Variant.FULL
+
+    @property
+    def rules(self) -> frozenset[str]:
+        """The supervisor rules this variant allows (:mod:`controller.supervisor`)."""
+        if self.removes:
+            return frozenset(RULE_NAMES)
+        if self.pushes:
+            return frozenset(("push", "min_interval", "hold"))
+        return frozenset(("hold",))
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Parameters of :class:`~controller.servo.ServoController` (units in brackets).
+
+    - ``variant``: "classical", "stack", "stack+gradient" or "full" (:class:`Variant`).
+    - ``control_period`` [s]: the period of :meth:`~controller.servo.ServoController.step`
+      calls (Ruckig's step).
+    - ``gain`` λ [1/s] and ``gains`` (task name -> λ): used by the task builders
+      (:meth:`~controller.servo.ServoController.for_features`).
+    - ``continuity_rate`` μ [1/s] of the continuity term (default 10 × the largest λ).
+    - ``avoidance_gain`` κ [rad/s]: q̇ += -κ P_k g (g is dimensionless).
+    - ``rho``: fraction of each joint range where avoidance acts (eq. 37).
+    - ``push_speed_threshold`` [rad/s, ‖q̇‖ over all joints]: push when the law is slower.
+    - ``removal_cost_threshold`` [rad or m, units of V]: remove when V(q(t+Δt)) exceeds it
+      (and rises).  One joint a fraction f of its range Δq past its avoidance threshold
+      gives V = ½ f² Δq: the default 2e-3 is f ≈ 6 % for Δq = 1 (the band is ρ = 10 %);
+      much lower values remove tasks while the projected gradient still copes.
+    - ``prediction_horizon`` Δt [s] of eq. 20 (default ``control_period``).
+    - ``reinsert_cost_threshold`` [units of V] (default ¼ of the removal threshold) and
+      ``reinsert_speed_threshold`` [rad/s] (default the push threshold): the
+      re-insertion rule.
+    - ``min_event_interval`` [s]: minimum time between two stack events (default 5/μ).
+    - ``removal_rule``: "sum" (default), "c1" or "c2" (:func:`controller.law.removal_scores`);
+      ``criterion_speed_scale`` v_ref [rad/s] of the "sum" rule (default the push
+      threshold).
+    - ``damping_threshold`` σ_d and ``rank_tolerance`` of the pseudo-inverse
+      (:mod:`controller.law`).
+    - ``limit_margin`` [rad or m]: the smoother stops this far before a joint limit;
+      ``synchronization``: Ruckig's ("time", "phase", "none").
+    - ``continuity``: add the continuity term at stack events (section 2); False only
+      to show the jumps it removes.
+    - ``band_growth_rate`` [fraction of the joint range per s], ``max_rho``: while a
+      removed task would drive back into the limit it left if re-inserted, the avoidance
+      threshold of the joint that caused the removal moves inward at this rate (from
+      ``rho`` up to ``max_rho``); 0 disables.  ``reinsert_horizon`` H [s]: the
+      look-ahead q + H q̇_with of the re-insertion test.  ``exchange_sigma`` [units of
+      J]: a task whose level would be nearly singular when re-inserted (σ_min of J̃
+      below it) goes back in exchange for another task; 0 disables.
+    - ``rules``: the names of the stack controller's rules switched on
+      (:data:`controller.supervisor.RULE_NAMES`, the default: all; e.g.
+      :data:`controller.supervisor.PAPER_RULES` for the paper's plain policy); the
+      variant allows a subset of them (:attr:`Variant.rules`), see :attr:`active_rules`.
+    """
+
+    variant: Variant | str = Variant.FULL
+    control_period: float = 0.01
+    gain: float = 0.5
+    gains: Mapping[str, float] = field(default_factory=dict)
+    continuity_rate: float | None = None
+    avoidance_gain: float = 1.0
+    rho: float = 0.1
+    push_speed_threshold: float = 0.01
+    removal_cost_threshold: float = 2e-3
+    prediction_horizon: float | None = None
+    reinsert_cost_threshold: float | None = None
+    reinsert_speed_threshold: float | None = None
+    min_event_interval: float | None = None
+    removal_rule: str = "sum"
+    criterion_speed_scale: float | None = None
+    damping_threshold: float = DEFAULT_DAMPING_THRESHOLD
+    rank_tolerance: float = DEFAULT_RANK_TOLERANCE
+    limit_margin: float = 0.0
+    synchronization: str = "time"
+    continuity: bool = True
+    band_growth_rate: float = 0.02
+    reinsert_horizon: float = 1.0
+    max_rho: float = 0.45
+    exchange_sigma: float = 0.05
+    rules: Collection[str] = RULE_NAMES
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "variant", Variant(self.variant))
+        except ValueError:
+            raise ConfigError("variant", self.variant, f"one of {[v.value for v in Variant]}") from None
+        if isinstance(self.rules, str):
+            raise ConfigError("rules", self.rules, "a collection of rule names, not one string")
+        object.__setattr__(self, "rules", check_rules(self.rules))
+        for name in ("control_period", "gain", "push_speed_threshold", "removal_cost_threshold", "damping_threshold"):
+            v = getattr(self, name)
+            if not (v > 0.0 and math.isfinite(v)):
+                raise ConfigError(name, v, "must be positive and finite")
+        optional = ("continuity_rate", "prediction_horizon", "reinsert_cost_threshold", "reinsert_speed_threshold", "criterion_speed_scale")
+        for name in optional:
+            v = getattr(self, name)
+            if v is not None and not (v > 0.0 and math.isfinite(v)):
+                raise ConfigError(name, v, "must be positive and finite (or None for the default)")
+        if self.min_event_interval is not None and not (self.min_event_interval >= 0.0):
+            raise ConfigError("min_event_interval", self.min_event_interval, "must be >= 0 [s]")
+        for name, unit in (("avoidance_gain", ""), ("band_growth_rate", " [1/s]"), ("exchange_sigma", ""), ("reinsert_horizon", " [s]")):
+            v = getattr(self, name)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ConfigError(name, v, f"must be >= 0 and finite{unit}")
+        if not 0.0 <= self.rho <= 0.5:
+            raise ConfigError("rho", self.rho, "must lie in [0, 0.5]")
+        if not self.rho <= self.max_rho <= 0.5:
+            raise ConfigError("max_rho", self.max_rho, "must lie in [rho, 0.5]")
+        if self.removal_rule not in REMOVAL_RULES:
+            raise ConfigError("removal_rule", self.removal_rule, f"one of {REMOVAL_RULES}")
+        for name, g in self.gains.items():
+            if not (g > 0.0 and math.isfinite(g)):
+                raise ConfigError(f"gains[{name!r}]", g, "must be positive and finite [1/s]")
+
+    @property
+    def active_rules(self) -> frozenset[str]:
+        """The rules in force: ``rules`` among those the variant allows."""
+        return self.rules & self.variant.rules
+
+    def resolved_continuity_rate(self, tasks: Sequence[Task]) -> float:
+        """μ [1/s]: the configured one, else 10 × the largest task gain."""
+        if self.continuity_rate is not None:
+            return float(self.continuity_rate)
+        return 10.0 * max((t.gain for t in tasks), default=self.gain)
+
+    def supervisor_settings(self, mu: float) -> SupervisorSettings:
+        """The thresholds of the supervisor's rules, the defaults resolved (μ [1/s] the
+        continuity rate: the minimum interval defaults to 5/μ)."""
+        return SupervisorSettings(
+            push_speed=self.push_speed_threshold,
+            removal_cost=self.removal_cost_threshold,
+            reinsert_cost=self.reinsert_cost_threshold or 0.25 * self.removal_cost_threshold,
+            reinsert_speed=self.reinsert_speed_threshold or self.push_speed_threshold,
+            min_interval=5.0 / mu if self.min_event_interval is None else self.min_event_interval,
+            reinsert_horizon=self.reinsert_horizon,
+            band_growth_rate=self.band_growth_rate,
+            rho=self.rho,
+            max_rho=self.max_rho,
+            exchange_sigma=self.exchange_sigma,
+            check_period=10.0 * self.control_period,  # the look-ahead while the band grows
+            speed_scale=self.criterion_speed_scale or self.push_speed_threshold,
+            removal_rule=self.removal_rule,
+            damping_threshold=self.damping_threshold,
+            rank_tolerance=self.rank_tolerance,
+            record_directions=self.variant.removes,
+        )

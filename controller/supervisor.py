@@ -1,0 +1,472 @@
+"""The stack controller's policy (METHOD section 4): a :class:`Snapshot` of one cycle ->
+a :class:`Decision` (push, remove, re-insert, hold/resume, or nothing).
+
+The supervisor sees what the controller measured (V(q), the prediction V(q + Δt q̇)
+of eq. 20, the speeds, the removal criteria of eq. 21-27, the stack's content) and keeps
+the memory of the policy (the gradient direction that made each task leave, the widened
+avoidance band, the stamp of the last event, whether it holds).  It never edits the
+stack: the controller applies the decision (:mod:`controller.servo`) and reports each
+applied action back (:meth:`Supervisor.record`).
+
+The policy is a set of small named rules, each switched on or off by name
+(``Supervisor(rules=...)``, ``ServoConfig.rules``; :data:`RULE_NAMES`):
+
+- ``push``: the next pending task when no task is removed and ‖q̇_new‖ < the push
+  threshold (every task of the stack is done as well as it can be);
+- ``remove``: V(q(t + Δt)) > the removal threshold (eq. 20): the task with the largest
+  combined score (:func:`controller.law.removal_scores`) leaves;
+- ``rising``: ... only while the cost rises, V(q(t + Δt)) > V(q);
+- ``reinsert``: the last removed task goes back at its level once the danger has passed:
+  V(q) <= the re-insertion threshold and the remaining stack has converged (its own
+  ‖q̇‖, without the avoidance term, while a band is widened);
+- ``lookahead``: ... only if the law with it back, q + H q̇_with (H = the re-insertion
+  horizon), keeps V — counted on the joints and sides whose limit made it leave — under
+  the re-insertion threshold;
+- ``band_growth``: while that look-ahead fails, the avoidance band of the joint that caused
+  the removal (the largest term of g) widens (rate, up to ``max_rho``), so the projected
+  gradient moves the robot further from the limit until the look-ahead passes (checked
+  every ``check_period``);
+- ``exchange``: if the re-inserted task's level would be nearly singular (σ_min of its J̃
+  below ``exchange_sigma``: it conflicts with the stack), it goes back in exchange for
+  the stack task that blocks the least of the limit direction (largest C2 of eq. 23
+  against the removal's gradient); that task goes back later by the plain rule;
+- ``min_interval``: an automatic stack event waits ``min_interval`` after the previous
+  event, so the continuity transient has decayed before the next decision;
+- ``hold``: when the features are lost the command ramps to zero ("hold", with the
+  reason) and the law resumes continuously when they come back ("resume"); without it a
+  lost target is an error (:class:`~controller.tasks.FeaturesUnavailable` propagates).
+
+:data:`PAPER_RULES` is the paper's plain policy: push, remove on the threshold,
+re-insert when the danger has passed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import ClassVar, NamedTuple
+
+import numpy as np
+
+from controller.avoidance import JointLimitCost
+from controller.events import EventKind
+from controller.exceptions import ConfigError
+from controller.law import (
+    DEFAULT_DAMPING_THRESHOLD,
+    DEFAULT_RANK_TOLERANCE,
+    RemovalCriteria,
+    removal_criteria,
+)
+from controller.tasks import FeaturesUnavailable
+
+
+class Probe(NamedTuple):
+    """The law with a removed task back, for the look-ahead and the exchange: ``stack``
+    the names with the task inserted, ``level`` its level, ``qdot_new`` (n,) that law's
+    velocity (stack + avoidance), ``sigma_min`` per level, and per level the
+    ``jacobians`` (m_i, n), ``errors`` (m_i,) and ``gains`` λ_i [1/s]."""
+
+    stack: tuple[str, ...]
+    level: int
+    qdot_new: np.ndarray
+    sigma_min: tuple[float, ...]
+    jacobians: tuple[np.ndarray, ...]
+    errors: tuple[np.ndarray, ...]
+    gains: tuple[float, ...]
+
+
+class Snapshot(NamedTuple):
+    """What the supervisor sees of one cycle at ``stamp`` [s] (an immutable record).
+
+    ``cost`` V(q) and ``predicted_cost`` V(q + Δt q̇_sent) [units of V]; ``speed``
+    ‖q̇_new‖ (stack + avoidance) and ``stack_speed`` ‖q̇‖ of the stack alone [rad/s];
+    ``criteria`` of the tasks of ``stack`` (None: none computed); ``stack``/``removed``/
+    ``pending`` task names; ``q`` (n,); ``lost`` the reason the features cannot be used
+    (None: they can); ``probe(name)`` the :class:`Probe` of ``name`` back in the stack,
+    or None when it cannot be evaluated now.
+    """
+
+    stamp: float
+    cost: float = 0.0
+    predicted_cost: float = 0.0
+    speed: float = 0.0
+    stack_speed: float = 0.0
+    criteria: RemovalCriteria | None = None
+    stack: tuple[str, ...] = ()
+    removed: tuple[str, ...] = ()
+    pending: tuple[str, ...] = ()
+    q: np.ndarray | None = None
+    lost: str | None = None
+    probe: Callable[[str], Probe | None] | None = None
+
+
+class Action(NamedTuple):
+    """One stack change (or hold/resume) of a decision: ``kind``, ``task`` ("" for
+    hold/resume), ``reason`` in words, ``exchange_for`` the task going back in its place
+    (a removal made by the exchange rule)."""
+
+    kind: EventKind
+    task: str = ""
+    reason: str = ""
+    exchange_for: str | None = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The actions to apply this cycle, in order (empty: nothing to do); an exchange is
+    the partner's removal then the re-insertion, with one continuity term."""
+
+    actions: tuple[Action, ...] = ()
+
+    def __bool__(self) -> bool:
+        return bool(self.actions)
+
+    @property
+    def kinds(self) -> tuple[EventKind, ...]:
+        return tuple(a.kind for a in self.actions)
+
+
+NOTHING = Decision()
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    """Thresholds of the rules (units in brackets; :class:`controller.servo.ServoConfig`
+    documents each): ``push_speed`` [rad/s], ``removal_cost``, ``reinsert_cost`` [units
+    of V], ``reinsert_speed`` [rad/s], ``min_interval`` [s], ``reinsert_horizon`` H [s],
+    ``band_growth_rate`` [1/s], ``rho``/``max_rho``, ``exchange_sigma`` [units of J],
+    ``check_period`` [s] of the look-ahead while the band grows, ``speed_scale`` v_ref
+    [rad/s], ``removal_rule`` (for the reasons), the pseudo-inverse's ``damping_threshold``
+    and ``rank_tolerance``, and ``record_directions``: remember the gradient direction of
+    each removal (the look-ahead, the band and the exchange need it)."""
+
+    push_speed: float = 0.01
+    removal_cost: float = 2e-3
+    reinsert_cost: float = 5e-4
+    reinsert_speed: float = 0.01
+    min_interval: float = 1.0
+    reinsert_horizon: float = 1.0
+    band_growth_rate: float = 0.02
+    rho: float = 0.1
+    max_rho: float = 0.45
+    exchange_sigma: float = 0.05
+    check_period: float = 0.1
+    speed_scale: float = 0.01
+    removal_rule: str = "sum"
+    damping_threshold: float = DEFAULT_DAMPING_THRESHOLD
+    rank_tolerance: float = DEFAULT_RANK_TOLERANCE
+    record_directions: bool = True
+
+
+@dataclass
+class SupervisorState:
+    """The policy's memory: ``directions`` task -> unit cost gradient (n,) at its removal;
+    ``exchanged`` tasks that left by exchange; the widened band ``band_rho`` (n,) of the
+    joints ``band_joints`` (None: the fixed ρ), ``band_growing``; stamps [s] of the last
+    stack event, of the last look-ahead and of the last cycle; ``holding``/``hold_reason``."""
+
+    directions: dict[str, np.ndarray] = field(default_factory=dict)
+    exchanged: set[str] = field(default_factory=set)
+    band_rho: np.ndarray | None = None
+    band_joints: np.ndarray | None = None
+    band_growing: bool = False
+    last_event: float = -math.inf
+    last_check: float = -math.inf
+    last_stamp: float | None = None
+    holding: bool = False
+    hold_reason: str | None = None
+
+
+# ----------------------------------------------------------------------------- rules
+class Rule:
+    """A named part of the policy (module doc); stateless, it reads the supervisor."""
+
+    name: ClassVar[str]
+
+
+class Push(Rule):
+    name = "push"
+
+    def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
+        s = sup.settings
+        if snap.pending and not snap.removed and snap.speed < s.push_speed:
+            return Decision((Action(EventKind.PUSH, snap.pending[0], f"‖q̇‖={snap.speed:.4g} < push threshold {s.push_speed:.4g}"),))
+        return None
+
+
+class Rising(Rule):
+    name = "rising"
+
+    def allows(self, snap: Snapshot) -> bool:
+        """The cost rises: V(q(t + Δt)) > V(q)."""
+        return snap.predicted_cost > snap.cost
+
+
+class Remove(Rule):
+    name = "remove"
+
+    def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
+        s = sup.settings
+        if not (snap.stack and snap.predicted_cost > s.removal_cost and snap.criteria is not None):
+            return None
+        rising = sup.rules.get("rising")
+        if rising is not None and not rising.allows(snap):
+            return None
+        culprit = snap.stack[snap.criteria.culprit()]
+        word = " and rising" if rising is not None else ""
+        reason = (
+            f"V(q+Δt·q̇)={snap.predicted_cost:.4g} > threshold {s.removal_cost:.4g}{word} "
+            f"(V(q)={snap.cost:.4g}); largest {s.removal_rule} score"
+        )
+        return Decision((Action(EventKind.REMOVE, culprit, reason),))
+
+
+class LookAhead(Rule):
+    name = "lookahead"
+
+    def climb(self, sup: Supervisor, snap: Snapshot, probe: Probe, direction: np.ndarray) -> float:
+        """V at q + H q̇_with counted on the joints and sides of ``direction`` [units of V]."""
+        return sup.cost.directed_value(snap.q + sup.settings.reinsert_horizon * probe.qdot_new, direction)
+
+
+class BandGrowth(Rule):
+    name = "band_growth"
+
+    def grow(self, sup: Supervisor, dt: float) -> None:
+        """Widen the band of the joints that caused the removal by rate · ``dt`` [s]."""
+        st, s = sup.state, sup.settings
+        st.band_rho = np.where(st.band_joints, np.minimum(st.band_rho + s.band_growth_rate * dt, s.max_rho), st.band_rho)
+
+
+class Exchange(Rule):
+    name = "exchange"
+
+    def partner(self, sup: Supervisor, task: str, probe: Probe, direction: np.ndarray):
+        """(partner, its C2, σ_min of the task's level) when ``task`` must go back in
+        exchange, else None."""
+        s = sup.settings
+        sigma = probe.sigma_min[probe.level]
+        if sigma >= s.exchange_sigma or task in sup.state.exchanged or len(probe.stack) < 2:
+            return None
+        others = [i for i in range(len(probe.stack)) if i != probe.level]
+        crit = removal_criteria(
+            np.concatenate([probe.jacobians[i] for i in others]),
+            [probe.errors[i].shape[0] for i in others],
+            np.concatenate([probe.errors[i] for i in others]),
+            direction,
+            [probe.gains[i] for i in others],
+            speed_scale=s.speed_scale,
+            damping_threshold=s.damping_threshold,
+            rank_tolerance=s.rank_tolerance,
+        )
+        k = int(np.argmax(crit.c2))
+        return probe.stack[others[k]], float(crit.c2[k]), sigma
+
+
+class Reinsert(Rule):
+    name = "reinsert"
+
+    def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
+        s, st = sup.settings, sup.state
+        if not snap.removed:
+            return None
+        remaining = snap.stack_speed if st.band_rho is not None else snap.speed
+        if not (snap.cost <= s.reinsert_cost and remaining < s.reinsert_speed):
+            return None
+        task = snap.removed[-1]
+        direction = st.directions.get(task)
+        partner = None
+        if direction is None:
+            detail = "no limit direction to check"
+        else:
+            check = sup.look_ahead(snap)
+            if check is None:
+                return None  # not now: it would climb back, or it cannot be evaluated
+            climb, probe = check
+            detail = "no look-ahead" if climb is None else (
+                f"look-ahead with it back: V(q+{s.reinsert_horizon:g}s·q̇_with) towards the limit it left "
+                f"= {climb:.3g} <= {s.reinsert_cost:.3g}"
+            )
+            exchange = sup.rules.get("exchange")
+            found = exchange.partner(sup, task, probe, direction) if exchange is not None else None
+            if found is not None:
+                partner, c2, sigma = found
+                detail += (
+                    f"; σ_min(J̃_{task})={sigma:.3g} < {s.exchange_sigma:.3g}: exchanged with "
+                    f"{partner}, the task blocking the least of the limit direction (C2={c2:.3g})"
+                )
+        reason = (
+            f"danger passed: V(q)={snap.cost:.4g} <= {s.reinsert_cost:.4g} and "
+            f"‖q̇‖={remaining:.4g} < {s.reinsert_speed:.4g}; {detail}"
+        )
+        back = Action(EventKind.REINSERT, task, reason)
+        if partner is None:
+            return Decision((back,))
+        return Decision((Action(EventKind.REMOVE, partner, f"exchange with {task}: {detail}", exchange_for=task), back))
+
+
+class MinInterval(Rule):
+    name = "min_interval"
+
+    def allows(self, sup: Supervisor, snap: Snapshot) -> bool:
+        """At least ``min_interval`` [s] since the last stack event."""
+        return snap.stamp - sup.state.last_event >= sup.settings.min_interval - 1e-12
+
+
+class Hold(Rule):
+    name = "hold"
+
+    def decide(self, sup: Supervisor, snap: Snapshot) -> Decision:
+        st = sup.state
+        if snap.lost is not None:
+            if not st.holding or snap.lost != st.hold_reason:
+                return Decision((Action(EventKind.HOLD, "", snap.lost),))
+            return NOTHING  # still holding, for the same reason
+        if st.holding:
+            return Decision((Action(EventKind.RESUME, "", "features available again"),))
+        return NOTHING
+
+
+#: every rule, by name (module doc)
+RULES: dict[str, type[Rule]] = {
+    r.name: r for r in (Push, Remove, Rising, Reinsert, LookAhead, BandGrowth, Exchange, MinInterval, Hold)
+}
+RULE_NAMES: tuple[str, ...] = tuple(RULES)
+#: the paper's plain policy: no "rising" condition, no look-ahead, band growth, exchange or
+#: minimum interval between events (each an extension, an option)
+PAPER_RULES: tuple[str, ...] = ("push", "remove", "reinsert", "hold")
+#: the rules that propose a stack event, in the order they are tried
+_PROPOSERS = ("remove", "reinsert", "push")
+
+
+def check_rules(rules: Iterable[str]) -> frozenset[str]:
+    """``rules`` as a frozenset of known names; ConfigError naming the unknown ones."""
+    names = frozenset(rules)
+    unknown = sorted(names - set(RULES))
+    if unknown:
+        raise ConfigError("rules", sorted(names), f"unknown rule(s) {unknown}; known: {list(RULES)}")
+    return names
+
+
+class Supervisor:
+    """The policy (module doc): ``settings`` (:class:`SupervisorSettings`), ``cost`` the
+    joint-limit cost (for the look-ahead), ``rules`` the names switched on (default all).
+
+    Per cycle the controller calls :meth:`advance`, reads :meth:`law_band` for its
+    avoidance gradient, calls :meth:`decide` and reports every action it applied with
+    :meth:`record`."""
+
+    def __init__(self, settings: SupervisorSettings, cost: JointLimitCost, rules: Iterable[str] = RULE_NAMES) -> None:
+        self.settings = settings
+        self.cost = cost
+        names = check_rules(rules)
+        self.rules: dict[str, Rule] = {name: cls() for name, cls in RULES.items() if name in names}
+        self._proposers = [self.rules[name] for name in _PROPOSERS if name in self.rules]
+        self._interval = self.rules.get("min_interval")
+        self._grows = "band_growth" in names and "lookahead" in names and settings.band_growth_rate > 0.0
+        self.state = SupervisorState()
+
+    def enabled(self, name: str) -> bool:
+        return name in self.rules
+
+    def reset(self) -> None:
+        self.state = SupervisorState()
+
+    @property
+    def holding(self) -> bool:
+        return self.state.holding
+
+    @property
+    def hold_reason(self) -> str | None:
+        return self.state.hold_reason
+
+    # ------------------------------------------------------------------ every cycle
+    def advance(self, t: float, any_removed: bool) -> np.ndarray | None:
+        """A new cycle at ``t`` [s]: the band grows while it must (``band_growth``); returns
+        :meth:`law_band` for this cycle's law."""
+        st = self.state
+        last, st.last_stamp = st.last_stamp, t
+        if st.band_rho is None:
+            return None
+        if st.band_growing and any_removed and last is not None:
+            self.rules["band_growth"].grow(self, max(t - last, 0.0))
+        return self.law_band()
+
+    def law_band(self) -> np.ndarray | None:
+        """The per-joint ρ (n,) of the law's avoidance gradient while the band is widened,
+        None for the fixed ρ."""
+        st = self.state
+        if st.band_rho is None or not st.band_growing and not np.any(st.band_rho != self.settings.rho):
+            return None
+        return st.band_rho
+
+    def decide(self, snap: Snapshot) -> Decision:
+        """The decision for ``snap``: hold/resume while the features are lost or were,
+        else at most one stack event (an exchange is two actions)."""
+        if snap.lost is not None or self.state.holding:
+            hold = self.rules.get("hold")
+            if hold is None:
+                raise FeaturesUnavailable(snap.lost or "features lost")
+            return hold.decide(self, snap)
+        st, s = self.state, self.settings
+        if st.band_growing and snap.removed and snap.stamp - st.last_check >= s.check_period - 1e-12:
+            self.look_ahead(snap)  # stops the growth as soon as it passes
+        interval = self._interval
+        if interval is not None and not interval.allows(self, snap):
+            return NOTHING
+        for rule in self._proposers:
+            decision = rule.propose(self, snap)
+            if decision is not None:
+                return decision
+        return NOTHING
+
+    def look_ahead(self, snap: Snapshot) -> tuple[float | None, Probe] | None:
+        """The look-ahead of the last removed task: None when it would drive back into
+        the limit it left (the band then grows) or cannot be evaluated now, else (V
+        ahead, or None without the ``lookahead`` rule; the probe)."""
+        st = self.state
+        direction = st.directions.get(snap.removed[-1])
+        probe = snap.probe(snap.removed[-1]) if direction is not None and snap.probe is not None else None
+        if probe is None:
+            return None
+        st.last_check = st.last_stamp if st.last_stamp is not None else 0.0
+        rule = self.rules.get("lookahead")
+        climb = None if rule is None else rule.climb(self, snap, probe, direction)
+        if climb is not None and climb > self.settings.reinsert_cost:
+            st.band_growing = self._grows and st.band_rho is not None
+            return None
+        st.band_growing = False
+        return climb, probe
+
+    # ------------------------------------------------------------------ feedback
+    def record(self, action: Action, stamp: float, gradient: np.ndarray, any_removed: bool) -> None:
+        """The controller applied ``action`` at ``stamp`` [s]; ``gradient`` the cost
+        gradient g (n,) of eq. 38 at that cycle, ``any_removed`` whether tasks are still out."""
+        st = self.state
+        kind = action.kind
+        if kind is EventKind.HOLD:
+            st.holding, st.hold_reason = True, action.reason
+            return
+        if kind is EventKind.RESUME:
+            st.holding, st.hold_reason = False, None
+            return
+        st.last_event = stamp
+        if kind is EventKind.REMOVE:
+            gn = math.sqrt(float(gradient.dot(gradient)))
+            if gn > 0.0 and self.settings.record_directions:
+                st.directions[action.task] = gradient / gn
+                if st.band_rho is None:
+                    st.band_rho = np.full(gradient.shape[0], self.settings.rho)
+                    st.band_joints = np.abs(gradient) == np.max(np.abs(gradient))  # the joint that caused it
+                st.band_growing = self._grows  # until the law with it back no longer climbs
+            if action.exchange_for is not None:  # goes back by the plain rule
+                st.directions.pop(action.task, None)
+                st.band_growing = False
+                st.exchanged.add(action.task)
+        elif kind is EventKind.REINSERT:
+            st.directions.pop(action.task, None)
+            st.exchanged.discard(action.task)
+            if not any_removed:  # every task back: the band of the paper again
+                st.band_rho = st.band_joints = None
+                st.band_growing = False
