@@ -16,6 +16,7 @@ import time
 
 from hal.errors import VservoError
 from hal.messages import ImageMsg
+from hal.runtime.cli_args import guarded, rate_or_zero_hz
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
@@ -27,22 +28,47 @@ PROGRAM = "camera"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="camera index, device, video file / URL, image file or folder")
-    parser.add_argument("--rate", type=float, default=30.0, help="frames per second to publish [Hz] (0: as fast as the source gives them; default 30)")
+    parser.add_argument("--rate", type=rate_or_zero_hz, default=30.0, help="frames per second to publish [Hz] (0: as fast as the source gives them; default 30)")
     parser.add_argument("--encoding", choices=("raw", "jpeg", "png"), default="raw", help="raw on one host; jpeg or png across machines (default raw)")
-    parser.add_argument("--jpeg-quality", type=int, default=90)
+    parser.add_argument("--jpeg-quality", type=_quality, default=90, help="JPEG quality 1..100 (default 90)")
     parser.add_argument("--loop", action="store_true", help="folder/file: start again after the last image")
-    parser.add_argument("--width", type=int, default=None, help="capture width to request from a device")
-    parser.add_argument("--height", type=int, default=None, help="capture height to request from a device")
+    parser.add_argument("--width", type=_pixels, default=None, help="capture width to request from a device [px]")
+    parser.add_argument("--height", type=_pixels, default=None, help="capture height to request from a device [px]")
     parser.add_argument("--verbose", "-v", action="store_true")
+    _add_priority(parser)
     add_zenoh_arguments(parser)
 
 
+def _int_in(text: str, lo: int, hi: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"{text!r} is not in {lo}..{hi}")
+    return value
+
+
+def _quality(text: str) -> int:
+    return _int_in(text, 1, 100)
+
+
+def _pixels(text: str) -> int:
+    return _int_in(text, 1, 16384)
+
+
 def run(args: argparse.Namespace) -> int:
+    return guarded(PROGRAM, lambda: _run(args), verbose=args.verbose, log=log)
+
+
+def _run(args: argparse.Namespace) -> int:
     from vision.exceptions import SourceError, SourceExhausted
     from vision.sources import FileSource, open_source
 
     setup_logging(args.verbose)
+    _apply_priority(args.nice)
     keys = Keys(args.robot)
+    conf = config_from_args(args, PROGRAM)
     try:
         source = open_source(args.source)
         if isinstance(source, FileSource):
@@ -54,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         log.error("cannot open the image source: %s", exc)
         return 1
     seq = 0
-    with source, NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
+    with source, NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
         node.stop.install()
         node.state = "running"
         clock = LoopClock(args.rate, PROGRAM) if args.rate > 0 else None
@@ -82,3 +108,15 @@ def run(args: argparse.Namespace) -> int:
             else:
                 node.clock.tick()
     return 0
+
+
+def _add_priority(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.cli_args import add_priority_argument
+
+    add_priority_argument(parser)
+
+
+def _apply_priority(nice: int) -> None:
+    from hal.runtime.cli_args import apply_priority
+
+    apply_priority(nice, log)

@@ -47,15 +47,23 @@ class JointStateMsg(Message):
 class HalStatus(Message):
     """State of the HAL's command gate and of the arm.
 
-    ``gate``: ``disarmed`` (holding still, waiting for a controller's :class:`ArmRequest`),
-    ``armed`` (following the commands of controller ``controller_id``), ``stopping``
-    (decelerating to rest after ``stop_reason``). ``lifecycle`` is the arm's
-    :class:`hal.arm.interface.LifecycleState` name. ``rejected_commands`` counts commands
-    refused (wrong controller, wrong size, over a limit, while disarmed).
+    ``gate``: ``disarmed`` (holding still, waiting for a controller's :class:`ArmRequest`
+    or, after a transient stop, for the recovery rule), ``armed`` (following the commands
+    of controller ``controller_id``), ``stopping`` (decelerating to rest after
+    ``stop_reason``). ``lifecycle`` is the arm's :class:`hal.arm.interface.LifecycleState`
+    name. ``rejected_commands`` counts commands refused (wrong controller, wrong size,
+    over a limit, while disarmed).
+
+    Version 2 adds: ``last_stop`` (the reason of the last stop, kept after a re-arm: what
+    ``vservo status`` shows), ``latched`` (that stop needs an explicit re-arm),
+    ``recovery`` (what an automatic resume waits for, empty when none will come),
+    ``owner_alive`` (the owner's liveliness token is present), ``foreign_commands``
+    (commands of other controllers, counted and dropped), ``refused_requests`` (arm
+    requests refused) and ``resumes`` (automatic resumes after transient stops).
     """
 
     SCHEMA: ClassVar[str] = "vservo.hal.HalStatus"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
@@ -65,6 +73,13 @@ class HalStatus(Message):
     stop_reason: str = wire("str")
     rejected_commands: int = wire("u64")
     arm_count: int = wire("u64")
+    last_stop: str = wire("str", default="")
+    latched: bool = wire("bool", default=False)
+    recovery: str = wire("str", default="")
+    owner_alive: bool = wire("bool", default=False)
+    foreign_commands: int = wire("u64", default=0)
+    refused_requests: int = wire("u64", default=0)
+    resumes: int = wire("u64", default=0)
 
     def validate(self) -> None:
         if self.gate not in GATE_STATES:
@@ -184,7 +199,10 @@ class JointVelocityCommand(Message):
 class ArmRequest(Message):
     """A controller's explicit request that the HAL follow its commands from now on.
 
-    The HAL grants it only while that controller's liveliness token is present.
+    The HAL grants it only while that controller's liveliness token
+    (``alive/controller/<controller_id>``) is present, and, while another controller owns
+    the arm and is alive, only as a deliberate handover: the same message on the
+    ``controller/takeover`` key (``vservo controller --takeover``).
     """
 
     SCHEMA: ClassVar[str] = "vservo.controller.ArmRequest"

@@ -2,9 +2,11 @@
 
 Every control period (``--rate``, default 100 Hz) it
 
-1. applies the re-arm requests, the controller liveliness changes and the commands received
-   since the last cycle to the command gate (:class:`hal.node_logic.HalLogic`: watchdogs,
-   controlled deceleration, re-arm only on request);
+1. applies the arm requests (and ``controller/takeover`` handovers), the per-controller
+   liveliness changes (``alive/controller/<id>``) and the latest command of each sender
+   since the last cycle to the command gate (:class:`hal.node_logic.HalLogic`: one owner,
+   watchdogs, controlled deceleration, the recovery rule after transient stops, faults
+   latched until an explicit re-arm), and logs every gate transition with its reason;
 2. writes the gate's velocity target to the arm (:class:`hal.arm.interface.ArmInterface`);
 3. reads the arm and publishes :class:`hal.messages.JointStateMsg` on ``vservo/<robot>/hal/state``,
    and :class:`hal.messages.HalStatus` (10 Hz) on ``vservo/<robot>/hal/status``.
@@ -37,7 +39,8 @@ from hal.messages import (
     JointStateMsg,
     JointVelocityCommand,
 )
-from hal.node_logic import HalLogic
+from hal.node_logic import FAULT, REQUESTED, HalLogic, RecoveryRule
+from hal.runtime.cli_args import UsageError, finite_float, guarded, positive_float, rate_hz
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
@@ -50,12 +53,15 @@ PROGRAM = "hal"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
     parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
-    parser.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
-    parser.add_argument("--command-timeout", type=float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
-    parser.add_argument("--decel", type=float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
-    parser.add_argument("--q-start", type=float, nargs="+", default=None, metavar="Q", help="sim: initial joint positions [rad] (default the home keyframe)")
+    parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
+    parser.add_argument("--command-timeout", type=positive_float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
+    parser.add_argument("--decel", type=positive_float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
+    parser.add_argument("--no-recovery", action="store_true", help="every stop latches until an explicit re-arm (default: after a transient stop the same owner resumes by the recovery rule, docs/deploying.md)")
+    parser.add_argument("--resume-backoff", type=positive_float, default=RecoveryRule.backoff, help=f"recovery: wait after a first transient stop [s], doubled for each further one (default {RecoveryRule.backoff:g})")
+    parser.add_argument("--acl-allow-takeover", action="append", default=[], metavar="IDENTITY", help="with --tls: the access rules let IDENTITY (e.g. controller) send takeover requests (default: none, takeovers refused)")
+    parser.add_argument("--q-start", type=finite_float, nargs="+", default=None, metavar="Q", help="sim: initial joint positions [rad] (default the home keyframe)")
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
-    parser.add_argument("--camera-rate", type=float, default=30.0, help="sim: camera rate [Hz] (default 30)")
+    parser.add_argument("--camera-rate", type=rate_hz, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
     parser.add_argument("--can-protocol", default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
     parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan; remote: the shared virtual bus of `vservo can-bus`)")
@@ -68,6 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-switch-interval", type=float, default=None, metavar="S", help="can: the thread switch interval [s] while the arm runs (e.g. 0.0005; default: the interpreter's, 5 ms)")
     parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
     parser.add_argument("--verbose", "-v", action="store_true")
+    _add_priority(parser)
     add_zenoh_arguments(parser)
 
 
@@ -235,7 +242,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
         arm = MujocoArm(
             args.robot_model,
             clock="realtime",
-            command_timeout=max(2.0 / args.rate, 0.05),  # the backend's own watchdog: a few HAL cycles
+            command_timeout=max(5.0 / args.rate, 0.1),  # the backend's own watchdog (the HAL loop stalled): the interface's 0.1 s, or 5 HAL cycles
             q_initial=args.q_start,
             rendering=camera_mode == "rendered",
         )
@@ -246,10 +253,61 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
     return arm, arm.shutdown
 
 
+def _check_q_start(args: argparse.Namespace) -> None:
+    """--q-start: as many joints as the model, finite, inside its joint ranges (UsageError)."""
+    if args.q_start is None or args.backend not in ("sim", "can"):
+        return
+    from hal.robot import RobotModel
+
+    try:
+        robot = RobotModel.load(args.robot_model)
+    except Exception as exc:  # noqa: BLE001 - an unknown model: said in one line
+        raise UsageError("--model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
+    q = np.asarray(args.q_start, dtype=float)
+    if q.shape != (robot.n,):
+        raise UsageError("--q-start", f"{q.size} value(s) given, the {args.robot_model} has {robot.n} joints")
+    outside = np.flatnonzero((q < robot.q_min) | (q > robot.q_max))
+    if outside.size:
+        i = int(outside[0])
+        raise UsageError("--q-start", f"joint {i} at {q[i]:g} is outside its range [{robot.q_min[i]:g}, {robot.q_max[i]:g}]")
+
+
+class RefusalLog:
+    """Logs refused arm requests: the first of each sender at once, then at most one line
+    every ``period`` [s] per sender with how many were refused meanwhile (a flood of
+    requests must not flood the log)."""
+
+    def __init__(self, period: float = 2.0) -> None:
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def add(self, now: float, sender: str, text: str) -> None:
+        last = self._last.get(sender)
+        if last is not None and now - last < self.period:
+            self._suppressed[sender] = self._suppressed.get(sender, 0) + 1
+            return
+        more = self._suppressed.pop(sender, 0)
+        self._last[sender] = now
+        log.warning("%s%s", text, f" (and {more} more refused in the last {self.period:g} s)" if more else "")
+        if len(self._last) > 1024:  # forget senders silent for long
+            self._last = {k: v for k, v in self._last.items() if now - v < 10 * self.period}
+
+
+#: how long the HAL waits before saying that no controller is alive [s]
+WAITING_NOTICE_S = 5.0
+
+
 def run(args: argparse.Namespace) -> int:
+    return guarded(PROGRAM, lambda: _run(args), verbose=args.verbose, log=log)
+
+
+def _run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
+    _apply_priority(args.nice)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
+    _check_q_start(args)
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -260,50 +318,70 @@ def run(args: argparse.Namespace) -> int:
         return 1
     limits = arm.limits
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
-    gate = HalLogic(limits.v_max, decel, args.command_timeout)
-    events: deque = deque()  # controller liveliness changes (bool) from a Zenoh callback, applied by the loop
+    rule = None if args.no_recovery else RecoveryRule(backoff=args.resume_backoff, max_backoff=max(RecoveryRule.max_backoff, args.resume_backoff))
+    gate = HalLogic(limits.v_max, decel, args.command_timeout, recovery=rule)
+    log.info("recovery rule: %s", rule.describe(args.command_timeout) if rule else "none (--no-recovery): every stop latches until an explicit re-arm")
+    tls = getattr(args, "tls", None) is not None
+    takeover_allowed = not tls or (not args.no_acl and bool(args.acl_allow_takeover))
+    events: deque = deque()  # (controller id, alive) from a Zenoh callback, applied by the loop
+    refusal_log = RefusalLog()
     camera_publisher: SimCameraPublisher | None = None
     try:
         arm.configure()
         arm.activate()
         with NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
-            commands = node.inbox(keys.command, JointVelocityCommand, queue_len=16)
-            requests = node.inbox(keys.arm_request, ArmRequest, queue_len=16)
-            node.watch_liveliness("controller", lambda alive: events.append(alive))
+            sender = lambda m: m.controller_id  # noqa: E731
+            commands = node.sender_inbox(keys.command, JointVelocityCommand, sender)
+            requests = node.sender_inbox(keys.arm_request, ArmRequest, sender)
+            takeovers = node.sender_inbox(keys.takeover_request, ArmRequest, sender)
+            node.watch_instances("controller", lambda cid, alive: events.append((cid, alive)))
             if camera_mode in ("rendered", "analytic"):
                 camera_publisher = SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding)
                 camera_publisher.start()
             node.state = "running"
             seq = 0
             last_status = -1.0
+            measured = np.zeros(arm.n)
+            alone_since = time.monotonic()  # since when no controller's token is present
+            waiting_said = False
 
             def step() -> None:
-                nonlocal seq, last_status
+                nonlocal seq, last_status, measured, waiting_said, alone_since
                 now = time.monotonic()
                 while events:
-                    gate.on_controller_liveliness(events.popleft(), now)
+                    cid, alive = events.popleft()
+                    gate.on_liveliness(cid, alive, now)
+                    log.info("controller %s %s", cid, "alive" if alive else "gone (liveliness token undeclared or its session lost)")
                 faulted = arm.state.value == "faulted"
                 if faulted:
-                    gate.request_stop(f"arm faulted: {arm.fault}")
-                for _rx, req in requests.drain():
-                    if faulted:
-                        node.record_error(f"arm request from {req.controller_id} refused: arm faulted ({arm.fault}); restart the HAL once the cause is fixed")
-                        continue
-                    if gate.on_arm_request(req, now):
-                        if arm.state.value == "stopped":
-                            arm.reset()
-                            arm.activate()
-                        log.info("armed by controller %s", req.controller_id)
-                for _rx, cmd in commands.drain():
-                    gate.on_command(cmd, now)
-                target = gate.step(now)
+                    gate.request_stop(f"arm faulted: {arm.fault}", now, FAULT)
+                blocked = f"arm faulted ({arm.fault}); restart the HAL once the cause is fixed" if faulted else ""
+                for box, takeover in ((requests, False), (takeovers, True)):
+                    for _cid, (_rx, req, _count) in box.drain().items():
+                        if gate.on_arm_request(req, now, takeover=takeover, takeover_allowed=takeover_allowed, blocked=blocked):
+                            if arm.state.value == "stopped":
+                                arm.reset()
+                                arm.activate()
+                for _cid, (_rx, cmd, count) in commands.drain().items():
+                    gate.on_command(cmd, now, count)
+                target = gate.step(now, measured)
+                for tr in gate.drain_transitions():
+                    (log.warning if tr.after in ("stopping",) or tr.kind == FAULT else log.info)("%s", tr)
+                for ref in gate.drain_refusals():
+                    refusal_log.add(now, ref.controller_id, ref.reason)
+                if gate.live:
+                    alone_since, waiting_said = now, False
+                elif not waiting_said and now - alone_since > WAITING_NOTICE_S:
+                    waiting_said = True
+                    log.info("waiting for a controller: no liveliness token on %s for %.0f s", keys.all_instances_alive("controller"), WAITING_NOTICE_S)
                 if arm.state.value == "active":
                     try:
                         arm.write(target)
                     except CommandRejected as exc:
-                        gate.request_stop(str(exc))
+                        gate.request_stop(f"the arm rejected the command: {exc}", now, FAULT)
                         node.record_error(exc)
                 state = arm.read()
+                measured = state.velocities
                 seq += 1
                 node.publish(keys.joint_state, JointStateMsg(seq, now_stamp(), state.positions, state.velocities))
                 node.state = gate.gate
@@ -312,11 +390,15 @@ def run(args: argparse.Namespace) -> int:
                     st = gate.status()
                     node.publish(
                         keys.hal_status,
-                        HalStatus(seq, now_stamp(), st.gate, arm.state.value, st.controller_id, st.stop_reason, st.rejected_commands, st.arm_count),
-                    )
+                        HalStatus(seq, now_stamp(), st.gate, arm.state.value, st.controller_id, st.stop_reason, st.rejected_commands, st.arm_count,
+                                  st.last_stop, st.latched, st.recovery, st.owner_alive, st.foreign_commands, st.refused_requests, st.resumes),
+                    )  # fmt: skip
 
             node.spin(step, args.rate)
             log.info("stopping (%s): braking the arm", node.stop.signal_name or "stop requested")
+            gate.request_stop(f"HAL shutting down ({node.stop.signal_name or 'stop requested'})", time.monotonic(), REQUESTED)
+            for tr in gate.drain_transitions():
+                log.info("%s", tr)
             if camera_publisher is not None:
                 camera_publisher.join()  # before the session closes under its last publication
     except ArmError as exc:
@@ -329,3 +411,15 @@ def run(args: argparse.Namespace) -> int:
         arm.stop()
         cleanup()
     return 0
+
+
+def _add_priority(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.cli_args import add_priority_argument
+
+    add_priority_argument(parser)
+
+
+def _apply_priority(nice: int) -> None:
+    from hal.runtime.cli_args import apply_priority
+
+    apply_priority(nice, log)

@@ -322,3 +322,181 @@ def test_recorder_decodes_every_sample_into_the_foxglove_view_and_never_raises(s
     assert session.undeclared
     session.callback(Sample(status.encode()))
     assert rec.received == 5  # nothing taken after close
+
+
+def _run_logic(logic, t, n, state, fs, fs_rx=None):
+    cmds = []
+    for _ in range(n):
+        t += 0.01
+        cmds.append(logic.step(t, state, t, fs, t if fs_rx is None else fs_rx))
+    return t, cmds
+
+
+def test_controller_logic_holds_on_absurd_but_finite_feature_sets_and_never_moves(setup):
+    """Feature sets marked valid with s = 1000, depths of 1 km, an L inconsistent with s:
+    a hold with the reason, the command stays zero from rest."""
+    from dataclasses import replace
+
+    from controller.node import check_features
+
+    desired, robot, uv = setup
+    good = _features(_vision(desired), uv, 1)
+    assert check_features(good) == ""
+    bad_sets = {
+        "centroid": replace(good, s=np.full(6, 1000.0)),
+        "depths": replace(good, depths=np.full(good.depths.size, 1000.0)),
+        "alpha": replace(good, s=good.s + np.array([0, 0, 7.0, 0, 0, 0])),
+        "L scaled": replace(good, L=good.L * 50.0),
+        "L rows swapped": replace(good, L=good.L[[1, 0, 2, 3, 4, 5]]),
+        "s shifted against L": replace(good, s=good.s + np.array([0.2, 0, 0, 0, 0, 0])),
+    }
+    for what, fs in bad_sets.items():
+        reason = check_features(fs)
+        assert reason.startswith("invalid_features"), (what, reason)
+        servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
+        logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
+        _armed(logic)
+        state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
+        _t, cycles = _run_logic(logic, 0.0, 50, state, fs)
+        assert all(not c.command.any() for c in cycles), what
+        assert cycles[-1].mode == "stopping" and cycles[-1].reason.startswith("invalid_features"), (what, cycles[-1].reason)
+    assert logic.rejected_features == 50
+
+
+def test_controller_logic_holds_on_joint_states_outside_the_limits(setup):
+    desired, robot, uv = setup
+    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
+    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
+    _armed(logic)
+    fs = _features(_vision(desired), uv, 1)
+    good = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
+    t, cycles = _run_logic(logic, 0.0, 100, good, fs)
+    moving = np.abs(cycles[-1].command).max()
+    assert moving > 1e-3
+    crazy = JointStateMsg(2, 0.0, Q_GOAL + np.array([0, 0, 50.0, 0, 0, 0]), np.zeros(6))
+    t, cycles = _run_logic(logic, t, 300, crazy, fs)
+    assert all("joint 2" in c.reason and c.mode == "stopping" for c in cycles)
+    steps = np.abs(np.diff(np.array([c.command for c in cycles]), axis=0)).max()
+    assert steps <= robot.a_max.max() * 0.01 * 1.0001  # ramped down, jerk-limited
+    assert np.abs(cycles[-1].command).max() < 1e-9
+    fast = JointStateMsg(3, 0.0, Q_GOAL, np.full(6, 100.0))
+    c = logic.step(t + 0.01, fast, t + 0.01, fs, t + 0.01)
+    assert "velocity limit" in c.reason and not np.abs(c.command).max() > moving
+
+
+def test_controller_logic_re_armed_keeps_its_stack_and_restarts_from_rest(setup):
+    desired, robot, uv = setup
+    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
+    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
+    _armed(logic)
+    fs = _features(_vision(desired), uv, 1)
+    state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
+    t, cycles = _run_logic(logic, 0.0, 300, state, fs)
+    stack_before, events_before = servo.stack, len(logic.events)
+    assert np.abs(cycles[-1].command).max() > 1e-3
+    logic.on_hal_status(HalStatus(2, 0.0, "disarmed", "active", "me", "no command for 0.210 s (timeout 0.2 s)", 0, 1,
+                                  "no command for 0.210 s (timeout 0.2 s)", False, "resume waits for the back-off", True))  # fmt: skip
+    t, cycles = _run_logic(logic, t, 10, state, fs)
+    assert all(not c.command.any() for c in cycles) and "no command for 0.210 s" in cycles[-1].reason and "back-off" in cycles[-1].reason
+    _armed(logic)  # the recovery rule re-armed the HAL for this controller
+    t, cycles = _run_logic(logic, t, 5, state, fs)
+    assert servo.stack == stack_before and len(logic.events) == events_before  # no fresh start
+    first = np.abs(cycles[0].command).max()
+    assert 0 < first <= robot.a_max.max() * 0.01 * 1.0001  # from rest, within one cycle's acceleration
+
+
+def test_desired_features_are_checked_at_load(tmp_path, setup):
+    from vision.node import InvalidDesired, load_desired
+
+    desired, _robot, _uv = setup
+    path = tmp_path / "d.json"
+    desired.save(path)
+    assert load_desired(str(path)).s_star.shape == (6,)
+    data = json.loads(path.read_text())
+    for field, value in (("s_star", [float("nan")] * 6), ("s_star", [0.0] * 5), ("area_ref", -1.0), ("uv", [[1, 2]])):
+        path.write_text(json.dumps({**data, field: value}))
+        with pytest.raises(InvalidDesired):
+            load_desired(str(path))
+    with pytest.raises(InvalidDesired, match="missing"):
+        load_desired(str(tmp_path / "missing.json"))
+
+
+def test_vision_logic_refuses_dot_pixels_outside_the_image(setup):
+    desired, _robot, uv = setup
+    logic = _vision(desired)
+    outside = uv.copy()
+    outside[0] = (5000.0, -300.0)
+    out = logic.step(DotPixelsMsg(1, 1.0, 640, 480, True, outside))
+    assert not out.valid and out.lost_reason.startswith("invalid_pixels")
+
+
+def test_endpoints_and_secure_defaults(tmp_path):
+    from hal.runtime.config import ZenohConfigError, check_endpoint, config_from_args, is_loopback_endpoint
+
+    assert check_endpoint("tcp/10.0.0.1:7447") == ("tcp", "10.0.0.1:7447")
+    for bad in ("garbage", "tcp/nohostport", "tcp/1.2.3.4:70000", "carrier-pigeon/x:1"):
+        with pytest.raises(ZenohConfigError):
+            check_endpoint(bad)
+    assert is_loopback_endpoint("tcp/127.0.0.1:0") and is_loopback_endpoint("tcp/[::1]:7447") and is_loopback_endpoint("tcp/localhost:1")
+    assert not is_loopback_endpoint("tcp/0.0.0.0:7447") and not is_loopback_endpoint("tcp/10.1.2.3:7447")
+
+    def args(**kw):
+        base = dict(robot="arm", mode=None, connect=[], listen=[], config=None, tls=None, identity=None, no_acl=False, insecure=False)
+        return argparse.Namespace(**{**base, **kw})
+
+    config_from_args(args(), "hal")  # loopback by default
+    config_from_args(args(connect=["tcp/10.1.2.3:7447"]), "hal")  # connecting out is fine
+    with pytest.raises(ZenohConfigError, match="--insecure") as exc:
+        config_from_args(args(listen=["tcp/0.0.0.0:7447"]), "hal")
+    assert exc.value.usage
+    config_from_args(args(listen=["tcp/0.0.0.0:7447"], insecure=True), "hal")
+    cfg = tmp_path / "open.json5"
+    cfg.write_text('{ listen: { endpoints: ["tcp/0.0.0.0:7447"] } }')
+    with pytest.raises(ZenohConfigError, match="--insecure"):
+        config_from_args(args(config=cfg), "hal")
+    with pytest.raises(ZenohConfigError, match="--insecure"):  # a router listens on [::]:7447 unless told otherwise
+        config_from_args(args(), "router", mode="router")
+    with pytest.raises(ZenohConfigError) as exc:
+        config_from_args(args(config=tmp_path / "nope.json5"), "hal")
+    assert not exc.value.usage
+
+
+def test_third_party_info_is_hidden_unless_verbose():
+    import io
+    import logging
+
+    from hal.runtime.node import setup_logging
+
+    root = logging.getLogger()
+    saved, level = root.handlers[:], root.level
+    stream = io.StringIO()
+    try:
+        root.handlers = [logging.StreamHandler(stream)]
+        setup_logging(False)
+        logging.getLogger("OpenGL.acceleratesupport").info("No OpenGL_accelerate module loaded")
+        logging.getLogger("canopen.sdo").warning("sdo timeout")
+        logging.getLogger("vservo.hal").info("gate disarmed -> armed")
+        text = stream.getvalue()
+        assert "OpenGL_accelerate" not in text and "sdo timeout" in text and "gate disarmed" in text
+        setup_logging(True)
+        logging.getLogger("OpenGL.acceleratesupport").info("No OpenGL_accelerate module loaded")
+        assert "OpenGL_accelerate" in stream.getvalue()
+    finally:
+        root.handlers = saved
+        root.setLevel(level)
+
+
+def test_sender_inbox_keeps_the_latest_per_sender_under_a_flood():
+    from hal.messages import JointVelocityCommand
+    from hal.runtime.node import DropCounters, SenderInbox
+
+    box = SenderInbox(JointVelocityCommand, DropCounters(), lambda m: m.controller_id, max_senders=4)
+    box.offer(JointVelocityCommand(1, 0.0, "owner", np.full(6, 0.1)).encode())
+    for i in range(10_000):
+        box.offer(JointVelocityCommand(i, 0.0, "flooder", np.full(6, 0.3)).encode())
+    for i in range(10):  # more senders than slots: the silent ones go first, never the fresh owner
+        box.offer(JointVelocityCommand(i, 0.0, f"x{i}", np.zeros(6)).encode())
+        box.offer(JointVelocityCommand(2 + i, 0.0, "owner", np.full(6, 0.1)).encode())
+    got = box.drain()
+    assert got["owner"][1].seq == 11 and got["owner"][2] == 11
+    assert len(got) == 4 and box.drops.by_reason["evicted"] > 0 and box.drain() == {}

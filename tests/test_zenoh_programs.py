@@ -236,7 +236,7 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
                 return False
 
             garbage = [p for p in payloads if undecodable(p)]
-            token = session.liveliness().declare_token(keys.alive("controller"))
+            token = session.liveliness().declare_token(keys.instance_alive("controller", "fuzzer"))
             time.sleep(0.3)
             session.put(keys.arm_request, good_arm)
             assert w.wait_for(lambda: w.latest(keys.hal_status).arm_count == 1, 3.0)
@@ -342,6 +342,18 @@ def _access_control_run(tmp_path, acl):
                 assert w.wait_for(lambda: w.latest(keys.hal_status).gate in ("armed", "stopping", "disarmed") and w.latest(keys.hal_status).arm_count == 1, 5)
                 assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) > 0.02
                 assert w.bad == 0 and len(w.messages[keys.joint_state]) > n_before
+                # 5. under TLS a takeover is refused unless the access rules allow it: another
+                #    controller session (same certificate, other id) cannot take the arm of a live owner
+                with zenoh.open(tls_conf("controller")) as usurper:
+                    tok2 = usurper.liveliness().declare_token(keys.instance_alive("controller", "usurper"))
+                    time.sleep(0.3)
+                    for i in range(40):
+                        usurper.put(keys.takeover_request, ArmRequest(i + 1, 0.0, "usurper").encode())
+                        usurper.put(keys.arm_request, ArmRequest(i + 1, 0.0, "usurper").encode())
+                        time.sleep(0.01)
+                    time.sleep(0.3)
+                    assert w.latest(keys.hal_status).controller_id == "legit" and w.latest(keys.hal_status).refused_requests >= 1
+                    tok2.undeclare()
                 token.undeclare()
             w.close()
     finally:
@@ -351,7 +363,7 @@ def _access_control_run(tmp_path, acl):
 def _arm_and_command(session, keys, cid, velocity, seconds, until=None):
     """Act as controller ``cid`` for ``seconds`` (or until ``until()``): liveliness token,
     arm requests, commands at 100 Hz. Returns the token (undeclare it to "die")."""
-    token = session.liveliness().declare_token(keys.alive("controller"))
+    token = session.liveliness().declare_token(keys.instance_alive("controller", cid))
     t_end = time.monotonic() + seconds
     i = 0
     while time.monotonic() < t_end and not (until is not None and until()):
@@ -427,9 +439,10 @@ def test_through_a_router_with_the_camera_program_as_image_source(tmp_path, desi
 
 
 @pytest.mark.slow
-def test_frozen_controller_trips_the_command_timeout(stack_factory):
+def test_frozen_controller_trips_the_command_timeout_then_resumes_by_the_recovery_rule(stack_factory, tmp_path):
     """SIGSTOP: the controller's session (and its liveliness token) stays up, but no command
-    comes: the HAL's command watchdog stops the arm."""
+    comes: the HAL's command watchdog stops the arm. SIGCONT: the same live controller's
+    commands flow again, and the HAL resumes by itself (the recovery rule), logged."""
     st = stack_factory("frozen")
     st.wait_moving()
     ctl = st.programs["controller"]
@@ -439,12 +452,22 @@ def test_frozen_controller_trips_the_command_timeout(stack_factory):
         assert st.watch.wait_for(lambda: st.gate().gate == "disarmed" and st.speed() < 1e-3, 5.0)
         assert "no command" in st.gate().stop_reason, st.gate().stop_reason
         print(f"controller frozen: arm at rest after {time.monotonic() - t0:.3f} s ({st.gate().stop_reason})")
+        # frozen: nothing resumes, and the status says what the resume waits for
+        q = st.state().positions.copy()
+        time.sleep(1.0)
+        assert st.gate().gate == "disarmed" and float(np.abs(st.state().positions - q).max()) < 1e-3
+        assert "commands from the owner" in st.gate().recovery and not st.gate().latched
+        proc = subprocess.run([sys.executable, "-m", "hal.tools.cli", "status", "--connect", st.endpoint, "--robot", "frozen"], capture_output=True, text=True, timeout=60)
+        assert "hal last stop: no command for" in proc.stdout, proc.stdout + proc.stderr
     finally:
         ctl.signal(signal.SIGCONT)
-    # the thawed controller is not followed any more: the HAL waits for a re-arm
-    q = st.state().positions.copy()
-    time.sleep(1.0)
-    assert st.gate().gate == "disarmed" and float(np.abs(st.state().positions - q).max()) < 1e-3
+    t_cont = time.monotonic()
+    assert st.watch.wait_for(lambda: st.gate().resumes == 1 and st.gate().gate == "armed", 10.0), st.gate()
+    st.wait_moving(speed=0.01, timeout=20)
+    print(f"thawed: resumed after {time.monotonic() - t_cont:.2f} s")
+    assert st.gate().arm_count == 1 and st.gate().controller_id == st.watch.latest(st.keys.controller_status).controller_id
+    log = (tmp_path / "hal.log").read_text()
+    assert "gate armed -> stopping (transient): no command for" in log and "gate disarmed -> armed (resume): recovered from: no command" in log
 
 
 @pytest.mark.slow

@@ -8,6 +8,12 @@ a :class:`vision.messages.FeatureSetMsg` on ``vservo/<robot>/vision/features`` â
 with the reason the target is lost.
 
 ``--teach FILE``: record the next frame as the goal (desired features JSON) and exit.
+
+Inputs are checked at the boundary: the desired features (:func:`load_desired`: finite, the
+right shapes), the intrinsics (finite, positive focal lengths, the principal point inside
+the image), every frame (its size against the intrinsics, dot pixels finite and inside
+the image): a bad frame gives a feature set marked invalid with the reason, never a
+feature set that could move the arm.
 """
 
 from __future__ import annotations
@@ -26,6 +32,52 @@ from vision.messages import N_FEATURES, FeatureSetMsg
 
 log = logging.getLogger("vservo.vision")
 PROGRAM = "vision"
+#: a waiting program says why after this long [s]
+WAITING_NOTICE_S = 5.0
+
+
+class InvalidDesired(ValueError):
+    """A desired-features file that cannot be a goal: ``path``, ``reason``."""
+
+    def __init__(self, path: str, reason: str) -> None:
+        self.path = path
+        self.reason = reason
+        super().__init__(f"desired features {path}: {reason}")
+
+
+def load_desired(path: str):
+    """:class:`vision.pipeline.DesiredFeatures` from ``path``, checked: ``s_star`` (6,) finite
+    with a_n* > 0 and |alpha*| <= pi, ``uv`` (4, 2) finite, area_ref and depth_ref finite and
+    > 0. Raises :class:`InvalidDesired` (one line) for anything else, a missing file included."""
+    from vision.exceptions import VisionError
+    from vision.pipeline import DesiredFeatures
+
+    try:
+        desired = DesiredFeatures.load(path)
+    except VisionError as exc:
+        raise InvalidDesired(path, str(getattr(exc, "reason", exc))) from None
+    s, uv = np.asarray(desired.s_star, float), np.asarray(desired.uv, float)
+    if s.shape != (N_FEATURES,) or not np.all(np.isfinite(s)):
+        raise InvalidDesired(path, f"s_star must be {N_FEATURES} finite numbers, got {s.tolist()}")
+    if not s[3] > 0 or abs(s[2]) > np.pi + 1e-9:
+        raise InvalidDesired(path, f"s_star has a_n* = {s[3]:g} (must be > 0) and alpha* = {s[2]:g} (must be in [-pi, pi])")
+    if uv.shape != (4, 2) or not np.all(np.isfinite(uv)):
+        raise InvalidDesired(path, f"uv must be 4 finite pixel pairs, got shape {uv.shape}")
+    for name in ("area_ref", "depth_ref"):
+        value = float(getattr(desired, name))
+        if not (np.isfinite(value) and value > 0):
+            raise InvalidDesired(path, f"{name} = {value!r} must be finite and > 0")
+    return desired
+
+
+def check_intrinsics(intr, source: str) -> None:
+    """Finite positive focal lengths [px], the principal point [px] inside the image, a
+    positive size; :class:`ValueError` with the source and the value otherwise."""
+    values = [intr.fx, intr.fy, intr.cx, intr.cy]
+    if not all(np.isfinite(v) for v in values) or not (intr.fx > 0 and intr.fy > 0):
+        raise ValueError(f"intrinsics {source}: focal lengths must be finite and > 0 and the principal point finite (fx {intr.fx}, fy {intr.fy}, cx {intr.cx}, cy {intr.cy})")
+    if not (intr.width > 0 and intr.height > 0 and 0 <= intr.cx <= intr.width and 0 <= intr.cy <= intr.height):
+        raise ValueError(f"intrinsics {source}: principal point ({intr.cx}, {intr.cy}) outside the {intr.width}x{intr.height} image")
 
 
 def feature_message(seq: int, fs, image_seq: int, image_stamp: float) -> FeatureSetMsg:
@@ -59,6 +111,10 @@ class VisionLogic:
         if mismatch:
             return _lost(frame.stamp, "invalid_pixels", mismatch)
         if isinstance(frame, DotPixelsMsg):
+            uv = np.asarray(frame.uv, dtype=float)
+            if uv.size and (not np.all(np.isfinite(uv)) or (uv < -0.5).any() or (uv[:, 0] > frame.width - 0.5).any() or (uv[:, 1] > frame.height - 0.5).any()):
+                self.pipeline.reset()
+                return _lost(frame.stamp, "invalid_pixels", f"dot pixels outside the {frame.width}x{frame.height} image or not finite")
             if not frame.visible:
                 self.pipeline.reset()
                 return _lost(frame.stamp, "out_of_image", f"only {frame.uv.shape[0]} dot(s) in front of the camera and inside the image")
@@ -84,8 +140,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", default=None, help="camera intrinsics JSON (default: the simulated ur5e camera, 640x480)")
     parser.add_argument("--sim-arm", default="ur5e", help="simulated robot whose camera gives the default intrinsics (default ur5e)")
     parser.add_argument("--depth-mode", choices=("pnp", "prior"), default="pnp", help="depths from the target's pose (pnp, default) or one a-priori depth")
+    parser.add_argument("--teach-timeout", type=_positive, default=10.0, help="--teach: give up when no frame came for this long [s] (default 10)")
     parser.add_argument("--verbose", "-v", action="store_true")
+    _add_priority(parser)
     add_zenoh_arguments(parser)
+
+
+def _positive(text: str) -> float:
+    from hal.runtime.cli_args import positive_float
+
+    return positive_float(text)
 
 
 def default_intrinsics(robot: str, width: int = 640, height: int = 480):
@@ -102,20 +166,39 @@ def default_intrinsics(robot: str, width: int = 640, height: int = 480):
 
 
 def run(args: argparse.Namespace) -> int:
+    from hal.runtime.cli_args import guarded
+
+    return guarded(PROGRAM, lambda: _run(args), verbose=args.verbose, log=log)
+
+
+def _run(args: argparse.Namespace) -> int:
     from hal.errors import VservoError
+    from hal.runtime.cli_args import UsageError
     from hal.runtime.config import config_from_args
     from hal.runtime.keys import Keys
     from hal.runtime.node import NodeRuntime, setup_logging
     from vision.camera import CameraIntrinsics
-    from vision.pipeline import DesiredFeatures, VisionPipeline
+    from vision.pipeline import VisionPipeline
 
     setup_logging(args.verbose)
+    _apply_priority(args.nice)
     keys = Keys(args.robot)
-    intrinsics = CameraIntrinsics.load(args.intrinsics) if args.intrinsics else default_intrinsics(args.sim_arm)
-    desired = DesiredFeatures.load(args.desired) if args.desired else None
+    conf = config_from_args(args, PROGRAM)
+    if args.intrinsics:
+        try:
+            intrinsics = CameraIntrinsics.load(args.intrinsics)
+        except VservoError as exc:
+            raise ValueError(f"intrinsics {args.intrinsics}: {exc}") from None
+        check_intrinsics(intrinsics, args.intrinsics)
+    else:
+        try:
+            intrinsics = default_intrinsics(args.sim_arm)
+        except (OSError, LookupError, ValueError, VservoError) as exc:
+            raise UsageError("--sim-arm", f"no default intrinsics for {args.sim_arm!r}: {exc}") from None
+    desired = load_desired(args.desired) if args.desired else None
     pipeline = VisionPipeline(intrinsics, desired=desired, depth_mode=args.depth_mode)
     logic = VisionLogic(pipeline)
-    with NodeRuntime(PROGRAM, keys, config_from_args(args, PROGRAM), recoverable=(VservoError,)) as node:
+    with NodeRuntime(PROGRAM, keys, conf, recoverable=(VservoError,)) as node:
         latest: list = [None]
         lock = threading.Lock()
         wake = threading.Event()
@@ -129,10 +212,10 @@ def run(args: argparse.Namespace) -> int:
             node.inbox(key, mtype, queue_len=1).listeners.append(offer)
         node.state = "running"
         if args.teach:
-            deadline = time.monotonic() + 10.0
+            deadline = time.monotonic() + args.teach_timeout
             while not wake.wait(0.1):
                 if time.monotonic() > deadline:
-                    print("vservo vision --teach: no camera frame within 10 s", file=sys.stderr)
+                    print(f"vservo vision --teach: waiting for the camera: no frame on {keys.image} or {keys.dots} for {args.teach_timeout:g} s", file=sys.stderr)
                     return 1
             frame = latest[0]
             try:
@@ -147,13 +230,39 @@ def run(args: argparse.Namespace) -> int:
             print(f"desired features written to {args.teach}: s* = {np.round(taught.s_star, 4).tolist()}")
             return 0
 
+        t0 = time.monotonic()
+        said = [False]
+
         def step() -> bool:
             with lock:
                 frame, latest[0] = latest[0], None
             if frame is None:
+                if not said[0] and time.monotonic() - t0 >= WAITING_NOTICE_S and logic.seq == 0:
+                    said[0] = True
+                    log.warning("waiting for the camera: no frame on %s or %s for %.0f s", keys.image, keys.dots, WAITING_NOTICE_S)
                 return False
+            if said[0]:
+                said[0] = False
+                log.info("camera frames arriving: no longer waiting")
             node.publish(keys.features, logic.step(frame))
             return True
 
+        def idle_wake() -> None:  # the loop wakes on frames only: one nudge after the notice delay
+            if not node.stop.wait(WAITING_NOTICE_S + 0.2):
+                wake.set()
+
+        threading.Thread(target=idle_wake, name="vision-waiting", daemon=True).start()
         node.spin_on(wake, step, expected_rate_hz=30.0)
     return 0
+
+
+def _add_priority(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.cli_args import add_priority_argument
+
+    add_priority_argument(parser)
+
+
+def _apply_priority(nice: int) -> None:
+    from hal.runtime.cli_args import apply_priority
+
+    apply_priority(nice, log)

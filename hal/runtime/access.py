@@ -17,11 +17,16 @@ program identity, with the identity as the certificate's common name (CN). With
   | ``hal`` | ``hal/**``, ``camera/**`` (the simulated camera), ``alive/hal``, ``hal/health`` |
   | ``camera`` | ``camera/**``, ``alive/camera`` |
   | ``vision`` | ``vision/**``, ``alive/vision`` |
-  | ``controller`` | ``controller/**`` (commands, re-arm requests, status), ``alive/controller`` |
+  | ``controller`` | ``controller/**`` but ``controller/takeover`` (commands, arm requests, status), ``alive/controller``, ``alive/controller/<id>`` |
   | ``monitor`` | nothing (``vservo status``, the demo's recorder: subscribe only) |
   | ``router`` | everything (a ``zenohd`` router relays the others; it enforces the same rules on its own links) |
 
   Every authenticated identity may declare subscribers and query liveliness.
+
+  A deliberate handover of an armed arm (``vservo controller --takeover``) is a request on
+  ``controller/takeover``, which no identity may publish unless the rules name it
+  (``takeover=("controller",)``: ``vservo hal --tls DIR --acl-allow-takeover controller``,
+  and the same in a router's rules): under TLS a takeover is refused by default.
 
 So only the controller's identity can make the arm move, and only the HAL's identity can
 publish joint state. Zenoh's ACL subject matching uses ``cert_common_names``
@@ -67,8 +72,9 @@ class MissingCertificate(FileNotFoundError):
         super().__init__(f"{path} not found: create the certificates with `vservo certs --out {path.parent}` (identity {identity!r})")
 
 
-def access_control_rules(keys: Keys) -> dict:
-    """The zenoh ``access_control`` section for robot ``keys.robot`` (default deny)."""
+def access_control_rules(keys: Keys, takeover: tuple[str, ...] = ()) -> dict:
+    """The zenoh ``access_control`` section for robot ``keys.robot`` (default deny);
+    ``takeover``: the identities that may also publish takeover requests."""
     root = keys.root
     rules: list[dict] = [
         {"id": "egress", "permission": "allow", "flows": ["egress"], "messages": _ALL_MESSAGES, "key_exprs": [f"{root}/**"]},
@@ -81,7 +87,7 @@ def access_control_rules(keys: Keys) -> dict:
         {"rules": ["relay"], "subjects": ["router"]},
     ]
     for identity, suffixes in PUBLISHERS.items():
-        own = [keys.alive(identity), keys.health(identity)] + [f"{root}/{s}" for s in suffixes]
+        own = [keys.alive(identity), f"{keys.alive(identity)}/*", keys.health(identity)] + [f"{root}/{s}" for s in suffixes]
         rules.append(
             {
                 "id": f"publish-{identity}",
@@ -93,6 +99,12 @@ def access_control_rules(keys: Keys) -> dict:
         )
         subjects.append({"id": identity, "cert_common_names": [identity]})
         policies.append({"rules": [f"publish-{identity}"], "subjects": [identity]})
+    # controller/** above covers controller/takeover: deny it to all but the named identities
+    # (in zenoh's ACL a matching deny rule wins over an allow)
+    rules.append({"id": "takeover-deny", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"], "key_exprs": [keys.takeover_request]})
+    denied = [i for i in PUBLISHERS if i not in takeover]
+    if denied:
+        policies.append({"rules": ["takeover-deny"], "subjects": denied})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -105,7 +117,7 @@ def certificate_paths(tls_dir: Path, identity: str) -> dict[str, Path]:
     return paths
 
 
-def tls_settings(tls_dir: Path, identity: str, *, keys_robot: str = "arm", acl: bool = True) -> dict[str, object]:
+def tls_settings(tls_dir: Path, identity: str, *, keys_robot: str = "arm", acl: bool = True, takeover: tuple[str, ...] = ()) -> dict[str, object]:
     """Zenoh config entries (key -> JSON value) for mutual TLS as ``identity``, and the ACL."""
     p = certificate_paths(Path(tls_dir).resolve(), identity)
     out: dict[str, object] = {
@@ -120,5 +132,5 @@ def tls_settings(tls_dir: Path, identity: str, *, keys_robot: str = "arm", acl: 
         }
     }
     if acl:
-        out["access_control"] = access_control_rules(Keys(keys_robot))
+        out["access_control"] = access_control_rules(Keys(keys_robot), takeover)
     return out

@@ -199,6 +199,9 @@ def write_router_config(out: Path, robot: str = "arm", listen: str = "tls/0.0.0.
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.cli_args import one_line_errors
+
+    one_line_errors(parser)
     parser.add_argument("--out", "-o", type=Path, default=Path("vservo-certs"), help="directory to write (default ./vservo-certs)")
     parser.add_argument("--identity", action="append", default=None, help=f"identity to issue (repeatable; default all: {', '.join(IDENTITIES)})")
     parser.add_argument("--host", action="append", default=None, help="host name or IP the certificates are valid for (repeatable; default localhost, 127.0.0.1)")
@@ -207,6 +210,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hal.runtime.cli_args import guarded
+
+    return guarded("certs", lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from hal.runtime.cli_args import UsageError
+    from hal.runtime.keys import InvalidRobotName, Keys
+
+    try:
+        Keys(args.robot)
+    except InvalidRobotName as exc:
+        raise UsageError("--robot", str(exc)) from None
+    for identity in args.identity or ():
+        if not identity.replace("-", "").replace("_", "").isalnum():
+            raise UsageError("--identity", f"{identity!r} is not a valid identity: use letters, digits, '_' and '-'")
     try:
         identities = args.identity or IDENTITIES
         files = generate(args.out, identities, args.host or DEFAULT_HOSTS, new_ca=args.new_ca)

@@ -15,15 +15,66 @@ from ``--connect`` / ``--listen`` endpoints or a JSON5 configuration file.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
+import re
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
 
+from hal.runtime.errors import RuntimeFault
+
 #: Default listening endpoint of a program that is given none: an ephemeral
 #: TCP port on loopback, so that several programs on one host never clash.
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+
+
+#: Zenoh link protocols an endpoint may name
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "serial", "unixpipe", "vsock")
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9\-]+)/(?P<address>[^?#]+)(?P<rest>[?#].*)?$")
+
+
+class ZenohConfigError(RuntimeFault, ValueError):
+    """An inconsistent or malformed set of Zenoh options (``reason`` says which and why).
+
+    ``usage`` is True for a mistake in the command line itself (a malformed endpoint, a
+    missing ``--insecure``: exit status 2), False for a file that cannot be read (1)."""
+
+    def __init__(self, reason: str, usage: bool = True) -> None:
+        self.reason = reason
+        self.usage = usage
+        super().__init__(reason)
+
+
+def check_endpoint(endpoint: str) -> tuple[str, str]:
+    """(protocol, address) of a Zenoh endpoint ``<protocol>/<address>``, e.g.
+    ``tcp/192.168.1.10:7447``; :class:`ZenohConfigError` if it is not one."""
+    m = _ENDPOINT.match(endpoint.strip())
+    if m is None or m["proto"] not in PROTOCOLS:
+        raise ZenohConfigError(f"endpoint {endpoint!r} is not <protocol>/<host>:<port> with a protocol among {', '.join(PROTOCOLS[:5])} (e.g. tcp/127.0.0.1:7447)")
+    proto, address = m["proto"], m["address"]
+    if proto in ("tcp", "udp", "tls", "quic", "ws"):
+        host, sep, port = address.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ZenohConfigError(f"endpoint {endpoint!r}: the address must be <host>:<port> with a port in 0..65535")
+    return proto, address
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint`` listens only on this host (127.0.0.0/8, ::1, localhost, a
+    Unix socket); ``0.0.0.0`` / ``[::]`` (every interface) and other addresses are not."""
+    proto, address = check_endpoint(endpoint)
+    if proto in ("unixsock-stream", "unixpipe"):
+        return True
+    host = address.rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to any interface
 
 
 def make_config(
@@ -45,12 +96,22 @@ def make_config(
         :data:`LOOPBACK_ANY_PORT`.
     :param config_file: path of a Zenoh JSON5 configuration file.
     """
+    for endpoint in (*connect, *listen):
+        check_endpoint(endpoint)
     if config_file is not None:
-        conf = zenoh.Config.from_file(str(config_file))
-        file_text = Path(config_file).read_text()
+        path = Path(config_file)
+        try:
+            file_text = path.read_text()
+            conf = zenoh.Config.from_file(str(path))
+        except OSError as exc:
+            raise ZenohConfigError(f"cannot read the Zenoh configuration {path}: {exc.strerror or exc}", usage=False) from None
+        except zenoh.ZError as exc:
+            raise ZenohConfigError(f"the Zenoh configuration {path} is not valid: {_zenoh_text(exc)}", usage=False) from None
     else:
         conf = zenoh.Config()
         file_text = ""
+    if mode not in ("peer", "client", "router"):
+        raise ZenohConfigError(f"Zenoh mode {mode!r}: peer, client or router")
     conf.insert_json5("mode", json.dumps(mode))
     if "multicast" not in file_text:
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -63,6 +124,10 @@ def make_config(
     return conf
 
 
+def _zenoh_text(exc: BaseException) -> str:
+    return re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
+
+
 # --------------------------------------------------------------------------------------
 # Command-line options shared by every program, and TLS / access control.
 
@@ -70,18 +135,25 @@ def make_config(
 TLS_LOOPBACK_ANY_PORT = "tls/127.0.0.1:0"
 
 
-class ZenohConfigError(ValueError):
-    """An inconsistent set of Zenoh options (``reason`` says which and why)."""
+def robot_name(text: str) -> str:
+    """A robot name usable as one chunk of a key expression (argparse type)."""
+    from hal.runtime.keys import InvalidRobotName, Keys
 
-    def __init__(self, reason: str) -> None:
-        self.reason = reason
-        super().__init__(reason)
+    try:
+        Keys(text)
+    except InvalidRobotName as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_robot: str = "arm") -> None:
-    """Add ``--robot --mode --connect --listen --config --tls --identity --no-acl`` to ``parser``."""
+    """Add ``--robot --mode --connect --listen --config --tls --identity --no-acl --insecure``
+    to ``parser`` (and make its errors one line: :func:`hal.runtime.cli_args.one_line_errors`)."""
+    from hal.runtime.cli_args import one_line_errors
+
+    one_line_errors(parser)
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--robot", default=default_robot, help=f"robot name: every key lives under vservo/<robot>/ (default {default_robot})")
+    g.add_argument("--robot", type=robot_name, default=default_robot, help=f"robot name: every key lives under vservo/<robot>/ (default {default_robot})")
     g.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer; client = through a zenohd router)")
     g.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     g.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default tcp/127.0.0.1:0)")
@@ -89,12 +161,48 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_robot: str =
     g.add_argument("--tls", type=Path, default=None, metavar="DIR", help="run over mutually authenticated TLS with the certificates of DIR (made by `vservo certs`); enables access control")
     g.add_argument("--identity", default=None, help="certificate name to use with --tls (default: the program's name)")
     g.add_argument("--no-acl", action="store_true", help="with --tls: authenticate but do not apply the access-control rules")
+    g.add_argument("--insecure", action="store_true", help="allow listening on a non-loopback address without --tls (anyone who can reach it can then publish commands: see docs/deploying.md)")
 
 
-def config_from_args(args: argparse.Namespace, program: str) -> zenoh.Config:
-    """The :class:`zenoh.Config` of ``program`` from the options of :func:`add_zenoh_arguments`."""
+def listen_endpoints(conf: zenoh.Config, mode: str) -> list[str]:
+    """The endpoints ``conf`` will listen on in ``mode`` (Zenoh's per-mode defaults
+    included: a router listens on ``tcp/[::]:7447`` unless told otherwise)."""
+    value = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(value, dict):
+        value = value.get(mode, [])
+    return [str(e) for e in value or []]
+
+
+def check_secure_listen(conf: zenoh.Config, mode: str, *, tls: bool, insecure: bool, program: str) -> None:
+    """Refuse (:class:`ZenohConfigError`) to listen on a non-loopback address without TLS
+    unless ``insecure``; with ``insecure``, warn on stderr."""
+    if tls:
+        return
+    exposed = [e for e in listen_endpoints(conf, mode) if not e.startswith("tls/") and not is_loopback_endpoint(e)]
+    if not exposed:
+        return
+    if not insecure:
+        raise ZenohConfigError(
+            f"{program} would listen on {', '.join(exposed)} without TLS: any host that reaches it could command the arm; "
+            "use --tls DIR (see vservo certs), a loopback address, or --insecure to accept the risk"
+        )
+    print(f"vservo {program}: WARNING: listening on {', '.join(exposed)} without TLS or access control (--insecure): "
+          "anyone who reaches it can publish commands and arm requests", file=sys.stderr, flush=True)  # fmt: skip
+
+
+def config_from_args(args: argparse.Namespace, program: str, *, mode: str | None = None) -> zenoh.Config:
+    """The :class:`zenoh.Config` of ``program`` from the options of :func:`add_zenoh_arguments`
+    (``mode`` overrides ``--mode``: the router). Refuses a non-loopback listening address
+    without TLS unless ``--insecure``."""
+    conf = _config_from_args(args, program, mode)
+    mode = mode or args.mode or "peer"
+    check_secure_listen(conf, mode, tls=getattr(args, "tls", None) is not None, insecure=getattr(args, "insecure", False), program=program)
+    return conf
+
+
+def _config_from_args(args: argparse.Namespace, program: str, mode: str | None) -> zenoh.Config:
     tls_dir = getattr(args, "tls", None)
-    mode = args.mode or "peer"
+    mode = mode or args.mode or "peer"
     listen = list(args.listen)
     connect = list(args.connect)
     if tls_dir is not None:
@@ -107,7 +215,8 @@ def config_from_args(args: argparse.Namespace, program: str) -> zenoh.Config:
         if not listen and args.config is None and mode == "peer":
             listen = [TLS_LOOPBACK_ANY_PORT]
         conf = make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)
-        for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl).items():
+        takeover = tuple(getattr(args, "acl_allow_takeover", None) or ())
+        for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl, takeover=takeover).items():
             conf.insert_json5(key, json.dumps(value))
         return conf
     return make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)

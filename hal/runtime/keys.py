@@ -13,9 +13,15 @@ robots share one Zenoh network without seeing each other's messages.
 | ``vservo/<robot>/vision/features`` | vision | :class:`vision.messages.FeatureSetMsg` |
 | ``vservo/<robot>/controller/command`` | controller | :class:`controller.messages.JointVelocityCommand` |
 | ``vservo/<robot>/controller/arm`` | controller | :class:`controller.messages.ArmRequest` |
+| ``vservo/<robot>/controller/takeover`` | controller (``--takeover``) | :class:`controller.messages.ArmRequest` (a deliberate handover) |
 | ``vservo/<robot>/controller/status`` | controller | :class:`controller.messages.ControllerStatus` |
 | ``vservo/<robot>/<program>/health`` | every program | :class:`hal.messages.NodeHealth` |
 | ``vservo/<robot>/alive/<program>`` | every program | liveliness token |
+| ``vservo/<robot>/alive/controller/<id>`` | each controller | liveliness token of controller ``<id>`` (its session id) |
+
+Wildcards: a message published on a key expression with wildcards (``vservo/**``), or a
+liveliness token declared on one, reaches every matching subscriber; :func:`is_concrete`
+tells such keys apart, and the programs count for nothing what did not come on the exact key.
 """
 
 from __future__ import annotations
@@ -24,6 +30,11 @@ import re
 from dataclasses import dataclass
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def is_concrete(key: str) -> bool:
+    """True when ``key`` names one key (no ``*``, ``**`` or ``$*`` chunk)."""
+    return "*" not in key and "$" not in key
 
 
 class InvalidRobotName(ValueError):
@@ -77,6 +88,10 @@ class Keys:
         return f"{self.root}/controller/arm"
 
     @property
+    def takeover_request(self) -> str:
+        return f"{self.root}/controller/takeover"
+
+    @property
     def controller_status(self) -> str:
         return f"{self.root}/controller/status"
 
@@ -96,4 +111,23 @@ class Keys:
 
     @property
     def all_alive(self) -> str:
+        """Every program's token (one chunk after ``alive/``)."""
         return f"{self.root}/alive/*"
+
+    def instance_alive(self, program: str, instance: str) -> str:
+        """Token of one instance of ``program`` (a controller's id)."""
+        if not _NAME.match(instance):
+            raise InvalidRobotName(instance)
+        return f"{self.alive(program)}/{instance}"
+
+    def all_instances_alive(self, program: str) -> str:
+        return f"{self.alive(program)}/*"
+
+    def instance_of(self, program: str, key: str) -> str | None:
+        """The instance named by token key ``key`` of ``program``, or None when ``key`` is
+        not exactly ``vservo/<robot>/alive/<program>/<instance>`` (a wildcard, another robot)."""
+        prefix = f"{self.alive(program)}/"
+        if not key.startswith(prefix):
+            return None
+        instance = key[len(prefix) :]
+        return instance if _NAME.match(instance) else None

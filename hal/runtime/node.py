@@ -10,6 +10,12 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
 - :meth:`NodeRuntime.inbox` subscribes to a key and decodes each sample into a typed
   message; a payload that fails to decode (or has an unknown version) is counted in
   :class:`DropCounters` and dropped, never raised into the loop;
+- only samples that came on the exact key of an inbox count: one published on a key
+  expression with wildcards (``vservo/**``) is counted as dropped (``wildcard``);
+- :meth:`NodeRuntime.sender_inbox` keeps the latest message *per sender* (a flood from
+  one sender never pushes another's message out), :meth:`NodeRuntime.watch_instances`
+  follows the per-instance liveliness tokens ``alive/<program>/<id>`` (wildcard tokens
+  ignored);
 - :meth:`NodeRuntime.spin` runs ``step()`` at a fixed rate with a :class:`LoopClock`,
   publishes :class:`hal.runtime.health.NodeHealth` about once a second, records the last
   error of a step (an exception of ``recoverable``, by default vservo's and the runtime's
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import re
 import signal
 import sys
 import threading
@@ -33,10 +40,30 @@ import zenoh
 from hal.runtime.codec import DecodeError, Message, UnsupportedVersion, decode
 from hal.runtime.errors import RuntimeFault
 from hal.runtime.health import NodeHealth, now_stamp
-from hal.runtime.keys import Keys
+from hal.runtime.keys import Keys, is_concrete
 
 log = logging.getLogger("vservo")
 M = TypeVar("M", bound=Message)
+
+_RUST_LOCATION = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error's message without the Rust source locations it carries."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
+
+
+class SessionOpenError(RuntimeFault):
+    """The Zenoh session of ``program`` could not be opened (a port in use, an address this
+    host does not have, a bad configuration): ``reason`` is Zenoh's message."""
+
+    def __init__(self, program: str, reason: str, listen: list[str], connect: list[str]) -> None:
+        self.program = program
+        self.reason = reason
+        self.listen = listen
+        self.connect = connect
+        where = ", ".join([f"listen {e}" for e in listen] + [f"connect {e}" for e in connect]) or "default endpoints"
+        super().__init__(f"cannot open the Zenoh session ({where}): {reason}")
 
 
 class LoopClock:
@@ -165,6 +192,57 @@ class Inbox(Generic[M]):
             return out
 
 
+class SenderInbox(Generic[M]):
+    """The latest message of each sender on one key, and how many came from each.
+
+    ``sender(msg)`` names the sender (e.g. a command's ``controller_id``). Each sender has
+    one slot, so a flood from one sender never pushes another's message out: a queue
+    shared by every sender is what let a flood crowd the owner's commands out. At most
+    ``max_senders`` slots are kept; when a new sender comes and every slot is taken, the
+    slot silent the longest is reused (counted in ``drops`` as ``evicted``).
+    """
+
+    def __init__(self, message_type: type[M], drops: DropCounters, sender: Callable[[M], str], max_senders: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
+        if max_senders < 1:
+            raise ValueError(f"max_senders must be >= 1, got {max_senders}")
+        self.message_type = message_type
+        self.drops = drops
+        self.sender = sender
+        self.max_senders = max_senders
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._slots: dict[str, tuple[float, M, int]] = {}
+        self.received = 0
+
+    def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
+        try:
+            msg = decode(payload, self.message_type)
+        except UnsupportedVersion as exc:
+            self.drops.count("version", str(exc))
+            return None
+        except DecodeError as exc:
+            self.drops.count("decode", str(exc))
+            return None
+        rx = self._clock()
+        who = self.sender(msg)
+        with self._lock:
+            slot = self._slots.pop(who, None)
+            if slot is None and len(self._slots) >= self.max_senders:
+                oldest = min(self._slots, key=lambda k: self._slots[k][0])
+                del self._slots[oldest]
+                self.drops.count("evicted")
+            self._slots[who] = (rx, msg, (slot[2] if slot else 0) + 1)
+            self.received += 1
+        return msg
+
+    def drain(self) -> dict[str, tuple[float, M, int]]:
+        """sender -> (receive time [s, monotonic], latest message, messages since the last
+        drain), for every sender heard from since the last call."""
+        with self._lock:
+            out, self._slots = self._slots, {}
+            return out
+
+
 class StopFlag:
     """Set by SIGINT / SIGTERM (when installed in the main thread) or by :meth:`set`."""
 
@@ -210,8 +288,12 @@ class NodeRuntime:
         *,
         target_rate_hz: float = 0.0,
         recoverable: tuple[type[BaseException], ...] = (),
+        instance_token: bool = False,
     ) -> None:
         self.program = program
+        #: also declare ``alive/<program>/<session id>`` (a controller's own token)
+        self.instance_token = instance_token
+        self._instance_token = None
         #: exceptions of a step that are recorded as the last error without stopping the
         #: loop: the runtime's :class:`RuntimeFault` and the program's own roots (the
         #: programs pass :class:`hal.errors.VservoError`).
@@ -233,9 +315,14 @@ class NodeRuntime:
 
     # -- session -----------------------------------------------------------------
     def __enter__(self) -> NodeRuntime:
-        self._session = zenoh.open(self.conf)
+        try:
+            self._session = zenoh.open(self.conf)
+        except zenoh.ZError as exc:
+            raise SessionOpenError(self.program, zenoh_error_text(exc), _endpoints(self.conf, "listen"), _endpoints(self.conf, "connect")) from None
         self.session_id = str(self._session.zid())
         self._token = self._session.liveliness().declare_token(self.keys.alive(self.program))
+        if self.instance_token:
+            self._instance_token = self._session.liveliness().declare_token(self.keys.instance_alive(self.program, self.session_id))
         return self
 
     def __exit__(self, *exc) -> None:
@@ -254,10 +341,12 @@ class NodeRuntime:
                 obj.undeclare()
             except Exception:  # pragma: no cover
                 pass
-        try:
-            self._token.undeclare()
-        except Exception:  # pragma: no cover
-            pass
+        for token in (self._instance_token, self._token):
+            try:
+                if token is not None:
+                    token.undeclare()
+            except Exception:  # pragma: no cover
+                pass
         self._session.close()
         self._session = None
 
@@ -281,9 +370,27 @@ class NodeRuntime:
 
     def inbox(self, key: str, message_type: type[M], queue_len: int = 64) -> Inbox[M]:
         box: Inbox[M] = Inbox(message_type, self.drops, queue_len)
-        sub = self.session.declare_subscriber(key, lambda sample: box.offer(sample.payload.to_bytes()))
-        self._undeclare.append(sub)
+        self._subscribe(key, box.offer)
         return box
+
+    def sender_inbox(self, key: str, message_type: type[M], sender: Callable[[M], str], max_senders: int = 64) -> SenderInbox[M]:
+        """Like :meth:`inbox`, one slot per sender (see :class:`SenderInbox`)."""
+        box: SenderInbox[M] = SenderInbox(message_type, self.drops, sender, max_senders)
+        self._subscribe(key, box.offer)
+        return box
+
+    def _subscribe(self, key: str, offer: Callable[[bytes], object]) -> None:
+        exact = is_concrete(key)
+        drops = self.drops
+
+        def cb(sample: zenoh.Sample) -> None:
+            got = str(sample.key_expr)
+            if exact and got != key:  # published on a wildcard key expression: counts for nothing
+                drops.count("wildcard", f"message on key expression {got!r} instead of {key!r} dropped")
+                return
+            offer(sample.payload.to_bytes())
+
+        self._undeclare.append(self.session.declare_subscriber(key, cb))
 
     def watch_liveliness(self, program: str, on_change: Callable[[bool], None]) -> None:
         """Call ``on_change(alive)`` when ``program``'s token appears or disappears (with
@@ -292,7 +399,27 @@ class NodeRuntime:
         def cb(sample: zenoh.Sample) -> None:
             on_change(sample.kind == zenoh.SampleKind.PUT)
 
-        sub = self.session.liveliness().declare_subscriber(self.keys.alive(program), cb, history=True)
+        key = self.keys.alive(program)
+
+        def exact_cb(sample: zenoh.Sample) -> None:
+            if str(sample.key_expr) == key:  # a wildcard token (vservo/**) is nobody's
+                cb(sample)
+
+        sub = self.session.liveliness().declare_subscriber(key, exact_cb, history=True)
+        self._undeclare.append(sub)
+
+    def watch_instances(self, program: str, on_change: Callable[[str, bool], None]) -> None:
+        """Call ``on_change(instance, alive)`` when a token ``alive/<program>/<instance>``
+        appears or disappears (those present first). Tokens declared on wildcard key
+        expressions (``alive/controller/*``, ``vservo/**``) name no instance and are ignored."""
+        keys = self.keys
+
+        def cb(sample: zenoh.Sample) -> None:
+            instance = keys.instance_of(program, str(sample.key_expr))
+            if instance is not None:
+                on_change(instance, sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(keys.all_instances_alive(program), cb, history=True)
         self._undeclare.append(sub)
 
     # -- health and loop ---------------------------------------------------------
@@ -389,9 +516,47 @@ class NodeRuntime:
             self.publish_health()
 
 
+def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
+    import json
+
+    try:
+        value = json.loads(conf.get_json(f"{section}/endpoints"))
+    except Exception:  # noqa: BLE001 - only for the error message
+        return []
+    if isinstance(value, dict):  # per-mode endpoints
+        return [e for v in value.values() for e in (v or [])]
+    return list(value or [])
+
+
+#: loggers of vservo itself: INFO shown by default; every other logger (third-party
+#: libraries: PyOpenGL's "OpenGL_accelerate" line, canopen, python-can...) shows only
+#: WARNING and above unless ``-v``
+OWN_LOGGERS = ("vservo", "hal", "controller", "vision", "sim")
+
+
+class ThirdPartyInfoFilter(logging.Filter):
+    """Lets through vservo's own records and third-party records at WARNING or above."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.WARNING:
+            return True
+        root = record.name.split(".", 1)[0]
+        return root in OWN_LOGGERS
+
+
 def setup_logging(verbose: bool = False) -> None:
+    """Log to stderr: INFO of vservo's loggers, WARNING of the others; everything with
+    ``verbose`` (DEBUG)."""
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
+    root = logging.getLogger()
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    for handler in root.handlers:
+        for f in list(handler.filters):
+            if isinstance(f, ThirdPartyInfoFilter):
+                handler.removeFilter(f)
+        if not verbose:
+            handler.addFilter(ThirdPartyInfoFilter())

@@ -30,16 +30,18 @@ class Program:
     :param name: label (log file ``<log_dir>/<name>.log``).
     :param argv: ``vservo`` arguments, e.g. ``["hal", "--camera", "analytic", ...]``.
     :param env: extra environment variables.
+    :param prefix: a command the program runs under, e.g. ``["ip", "netns", "exec", "ns1"]``
+        (a Linux network namespace).
     """
 
-    def __init__(self, name: str, argv: Sequence[str], log_dir: Path, env: dict[str, str] | None = None) -> None:
+    def __init__(self, name: str, argv: Sequence[str], log_dir: Path, env: dict[str, str] | None = None, prefix: Sequence[str] = ()) -> None:
         self.name = name
         self.argv = list(argv)
         self.log_path = Path(log_dir) / f"{name}.log"
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hal.tools.cli", *self.argv],
+            [*prefix, sys.executable, "-m", "hal.tools.cli", *self.argv],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

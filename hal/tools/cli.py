@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "can-monitor": ("hal.can.monitor", "decode a CAN arm's traffic live: states, commands, feedback, faults"),
     "hal": ("hal.node", "the program that owns the arm (sim or CAN backend): joint state, commands, watchdogs"),
     "status": ("hal.tools.status", "list the live vservo programs (Zenoh liveliness), their rates and last errors"),
+    "router": ("hal.runtime.router", "a Zenoh router (zenoh-python in router mode) with the project's configuration, for a star topology; zenohd is the alternative"),
     "certs": ("hal.runtime.certs", "generate a CA and per-program certificates for TLS and access control"),
     "camera": ("hal.camera_node", "a camera (OpenCV VideoCapture) or a folder of images -> image messages over Zenoh"),
     "vision": ("vision.node", "camera images (or simulated dot pixels) -> visual feature sets, over Zenoh"),

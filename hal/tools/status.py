@@ -5,7 +5,10 @@ when it stops or its session is lost) and listens to the programs' health messag
 (:class:`hal.messages.NodeHealth`, published about once a second) for ``--wait`` seconds,
 with the HAL's gate and the controller's mode and stack when they run.
 Prints a table, or JSON with ``--json``; exits 0 when at least one program is alive
-(``--expect NAME`` repeatable: 0 only when all of those are alive).
+(``--expect NAME`` repeatable: 0 only when all of those are alive). The HAL's line shows
+the gate, its owner, the last stop reason (kept after a re-arm), whether it is latched
+and what an automatic resume waits for; each live controller is listed by its id
+(``alive/controller/<id>``).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import zenoh
 
 from controller.messages import ControllerStatus
 from hal.messages import HalStatus
+from hal.runtime.cli_args import guarded, positive_float
 from hal.runtime.codec import DecodeError, decode
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import NodeHealth
@@ -28,7 +32,7 @@ PROGRAM = "status"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--wait", type=float, default=1.5, help="how long to listen for health messages [s] (default 1.5)")
+    parser.add_argument("--wait", type=positive_float, default=1.5, help="how long to listen for health messages [s] (default 1.5)")
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.add_argument("--expect", action="append", default=[], metavar="PROGRAM", help="fail unless this program is alive (repeatable)")
     add_zenoh_arguments(parser)
@@ -71,9 +75,16 @@ def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
     while time.monotonic() < deadline:
         time.sleep(0.05)
     alive: list[str] = []
-    for reply in session.liveliness().get(keys.all_alive, timeout=max(1.0, wait_s)):
-        if reply.ok is not None:
-            alive.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    controllers: list[str] = []
+    for reply in session.liveliness().get(f"{keys.root}/alive/**", timeout=max(1.0, wait_s)):
+        if reply.ok is None:
+            continue
+        key = str(reply.ok.key_expr)
+        instance = keys.instance_of("controller", key)
+        if instance is not None:
+            controllers.append(instance)
+        elif key.count("/") == keys.alive("x").count("/") and "*" not in key:
+            alive.append(key.rsplit("/", 1)[-1])
     for s in subs:
         s.undeclare()
     programs = {}
@@ -89,10 +100,15 @@ def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
             "last_error": h.last_error if h else "",
             "uptime_s": round(h.uptime_s, 1) if h else None,
         }
-    out = {"robot": keys.robot, "programs": programs, "undecodable_messages": bad[0]}
+    out = {"robot": keys.robot, "programs": programs, "controllers": sorted(controllers), "undecodable_messages": bad[0]}
     if hal_status:
         hs = hal_status[-1]
-        out["hal"] = {"gate": hs.gate, "lifecycle": hs.lifecycle, "controller_id": hs.controller_id, "stop_reason": hs.stop_reason, "rejected_commands": hs.rejected_commands}
+        out["hal"] = {
+            "gate": hs.gate, "lifecycle": hs.lifecycle, "controller_id": hs.controller_id, "owner_alive": hs.owner_alive,
+            "stop_reason": hs.stop_reason, "last_stop": hs.last_stop, "latched": hs.latched, "recovery": hs.recovery,
+            "rejected_commands": hs.rejected_commands, "foreign_commands": hs.foreign_commands,
+            "refused_requests": hs.refused_requests, "resumes": hs.resumes, "arm_count": hs.arm_count,
+        }  # fmt: skip
     if ctl_status:
         cs = ctl_status[-1]
         out["controller"] = {
@@ -103,10 +119,21 @@ def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    return guarded(PROGRAM, lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from hal.runtime.node import SessionOpenError, zenoh_error_text
+
     if args.tls is not None and args.identity is None:
         args.identity = "monitor"
     keys = Keys(args.robot)
-    with zenoh.open(config_from_args(args, PROGRAM)) as session:
+    conf = config_from_args(args, PROGRAM)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise SessionOpenError(PROGRAM, zenoh_error_text(exc), list(args.listen), list(args.connect)) from None
+    with session:
         report = collect(session, keys, args.wait)
     alive = {n for n, p in report["programs"].items() if p["alive"]}
     missing = [p for p in args.expect if p not in alive]
@@ -123,9 +150,16 @@ def run(args: argparse.Namespace) -> int:
                 late = "-" if p["late_cycles"] is None else str(p["late_cycles"])
                 dropped = "-" if p["dropped"] is None else str(p["dropped"])
                 print(f"{name:<12}{'yes' if p['alive'] else 'NO':<7}{p['state']:<11}{rate:>14}{late:>7}{dropped:>9}  {p['last_error']}")
+        if report["controllers"]:
+            print(f"controllers alive: {', '.join(report['controllers'])}")
         if "hal" in report:
             h = report["hal"]
-            print(f"hal gate: {h['gate']} (arm {h['lifecycle']})" + (f", {h['stop_reason']}" if h["stop_reason"] else ""))
+            owner = f", owner {h['controller_id']} ({'alive' if h['owner_alive'] else 'gone'})" if h["controller_id"] else ""
+            print(f"hal gate: {h['gate']} (arm {h['lifecycle']}){owner}" + (f", {h['stop_reason']}" if h["stop_reason"] else ""))
+            if h["last_stop"]:
+                print(f"hal last stop: {h['last_stop']}" + (" [latched: re-arm needed]" if h["latched"] else "") + (f"; {h['recovery']}" if h["recovery"] else ""))
+            print(f"hal counters: {h['arm_count']} arming(s), {h['resumes']} automatic resume(s), {h['refused_requests']} arm request(s) refused, "
+                  f"{h['foreign_commands']} command(s) of other controllers dropped")  # fmt: skip
         if "controller" in report:
             c = report["controller"]
             err = "-" if c["feature_error"] is None else f"{c['feature_error']:.2e}"

@@ -57,7 +57,10 @@ RUN_FILES = ("messages.mcap", "summary.json", "demo_joints.png", "demo_errors.pn
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="auto", help="simulated camera (default auto: rendered if offscreen GL works)")
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="analytic",
+                        help="simulated camera (default analytic: the dots projected, in their physical order; rendered: "
+                        "images through the detector, whose first frame is labelled by consistency with the taught view; "
+                        "auto: rendered if offscreen GL works)")
     parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task; offset: home offset on every joint, no removal)")
     parser.add_argument("--timeout", type=float, default=90.0, help="give up after this long [s] (default 90)")
     parser.add_argument("--tolerance", type=float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
