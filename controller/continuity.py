@@ -1,4 +1,4 @@
-"""The continuity term at stack events (paper eq. 12-16, METHOD section 2).
+"""The continuity term at stack events (paper eq. 12-16, docs/method.md §2).
 
 A push, a removal or a re-insertion at time τ changes the law, and q̇ would jump (an
 infinite acceleration).  In joint space the paper's decaying term reads::

@@ -1,4 +1,4 @@
-"""The stack controller's policy (METHOD section 4): a :class:`Snapshot` of one cycle ->
+"""The stack controller's policy (docs/method.md §4): a :class:`Snapshot` of one cycle ->
 a :class:`Decision` (push, remove, re-insert, hold/resume, or nothing).
 
 The supervisor sees what the controller measured (V(q), the prediction V(q + Δt q̇)

@@ -12,7 +12,7 @@ from vision.features import METHODS, MomentFeatures, _paper_rows, _stacked_point
 
 def moment_features_reference(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(0, 2),
                     method: str = "exact") -> MomentFeatures:
-    """Features s (6,) and interaction matrix L (6, 6) of N coplanar points (METHOD section 5).
+    """Features s (6,) and interaction matrix L (6, 6) of N coplanar points (docs/method.md §5).
 
     xy: (N, 2) normalised image coordinates, in the labelled order; depths: (N,) depths Z_k [m]
     (or one value for all); area_ref: a* = mu20 + mu02 at the desired pose; depth_ref: Z* [m];

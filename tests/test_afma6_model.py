@@ -1,6 +1,6 @@
 """The Afma6 gantry model (sim/models/afma6.xml) against the paper's published kinematics.
 
-METHOD.md section 6 gives the forward kinematics of the effector in the gantry's base frame;
+The paper publishes the forward kinematics of the effector in the gantry's base frame (coded below);
 the model's camera optical frame coincides with that effector frame (identity eMc, see the
 comment at the top of afma6.xml), so MuJoCo's site ``camera_optical`` expressed in the base
 body frame must equal the published pose at every configuration.  The q5-q6 coupling of the

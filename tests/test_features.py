@@ -95,7 +95,7 @@ def plane_coefficients(R, t):
 
 @pytest.mark.parametrize("pose_name", ["tilt20_long_axis", "off_centre_tilted", "generic"])
 def test_chain_rule_reproduces_method_closed_forms(pose_name):
-    """METHOD section 5 closed forms for x_g, y_g, alpha and a_n equal the chain rule."""
+    """docs/method.md §5 closed forms for x_g, y_g, alpha and a_n equal the chain rule."""
     R, t = POSES[pose_name]
     P = transform(R, t, TARGET.points)
     f = features_of(P)
@@ -125,7 +125,7 @@ def test_chain_rule_reproduces_method_closed_forms(pose_name):
 
 def test_paper_approximation_exact_when_parallel_and_wrong_when_tilted():
     # parallel to the image (any offset): the paper's rows 1-4 equal the exact rows, except the
-    # centre of gravity which drops the n_ij terms (METHOD: about 2 % off even when parallel)
+    # centre of gravity which drops the n_ij terms (docs/method.md: about 2 % off even when parallel)
     P = transform(*POSES["off_centre"], TARGET.points)
     exact, paper = features_of(P), features_of(P, "paper")
     np.testing.assert_allclose(paper.L[2:], exact.L[2:], atol=1e-12)
@@ -177,7 +177,7 @@ def test_area_feature_equals_reference_depth_at_reference_area():
 
 
 def test_alpha_error_wraps_to_a_full_turn():
-    """α is the angle of the oriented diagonal: its error lives on (-π, π] (METHOD §5.2), so a
+    """α is the angle of the oriented diagonal: its error lives on (-π, π] (docs/method.md §5), so a
     half turn is a real error of π, never read as none (which would servo to the twin)."""
     s = np.zeros(6)
     s_star = np.zeros(6)
@@ -206,7 +206,7 @@ def test_stacked_matrix_well_conditioned_at_fronto_parallel_pose():
 
 
 def test_stacked_matrix_singular_near_20_8_deg_tilt_about_short_side_axis():
-    """METHOD: tilting the 0.20 x 0.14 m rectangle about its short-side axis makes the stacked
+    """docs/method.md: tilting the 0.20 x 0.14 m rectangle about its short-side axis makes the stacked
     6x6 singular near 20.8 deg; about its long-side axis it stays well conditioned."""
     tilts = np.arange(15.0, 26.0, 0.1)
     smallest = [features_of(transform(*viewing_pose(0.6, (0, 1, 0), a), TARGET.points)).singular_values()[-1]

@@ -36,7 +36,7 @@ def test_teach_from_image_and_from_pose_agree(tmp_path, capsys):
 
 def test_teach_refuses_a_singular_goal_and_reports_errors(tmp_path, capsys):
     out = tmp_path / "d.json"
-    # tilted 20.8 deg about the short-side axis: the stacked 6x6 is singular there (METHOD)
+    # tilted 20.8 deg about the short-side axis: the stacked 6x6 is singular there (docs/method.md)
     assert main(["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "0", "20.8", "0", "-o", str(out)]) == 3
     assert not out.exists() and "singularity" in capsys.readouterr().err
     assert main(["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "0", "20.8", "0", "-o", str(out), "--force"]) == 0

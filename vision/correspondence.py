@@ -1,4 +1,4 @@
-"""The dots' physical identities at the first sight of the target (METHOD §5.2).
+"""The dots' physical identities at the first sight of the target (docs/method.md §5).
 
 α is the angle of the oriented diagonal from dot 0 to dot 2, so the labels must be the dots'
 physical identities, fixed once when the target is acquired and then tracked frame to frame

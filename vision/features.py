@@ -1,4 +1,4 @@
-"""The four visual tasks of the paper, for N coplanar points (METHOD.md section 5).
+"""The four visual tasks of the paper, for N coplanar points (docs/method.md §5).
 
 Features, in this order (:data:`FEATURE_NAMES`):
 
@@ -16,16 +16,16 @@ Interaction matrices (``s_dot = L v``, v the camera twist in the camera frame):
 - ``method="exact"`` (default): the chain rule L_s = sum_k (ds/dx_k L_xk + ds/dy_k L_yk) with
   the per-point matrices L_x = [-1/Z, 0, x/Z, x y, -(1 + x^2), y],
   L_y = [0, -1/Z, y/Z, 1 + y^2, -x y, -x] and the per-point depths Z_k.  This is exact at any
-  pose (given exact depths) and reproduces METHOD's closed forms for x_g, y_g, alpha and a_n.
+  pose (given exact depths) and reproduces docs/method.md's closed forms for x_g, y_g, alpha and a_n.
 - ``method="paper"``: the paper's approximations, exact only for a target parallel to the
   image plane: its eq. (31) for (x_g, y_g) (without the n_ij terms), eq. (32) for alpha (no
   translational part), eq. (35) for a_n (with the factor a_n and the third-order terms that
-  METHOD restores), and the chain rule with a single depth for (s_x, s_y).  The single depth
+  docs/method.md restores), and the chain rule with a single depth for (s_x, s_y).  The single depth
   Z_bar is the depth of the plane on the ray of the image centroid, 1/Z_bar = mean(1/Z_k).
 
 Invariances (tested): s_x, s_y are invariant to image translation and scale, and to the order
 of the points; x_g, y_g, a_n too.  Under an image *rotation* by theta the vector (s_x, s_y)
-keeps its norm and turns by -theta (the formula above is not rotation-invariant: METHOD's claim
+keeps its norm and turns by -theta (the formula above is not rotation-invariant: docs/method.md's claim
 is wrong on that point, as ViSP's vpMomentCInvariant shows with the same formula).
 """
 
@@ -55,7 +55,7 @@ ALPHA_INDEX = 2
 #: Period P [rad] of the alpha error: :func:`wrap_alpha` wraps it to (-P/2, P/2].  2π: alpha is
 #: the angle of the *oriented* diagonal from dot 0 to dot 2 (physical identities, fixed at
 #: acquisition and tracked: :mod:`vision.correspondence`), so its error lives on (-π, π]
-#: (METHOD §5.2).  A period of π would read a half turn as no error and servo to the twin
+#: (docs/method.md §5).  A period of π would read a half turn as no error and servo to the twin
 #: pose turned 180° about the target normal, which gives the same image.
 ALPHA_WRAP_PERIOD = 2.0 * math.pi
 
@@ -125,7 +125,7 @@ def point_interaction_matrices(xy: np.ndarray, depths: np.ndarray) -> tuple[np.n
 
 
 def _stacked_point_matrices(xy: np.ndarray, inv_z: np.ndarray) -> np.ndarray:
-    """(2N, 6): the N rows L_x then the N rows L_y (METHOD section 5)."""
+    """(2N, 6): the N rows L_x then the N rows L_y (docs/method.md §5)."""
     x, y = xy[:, 0], xy[:, 1]
     n = len(x)
     stacked = np.empty((2 * n, 6))
@@ -168,7 +168,7 @@ def _validate(xy, depths, diagonal) -> tuple[np.ndarray, np.ndarray, int, int]:
 
 def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(0, 2),
                     method: str = "exact") -> MomentFeatures:
-    """Features s (6,) and interaction matrix L (6, 6) of N coplanar points (METHOD section 5).
+    """Features s (6,) and interaction matrix L (6, 6) of N coplanar points (docs/method.md §5).
 
     xy: (N, 2) normalised image coordinates, in the labelled order; depths: (N,) depths Z_k [m]
     (or one value for all); area_ref: a* = mu20 + mu02 at the desired pose; depth_ref: Z* [m];

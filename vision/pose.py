@@ -5,7 +5,7 @@ Two ways to get the depths Z_k of the dots (the setting ``depth_mode`` of the pi
 - ``"pnp"``: the camera-from-target pose by ``cv2.solvePnP`` with the IPPE solver (Collins &
   Bartoli, exact for four coplanar points) on the *normalised* points (K = I, distortion already
   removed), then the depths where each measured ray meets the target plane
-  1/Z = A x + B y + C (METHOD section 5), so that the depths match the measured points;
+  1/Z = A x + B y + C (docs/method.md §5), so that the depths match the measured points;
 - ``"prior"``: one a-priori depth for every point (e.g. the desired depth Z*): the paper's
   choice, exact only for a target parallel to the image at that depth.
 """

@@ -1,6 +1,6 @@
 """The Afma6 gantry's scenario by a stated rule: its closed-form inverse kinematics, the paper's
 displacement with one sign fix, and the choice of the desired joints "from one corner of the
-joint space to the other" (METHOD.md section 6; README "Reproducing the paper").
+joint space to the other" (docs/reproduction.md; README "Reproducing the paper").
 
 The rule, :func:`choose_goal`: the desired camera sees the target centred on its optical axis at
 ``GOAL_DEPTH`` and tilted ``GOAL_TILT_DEG`` about the target's long side (the desired image of
@@ -26,7 +26,7 @@ import numpy as np
 #: The paper's displacement (section 5), sMd: the goal camera pose in the start camera frame,
 #: translation [m] and rotation vector u·θ [deg].  Read literally, the target is 60 deg off the
 #: start camera's axis (out of view).  The one-sign fix used here negates t_x: of the four sign
-#: patterns that put the four dots in view (METHOD.md section 6) it is the only one that changes
+#: patterns that put the four dots in view (docs/reproduction.md) it is the only one that changes
 #: a single sign (the others change two or three); the target is then 11.5 deg off axis at
 #: the start and the image turns by about 128 deg between start and goal.
 DISPLACEMENT_T = (0.491, -0.120, 0.340)

@@ -1,4 +1,4 @@
-"""``vservo reproduce``: the paper's experiment (METHOD.md section 6), measured on the simulator.
+"""``vservo reproduce``: the paper's experiment (docs/reproduction.md), measured on the simulator.
 
 Four controllers, the same start, goal, gains and camera, on the Afma6 gantry and then on the
 UR5e arm (:data:`SCENARIOS`):

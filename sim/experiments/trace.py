@@ -110,7 +110,7 @@ def pose_error(pose, reference) -> tuple[float, float]:
 
 
 def velocity_continuity(record: RunRecord, events: Sequence[dict]) -> dict[str, float | None]:
-    """Continuity of the joint velocity at the stack events (METHOD.md section 2).
+    """Continuity of the joint velocity at the stack events (docs/method.md §2).
 
     For the law (``qdot_law``, stack + gradient + continuity term, before smoothing) and the
     velocity sent (``qdot``, after the jerk-limited smoother): the largest change over one
