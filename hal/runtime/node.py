@@ -141,6 +141,18 @@ class DropCounters:
             return sum(self.by_reason.values())
 
 
+def decode_counted(payload: bytes | bytearray | memoryview, message_type: type[M], drops: DropCounters) -> M | None:
+    """``payload`` decoded as ``message_type``, or None with the failure counted in ``drops``
+    ("version": a version this code does not read; "decode": anything else wrong)."""
+    try:
+        return decode(payload, message_type)
+    except UnsupportedVersion as exc:
+        drops.count("version", str(exc))
+    except DecodeError as exc:
+        drops.count("decode", str(exc))
+    return None
+
+
 class Inbox(Generic[M]):
     """Received messages of one type on one key: the latest (with its receive time on the
     monotonic clock [s]) and a bounded queue of all of them.
@@ -161,13 +173,8 @@ class Inbox(Generic[M]):
         self.listeners: list[Callable[[M, float], None]] = []
 
     def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
-        try:
-            msg = decode(payload, self.message_type)
-        except UnsupportedVersion as exc:
-            self.drops.count("version", str(exc))
-            return None
-        except DecodeError as exc:
-            self.drops.count("decode", str(exc))
+        msg = decode_counted(payload, self.message_type, self.drops)
+        if msg is None:
             return None
         rx = self._clock()
         with self._lock:
@@ -215,13 +222,8 @@ class SenderInbox(Generic[M]):
         self.received = 0
 
     def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
-        try:
-            msg = decode(payload, self.message_type)
-        except UnsupportedVersion as exc:
-            self.drops.count("version", str(exc))
-            return None
-        except DecodeError as exc:
-            self.drops.count("decode", str(exc))
+        msg = decode_counted(payload, self.message_type, self.drops)
+        if msg is None:
             return None
         rx = self._clock()
         who = self.sender(msg)
