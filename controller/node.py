@@ -376,7 +376,9 @@ def _run(args: argparse.Namespace) -> int:
     from vision.node import load_desired
 
     setup_logging(args.verbose)
-    _apply_priority(args.nice)
+    from hal.runtime.cli_args import apply_priority
+
+    apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
     desired = load_desired(args.desired)
@@ -454,8 +456,3 @@ def _add_priority(parser: argparse.ArgumentParser) -> None:
 
     add_priority_argument(parser)
 
-
-def _apply_priority(nice: int) -> None:
-    from hal.runtime.cli_args import apply_priority
-
-    apply_priority(nice, log)

@@ -16,7 +16,7 @@ import time
 
 from hal.errors import VservoError
 from hal.messages import ImageMsg
-from hal.runtime.cli_args import guarded, rate_or_zero_hz
+from hal.runtime.cli_args import apply_priority, guarded, rate_or_zero_hz
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
@@ -66,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
     from vision.sources import FileSource, open_source
 
     setup_logging(args.verbose)
-    _apply_priority(args.nice)
+    apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
     try:
@@ -115,8 +115,3 @@ def _add_priority(parser: argparse.ArgumentParser) -> None:
 
     add_priority_argument(parser)
 
-
-def _apply_priority(nice: int) -> None:
-    from hal.runtime.cli_args import apply_priority
-
-    apply_priority(nice, log)

@@ -40,7 +40,7 @@ from hal.messages import (
     JointVelocityCommand,
 )
 from hal.node_logic import FAULT, REQUESTED, HalLogic, RecoveryRule
-from hal.runtime.cli_args import UsageError, finite_float, guarded, positive_float, rate_hz
+from hal.runtime.cli_args import UsageError, apply_priority, finite_float, guarded, positive_float, rate_hz
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
@@ -304,7 +304,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
-    _apply_priority(args.nice)
+    apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
     _check_q_start(args)
@@ -418,8 +418,3 @@ def _add_priority(parser: argparse.ArgumentParser) -> None:
 
     add_priority_argument(parser)
 
-
-def _apply_priority(nice: int) -> None:
-    from hal.runtime.cli_args import apply_priority
-
-    apply_priority(nice, log)

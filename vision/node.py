@@ -181,7 +181,9 @@ def _run(args: argparse.Namespace) -> int:
     from vision.pipeline import VisionPipeline
 
     setup_logging(args.verbose)
-    _apply_priority(args.nice)
+    from hal.runtime.cli_args import apply_priority
+
+    apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
     if args.intrinsics:
@@ -261,8 +263,3 @@ def _add_priority(parser: argparse.ArgumentParser) -> None:
 
     add_priority_argument(parser)
 
-
-def _apply_priority(nice: int) -> None:
-    from hal.runtime.cli_args import apply_priority
-
-    apply_priority(nice, log)
