@@ -253,3 +253,15 @@ def test_scalar_implementation_reproduces_the_numpy_reference(method):
                 assert np.array_equal(new.s, ref.s) and new.area == ref.area and new.depth == ref.depth
             np.testing.assert_allclose(new.s, ref.s, rtol=1e-13, atol=1e-15)
             np.testing.assert_allclose(new.L, ref.L, rtol=0, atol=1e-13 * np.abs(ref.L).max())
+
+
+def test_each_call_returns_its_own_arrays():
+    """s and L are fresh per call (a caller may keep or modify them): no shared buffer."""
+    xy = transform(*POSES["generic"], TARGET.points)
+    first = features_of(xy)
+    s_copy, L_copy = first.s.copy(), first.L.copy()
+    second = features_of(xy * [1.0, 1.0, 1.1])
+    assert not np.shares_memory(first.s, second.s) and not np.shares_memory(first.L, second.L)
+    assert not np.shares_memory(first.s, first.L)
+    np.testing.assert_array_equal(first.s, s_copy)
+    np.testing.assert_array_equal(first.L, L_copy)

@@ -216,3 +216,29 @@ def test_first_view_labels_follow_the_model_under_strong_perspective(desired):
     fs = VisionPipeline(K, TARGET, desired).process_pixels(shuffled, 0.0)
     assert fs.valid and shift(fs.uv) in (0, 2)
     np.testing.assert_allclose(fs.target_pose.t, t, atol=1e-9)
+
+
+def test_tracked_frames_have_opencvs_ippe_depths_and_the_reference_features(desired):
+    """A tracked frame's depths are OpenCV's IPPE solution (to rounding), its s and L the
+    vectorised reference's (tests/features_reference.py) on those depths."""
+    from features_reference import moment_features_reference
+
+    from vision.pose import estimate_pose
+
+    pipe = VisionPipeline(K, TARGET, desired)
+    tracked = 0
+    for k in range(12):
+        R = rotation_about((0, 0, 1), 0.04 * k) @ rotation_about((1, 0.4, 0), 0.3 + 0.01 * k)
+        t = np.array([0.002 * k, 0.001 * k, 0.75 - 0.004 * k])
+        fs = pipe.process_image(render_target(K, TARGET, R, t, blur_sigma=0.8, noise_sigma=2.0, rng=k), float(k))
+        assert fs.valid and fs.depth_source == "pnp"
+        if not fs.tracked:
+            continue
+        tracked += 1
+        reference_pose = estimate_pose(fs.xy, TARGET)
+        np.testing.assert_allclose(fs.depths, reference_pose.depths_along_rays(fs.xy), rtol=1e-10)
+        np.testing.assert_allclose(fs.target_pose.R, reference_pose.R, atol=1e-10)
+        ref = moment_features_reference(fs.xy, fs.depths, area_ref=desired.area_ref, depth_ref=desired.depth_ref)
+        np.testing.assert_allclose(fs.s, ref.s, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(fs.L, ref.L, rtol=0, atol=1e-12 * np.abs(ref.L).max())
+    assert tracked == 11

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+import vision.pose
 from vision.exceptions import PoseEstimationError
 from vision.geometry import rotation_about, transform, viewing_pose
-from vision.pose import estimate_pose, pnp_depths
+from vision.pose import estimate_pose, ippe_pose, pnp_depths
 from vision.target import TargetModel
 
 TARGET = TargetModel()
@@ -74,7 +75,8 @@ def test_a_non_finite_ippe_solution_falls_back_to_sqpnp(monkeypatch):
     monkeypatch.setattr(cv2, "solvePnP", solve)
     R, t = POSES[1]
     xy, z = normalised(R, t)
-    depths, est = pnp_depths(xy, TARGET)
+    est = estimate_pose(xy, TARGET)  # the OpenCV path (pnp_depths: test_pnp_depths_falls_back_to_opencv)
+    depths = est.depths_along_rays(xy)
     assert calls == [cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP]
     np.testing.assert_allclose(est.R, R, atol=1e-6)
     np.testing.assert_allclose(depths, z, rtol=1e-6)
@@ -87,3 +89,56 @@ def test_no_finite_solution_from_any_solver_is_a_clear_error(monkeypatch):
     xy, _ = normalised(*POSES[0])
     with pytest.raises(PoseEstimationError, match="IPPE: no finite solution; SQPnP: no finite solution"):
         estimate_pose(xy, TARGET)
+
+
+def test_closed_form_ippe_is_opencvs_ippe():
+    """ippe_pose (Python floats) against cv2.solvePnP(SOLVEPNP_IPPE) on random poses, up to
+    60 deg tilts, with noise from none to 0.5 px (f = 500 px)."""
+    rng = np.random.default_rng(1)
+    compared = 0
+    for k in range(600):
+        R = rotation_about((0, 0, 1), rng.uniform(-3, 3)) @ rotation_about((*rng.uniform(-1, 1, 2), 0), rng.uniform(0, 1.05))
+        t = np.array([*rng.uniform(-0.1, 0.1, 2), rng.uniform(0.4, 1.2)])
+        xy, _ = normalised(R, t)
+        xy = xy + rng.normal(0.0, (0.0, 2e-5, 2e-4, 1e-3)[k % 4], xy.shape)
+        reference = estimate_pose(xy, TARGET)
+        depths, pose = ippe_pose(xy, TARGET)
+        np.testing.assert_allclose(pose.R, reference.R, atol=1e-10)
+        np.testing.assert_allclose(pose.t, reference.t, rtol=1e-10)
+        np.testing.assert_allclose(depths, reference.depths_along_rays(xy), rtol=1e-10)
+        assert abs(pose.reprojection_rms - reference.reprojection_rms) < 1e-12
+        compared += 1
+    assert compared == 600
+
+
+def test_pnp_depths_falls_back_to_opencv_when_the_closed_form_fails(monkeypatch):
+    import cv2
+
+    def no_solution(xy, target):
+        raise PoseEstimationError("degenerate homography (test)")
+
+    calls = []
+    real_solve = cv2.solvePnP
+
+    def solve(*args, **kwargs):
+        calls.append(kwargs["flags"])
+        return real_solve(*args, **kwargs)
+
+    monkeypatch.setattr(vision.pose, "ippe_pose", no_solution)
+    monkeypatch.setattr(cv2, "solvePnP", solve)
+    R, t = POSES[2]
+    xy, z = normalised(R, t)
+    depths, est = pnp_depths(xy, TARGET)
+    assert calls == [cv2.SOLVEPNP_IPPE]
+    np.testing.assert_allclose(depths, z, rtol=1e-9)
+    np.testing.assert_allclose(est.t, t, atol=1e-9)
+
+
+def test_closed_form_rejects_what_has_no_pose():
+    xy, _ = normalised(*POSES[1])
+    with pytest.raises(PoseEstimationError):
+        ippe_pose(xy[[0, 2, 1, 3]], TARGET)  # crossed
+    with pytest.raises(PoseEstimationError):
+        ippe_pose(np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.05, 0.0]]), TARGET)  # aligned
+    with pytest.raises(PoseEstimationError):
+        ippe_pose(xy[:3], TARGET)

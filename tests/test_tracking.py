@@ -177,3 +177,29 @@ def test_dots_too_close_to_track_are_counted_and_detected_each_frame(desired):
         fs = pipe.process_image(render_discs(far, 6.0, noise_sigma=2.0, rng=k), float(k))
         assert fs.valid and not fs.tracked
     assert pipe.track_counts["not_trackable"] == 3 and pipe.last_track_loss is not None
+
+
+def test_tracked_centre_is_the_documented_weighted_centroid():
+    """The tracker's centre (OpenCV calls on the window) against the module docstring's formula
+    written out in numpy: ring mean b, threshold t = round(b + f (max - b)), weights
+    max(I - t, 0), centroid = origin + (m10, m01) / m00."""
+    c = np.array([[200.3, 150.6], [420.1, 160.2], [410.7, 330.4], [210.2, 320.9]])
+    radii = np.array([6.5, 9.0, 12.0, 15.0])
+    area = np.pi * radii**2
+    tracker = DotTracker()
+    tracker.start(render_discs(c, radii, noise_sigma=2.0, rng=0), c, area, np.zeros_like(c))
+    moved = c + (1.3, -0.8)
+    image = render_discs(moved, radii, noise_sigma=2.0, rng=1)
+    uv = tracker.track(image)
+    fraction = tracker.config.threshold_fraction
+    for k, (x0, y0, side) in enumerate(tracker.last_windows):
+        window = image[y0:y0 + side, x0:x0 + side].astype(float)
+        ring = np.ones((side, side), bool)
+        ring[1:-1, 1:-1] = False
+        b = window[ring].mean()
+        t = np.floor(b + fraction * (window.max() - b) + 0.5)
+        w = np.maximum(window - t, 0.0)
+        rows, cols = np.mgrid[0:side, 0:side]
+        expected = (x0 + (w * cols).sum() / w.sum(), y0 + (w * rows).sum() / w.sum())
+        np.testing.assert_allclose(uv[k], expected, atol=1e-9)
+        assert np.abs(uv[k] - moved[k]).max() < 0.05

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 
@@ -147,23 +148,36 @@ def _stacked_point_matrices(xy: np.ndarray, inv_z: np.ndarray) -> np.ndarray:
 
 
 def _validate(xy, depths, diagonal) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Checked (points (N, 2), depths (N,), i, j) as arrays (tests/features_reference.py)."""
+    p, z, _, _, _, i, j = _checked(xy, depths, diagonal)
+    return p, z, i, j
+
+
+def _checked(xy, depths, diagonal):
+    """(points (N, 2), depths (N,), xs, ys, zs as lists of floats, i, j) of checked input.
+
+    Raises InvalidPoints: not (N, 2) with N >= 3, not one depth per point (or one for all),
+    non-finite values, a depth <= 0 [m], or a diagonal that does not name two points."""
     p = np.asarray(xy, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
         raise InvalidPoints("xy must be an (N, 2) array with N >= 3", tuple(p.shape))
+    n = p.shape[0]
     z = np.asarray(depths, dtype=float).reshape(-1)
     if z.shape[0] == 1:
-        z = np.full(p.shape[0], z[0])
-    if z.shape[0] != p.shape[0]:
-        raise InvalidPoints(f"{z.shape[0]} depths for {p.shape[0]} points", tuple(p.shape))
-    # one reduction each: a sum is finite iff every term is (barring overflow, re-checked)
-    if not (math.isfinite(p.sum()) and math.isfinite(z.sum())) and not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+        z = np.full(n, z[0])
+    if z.shape[0] != n:
+        raise InvalidPoints(f"{z.shape[0]} depths for {n} points", tuple(p.shape))
+    xs, ys = p.T.tolist()
+    zs = z.tolist()
+    # one sum: finite iff every term is (barring overflow, re-checked term by term)
+    if not math.isfinite(sum(xs) + sum(ys) + sum(zs)) and not all(map(math.isfinite, xs + ys + zs)):
         raise InvalidPoints("non-finite coordinates or depths", tuple(p.shape))
-    if not z.min() > 0:
-        raise InvalidPoints(f"depths must be > 0 [m], got {z.tolist()}", tuple(p.shape))
+    if not min(zs) > 0:
+        raise InvalidPoints(f"depths must be > 0 [m], got {zs}", tuple(p.shape))
     i, j = int(diagonal[0]), int(diagonal[1])
-    if not (0 <= i < p.shape[0] and 0 <= j < p.shape[0] and i != j):
+    if not (0 <= i < n and 0 <= j < n and i != j):
         raise InvalidPoints(f"diagonal {diagonal} does not name two distinct points", tuple(p.shape))
-    return p, z, i, j
+    return p, z, xs, ys, zs, i, j
 
 
 def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(0, 2),
@@ -175,30 +189,32 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     diagonal: the two point indices whose segment defines alpha; method: "exact" or "paper".
     Raises InvalidPoints on bad input and DegenerateFeatures when a feature is undefined.
 
-    N is small (4 dots): the moments and the gradient are computed on Python floats, the
-    only array operation is L = G @ [L_x; L_y] (per-call cost, not per-point cost, dominates).
+    N is small (4 dots), so the per-call cost dominates: the moments and the gradient are
+    Python floats accumulated in one pass over the points, and the only array operations
+    are one array filled with all the numbers (np.fromiter) and L = G @ [L_x; L_y] on two views
+    of it.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (area_ref > 0 and depth_ref > 0):
         raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
-    p, z, i, j = _validate(xy, depths, diagonal)
-    n = p.shape[0]
-    xs, ys = p[:, 0].tolist(), p[:, 1].tolist()
-    zs = z.tolist()
+    _, _, xs, ys, zs, i, j = _checked(xy, depths, diagonal)
+    n = len(xs)
 
     # ---- moments (centred, not normalised by N)
     xg, yg = sum(xs) / n, sum(ys) / n
     xt = [x - xg for x in xs]
     yt = [y - yg for y in ys]
-    xt2 = [v * v for v in xt]
-    yt2 = [v * v for v in yt]
-    xtyt = [u * v for u, v in zip(xt, yt)]
-    mu20, mu02, mu11 = sum(xt2), sum(yt2), sum(xtyt)
-    mu30 = sum([u2 * u for u2, u in zip(xt2, xt)])
-    mu03 = sum([v2 * v for v2, v in zip(yt2, yt)])
-    mu21 = sum([u2 * v for u2, v in zip(xt2, yt)])
-    mu12 = sum([u * v2 for u, v2 in zip(xt, yt2)])
+    mu20 = mu02 = mu11 = mu30 = mu03 = mu21 = mu12 = 0.0
+    for u, v in zip(xt, yt):
+        u2, v2 = u * u, v * v
+        mu20 += u2
+        mu02 += v2
+        mu11 += u * v
+        mu30 += u2 * u
+        mu03 += v2 * v
+        mu21 += u2 * v
+        mu12 += u * v2
     a = mu20 + mu02
     scale2 = max(max(max(map(abs, xs)), max(map(abs, ys))) ** 2, 1e-300)
     if not a > 1e-18 * scale2:
@@ -220,58 +236,66 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     K = I1 * I3 ** 1.5
     sx = (c2 * c3 + s2 * s3) / K
     sy = (s2 * c3 - c2 * s3) / K
-    s = np.array([xg, yg, alpha, a_n, sx, sy])
 
     # ---- gradient G = [ds/dx_1..N, ds/dy_1..N], shape (6, 2N)
     inv_n = 1.0 / n
-    zeros = [0.0] * n
-    g2 = [0.0] * (2 * n)
-    g2[j], g2[i] = -dy / l2, dy / l2
-    g2[n + j], g2[n + i] = dx / l2, -dx / l2
-    k_an = -a_n / a  # d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k
-    # third order: partials of (c1, s1, c2, s2, I3) w.r.t. every x_k then y_k (sum x~ = sum y~ = 0)
-    px2 = [v - mu20 * inv_n for v in xt2]
-    py2 = [v - mu02 * inv_n for v in yt2]
-    pxy = [v - mu11 * inv_n for v in xtyt]
-    b_c1 = [2.0 * v for v in xt] + [-2.0 * v for v in yt]                       # c1 = mu20 - mu02
-    b_s1 = [2.0 * v for v in yt] + [2.0 * v for v in xt]                        # s1 = 2 mu11
-    b_c2 = [-6.0 * v for v in pxy] + [3.0 * (v - u) for u, v in zip(px2, py2)]  # c2 = mu03 - 3 mu21
-    b_s2 = [3.0 * (u - v) for u, v in zip(px2, py2)] + [-6.0 * v for v in pxy]  # s2 = mu30 - 3 mu12
-    b_i3 = [2.0 * v for v in xt] + [2.0 * v for v in yt]                        # I3 = mu20 + mu02
     inv_k = 1.0 / K
-    # partial derivatives of s_x, s_y w.r.t. (c1, s1, c2, s2, I3)
+    # partial derivatives of s_x (d*x) and s_y (d*y) w.r.t. (c1, s1, c2, s2, I3)
     dx1 = (2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1
     dx2 = (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1
     dx3, dx4, dx5 = c3 * inv_k, s3 * inv_k, -1.5 * sx / I3
     dy1 = (2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1
     dy2 = (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1
     dy3, dy4, dy5 = -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3
-    cols = list(zip(b_c1, b_s1, b_c2, b_s2, b_i3))
-    G = [
-        [inv_n] * n + zeros,
-        zeros + [inv_n] * n,
-        g2,
-        [k_an * v for v in xt] + [k_an * v for v in yt],
-        [dx1 * q1 + dx2 * q2 + dx3 * q3 + dx4 * q4 + dx5 * q5 for q1, q2, q3, q4, q5 in cols],
-        [dy1 * q1 + dy2 * q2 + dy3 * q3 + dy4 * q4 + dy5 * q5 for q1, q2, q3, q4, q5 in cols],
-    ]
-
+    # Per point k, with q = p_x2 - p_y2 and r = p_xy (p_x2 = x~^2 - mu20 / N, p_y2, p_xy alike;
+    # sum x~ = sum y~ = 0), the partials of (c1, s1, c2, s2, I3) are (2 x~, 2 y~, -6 r, 3 q, 2 x~)
+    # w.r.t. x_k and (-2 y~, 2 x~, -3 q, -6 r, 2 y~) w.r.t. y_k; their combinations:
+    ax1, ax2, ax3, ax4 = 2.0 * (dx1 + dx5), 2.0 * dx2, -6.0 * dx3, 3.0 * dx4
+    bx1, bx3, bx4 = 2.0 * (dx5 - dx1), -3.0 * dx3, -6.0 * dx4
+    ay1, ay2, ay3, ay4 = 2.0 * (dy1 + dy5), 2.0 * dy2, -6.0 * dy3, 3.0 * dy4
+    by1, by3, by4 = 2.0 * (dy5 - dy1), -3.0 * dy3, -6.0 * dy4
+    m20, m02, m11 = mu20 * inv_n, mu02 * inv_n, mu11 * inv_n
+    k_an = -a_n / a  # d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k
     inv_zs = [1.0 / v for v in zs]
     inv_z_bar = sum(inv_zs) / n
     z_bar = 1.0 / inv_z_bar
     if method != "exact":
         inv_zs = [inv_z_bar] * n
-    # per-point matrices, the N rows L_x then the N rows L_y (see _stacked_point_matrices)
-    rows = [(-iz, 0.0, x * iz, x * y, -(1.0 + x * x), y) for x, y, iz in zip(xs, ys, inv_zs)]
-    rows += [(0.0, -iz, y * iz, 1.0 + y * y, -(x * y), -x) for x, y, iz in zip(xs, ys, inv_zs)]
-    L = np.array(G) @ np.array(rows)
+    # one pass over the points: G's columns for x_k and y_k, and the rows L_x, L_y of point k
+    # (see _stacked_point_matrices)
+    g_an_x, g_an_y, g_sx_x, g_sx_y, g_sy_x, g_sy_y, rows_x, rows_y = [], [], [], [], [], [], [], []
+    for x, y, u, v, iz in zip(xs, ys, xt, yt, inv_zs):
+        q = (u * u - m20) - (v * v - m02)
+        r = u * v - m11
+        g_an_x.append(k_an * u)
+        g_an_y.append(k_an * v)
+        g_sx_x.append(ax1 * u + ax2 * v + ax3 * r + ax4 * q)
+        g_sx_y.append(bx1 * v + ax2 * u + bx3 * q + bx4 * r)
+        g_sy_x.append(ay1 * u + ay2 * v + ay3 * r + ay4 * q)
+        g_sy_y.append(by1 * v + ay2 * u + by3 * q + by4 * r)
+        xy_k = x * y
+        rows_x += (-iz, 0.0, x * iz, xy_k, -(1.0 + x * x), y)
+        rows_y += (0.0, -iz, y * iz, 1.0 + y * y, -xy_k, -x)
+    g_alpha = [0.0] * (2 * n)
+    g_alpha[j], g_alpha[i] = -dy / l2, dy / l2
+    g_alpha[n + j], g_alpha[n + i] = dx / l2, -dx / l2
+    zeros = [0.0] * n
+    mean = [inv_n] * n
+    # s, G's rows and [L_x; L_y] in one array (views of it): L = G @ [L_x; L_y]
+    numbers = np.fromiter(chain((xg, yg, alpha, a_n, sx, sy), mean, zeros, zeros, mean, g_alpha, g_an_x, g_an_y,
+                                g_sx_x, g_sx_y, g_sy_x, g_sy_y, rows_x, rows_y), float, 6 + 24 * n)
+    s = numbers[:6]
+    split = 6 + 12 * n
+    L = np.dot(numbers[6:split].reshape(6, 2 * n), numbers[split:].reshape(2 * n, 6))
     if method != "exact":
-        _paper_rows(L, s, inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12), p[i], p[j])
+        _paper_rows(L, (xg, yg, alpha, a_n), inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12),
+                    (xs[i], ys[i]), (xs[j], ys[j]))
     return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
 
 
 def _paper_rows(L, s, inv_z, a, mu, p_i, p_j) -> None:
-    """Overwrite rows 0..3 of L with the paper's parallel-target approximations (in place)."""
+    """Overwrite rows 0..3 of L with the paper's parallel-target approximations (in place);
+    s: (x_g, y_g, alpha, a_n, ...), mu: the seven centred moments, p_i, p_j: the diagonal's ends."""
     xg, yg, alpha, a_n = s[0], s[1], s[2], s[3]
     mu20, mu02, mu11, mu30, mu03, mu21, mu12 = mu
     L[0] = (-inv_z, 0.0, xg * inv_z, xg * yg, -(1.0 + xg * xg), yg)            # eq. (31)

@@ -19,7 +19,9 @@ image, faded, moved faster than predicted, merged with another): that frame fall
 detector (window around the previous dots, then the full image) and the labels are kept by
 the labeller from the previous frame, as without tracking.  ``FeatureSet.tracked`` and
 ``FeatureSet.track_lost`` (one of :data:`vision.tracking.TRACK_LOSS_REASONS`) say which path
-a frame took and why; :attr:`VisionPipeline.track_counts` counts them.
+a frame took and why; :attr:`VisionPipeline.track_counts` counts them.  Tracked frames keep
+the PnP depths (:func:`vision.pose.pnp_depths`, IPPE in closed form) and the exact L: the
+fast path is cheaper measurement, pose and features, not an approximation (docs/vision.md).
 
 A lost target (dots missing, too many, merged, out of the image, degenerate) is *reported*:
 ``FeatureSet.valid`` is False, ``lost_reason`` one of :data:`LOST_REASONS` and ``lost_detail``
@@ -40,6 +42,11 @@ from pathlib import Path
 import numpy as np
 
 from vision.camera import CameraIntrinsics
+from vision.correspondence import (
+    NoConsistentLabelling,
+    assign_to_reference,
+    pose_consistent_permutation,
+)
 from vision.detect import DetectorConfig, DotDetector, to_grey
 from vision.exceptions import (
     DegenerateFeatures,
@@ -56,7 +63,6 @@ from vision.features import (
     task_rows,
 )
 from vision.geometry import transform
-from vision.correspondence import NoConsistentLabelling, assign_to_reference, pose_consistent_permutation
 from vision.labelling import PointLabeller, initial_permutation
 from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
 from vision.target import TargetModel

@@ -2,10 +2,14 @@
 
 Two ways to get the depths Z_k of the dots (the setting ``depth_mode`` of the pipeline):
 
-- ``"pnp"``: the camera-from-target pose by ``cv2.solvePnP`` with the IPPE solver (Collins &
-  Bartoli, exact for four coplanar points) on the *normalised* points (K = I, distortion already
-  removed), then the depths where each measured ray meets the target plane
-  1/Z = A x + B y + C (docs/method.md §5), so that the depths match the measured points;
+- ``"pnp"``: the camera-from-target pose by IPPE (Collins & Bartoli 2014, exact for four
+  coplanar points) on the *normalised* points (K = I, distortion already removed), then the
+  depths where each measured ray meets the target plane 1/Z = A x + B y + C (docs/method.md §5),
+  so that the depths match the measured points.  :func:`pnp_depths` runs IPPE in closed form on
+  Python floats (:func:`ippe_pose`, the same solution as ``cv2.solvePnP`` with
+  ``SOLVEPNP_IPPE`` to rounding, several times cheaper for four points) and falls back to
+  ``cv2.solvePnP`` (IPPE, then SQPnP) when the closed form has no solution;
+  :func:`estimate_pose` (the labellings tried at acquisition) calls ``cv2.solvePnP``;
 - ``"prior"``: one a-priori depth for every point (e.g. the desired depth Z*): the paper's
   choice, exact only for a target parallel to the image at that depth.
 """
@@ -27,17 +31,26 @@ _EYE3 = np.eye(3)
 #: IPPE is exact for coplanar points, but OpenCV's implementation returns ok with NaN for some
 #: clean views; SQPnP (a global solver) then solves the same input.
 _SOLVERS = ((cv2.SOLVEPNP_IPPE, "IPPE"), (cv2.SOLVEPNP_SQPNP, "SQPnP"))
-_OBJECT_POINTS: dict[TargetModel, np.ndarray] = {}
+_OBJECT_POINTS: dict[TargetModel, tuple[np.ndarray, list[list[float]]]] = {}
 
 
-def _object_points(target: TargetModel) -> np.ndarray:
-    """The target's (4, 3) dot centres [m], computed once per (frozen) target model."""
-    points = _OBJECT_POINTS.get(target)
-    if points is None:
+def _object_points(target: TargetModel) -> tuple[np.ndarray, list[list[float]]]:
+    """The target's (4, 3) dot centres [m], as an array and as lists of floats, computed once per
+    (frozen) target model."""
+    cached = _OBJECT_POINTS.get(target)
+    if cached is None:
         points = target.points
         points.setflags(write=False)
-        _OBJECT_POINTS[target] = points
-    return points
+        cached = _OBJECT_POINTS[target] = (points, points.tolist())
+    return cached
+
+
+def _ray_depths(normal, t, xs, ys) -> list[float]:
+    """Depths [m] where the normalised rays (x, y, 1) meet the plane of normal ``normal`` through
+    ``t`` (n . P = n . t): Z = (n . t) / (n_x x + n_y y + n_z)."""
+    nx, ny, nz = normal
+    d = nx * t[0] + ny * t[1] + nz * t[2]
+    return [d / (nx * x + ny * y + nz) for x, y in zip(xs, ys)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,17 +70,22 @@ class TargetPose:
 
     def depths_along_rays(self, xy) -> np.ndarray:
         """Depth [m] where each normalised ray (x, y, 1) meets the target plane."""
-        n = self.R[:, 2]
-        d = float(n @ self.t)
-        A, B, C = (v / d for v in n.tolist())  # = self.plane, as Python floats
-        p = np.asarray(xy, dtype=float)
-        return 1.0 / (A * p[:, 0] + B * p[:, 1] + C)
+        xs, ys = np.asarray(xy, dtype=float).reshape(-1, 2).T.tolist()
+        return np.array(_ray_depths(self.R[:, 2].tolist(), self.t.tolist(), xs, ys))
 
 
 def estimate_pose(xy, target: TargetModel) -> TargetPose:
     """Camera-from-target pose from the labelled normalised points (in the model's order)."""
-    image_points = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 1, 2))
-    object_points = _object_points(target)
+    return _solve(xy, target)[0]
+
+
+def _solve(xy, target: TargetModel) -> tuple[TargetPose, list[float], list[float], list[float], list[float]]:
+    """(pose, R's third column n, t, and the points' xs, ys as lists of floats).
+
+    Four points: after cv2.solvePnP, the checks and the residual are Python floats (array
+    operations on four points cost more in calls than in arithmetic)."""
+    image_points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    object_points, object_list = _object_points(target)
     if image_points.shape[0] != len(object_points):
         raise PoseEstimationError(f"{image_points.shape[0]} image points for {len(object_points)} target points")
     failures = []
@@ -85,19 +103,179 @@ def estimate_pose(xy, target: TargetModel) -> TargetPose:
             "cv2.solvePnP found no solution (points crossed or degenerate?): " + "; ".join(failures)
         )
     R, _ = cv2.Rodrigues(rvec)
-    t = tvec.reshape(3).astype(float)
-    cam = object_points @ R.T + t
-    if cam[:, 2].min() <= 0 or float(R[:, 2] @ t) <= 0:
-        raise PoseEstimationError("the target would be behind the camera or seen from its back", cam[:, 2])
-    residual = cam[:, :2] / cam[:, 2:3] - image_points.reshape(-1, 2)
-    # = sqrt(mean(residual**2)), the same reduction without np.mean's Python wrapper
-    return TargetPose(R=R, t=t, reprojection_rms=math.sqrt(float((residual * residual).sum()) / residual.size))
+    t = tvec.reshape(3)
+    R_rows = R.tolist()
+    tx, ty, tz = t_list = t.tolist()
+    xs, ys = image_points.T.tolist()
+    squared, depths = _reprojection(R_rows, t_list, object_list, xs, ys)
+    normal = [R_rows[0][2], R_rows[1][2], R_rows[2][2]]
+    if min(depths) <= 0 or normal[0] * tx + normal[1] * ty + normal[2] * tz <= 0:
+        raise PoseEstimationError("the target would be behind the camera or seen from its back", depths)
+    pose = TargetPose(R=R, t=t, reprojection_rms=math.sqrt(squared / (2 * len(xs))))
+    return pose, normal, t_list, xs, ys
 
 
 def pnp_depths(xy, target: TargetModel) -> tuple[np.ndarray, TargetPose]:
-    """(depths (N,) [m] along the measured rays, pose) by PnP.  Raises PoseEstimationError."""
-    pose = estimate_pose(xy, target)
-    depths = pose.depths_along_rays(xy)
-    if not math.isfinite(float(depths.sum())) or depths.min() <= 0:
-        raise PoseEstimationError("a measured ray does not meet the target plane in front of the camera", depths)
-    return depths, pose
+    """(depths (N,) [m] along the measured rays, pose) by PnP: :func:`ippe_pose`, else (no
+    closed-form solution: degenerate or crossed points) ``cv2.solvePnP``, whose error then
+    explains the failure.  Raises PoseEstimationError."""
+    try:
+        return ippe_pose(xy, target)
+    except PoseEstimationError:
+        pass
+    pose, normal, t, xs, ys = _solve(xy, target)
+    depths = _ray_depths(normal, t, xs, ys)
+    if not math.isfinite(sum(depths)) or min(depths) <= 0:
+        raise PoseEstimationError("a measured ray does not meet the target plane in front of the camera",
+                                  np.array(depths))
+    return np.array(depths), pose
+
+
+
+#: 1 - |c|^2 of a unit column c computed in floats is exact to a few eps (2.2e-16)
+_ROUNDING_FLOOR = 8.0 * 2.220446049250313e-16
+
+
+def _rotate_to_z(ax: float, ay: float, az: float) -> tuple[tuple[float, float, float], ...]:
+    """Rows of the rotation R_a taking the unit vector along (ax, ay, az) to the z axis (the
+    rotation about their common normal; the half turn about x when it points along -z)."""
+    norm = math.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax / norm, ay / norm, az / norm
+    if abs(1.0 + az) < 1e-7:
+        return (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, -1.0)
+    d = 1.0 / (1.0 + az)
+    return ((1.0 - ax * ax * d, -ax * ay * d, -ax), (-ax * ay * d, 1.0 - ay * ay * d, -ay),
+            (ax, ay, 1.0 - (ax * ax + ay * ay) * d))
+
+
+def _ippe_rotations(j00, j01, j10, j11, p, q):
+    """The two rotations (as rows) of IPPE (Collins & Bartoli 2014, "Infinitesimal Plane-Based
+    Pose Estimation", IJCV 109(3)): the
+    camera-from-plane rotations whose first two columns, seen through the ray (p, q, 1),
+    give the homography's Jacobian J at the plane's origin up to the scale gamma."""
+    (r00, r10, r20), (r01, r11, r21), (r02, r12, r22) = _rotate_to_z(p, q, 1.0)  # R_v = R_a^T
+    b00, b01, b10, b11 = r00 - p * r20, r01 - p * r21, r10 - q * r20, r11 - q * r21
+    inv_det = 1.0 / (b00 * b11 - b01 * b10)
+    # A = B^-1 J, and its largest singular value gamma
+    a00 = inv_det * (b11 * j00 - b01 * j10)
+    a01 = inv_det * (b11 * j01 - b01 * j11)
+    a10 = inv_det * (b00 * j10 - b10 * j00)
+    a11 = inv_det * (b00 * j11 - b10 * j01)
+    ata00, ata01, ata11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
+    gamma = math.sqrt(0.5 * (ata00 + ata11 + math.sqrt((ata00 - ata11) ** 2 + 4.0 * ata01 * ata01)))
+    if not gamma > 1e-7:
+        raise PoseEstimationError(f"degenerate homography (IPPE gamma {gamma:.3g})")
+    t00, t01, t10, t11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
+    # bottom row of the rotation: sqrt(1 - |column of R~|^2); a value under the rounding level of
+    # that difference is rounding (a view parallel to the target: without this, sqrt(eps) tilts)
+    d0 = (1.0 - t00) * (1.0 + t00) - t10 * t10
+    d1 = (1.0 - t01) * (1.0 + t01) - t11 * t11
+    c0 = math.sqrt(d0) if d0 > _ROUNDING_FLOOR else 0.0
+    c1 = math.sqrt(d1) if d1 > _ROUNDING_FLOOR else 0.0
+    if -t00 * t01 - t10 * t11 < 0:
+        c1 = -c1
+    cross = t00 * t11 - t01 * t10
+    k0, k1 = c1 * t10 - c0 * t11, c0 * t01 - c1 * t00
+    # R = R_v [[R~, k], [c, cross]] for (c, k) and (-c, -k): per row of R_v, the shared part u
+    # and the part e whose sign differs
+    rows_1, rows_2 = [], []
+    for ra, rb, rc in ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)):
+        u0, u1, u2 = t00 * ra + t10 * rb, t01 * ra + t11 * rb, k0 * ra + k1 * rb
+        e0, e1, e2 = c0 * rc, c1 * rc, cross * rc
+        rows_1.append((u0 + e0, u1 + e1, u2 + e2))
+        rows_2.append((u0 - e0, u1 - e1, e2 - u2))
+    return rows_1, rows_2
+
+
+def _reprojection(R, t, object_points, xs, ys) -> tuple[float, list[float]]:
+    """(sum of the squared reprojection errors [normalised units^2] of the points in front of
+    the camera, the depths [m] of all) of the target's points (X, Y, Z) [m] seen from (R, t)
+    (rows of R), against the measured normalised points (xs, ys)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tx, ty, tz = t
+    squared, depths = 0.0, []
+    for (X, Y, Z), x, y in zip(object_points, xs, ys):
+        cz = r20 * X + r21 * Y + r22 * Z + tz
+        depths.append(cz)
+        if cz > 0:
+            ex = (r00 * X + r01 * Y + r02 * Z + tx) / cz - x
+            ey = (r10 * X + r11 * Y + r12 * Z + ty) / cz - y
+            squared += ex * ex + ey * ey
+    return squared, depths
+
+
+def _least_squares_translation(R, plane_points, xs, ys) -> tuple[float, float, float]:
+    """t minimising the algebraic projection error of the plane points (X, Y, 0) [m] under R: the
+    3x3 normal equations of x_k (r3 . X_k + t_z) = r1 . X_k + t_x (and y alike), solved in closed form."""
+    (r00, r01, _), (r10, r11, _), (r20, r21, _) = R
+    n = len(xs)
+    s02 = s12 = s22 = b0 = b1 = b2 = 0.0
+    for (X, Y, _), x, y in zip(plane_points, xs, ys):
+        rx, ry, rz = r00 * X + r01 * Y, r10 * X + r11 * Y, r20 * X + r21 * Y
+        bx, by = x * rz - rx, y * rz - ry
+        s02 -= x
+        s12 -= y
+        s22 += x * x + y * y
+        b0 += bx
+        b1 += by
+        b2 -= x * bx + y * by
+    inv_det = 1.0 / (n * n * s22 - n * s12 * s12 - n * s02 * s02)
+    return (inv_det * ((n * s22 - s12 * s12) * b0 + s02 * s12 * b1 - n * s02 * b2),
+            inv_det * (s12 * s02 * b0 + (n * s22 - s02 * s02) * b1 - n * s12 * b2),
+            inv_det * (-n * s02 * b0 - n * s12 * b1 + n * n * b2))
+
+
+def ippe_pose(xy, target: TargetModel) -> tuple[np.ndarray, TargetPose]:
+    """(depths (4,) [m] along the measured rays, pose): IPPE (Collins & Bartoli 2014) in closed
+    form on Python floats, the same solution as ``cv2.solvePnP(..., SOLVEPNP_IPPE)`` (to
+    rounding) at a fraction of its cost for the target's four points (every frame of the
+    pipeline: :func:`pnp_depths`).  ``xy``: (4, 2) normalised points of the TargetModel's
+    rectangle (centred on its origin), in the model's order.
+
+    The homography from the target's plane to the normalised points is exact for four points
+    (Heckbert's square-to-quadrilateral map, 1989, composed with the rectangle's scaling); IPPE's two
+    rotations come from its Jacobian at the target's centre, each with its least-squares
+    translation, and the one with the smaller reprojection error wins.  Raises
+    PoseEstimationError for a degenerate quadrilateral or the target behind the camera."""
+    p = np.asarray(xy, dtype=float)
+    if p.shape != (4, 2):
+        raise PoseEstimationError(f"the closed-form pose needs (4, 2) points, got {p.shape}")
+    xs, ys = p.T.tolist()
+    (x0, x1, x2, x3), (y0, y1, y2, y3) = xs, ys
+    # unit square (0,0), (1,0), (1,1), (0,1) -> the four points: H_sq = [[a, b, c], [d, e, f], [g, h, 1]]
+    sx, sy = x0 - x1 + x2 - x3, y0 - y1 + y2 - y3
+    dx1, dx2, dy1, dy2 = x1 - x2, x3 - x2, y1 - y2, y3 - y2
+    den = dx1 * dy2 - dx2 * dy1
+    if not abs(den) > 1e-15:
+        raise PoseEstimationError(f"degenerate quadrilateral (three points aligned): {den:.3g}")
+    g, h = (sx * dy2 - dx2 * sy) / den, (dx1 * sy - sx * dy1) / den
+    a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
+    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
+    # the target's plane (X, Y) [m] -> the square: u = X / width + 1/2, v = Y / height + 1/2
+    iw, ih = 1.0 / target.width, 1.0 / target.height
+    w_centre = 0.5 * (g + h) + 1.0
+    if not w_centre > 0:
+        raise PoseEstimationError("the target's centre would be behind the camera")
+    k = 1.0 / w_centre
+    h00, h01, h02 = a * iw * k, b * ih * k, (0.5 * (a + b) + c) * k
+    h10, h11, h12 = d * iw * k, e * ih * k, (0.5 * (d + e) + f) * k
+    h20, h21 = g * iw * k, h * ih * k
+    rotations = _ippe_rotations(h00 - h20 * h02, h01 - h21 * h02, h10 - h20 * h12, h11 - h21 * h12, h02, h12)
+    object_list = _object_points(target)[1]
+    best = None
+    for R in rotations:
+        t = _least_squares_translation(R, object_list, xs, ys)
+        squared, point_depths = _reprojection(R, t, object_list, xs, ys)
+        if min(point_depths) > 0 and (best is None or squared < best[0]):
+            best = (squared, R, t)
+    if best is None:
+        raise PoseEstimationError("the target would be behind the camera")
+    squared, R, t = best
+    normal = [R[0][2], R[1][2], R[2][2]]
+    depths = _ray_depths(normal, t, xs, ys)
+    if not math.isfinite(sum(depths) + squared):
+        raise PoseEstimationError("no finite closed-form IPPE solution", depths)
+    if normal[0] * t[0] + normal[1] * t[1] + normal[2] * t[2] <= 0 or min(depths) <= 0:
+        raise PoseEstimationError("the target would be behind the camera or seen from its back", depths)
+    pose = TargetPose(R=np.array(R), t=np.array(t), reprojection_rms=math.sqrt(squared / 8.0))
+    return np.array(depths), pose

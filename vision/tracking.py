@@ -177,38 +177,44 @@ class DotTracker:
 
     # ------------------------------------------------------------------ internals
     def _measure(self, grey, predicted, velocity, ref_areas, *, check_area: bool, extra: float):
-        """Measure each dot in its window; (centres, areas) as lists, or raise TrackLost."""
+        """Measure each dot in its window; (centres, areas) as lists, or raise TrackLost.
+
+        Six OpenCV calls per dot on its (2h + 1)^2 window, no array allocated but the weights:
+        the peak (minMaxLoc), the ring's sum (sum of the window minus its interior), the
+        weights by a lookup table (row t of :data:`_WEIGHT_TABLES`), their moments and the
+        interior's sum (the ring's weight)."""
         cfg = self.config
         if grey.dtype != np.uint8 or grey.ndim != 2:
             raise VisionError(f"the tracker needs a grey uint8 image, got {grey.dtype} {grey.shape}")
         height, width = grey.shape
         base = cfg.pad_px + cfg.margin_px + extra
         frac, min_contrast, jump, edge = cfg.threshold_fraction, cfg.min_contrast, cfg.area_jump, cfg.edge_fraction
-        subtract, moments, min_max, sum_elems = cv2.subtract, cv2.moments, cv2.minMaxLoc, cv2.sumElems
+        max_half = cfg.max_half_px
+        lut, moments, min_max, sum_elems, tables = cv2.LUT, cv2.moments, cv2.minMaxLoc, cv2.sumElems, _WEIGHT_TABLES
+        sqrt, hypot, ceil, floor, inv_pi = math.sqrt, math.hypot, math.ceil, math.floor, 1.0 / math.pi
         centres, areas, windows = [], [], []
         for k, ((pu, pv), (du, dv), area) in enumerate(zip(predicted, velocity, ref_areas)):
-            radius = math.sqrt(max(area, 1.0) / math.pi)
-            h = math.ceil(radius + base + 2.0 * math.hypot(du, dv))
-            if h > cfg.max_half_px:
-                raise TrackLost("window_edge", k, f"window half-size {h} px over max_half_px {cfg.max_half_px} (too fast)")
-            cu, cv_ = math.floor(pu + 0.5), math.floor(pv + 0.5)
+            h = ceil(sqrt(max(area, 1.0) * inv_pi) + base + 2.0 * hypot(du, dv))
+            if h > max_half:
+                raise TrackLost("window_edge", k, f"window half-size {h} px over max_half_px {max_half} (too fast)")
+            cu, cv_ = floor(pu + 0.5), floor(pv + 0.5)
             x0, y0, x1, y1 = cu - h, cv_ - h, cu + h + 1, cv_ + h + 1
             if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
                 raise TrackLost("image_border", k, f"window [{x0}, {x1}) x [{y0}, {y1}) leaves the {width}x{height} image")
             patch = grey[y0:y1, x0:x1]
-            _, hi, _, _ = min_max(patch)
+            hi = min_max(patch)[1]
             bg = (sum_elems(patch)[0] - sum_elems(patch[1:-1, 1:-1])[0]) / (8 * h)  # ring of 8h pixels
             if hi - bg < min_contrast:
                 raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
-            t = math.floor(bg + frac * (hi - bg) + 0.5)
-            w = subtract(patch, t)  # max(I - t, 0): uint8 saturation
+            t = floor(bg + frac * (hi - bg) + 0.5)
+            w = lut(patch, tables[t])  # max(I - t, 0)
             m = moments(w)
             m00 = m["m00"]
-            inner = sum_elems(w[1:-1, 1:-1])[0]
             if not m00 > 0:
                 raise TrackLost("lost", k, "no pixel above the threshold")
-            if m00 - inner > edge * m00:
-                raise TrackLost("window_edge", k, f"weight {m00 - inner:.0f} on the edge of the {2 * h + 1} px window "
+            ring_weight = m00 - sum_elems(w[1:-1, 1:-1])[0]
+            if ring_weight > edge * m00:
+                raise TrackLost("window_edge", k, f"weight {ring_weight:.0f} on the edge of the {2 * h + 1} px window "
                                                   f"(dot moved faster than predicted, or a neighbour is entering)")
             a = m00 / (hi - t)
             if check_area:
@@ -221,3 +227,7 @@ class DotTracker:
             windows.append((x0, y0, 2 * h + 1))
         self.last_windows = windows
         return centres, areas
+
+
+#: row t: the lookup table i -> max(i - t, 0) of grey levels (uint8), the weights of threshold t
+_WEIGHT_TABLES = np.maximum(np.arange(256)[None, :] - np.arange(256)[:, None], 0).astype(np.uint8)

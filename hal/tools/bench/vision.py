@@ -2,8 +2,10 @@
 
 Frames are rendered once (the target seen from 24 poses along a path, with blur and noise) and
 cycled.  Reported, median and p99 [µs]: detection (full image and in the window around the
-previous dots), labelling, pose (PnP), features (exact and paper), the whole pipeline on grey
-and BGR frames with and without the window search, and the pipeline's own per-stage split.
+previous dots), labelling, pose (``pose_pnp``: :func:`vision.pose.pnp_depths`, the closed-form
+IPPE; ``pose_opencv_ippe``, its baseline in the same run: ``cv2.solvePnP`` with IPPE and the
+same depths), features (exact and paper), the whole pipeline on grey and BGR frames with and
+without the window search, and the pipeline's own per-stage split.
 Also the detection accuracy on these frames and the singular values of the stacked 6x6 at
 the reference desired pose.
 
@@ -12,7 +14,8 @@ The tracked-dot fast path (issue 16), beside the window-detection pipeline of th
 - ``tracked_frame``: one tracked frame, image to features and L (the pipeline with
   ``tracking=True``; the same 24 frames played forth and back, so the motion stays smooth;
   only the frames the tracker measured count, ``tracking_counts`` says how many fell back);
-  ``tracked_frame_split`` its stages; the window pipeline (``pipeline_grey_window``, tracking
+  ``tracked_frame_split`` its stages (``other``: the rest of the frame, the total minus the
+  stages); the window pipeline (``pipeline_grey_window``, tracking
   off: detection in the window around the previous dots on every frame) is its baseline;
 - ``centroid_error_px``: worst tracked centroid error [px] on anti-aliased discs of radius
   6-15 px at random sub-pixel centres, noise sigma = 2 grey levels
@@ -31,7 +34,7 @@ from vision.features import moment_features
 from vision.geometry import rotation_about, transform, viewing_pose
 from vision.labelling import PointLabeller
 from vision.pipeline import DesiredFeatures, VisionPipeline
-from vision.pose import pnp_depths
+from vision.pose import estimate_pose, pnp_depths
 from vision.synthetic import random_dot_sequence, render_target
 from vision.target import TargetModel
 from vision.tracking import DotTracker
@@ -85,7 +88,7 @@ def tracked_case(K, target, desired, frames, n: int) -> dict:
     pipe = VisionPipeline(K, target, desired)
     nxt_img = _cycle(frames)
     clock = time.perf_counter
-    totals, stages = [], {"detect": [], "label": [], "pose": [], "features": []}
+    totals, stages = [], {"detect": [], "label": [], "pose": [], "features": [], "other": []}
     for i in range(n + 100):
         image = nxt_img()
         t0 = clock()
@@ -95,8 +98,10 @@ def tracked_case(K, target, desired, frames, n: int) -> dict:
             raise RuntimeError(f"benchmark frame lost: {fs.lost_reason}: {fs.lost_detail}")
         if i >= 100 and fs.tracked:
             totals.append(dt)
-            for key in stages:
-                stages[key].append(fs.timings[key])
+            timings = fs.timings
+            for key in ("detect", "label", "pose", "features"):
+                stages[key].append(timings[key])
+            stages["other"].append(dt - timings["detect"] - timings["label"] - timings["pose"] - timings["features"])
     if not totals:
         raise RuntimeError(f"no frame was tracked: {pipe.track_counts}, last loss {pipe.last_track_loss}")
     return {"total": timing_summary(totals), "split": {key: timing_summary(v) for key, v in stages.items()},
@@ -146,6 +151,12 @@ def run(quick: bool = False) -> dict:
     xys = [K.pixel_to_normalized(truth) for truth in truths]
     nxt_xy = _cycle(xys)
     out["pose_pnp"] = timing_summary(time_calls(lambda: pnp_depths(nxt_xy(), target), n))
+
+    def opencv_depths():
+        xy = nxt_xy()
+        return estimate_pose(xy, target).depths_along_rays(xy)
+
+    out["pose_opencv_ippe"] = timing_summary(time_calls(opencv_depths, n))
     depths = [transform(R, t, target.points)[:, 2] for R, t in poses]
     xz = list(zip(xys, depths))
     nxt_xz = _cycle(xz)
@@ -164,8 +175,8 @@ def run(quick: bool = False) -> dict:
             fs = pipe.process_image(nxt_img(), 0.0)
             if not fs.valid:
                 raise RuntimeError(f"benchmark frame lost: {fs.lost_reason}: {fs.lost_detail}")
-            for key in stages:
-                stages[key].append(fs.timings[key])
+            for key, values in stages.items():
+                values.append(fs.timings[key])
 
         total = timing_summary(time_calls(step, n))
         split = {key: timing_summary(v[-n:]) for key, v in stages.items()}
@@ -201,6 +212,7 @@ def run(quick: bool = False) -> dict:
         "tracked_over_detector_centroid_error": worst_track / worst_detect,
         "window_speedup": out["summary"]["window_speedup"],
         "paper_over_exact_features": out["summary"]["paper_over_exact_features"],
+        "opencv_over_closed_form_pose": out["pose_opencv_ippe"]["median_us"] / out["pose_pnp"]["median_us"],
     }
     out["targets"] = {"pipeline_grey_window.total": 2000.0, "tracked_frame": 100.0, "features_exact": 30.0}
     sv = moment_features(K.pixel_to_normalized(desired.uv), transform(*DESIRED_POSE, target.points)[:, 2],
