@@ -56,6 +56,7 @@ from controller.messages import ControllerStatus
 from controller.servo import ControlOutput, ServoConfig, ServoController, StackEvent
 from hal.arm.limits import JointLimits
 from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
+from hal.runtime.codec import all_finite
 from hal.runtime.health import now_stamp
 from vision.features import feature_error
 from vision.messages import FeatureSetMsg
@@ -104,9 +105,10 @@ def check_features(fs: FeatureSetMsg) -> str:
     s, lmat, depths = np.asarray(fs.s, float), np.asarray(fs.L, float), np.asarray(fs.depths, float)
     if s.shape != (6,) or lmat.shape != (6, 6):
         return f"invalid_features: s {s.shape}, L {lmat.shape}; (6,) and (6, 6) expected"
-    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(lmat)) and np.all(np.isfinite(depths))):
+    if not (all_finite(s) and all_finite(lmat) and all_finite(depths)):
         return "invalid_features: non-finite values"
-    xg, yg, alpha, an, sx, sy = (float(v) for v in s)
+    # plain floats from here: a few dozen numbers, cheaper than numpy's per-call overhead
+    xg, yg, alpha, an, sx, sy = s.tolist()
     if max(abs(xg), abs(yg)) > MAX_IMAGE_COORDINATE:
         return f"invalid_features: centroid ({xg:.3g}, {yg:.3g}) outside the image (|x|, |y| <= {MAX_IMAGE_COORDINATE:g})"
     if abs(alpha) > math.pi + 1e-9:
@@ -116,16 +118,19 @@ def check_features(fs: FeatureSetMsg) -> str:
         return f"invalid_features: a_n {an:.3g} m outside [{lo:g}, {hi:g}] m"
     if max(abs(sx), abs(sy)) > MAX_MOMENT_FEATURE:
         return f"invalid_features: s_x, s_y ({sx:.3g}, {sy:.3g}) beyond {MAX_MOMENT_FEATURE:g}"
-    if depths.size == 0:
+    z = depths.tolist()
+    if not z:
         return "invalid_features: a valid feature set without depths"
-    if depths.min() < lo or depths.max() > hi:
-        return f"invalid_features: depths {depths.min():.3g}..{depths.max():.3g} m outside [{lo:g}, {hi:g}] m"
-    big = float(np.abs(lmat).max())
+    if min(z) < lo or max(z) > hi:
+        return f"invalid_features: depths {min(z):.3g}..{max(z):.3g} m outside [{lo:g}, {hi:g}] m"
+    rows = lmat.tolist()
+    big = max(abs(v) for row in rows for v in row)
     if big > MAX_INTERACTION:
         return f"invalid_features: |L| up to {big:.3g} (> {MAX_INTERACTION:g})"
-    expected = ((0, 5, yg), (1, 5, -xg), (2, 5, -1.0), (3, 5, 0.0), (0, 0, -float(np.mean(1.0 / depths))))
+    inverse_depth = sum(1.0 / d for d in z) / len(z)
+    expected = ((0, 5, yg), (1, 5, -xg), (2, 5, -1.0), (3, 5, 0.0), (0, 0, -inverse_depth))
     for i, j, want in expected:
-        got = float(lmat[i, j])
+        got = rows[i][j]
         if abs(got - want) > 1e-6 * (1.0 + abs(want)):
             return f"invalid_features: L[{i},{j}] = {got:.6g} inconsistent with s and the depths (expected {want:.6g})"
     return ""
@@ -135,7 +140,7 @@ def check_joint_state(state: JointStateMsg, q_min: np.ndarray, q_max: np.ndarray
     """Why a joint state cannot be used ("" when it can): not finite, a position further
     than ``margin`` [rad or m] outside [q_min, q_max], or a speed over twice v_max."""
     q, v = np.asarray(state.positions, float), np.asarray(state.velocities, float)
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+    if not (all_finite(q) and all_finite(v)):
         return "invalid joint state: non-finite values"
     out = np.flatnonzero((q < q_min - margin) | (q > q_max + margin))
     if out.size:

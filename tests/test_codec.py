@@ -267,3 +267,79 @@ def test_inbox_counts_and_drops_bad_payloads():
     assert "version 9" in drops.last_error
     assert box.offer(encode(good)) is not None
     assert box.latest()[0].seq == 1 and box.received == 1 and len(box.drain()) == 1 and box.drain() == []
+
+
+# -- the compiled fast path (Layout) against the checked reader ---------------------------
+from hal.runtime.codec import _decode_checked, all_finite
+
+
+def _same_outcome(payload: bytes):
+    """decode (fast path first) and the checked reader agree: the same message, or the
+    same error class and text."""
+    try:
+        fast = decode(payload)
+    except DecodeError as exc:
+        with pytest.raises(type(exc)) as checked:
+            _decode_checked(payload)
+        assert str(checked.value) == str(exc)
+        return None
+    _equal(fast, _decode_checked(payload))
+    return fast
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)
+def test_fast_path_decodes_what_the_checked_reader_decodes(msg):
+    out = _same_outcome(encode(msg))
+    _equal(msg, out)
+    assert encode(out) == encode(msg)
+
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(st.data())
+def test_fast_path_and_checked_reader_agree_on_mutated_payloads(data):
+    raw = bytearray(encode(data.draw(st.sampled_from(examples()))))
+    for _ in range(data.draw(st.integers(1, 3))):
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(0, len(raw)))
+    _same_outcome(bytes(raw[:cut]))
+    _same_outcome(bytes(raw))
+
+
+def test_decoded_arrays_are_read_only_views_of_a_bytes_payload_and_copies_of_others():
+    msg = examples()[9]  # a feature set: four arrays
+    data = encode(msg)
+    out = decode(data)
+    for name in ("s", "L", "uv", "depths"):
+        a = getattr(out, name)
+        assert not a.flags.writeable and np.shares_memory(a, np.frombuffer(data, np.uint8))
+    mutable = bytearray(data)
+    out = decode(mutable)
+    mutable[-8:] = struct.pack("<d", 99.0)  # the last depth, after decoding
+    np.testing.assert_array_equal(out.depths, msg.depths)
+
+
+def test_fortran_ordered_and_integer_arrays_and_numpy_scalars_are_encoded_by_value():
+    L = np.asfortranarray(rng.normal(size=(6, 6)))
+    fs = FeatureSetMsg(np.uint64(1), np.float64(2.0), 3, 4.0, np.bool_(True), "", np.arange(6), L, np.ones((4, 2), np.float32), np.full(4, 2))
+    out = decode(encode(fs))
+    np.testing.assert_array_equal(out.L, L)
+    np.testing.assert_array_equal(out.s, np.arange(6.0))
+    assert out.valid is True and out.seq == 1
+
+
+def test_all_finite_is_exact_even_when_the_sum_overflows():
+    assert all_finite(np.full(6, 1e308)) and all_finite(np.zeros(0)) and all_finite(np.ones(10_000))
+    for bad in (np.nan, np.inf, -np.inf):
+        for size in (1, 36, 10_000):
+            a = np.ones(size)
+            a[size // 2] = bad
+            assert not all_finite(a)
+    assert not all_finite(np.array([np.inf, -np.inf]))
+
+
+def test_consecutive_fixed_fields_share_one_struct():
+    segments = HalStatus.LAYOUT.segments
+    assert [type(s).__name__ for s in segments] == ["_FixedRun", "_Text", "_Text", "_Text", "_Text", "_FixedRun", "_Text", "_FixedRun", "_Text", "_FixedRun"]
+    assert segments[0].struct.format == "<Qd"
+    assert JointStateMsg.LAYOUT.header == b"VS\x01" + bytes([len(JointStateMsg.SCHEMA)]) + JointStateMsg.SCHEMA.encode() + b"\x01\x00"

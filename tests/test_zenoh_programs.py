@@ -489,3 +489,114 @@ def test_demo_over_mutual_tls_with_access_control_converges(tmp_path):
     # the recorder's "monitor" identity may read everything: a complete recording, camera included
     info, problems = check(tmp_path / "run")
     assert problems == [] and info["channels"]["/camera/image"]["messages"] > 10, problems
+
+
+# -- images through shared memory on one host, the plain way otherwise ----------------------
+def _image_pair(shm_publisher: str, shm_subscriber: str = "auto"):
+    """A publishing and a subscribing runtime on loopback, and what the subscriber got: the
+    inbox of images and, per sample, whether it came as a shared-memory buffer."""
+    from hal.messages import ImageMsg
+    from hal.runtime.node import NodeRuntime
+
+    keys = Keys("shmtest")
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = NodeRuntime("camera", keys, make_config(listen=[endpoint], shm=shm_publisher))
+    sub = NodeRuntime("vision", keys, make_config(connect=[endpoint], shm=shm_subscriber))
+    pub.__enter__()
+    sub.__enter__()
+    box = sub.inbox(keys.image, ImageMsg)
+    as_shm: list[bool] = []
+    sub._undeclare.append(sub.session.declare_subscriber(keys.image, lambda s: as_shm.append(s.payload.as_shm() is not None)))
+    return pub, sub, box, as_shm, keys
+
+
+def _send_images(pub, box, keys, count=5):
+    from hal.messages import ImageMsg
+
+    image = np.random.default_rng(3).integers(0, 255, size=(480, 640), dtype=np.uint8)
+    deadline = time.monotonic() + 20
+    sent = 0
+    while box.received < count and time.monotonic() < deadline:
+        sent += 1
+        pub.publish(keys.image, ImageMsg.from_array(sent, time.time(), image))
+        time.sleep(0.05)
+    return image
+
+
+def test_images_travel_through_shared_memory_on_one_host_and_plainly_with_shm_off():
+    for mode, expect_shm in (("auto", True), ("off", False)):
+        pub, sub, box, as_shm, keys = _image_pair(mode, mode)
+        try:
+            image = _send_images(pub, box, keys)
+            assert box.received >= 5 and sub.drops.total == 0
+            np.testing.assert_array_equal(box.latest()[0].to_array(), image)
+            assert (pub.shm is not None) == expect_shm
+            assert as_shm and all(as_shm) == expect_shm and any(as_shm) == expect_shm, (mode, as_shm)
+            if expect_shm:
+                assert pub.shm.written >= 5 and pub.shm.fallbacks == 0
+        finally:
+            sub.close()
+            pub.close()
+
+
+def test_images_go_the_plain_way_when_shared_memory_is_unavailable(monkeypatch):
+    class NoProvider:
+        @staticmethod
+        def default_backend(_size):
+            raise zenoh.ZError("no shared memory on this host")
+
+    class NoShm:
+        ShmProvider = NoProvider
+
+    monkeypatch.setattr(zenoh, "shm", NoShm)
+    pub, sub, box, _as_shm, keys = _image_pair("on")
+    try:
+        image = _send_images(pub, box, keys)
+        np.testing.assert_array_equal(box.latest()[0].to_array(), image)
+        # (Zenoh's transport may still copy the plain bytes into shared memory of its own)
+        assert pub.shm.written == 0 and pub.shm.fallbacks >= 5 and "no shared memory" in pub.shm.unavailable
+    finally:
+        sub.close()
+        pub.close()
+
+
+def test_control_messages_never_take_the_shared_memory_way():
+    from hal.messages import JointStateMsg
+    from hal.runtime.node import SHM_MIN_BYTES
+
+    pub, sub, _box, _as_shm, keys = _image_pair("on", "on")
+    try:
+        states = sub.inbox(keys.joint_state, JointStateMsg)
+        deadline = time.monotonic() + 20
+        while states.received < 3 and time.monotonic() < deadline:
+            pub.publish(keys.joint_state, JointStateMsg(1, time.time(), np.zeros(6), np.zeros(6)))
+            time.sleep(0.05)
+        assert states.received >= 3 and pub.shm.written == 0 and pub.shm.fallbacks == 0
+        assert len(JointStateMsg(1, 0.0, np.zeros(6), np.zeros(6)).encode()) < SHM_MIN_BYTES
+    finally:
+        sub.close()
+        pub.close()
+
+
+def test_shared_memory_is_on_only_when_every_endpoint_is_on_this_host(tmp_path):
+    from hal.runtime.config import (
+        ZenohConfigError,
+        shared_memory_enabled,
+        shared_memory_wanted,
+    )
+
+    assert shared_memory_enabled(make_config())  # default: an ephemeral port on 127.0.0.1
+    assert shared_memory_enabled(make_config(connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:0"]))
+    assert not shared_memory_enabled(make_config(connect=["tcp/192.168.1.20:7447"]))
+    assert not shared_memory_enabled(make_config(listen=["tcp/0.0.0.0:7447"]))
+    assert not shared_memory_enabled(make_config(mode="router"))  # Zenoh's default: tcp/[::]:7447
+    assert shared_memory_enabled(make_config(connect=["tcp/192.168.1.20:7447"], shm="on"))
+    assert not shared_memory_enabled(make_config(shm="off"))
+    assert not shared_memory_wanted("auto", []) and shared_memory_wanted("auto", ["unixsock-stream//tmp/z.sock"])
+    with pytest.raises(ZenohConfigError, match="shared memory mode"):
+        make_config(shm="sometimes")
+    # a file that sets it decides, in auto mode
+    conf_file = tmp_path / "z.json5"
+    conf_file.write_text('{ transport: { shared_memory: { enabled: false } }, scouting: { multicast: { enabled: false } } }')
+    assert not shared_memory_enabled(make_config(config_file=conf_file, listen=["tcp/127.0.0.1:0"]))
+    assert shared_memory_enabled(make_config(config_file=conf_file, listen=["tcp/127.0.0.1:0"], shm="on"))

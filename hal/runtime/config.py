@@ -10,6 +10,14 @@ The embedded default is peer-to-peer on loopback with **multicast scouting off**
 vservo machines must send nothing but the traffic the user asked for, and a
 default Zenoh configuration multicasts to scout for peers.  Other layouts come
 from ``--connect`` / ``--listen`` endpoints or a JSON5 configuration file.
+
+**Shared memory** (``--shm auto|on|off``, :func:`shared_memory_wanted`): on one host, Zenoh
+hands large payloads (images) from process to process through shared memory instead of
+the socket, and :class:`hal.runtime.node.NodeRuntime` writes images straight into a
+shared-memory buffer.  ``auto`` (the default) switches it on when every endpoint is on this
+host (loopback, Unix socket) and off as soon as one names another host, where it could
+only cost a copy; a configuration file that sets ``transport/shared_memory`` decides for
+itself.  When the Zenoh build or the host has no shared memory, the plain path is used.
 """
 
 from __future__ import annotations
@@ -29,6 +37,10 @@ from hal.runtime.errors import RuntimeFault
 #: Default listening endpoint of a program that is given none: an ephemeral
 #: TCP port on loopback, so that several programs on one host never clash.
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+
+
+#: values of ``--shm``
+SHM_MODES = ("auto", "on", "off")
 
 
 #: Zenoh link protocols an endpoint may name
@@ -83,6 +95,7 @@ def make_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     config_file: str | Path | None = None,
+    shm: str = "auto",
 ) -> zenoh.Config:
     """Build a :class:`zenoh.Config` for a vservo program.
 
@@ -95,9 +108,13 @@ def make_config(
     :param listen: endpoints to listen on; when empty and no file is given,
         :data:`LOOPBACK_ANY_PORT`.
     :param config_file: path of a Zenoh JSON5 configuration file.
+    :param shm: shared memory between the processes of one host: ``"auto"`` (on when every
+        endpoint is on this host, see :func:`shared_memory_wanted`), ``"on"`` or ``"off"``.
     """
     for endpoint in (*connect, *listen):
         check_endpoint(endpoint)
+    if shm not in SHM_MODES:
+        raise ZenohConfigError(f"shared memory mode {shm!r}: one of {', '.join(SHM_MODES)}")
     if config_file is not None:
         path = Path(config_file)
         try:
@@ -121,7 +138,46 @@ def make_config(
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     elif config_file is None and mode == "peer":
         conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_ANY_PORT]))
+    if shm != "auto" or "shared_memory" not in file_text:
+        enabled = shared_memory_wanted(shm, _configured_endpoints(conf, mode))
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(enabled))
     return conf
+
+
+def shared_memory_wanted(shm: str, endpoints: Sequence[str]) -> bool:
+    """Whether to use shared memory with ``--shm shm`` and these endpoints: ``on`` / ``off``
+    as said; ``auto``: when every endpoint is on this host (:func:`is_loopback_endpoint`),
+    i.e. every peer reached or reaching is a process of this host. No endpoint at all (a
+    client of a router found otherwise) counts as another host."""
+    if shm != "auto":
+        return shm == "on"
+
+    def on_this_host(endpoint: str) -> bool:
+        try:
+            return is_loopback_endpoint(endpoint)
+        except ZenohConfigError:  # a form this module does not parse (from a file): not known local
+            return False
+
+    return bool(endpoints) and all(on_this_host(e) for e in endpoints)
+
+
+def shared_memory_enabled(conf: zenoh.Config) -> bool:
+    """Whether ``conf`` lets Zenoh use shared memory (``transport/shared_memory/enabled``)."""
+    try:
+        return json.loads(conf.get_json("transport/shared_memory/enabled")) is True
+    except (zenoh.ZError, ValueError):
+        return False
+
+
+def _configured_endpoints(conf: zenoh.Config, mode: str) -> list[str]:
+    """Every listen and connect endpoint of ``conf`` in ``mode``."""
+    out: list[str] = []
+    for section in ("listen", "connect"):
+        value = json.loads(conf.get_json(f"{section}/endpoints"))
+        if isinstance(value, dict):  # per-mode endpoints
+            value = value.get(mode, [])
+        out.extend(str(e) for e in value or [])
+    return out
 
 
 def _zenoh_text(exc: BaseException) -> str:
@@ -161,6 +217,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_robot: str =
     g.add_argument("--tls", type=Path, default=None, metavar="DIR", help="run over mutually authenticated TLS with the certificates of DIR (made by `vservo certs`); enables access control")
     g.add_argument("--identity", default=None, help="certificate name to use with --tls (default: the program's name)")
     g.add_argument("--no-acl", action="store_true", help="with --tls: authenticate but do not apply the access-control rules")
+    g.add_argument("--shm", choices=SHM_MODES, default="auto", help="shared memory for images between the programs of one host: auto (default: on when every endpoint is on this host), on, off")
     g.add_argument("--insecure", action="store_true", help="allow listening on a non-loopback address without --tls (anyone who can reach it can then publish commands: see docs/deploying.md)")
 
 
@@ -214,9 +271,9 @@ def _config_from_args(args: argparse.Namespace, program: str, mode: str | None) 
                 raise ZenohConfigError(f"with --tls every endpoint must be tls/...: got {endpoint!r}")
         if not listen and args.config is None and mode == "peer":
             listen = [TLS_LOOPBACK_ANY_PORT]
-        conf = make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)
+        conf = make_config(mode=mode, connect=connect, listen=listen, config_file=args.config, shm=getattr(args, "shm", "auto"))
         takeover = tuple(getattr(args, "acl_allow_takeover", None) or ())
         for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl, takeover=takeover).items():
             conf.insert_json5(key, json.dumps(value))
         return conf
-    return make_config(mode=mode, connect=connect, listen=listen, config_file=args.config)
+    return make_config(mode=mode, connect=connect, listen=listen, config_file=args.config, shm=getattr(args, "shm", "auto"))

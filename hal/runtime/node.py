@@ -16,6 +16,10 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
   one sender never pushes another's message out), :meth:`NodeRuntime.watch_instances`
   follows the per-instance liveliness tokens ``alive/<program>/<id>`` (wildcard tokens
   ignored);
+- :meth:`NodeRuntime.publish` writes a large message (an image) straight into a Zenoh
+  shared-memory buffer (:class:`ShmWriter`) when the session's configuration allows shared
+  memory (one host, see :func:`hal.runtime.config.shared_memory_wanted`), and puts the plain
+  bytes otherwise or when shared memory is unavailable or full;
 - :meth:`NodeRuntime.spin` runs ``step()`` at a fixed rate with a :class:`LoopClock`,
   publishes :class:`hal.runtime.health.NodeHealth` about once a second, records the last
   error of a step (an exception of ``recoverable``, by default vservo's and the runtime's
@@ -37,7 +41,15 @@ from typing import Generic, TypeVar
 
 import zenoh
 
-from hal.runtime.codec import DecodeError, Message, UnsupportedVersion, decode
+from hal.runtime.codec import (
+    DecodeError,
+    Message,
+    UnsupportedVersion,
+    decode,
+    encode,
+    encode_parts,
+)
+from hal.runtime.config import shared_memory_enabled
 from hal.runtime.errors import RuntimeFault
 from hal.runtime.health import NodeHealth, now_stamp
 from hal.runtime.keys import Keys, is_concrete
@@ -273,6 +285,92 @@ class StopFlag:
         signal.signal(signal.SIGTERM, handler)
 
 
+#: messages at least this large [bytes] go through :class:`ShmWriter` (images; the
+#: few-hundred-byte control messages gain nothing from it)
+SHM_MIN_BYTES = 16 << 10
+#: size of a program's shared-memory pool [bytes]: a few frames of the largest image
+#: published (at least this much)
+SHM_POOL_BYTES = 32 << 20
+#: frames the pool holds (frames still read by a subscriber are not reused)
+SHM_POOL_FRAMES = 8
+
+
+class ShmWriter:
+    """Writes payloads into buffers of one Zenoh shared-memory pool (zero-copy on one host).
+
+    The pool is made on the first :meth:`buffer` call, big enough for
+    :data:`SHM_POOL_FRAMES` payloads of that size (at least :data:`SHM_POOL_BYTES`).
+    :meth:`buffer` returns None — the caller then puts the plain bytes — when this Zenoh
+    build has no shared memory, the pool cannot be made (no ``/dev/shm``), the payload is
+    over half the pool, or the pool is full even after collecting the buffers no subscriber
+    holds any more (each counted in ``fallbacks``; a missing shared memory is logged once
+    and kept in ``unavailable``)."""
+
+    def __init__(self, program: str) -> None:
+        self.program = program
+        self._provider = None
+        self._policy = None
+        self._pool_bytes = 0
+        self.unavailable = ""
+        self.written = 0
+        self.fallbacks = 0
+
+    def _open(self, size: int):
+        try:
+            from zenoh import shm
+        except ImportError as exc:
+            return self._give_up(f"this Zenoh build has no shared memory ({exc})")
+        pool = max(SHM_POOL_BYTES, SHM_POOL_FRAMES * size)
+        try:
+            self._provider = shm.ShmProvider.default_backend(pool)
+        except zenoh.ZError as exc:
+            return self._give_up(f"cannot make a {pool >> 20} MiB shared-memory pool: {zenoh_error_text(exc)}")
+        self._pool_bytes = pool
+        self._policy = shm.GarbageCollect()
+        return self._provider
+
+    def _give_up(self, reason: str) -> None:
+        self.unavailable = reason
+        log.warning("%s: %s; images go the plain way", self.program, reason)
+
+    def buffer(self, parts: list, size: int):
+        """A shared-memory buffer holding the concatenation of ``parts`` (``size`` bytes in
+        all), or None (see the class docstring)."""
+        if self.unavailable:
+            self.fallbacks += 1
+            return None
+        provider = self._provider or self._open(size)
+        if provider is None or size > self._pool_bytes // 2:
+            self.fallbacks += 1
+            return None
+        try:
+            buf = provider.alloc(size, policy=self._policy)
+        except zenoh.ZError:  # full: every buffer still held by a subscriber
+            self.fallbacks += 1
+            return None
+        pos = 0
+        small: list = []  # consecutive small parts: one copy into the buffer for all of them
+        for part in parts:
+            n = part.nbytes if type(part) is memoryview else len(part)
+            if n < SHM_MIN_BYTES:
+                small.append(part)
+                continue
+            if small:
+                pos = self._write(buf, pos, b"".join(small))
+                small = []
+            pos = self._write(buf, pos, part if type(part) in (bytes, bytearray) else bytes(part))
+        if small:
+            pos = self._write(buf, pos, b"".join(small))
+        self.written += 1
+        return buf
+
+    @staticmethod
+    def _write(buf, pos: int, data: bytes) -> int:
+        end = pos + len(data)
+        buf[pos:end] = data
+        return end
+
+
 class NodeRuntime:
     """The Zenoh side of one program (see the module docstring).
 
@@ -314,6 +412,8 @@ class NodeRuntime:
         self._health_seq = 0
         self._t_start = time.monotonic()
         self._last_health = -1e9
+        #: large messages are written into shared memory (None: the configuration says no)
+        self.shm = ShmWriter(program) if shared_memory_enabled(conf) else None
 
     # -- session -----------------------------------------------------------------
     def __enter__(self) -> NodeRuntime:
@@ -368,7 +468,16 @@ class NodeRuntime:
         return pub
 
     def publish(self, key: str, msg: Message) -> None:
-        self.publisher(key).put(msg.encode())
+        """Encode ``msg`` and put it on ``key``: a message that can carry bulk data (an
+        image) of at least :data:`SHM_MIN_BYTES` through :attr:`shm` when there is one."""
+        pub = self._publishers.get(key) or self.publisher(key)
+        if self.shm is not None and msg.LAYOUT.bulk:
+            parts = encode_parts(msg)
+            size = sum(p.nbytes if type(p) is memoryview else len(p) for p in parts)
+            buf = self.shm.buffer(parts, size) if size >= SHM_MIN_BYTES else None
+            pub.put(buf if buf is not None else b"".join(parts))
+            return
+        pub.put(encode(msg))
 
     def inbox(self, key: str, message_type: type[M], queue_len: int = 64) -> Inbox[M]:
         box: Inbox[M] = Inbox(message_type, self.drops, queue_len)

@@ -1,27 +1,20 @@
-"""``vservo bench zenoh``: message latencies across processes on loopback.
+"""``vservo bench zenoh``: one message hop across processes on loopback, against bare Zenoh.
 
-Two measurements, both with the real codec and Zenoh peers on ``tcp/127.0.0.1`` (multicast
-scouting off); latency = receive time - the message's ``stamp`` (one host: every process
-reads the same clock, ``time.time()``):
+A helper process publishes joint-state and joint-velocity-command messages (the sizes of the
+real ones) at the control rate (100 Hz) with the real codec, Zenoh peers on
+``tcp/127.0.0.1`` (multicast scouting off); this process receives them.  Latency = receive
+time - the message's ``stamp`` (one host: every process reads the same clock,
+``time.time()``): ``hop_*`` = stamp (taken before the message is built and encoded) to the
+end of ``decode`` in the subscriber's callback.  Its **bare baseline**, in the same two
+processes, sessions and run, interleaved half a period later: bare zenoh-python ``put`` of
+a payload of the same size without the codec (the stamp packed in its first 8 bytes) to the
+callback (``bare_*``).  ``ratios.hop_over_bare``: the larger of the two message types'
+ratios of medians (target 1.5).  ``callback_*``: the part of a hop spent in the subscriber's
+callback (payload copy and ``decode``); ``codec_round_trip``: build + encode + decode of each
+message in this process, without Zenoh.
 
-1. **one hop** at the control rate (100 Hz): a helper process publishes joint-state and
-   joint-velocity-command messages (the sizes of the real ones); this process receives them.
-   ``hop_*`` = stamp (taken before the message is built and encoded) to the end of ``decode``
-   in the subscriber's callback.  Its **bare baseline**, in the same two processes, sessions
-   and run, interleaved half a period later: bare zenoh-python ``put`` of a payload of the
-   same size without the codec (the stamp packed in its first 8 bytes) to the callback
-   (``bare_*``).  ``ratios.hop_over_bare``: the larger of the two message types' ratios of
-   medians.
-2. **image -> command**: this process plays the HAL (joint state at 100 Hz, an armed gate) and
-   the camera (a 640x480 image of the target, drawn once: rendering is excluded, published
-   raw at 30 Hz from its own clock, so frames arrive at any phase of the control clock); the real ``vservo vision`` and ``vservo controller`` programs run in their
-   own processes; for each image, latency = receive time of the first command computed from
-   it - the image's ``stamp`` (commands carry it as ``source_stamp``). ``features_hop`` is
-   the image -> feature-set part, ``controller_cycle_wait`` what the controller adds. Side by
-   side: the controller with feature sync (default: a fresh feature set starts a cycle) and
-   on its 100 Hz clock only (``--no-feature-sync``: up to one period of waiting).
-
-Targets: under 0.5 ms median per hop; under 5 ms median image -> command.
+Image -> command across the programs, stage by stage: ``vservo bench latency``
+(:mod:`hal.tools.bench.latency`).
 """
 
 from __future__ import annotations
@@ -29,15 +22,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
 from hal.runtime.keys import Keys
-from hal.tools.bench import timing_summary
+from hal.tools.bench import time_calls, timing_summary
 
 
 def _publisher_main(argv: list[str]) -> int:
@@ -105,6 +95,8 @@ class _HopReceiver:
         from hal.messages import JointStateMsg, JointVelocityCommand
 
         self.latencies: dict[str, list[float]] = {n: [] for n in ("joint_state", "command", "bare_joint_state", "bare_command")}
+        #: [s] spent in the callbacks of codec messages (payload copy and decode), by name
+        self.decode_times: dict[str, list[float]] = {"joint_state": [], "command": []}
         self.bad = 0
         self._subs = [
             session.declare_subscriber(keys.joint_state, self._codec("joint_state", JointStateMsg)),
@@ -116,15 +108,17 @@ class _HopReceiver:
     def _codec(self, name: str, cls):
         from hal.runtime.codec import DecodeError, decode
 
-        out, clock = self.latencies[name], time.time
+        out, clock, decode_times, pc = self.latencies[name], time.time, self.decode_times[name], time.perf_counter
 
         def cb(sample) -> None:
+            t0 = pc()
             try:
                 msg = decode(sample.payload.to_bytes(), cls)
             except DecodeError:
                 self.bad += 1
                 return
             out.append(clock() - msg.stamp)
+            decode_times.append(pc() - t0)
 
         return cb
 
@@ -139,18 +133,6 @@ class _HopReceiver:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
-
-
-def _target_image(robot: str = "ur5e") -> tuple[np.ndarray, Path]:
-    """A 640x480 image of the target at the demo's goal pose, and the desired-features file."""
-    from sim.experiments.demo import teach_goal
-    from sim.experiments.scenario import UR5E_GOAL
-    from vision.synthetic import render_discs
-
-    tmp = Path(tempfile.mkdtemp(prefix="vservo-bench-"))
-    desired, _mode = teach_goal(np.array(UR5E_GOAL), "analytic", tmp)
-    image = render_discs(desired.uv, 7.0, (640, 480))
-    return image, tmp / "desired.json"
 
 
 def measure_hops(quick: bool) -> dict:
@@ -178,114 +160,28 @@ def measure_hops(quick: bool) -> dict:
     for name, lat in receiver.latencies.items():
         # the first ones ride on a transport still warming up
         out[name] = {**timing_summary(np.array(lat[20:])), "lost": count - len(lat)}
+    for name, times in receiver.decode_times.items():
+        out[f"{name}_callback"] = timing_summary(np.array(times[20:]))
     out["undecodable"] = receiver.bad
     return out
 
 
-def _wall(items):
-    """Watcher gives monotonic receive times; message stamps are wall-clock: convert."""
-    offset = time.time() - time.monotonic()
-    return [(rx + offset, m) for rx, m in items]
+def codec_round_trips(n: int) -> dict:
+    """Build + encode + decode of each hop message in this process (what the codec adds to a
+    hop, without Zenoh) [µs]."""
+    from hal.messages import JointStateMsg, JointVelocityCommand
+    from hal.runtime.codec import decode
 
-
-def measure_image_to_command(quick: bool, feature_sync: bool = True) -> dict:
-    import zenoh
-
-    from hal.messages import ArmRequest, HalStatus, ImageMsg, JointStateMsg
-    from hal.runtime.config import make_config
-    from hal.runtime.health import now_stamp
-    from hal.runtime.node import LoopClock
-    from hal.runtime.processes import Program, Watcher, free_tcp_port
-
-    keys = Keys("benchimg")
-    image, desired = _target_image()
-    log_dir = desired.parent
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    duration = 6.0 if quick else 20.0
-    q_goal = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
-    with zenoh.open(make_config(listen=[endpoint])) as session:
-        armed_for = [""]
-
-        def on_arm(sample) -> None:
-            from hal.runtime.codec import DecodeError, decode
-
-            try:
-                armed_for[0] = decode(sample.payload.to_bytes(), ArmRequest).controller_id
-            except DecodeError:
-                pass
-
-        arm_sub = session.declare_subscriber(keys.arm_request, on_arm)
-        w = Watcher(session, [keys.command, keys.features])
-        common = ["--robot", keys.robot, "--connect", endpoint]
-        programs = [
-            Program("vision", ["vision", "--desired", str(desired), *common], log_dir),
-            Program("controller", ["controller", "--desired", str(desired), "--request-arm", *common, *([] if feature_sync else ["--no-feature-sync"])], log_dir),
-        ]
-        kw = dict(congestion_control=zenoh.CongestionControl.DROP, express=True)
-        state_pub = session.declare_publisher(keys.joint_state, **kw)
-        status_pub = session.declare_publisher(keys.hal_status, **kw)
-        image_pub = session.declare_publisher(keys.image, **kw)
-        clock = LoopClock(100.0, "bench-hal")
-        camera_stop = threading.Event()
-
-        def camera() -> None:  # a 30 Hz camera on its own clock, as a real one is
-            cam_clock = LoopClock(30.0, "bench-camera")
-            k = 0
-            while not camera_stop.is_set():
-                k += 1
-                image_pub.put(ImageMsg.from_array(k, now_stamp(), image).encode())
-                cam_clock.sleep()
-
-        camera_thread = threading.Thread(target=camera, daemon=True)
-        camera_thread.start()
-        t_end = None
-        i = 0
-        t_measure = None
-        try:
-            start_deadline = time.monotonic() + 60
-            while True:
-                now = time.monotonic()
-                if t_end is None and armed_for[0] and w.latest(keys.command) is not None:
-                    t_measure = now + 1.0  # warm-up
-                    t_end = t_measure + duration
-                if t_end is not None and now > t_end:
-                    break
-                if t_end is None and now > start_deadline:
-                    raise RuntimeError("controller did not start: " + programs[1].log_tail())
-                i += 1
-                state_pub.put(JointStateMsg(i, now_stamp(), q_goal, np.zeros(6)).encode())
-                if i % 10 == 0:
-                    gate = "armed" if armed_for[0] else "disarmed"
-                    status_pub.put(HalStatus(i, now_stamp(), gate, "active", armed_for[0], "", 0, 1 if armed_for[0] else 0).encode())
-                clock.sleep()
-        finally:
-            camera_stop.set()
-            camera_thread.join(2.0)
-            for p in programs:
-                p.stop()
-            w.close()
-            arm_sub.undeclare()
-    cmds = [(rx, m) for rx, m in _wall(w.since(keys.command, t_measure or 0)) if m.source_stamp > 0]
-    feats = [(rx, m) for rx, m in _wall(w.since(keys.features, t_measure or 0)) if m.valid]
-    # each image's first command only (later cycles reuse the same features)
-    first: dict[float, float] = {}
-    for rx, m in cmds:
-        first.setdefault(m.source_stamp, rx - m.source_stamp)
-    e2e = np.array(list(first.values()))
-    feat_lat = np.array([rx - m.image_stamp for rx, m in feats])
-    out = {
-        "image_to_command": timing_summary(e2e),
-        "features_hop": timing_summary(feat_lat),
-        "images": len(first),
+    q = np.random.default_rng(0).normal(size=6)
+    return {
+        "joint_state": timing_summary(time_calls(lambda: decode(JointStateMsg(1, time.time(), q, q).encode(), JointStateMsg), n)),
+        "command": timing_summary(time_calls(lambda: decode(JointVelocityCommand(1, time.time(), "bench", q, 0.0).encode(), JointVelocityCommand), n)),
     }
-    out["controller_cycle_wait_median_us"] = out["image_to_command"]["median_us"] - out["features_hop"]["median_us"]
-    return out
 
 
 def run(quick: bool = False) -> dict:
     hops = measure_hops(quick)
-    img = measure_image_to_command(quick, feature_sync=True)
-    img_clocked = measure_image_to_command(quick, feature_sync=False)
+    codec = codec_round_trips(500 if quick else 5000)
     ratio = {name: hops[name]["median_us"] / hops[f"bare_{name}"]["median_us"] for name in ("joint_state", "command")}
     return {
         "hop_joint_state": hops["joint_state"],
@@ -293,19 +189,18 @@ def run(quick: bool = False) -> dict:
         "bare_joint_state": hops["bare_joint_state"],
         "bare_command": hops["bare_command"],
         "undecodable": hops["undecodable"],
-        "image_pipeline": img,
-        "image_pipeline_control_clock_only": img_clocked,
+        "callback_joint_state": hops["joint_state_callback"],
+        "callback_command": hops["command_callback"],
+        "codec_round_trip": codec,
         "ratios": {
             "hop_over_bare": max(ratio.values()),
             "hop_joint_state_over_bare": ratio["joint_state"],
             "hop_command_over_bare": ratio["command"],
-            "image_to_command_clock_only_over_sync": img_clocked["image_to_command"]["median_us"] / img["image_to_command"]["median_us"],
         },
         "targets": {
             "hop_joint_state": 500.0,
             "hop_command": 500.0,
             "ratios.hop_over_bare": 1.5,
-            "image_pipeline.image_to_command": 5000.0,
         },
     }
 
