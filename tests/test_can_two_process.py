@@ -258,15 +258,11 @@ def test_fault_across_processes_stops_the_arm_and_latches(protocol, kind, bus_ur
         emulator.stop()
 
 
-@pytest.mark.xfail(
-    reason="known bug, intermittent (about 1 run in 4 here): the real-time emulator advances its physics at each "
-    "SYNC, so when the bus dies its clock stops and the RPDO-deadline reaction never fires; the driver's own "
-    "fault (checked first) is reliable",
-    strict=False,
-)
 def test_bus_server_killed_latches_and_the_drives_stop_on_their_own():
     """The bus disappears (the can-bus process killed): the driver faults, and the
-    drives, without SYNC / RPDO / master heartbeat, stop on their own (RPDO deadline)."""
+    drives, without SYNC / RPDO / master heartbeat, stop on their own (RPDO deadline):
+    the emulator's real-time thread goes on checking the deadlines on the wall clock
+    although its bus reader died."""
     bus, url = start_bus()
     emulator = Emulator(url, "cia402")
     arm = make_arm(url, "cia402")

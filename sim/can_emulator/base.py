@@ -25,6 +25,10 @@ FEEDBACK_FAULTS = ("drop", "freeze", "spoof", "fd")
 MAX_REALTIME_LAG = 0.25
 #: the real-time clock, behind: physics steps of up to this many ``physics_dt`` at once
 MAX_CATCH_UP_STEPS = 5
+#: the real-time clock, behind by more than this [s]: the emulator itself was not scheduled
+#: (a loaded machine), and the frames of that interval may still wait in its reader's queue;
+#: the supervision clock (:attr:`EmulatedCanArm.supervision_time`) counts only this much of it
+STALL_TOLERANCE = 0.02
 
 
 class _Listener(can.Listener):
@@ -38,6 +42,16 @@ class _Listener(can.Listener):
             self.emulator.on_frame(msg)
         except Exception:  # a bad frame must not kill the emulator's reader
             log.exception("emulator: frame 0x%03X not handled", msg.arbitration_id)
+
+    def on_error(self, exc: Exception) -> None:
+        """The bus reader failed (the bus is gone, e.g. its `vservo can-bus` server died):
+        one warning line instead of the reader thread's traceback on the program's output,
+        and the reader stops (python-can would otherwise retry the dead bus at once, for
+        ever).  The drives go on without frames, and their supervision times out."""
+        log.warning("emulator: the bus reader stopped: %s: %s", type(exc).__name__, exc)
+        notifier = self.emulator.network.notifier
+        if notifier is not None:
+            notifier.stop(timeout=0)  # from the reader thread itself: no join
 
     def stop(self) -> None:
         pass
@@ -70,6 +84,8 @@ class EmulatedCanArm(abc.ABC):
         self.period = float(period)
         self.physics_dt = float(physics_dt)
         self.time = 0.0
+        #: [s] of ``time`` the emulator was stalled (not scheduled), beyond STALL_TOLERANCE each
+        self.stalled_time = 0.0
         self.lock = threading.RLock()
         self.drop_filter: Callable[[int], bool] | None = None
         self.frames_out = 0
@@ -134,17 +150,11 @@ class EmulatedCanArm(abc.ABC):
 
     # ------------------------------------------------------------------ bus
     def send(self, arbitration_id: int, data: bytes) -> None:
-        """Send one frame unless ``drop_filter`` drops it."""
+        """Send one (11-bit) frame unless ``drop_filter`` drops it."""
         if self.drop_filter is not None and self.drop_filter(arbitration_id):
             self.frames_dropped += 1
             return
-        try:
-            self.network.send_message(arbitration_id, data)
-            self.frames_out += 1
-        except (can.CanError, OSError) as exc:  # the bus is gone: the drives go on (and time out)
-            self.send_errors += 1
-            if self.send_errors == 1:
-                log.warning("emulator send failed: %s", exc)
+        self.send_frame(can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=data))
 
     def send_error_frame(self, bus_off: bool = False) -> None:
         """Put an error frame on the bus: what a CAN controller reports on a bus error, or
@@ -153,12 +163,23 @@ class EmulatedCanArm(abc.ABC):
                                     data=bytes(8) if bus_off else b""))
 
     def send_frame(self, msg: can.Message) -> None:
-        """Send a raw frame as built (fault injection: extended, FD, malformed frames)."""
+        """Send a frame as built (also fault injection: extended, FD, malformed frames).
+
+        Straight to the bus under the network's send lock, not through canopen's
+        ``Network.send_message``: that one re-raises the exception that ended the bus
+        reader (e.g. ``WebsocketClosed`` when the `vservo can-bus` server dies) at every
+        send, which would kill the real-time physics thread, and with it the drives'
+        supervision (RPDO deadline, heartbeat, SYNC loss), exactly when the bus is gone.
+        A failed send is counted; the drives go on and time out.
+        """
         try:
-            self.bus.send(msg)
+            with self.network.send_lock:
+                self.bus.send(msg)
             self.frames_out += 1
-        except (can.CanError, OSError):
+        except (can.CanError, OSError) as exc:  # the bus is gone
             self.send_errors += 1
+            if self.send_errors == 1:
+                log.warning("emulator send failed: %s", exc)
 
     # ------------------------------------------------------------------ feedback faults
     def feedback_axes(self, arbitration_id: int) -> tuple[int, ...]:
@@ -219,6 +240,8 @@ class EmulatedCanArm(abc.ABC):
         if lag > MAX_REALTIME_LAG:
             self._t0 += lag - self.physics_dt
             lag = self.physics_dt
+        if lag > STALL_TOLERANCE:
+            self.stalled_time += lag - STALL_TOLERANCE
         dt = self.physics_dt
         while lag >= dt * 0.5:
             # behind by several steps (a busy machine): fewer, longer steps of whole dt (the
@@ -227,6 +250,16 @@ class EmulatedCanArm(abc.ABC):
             h = dt * max(1, min(MAX_CATCH_UP_STEPS, int(lag / dt + 1e-9)))
             self.physics_step(h)
             lag -= h
+
+    @property
+    def supervision_time(self) -> float:
+        """The clock of the drives' supervision deadlines [s]: ``time`` less the intervals the
+        emulator itself was stalled (beyond STALL_TOLERANCE), so that a drive that was not
+        scheduled does not declare its master lost before reading the frames that wait for
+        it.  It follows the wall clock whenever the emulator runs, with or without frames
+        (the bus or the master dead): the real-time thread checks the deadlines. Stepped:
+        ``time`` itself (deterministic)."""
+        return self.time - self.stalled_time
 
     def _realtime_loop(self) -> None:
         while not self._stop.is_set():

@@ -93,7 +93,7 @@ class EmulatedCia402Arm(EmulatedCanArm):
             if cob == co.SYNC_ID:
                 self._on_sync()
                 return
-            now = self.time
+            now = self.supervision_time
             if cob == co.NMT_ID:
                 if len(msg.data) >= 2:
                     command, target = msg.data[0], msg.data[1]
@@ -125,7 +125,7 @@ class EmulatedCia402Arm(EmulatedCanArm):
         self.syncs += 1
         for d in self.drives:
             if d.nmt == NMT_OPERATIONAL:
-                d.on_sync(self.time)
+                d.on_sync(self.supervision_time)
                 d.latch()
         if self.clock == "stepped":
             self.advance_locked(self.period)
@@ -154,7 +154,7 @@ class EmulatedCia402Arm(EmulatedCanArm):
         for d in self.drives:
             if fault is not None:
                 d.enter_fault(co.EMCY_FOLLOWING_ERROR)
-            d.supervise(now)
+            d.supervise(self.supervision_time)
         self.joints.command([d.velocity_setpoint(h) for d in self.drives])
         self.joints.advance(h)
         self.time = now + h

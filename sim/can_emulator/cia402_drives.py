@@ -35,7 +35,10 @@ Clocks (``clock=``): "stepped": the physics advances by one ``period`` per SYNC 
 the TPDOs answer it (so a driver that cycles at its own pace sees exactly the arm it
 commands, deterministically) and by :meth:`EmulatedCia402Arm.advance` (time passing
 without a master, e.g. after the driver died); "realtime": a thread advances the physics
-with the wall clock and SYNC only latches RPDOs and samples feedback.
+with the wall clock and SYNC only latches RPDOs and samples feedback.  With the real-time
+clock the supervision deadlines run on the wall clock in that thread, so they fire when
+the bus, its server or the master dies (no frame at all), less the intervals the emulator
+itself was not scheduled (:attr:`~sim.can_emulator.base.EmulatedCanArm.supervision_time`).
 
 Fault injection for tests: :meth:`inject_emcy`, :meth:`silence_heartbeat`,
 ``drop_filter`` (drop outgoing frames), :meth:`send_error_frame`.
