@@ -13,9 +13,10 @@ Every control period (``--rate``, default 100 Hz) it
 
 With ``--backend sim`` it also owns the MuJoCo world (a real-time clock) and publishes the
 eye-in-hand camera (``--camera rendered`` images on ``camera/image`` when offscreen GL
-works, ``analytic`` dot pixels on ``camera/dots`` otherwise, ``--camera auto`` chooses),
-from a thread at ``--camera-rate``. On SIGINT / SIGTERM, or any error, the arm is braked to
-rest before the program exits.
+works, answering vision's queries on ``camera/reference`` with the model's projection of
+the dots, for its labelling; ``analytic`` dot pixels on ``camera/dots`` otherwise;
+``--camera auto`` chooses), from a thread at ``--camera-rate``. On SIGINT / SIGTERM, or
+any error, the arm is braked to rest before the program exits.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
 from hal.runtime.node import NodeRuntime, setup_logging
+from vision.node import dot_reference_key
 
 log = logging.getLogger("vservo.hal")
 PROGRAM = "hal"
@@ -78,12 +80,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
 
 
+#: how many of the latest rendered frames' dot projections the camera keeps for queries
+PROJECTIONS_KEPT = 64
+
+
 class SimCameraPublisher:
     """Thread publishing the simulated eye-in-hand camera of ``world`` at ``rate_hz``.
 
     The :class:`sim.camera.SimCamera` is built inside the thread: an offscreen GL context
-    belongs to the thread that made it. Rendered frames (RGB) go out as BGR images
-    (OpenCV's order, :class:`hal.messages.ImageMsg`); analytic frames as dot pixels.
+    belongs to the thread that made it. Rendered frames go out as BGR images (OpenCV's
+    order, :class:`hal.messages.ImageMsg`), analytic frames as dot pixels; each is stamped
+    when its scene is taken, before the render. For the last :data:`PROJECTIONS_KEPT`
+    rendered frames it answers queries on :func:`vision.node.dot_reference_key` (``?seq=N``) with the
+    model's projection of the dots of image ``N`` (:class:`hal.messages.DotPixelsMsg`, dots
+    0..3 in physical order): what vision asks for when it acquires the target in that image.
+    A query is not a publication, so a recording of the robot's keys does not hold them.
     """
 
     def __init__(self, node: NodeRuntime, world, mode: str, rate_hz: float, encoding: str = "raw", size: tuple[int, int] = (640, 480)) -> None:
@@ -97,9 +108,14 @@ class SimCameraPublisher:
         self.seq = 0
         self.mode = ""
         self.ready = threading.Event()
+        self._projections: dict[int, bytes] = {}  # image seq -> encoded DotPixelsMsg, insertion order
+        self._projections_lock = threading.Lock()
+        self._queryable = None
         self._thread = threading.Thread(target=self._loop, name="sim-camera", daemon=True)
 
     def start(self) -> None:
+        if self.requested_mode == "rendered":
+            self._queryable = self.node.session.declare_queryable(dot_reference_key(self.node.keys), self._answer)
         self._thread.start()
 
     def join(self, timeout: float = 2.0) -> None:
@@ -110,6 +126,9 @@ class SimCameraPublisher:
         """
         if self._thread.is_alive():
             self._thread.join(timeout)
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
 
     def _loop(self) -> None:
         from sim.camera import SimCamera
@@ -143,19 +162,31 @@ class SimCameraPublisher:
 
     def publish_one(self, camera) -> None:
         self.seq += 1
-        frame = camera.capture()
         stamp = now_stamp()
+        frame = camera.capture()
+        dots = frame.dots
+        visible = dots.all_visible
+        uv = dots.uv if visible else dots.uv[dots.visible]
+        projection = DotPixelsMsg(self.seq, stamp, camera.width, camera.height, bool(visible), np.asarray(uv, dtype=float).reshape(-1, 2))
         if frame.image is None:
-            dots = frame.dots
-            visible = dots.all_visible
-            uv = dots.uv if visible else dots.uv[dots.visible]
-            msg = DotPixelsMsg(self.seq, stamp, camera.width, camera.height, bool(visible), np.asarray(uv, dtype=float).reshape(-1, 2))
-            self.node.publish(self.node.keys.dots, msg)
-        else:
-            import cv2
+            self.node.publish(self.node.keys.dots, projection)
+            return
+        with self._projections_lock:
+            self._projections[self.seq] = projection.encode()
+            while len(self._projections) > PROJECTIONS_KEPT:
+                del self._projections[next(iter(self._projections))]
+        self.node.publish(self.node.keys.image, ImageMsg.from_array(self.seq, stamp, frame.image, self.encoding))
 
-            bgr = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
-            self.node.publish(self.node.keys.image, ImageMsg.from_array(self.seq, stamp, bgr, self.encoding))
+    def _answer(self, query) -> None:
+        """A query ``camera/reference?seq=N`` (Zenoh's thread): the projection of image N, if kept."""
+        try:
+            seq = int(query.parameters.get("seq") or "")
+        except ValueError:
+            return
+        with self._projections_lock:
+            payload = self._projections.get(seq)
+        if payload is not None:
+            query.reply(query.key_expr, payload)
 
 
 def _parse_backend_args(items: list[str]) -> dict[str, object]:

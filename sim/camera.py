@@ -39,6 +39,11 @@ log = logging.getLogger(__name__)
 MODES = ("analytic", "rendered")
 #: points closer than this along the optical axis [m] count as not in front of the camera
 MIN_DEPTH = 1e-3
+#: multisamples of the offscreen buffer (MuJoCo's default is 4): with software Mesa a frame
+#: of 640x480 takes 1.6-2.8x less time without them (16-28 ms against 37-45 ms measured
+#: side by side on a loaded 2-core machine), and the detected dot centres stay within 0.09 px
+#: of the projection (0.07 px with 4)
+RENDER_SAMPLES = 0
 
 
 @dataclass(frozen=True)
@@ -129,7 +134,13 @@ class SimCamera(ImageSource):
         vis = self.world.model.vis.global_
         vis.offwidth = max(int(vis.offwidth), width)
         vis.offheight = max(int(vis.offheight), height)
-        self._renderer = mujoco.Renderer(self.world.model, height, width)
+        quality = self.world.model.vis.quality
+        model_samples = int(quality.offsamples)
+        quality.offsamples = RENDER_SAMPLES  # read when the GL context is made, then given back
+        try:
+            self._renderer = mujoco.Renderer(self.world.model, height, width)
+        finally:
+            quality.offsamples = model_samples
         option = mujoco.MjvOption()
         option.sitegroup[:] = 0  # sites are markers for code, not things a camera sees
         self._scene_option = option

@@ -96,9 +96,34 @@ case("certs-identity", ["certs", "--out", "certs-y", "--identity", "x/y"], USAGE
 case("router-public-no-tls", ["router", "--listen", "tcp/0.0.0.0:7447"], USAGE, "--insecure")
 case("router-port-in-use", ["router", "--listen", "tcp/127.0.0.1:{busy}"], RUNTIME, "in use")
 case("router-connect-garbage", ["router", "--connect", "garbage"], USAGE, "garbage")
-# -- demo and the command itself
-case("demo-timeout-text", ["demo", "--timeout", "soon"], USAGE, "invalid float")
+# -- demo
+case("demo-timeout-text", ["demo", "--timeout", "soon"], USAGE, "not a number")
+case("demo-timeout-negative", ["demo", "--timeout", "-1"], USAGE, "must be > 0")
+case("demo-tolerance-nan", ["demo", "--tolerance", "nan"], USAGE, "finite")
+case("demo-gain-0", ["demo", "--gain", "0"], USAGE, "must be > 0")
+case("demo-rate-0", ["demo", "--rate", "0"], USAGE, "must be > 0")
+case("demo-port", ["demo", "--port", "99999"], USAGE, "0..65535")
+case("demo-viz-port", ["demo", "--viz-port", "-1"], USAGE, "0..65535")
+case("demo-image-rate-negative", ["demo", "--image-rate", "-5"], USAGE, ">= 0")
+case("demo-robot-name", ["demo", "--robot", "a/b"], USAGE, "not a valid name")
 case("demo-scenario", ["demo", "--scenario", "moon"], USAGE, "invalid choice")
+case("demo-camera", ["demo", "--camera", "fisheye"], USAGE, "invalid choice")
+case("demo-can-rate", ["demo", "--backend", "can", "--can-rate", "0"], USAGE, "must be > 0")
+case("demo-unknown-option", ["demo", "--fast"], USAGE, "unrecognized arguments")
+case("demo-run-dir-is-a-file", ["demo", "--run-dir", "{file}"], RUNTIME, "File exists")
+# -- teach
+case("teach-no-goal", ["teach", "-o", "x.json"], USAGE, "--image --pose")
+case("teach-no-output", ["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "20", "0", "0"], USAGE, "--output")
+case("teach-pose-short", ["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "-o", "x.json"], USAGE, "expected 6 arguments")
+case("teach-pose-nan", ["teach", "--fovy", "45", "--pose", "0", "0", "nan", "20", "0", "0", "-o", "x.json"], USAGE, "finite")
+case("teach-fovy-negative", ["teach", "--fovy", "-45", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "x.json"], USAGE, "(0, 180)")
+case("teach-size", ["teach", "--fovy", "45", "--size", "big", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "x.json"], USAGE, "WIDTHxHEIGHT")
+case("teach-target-width", ["teach", "--fovy", "45", "--target-width", "-0.2", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "x.json"], USAGE, "must be > 0")
+case("teach-threshold", ["teach", "--fovy", "45", "--threshold", "magic", "--image", "{file}", "-o", "x.json"], USAGE, "grey level")
+case("teach-image-missing", ["teach", "--fovy", "45", "--image", "missing.png", "-o", "x.json"], RUNTIME, "missing.png")
+case("teach-intrinsics-missing", ["teach", "--intrinsics", "missing-intr.json", "--image", "{file}", "-o", "x.json"], RUNTIME, "missing-intr.json")
+case("teach-no-camera", ["teach", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "x.json"], RUNTIME, "--fovy")
+# -- the command itself
 case("unknown-command", ["fly"], USAGE, "invalid choice")
 
 
@@ -151,7 +176,7 @@ def test_the_table_has_at_least_40_bad_invocations_across_the_programs():
     assert len(CASES) >= 40
     assert len({c[0] for c in CASES}) == len(CASES)
     programs = {c[1][0] for c in CASES}
-    assert {"controller", "hal", "vision", "camera", "status", "certs", "router"} <= programs
+    assert {"controller", "hal", "vision", "camera", "status", "certs", "router", "demo", "teach"} <= programs
 
 
 @pytest.mark.parametrize("name,argv,status,expect", CASES, ids=[c[0] for c in CASES])
@@ -165,7 +190,7 @@ def test_bad_invocation_gives_one_clear_line_and_the_right_status(results, name,
     assert errors, f"{name}: no error line on stderr\n{err}"
     assert any(expect in line for line in errors), f"{name}: no line with {expect!r}\n{err}"
     lines = [line for line in err.splitlines() if line.strip()]
-    if status == USAGE and argv[0] not in ("demo", "fly"):  # those two parse with argparse's own error (usage block + line)
+    if status == USAGE and argv[0] != "fly":  # the top-level parser's own error: usage block + line
         assert len(lines) == 1, f"{name}: more than one line\n{err}"
     else:  # logs may come before a runtime failure; the failure itself is one line, no stack
         assert not any(line.startswith("  File ") for line in lines), err

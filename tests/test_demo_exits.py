@@ -185,3 +185,25 @@ def test_a_hold_and_resume_shows_in_the_events_and_the_figures(demo):
     assert [Path(f).name for f in summary["figures"]] == ["demo_joints.png", "demo_errors.png"]
     for f in summary["figures"]:
         assert Path(f).stat().st_size > 10_000
+
+
+def test_the_rendered_camera_demo_converges_with_the_dots_labelled_by_the_projection(demo):
+    """``--camera rendered`` on the Quick start's scenario: vision acquires the target in the
+    first rendered image by the simulated camera's projection of the dots (it used to label
+    that image by itself, wrongly at times, and the stack then removed and re-inserted tasks
+    in a loop), and the run converges, each task pushed once, none removed more than once."""
+    from sim.gl import rendering_available
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    ok, why = rendering_available()
+    if not ok:
+        pytest.skip(f"offscreen rendering unavailable: {why}")
+    d = demo("--camera", "rendered", "--scenario", "joint-limits", "--timeout", "100", "--no-figures")
+    rc = d.finish(150)
+    summary = json.loads((d.run_dir / "summary.json").read_text())
+    assert rc == 0 and summary["converged"] and summary["camera"] == "rendered", d.output()[-3000:]
+    removals = [e.get("task") for e in summary["events"] if e["kind"] == "remove"]
+    assert len(removals) == len(set(removals)) <= 1, f"tasks removed in a loop: {summary['events']}"
+    pushed = [e.get("task") for e in summary["events"] if e["kind"] == "push"]
+    assert pushed == ["centre", "alpha", "area", "third_order"], summary["events"]
+    assert "labelled by the simulated camera's projection" in (d.run_dir / "vision.log").read_text()

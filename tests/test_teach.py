@@ -61,3 +61,37 @@ def test_the_shipped_sample_goal_image_teaches_a_goal(tmp_path):
     assert code == 0
     desired = DesiredFeatures.load(out)
     assert abs(desired.depth_ref - 0.6) < 0.01  # the sample is the target at 0.6 m, tilted 20°
+
+
+def test_vision_labels_an_acquired_target_by_the_simulated_cameras_projection():
+    """VisionLogic asks its reference source (the simulated camera's projection of the dots)
+    only when the pipeline acquires the target, and the labels follow it: a reference with
+    the dots' names rolled by one gives labelled pixels rolled the same way; once the target
+    is tracked, nobody is asked; a source that has no answer leaves the image's own rule."""
+    from hal.messages import ImageMsg
+    from vision.geometry import transform
+    from vision.node import VisionLogic
+    from vision.pipeline import VisionPipeline
+
+    target = TargetModel()
+    R, t = viewing_pose(0.6, (1, 0, 0), 10.0)
+    image = render_target(K, target, R, t, blur_sigma=0.7)
+    projection = K.project(transform(R, t, target.points))  # dots 0..3 in physical order [px]
+    rolled = np.roll(projection, 1, axis=0)
+    asked: list[int] = []
+
+    def source(seq: int):
+        asked.append(seq)
+        return rolled if seq < 10 else None
+
+    logic = VisionLogic(VisionPipeline(K), reference_source=source)
+    for seq in (1, 2, 3):
+        msg = logic.step(ImageMsg.from_array(seq, float(seq), image))
+        assert msg.valid, msg.lost_reason
+        np.testing.assert_allclose(msg.uv, rolled, atol=0.3)
+    assert asked == [1] and logic.reference_acquisitions == 1 and logic.pipeline.last_acquisition == "reference"
+
+    logic.pipeline.reset()  # a loss: the next image acquires again, and this source has no answer
+    msg = logic.step(ImageMsg.from_array(10, 10.0, image))
+    assert asked == [1, 10] and logic.reference_acquisitions == 1 and logic.pipeline.last_acquisition != "reference"
+    np.testing.assert_allclose(msg.uv, projection, atol=0.3)  # the image's rule: the physical order

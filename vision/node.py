@@ -2,7 +2,9 @@
 
 Subscribes to ``vservo/<robot>/camera/image`` (:class:`hal.messages.ImageMsg`, raw or
 JPEG/PNG) and ``vservo/<robot>/camera/dots`` (:class:`hal.messages.DotPixelsMsg`, the
-simulator's analytic camera), runs :class:`vision.pipeline.VisionPipeline` on the latest
+simulator's analytic camera; with its rendered images, vision asks it for the dots'
+projection on ``camera/reference`` to label them at acquisition, :class:`VisionLogic`),
+runs :class:`vision.pipeline.VisionPipeline` on the latest
 frame (frames that arrive while one is processed are skipped, never queued), and publishes
 a :class:`vision.messages.FeatureSetMsg` on ``vservo/<robot>/vision/features`` — valid, or
 with the reason the target is lost.
@@ -23,10 +25,12 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from hal.messages import DotPixelsMsg, ImageMsg
+from hal.runtime import cli_args
 from hal.runtime.health import now_stamp
 from vision.messages import N_FEATURES, FeatureSetMsg
 
@@ -90,12 +94,40 @@ def feature_message(seq: int, fs, image_seq: int, image_stamp: float) -> Feature
     return FeatureSetMsg(seq, now_stamp(), image_seq, image_stamp, False, reason, np.zeros(N_FEATURES), np.zeros((N_FEATURES, N_FEATURES)), np.zeros((0, 2)), np.zeros(0))
 
 
-class VisionLogic:
-    """Transport-free core: a frame message in, a feature-set message out."""
+#: how long vision waits for the simulated camera's answer to a query for a reference [s]
+REFERENCE_QUERY_TIMEOUT_S = 0.1
 
-    def __init__(self, pipeline) -> None:
+
+class VisionLogic:
+    """Transport-free core: a frame message in, a feature-set message out.
+
+    ``reference_source(image_seq)``, optional: the model's projection [px] of the dots 0..3
+    in that image, or None (a simulated camera answers it, :func:`query_reference`). It is
+    asked only when the pipeline is about to acquire the target (the first image, or after
+    a loss), which then labels the detected dots by the nearest assignment to it instead of
+    by the image alone; ``reference_acquisitions`` counts those acquisitions."""
+
+    def __init__(self, pipeline, reference_source: Callable[[int], np.ndarray | None] | None = None) -> None:
         self.pipeline = pipeline
         self.seq = 0
+        self.reference_source = reference_source
+        self.reference_acquisitions = 0
+
+    def _acquiring(self) -> bool:
+        """True when the pipeline's next image acquires the target (no track, no labels held)."""
+        tracker = self.pipeline.tracker
+        return self.pipeline.labeller.previous is None and (tracker is None or not tracker.active)
+
+    def reference_for(self, image_seq: int) -> np.ndarray | None:
+        """The dots' projection [px] in image ``image_seq`` from ``reference_source`` when the
+        pipeline is about to acquire the target, else None (no question asked)."""
+        if self.reference_source is None or not self._acquiring():
+            return None
+        uv = self.reference_source(image_seq)
+        if uv is None or np.shape(uv) != (self.pipeline.target.count, 2) or not np.all(np.isfinite(uv)):
+            return None
+        self.reference_acquisitions += 1
+        return np.asarray(uv, dtype=float)
 
     def _check_size(self, width: int, height: int) -> str:
         intr = self.pipeline.intrinsics
@@ -124,12 +156,37 @@ class VisionLogic:
             image = frame.to_array()
         except ValueError as exc:
             return _lost(frame.stamp, "detection_failed", str(exc))
-        return self.pipeline.process_image(image, frame.stamp)
+        return self.pipeline.process_image(image, frame.stamp, reference_uv=self.reference_for(frame.seq))
 
     def step(self, frame: ImageMsg | DotPixelsMsg) -> FeatureSetMsg:
         fs = self.process(frame)
         self.seq += 1
         return feature_message(self.seq, fs, frame.seq, frame.stamp)
+
+
+def dot_reference_key(keys) -> str:
+    """``vservo/<robot>/camera/reference``: where a simulated camera answers queries
+    ``?seq=N`` with the model's projection of the dots in its rendered image N
+    (:class:`hal.node.SimCameraPublisher`), for :func:`query_reference`."""
+    return f"{keys.root}/camera/reference"
+
+
+def query_reference(session, keys, image_seq: int) -> np.ndarray | None:
+    """Ask the simulated camera (``vservo hal --camera rendered``, :func:`dot_reference_key`)
+    for the dots' projection [px] in its image ``image_seq``: (4, 2) when all four are visible,
+    None when no camera answers within :data:`REFERENCE_QUERY_TIMEOUT_S` (a real camera)."""
+    from hal.runtime.codec import DecodeError, decode
+
+    for reply in session.get(f"{dot_reference_key(keys)}?seq={int(image_seq)}", timeout=REFERENCE_QUERY_TIMEOUT_S):
+        if reply.ok is None:
+            continue
+        try:
+            msg = decode(reply.ok.payload.to_bytes(), DotPixelsMsg)
+        except DecodeError:
+            continue
+        if msg.seq == image_seq and msg.visible:
+            return np.asarray(msg.uv, dtype=float)
+    return None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -140,16 +197,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", default=None, help="camera intrinsics JSON (default: the simulated ur5e camera, 640x480)")
     parser.add_argument("--sim-arm", default="ur5e", help="simulated robot whose camera gives the default intrinsics (default ur5e)")
     parser.add_argument("--depth-mode", choices=("pnp", "prior"), default="pnp", help="depths from the target's pose (pnp, default) or one a-priori depth")
-    parser.add_argument("--teach-timeout", type=_positive, default=10.0, help="--teach: give up when no frame came for this long [s] (default 10)")
+    parser.add_argument("--teach-timeout", type=cli_args.positive_float, default=10.0, help="--teach: give up when no frame came for this long [s] (default 10)")
     parser.add_argument("--verbose", "-v", action="store_true")
     _add_priority(parser)
     add_zenoh_arguments(parser)
-
-
-def _positive(text: str) -> float:
-    from hal.runtime.cli_args import positive_float
-
-    return positive_float(text)
 
 
 def default_intrinsics(robot: str, width: int = 640, height: int = 480):
@@ -212,6 +263,7 @@ def _run(args: argparse.Namespace) -> int:
 
         for key, mtype in ((keys.image, ImageMsg), (keys.dots, DotPixelsMsg)):
             node.inbox(key, mtype, queue_len=1).listeners.append(offer)
+        logic.reference_source = lambda image_seq: query_reference(node.session, keys, image_seq)
         node.state = "running"
         if args.teach:
             deadline = time.monotonic() + args.teach_timeout
@@ -224,7 +276,7 @@ def _run(args: argparse.Namespace) -> int:
                 if isinstance(frame, DotPixelsMsg):
                     taught = pipeline.teach(uv=frame.uv, labelled=True)
                 else:
-                    taught = pipeline.teach(image=frame.to_array())
+                    taught = pipeline.teach(image=frame.to_array(), reference_uv=logic.reference_for(frame.seq))
             except Exception as exc:
                 print(f"vservo vision --teach: this view cannot be the goal: {exc}", file=sys.stderr)
                 return 1
@@ -255,6 +307,8 @@ def _run(args: argparse.Namespace) -> int:
 
         threading.Thread(target=idle_wake, name="vision-waiting", daemon=True).start()
         node.spin_on(wake, step, expected_rate_hz=30.0)
+        if logic.reference_acquisitions:
+            log.info("%d target acquisition(s) labelled by the simulated camera's projection of the dots", logic.reference_acquisitions)
     return 0
 
 

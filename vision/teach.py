@@ -34,26 +34,41 @@ from vision.target import TargetModel
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # the programs' command-line conventions (one-line errors, checked values), through the
+    # vision program's module: vision's cores do not import the runtime (pyproject.toml)
+    from vision.node import cli_args
+
+    cli_args.one_line_errors(parser)
     goal = parser.add_mutually_exclusive_group(required=True)
     goal.add_argument("--image", type=Path, help="image of the target at the desired view")
-    goal.add_argument("--pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
+    goal.add_argument("--pose", type=cli_args.finite_float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
                       help="desired camera-from-target pose: translation [m], rotation vector [deg]")
     cam = parser.add_argument_group("camera")
     cam.add_argument("--intrinsics", type=Path, help="camera intrinsics JSON (vision.camera format)")
-    cam.add_argument("--fovy", type=float, help="vertical field of view [deg] (square pixels, centred)")
-    cam.add_argument("--size", default="640x480", help="image size WIDTHxHEIGHT [px] with --fovy (default 640x480)")
+    cam.add_argument("--fovy", type=cli_args.float_between(0.0, 180.0), help="vertical field of view [deg] (square pixels, centred)")
+    cam.add_argument("--size", type=cli_args.image_size, default="640x480", help="image size WIDTHxHEIGHT [px] with --fovy (default 640x480)")
     tgt = parser.add_argument_group("target")
-    tgt.add_argument("--target-width", type=float, default=TargetModel.width, help="long side [m] (default 0.20)")
-    tgt.add_argument("--target-height", type=float, default=TargetModel.height, help="short side [m] (default 0.14)")
-    tgt.add_argument("--dot-radius", type=float, default=TargetModel.dot_radius, help="dot radius [m] (default 0.012)")
+    tgt.add_argument("--target-width", type=cli_args.positive_float, default=TargetModel.width, help="long side [m] (default 0.20)")
+    tgt.add_argument("--target-height", type=cli_args.positive_float, default=TargetModel.height, help="short side [m] (default 0.14)")
+    tgt.add_argument("--dot-radius", type=cli_args.positive_float, default=TargetModel.dot_radius, help="dot radius [m] (default 0.012)")
     parser.add_argument("--depth-mode", choices=DEPTH_MODES, default="pnp", help="depths by PnP (default) or prior")
-    parser.add_argument("--depth", type=float, help="a-priori depth [m] for --depth-mode prior")
-    parser.add_argument("--threshold", default="otsu", help="detection threshold: otsu, adaptive or a grey level")
-    parser.add_argument("--max-condition", type=float, default=100.0,
+    parser.add_argument("--depth", type=cli_args.positive_float, help="a-priori depth [m] for --depth-mode prior")
+    parser.add_argument("--threshold", type=threshold_setting, default="otsu", help="detection threshold: otsu, adaptive or a grey level 0..255")
+    parser.add_argument("--max-condition", type=cli_args.positive_float, default=100.0,
                         help="refuse a goal whose 6x6 interaction matrix has a larger condition number (default 100)")
     parser.add_argument("--force", action="store_true", help="write the goal even if badly conditioned")
     parser.add_argument("--output", "-o", type=Path, required=True, help="desired-features JSON file to write")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def threshold_setting(text: str) -> str:
+    """``--threshold`` (argparse type): a mode of :data:`vision.detect.THRESHOLD_MODES` or a
+    grey level 0..255, returned as given."""
+    from vision.detect import THRESHOLD_MODES
+
+    if text in THRESHOLD_MODES or (text.isdigit() and 0 <= int(text) <= 255):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r} is not one of {', '.join(THRESHOLD_MODES)} or a grey level 0..255")
 
 
 def _intrinsics(args) -> CameraIntrinsics:

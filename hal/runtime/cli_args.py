@@ -1,8 +1,9 @@
 """Command-line values and errors shared by every vservo program.
 
 - argparse ``type=`` checkers (:func:`positive_float`, :func:`rate_hz`, :func:`finite_float`,
-  :func:`port_number`): a bad value is an argparse error, i.e. one ``error:`` line and exit
-  status 2, before anything starts;
+  :func:`float_between`, :func:`image_size`, :func:`port_number`): a bad value is an
+  argparse error, i.e. one ``error:`` line (:func:`one_line_errors`) and exit status 2,
+  before anything starts;
 - :class:`UsageError` (exit 2) and :class:`ProgramError` (exit 1): what a program raises
   for a mistake it finds later (a file that does not exist, a value that does not fit the
   robot), with the data that explains it;
@@ -87,6 +88,32 @@ def rate_or_zero_hz(text: str) -> float:
     if value == 0:
         return 0.0
     return rate_hz(text)
+
+
+def float_between(low: float, high: float) -> Callable[[str], float]:
+    """An argparse type: a float strictly between ``low`` and ``high``, e.g. a field of
+    view in (0, 180) deg."""
+
+    def parse(text: str) -> float:
+        value = finite_float(text)
+        if not low < value < high:
+            raise argparse.ArgumentTypeError(f"{text!r} is not in ({low:g}, {high:g})")
+        return value
+
+    return parse
+
+
+def image_size(text: str) -> str:
+    """An image size ``WIDTHxHEIGHT`` [px], both integers > 0 (argparse type); returns it
+    as ``"<width>x<height>"``."""
+    width, sep, height = text.lower().partition("x")
+    try:
+        w, h = int(width), int(height)
+    except ValueError:
+        w = h = 0
+    if not sep or w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not WIDTHxHEIGHT in pixels (e.g. 640x480)")
+    return f"{w}x{h}"
 
 
 def port_number(text: str) -> int:

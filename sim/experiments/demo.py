@@ -2,8 +2,9 @@
 
 1. Teaches the goal: the simulated camera's view at the goal pose gives the desired
    features (:meth:`vision.pipeline.VisionPipeline.teach`), saved as ``desired.json``.
-2. Starts ``vservo hal`` (sim backend, ur5e, at the start pose of ``--scenario``; rendered camera if offscreen
-   GL works, analytic otherwise), ``vservo vision`` and ``vservo controller --request-arm``
+2. Starts ``vservo hal`` (sim backend, ur5e, at the start pose of ``--scenario``; the
+   analytic camera, or with ``--camera rendered`` MuJoCo's images, whose dots vision labels
+   at acquisition by the camera's projection of them), ``vservo vision`` and ``vservo controller --request-arm``
    (the full method: stack of tasks, projected-gradient avoidance, stack controller), each
    in its own process, peers on ``tcp/127.0.0.1`` with multicast scouting off.
 3. Shows live progress (stack content, feature error, events) while it records the run into
@@ -57,30 +58,34 @@ RUN_FILES = ("messages.mcap", "summary.json", "demo_joints.png", "demo_errors.pn
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime import cli_args
+    from hal.runtime.config import robot_name
+
+    cli_args.one_line_errors(parser)
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="analytic",
                         help="simulated camera (default analytic: the dots projected, in their physical order; rendered: "
-                        "images through the detector, whose first frame is labelled by consistency with the taught view; "
+                        "images through the detector, the first frame labelled by the model's projection of the dots; "
                         "auto: rendered if offscreen GL works)")
     parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task; offset: home offset on every joint, no removal)")
-    parser.add_argument("--timeout", type=float, default=90.0, help="give up after this long [s] (default 90)")
-    parser.add_argument("--tolerance", type=float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
-    parser.add_argument("--gain", type=float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
-    parser.add_argument("--rate", type=float, default=100.0, help="control rate of HAL and controller [Hz] (default 100)")
+    parser.add_argument("--timeout", type=cli_args.positive_float, default=90.0, help="give up after this long [s] (default 90)")
+    parser.add_argument("--tolerance", type=cli_args.positive_float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
+    parser.add_argument("--gain", type=cli_args.positive_float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
+    parser.add_argument("--rate", type=cli_args.rate_hz, default=100.0, help="control rate of HAL and controller [Hz] (default 100)")
     parser.add_argument("--run-dir", type=Path, default=None, help="where to write the run (default runs/demo-<UTC time>)")
-    parser.add_argument("--robot", default="demo", help="robot name in the key expressions (default demo)")
-    parser.add_argument("--port", type=int, default=0, help="HAL's TCP port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--robot", type=robot_name, default="demo", help="robot name in the key expressions (default demo)")
+    parser.add_argument("--port", type=cli_args.port_number, default=0, help="HAL's TCP port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--tls", action="store_true", help="run over mutual TLS with access control (certificates made in the run directory)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     parser.add_argument("--viz", action="store_true", help="serve the live view on a Foxglove WebSocket (ws://127.0.0.1:--viz-port; layout: foxglove_layout.json in the run directory)")
-    parser.add_argument("--viz-port", type=int, default=8765, help="port of the live view's WebSocket on 127.0.0.1 (default 8765; 0: a free one)")
-    parser.add_argument("--image-rate", type=float, default=5.0, help="camera images recorded (and served) per second [Hz] (default 5)")
+    parser.add_argument("--viz-port", type=cli_args.port_number, default=8765, help="port of the live view's WebSocket on 127.0.0.1 (default 8765; 0: a free one)")
+    parser.add_argument("--image-rate", type=cli_args.nonnegative_float, default=5.0, help="camera images recorded (and served) per second [Hz] (default 5; 0: every frame)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     can = parser.add_argument_group("CAN hardware-in-the-loop (--backend can)")
     can.add_argument("--backend", choices=("sim", "can"), default="sim", help="sim: the HAL owns the MuJoCo arm; can: the HAL drives emulated CAN drives "
                      "through a shared virtual bus, each in its own process (vservo can-bus, vservo emulate-arm --camera, vservo hal --backend can); default sim")
     can.add_argument("--can-protocol", choices=("cia402", "piper"), default="cia402", help="protocol of the emulated drives (default cia402)")
-    can.add_argument("--can-rate", type=float, default=100.0, help="the CAN driver's cycle rate [Hz] (default 100)")
-    can.add_argument("--can-port", type=int, default=0, help="TCP port of the virtual bus on 127.0.0.1 (default: a free one)")
+    can.add_argument("--can-rate", type=cli_args.rate_hz, default=100.0, help="the CAN driver's cycle rate [Hz] (default 100)")
+    can.add_argument("--can-port", type=cli_args.port_number, default=0, help="TCP port of the virtual bus on 127.0.0.1 (default: a free one)")
 
 
 def teach_goal(q_goal, camera_mode: str, run_dir: Path):
@@ -94,10 +99,8 @@ def teach_goal(q_goal, camera_mode: str, run_dir: Path):
     with SimCamera(world, camera_mode) as cam:
         pipeline = VisionPipeline(cam.intrinsics)
         frame = cam.capture()
-        if frame.image is not None:
-            import cv2
-
-            desired = pipeline.teach(image=cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR), reference_uv=frame.dots.uv)
+        if frame.image is not None:  # BGR already, as the HAL publishes it
+            desired = pipeline.teach(image=frame.image, reference_uv=frame.dots.uv)
         else:
             desired = pipeline.teach(uv=frame.dots.uv, labelled=True)  # the model's dots 0..3, in order
         mode = cam.mode
@@ -206,8 +209,16 @@ def _choose_camera(requested: str, say) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with Interrupts() as stop:
-        return _run(args, stop)
+    """The demo's exit code (module docstring); an error that escapes the run (a run
+    directory that cannot be made, a program that cannot start) is one line and status 1
+    (:func:`hal.runtime.cli_args.guarded`), after the summary was written if it could be."""
+    from hal.runtime.cli_args import guarded
+
+    def body() -> int:
+        with Interrupts() as stop:
+            return _run(args, stop)
+
+    return guarded("demo", body)
 
 
 def _run(args: argparse.Namespace, stop: Interrupts) -> int:
