@@ -122,7 +122,8 @@ case("teach-target-width", ["teach", "--fovy", "45", "--target-width", "-0.2", "
 case("teach-threshold", ["teach", "--fovy", "45", "--threshold", "magic", "--image", "{file}", "-o", "x.json"], USAGE, "grey level")
 case("teach-image-missing", ["teach", "--fovy", "45", "--image", "missing.png", "-o", "x.json"], RUNTIME, "missing.png")
 case("teach-intrinsics-missing", ["teach", "--intrinsics", "missing-intr.json", "--image", "{file}", "-o", "x.json"], RUNTIME, "missing-intr.json")
-case("teach-no-camera", ["teach", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "x.json"], RUNTIME, "--fovy")
+case("teach-no-camera", ["teach", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "x.json"], USAGE, "--fovy")
+case("teach-output-unwritable", ["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "20", "0", "0", "-o", "/proc/x.json"], RUNTIME, "cannot write")
 # -- the command itself
 case("unknown-command", ["fly"], USAGE, "invalid choice")
 

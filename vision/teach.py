@@ -96,6 +96,11 @@ def _summary(desired: DesiredFeatures, intrinsics: CameraIntrinsics, target: Tar
 
 
 def run(args: argparse.Namespace) -> int:
+    """``vservo teach``: exit 0 written, 1 runtime error (unreadable image, unwritable
+    output), 2 usage (no camera given), 3 refused (badly conditioned goal)."""
+    if args.intrinsics is None and args.fovy is None:
+        print("vservo teach: give the camera: --intrinsics FILE or --fovy DEG [--size WxH]", file=sys.stderr)
+        return 2
     try:
         intrinsics = _intrinsics(args)
         target = TargetModel(args.target_width, args.target_height, args.dot_radius)
@@ -121,8 +126,12 @@ def run(args: argparse.Namespace) -> int:
         return 1
     refused = summary["condition_number"] > args.max_condition and not args.force
     if not refused:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        desired.save(args.output)
+        try:
+            args.output.parent.mkdir(parents=True, exist_ok=True)
+            desired.save(args.output)
+        except OSError as exc:
+            print(f"vservo teach: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
+            return 1
     summary["written"] = None if refused else str(args.output)
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -9,8 +9,9 @@ program identity, with the identity as the certificate's common name (CN). With
   cannot even connect);
 - applies the access-control rules of :func:`access_control_rules` to what it receives
   (ingress), keyed by the CN of the peer the message came from. The default is **deny**;
-  each identity may publish (``put``) and declare liveliness tokens only on the keys its
-  program owns:
+  each identity may publish (``put``), declare liveliness tokens and answer queries
+  (``declare_queryable``: the simulated camera's ``camera/reference``) only on the keys
+  its program owns:
 
   | identity | may publish on |
   |---|---|
@@ -93,7 +94,7 @@ def access_control_rules(keys: Keys, takeover: tuple[str, ...] = ()) -> dict:
                 "id": f"publish-{identity}",
                 "permission": "allow",
                 "flows": ["ingress"],
-                "messages": ["put", "delete", "liveliness_token"],
+                "messages": ["put", "delete", "liveliness_token", "declare_queryable"],
                 "key_exprs": own,
             }
         )
