@@ -62,9 +62,14 @@ class ServoConfig:
     - ``rho``: fraction of each joint range where avoidance acts (eq. 37).
     - ``push_speed_threshold`` [rad/s, ‖q̇‖ over all joints]: push when the law is slower.
     - ``removal_cost_threshold`` [rad or m, units of V]: remove when V(q(t+Δt)) exceeds it
-      (and rises).  One joint a fraction f of its range Δq past its avoidance threshold
-      gives V = ½ f² Δq: the default 2e-3 is f ≈ 6 % for Δq = 1 (the band is ρ = 10 %);
-      much lower values remove tasks while the projected gradient still copes.
+      (and rises, with the ``rising`` rule) while the projected gradient is null.  One joint
+      a fraction f of its range Δq past its avoidance threshold gives V = ½ f² Δq: the
+      default 2e-3 is f ≈ 6 % for Δq = 1 (the band is ρ = 10 %).
+    - ``removal_null_gradient`` (a fraction of ‖g‖, default 1e-6: numerically zero): a task
+      is removed only while the projected gradient can no longer act, ‖P_k g‖ <= this ·
+      ‖g‖ (the stack leaves the avoidance no freedom along g, the paper's Fig. 7;
+      :class:`controller.supervisor.Remove`); 1 removes on the threshold alone, whatever
+      the freedom left (the rule before issue 12).
     - ``prediction_horizon`` Δt [s] of eq. 20 (default ``control_period``).
     - ``reinsert_cost_threshold`` [units of V] (default ¼ of the removal threshold) and
       ``reinsert_speed_threshold`` [rad/s] (default the push threshold): the
@@ -101,6 +106,7 @@ class ServoConfig:
     rho: float = 0.1
     push_speed_threshold: float = 0.01
     removal_cost_threshold: float = 2e-3
+    removal_null_gradient: float = 1e-6
     prediction_horizon: float | None = None
     reinsert_cost_threshold: float | None = None
     reinsert_speed_threshold: float | None = None
@@ -137,6 +143,8 @@ class ServoConfig:
                 raise ConfigError(name, v, "must be positive and finite (or None for the default)")
         if self.min_event_interval is not None and not (self.min_event_interval >= 0.0):
             raise ConfigError("min_event_interval", self.min_event_interval, "must be >= 0 [s]")
+        if not (0.0 <= self.removal_null_gradient <= 1.0):
+            raise ConfigError("removal_null_gradient", self.removal_null_gradient, "must lie in [0, 1] (a fraction of ‖g‖)")
         for name, unit in (("avoidance_gain", ""), ("band_growth_rate", " [1/s]"), ("exchange_sigma", ""), ("reinsert_horizon", " [s]")):
             v = getattr(self, name)
             if not (v >= 0.0 and math.isfinite(v)):
@@ -178,6 +186,7 @@ class ServoConfig:
             exchange_sigma=self.exchange_sigma,
             check_period=10.0 * self.control_period,  # the look-ahead while the band grows
             speed_scale=self.criterion_speed_scale or self.push_speed_threshold,
+            null_gradient=self.removal_null_gradient,
             removal_rule=self.removal_rule,
             damping_threshold=self.damping_threshold,
             rank_tolerance=self.rank_tolerance,

@@ -85,13 +85,27 @@ from controller.tasks import (
 from hal.arm.limits import JointLimits
 
 __all__ = [
-    "PAPER_RULES", "RULE_NAMES", "ControlInputs", "ControlOutput", "EventKind", "ServoConfig", "ServoController",
-    "StackEvent", "TaskStatus", "Variant",
+    "PAPER_RULES", "RULE_NAMES", "AvoidanceReadout", "ControlInputs", "ControlOutput", "EventKind", "ServoConfig",
+    "ServoController", "StackEvent", "TaskStatus", "Variant",
 ]  # fmt: skip
 
 
 #: TaskStatus(*fields) without its Python-level __new__ (the cycle's hot path)
 _new_status = functools.partial(tuple.__new__, TaskStatus)
+
+
+class AvoidanceReadout(NamedTuple):
+    """The avoidance of the last cycle's law (:attr:`ServoController.avoidance`), read-only.
+
+    ``gradient`` g (n,) of eq. 38 the law used (dimensionless; that of the widened band while
+    a task is out); ``projected_gradient`` P_k g (n,), P_k the projector onto the null space
+    of the whole stack (eq. 19 before the gain κ; P_0 = I for an empty stack), so
+    ‖P_k g‖ <= ‖g‖; ``band`` ρ (n,) per joint: the fraction of each range, at both ends,
+    where the law's avoidance acts (the fixed ρ, or the band widened by ``band_growth``)."""
+
+    gradient: np.ndarray
+    projected_gradient: np.ndarray
+    band: np.ndarray
 
 
 class _Law(NamedTuple):
@@ -185,6 +199,7 @@ class ServoController:
         self._q = np.zeros(self.n)
         self._g_cost = np.zeros(self.n)
         self._started = False
+        self._readout: tuple | None = None  # (law, g, ρ or None) of the last cycle, for `avoidance`
         self._requests.clear()
         self.events = []
 
@@ -203,6 +218,18 @@ class ServoController:
     def pending(self) -> tuple[str, ...]:
         """Names of the tasks not pushed yet, in push order."""
         return self.task_stack.pending
+
+    @property
+    def avoidance(self) -> AvoidanceReadout | None:
+        """g, P_k g and the band ρ of the last cycle's law (:class:`AvoidanceReadout`); None
+        before the first cycle and while holding (no law).  Built on access: the cycle only
+        keeps references."""
+        if self._readout is None:
+            return None
+        law, g, rho = self._readout
+        sol = law.solution
+        band = np.full(self.n, self.cost.rho) if rho is None else np.array(rho, dtype=float)
+        return AvoidanceReadout(g.copy(), g.copy() if sol is None else sol.projected_gradient.copy(), band)
 
     # ------------------------------------------------------------------ operator requests
     def request_push(self, name: str | None = None) -> None:
@@ -254,6 +281,7 @@ class ServoController:
             law = self._law(ts.levels, cycle, g, ts.stack)
         except FeaturesUnavailable as exc:
             return self._hold(t, q, exc.reason)
+        self._readout = (law, g, rho)
         events: list[StackEvent] = []
         if sup.state.holding:  # features back: resume continuously from the velocity sent
             for action in sup.decide(Snapshot(t, cost=cost)).actions:
@@ -385,7 +413,9 @@ class ServoController:
         if not (self._requests and self._serve_requests(cycle, facts, events)):
             sol = law.solution
             stack_speed = math.hypot(*sol.qdot.tolist()) if sol is not None else 0.0
-            fields = (t, cost, cost_pred, speed, stack_speed, crit, ts.stack, ts.removed, ts.pending, self._q, None, cycle.probe)
+            # ‖P_k g‖: what of the avoidance gradient the stack leaves free (the removal's gate)
+            free = math.hypot(*sol.projected_gradient.tolist()) if sol is not None else math.inf
+            fields = (t, cost, cost_pred, speed, stack_speed, crit, ts.stack, ts.removed, ts.pending, self._q, None, cycle.probe, free)
             snap = tuple.__new__(Snapshot, fields)  # Snapshot(*fields) without its Python-level __new__
             decision = sup.decide(snap)
             if not decision.actions or not self._apply(decision, cycle, facts, events):
@@ -460,6 +490,7 @@ class ServoController:
         """Target lost / unusable input: ramp the command to zero and say why (the
         supervisor's "hold" rule; without it the error propagates)."""
         sup = self.supervisor
+        self._readout = None  # no law this cycle
         if not sup.enabled("hold"):
             raise FeaturesUnavailable(reason)
         events: list[StackEvent] = []

@@ -13,8 +13,13 @@ The policy is a set of small named rules, each switched on or off by name
 
 - ``push``: the next pending task when no task is removed and ‖q̇_new‖ < the push
   threshold (every task of the stack is done as well as it can be);
-- ``remove``: V(q(t + Δt)) > the removal threshold (eq. 20): the task with the largest
-  combined score (:func:`controller.law.removal_scores`) leaves;
+- ``remove``: V(q(t + Δt)) > the removal threshold (eq. 20) while the projected gradient
+  can no longer act, ‖P_k g‖ <= ``null_gradient`` · ‖g‖ (the stack leaves the avoidance no
+  freedom along g, the paper's Fig. 7): the task with the largest combined score
+  (:func:`controller.law.removal_scores`) leaves.  While P_k g still has freedom the
+  projected gradient keeps the robot off the limit (the paper's section 3: "le gradient
+  projeté est utilisé pour garder le robot hors des obstacles tant que cela est possible")
+  and a removal would only give up a task; see :class:`Remove`;
 - ``rising``: ... only while the cost rises, V(q(t + Δt)) > V(q);
 - ``reinsert``: the last removed task goes back at its level once the danger has passed:
   V(q) <= the re-insertion threshold and the remaining stack has converged (its own
@@ -36,8 +41,8 @@ The policy is a set of small named rules, each switched on or off by name
   reason) and the law resumes continuously when they come back ("resume"); without it a
   lost target is an error (:class:`~controller.tasks.FeaturesUnavailable` propagates).
 
-:data:`PAPER_RULES` is the paper's plain policy: push, remove on the threshold,
-re-insert when the danger has passed.
+:data:`PAPER_RULES` is the paper's plain policy: push, remove on the threshold once the
+projected gradient is null, re-insert when the danger has passed.
 """
 
 from __future__ import annotations
@@ -84,7 +89,9 @@ class Snapshot(NamedTuple):
     ``criteria`` of the tasks of ``stack`` (None: none computed); ``stack``/``removed``/
     ``pending`` task names; ``q`` (n,); ``lost`` the reason the features cannot be used
     (None: they can); ``probe(name)`` the :class:`Probe` of ``name`` back in the stack,
-    or None when it cannot be evaluated now.
+    or None when it cannot be evaluated now; ``projected_gradient`` ‖P_k g‖ (dimensionless,
+    g of the law, P_k the projector onto the null space of the whole stack): what of the
+    avoidance gradient the stack leaves free (0.0, the default: none).
     """
 
     stamp: float
@@ -99,6 +106,7 @@ class Snapshot(NamedTuple):
     q: np.ndarray | None = None
     lost: str | None = None
     probe: Callable[[str], Probe | None] | None = None
+    projected_gradient: float = 0.0
 
 
 class Action(NamedTuple):
@@ -137,7 +145,9 @@ class SupervisorSettings:
     of V], ``reinsert_speed`` [rad/s], ``min_interval`` [s], ``reinsert_horizon`` H [s],
     ``band_growth_rate`` [1/s], ``rho``/``max_rho``, ``exchange_sigma`` [units of J],
     ``check_period`` [s] of the look-ahead while the band grows, ``speed_scale`` v_ref
-    [rad/s], ``removal_rule`` (for the reasons), the pseudo-inverse's ``damping_threshold``
+    [rad/s], ``null_gradient`` (a fraction of ‖g‖: the projected gradient counts as null,
+    the avoidance unable to act, when ‖P_k g‖ <= it · ‖g‖; 1 or more: the removal ignores
+    P_k g), ``removal_rule`` (for the reasons), the pseudo-inverse's ``damping_threshold``
     and ``rank_tolerance``, and ``record_directions``: remember the gradient direction of
     each removal (the look-ahead, the band and the exchange need it)."""
 
@@ -153,6 +163,7 @@ class SupervisorSettings:
     exchange_sigma: float = 0.05
     check_period: float = 0.1
     speed_scale: float = 0.01
+    null_gradient: float = 1e-6
     removal_rule: str = "sum"
     damping_threshold: float = DEFAULT_DAMPING_THRESHOLD
     rank_tolerance: float = DEFAULT_RANK_TOLERANCE
@@ -204,20 +215,42 @@ class Rising(Rule):
 
 
 class Remove(Rule):
+    """The paper's removal (section 4.1, eq. 20): a task leaves when the prediction
+    V(q + Δt q̇) exceeds the removal threshold *and* the projected gradient can no longer
+    act, ‖P_k g‖ <= ``null_gradient`` · ‖g‖.
+
+    The second condition is the purpose the paper gives the stack controller: the projected
+    gradient keeps the robot off the obstacles "tant que cela est possible", and the stack
+    is modified "lorsque la méthode du gradient projeté n'est pas suffisante" (end of its
+    section 3), i.e. when the stack leaves no degree of freedom to the avoidance; at its
+    removal (Fig. 7, event 4) "à cause du manque de ddl, le gradient projeté est nul".
+    V above a threshold alone also fires while P_k g still has freedom: from a start inside
+    the avoidance zones (V above the threshold from the first cycle) it removes the only
+    task of the stack, and after a push it removes a task that the projected gradient
+    would have kept off the limit (docs/controller.md, "When to remove")."""
+
     name = "remove"
+
+    def blocked(self, sup: Supervisor, snap: Snapshot) -> bool:
+        """The stack leaves the avoidance no freedom: ‖P_k g‖ <= ``null_gradient`` · ‖g‖."""
+        return snap.projected_gradient <= sup.settings.null_gradient * snap.criteria.gradient_norm
 
     def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
         s = sup.settings
         if not (snap.stack and snap.predicted_cost > s.removal_cost and snap.criteria is not None):
+            return None
+        if not self.blocked(sup, snap):
             return None
         rising = sup.rules.get("rising")
         if rising is not None and not rising.allows(snap):
             return None
         culprit = snap.stack[snap.criteria.culprit()]
         word = " and rising" if rising is not None else ""
+        gnorm = snap.criteria.gradient_norm
         reason = (
             f"V(q+Δt·q̇)={snap.predicted_cost:.4g} > threshold {s.removal_cost:.4g}{word} "
-            f"(V(q)={snap.cost:.4g}); largest {s.removal_rule} score"
+            f"(V(q)={snap.cost:.4g}), projected gradient null: ‖P_k g‖={snap.projected_gradient:.3g} "
+            f"<= {s.null_gradient:g}·‖g‖ ({gnorm:.3g}); largest {s.removal_rule} score"
         )
         return Decision((Action(EventKind.REMOVE, culprit, reason),))
 

@@ -30,6 +30,7 @@ from vision.features import ALPHA_INDEX, FEATURE_NAMES, TASK_ROWS, wrap_alpha
 
 __all__ = [
     "ALPHA_INDEX",
+    "CLASSICAL_TASK",
     "FEATURE_NAMES",
     "N_FEATURES",
     "FeatureTask",
@@ -46,6 +47,8 @@ __all__ = [
 #: Number of visual features (:data:`vision.features.FEATURE_NAMES`).
 N_FEATURES = len(FEATURE_NAMES)
 _S_SHAPE, _L_SHAPE = (N_FEATURES,), (N_FEATURES, N_FEATURES)
+#: Name of the one task of classical servoing (:func:`classical_task`): the six feature rows.
+CLASSICAL_TASK = "all_features"
 
 
 class FeaturesUnavailable(ControllerError):
@@ -182,7 +185,7 @@ def paper_tasks(s_star: Sequence[float], gain: float = 0.5, gains: dict[str, flo
     return [FeatureTask(name, rows, s_star, gains.get(name, gain)) for name, rows in TASK_ROWS.items()]
 
 
-def classical_task(s_star: Sequence[float], gain: float = 0.5, name: str = "all_features") -> FeatureTask:
+def classical_task(s_star: Sequence[float], gain: float = 0.5, name: str = CLASSICAL_TASK) -> FeatureTask:
     """Classical visual servoing: the six feature rows as one task."""
     return FeatureTask(name, range(N_FEATURES), s_star, gain)
 

@@ -25,7 +25,7 @@ import pytest
 from hal.arm.errors import ArmCommunicationError, ArmFault, LifecycleError
 from hal.arm.interface import LifecycleState
 from hal.can import cia402 as co
-from hal.can.protocol import BringUpError
+from hal.can.protocol import BringUpError, CanLink
 from hal.robot import RobotModel
 from sim.can_emulator.setup import EmulatedCanSetup, unique_virtual_channel
 
@@ -385,6 +385,35 @@ def test_piper_arm_holds_when_the_driver_dies(piper):
     assert np.all(moved <= lead + stopping_bound(piper, cmd, latency=2 * T)), moved
     assert np.all(np.abs(emu.velocities()) < 2e-3)
     arm.link = link
+
+
+
+def test_send_many_hands_a_cycle_to_every_receiver_as_python_can_would():
+    """The virtual bus's fast path: each other bus of the channel gets every frame, in
+    order, with python-can's fields (timestamp, channel, is_rx), all queued at once; a bus
+    whose send is replaced on the instance gets bus.send per frame."""
+    channel = unique_virtual_channel("send-many")
+    sender, first, second = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    link = CanLink(sender)
+    try:
+        frames = [(0x201 + k, bytes([k] * 6)) for k in range(6)] + [co.sync_frame()]
+        before = time.time()
+        link.send_many(iter(frames))  # any iterable
+        for bus in (first, second):
+            got = [bus.recv(0.5) for _ in frames]
+            assert [(m.arbitration_id, bytes(m.data)) for m in got] == frames
+            assert all(m.is_rx and m.channel == channel and not m.is_extended_id for m in got)
+            assert all(before <= m.timestamp <= time.time() for m in got)
+            assert bus.recv(0.0) is None
+        assert link.frames_out == len(frames)
+        sent = []
+        sender.send = sent.append  # e.g. a test's failing bus: honoured, no fast path
+        link.send_many(frames[:2])
+        assert [(m.arbitration_id, bytes(m.data)) for m in sent] == frames[:2] and first.recv(0.05) is None
+    finally:
+        link.close()
+        first.shutdown()
+        second.shutdown()
 
 
 # ------------------------------------------------------------------ real-time clocks (threads)

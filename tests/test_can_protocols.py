@@ -18,6 +18,7 @@ from hal.can import piper as pp
 from hal.can.cia402_protocol import Cia402Protocol
 from hal.can.piper_protocol import PiperProtocol
 from hal.can.protocol import (
+    BadFrame,
     CanProtocol,
     CycleCommand,
     Intent,
@@ -308,6 +309,57 @@ def test_cia402_decode_updates_cache_and_reports_faults():
     assert not proto.decode(msg(*co.tpdo1_frame(9, 0, 0)), now=1.3)  # not one of our drives
     cache.begin_cycle()
     assert not cache.fresh.any() and not proto.feedback_complete()
+
+
+
+def test_feedback_complete_counts_each_joint_once_per_cycle():
+    proto = Cia402Protocol(scaling=co.AxisScaling(1000.0))
+    cache = proto.cache
+    cache.begin_cycle()
+    for node in (1, 2, 2, 3, 4, 5):  # joint 2 twice: still one joint missing
+        proto.decode(msg(*co.tpdo1_frame(node, 1000 * node, 0)), now=0.5)
+    assert cache.missing == 1 and not proto.feedback_complete()
+    assert cache.fresh.tolist() == [True] * 5 + [False] and cache.received.tolist() == [True] * 5 + [False]
+    proto.decode(msg(*co.tpdo1_frame(6, 0, 0)), now=0.6)
+    assert cache.missing == 0 and proto.feedback_complete() and cache.stamp[5] == 0.6
+    cache.begin_cycle()
+    assert cache.missing == 6 and not proto.feedback_complete() and cache.received.all()
+
+
+def test_cia402_run_controlwords_follow_each_state_change():
+    """Every RUN cycle's controlword is the state machine's (controlword_towards_enabled),
+    whatever the sequence of drive states, with other intents in between."""
+    rng = np.random.default_rng(3)
+    proto = Cia402Protocol()
+    states = list(S)
+    previous = [0] * 6
+    v = np.full(6, 0.1)
+    for k in range(400):
+        proto.drive_states = [states[i] for i in rng.integers(0, len(states), 6)] if rng.random() < 0.3 else proto.drive_states
+        intent = Intent.RUN if rng.random() < 0.8 else Intent(rng.choice(["hold", "quick stop", "fault reset"]))
+        frames = proto.encode(CycleCommand(intent, v, 0.002), now=0.002 * k)
+        words = [co.decode_rpdo1(data)[0] for _cob, data in frames[:6]]
+        if intent is Intent.RUN:
+            assert words == [co.controlword_towards_enabled(s, p) for s, p in zip(proto.drive_states, previous)], k
+        previous = words
+
+
+def test_cia402_decode_rejects_frames_on_drive_ids_and_ignores_others():
+    proto = Cia402Protocol()
+    for bad in (
+        can.Message(arbitration_id=0x1ABCD000 | 0x181, data=bytes(8), is_extended_id=True),
+        can.Message(arbitration_id=0x282, data=bytes(12), is_extended_id=False, is_fd=True),
+        can.Message(arbitration_id=0x703, data=b"", is_extended_id=False, is_remote_frame=True),
+        msg(0x184, bytes(5)),
+    ):
+        with pytest.raises(BadFrame) as info:
+            proto.decode(bad, now=0.0)
+        assert info.value.joint == (bad.arbitration_id & 0x7F) - 1
+    assert not proto.cache.fresh.any() and proto.cache.frames_in == 0
+    extended_sdo = can.Message(arbitration_id=0x1ABCD000 | 0x581, data=bytes(8), is_extended_id=True)
+    assert proto.decode(msg(0x581, bytes(8)), 0.0) and not proto.decode(extended_sdo, 0.0)
+    assert proto.decode(msg(*co.sync_frame()), 0.0) and proto.decode(msg(*co.heartbeat_frame(0x7F, 5)), 0.0)
+    assert not proto.decode(msg(0x7E6, bytes(6)), 0.0)  # no node of this arm: foreign
 
 
 def test_piper_encode_integrates_velocity_into_targets():

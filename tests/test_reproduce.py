@@ -13,7 +13,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from hal.arm.limits import JointLimits
 from hal.robot import RobotModel, scene_path
 from sim.experiments.reproduce import VARIANTS, ReproduceSettings, format_table, run_variant
 from sim.experiments.trace import OUTCOMES
@@ -183,3 +182,182 @@ def test_cli_json_report_and_figures(tmp_path, capsys):
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
     for name in ("ur5e_joints.png", "ur5e_errors.png"):
         assert (tmp_path / name).stat().st_size > 10_000
+
+
+# ---------------------------------------------------------------------------- issue 12: the paper's
+# feature mode and the figures (short runs: the first second of the nominal start, which lies
+# inside the avoidance zones of q4 and q5, so the gradient is non-zero from the first cycle)
+SHORT_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def short_runs():
+    runs = [run_variant(AFMA6, v, duration=SHORT_S) for v in ("classical", "stack+gradient", "full")]
+    runs.append(run_variant(AFMA6, "full", ReproduceSettings(features="paper"), duration=SHORT_S))
+    return runs
+
+
+def test_feature_mode_must_be_known():
+    with pytest.raises(ValueError, match="features"):
+        ReproduceSettings(features="approximate")
+
+
+@pytest.mark.sim
+def test_paper_feature_row_runs_reports_an_outcome_and_changes_the_law(short_runs):
+    exact, paper = short_runs[2], short_runs[3]
+    assert paper.features == "paper" and paper.label == "full (paper features)"
+    assert paper.outcome in OUTCOMES
+    assert paper.summary()["features"] == "paper" and exact.summary()["features"] == "exact"
+    # the a-priori depth is the prior by design, not a PnP failure
+    assert paper.depth_fallbacks == 0
+    np.testing.assert_allclose(paper.record.arrays()["error"][0], exact.record.arrays()["error"][0], atol=1e-12)
+    table = format_table(short_runs)
+    assert "full (paper features)" in table and table.count("full") == 2
+
+
+@pytest.mark.sim
+def test_paper_feature_mode_gives_the_paper_matrices_at_the_desired_depth():
+    """The same features s, the paper's L (eq. 31, 32, 35) with every depth = Z* of the taught view."""
+    from sim.experiments.reproduce import _Simulation
+    from vision.features import moment_features
+
+    views = {}
+    for mode in ("exact", "paper"):
+        sim = _Simulation(AFMA6, ReproduceSettings(features=mode))
+        try:
+            views[mode] = (sim.features(sim.camera.capture()), sim.desired)
+        finally:
+            sim.close()
+    (exact, desired), (paper, _) = views["exact"], views["paper"]
+    np.testing.assert_allclose(paper.s, exact.s, atol=1e-12)
+    np.testing.assert_allclose(paper.depths, desired.depth_ref)
+    assert paper.depth_source == "prior" and exact.depth_source == "pnp"
+    expected = moment_features(paper.xy, desired.depth_ref, area_ref=desired.area_ref, depth_ref=desired.depth_ref,
+                               diagonal=desired.diagonal, method="paper")
+    np.testing.assert_allclose(paper.L, expected.L, atol=1e-12)
+    # the start view is tilted and far from Z*: the approximation is visibly off
+    assert np.max(np.abs(paper.L - exact.L)) > 0.05 * np.max(np.abs(exact.L))
+
+
+@pytest.mark.sim
+def test_projected_gradient_never_exceeds_the_gradient(short_runs):
+    for r in short_runs:
+        a = r.record.arrays()
+        g, pg = a["gradient_norm"], a["projected_gradient_norm"]
+        assert g.shape == pg.shape == a["t"].shape
+        law = np.isfinite(g)  # NaN only while the controller holds: when the target is lost
+        np.testing.assert_array_equal(law, np.all(np.isfinite(a["error"]), axis=1), err_msg=r.label)
+        assert law.sum() >= 20, r.label
+        assert np.all(pg[law] <= g[law] * (1 + 1e-9) + 1e-12), r.label
+        assert np.max(g[law]) > 0.0, r.label  # the start is inside avoidance zones: not vacuous
+    classical, gradient = short_runs[0], short_runs[1]
+    # six feature rows for six joints: nothing of g survives the full stack (after the first push)
+    assert np.nanmax(classical.record.arrays()["projected_gradient_norm"][2:]) < 1e-9
+    # the centre task alone leaves most of g free
+    a = gradient.record.arrays()
+    assert np.nanmin(a["projected_gradient_norm"][2:] / a["gradient_norm"][2:]) > 0.5
+
+
+@pytest.mark.sim
+def test_sigma_min_and_band_are_recorded_per_level_and_joint(short_runs):
+    from sim.experiments.trace import LEVEL_NAMES
+
+    classical, gradient = short_runs[0], short_runs[1]
+    a = classical.record.arrays()
+    sigma, seen = a["sigma_min"], np.all(np.isfinite(a["error"]), axis=1)  # no law while the target is lost
+    assert sigma.shape[1] == len(LEVEL_NAMES) and seen.sum() >= 20
+    assert np.all(np.isfinite(sigma[2:][seen[2:], LEVEL_NAMES.index("all_features")]))
+    assert np.all(np.isnan(sigma[:, LEVEL_NAMES.index("centre")]))
+    sigma = gradient.record.arrays()["sigma_min"]
+    assert np.all(sigma[2:, LEVEL_NAMES.index("centre")] > 0.0)
+    band = gradient.record.arrays()["band"]
+    assert band.shape == (len(gradient.record.t), 6)
+    np.testing.assert_allclose(band, ReproduceSettings().controller.rho)  # no band_growth in the paper's policy
+
+
+def _figure_names(robot: str) -> list[str]:
+    per_robot = ("joints", "errors", "gradient", "sigma_min", "images")
+    per_full_run = ("criteria", "criteria_per_task", "bands", "velocities")
+    return ([f"{robot}_{n}.png" for n in per_robot] + [f"{robot}_{n}.png" for n in per_full_run]
+            + [f"{robot}_{n}_paper-features.png" for n in per_full_run])
+
+
+@pytest.mark.sim
+def test_every_figure_is_written_and_not_empty(short_runs, tmp_path):
+    from sim.experiments.figures import draw_all
+
+    paths = draw_all(short_runs, tmp_path)
+    assert sorted(p.name for p in paths) == sorted(_figure_names("afma6"))
+    for path in paths:
+        assert path.stat().st_size > 10_000, path.name
+
+
+@pytest.mark.sim
+def test_images_figure_shows_the_start_and_goal_dots(short_runs):
+    from sim.experiments import figures
+
+    run = short_runs[0]
+    assert run.start_view.uv.shape == (4, 2) and run.start_view.image is None  # analytic camera: no GL
+    fig = figures.images_plot(run)
+    start_ax, goal_ax = fig.axes[:2]
+    for ax, view in ((start_ax, run.start_view), (goal_ax, run.goal_view)):
+        dots = ax.collections[0].get_offsets()
+        np.testing.assert_allclose(np.asarray(dots), view.uv)
+    figures._pyplot().close(fig)
+
+
+def _with_close_events(run):
+    """``run`` with stack events 2 ms to 30 ms apart (closer than a label's thickness)."""
+    from dataclasses import replace
+
+    close = [(0.30, "remove", "centre"), (0.302, "reinsert", "centre"), (0.31, "push", "alpha"),
+             (0.33, "remove", "alpha"), (0.6, "push", "area"), (0.61, "push", "third_order"), (0.9, "remove", "area")]
+    events = [{"time_s": t, "kind": k, "task": task, "criteria": {}} for t, k, task in close]
+    return replace(run, events=events)
+
+
+@pytest.mark.sim
+def test_event_labels_never_overlap_in_any_figure(short_runs):
+    from sim.experiments import figures
+
+    run = _with_close_events(short_runs[2])
+    builders = [figures.joints_plot, figures.errors_plot, figures.gradient_plot, figures.sigma_min_plot]
+    figs = [build([run, run]) for build in builders]
+    figs += [build(run) for build in (figures.criteria_plot, figures.criteria_per_task_plot, figures.bands_plot,
+                                      figures.velocities_plot)]
+    for fig in figs:
+        renderer = fig.canvas.get_renderer()
+        texts = [t for ax in fig.axes for t in ax.texts if t.get_gid() == figures.EVENT_LABEL_GID]
+        assert texts, fig
+        boxes = [t.get_window_extent(renderer) for t in texts]
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                assert not boxes[i].overlaps(boxes[j]), (texts[i].get_text(), texts[j].get_text())
+        # every event is labelled once per labelled axes: (1) to (7), alone or in a range
+        per_axes: dict = {}
+        for t in texts:
+            per_axes.setdefault(id(t.axes), []).append(t.get_text())
+        for labels in per_axes.values():
+            numbers = []
+            for text in labels:
+                span = text.split(")")[0].strip("(").split("–")
+                numbers += list(range(int(span[0]), int(span[-1]) + 1))
+            assert numbers == list(range(1, 8)), labels
+        figures._pyplot().close(fig)
+
+
+@pytest.mark.sim
+def test_report_names_the_feature_modes_of_its_runs(short_runs):
+    from sim.experiments.reproduce import report
+
+    data = report(short_runs, ReproduceSettings())
+    assert data["settings"]["features"] == "exact,paper"
+    assert [r["features"] for r in data["runs"]] == ["exact", "exact", "exact", "paper"]
+    assert report(short_runs[:1], ReproduceSettings())["settings"]["features"] == "exact"
+
+
+def test_cli_sweep_takes_one_feature_mode(capsys):
+    from hal.tools.cli import main
+
+    assert main(["reproduce", "--sweep", "2", "--features", "both"]) == 2
+    assert "one feature mode" in capsys.readouterr().err

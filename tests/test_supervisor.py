@@ -14,7 +14,7 @@ from controller.avoidance import JointLimitCost
 from controller.events import EventKind
 from controller.exceptions import ConfigError, NonFiniteInput
 from controller.law import RemovalCriteria
-from controller.servo import ServoConfig, ServoController
+from controller.servo import ControlInputs, ServoConfig, ServoController
 from controller.supervisor import (
     NOTHING,
     PAPER_RULES,
@@ -24,7 +24,8 @@ from controller.supervisor import (
     Snapshot,
     Supervisor,
 )
-from controller.tasks import FeaturesUnavailable
+from controller.tasks import FeaturesUnavailable, PostureTask
+from hal.arm.limits import JointLimits
 
 P, R, I, H, U = EventKind.PUSH, EventKind.REMOVE, EventKind.REINSERT, EventKind.HOLD, EventKind.RESUME
 #: three joints on [-1, 1], avoidance thresholds at ±0.8 (ρ = 0.1), Δq = 2
@@ -103,6 +104,34 @@ def test_rising_no_removal_while_the_cost_already_falls():
     falling = Snapshot(1.0, cost=3e-3, predicted_cost=2e-3, stack=("a", "b"), criteria=criteria([0.1, 1.2]))
     assert not supervisor().decide(falling)
     assert kinds(supervisor(without("rising")).decide(falling)) == [(R, "b")]
+
+
+def test_remove_only_once_the_projected_gradient_is_null():
+    """The paper removes a task when the projected gradient can no longer act (its Fig. 7:
+    "à cause du manque de ddl, le gradient projeté est nul"); V above the threshold while
+    the stack leaves most of g free (‖P_k g‖ = 0.04 of ‖g‖ = 0.05) removes nothing."""
+    free = Snapshot(1.0, cost=1e-3, predicted_cost=2e-3, stack=("a", "b"), criteria=criteria([0.1, 1.2]), projected_gradient=0.04)
+    assert not supervisor().decide(free)
+    assert kinds(supervisor().decide(free._replace(projected_gradient=1e-12))) == [(R, "b")]  # null, to rounding
+    assert kinds(supervisor(removal_null_gradient=1.0).decide(free)) == [(R, "b")]  # the threshold alone
+
+
+def test_controller_keeps_its_only_task_when_it_starts_inside_an_avoidance_zone():
+    """Joint 0 starts past its threshold (V = 5.6e-3 > 1e-3) and the one task acts on joint
+    1 only, so P_k g = g: the projected gradient has all its freedom and the task stays (the
+    rule on the threshold alone removed it at the first cycle, as from the afma6 starts)."""
+    limits = JointLimits(-np.ones(3), np.ones(3), np.ones(3), np.full(3, 10.0), np.full(3, 100.0))
+    q = np.array([0.95, 0.0, 0.0])
+
+    def removals(**config):
+        cfg = ServoConfig(variant="full", rules=PAPER_RULES, **{**BASE, **config})
+        controller = ServoController(cfg, limits, [PostureTask("a", [0.0, 0.5, 0.0], joints=(1,))])
+        for k in range(50):  # the robot held still: only the decision is under test
+            controller.step(ControlInputs(k * 0.01, q, np.zeros(3)))
+        return [e.task for e in controller.events if e.kind is R]
+
+    assert removals() == []
+    assert removals(removal_null_gradient=1.0) == ["a"]
 
 
 # ----------------------------------------------------------------------------- reinsert

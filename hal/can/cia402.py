@@ -363,23 +363,25 @@ def pdo_mapping_entry(index: int, subindex: int, bits: int) -> int:
     return (index << 16) | (subindex << 8) | bits
 
 
+#: COB-ID base (bits 7-10) -> CiA 301 service, in the predefined connection set
+SERVICE_OF_BASE = {
+    EMCY_BASE: "emcy",
+    TPDO1_BASE: "tpdo1",
+    RPDO1_BASE: "rpdo1",
+    TPDO2_BASE: "tpdo2",
+    SDO_TX_BASE: "sdo_tx",
+    SDO_RX_BASE: "sdo_rx",
+    HEARTBEAT_BASE: "heartbeat",
+}
+
+
 def classify(arbitration_id: int) -> tuple[str, int]:
     """The CiA 301 service and node id of a COB-ID in the predefined connection set."""
     if arbitration_id == NMT_ID:
         return "nmt", 0
     if arbitration_id == SYNC_ID:
         return "sync", 0
-    base, node = arbitration_id & 0x780, arbitration_id & 0x7F
-    name = {
-        EMCY_BASE: "emcy",
-        TPDO1_BASE: "tpdo1",
-        RPDO1_BASE: "rpdo1",
-        TPDO2_BASE: "tpdo2",
-        SDO_TX_BASE: "sdo_tx",
-        SDO_RX_BASE: "sdo_rx",
-        HEARTBEAT_BASE: "heartbeat",
-    }.get(base, "other")
-    return name, node
+    return SERVICE_OF_BASE.get(arbitration_id & 0x780, "other"), arbitration_id & 0x7F
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 DRIVE_FRAME_DLC = {"tpdo1": 8, "tpdo2": 3, "heartbeat": 1, "emcy": 8}
 _TPDO1 = struct.Struct("<ii")
 _RPDO1 = struct.Struct("<Hi")
+_SYNC = co.sync_frame()
 
 
 def _write_pdo_mapping(
@@ -122,10 +123,22 @@ class Cia402Protocol(CanProtocol):
         self.sdo_timeout = float(sdo_timeout)
         self.bringup_timeout = float(bringup_timeout)
         self._axis_of_node = {node: i for i, node in enumerate(self.node_ids)}
+        self._counts = self.counts.tolist()  # Python floats: numpy scalars cost µs each per frame
+        self._rpdo1_ids = [co.RPDO1_BASE + node for node in self.node_ids]
+        self._master_heartbeat = co.heartbeat_frame(self.master_node_id, 0x05)
+        #: decode's dispatch table: a drive's transmit COB-ID -> (service, joint, node id, DLC;
+        #: None: any length, the EMCY's is checked as a fault of its own)
+        self._drive_frames = {
+            base + node: (service, axis, node, None if service == "emcy" else DRIVE_FRAME_DLC[service])
+            for axis, node in enumerate(self.node_ids)
+            for service, base in (("tpdo1", co.TPDO1_BASE), ("tpdo2", co.TPDO2_BASE),
+                                  ("heartbeat", co.HEARTBEAT_BASE), ("emcy", co.EMCY_BASE))
+        }  # fmt: skip
         self.drive_states = [co.DriveState.NOT_READY_TO_SWITCH_ON] * self.n
         self.statuswords = np.zeros(self.n, dtype=int)
         self.nmt_states = [None] * self.n
         self._controlwords = [0] * self.n  # the last controlword sent to each drive
+        self._encoded_states = [None] * self.n  # the drive states they were computed for (RUN)
         self._last_master_heartbeat = -np.inf
         self._intent = Intent.HOLD
         self._was_enabled = np.zeros(self.n, dtype=bool)
@@ -215,99 +228,109 @@ class Cia402Protocol(CanProtocol):
     # ------------------------------------------------------------------ cyclic
     def encode(self, command: CycleCommand, now: float) -> list[tuple[int, bytes]]:
         intent = self._intent = command.intent
-        frames = []
         S = co.DriveState
-        enabled = S.OPERATION_ENABLED
+        states = self.drive_states
+        controlwords = self._controlwords  # the last controlword sent to each drive
         pack = _RPDO1.pack
-        # whole velocity units [counts/s], as Python ints (numpy scalars cost µs each here)
-        targets = np.rint(np.asarray(command.velocities, dtype=float) * self.counts).astype(np.int64).tolist()
-        controlwords = self._controlwords
-        for i, node_id in enumerate(self.node_ids):
-            state = self.drive_states[i]
-            prev = controlwords[i]
-            velocity = 0
-            if intent is Intent.RUN:
-                cw = co.controlword_towards_enabled(state, prev)
-                if state is enabled:
-                    velocity = targets[i]
-            elif intent is Intent.QUICK_STOP:
-                cw = co.CW_QUICK_STOP
-            elif intent is Intent.FAULT_RESET:  # rising edge of bit 7 while in FAULT
-                cw = (co.CW_DISABLE_VOLTAGE if prev & 0x80 else co.CW_FAULT_RESET) if state is S.FAULT else co.CW_DISABLE_VOLTAGE
-            else:  # HOLD: voltage on, no torque (brakes hold)
-                cw = co.CW_SHUTDOWN if state is not S.FAULT else co.CW_DISABLE_VOLTAGE
-            controlwords[i] = cw
-            frames.append((co.RPDO1_BASE + node_id, pack(cw, velocity)))
+        frames = []
+        if intent is Intent.RUN:
+            enabled = S.OPERATION_ENABLED
+            towards = co.controlword_towards_enabled
+            # whole velocity units [counts/s]: round() rounds half to even, as np.rint
+            targets = [round(v * c) for v, c in zip(np.asarray(command.velocities, dtype=float).tolist(), self._counts)]
+            last_states = self._encoded_states
+            for i, cob_id in enumerate(self._rpdo1_ids):
+                state = states[i]
+                if state is not last_states[i] or state is S.FAULT:  # else: the same controlword again
+                    controlwords[i] = towards(state, controlwords[i])  # (it depends on the last one in FAULT only)
+                    last_states[i] = state
+                frames.append((cob_id, pack(controlwords[i], targets[i] if state is enabled else 0)))
+        else:
+            self._encoded_states = [None] * self.n
+            for i, cob_id in enumerate(self._rpdo1_ids):
+                state = states[i]
+                if intent is Intent.QUICK_STOP:
+                    cw = co.CW_QUICK_STOP
+                elif intent is Intent.FAULT_RESET:  # rising edge of bit 7 while in FAULT
+                    cw = (co.CW_DISABLE_VOLTAGE if controlwords[i] & 0x80 else co.CW_FAULT_RESET) if state is S.FAULT \
+                        else co.CW_DISABLE_VOLTAGE
+                else:  # HOLD: voltage on, no torque (brakes hold)
+                    cw = co.CW_SHUTDOWN if state is not S.FAULT else co.CW_DISABLE_VOLTAGE
+                controlwords[i] = cw
+                frames.append((cob_id, pack(cw, 0)))
         if now - self._last_master_heartbeat >= self.heartbeat_period - 1e-9:
-            frames.append(co.heartbeat_frame(self.master_node_id, 0x05))
+            frames.append(self._master_heartbeat)
             self._last_master_heartbeat = now
-        frames.append(co.sync_frame())
+        frames.append(_SYNC)
         return frames
 
     def decode(self, msg: can.Message, now: float) -> bool:
         cid = msg.arbitration_id
-        service, node_id = co.classify(cid & 0x7FF)
-        axis = self._axis_of_node.get(node_id)
-        if axis is None:
-            if msg.is_extended_id:
-                return False
-            return service in ("sync", "nmt") or node_id == self.master_node_id
-        expected = DRIVE_FRAME_DLC.get(service)
-        if expected is not None:  # a frame on a drive's transmit ids: it must be one
-            flaw = frame_flaw(msg, None if service == "emcy" else expected)
-            if flaw is not None:
-                raise BadFrame(cid, f"{flaw} on drive {node_id}'s {service.upper()} id", axis)
-        elif msg.is_extended_id:
-            return False
+        entry = self._drive_frames.get(cid & 0x7FF)
+        if entry is None:
+            return self._decode_other(msg)
+        # a frame on a drive's transmit ids: it must be one
+        service, axis, node_id, dlc = entry
+        data = msg.data
+        if msg.is_extended_id or msg.is_fd or msg.is_remote_frame or (dlc is not None and len(data) != dlc):
+            raise BadFrame(cid, f"{frame_flaw(msg, dlc)} on drive {node_id}'s {service.upper()} id", axis)
         cache = self.cache
         cache.frames_in += 1
         if service == "tpdo1":
-            pos, vel = _TPDO1.unpack(msg.data)
-            cache.positions[axis] = pos / self.counts[axis]
-            cache.velocities[axis] = vel / self.counts[axis]
-            cache.fresh[axis] = True
-            cache.received[axis] = True
-            cache.stamp[axis] = now
+            pos, vel = _TPDO1.unpack(data)
+            counts = self._counts[axis]
+            cache.positions[axis] = pos / counts
+            cache.velocities[axis] = vel / counts
+            cache.mark_fresh(axis, now)
         elif service == "tpdo2":
-            statusword, _mode = co.decode_tpdo2(msg.data)
-            state = co.drive_state_from_statusword(statusword)
-            previous = self.drive_states[axis]
-            self.statuswords[axis] = statusword
-            self.drive_states[axis] = state
-            cache.states[axis] = state.value
-            enabled = state is co.DriveState.OPERATION_ENABLED
-            if state in (co.DriveState.FAULT, co.DriveState.FAULT_REACTION_ACTIVE) and previous not in (
-                co.DriveState.FAULT,
-                co.DriveState.FAULT_REACTION_ACTIVE,
-            ):
-                cache.faults.append(ProtocolFault("drive fault", axis, f"drive {node_id} entered {state.value}", statusword))
-            elif self._was_enabled[axis] and not enabled and self._intent is Intent.RUN:
-                cache.faults.append(
-                    ProtocolFault("drive disabled", axis, f"drive {node_id} left operation enabled ({state.value})", statusword)
-                )
-            self._was_enabled[axis] = enabled and self._intent is Intent.RUN
-            cache.enabled[axis] = enabled
+            self._decode_statusword(axis, node_id, data)
         elif service == "heartbeat":
-            nmt_state = msg.data[0] & 0x7F
+            nmt_state = data[0] & 0x7F
             self.nmt_states[axis] = nmt_state
             cache.alive[axis] = now
             if self._operational and nmt_state != 0x05:
                 name = co.NMT_STATE_NAMES.get(nmt_state, str(nmt_state))
                 cache.faults.append(ProtocolFault("nmt", axis, f"drive {node_id} reports NMT state {name}", nmt_state))
-        elif service == "emcy":
-            if len(msg.data) < 8:  # CiA 301: 8 bytes; a drive that cannot say what is wrong is faulty
-                cache.faults.append(ProtocolFault(
-                    "emcy", axis, f"{'empty' if not msg.data else 'short'} EMCY ({len(msg.data)} bytes, expected 8) "
-                    f"from node {node_id}: an error that cannot be read", None))
-            else:
-                emcy = co.decode_emcy(node_id, msg.data)
-                if not emcy.is_reset:
-                    cache.faults.append(ProtocolFault("emcy", axis, emcy.describe(), emcy.error_code))
-        elif service in ("sdo_tx", "sdo_rx", "rpdo1"):
-            pass
+        elif len(data) < 8:  # EMCY, CiA 301: 8 bytes; a drive that cannot say what is wrong is faulty
+            cache.faults.append(ProtocolFault(
+                "emcy", axis, f"{'empty' if not data else 'short'} EMCY ({len(data)} bytes, expected 8) "
+                f"from node {node_id}: an error that cannot be read", None))
         else:
-            return False
+            emcy = co.decode_emcy(node_id, data)
+            if not emcy.is_reset:
+                cache.faults.append(ProtocolFault("emcy", axis, emcy.describe(), emcy.error_code))
         return True
+
+    def _decode_statusword(self, axis: int, node_id: int, data) -> None:
+        """TPDO2: the drive's statusword -> its 402 state, and the faults of a change."""
+        cache = self.cache
+        statusword, _mode = co.decode_tpdo2(data)
+        state = co.drive_state_from_statusword(statusword)
+        previous = self.drive_states[axis]
+        self.statuswords[axis] = statusword
+        self.drive_states[axis] = state
+        cache.states[axis] = state.value
+        enabled = state is co.DriveState.OPERATION_ENABLED
+        faulted = (co.DriveState.FAULT, co.DriveState.FAULT_REACTION_ACTIVE)
+        if state in faulted and previous not in faulted:
+            cache.faults.append(ProtocolFault("drive fault", axis, f"drive {node_id} entered {state.value}", statusword))
+        elif self._was_enabled[axis] and not enabled and self._intent is Intent.RUN:
+            cache.faults.append(
+                ProtocolFault("drive disabled", axis, f"drive {node_id} left operation enabled ({state.value})", statusword)
+            )
+        self._was_enabled[axis] = enabled and self._intent is Intent.RUN
+        cache.enabled[axis] = enabled
+
+    def _decode_other(self, msg: can.Message) -> bool:
+        """A frame on none of the drives' transmit ids: the master's own services (SYNC,
+        NMT, its heartbeat), a drive's SDO and RPDO ids (another master's), or foreign."""
+        if msg.is_extended_id:
+            return False
+        service, node_id = co.classify(msg.arbitration_id & 0x7FF)
+        if node_id not in self._axis_of_node:
+            return service in ("sync", "nmt") or node_id == self.master_node_id
+        self.cache.frames_in += 1
+        return service in ("sdo_tx", "sdo_rx", "rpdo1")
 
     def shutdown(self, link: CanLink) -> None:
         try:

@@ -13,10 +13,8 @@ import time
 
 class MonotonicClock:
     stepped = False
-
-    def now(self) -> float:
-        """[s]"""
-        return time.monotonic()
+    #: [s] ``time.monotonic`` itself (called per frame: no Python frame around it)
+    now = staticmethod(time.monotonic)
 
     def tick(self, dt: float) -> None:
         """Wall time advances by itself."""

@@ -196,10 +196,14 @@ class CanArm(ArmInterface):
         self._intent = Intent.HOLD
         self._target = np.zeros(self.n)
         self._setpoint = np.zeros(self.n)
+        self._zeros = np.zeros(self.n)
+        self._zeros.setflags(write=False)  # the set-point at rest, shared by every such cycle
         self._positions = np.zeros(self.n)
         self._velocities = np.zeros(self.n)
         self._stamp = 0.0
         self._stale = np.zeros(self.n, dtype=int)
+        self._any_stale = False
+        self._all_received = False
         self._pending_fault: ArmFault | None = None
         self._leftover = 0.0
         self._in_cycle = False
@@ -210,6 +214,8 @@ class CanArm(ArmInterface):
         #: CPU time of the cycling thread per cycle [s] (time.thread_time: what other threads of
         #: the process, e.g. in-process emulated drives holding the interpreter, do not count)
         self.cycle_cpu_times: collections.deque[float] = collections.deque(maxlen=20000)
+        #: wall time of the cycle's send [s] (``CanLink.send_many``: the bus's part of the work)
+        self.cycle_send_times: collections.deque[float] = collections.deque(maxlen=20000)
         self.counters.extra.update(
             cycles=0, watchdog=0, stale_cycles=0, late_cycles=0, foreign_frames=0, bad_frames=0, error_frames=0, send_errors=0
         )
@@ -269,13 +275,14 @@ class CanArm(ArmInterface):
             self._sent_velocity = command.velocities
             frames = protocol.encode(command, now)
             protocol.cache.begin_cycle()
+            t_send = time.perf_counter()
             try:
                 link.send_many(frames)
             except (can.CanError, OSError) as exc:
                 self.counters.extra["send_errors"] += 1
                 self._latch(ArmCommunicationError(f"CAN send failed (bus error / bus-off?): {exc}"))
-            self._clock.tick(self.period)
             t_sent = time.perf_counter()
+            self._clock.tick(self.period)
             decode_time = self._collect(link, protocol)
             t_collected = time.perf_counter()
             self._supervise(self._clock.now())
@@ -283,6 +290,7 @@ class CanArm(ArmInterface):
             # work of this thread: command + encode + send, decoding, supervision (no waits)
             self.cycle_times.append((t_sent - t_work) + decode_time + (time.perf_counter() - t_collected))
             self.cycle_cpu_times.append(time.thread_time() - cpu0)
+            self.cycle_send_times.append(t_sent - t_send)
         finally:
             self._in_cycle = False
         self._apply_pending_fault()
@@ -292,64 +300,81 @@ class CanArm(ArmInterface):
             intent = self._intent
             if intent is Intent.RUN:
                 target = self._watchdog.command(now, self._target)
-                if not self.protocol.enabled():
-                    self._setpoint = np.zeros(self.n)  # drives not following yet: start from rest
-                self._setpoint = self.limits.next_setpoint(self._setpoint, target, self._positions, self.period)
+                # drives not following yet: start from rest
+                setpoint = self._setpoint if self.protocol.enabled() else self._zeros
+                # next_setpoint returns a new array: the command owns it, nobody writes to it
+                self._setpoint = self.limits.next_setpoint(setpoint, target, self._positions, self.period)
             else:
-                self._setpoint = np.zeros(self.n)
-            return CycleCommand(intent, self._setpoint.copy(), self.period)
+                self._setpoint = self._zeros
+            return CycleCommand(intent, self._setpoint, self.period)
 
     def _collect(self, link: CanLink, protocol: CanProtocol) -> float:
-        """Feedback of this cycle (see the module docstring); returns the decoding time [s]."""
-        deadline = time.monotonic() + self.feedback_timeout
+        """Feedback of this cycle (see the module docstring); returns the decoding time [s].
+
+        Each wake-up takes every frame queued by then (one wait per burst of feedback,
+        not per frame)."""
+        monotonic = time.monotonic
+        deadline = monotonic() + self.feedback_timeout
         clock = time.perf_counter
         busy = 0.0
-        frames = link.frames
+        get = link.frames.get
+        drain = link.drain
+        handle = self._handle_frames
         # a streaming arm (feedback_period set) is not waited for on the real-time clock
         wait = protocol.feedback_period is None or self.clock_mode == "stepped"
         while wait and not protocol.feedback_complete():
-            remaining = deadline - time.monotonic()
+            remaining = deadline - monotonic()
             if remaining <= 0:
                 self.counters.extra["late_cycles"] += 1
                 break
             try:
-                msg = frames.get(timeout=remaining)
+                msg = get(timeout=remaining)
             except queue.Empty:
                 self.counters.extra["late_cycles"] += 1
                 break
             t = clock()
-            self._handle(msg)
+            handle([msg, *drain()])
             busy += clock() - t
         t = clock()
-        for msg in link.drain():  # heartbeats, EMCY, stragglers
-            self._handle(msg)
+        handle(drain())  # heartbeats, EMCY, stragglers
         cache = protocol.cache
+        positions, velocities = cache.positions.copy(), cache.velocities.copy()
         with self._data:
-            self._positions = cache.positions.copy()
-            self._velocities = cache.velocities.copy()
+            self._positions = positions
+            self._velocities = velocities
             self._stamp = self._clock.now()
         return busy + clock() - t
 
-    def _handle(self, msg: can.Message) -> None:
-        if msg.is_error_frame:
-            self.counters.extra["error_frames"] += 1
-            errors = self.link._listener.errors if self.link is not None else []
-            if errors and msg.channel == READER_ERROR:
-                self._latch(ArmCommunicationError(f"the CAN bus reader stopped ({type(errors[-1]).__name__}: "
-                                                  f"{errors[-1]}): bus-off, or the bus is gone"))
-            elif msg.arbitration_id & CAN_ERR_BUSOFF:
-                self._latch(ArmCommunicationError("the CAN controller reports bus-off (error frame CAN_ERR_BUSOFF)"))
-            else:
-                self._latch(ArmCommunicationError("error frame on the CAN bus (bus error)"))
-            return
-        try:
-            if not self.protocol.decode(msg, self._clock.now()):
-                self.counters.extra["foreign_frames"] += 1
-        except BadFrame as bad:
-            self._bad_frame(bad)
-        except (struct.error, IndexError, ValueError) as exc:
-            # a malformed frame the protocol did not foresee: counted and dropped the same way
-            self._bad_frame(BadFrame(msg.arbitration_id, f"undecodable: {exc}"))
+    def _handle_frames(self, frames: list[can.Message]) -> None:
+        """Received ``frames`` through ``protocol.decode`` (error frames, bad and foreign
+        frames counted; each kind latches a fault past its limit)."""
+        decode = self.protocol.decode
+        now = self._clock.now
+        counters = self.counters.extra
+        for msg in frames:
+            if msg.is_error_frame:
+                self._error_frame(msg)
+                continue
+            try:
+                if not decode(msg, now()):
+                    counters["foreign_frames"] += 1
+            except BadFrame as bad:
+                self._bad_frame(bad)
+            except (struct.error, IndexError, ValueError) as exc:
+                # a malformed frame the protocol did not foresee: counted and dropped the same way
+                self._bad_frame(BadFrame(msg.arbitration_id, f"undecodable: {exc}"))
+
+    def _error_frame(self, msg: can.Message) -> None:
+        """An error frame: the bus reader stopped, bus-off, or a bus error; each latches."""
+        self.counters.extra["error_frames"] += 1
+        errors = self.link._listener.errors if self.link is not None else []
+        if errors and msg.channel == READER_ERROR:
+            self._latch(ArmCommunicationError(f"the CAN bus reader stopped ({type(errors[-1]).__name__}: "
+                                              f"{errors[-1]}): bus-off, or the bus is gone"))
+        elif msg.arbitration_id & CAN_ERR_BUSOFF:
+            self._latch(ArmCommunicationError("the CAN controller reports bus-off (error frame CAN_ERR_BUSOFF)"))
+        else:
+            self._latch(ArmCommunicationError("error frame on the CAN bus (bus error)"))
 
     def _bad_frame(self, bad: BadFrame) -> None:
         """Count a frame that cannot be feedback; past ``bad_frame_limit`` within the window, fault."""
@@ -362,23 +387,20 @@ class CanArm(ArmInterface):
     def _supervise(self, now: float) -> None:
         protocol = self.protocol
         cache = protocol.cache
-        for fault in cache.take_faults():
-            self._latch(ArmFault(f"{fault.kind}: {fault.detail}", fault.joint))
-        if cache.received.all():
-            fresh = cache.fresh
-            if fresh.all():
-                self._stale[:] = 0
+        if cache.faults:
+            for fault in cache.take_faults():
+                self._latch(ArmFault(f"{fault.kind}: {fault.detail}", fault.joint))
+        # every joint answered once (it stays so): the per-cycle checks apply
+        self._all_received = self._all_received or bool(cache.received.all())
+        if self._all_received:
+            if cache.missing == 0:
+                if self._any_stale:
+                    self._stale[:] = 0
+                    self._any_stale = False
             else:
-                self._stale = np.where(fresh, 0, self._stale + 1)
-                self.counters.extra["stale_cycles"] += int(np.count_nonzero(~fresh))
-                over = np.flatnonzero(self._stale >= self._stale_cycles_limit())
-                if over.size:
-                    i = int(over[0])
-                    self._latch(
-                        ArmCommunicationError(f"no feedback from joint {self.joint_names[i]} for {self._stale[i]} cycles", i)
-                    )
+                self._count_stale(cache.fresh)
             if self._intent is Intent.RUN and protocol.enabled():
-                verdict = self.following.update(now, cache.positions, cache.velocities, fresh, self._sent_velocity)
+                verdict = self.following.update(now, cache.positions, cache.velocities, cache.fresh, self._sent_velocity)
                 if verdict is not None:
                     i = verdict.joint
                     if verdict.kind == "stalled feedback":
@@ -388,23 +410,34 @@ class CanArm(ArmInterface):
                                                    self.following.window[i], verdict.duration))
             else:
                 self.following.stop()
-        if protocol.supervises_liveness:
+        timeout = protocol.liveness_timeout
+        # (a NaN, no heartbeat yet, fails the test too)
+        if protocol.supervises_liveness and not all(now - alive <= timeout for alive in cache.alive.tolist()):
             age = now - cache.alive
-            if not (age <= protocol.liveness_timeout).all():
-                i = int(np.flatnonzero(~(age <= protocol.liveness_timeout))[0])
-                self._latch(
-                    ArmCommunicationError(
-                        f"heartbeat of joint {self.joint_names[i]} lost ({age[i] * 1e3:.0f} ms old, "
-                        f"timeout {protocol.liveness_timeout * 1e3:.0f} ms)",
-                        i,
-                    )
+            i = int(np.flatnonzero(~(age <= timeout))[0])
+            self._latch(
+                ArmCommunicationError(
+                    f"heartbeat of joint {self.joint_names[i]} lost ({age[i] * 1e3:.0f} ms old, "
+                    f"timeout {timeout * 1e3:.0f} ms)",
+                    i,
                 )
+            )
         try:
             state = self.link.bus.state if self.link else None
         except (NotImplementedError, AttributeError, can.CanError, OSError):
             state = None  # the interface cannot tell
         if state is can.BusState.ERROR:
             self._latch(ArmCommunicationError("CAN controller is bus-off"))
+
+    def _count_stale(self, fresh: np.ndarray) -> None:
+        """A cycle in which the joints not ``fresh`` did not answer; ``stale_limit`` in a row fault."""
+        self._stale = np.where(fresh, 0, self._stale + 1)
+        self._any_stale = True
+        self.counters.extra["stale_cycles"] += int(np.count_nonzero(~fresh))
+        over = np.flatnonzero(self._stale >= self._stale_cycles_limit())
+        if over.size:
+            i = int(over[0])
+            self._latch(ArmCommunicationError(f"no feedback from joint {self.joint_names[i]} for {self._stale[i]} cycles", i))
 
     def _stale_cycles_limit(self) -> int:
         """``stale_limit`` feedback periods, in cycles (a streaming arm may feed back
@@ -450,7 +483,7 @@ class CanArm(ArmInterface):
                 t_next = time.monotonic()
                 delay = 0.0
             if delay > 0:
-                self._stop_thread.wait(delay)
+                time.sleep(delay)  # (cheaper than an Event wait; a stop is seen within a period)
 
     # ------------------------------------------------------------------ hooks
     def _open(self) -> None:
@@ -553,6 +586,7 @@ class CanArm(ArmInterface):
             self._intent = Intent.FAULT_RESET
             self._pending_fault = None
             self._stale[:] = 0
+            self._any_stale = False
             self.bad_frames.clear()
         self._wait_for(self.protocol.faults_cleared, "drive faults did not clear", min_cycles=3)
         with self._data:

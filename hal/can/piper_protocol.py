@@ -135,9 +135,8 @@ class PiperProtocol(CanProtocol):
             k = pp.JOINT_FEEDBACK_IDS.index(cid)
             a, b = pp.decode_joint_pair(msg.data)
             cache.positions[2 * k], cache.positions[2 * k + 1] = a, b
-            for j in (2 * k, 2 * k + 1):
-                cache.fresh[j] = cache.received[j] = True
-                cache.stamp[j] = now
+            cache.mark_fresh(2 * k, now)
+            cache.mark_fresh(2 * k + 1, now)
         elif pp.HIGH_SPEED_FEEDBACK_BASE + 1 <= cid <= pp.HIGH_SPEED_FEEDBACK_BASE + 6:
             speed, _current, _pos = pp.decode_high_speed(msg.data)
             cache.velocities[cid - pp.HIGH_SPEED_FEEDBACK_BASE - 1] = speed

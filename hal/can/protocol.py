@@ -22,10 +22,11 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import can
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from hal.arm.errors import ArmError
 from hal.arm.registry import Registry
@@ -91,10 +92,10 @@ class Intent(enum.Enum):
     FAULT_RESET = "fault reset"  # clear drive faults, then hold
 
 
-@dataclass(frozen=True)
-class CycleCommand:
+class CycleCommand(NamedTuple):
     """One cycle's command: ``intent`` and joint velocity targets [rad/s or m/s] (n,)
-    (already validated, limited and ramped by the driver), ``period`` [s] of the cycle."""
+    (already validated, limited and ramped by the driver), ``period`` [s] of the cycle.
+    (Immutable; a named tuple is built several times faster than a frozen dataclass.)"""
 
     intent: Intent
     velocities: np.ndarray
@@ -117,11 +118,15 @@ class FeedbackCache:
     """What the decoders know about the arm, updated frame by frame.
 
     positions (n,) [rad or m], velocities (n,) [rad/s or m/s], ``fresh`` (n,): feedback
-    received since :meth:`begin_cycle`; ``stamp`` (n,): driver-clock time [s] of the last
-    feedback; ``alive`` (n,): time [s] of the last heartbeat / liveness frame (NaN: none
-    yet); ``enabled`` (n,): the drive follows velocity targets; ``states`` (n,): protocol
-    state names; ``faults``: pending fault events, taken by the driver with
-    :meth:`take_faults`; ``frames_in``: frames decoded.
+    received since :meth:`begin_cycle` (``missing``: how many joints not yet); ``stamp``
+    (n,): driver-clock time [s] of the last feedback; ``alive`` (n,): time [s] of the last
+    heartbeat / liveness frame (NaN: none yet); ``enabled`` (n,): the drive follows
+    velocity targets; ``states`` (n,): protocol state names; ``faults``: pending fault
+    events, taken by the driver with :meth:`take_faults`; ``frames_in``: frames decoded.
+
+    Decoders mark a joint's feedback with :meth:`mark_fresh` (not by writing ``fresh``):
+    it keeps ``missing`` up to date, which the driver's wait loop reads instead of reducing
+    the arrays.
     """
 
     n: int
@@ -135,6 +140,7 @@ class FeedbackCache:
     states: list = None  # type: ignore[assignment]
     faults: list = field(default_factory=list)
     frames_in: int = 0
+    missing: int = 0
 
     def __post_init__(self) -> None:
         n = self.n
@@ -146,29 +152,39 @@ class FeedbackCache:
         self.alive = np.full(n, np.nan)
         self.enabled = np.zeros(n, dtype=bool)
         self.states = ["unknown"] * n
+        self.missing = n
 
     def begin_cycle(self) -> None:
         self.fresh[:] = False
+        self.missing = self.n
+
+    def mark_fresh(self, joint: int, now: float) -> None:
+        """Joint ``joint``'s feedback arrived at ``now`` [s, driver clock]."""
+        if not self.fresh[joint]:
+            self.fresh[joint] = True
+            self.missing -= 1
+        self.received[joint] = True
+        self.stamp[joint] = now
 
     def take_faults(self) -> list[ProtocolFault]:
         out, self.faults = self.faults, []
         return out
 
 
-def _virtual_receivers(bus):
+def _virtual_receivers(bus) -> tuple[list[queue.Queue], object] | None:
     """(receiving queues, channel id) of a python-can VirtualBus whose send the fast path of
     :meth:`CanLink.send_many` may stand in for (open, its class's own send, no own messages,
-    unbounded queues, no preserved timestamps); None for any other bus."""
-    try:
-        from can.interfaces.virtual import VirtualBus
-    except ImportError:  # pragma: no cover - python-can always has it
-        return None
+    no preserved timestamps, receivers on plain unbounded ``queue.Queue``); None for any
+    other bus."""
     if type(bus) is not VirtualBus or "send" in vars(bus) or bus.receive_own_messages or bus.preserve_timestamps or not bus._open:
         return None  # (a send replaced on the instance, e.g. a test's failing bus, is honoured)
     own = bus.queue
-    queues = [q for q in bus.channel if q is not own]
-    if any(getattr(q, "maxsize", 0) for q in queues):
-        return None  # a bounded receiver: python-can's own send reports a full queue
+    queues = []
+    for q in bus.channel:
+        if q is not own:
+            if type(q) is not queue.Queue or q.maxsize:
+                return None  # a bounded receiver: python-can's own send reports a full queue
+            queues.append(q)
     return queues, bus.channel_id
 
 
@@ -202,9 +218,14 @@ class CanLink:
 
         On python-can's in-process ``virtual`` bus the frames are handed to the other
         buses of the channel directly, as :meth:`can.interfaces.virtual.VirtualBus.send`
-        does (timestamp, channel, is_rx per receiver) but with a new Message per receiver
-        instead of a deep copy (~5x cheaper); every other bus gets ``bus.send``."""
+        does (timestamp, channel, is_rx per receiver), but with a new Message per receiver
+        instead of a deep copy, and the cycle's frames put in each receiver's queue at once
+        (one lock and one wake-up per receiver, as ``queue.Queue.put`` does per frame: the
+        frames of a cycle are back to back on a real bus too).  Every other bus gets
+        ``bus.send`` per frame."""
         bus = self.bus
+        if not isinstance(frames, list):
+            frames = list(frames)
         with self.send_lock:
             fast = _virtual_receivers(bus)
             if fast is None:
@@ -214,20 +235,21 @@ class CanLink:
                 return
             queues, channel_id = fast
             Message = can.Message
-            for arbitration_id, data in frames:
-                stamp = time.time()
-                for q in queues:
-                    q.put(Message(timestamp=stamp, arbitration_id=arbitration_id, data=data, is_extended_id=False,
-                                  channel=channel_id, is_rx=True))
-                self.frames_out += 1
+            stamp = time.time()
+            for q in queues:
+                batch = [Message(timestamp=stamp, arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                                 channel=channel_id, is_rx=True) for arbitration_id, data in frames]
+                with q.not_full:  # queue.Queue.put, for the whole batch
+                    q.queue.extend(batch)
+                    q.unfinished_tasks += len(batch)
+                    q.not_empty.notify(len(batch))
+            self.frames_out += len(frames)
 
     def drain(self) -> list[can.Message]:
-        out = []
-        try:
-            while True:
-                out.append(self.frames.get_nowait())
-        except queue.Empty:
-            return out
+        """The frames received and not taken yet (never waits)."""
+        frames = self.frames
+        get = frames.get_nowait
+        return [get() for _ in range(frames.qsize())]  # the only consumer: qsize frames are there
 
     def close(self) -> None:
         try:
@@ -305,11 +327,11 @@ class CanProtocol(abc.ABC):
 
     def feedback_complete(self) -> bool:
         """All joints' cyclic feedback arrived since ``cache.begin_cycle()``."""
-        return bool(self.cache.fresh.all())
+        return self.cache.missing == 0
 
     def enabled(self) -> bool:
         """All drives follow velocity targets."""
-        return bool(self.cache.enabled.all())
+        return all(self.cache.enabled.tolist())  # (n,) bools: faster than a numpy reduction
 
     def faults_cleared(self) -> bool:
         """After a fault reset: no drive reports a fault any more."""

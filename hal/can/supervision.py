@@ -83,9 +83,17 @@ class FollowingVerdict:
     velocity: float = 0.0
 
 
+def _floats(values) -> list:
+    """(n,) values as a list of Python numbers (at n = 6 a scalar loop is several times
+    faster than numpy's per-call overhead, with the same IEEE operations)."""
+    return values.tolist() if isinstance(values, np.ndarray) else list(values)
+
+
 class FollowingMonitor:
     """See the module docstring. ``window`` (n,) [rad], ``timeout`` [s], ``resolution`` (n,)
-    [rad per position unit; 0: no stall check], ``feedback_period`` [s], ``stall_cycles``."""
+    [rad per position unit; 0: no stall check], ``feedback_period`` [s], ``stall_cycles``.
+    ``demand`` and ``error`` (n,) [rad]: the integrated command and its clipped difference
+    to the measured position at the last update."""
 
     def __init__(self, n: int, window, timeout: float, resolution, feedback_period: float, stall_cycles: int = 3) -> None:
         self.n = int(n)
@@ -96,18 +104,30 @@ class FollowingMonitor:
             raise ValueError(f"following timeout must be >= 0 s, got {timeout}")
         if stall_cycles < 2:
             raise ValueError(f"stall_cycles must be >= 2, got {stall_cycles}")
+        self.window.setflags(write=False)  # the loop below reads its copy
         self.timeout = float(timeout)
         resolution = np.broadcast_to(np.asarray(resolution, dtype=float), (self.n,))
         self.stall_speed = np.where(resolution > 0, STALL_UNITS * resolution / float(feedback_period), np.inf)
+        self.stall_speed.setflags(write=False)
         self.stall_cycles = int(stall_cycles)
         self.active = False
-        self.demand = np.zeros(self.n)
-        self.error = np.zeros(self.n)
+        self._window = self.window.tolist()
+        self._stall_speed = self.stall_speed.tolist()
+        self._demand = [0.0] * self.n
+        self._error = [0.0] * self.n
         self._t = 0.0
-        self._v = np.zeros(self.n)
-        self._over_since = np.full(self.n, np.nan)
-        self._last_q = np.zeros(self.n)
-        self._same = np.zeros(self.n, dtype=int)
+        self._v = [0.0] * self.n
+        self._over_since: list[float | None] = [None] * self.n  # [s] since when |error| > window
+        self._last_q = [0.0] * self.n
+        self._same = [0] * self.n
+
+    @property
+    def demand(self) -> np.ndarray:
+        return np.array(self._demand)
+
+    @property
+    def error(self) -> np.ndarray:
+        return np.array(self._error)
 
     def stop(self) -> None:
         """Not following a command (drives disabled, stopping): re-anchor at the next update."""
@@ -117,38 +137,46 @@ class FollowingMonitor:
         """One cycle: ``q`` (n,) measured [rad], ``v`` (n,) measured [rad/s], ``fresh`` (n,)
         new feedback this cycle, ``v_cmd`` (n,) [rad/s] the velocity sent this cycle
         (applied until the next)."""
+        q = _floats(q)
         if not self.active:
             self.active = True
-            self.demand = q.copy()
+            self._demand = q
             self._t = now
-            self._v = v_cmd.copy()
-            self._over_since[:] = np.nan
-            self._last_q = q.copy()
-            self._same[:] = 0
+            self._v = _floats(v_cmd)
+            self._over_since = [None] * self.n
+            self._last_q = list(q)
+            self._same = [0] * self.n
             return None
-        w = self.window
-        self.demand += self._v * (now - self._t)
-        e = np.clip(self.demand - q, -2.0 * w, 2.0 * w)
-        self.demand = q + e
-        self.error = e
-        over = np.abs(e) > w
-        since = self._over_since
-        since[~over] = np.nan
-        since[over & np.isnan(since)] = now
+        v, fresh = _floats(v), _floats(fresh)
+        dt = now - self._t
+        demand, error, v_prev, over_since = self._demand, self._error, self._v, self._over_since
+        last_q, same, stall_speed = self._last_q, self._same, self._stall_speed
+        late_after = self.timeout - 1e-9
+        stall_count = self.stall_cycles - 1
         verdict = None
-        late = np.flatnonzero(over & (now - since >= self.timeout - 1e-9))
-        if late.size:
-            i = int(late[0])
-            verdict = FollowingVerdict("following error", i, error=float(e[i]), duration=float(now - since[i]))
-        same = fresh & (q == self._last_q) & (np.abs(v) >= self.stall_speed)
-        self._same = np.where(same, self._same + 1, np.where(fresh, 0, self._same))
-        self._last_q = np.where(fresh, q, self._last_q)
-        stalled = np.flatnonzero(self._same >= self.stall_cycles - 1)
-        if stalled.size and verdict is None:
-            i = int(stalled[0])
-            verdict = FollowingVerdict("stalled feedback", i, count=int(self._same[i]) + 1, velocity=float(v[i]))
+        stalled = None
+        for i, w in enumerate(self._window):
+            qi = q[i]
+            e = min(max(demand[i] + v_prev[i] * dt - qi, -2.0 * w), 2.0 * w)  # kept within 2 windows
+            demand[i] = qi + e
+            error[i] = e
+            if abs(e) > w:
+                since = over_since[i]
+                if since is None:
+                    since = over_since[i] = now
+                if verdict is None and now - since >= late_after:
+                    verdict = FollowingVerdict("following error", i, error=e, duration=now - since)
+            else:
+                over_since[i] = None
+            if fresh[i]:
+                same[i] = same[i] + 1 if qi == last_q[i] and abs(v[i]) >= stall_speed[i] else 0
+                last_q[i] = qi
+            if stalled is None and same[i] >= stall_count:
+                stalled = i
+        if verdict is None and stalled is not None:
+            verdict = FollowingVerdict("stalled feedback", stalled, count=same[stalled] + 1, velocity=v[stalled])
         self._t = now
-        self._v = v_cmd.copy()
+        self._v = _floats(v_cmd)
         return verdict
 
 

@@ -40,6 +40,15 @@ A run ends (:class:`RunResult` ``outcome``) when
 
 Every run reports its final pose error (``pose_error_m``, ``pose_error_rad``).
 
+Feature mode (``ReproduceSettings.features``, ``--features``): ``exact`` (default) gives the
+controller the exact interaction matrices (the chain rule with the per-point depths of the
+target's pose, by PnP); ``paper`` the paper's approximations (its eq. 31, 32, 35, exact only
+for a target parallel to the image plane) with one a-priori depth for every dot, the desired
+depth Z* (1/Z* = mean of 1/Z_k over the dots in the taught view), as the paper does: its
+Z_g "is not known, and must be approximated by an a-priori value".  Only L changes: s and s*
+are the same in both modes.  ``--features both`` runs every variant in both modes (the paper
+rows are labelled "full (paper features)" etc.).
+
 The displacement, the goal and the controller settings, and why they were chosen, are in the
 README section "Reproducing the paper" and in :data:`SCENARIOS` / :class:`ReproduceSettings`.
 """
@@ -58,14 +67,27 @@ from pathlib import Path
 import numpy as np
 
 from controller.servo import PAPER_RULES, ControlInputs, ServoConfig, ServoController, Variant
+from controller.tasks import CLASSICAL_TASK
 from hal.arm.errors import ArmError
 from hal.arm.limits import JointLimits
 from sim.experiments.scenario import SCENARIOS, Scenario
-from sim.experiments.trace import TASK_NAMES, RunRecord, RunResult, pose_error, velocity_continuity
+from sim.experiments.trace import (
+    LEVEL_NAMES,
+    TASK_NAMES,
+    CameraView,
+    RunRecord,
+    RunResult,
+    pose_error,
+    velocity_continuity,
+)
+from vision.features import METHODS as FEATURE_MODES
 
 #: the four controllers, in the paper's order
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
-CLASSICAL_TASK = "all_features"
+__all__ = [
+    "CLASSICAL_TASK", "FEATURE_MODES", "PAPER_POLICY", "VARIANTS", "ReproduceSettings", "format_table", "report",
+    "run_all", "run_variant",
+]  # fmt: skip
 #: the stack controller's rules in the reproduction's ``full`` variant: the paper's plain policy
 #: (:data:`controller.supervisor.PAPER_RULES`: push; remove when the predicted cost crosses the
 #: threshold, the task of the largest score; re-insert when the danger has passed; hold when
@@ -90,6 +112,10 @@ class ReproduceSettings:
     with the rendered one), ``camera`` "analytic" or "rendered", ``width``/``height`` [px],
     ``camera_rate`` [Hz] for the rendered camera.
 
+    ``features``: the interaction matrices given to the controller, one of
+    :data:`FEATURE_MODES`: "exact" (default; depths by PnP) or "paper" (the paper's
+    approximations with the a-priori depth Z* of the taught view, module doc).
+
     Outcome: ``convergence_tolerance`` on max |e| (feature units), ``pose_tolerance_m`` [m] and
     ``pose_tolerance_rad`` [rad] on the camera pose at convergence, ``limit_tolerance``
     (fraction of each joint's range, beyond the arm's own stop margin), ``lost_timeout`` [s].
@@ -101,11 +127,16 @@ class ReproduceSettings:
     width: int = 640
     height: int = 480
     camera_rate: float = 25.0
+    features: str = "exact"
     convergence_tolerance: float = 1e-4
     pose_tolerance_m: float = 5e-3
     pose_tolerance_rad: float = 0.02
     limit_tolerance: float = 1e-3
     lost_timeout: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.features not in FEATURE_MODES:
+            raise ValueError(f"features must be one of {FEATURE_MODES}, got {self.features!r}")
 
     @property
     def period(self) -> float:
@@ -144,8 +175,20 @@ class _Simulation:
             self.desired = self.pipeline.teach(image=frame.image, reference_uv=frame.dots.uv)
         else:
             self.desired = self.pipeline.teach(uv=frame.dots.uv, labelled=True)
+        self.goal_view = self.view(frame)
+        if settings.features == "paper":
+            # the paper's interaction matrices, one a-priori depth for every dot: the desired
+            # depth Z* of the view just taught (VisionPipeline's depth_prior defaults to it)
+            self.pipeline = VisionPipeline(
+                self.camera.intrinsics, TargetModel(), self.desired, depth_mode="prior", feature_method="paper"
+            )
         self.arm = MujocoArm(world=self.world, clock="stepped", q_initial=np.asarray(scenario.q_start, dtype=float))
         self.pipeline.reset()
+
+    def view(self, frame) -> CameraView:
+        """The camera's view in ``frame`` (the paper's Fig. 4): the dots' pixels from the camera
+        model, and the rendered image when the camera renders."""
+        return CameraView(frame.dots.uv.copy(), self.camera.width, self.camera.height, frame.image)
 
     def features(self, frame):
         if frame.image is not None:
@@ -158,16 +201,22 @@ class _Simulation:
         self.camera.close()
 
 
-def _criteria_rows(out) -> tuple[list, list, list]:
+def _task_rows(out) -> tuple[list, list, list, list]:
+    """(C1, C2, score) per paper task (columns :data:`TASK_NAMES`, NaN when not in the stack
+    or when the gradient is zero) and σ_min of J̃_i per task's level (columns
+    :data:`LEVEL_NAMES`, NaN when not in the stack) of one cycle's output."""
     c1 = [math.nan] * len(TASK_NAMES)
     c2 = [math.nan] * len(TASK_NAMES)
     score = [math.nan] * len(TASK_NAMES)
-    if out.gradient_norm > 0.0:
-        for status in out.tasks:
-            if status.name in TASK_NAMES:
-                i = TASK_NAMES.index(status.name)
-                c1[i], c2[i], score[i] = status.c1, status.c2, status.score
-    return c1, c2, score
+    sigma = [math.nan] * len(LEVEL_NAMES)
+    criteria = out.gradient_norm > 0.0
+    for status in out.tasks:
+        if status.name in LEVEL_NAMES:
+            sigma[LEVEL_NAMES.index(status.name)] = status.sigma_min
+        if criteria and status.name in TASK_NAMES:
+            i = TASK_NAMES.index(status.name)
+            c1[i], c2[i], score[i] = status.c1, status.c2, status.score
+    return c1, c2, score, sigma
 
 
 def run_variant(
@@ -199,7 +248,9 @@ def run_variant(
     last_error = np.full(6, np.nan)
     goal_pose = robot.camera_pose(np.asarray(scenario.q_goal, dtype=float))
     q = np.asarray(scenario.q_start, dtype=float)  # the last measured joints [rad or m]
-    depth_fallbacks = 0  # frames whose depths are the prior, not PnP's (vision.pose failed)
+    depth_fallbacks = 0  # frames whose depths fell back to the prior because PnP failed (vision.pose)
+    start_view = None
+    no_band = [math.nan] * robot.n
     try:
         sim.arm.configure()
         sim.arm.activate()
@@ -211,6 +262,8 @@ def run_variant(
             margin = np.minimum(q - robot.q_min, robot.q_max - q)
             margin_min = np.minimum(margin_min, margin)
             frame = sim.camera.capture()
+            if start_view is None:
+                start_view = sim.view(frame)
             features = sim.features(frame)
             out = controller.step(
                 ControlInputs(
@@ -224,9 +277,10 @@ def run_variant(
             error = np.asarray(features.error, dtype=float) if features.valid else np.full(6, np.nan)
             if features.valid:
                 last_error = error
-                if features.depth_source != "pnp":
+                if features.depth_source == "prior_fallback":
                     depth_fallbacks += 1
-            c1, c2, score = _criteria_rows(out)
+            c1, c2, score, sigma = _task_rows(out)
+            avoidance = controller.avoidance
             record.t.append(t)
             record.q.append(q.copy())
             record.qdot.append(out.qdot.copy())
@@ -236,6 +290,15 @@ def run_variant(
             record.c1.append(c1)
             record.c2.append(c2)
             record.score.append(score)
+            record.sigma_min.append(sigma)
+            if avoidance is None:  # holding: no law this cycle
+                record.gradient_norm.append(math.nan)
+                record.projected_gradient_norm.append(math.nan)
+                record.band.append(no_band)
+            else:
+                record.gradient_norm.append(math.hypot(*avoidance.gradient.tolist()))
+                record.projected_gradient_norm.append(math.hypot(*avoidance.projected_gradient.tolist()))
+                record.band.append(avoidance.band)
             active = out.stack[-1] if out.stack else None
 
             at_limit = np.flatnonzero(margin <= stop_distance)
@@ -300,6 +363,10 @@ def run_variant(
         q_max=robot.q_max.copy(),
         rho=settings.controller.rho,
         record=record,
+        features=settings.features,
+        damping_threshold=settings.controller.damping_threshold,
+        start_view=start_view,
+        goal_view=sim.goal_view,
     )
 
 
@@ -308,16 +375,22 @@ def run_all(
     variants: Sequence[str] = VARIANTS,
     settings: ReproduceSettings | None = None,
     *,
+    features: Sequence[str] | None = None,
     progress: Callable[[RunResult], None] | None = None,
 ) -> list[RunResult]:
-    """Every variant on every robot's scenario, in order."""
+    """Every variant on every robot's scenario, in order; with ``features`` (modes of
+    :data:`FEATURE_MODES`, default the settings' one) every variant once per mode, the
+    modes in the order given."""
+    settings = settings or ReproduceSettings()
+    modes = (settings.features,) if features is None else tuple(features)
     results = []
     for robot in robots:
-        for variant in variants:
-            result = run_variant(SCENARIOS[robot], variant, settings)
-            if progress is not None:
-                progress(result)
-            results.append(result)
+        for mode in modes:
+            for variant in variants:
+                result = run_variant(SCENARIOS[robot], variant, replace(settings, features=mode))
+                if progress is not None:
+                    progress(result)
+                results.append(result)
     return results
 
 
@@ -339,7 +412,7 @@ def format_table(results: Sequence[RunResult]) -> str:
         rows.append(
             (
                 r.robot,
-                r.variant,
+                r.label,
                 outcome,
                 r.failed_task or "-",
                 f"{r.final_error:.1e}",
@@ -378,7 +451,9 @@ def report(results: Sequence[RunResult], settings: ReproduceSettings) -> dict:
     return _jsonable({
         "runs": [r.summary() for r in results],
         "scenarios": {name: asdict(SCENARIOS[name]) for name in robots},
-        "settings": {**asdict(settings), "control_period": settings.period},
+        # the feature modes of the runs ("exact", "paper" or "exact,paper" with --features both)
+        "settings": {**asdict(settings), "control_period": settings.period,
+                     "features": ",".join(dict.fromkeys(r.features for r in results)) or settings.features},
     })
 
 
@@ -398,6 +473,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("analytic", "rendered"),
         default="analytic",
         help="analytic projection of the dots (default) or rendered images (MUJOCO_GL=egl, slower)",
+    )
+    parser.add_argument(
+        "--features",
+        choices=(*FEATURE_MODES, "both"),
+        default="exact",
+        help="interaction matrices: exact (default), paper (the paper's approximations, a-priori depth Z*) "
+        "or both (every variant in both modes, one row each)",
     )
     parser.add_argument("--camera-rate", type=float, default=25.0, help="rendered camera frame rate [Hz]")
     parser.add_argument("--period", type=float, help="control period [s] (default 0.01, or the frame period)")
@@ -443,6 +525,7 @@ def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, var
     except StartsUnavailable as exc:
         print(f"vservo reproduce: {exc}", file=sys.stderr)
         return 1
+    data["sweep"]["features"] = settings.features  # the interaction matrices of every run
     if args.run_dir:
         args.run_dir.mkdir(parents=True, exist_ok=True)
         (args.run_dir / "sweep.json").write_text(json.dumps(data, indent=2) + "\n")
@@ -457,7 +540,10 @@ def run(args: argparse.Namespace) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
     robots = list(SCENARIOS) if args.robot == "all" else [args.robot]
     variants = args.variant or list(VARIANTS)
-    settings = ReproduceSettings(camera=args.camera, camera_rate=args.camera_rate, control_period=args.period)
+    modes = FEATURE_MODES if args.features == "both" else (args.features,)
+    settings = ReproduceSettings(
+        camera=args.camera, camera_rate=args.camera_rate, control_period=args.period, features=modes[0]
+    )
     if args.rules:
         from controller.supervisor import RULE_NAMES
         from controller.exceptions import ConfigError
@@ -469,20 +555,24 @@ def run(args: argparse.Namespace) -> int:
             print(f"vservo reproduce: --rules: {exc}", file=sys.stderr)
             return 2
     if args.sweep is not None:
+        if len(modes) > 1:
+            print("vservo reproduce: --sweep runs one feature mode at a time (--features exact or paper)",
+                  file=sys.stderr)
+            return 2
         return run_sweep_command(args, settings, variants)
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
 
     def progress(r: RunResult) -> None:
         print(
-            f"  {r.robot:6s} {r.variant:15s} {r.outcome:12s} {r.duration_s:6.1f} s simulated "
+            f"  {r.robot:6s} {r.label:32s} {r.outcome:12s} {r.duration_s:6.1f} s simulated "
             f"in {r.wall_time_s:5.1f} s",
             file=sys.stderr,
         )
 
-    print(f"vservo reproduce: {len(robots) * len(variants)} runs, camera {args.camera}, "
-          f"control period {settings.period:g} s", file=sys.stderr)
-    results = run_all(robots, variants, settings, progress=progress)
+    print(f"vservo reproduce: {len(robots) * len(variants) * len(modes)} runs, camera {args.camera}, "
+          f"control period {settings.period:g} s, features {'/'.join(modes)}", file=sys.stderr)
+    results = run_all(robots, variants, settings, features=modes, progress=progress)
     data = report(results, settings)
     (run_dir / "results.json").write_text(json.dumps(data, indent=2) + "\n")
     figures: list[Path] = []
@@ -498,7 +588,7 @@ def run(args: argparse.Namespace) -> int:
             c = r.continuity
             if r.variant == Variant.FULL.value and c.get("qdot_law_jump_at_events") is not None:
                 print(
-                    f"{r.robot} full: largest velocity change over one cycle at a stack event: law "
+                    f"{r.robot} {r.label}: largest velocity change over one cycle at a stack event: law "
                     f"{c['qdot_law_jump_at_events']:.2e}, sent {c['qdot_jump_at_events']:.2e} "
                     f"(99th percentile per cycle over the run: {c['qdot_law_change_p99']:.2e}, "
                     f"{c['qdot_change_p99']:.2e}) [rad/s or m/s]"

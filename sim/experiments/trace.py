@@ -10,13 +10,31 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from controller.tasks import CLASSICAL_TASK
 from vision.features import TASK_NAMES
 
 #: the paper's tasks in push order (:data:`vision.features.TASK_NAMES`) are the columns of the
 #: per-task series of :class:`RunRecord`
-__all__ = ["OUTCOMES", "TASK_NAMES", "RunRecord", "RunResult", "pose_error", "velocity_continuity"]
+__all__ = [
+    "LEVEL_NAMES", "OUTCOMES", "TASK_NAMES", "CameraView", "RunRecord", "RunResult", "pose_error",
+    "velocity_continuity",
+]  # fmt: skip
 #: how a run ends
 OUTCOMES = ("converged", "joint_limit", "wrong_pose", "target_lost", "timeout", "diverged")
+#: the columns of :attr:`RunRecord.sigma_min`: the paper's four tasks, then classical servoing's one
+LEVEL_NAMES = (*TASK_NAMES, CLASSICAL_TASK)
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """What the camera sees at one configuration (the paper's Fig. 4): ``uv`` (N, 2) the dots'
+    pixels [px] in their physical order (from the camera model), the image size ``width`` x
+    ``height`` [px] and ``image`` (height, width, 3) BGR uint8 when the camera renders, else None."""
+
+    uv: np.ndarray
+    width: int
+    height: int
+    image: np.ndarray | None = None
 
 
 @dataclass
@@ -28,6 +46,14 @@ class RunRecord:
     target is lost); ``cost`` (N,) V(q); ``c1``, ``c2``, ``score`` (N, 4): the removal
     criteria of each paper task (columns in :data:`TASK_NAMES`, NaN when not in the stack
     or when the gradient is zero).
+
+    Avoidance (:attr:`controller.servo.ServoController.avoidance`, NaN while the controller
+    holds): ``gradient_norm`` (N,) ‖g‖ of the gradient the law used (eq. 38, dimensionless);
+    ``projected_gradient_norm`` (N,) ‖P_k g‖, P_k the projector onto the null space of the
+    whole stack (eq. 19), never above ‖g‖; ``band`` (N, n) the per-joint ρ of the law's
+    avoidance band (fraction of each range; the fixed ρ unless ``band_growth`` widens it).
+    ``sigma_min`` (N, 5): the smallest singular value of J̃_i = J_i P_{i-1} of each task's
+    level in the stack (columns in :data:`LEVEL_NAMES`, NaN when not in the stack).
     """
 
     t: list = field(default_factory=list)
@@ -39,6 +65,10 @@ class RunRecord:
     c1: list = field(default_factory=list)
     c2: list = field(default_factory=list)
     score: list = field(default_factory=list)
+    gradient_norm: list = field(default_factory=list)
+    projected_gradient_norm: list = field(default_factory=list)
+    band: list = field(default_factory=list)
+    sigma_min: list = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v, dtype=float) for k, v in asdict(self).items()}
@@ -51,6 +81,10 @@ class RunResult:
     ``outcome`` is one of :data:`OUTCOMES` (``vservo reproduce``'s module doc says when);
     ``events`` the stack events as records (:meth:`controller.servo.StackEvent` records);
     ``continuity`` the velocity jumps at the events (:func:`velocity_continuity`).
+    ``features`` the interaction matrices the vision pipeline computed ("exact", or "paper":
+    the paper's approximations with an a-priori depth, :func:`vision.features.moment_features`);
+    ``damping_threshold`` σ_d of the law's pseudo-inverse; ``start_view`` and ``goal_view``
+    the camera's view at the start and at the goal (:class:`CameraView`, the paper's Fig. 4).
     The figures (:mod:`sim.experiments.figures`) draw it; :meth:`summary` is its JSON form.
     A run that does not measure something (the demo measures no limit margins) leaves the
     default."""
@@ -78,11 +112,21 @@ class RunResult:
     depth_fallbacks: int = 0
     pose_error_m: float = math.nan
     pose_error_rad: float = math.nan
+    features: str = "exact"
+    damping_threshold: float | None = None
+    start_view: CameraView | None = None
+    goal_view: CameraView | None = None
+
+    @property
+    def label(self) -> str:
+        """The variant, and the feature mode when it is not the default: "full (paper features)"."""
+        return self.variant if self.features == "exact" else f"{self.variant} ({self.features} features)"
 
     def summary(self) -> dict:
         return {
             "robot": self.robot,
             "variant": self.variant,
+            "features": self.features,
             "outcome": self.outcome,
             "failed_task": self.failed_task,
             "events": self.events,

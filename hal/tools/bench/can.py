@@ -3,11 +3,27 @@
 For each protocol (CiA 402 CSV, PiPER) at 250 and 500 Hz, the real-time driver runs
 against a real-time emulated arm (ideal joints: the physics is not what is measured) on
 python-can's ``virtual`` bus (supervision deadlines loosened as for every in-process
-real-time pair, see sim.can_emulator.setup), while a third bus instance records every frame:
+real-time pair, see sim.can_emulator.setup); every frame is recorded on the emulated arm's
+side.  Everything shares one process (and its interpreter lock) with the emulated arm.
 
 - achieved period: median / p99 of the intervals between cycle starts [µs];
-- work per cycle: the driver's CPU work of one cycle, waits excluded [µs], and the
-  protocol's pure encode + decode of one cycle (``time_calls``) [µs];
+- the driver's work per cycle, split (medians [µs]):
+  ``driver_work_per_cycle``: its own work, the wall time of the cycle's non-waiting parts
+  without the send: command (watchdog, ramp and guard), encode, decode of the feedback,
+  supervision (the issue-15 target);
+  ``bus_send_per_cycle``: the send of the cycle's frames (on the virtual bus: a Message per
+  receiver, its queue, the receiving thread's wake-up; on SocketCAN a system call per frame);
+  ``work_per_cycle``: the two together (the figure before issue 15's item 7);
+  ``driver_cpu_per_cycle``: the cycle thread's CPU time (``time.thread_time``), which also
+  counts the system calls of its waits for the feedback;
+  ``driver_reader_cpu_per_cycle_us``: the driver's bus reader thread (python-can's notifier,
+  ``canopen``'s dispatch, the queue to the cycle thread): the receive side, a mean;
+  ``rest_of_process_cpu_per_cycle_us``: the emulated arm's threads and the main thread;
+- ``bare_send``: the bare python-can baseline, measured in the same run on the same bus
+  while the pair runs: a cycle's frames (as many, as long) sent with ``bus.send`` one by
+  one, against the driver's ``CanLink.send_many`` of the same frames; ``ratios``:
+  the driver's work per cycle over one bare send of its frames;
+- the protocol's pure encode + decode of one cycle (``time_calls``) [µs];
 - frames per cycle (sent, received) and bits per cycle on a real bus: exact stuffed
   length of the recorded frames, and the unstuffed / worst-case stuffing bounds;
 - bus load at 1 Mbit/s, and the highest cycle rate at 100 % and at a sane 70 % load;
@@ -110,24 +126,63 @@ class _Recorder(can.Listener):
         pass
 
 
-def measure(protocol: str, rate: float, duration: float) -> dict:
-    """Run the real-time pair for ``duration`` [s] at ``rate`` [Hz]; the figures."""
-    from sim.can_emulator.setup import EmulatedCanSetup
+#: an id neither the emulated arms nor the driver use (CiA 301 "other" range, no node):
+#: the bare baseline's frames are ignored by both ends
+BARE_SEND_ID = 0x7E6
+
+
+def _thread_cpu(threads) -> float:
+    """CPU time [s] the ``threads`` used so far (Linux per-thread clocks)."""
+    return sum(time.clock_gettime(time.pthread_getcpuclockid(t.ident)) for t in threads if t.ident is not None)
+
+
+def _bare_send(link, frames: list[tuple[int, bytes]], n: int) -> dict:
+    """One cycle's ``frames`` sent ``n`` times each way on the driver's own bus, 2 ms apart,
+    alternately: ``bus.send`` of a new Message per frame (bare python-can) and the driver's
+    ``link.send_many`` (wall time [µs]); their ratio."""
+    bare, driver = [], []
+    Message = can.Message
+    send = link.bus.send
+    for _ in range(n):
+        t0 = time.perf_counter()
+        for arbitration_id, data in frames:
+            send(Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        t1 = time.perf_counter()
+        link.send_many(frames)
+        driver.append(time.perf_counter() - t1)
+        bare.append(t1 - t0)
+        time.sleep(0.002)
+    out = {"frames": len(frames), "bus_send": timing_summary(bare), "driver_send_many": timing_summary(driver)}
+    out["bare_over_driver_send"] = round(out["bus_send"]["median_us"] / out["driver_send_many"]["median_us"], 2)
+    return out
+
+
+def measure(protocol: str, rate: float, duration: float, bare_sends: int = 300) -> dict:
+    """Run the real-time pair for ``duration`` [s] at ``rate`` [Hz]; the figures (see the
+    module docstring), with ``bare_sends`` bare python-can sends of a cycle's frames."""
+    import threading
+
+    from sim.can_emulator.setup import REALTIME_IN_PROCESS_SUPERVISION, EmulatedCanSetup
 
     from hal.robot import RobotModel
 
-    # ideal joints at the home pose (inside the limits the driver and the PiPER enforce)
-    pair = EmulatedCanSetup(protocol, robot=None, clock="realtime", rate=rate, q_initial=RobotModel.load("ur5e").q_home)
+    # ideal joints at the home pose (inside the limits the driver and the PiPER enforce); the
+    # stall check loosened like the pair's other deadlines: an emulated arm whose physics
+    # thread is held off a few cycles on a loaded machine repeats its position
+    pair = EmulatedCanSetup(protocol, robot=None, clock="realtime", rate=rate, q_initial=RobotModel.load("ur5e").q_home,
+                            driver_options={"stall_cycles": REALTIME_IN_PROCESS_SUPERVISION["stale_limit"]})
     recorder = _Recorder(pair.emulator)
     try:
         arm = pair.arm
         arm.configure()
         arm.activate()
+        readers = [t for t in getattr(arm.link.network.notifier, "_readers", []) if isinstance(t, threading.Thread)]
+        cycle_thread = [arm._thread]
         cmd = np.full(arm.n, 0.05)
         cycles0 = arm.counters.extra["cycles"]
         late0 = arm.counters.extra["late_cycles"]
         recorder.recording = True  # bring-up traffic is not cyclic
-        cpu_process0 = time.process_time()
+        cpu_process0, cpu_reader0, cpu_cycle0 = time.process_time(), _thread_cpu(readers), _thread_cpu(cycle_thread)
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration:
             if arm.state.value == "active":
@@ -135,36 +190,45 @@ def measure(protocol: str, rate: float, duration: float) -> dict:
             time.sleep(0.01)
         recorder.recording = False
         cycles = arm.counters.extra["cycles"] - cycles0
+        process_cpu = time.process_time() - cpu_process0
+        reader_cpu = _thread_cpu(readers) - cpu_reader0
+        cycle_cpu = _thread_cpu(cycle_thread) - cpu_cycle0  # (also between cycles: the loop's sleeps)
         frames = list(recorder.frames)
         window = time.monotonic() - t0
         starts = np.array(arm.cycle_starts)[-cycles:]
         work = np.array(arm.cycle_times)[-cycles:]
+        send = np.array(arm.cycle_send_times)[-cycles:]
         cpu = np.array(arm.cycle_cpu_times)[-cycles:]
-        process_cpu = time.process_time() - cpu_process0
-        driver_cpu = float(np.sum(cpu))
         state = arm.state.value if arm.fault is None else f"{arm.state.value}: {arm.fault}"
         late = arm.counters.extra["late_cycles"] - late0
+        sent_frames = [m for m in frames if _sent_by_driver(protocol, m)]
+        per_cycle = max(1, round(len(sent_frames) / max(cycles, 1)))
+        bare = _bare_send(arm.link, [(BARE_SEND_ID, bytes(m.data)) for m in sent_frames[:per_cycle]], bare_sends)
         arm.stop()
     finally:
         pair.close()
     cycles = max(int(cycles), 1)
-    tx = sum(1 for m in frames if _sent_by_driver(protocol, m))
+    tx = len(sent_frames)
     out = {
         "cycles": cycles,
         "final_state": state,
         "late_cycles": int(late),
         "target_period_us": round(1e6 / rate, 1),
         "achieved_period": timing_summary(np.diff(starts)) if starts.size > 2 else {},
-        # wall time of the driver's work (waits excluded): includes what the emulator's threads
-        # did while holding the interpreter in the middle of a cycle (they share the process)
+        "driver_work_per_cycle": timing_summary(work - send) if work.size else {},
+        "bus_send_per_cycle": timing_summary(send) if send.size else {},
         "work_per_cycle": timing_summary(work) if work.size else {},
-        # the driver thread's own CPU per cycle (time.thread_time): its work alone
         "driver_cpu_per_cycle": timing_summary(cpu) if cpu.size else {},
-        # the rest of the process's CPU per cycle: the emulated arm's threads, the bus reader
-        "emulator_and_reader_cpu_per_cycle_us": round((process_cpu - driver_cpu) / cycles * 1e6, 1),
+        "driver_cycle_thread_cpu_per_cycle_us": round(cycle_cpu / cycles * 1e6, 1),
+        "driver_reader_cpu_per_cycle_us": round(reader_cpu / cycles * 1e6, 1) if readers else None,
+        "rest_of_process_cpu_per_cycle_us": round((process_cpu - cycle_cpu - reader_cpu) / cycles * 1e6, 1),
+        "bare_send": bare,
         "frames_per_cycle_sent": round(tx / cycles, 2),
         "frames_per_cycle_received": round((len(frames) - tx) / cycles, 2),
     }
+    if work.size:
+        out["ratios"] = {"driver_work_over_bare_send": round(out["driver_work_per_cycle"]["median_us"]
+                                                              / bare["bus_send"]["median_us"], 2)}
     out.update(_bus_figures(frames, cycles, window, rate, lambda m: _cyclic(protocol, m)))
     return out
 
@@ -285,8 +349,9 @@ def run(quick: bool = False) -> dict:
         "bitrate_for_load": BITRATE,
         "duration_s_per_case": duration,
         "round_trip_us": round_trip(100 if quick else 300),
-        # issue 15: the driver's own work per cycle, six CiA 402 axes at 500 Hz [µs, median]
-        "targets": {"cia402.500hz.driver_cpu_per_cycle": 150.0},
+        # issue 15: the driver's own work per cycle (command + feedback handling, the bus's
+        # send apart), six CiA 402 axes at 500 Hz [µs, median]
+        "targets": {"cia402.500hz.driver_work_per_cycle": 150.0},
     }
     for protocol in ("cia402", "piper"):
         report[protocol] = {"pure_encode_decode_per_cycle": _pure_cycle_work(protocol, 500 if quick else 5000)}
