@@ -343,3 +343,35 @@ def test_consecutive_fixed_fields_share_one_struct():
     assert [type(s).__name__ for s in segments] == ["_FixedRun", "_Text", "_Text", "_Text", "_Text", "_FixedRun", "_Text", "_FixedRun", "_Text", "_FixedRun"]
     assert segments[0].struct.format == "<Qd"
     assert JointStateMsg.LAYOUT.header == b"VS\x01" + bytes([len(JointStateMsg.SCHEMA)]) + JointStateMsg.SCHEMA.encode() + b"\x01\x00"
+
+
+def _joint_state_payload(positions, velocities) -> bytes:
+    """A joint-state payload written by hand (any shapes and values, even ones the message
+    refuses)."""
+    parts = [JointStateMsg.LAYOUT.header, struct.pack("<Qd", 7, 1.5)]
+    for a in (np.asarray(positions, float), np.asarray(velocities, float)):
+        parts += [struct.pack("<BI", 1, a.size), a.tobytes()]
+    return b"".join(parts)
+
+
+def test_a_payload_length_once_decoded_is_read_whole_and_still_checked():
+    good = JointStateMsg(7, 1.5, np.arange(6.0), -np.arange(6.0))
+    assert _joint_state_payload(good.positions, good.velocities) == encode(good)
+    _equal(decode(encode(good)), good)
+    plan = JointStateMsg.LAYOUT.plans[len(encode(good))]
+    assert plan.struct.format == "<QdBI6dBI6d"
+    _equal(_same_outcome(encode(good)), good)  # through the plan
+    huge = _same_outcome(_joint_state_payload(np.full(6, 1e308), np.full(6, 1e308)))  # the sum overflows
+    assert huge is not None and huge.positions[0] == 1e308
+    for positions, velocities in (
+        (np.r_[np.nan, np.ones(5)], np.ones(6)),
+        (np.ones(6), np.r_[np.ones(5), -np.inf]),
+        (np.ones(5), np.ones(7)),  # the same length, dimension "n" disagrees
+        (np.ones(0), np.ones(12)),
+    ):
+        payload = _joint_state_payload(positions, velocities)
+        assert len(payload) == len(encode(good))
+        assert _same_outcome(payload) is None
+    assert JointStateMsg.LAYOUT.plans[len(encode(good))] is plan
+    assert not HalStatus.LAYOUT.plannable and not JointVelocityCommand.LAYOUT.plannable  # text or bools: field by field
+

@@ -111,32 +111,39 @@ def gantry_runs():
 @pytest.mark.sim
 @pytest.mark.slow
 def test_gantry_nominal_outcomes_are_the_documented_ones(gantry_runs):
-    """docs/reproduction.md, "The nominal start": the paper's results 1 and 2 appear, 3 and 4
-    do not (an honest negative: the stack with the gradient converges, the full method with
-    the paper's plain policy removes the centre task at the start and loses the target)."""
+    """docs/reproduction.md, "The nominal start": the paper's results 1 and 2 appear; the stack
+    with the gradient converges at the taught pose, and so does the full method, with no
+    removal (the projected gradient is never null on this start: the paper's result 4, a
+    removal that saves the run, does not appear)."""
     classical, stack, gradient, full = (gantry_runs[v] for v in VARIANTS)
     assert classical.outcome == "joint_limit", classical.detail
     assert stack.outcome == "joint_limit" and stack.failed_task == "alpha", stack.detail
     assert [e["task"] for e in stack.events if e["kind"] == "push"] == ["centre", "alpha"]
-    assert gradient.outcome == "converged", gradient.detail
-    assert gradient.pose_error_m < 5e-3 and gradient.pose_error_rad < 0.02
-    assert not any(e["kind"] == "remove" for e in stack.events + gradient.events)
-    assert full.outcome == "target_lost", full.detail
-    assert (full.events[1]["kind"], full.events[1]["task"]) == ("remove", "centre")
-    assert full.events[1]["time_s"] < 0.1
+    for run in (gradient, full):
+        assert run.outcome == "converged", run.detail
+        assert run.pose_error_m < 5e-3 and run.pose_error_rad < 0.02
+    assert not any(e["kind"] == "remove" for e in stack.events + gradient.events + full.events)
+    assert [e["task"] for e in full.events] == [e["task"] for e in gradient.events]
 
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_gantry_full_method_removes_the_task_of_the_largest_score_above_the_threshold(gantry_runs):
-    full = gantry_runs["full"]
+def test_gantry_removal_on_the_threshold_alone_gives_up_the_only_task_and_loses_the_target():
+    """The removal rule's gate (controller.supervisor.Remove): with it off
+    (``removal_null_gradient=1``, the threshold alone, the rule before issue 12) the start,
+    inside the avoidance zones, makes the full method remove the centre task, the only one
+    in the stack, at once, though the projected gradient still has freedom; the target is
+    lost.  Each removal is the task of the largest score above the threshold."""
+    import dataclasses
+
+    settings = ReproduceSettings()
+    ungated = dataclasses.replace(settings, controller=dataclasses.replace(settings.controller, removal_null_gradient=1.0))
+    full = run_variant(AFMA6, "full", ungated)
+    assert full.outcome == "target_lost", full.detail
     removed = [e for e in full.events if e["kind"] == "remove"]
-    assert removed and any(e["kind"] == "reinsert" for e in full.events)
-    threshold = ReproduceSettings().controller.removal_cost_threshold
+    assert removed[0]["task"] == "centre" and removed[0]["time_s"] < 0.1
     for e in removed:
-        # the paper's plain rule: the predicted cost over the threshold (no "rising" condition)
-        assert e["predicted_cost"] > threshold
-        assert e["task"] in e["criteria"]
+        assert e["predicted_cost"] > settings.controller.removal_cost_threshold
         assert e["criteria"][e["task"]]["score"] == max(c["score"] for c in e["criteria"].values())
 
 

@@ -506,6 +506,66 @@ class _Array(_Segment):
         return start + 8 * size
 
 
+#: most :class:`_WholePlan` kept per message type (payload lengths seen)
+_MAX_PLANS = 16
+
+
+class _WholePlan:
+    """Every number of one payload length of a message made of numbers only (see
+    ``Layout.plannable``) read by one precompiled ``struct.Struct``: the fixed-size fields,
+    the rank and dimensions of each array (compared with the plan's ``shapes``, those of the
+    valid payload that made the plan) and the array elements (checked finite all at once,
+    then given as read-only ``np.frombuffer`` views of the payload)."""
+
+    def __init__(self, layout: Layout, shapes: list[tuple[int, ...]]) -> None:
+        fmt = ["<"]
+        #: per field, in field order: (index of its value in the unpacked tuple, None) for a
+        #: fixed-size field; (byte offset in the payload, shape) for an array
+        self.fields: list[tuple[int, tuple[int, ...] | None]] = []
+        #: (first index, expected values) of each array's rank and dimensions
+        self.heads: list[tuple[int, tuple[int, ...]]] = []
+        index, offset = 0, len(layout.header)
+        arrays = iter(shapes)
+        for segment in layout.segments:
+            if type(segment) is _FixedRun:
+                n = len(segment.struct.format) - 1
+                fmt.append(segment.struct.format[1:])
+                self.fields.extend((index + k, None) for k in range(n))
+                index += n
+                offset += segment.struct.size
+                continue
+            shape = next(arrays)
+            size = math.prod(shape)
+            head = (len(shape), *shape)
+            fmt.append(f"B{'I' * len(shape)}{size}d")
+            self.heads.append((index, head))
+            offset += 1 + 4 * len(shape)
+            self.fields.append((offset, shape))
+            index += len(head) + size
+            offset += 8 * size
+        self.struct = struct.Struct("".join(fmt))
+        assert len(layout.header) + self.struct.size == offset
+
+    def take(self, buf: bytes) -> list | None:
+        """The field values of ``buf`` (of the plan's length), or None when its arrays have
+        other shapes or a number is not finite (the field-by-field reader then decides)."""
+        v = self.struct.unpack_from(buf, len(buf) - self.struct.size)
+        for index, head in self.heads:
+            if v[index : index + len(head)] != head:
+                return None
+        if not math.isfinite(sum(v)):
+            return None
+        values = []
+        for where, shape in self.fields:
+            if shape is None:
+                values.append(v[where])
+            elif len(shape) == 1:
+                values.append(np.frombuffer(buf, "<f8", shape[0], where))
+            else:
+                values.append(np.frombuffer(buf, "<f8", math.prod(shape), where).reshape(shape))
+        return values
+
+
 _SEGMENTS = {"str": _Text, "json": _Text, "bytes": _Bytes, "str[]": _StrList, "f64[]": _Array}
 
 
@@ -537,6 +597,7 @@ class Layout:
             segments.append(_FixedRun(run))
         self.segments = tuple(segments)
         self.arrays = tuple(f.name for f in cls.FIELDS if f.kind == "f64[]")
+        self.array_indices = tuple(i for i, f in enumerate(cls.FIELDS) if f.kind == "f64[]")
         self.str_lists = tuple(f.name for f in cls.FIELDS if f.kind == "str[]")
         self.bools = tuple(f.name for f in cls.FIELDS if f.kind == "bool")
         self.checks = tuple((f.name, _field_check(cls.SCHEMA, f)) for f in cls.FIELDS)
@@ -552,6 +613,15 @@ class Layout:
         #: build decoded messages without calling ``__init__`` (unless the class has its own
         #: ``__post_init__``): the fast path has made every check ``prepare`` would make
         self.direct = cls.__post_init__ is Message.__post_init__
+        #: messages made only of finite numbers (fixed-size fields but bools, and finite
+        #: float64 arrays) are read with one :class:`_WholePlan` per payload length
+        self.plannable = any(type(g) is _Array for g in self.segments) and all(
+            (type(g) is _FixedRun and not g.bools and len(g.finite) == g.struct.format.count("d"))
+            or (type(g) is _Array and g.finite)
+            for g in self.segments
+        )
+        #: :class:`_WholePlan` by payload length [bytes] (at most :data:`_MAX_PLANS`)
+        self.plans: dict[int, _WholePlan] = {}
 
     def encode_parts(self, msg: Message) -> list:
         """The payload of ``msg`` as a list of bytes-like parts (their concatenation)."""
@@ -562,7 +632,22 @@ class Layout:
 
     def decode(self, buf: bytes) -> Message:
         """The message of payload ``buf`` (which starts with :attr:`header`); raises one of
-        :data:`_NOT_FAST` on anything not exactly valid (the checked reader then says why)."""
+        :data:`_NOT_FAST` on anything not exactly valid (the checked reader then says why).
+
+        A payload of a length already decoded is read by that length's :class:`_WholePlan`
+        (one ``struct`` unpack for every number of the message) when its array shapes are
+        those of the plan; any other goes field by field, and a valid one then makes the
+        plan of its length."""
+        plan = self.plans.get(len(buf))
+        values = plan.take(buf) if plan is not None else None
+        if values is None:
+            values = self._take_segments(buf)
+            if self.plannable and plan is None and len(self.plans) < _MAX_PLANS:
+                self.plans[len(buf)] = _WholePlan(self, [values[i].shape for i in self.array_indices])
+        return self._build(values)
+
+    def _take_segments(self, buf: bytes) -> list:
+        """The field values of ``buf``, read segment by segment, dimensions checked."""
         pos = len(self.header)
         values: list = []
         for segment in self.segments:
@@ -574,6 +659,10 @@ class Layout:
             for i, axis in others:
                 if values[i].shape[axis] != n:
                     raise _Refused
+        return values
+
+    def _build(self, values: list) -> Message:
+        """The message of checked field ``values`` (in field order), then ``validate()``."""
         if not self.direct:
             return self.cls(*values)
         msg = object.__new__(self.cls)

@@ -371,6 +371,12 @@ class ShmWriter:
         return end
 
 
+#: the quality of service of every publisher of a program (:meth:`NodeRuntime.publisher`):
+#: a message that cannot go out at once is dropped rather than blocking the loop, and is
+#: sent at once rather than batched with the next ones (default priority)
+PUBLISHER_QOS = {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
+
+
 class NodeRuntime:
     """The Zenoh side of one program (see the module docstring).
 
@@ -462,7 +468,7 @@ class NodeRuntime:
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            pub = self.session.declare_publisher(key, **PUBLISHER_QOS)
             self._publishers[key] = pub
             self._undeclare.append(pub)
         return pub

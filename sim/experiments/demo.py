@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated camera (default analytic: the dots projected, in their physical order; rendered: "
                         "images through the detector, the first frame labelled by the model's projection of the dots; "
                         "auto: rendered if offscreen GL works)")
-    parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, the stack controller removes and re-inserts a task; offset: home offset on every joint, no removal)")
+    parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, kept off the limit by the projected gradient; offset: home offset on every joint)")
     parser.add_argument("--timeout", type=cli_args.positive_float, default=90.0, help="give up after this long [s] (default 90)")
     parser.add_argument("--tolerance", type=cli_args.positive_float, default=2e-3, help="convergence: feature error norm under this (default 2e-3)")
     parser.add_argument("--gain", type=cli_args.positive_float, default=1.0, help="task gain lambda [1/s] (default 1.0)")

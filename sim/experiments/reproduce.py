@@ -105,8 +105,9 @@ class ReproduceSettings:
     (each run replaces only its ``variant`` and the control period); its defaults are the
     controller's own (:class:`controller.servo.ServoConfig`: λ = 0.5 /s, κ = 1, ρ = 0.1,
     removal when the predicted V exceeds 2e-3 — one joint of range Δq about 6 % of its
-    range past its avoidance threshold, so a task leaves only when the projected gradient no
-    longer holds the joint — re-insertion after a safe look-ahead, ...).
+    range past its avoidance threshold — while the projected gradient is null, ‖P_k g‖ ≈ 0
+    (the stack leaves the avoidance no freedom), re-insertion when the danger has passed,
+    ...), with the paper's plain policy ``PAPER_POLICY``.
 
     Loop: ``control_period`` [s] (default 0.01 with the analytic camera, the frame period
     with the rendered one), ``camera`` "analytic" or "rendered", ``width``/``height`` [px],

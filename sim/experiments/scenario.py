@@ -98,8 +98,9 @@ UR5E_OFFSET = Scenario(
 )
 
 #: ``vservo demo --scenario``: "joint-limits" (the default: the reproduction's UR5e start and
-#: goal, the shoulder lift in its avoidance zone, so the stack controller removes a task and
-#: puts it back on the way) or "offset" (:data:`UR5E_OFFSET`).
+#: goal, the shoulder lift in its avoidance zone, which the projected gradient keeps off its
+#: limit; a task leaves only if the full stack leaves the avoidance no freedom, and then goes
+#: back) or "offset" (:data:`UR5E_OFFSET`).
 DEMO_SCENARIOS: dict[str, Scenario] = {"joint-limits": UR5E_DEMO, "offset": UR5E_OFFSET}
 
 

@@ -9,9 +9,16 @@ end of ``decode`` in the subscriber's callback.  Its **bare baseline**, in the s
 processes, sessions and run, interleaved half a period later: bare zenoh-python ``put`` of
 a payload of the same size without the codec (the stamp packed in its first 8 bytes) to the
 callback (``bare_*``).  ``ratios.hop_over_bare``: the larger of the two message types'
-ratios of medians (target 1.5).  ``callback_*``: the part of a hop spent in the subscriber's
-callback (payload copy and ``decode``); ``codec_round_trip``: build + encode + decode of each
-message in this process, without Zenoh.
+ratios of medians (target 1.5).
+
+Where a hop's time goes: ``put.<name>``: from the stamp to the return of ``put`` in the
+publisher (build + encode + put; stamp + copy + put for the bare payloads;
+``put.<name>_build``: the build alone); ``arrival.<name>``: from the stamp to the entry of
+the subscriber's callback; ``callback_*``: the part spent in the callback (payload copy and
+``decode``); ``codec_round_trip``: build + encode + decode of each message in this process,
+without Zenoh, back to back (warm caches, where a hop's codec work runs after 5 ms of sleep).
+Every publisher, codec and bare, has the quality of service of the programs' own
+(:data:`hal.runtime.node.PUBLISHER_QOS`).
 
 Image -> command across the programs, stage by stage: ``vservo bench latency``
 (:mod:`hal.tools.bench.latency`).
@@ -21,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 
@@ -37,7 +45,7 @@ def _publisher_main(argv: list[str]) -> int:
     from hal.messages import JointStateMsg, JointVelocityCommand
     from hal.runtime.config import make_config
     from hal.runtime.health import now_stamp
-    from hal.runtime.node import LoopClock
+    from hal.runtime.node import PUBLISHER_QOS, LoopClock
 
     p = argparse.ArgumentParser()
     p.add_argument("--listen", required=True)
@@ -53,7 +61,7 @@ def _publisher_main(argv: list[str]) -> int:
     bare_state, bare_cmd = (bytearray(n) for n in sizes)
     pack_stamp = _STAMP.pack_into
     with zenoh.open(make_config(listen=[a.listen])) as session:
-        kw = dict(congestion_control=zenoh.CongestionControl.DROP, express=True)
+        kw = PUBLISHER_QOS  # that of the programs' publishers, codec and bare alike
         state_pub = session.declare_publisher(keys.joint_state, **kw)
         cmd_pub = session.declare_publisher(keys.command, **kw)
         bare_state_pub = session.declare_publisher(_bare_key(keys, "joint_state"), **kw)
@@ -65,18 +73,38 @@ def _publisher_main(argv: list[str]) -> int:
             time.sleep(0.01)
         time.sleep(0.5)
         clock = LoopClock(2 * a.rate, "bench-publisher")  # codec and bare in turn, each at the rate
+        #: [s] from the stamp to the return of ``put``, by name: the publishing side of a hop
+        put_times: dict[str, list[float]] = {n: [] for n in (*_NAMES, "joint_state_build", "command_build")}
+        state_t, cmd_t, bare_state_t, bare_cmd_t, state_build_t, cmd_build_t = put_times.values()
         for i in range(a.count):
             q = rng.normal(size=6)
-            state_pub.put(JointStateMsg(i, now_stamp(), q, q).encode())
-            cmd_pub.put(JointVelocityCommand(i, now_stamp(), "bench", q * 0.1, 0.0).encode())
+            stamp = now_stamp()
+            msg = JointStateMsg(i, stamp, q, q)
+            state_build_t.append(time.time() - stamp)
+            state_pub.put(msg.encode())
+            state_t.append(time.time() - stamp)
+            stamp = now_stamp()
+            msg = JointVelocityCommand(i, stamp, "bench", q * 0.1, 0.0)
+            cmd_build_t.append(time.time() - stamp)
+            cmd_pub.put(msg.encode())
+            cmd_t.append(time.time() - stamp)
             clock.sleep()
-            pack_stamp(bare_state, 0, time.time())
+            stamp = time.time()
+            pack_stamp(bare_state, 0, stamp)
             bare_state_pub.put(bytes(bare_state))
-            pack_stamp(bare_cmd, 0, time.time())
+            bare_state_t.append(time.time() - stamp)
+            stamp = time.time()
+            pack_stamp(bare_cmd, 0, stamp)
             bare_cmd_pub.put(bytes(bare_cmd))
+            bare_cmd_t.append(time.time() - stamp)
             clock.sleep()
         ready.undeclare()
+    print(json.dumps(put_times))
     return 0
+
+
+#: the four message streams of the hop benchmark: codec messages and their bare baselines
+_NAMES = ("joint_state", "command", "bare_joint_state", "bare_command")
 
 
 #: the bare payloads' stamp: float64 [s, time.time()] in their first 8 bytes
@@ -94,9 +122,11 @@ class _HopReceiver:
     def __init__(self, session, keys: Keys) -> None:
         from hal.messages import JointStateMsg, JointVelocityCommand
 
-        self.latencies: dict[str, list[float]] = {n: [] for n in ("joint_state", "command", "bare_joint_state", "bare_command")}
+        self.latencies: dict[str, list[float]] = {n: [] for n in _NAMES}
         #: [s] spent in the callbacks of codec messages (payload copy and decode), by name
         self.decode_times: dict[str, list[float]] = {"joint_state": [], "command": []}
+        #: [s] from the stamp to the entry of the codec messages' callbacks, by name
+        self.arrivals: dict[str, list[float]] = {"joint_state": [], "command": []}
         self.bad = 0
         self._subs = [
             session.declare_subscriber(keys.joint_state, self._codec("joint_state", JointStateMsg)),
@@ -109,9 +139,11 @@ class _HopReceiver:
         from hal.runtime.codec import DecodeError, decode
 
         out, clock, decode_times, pc = self.latencies[name], time.time, self.decode_times[name], time.perf_counter
+        arrivals = self.arrivals[name]
 
         def cb(sample) -> None:
             t0 = pc()
+            entered = clock()
             try:
                 msg = decode(sample.payload.to_bytes(), cls)
             except DecodeError:
@@ -119,6 +151,7 @@ class _HopReceiver:
                 return
             out.append(clock() - msg.stamp)
             decode_times.append(pc() - t0)
+            arrivals.append(entered - msg.stamp)
 
         return cb
 
@@ -144,24 +177,26 @@ def measure_hops(quick: bool) -> dict:
     keys = Keys("benchhop")
     count = 300 if quick else 2000
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    helper = __import__("subprocess").Popen(
-        [sys.executable, "-m", "hal.tools.bench.zenoh", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count)]
+    helper = subprocess.Popen(
+        [sys.executable, "-m", "hal.tools.bench.zenoh", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count)],
+        stdout=subprocess.PIPE,
     )
     try:
         with zenoh.open(make_config(connect=[endpoint])) as session:
             receiver = _HopReceiver(session, keys)
-            helper.wait(timeout=count / 100 + 60)
+            put_times = json.loads(helper.communicate(timeout=count / 100 + 60)[0])
             time.sleep(0.2)
             receiver.close()
     finally:
         if helper.poll() is None:
             helper.kill()
-    out = {}
+    out = {f"{name}_put": timing_summary(np.array(times[20:])) for name, times in put_times.items()}
     for name, lat in receiver.latencies.items():
         # the first ones ride on a transport still warming up
         out[name] = {**timing_summary(np.array(lat[20:])), "lost": count - len(lat)}
     for name, times in receiver.decode_times.items():
         out[f"{name}_callback"] = timing_summary(np.array(times[20:]))
+        out[f"{name}_arrival"] = timing_summary(np.array(receiver.arrivals[name][20:]))
     out["undecodable"] = receiver.bad
     return out
 
@@ -191,6 +226,8 @@ def run(quick: bool = False) -> dict:
         "undecodable": hops["undecodable"],
         "callback_joint_state": hops["joint_state_callback"],
         "callback_command": hops["command_callback"],
+        "put": {name: hops[f"{name}_put"] for name in (*_NAMES, "joint_state_build", "command_build")},
+        "arrival": {name: hops[f"{name}_arrival"] for name in ("joint_state", "command")},
         "codec_round_trip": codec,
         "ratios": {
             "hop_over_bare": max(ratio.values()),
