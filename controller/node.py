@@ -412,10 +412,11 @@ def _run(args: argparse.Namespace) -> int:
         last_status = -1.0
         last_arm_request = -1.0
         last_mode = ""
+        last_reason = ""
         notices = WaitingNotices(time.monotonic())
 
         def step() -> None:
-            nonlocal seq, arm_seq, last_status, last_arm_request, last_mode
+            nonlocal seq, arm_seq, last_status, last_arm_request, last_mode, last_reason
             now = time.monotonic()
             state, state_rx = states.latest()
             for _rx, st in hal_status.drain():
@@ -444,8 +445,10 @@ def _run(args: argparse.Namespace) -> int:
             seq += 1
             node.publish(keys.command, JointVelocityCommand(seq, now_stamp(), node.session_id, cycle.command, cycle.source_stamp))
             node.state = cycle.mode
-            if now - last_status >= 0.1 or cycle.new_events:
-                last_status = now
+            if now - last_status >= 0.1 or cycle.new_events or cycle.reason != last_reason:
+                # at 10 Hz, and at once on an event or a new reason (a monitor sees every
+                # rejected input's reason, not one sample every 0.1 s)
+                last_status, last_reason = now, cycle.reason
                 node.publish(keys.controller_status, logic.status(seq, cycle.command))
 
         wake = None

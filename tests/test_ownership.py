@@ -175,8 +175,10 @@ def test_probe_other_ids_floods_wildcards_and_absurd_inputs_take_nothing_and_mov
             FeatureSetMsg(2, 0.0, 2, 0.0, True, "", good_fs.s, good_fs.L, good_fs.uv, np.full(4, 1000.0)),
         ]
         for i in range(200):
-            probe.put(k.features, absurd[i % 2].encode())
+            # the joint state first: a feature set's arrival starts a controller cycle, which
+            # then reads the latest joint state
             probe.put(k.joint_state, JointStateMsg(i, 0.0, np.full(6, 50.0), np.zeros(6)).encode())
+            probe.put(k.features, absurd[i % 2].encode())
             time.sleep(0.005)
         time.sleep(0.5)
     finally:

@@ -42,7 +42,7 @@ def test_teach_refuses_a_singular_goal_and_reports_errors(tmp_path, capsys):
     assert main(["teach", "--fovy", "45", "--pose", "0", "0", "0.6", "0", "20.8", "0", "-o", str(out), "--force"]) == 0
     assert out.exists()
     assert main(["teach", "--fovy", "45", "--image", str(tmp_path / "missing.png"), "-o", str(out)]) == 1
-    assert main(["teach", "--pose", "0", "0", "0.6", "0", "0", "0", "-o", str(out)]) == 1  # no camera given
+    assert main(["teach", "--pose", "0", "0", "0.6", "0", "0", "0", "-o", str(out)]) == 2  # no camera given: a usage error
     cv2.imwrite(str(tmp_path / "blank.png"), np.zeros((480, 640), np.uint8))
     assert main(["teach", "--fovy", "45", "--image", str(tmp_path / "blank.png"), "-o", str(out)]) == 1
     assert "found 0 dot(s)" in capsys.readouterr().err
