@@ -72,14 +72,11 @@ def threshold_setting(text: str) -> str:
 
 
 def _intrinsics(args) -> CameraIntrinsics:
+    """The camera of ``--intrinsics``, else of ``--fovy`` and ``--size`` (``run`` has checked
+    that one is given; ``--size`` is already ``WIDTHxHEIGHT``, :func:`cli_args.image_size`)."""
     if args.intrinsics is not None:
         return CameraIntrinsics.load(args.intrinsics)
-    if args.fovy is None:
-        raise VisionError("give the camera: --intrinsics FILE or --fovy DEG [--size WxH]")
-    try:
-        width, height = (int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        raise VisionError(f"--size must be WIDTHxHEIGHT, got {args.size!r}") from None
+    width, height = (int(v) for v in args.size.split("x"))
     return CameraIntrinsics.from_fovy(width, height, args.fovy)
 
 
