@@ -78,10 +78,19 @@ def _armed(logic):
     logic.on_hal_status(HalStatus(1, 0.0, "armed", "active", logic.controller_id, "", 0, 1))
 
 
+def _controller_logic(robot, desired, *, armed=True, **options):
+    """A ControllerLogic of the full method at 100 Hz, gain 1, for controller id "me" (armed for
+    it unless ``armed=False``); ``options`` go to :class:`ControllerLogic`."""
+    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
+    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star, **options)
+    if armed:
+        _armed(logic)
+    return logic
+
+
 def test_controller_logic_waits_until_armed_for_itself(setup):
     desired, robot, uv = setup
-    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
-    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
+    logic = _controller_logic(robot, desired, armed=False)
     state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
     fs = _features(_vision(desired), uv, 1)
     c = logic.step(0.0, None, -np.inf, fs, 0.0)
@@ -103,9 +112,7 @@ def test_controller_logic_waits_until_armed_for_itself(setup):
 
 def test_controller_logic_ramps_to_zero_on_stale_or_lost_features(setup):
     desired, robot, uv = setup
-    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
-    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star, feature_timeout=0.25)
-    _armed(logic)
+    logic = _controller_logic(robot, desired, feature_timeout=0.25)
     state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
     fs = _features(_vision(desired), uv, 1)
     t = 0.0
@@ -353,9 +360,7 @@ def test_controller_logic_holds_on_absurd_but_finite_feature_sets_and_never_move
     for what, fs in bad_sets.items():
         reason = check_features(fs)
         assert reason.startswith("invalid_features"), (what, reason)
-        servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
-        logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
-        _armed(logic)
+        logic = _controller_logic(robot, desired)
         state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
         _t, cycles = _run_logic(logic, 0.0, 50, state, fs)
         assert all(not c.command.any() for c in cycles), what
@@ -365,9 +370,7 @@ def test_controller_logic_holds_on_absurd_but_finite_feature_sets_and_never_move
 
 def test_controller_logic_holds_on_joint_states_outside_the_limits(setup):
     desired, robot, uv = setup
-    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
-    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
-    _armed(logic)
+    logic = _controller_logic(robot, desired)
     fs = _features(_vision(desired), uv, 1)
     good = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
     t, cycles = _run_logic(logic, 0.0, 100, good, fs)
@@ -386,13 +389,11 @@ def test_controller_logic_holds_on_joint_states_outside_the_limits(setup):
 
 def test_controller_logic_re_armed_keeps_its_stack_and_restarts_from_rest(setup):
     desired, robot, uv = setup
-    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
-    logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star)
-    _armed(logic)
+    logic = _controller_logic(robot, desired)
     fs = _features(_vision(desired), uv, 1)
     state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
     t, cycles = _run_logic(logic, 0.0, 300, state, fs)
-    stack_before, events_before = servo.stack, len(logic.events)
+    stack_before, events_before = logic.servo.stack, len(logic.events)
     assert np.abs(cycles[-1].command).max() > 1e-3
     logic.on_hal_status(HalStatus(2, 0.0, "disarmed", "active", "me", "no command for 0.210 s (timeout 0.2 s)", 0, 1,
                                   "no command for 0.210 s (timeout 0.2 s)", False, "resume waits for the back-off", True))  # fmt: skip
@@ -400,7 +401,7 @@ def test_controller_logic_re_armed_keeps_its_stack_and_restarts_from_rest(setup)
     assert all(not c.command.any() for c in cycles) and "no command for 0.210 s" in cycles[-1].reason and "back-off" in cycles[-1].reason
     _armed(logic)  # the recovery rule re-armed the HAL for this controller
     t, cycles = _run_logic(logic, t, 5, state, fs)
-    assert servo.stack == stack_before and len(logic.events) == events_before  # no fresh start
+    assert logic.servo.stack == stack_before and len(logic.events) == events_before  # no fresh start
     first = np.abs(cycles[0].command).max()
     assert 0 < first <= robot.a_max.max() * 0.01 * 1.0001  # from rest, within one cycle's acceleration
 
