@@ -28,11 +28,11 @@ as a deliberate handover (``controller/takeover``): the only way to take an arm 
 is alive (refused under TLS unless the access rules allow it).
 
 Cycles run at ``--rate`` on a fixed grid of ticks; a fresh valid feature set runs the next
-tick's cycle at once (no sooner than 0.3 period after the previous cycle, see
+tick's cycle at once, in the thread of its Zenoh callback (no thread to wake; no sooner than 0.3 period after the previous cycle, see
 :meth:`hal.runtime.node.NodeRuntime.spin`), so a command follows its image by the processing time
 rather than up to a whole period, while the average rate stays exactly ``--rate`` (the
 smoother steps one period per cycle, so its time keeps up with the real one; single
-intervals vary between 0.3 and 1.7 periods). ``--no-feature-sync``: the ticks only.
+intervals vary between 0.3 and 2 periods). ``--no-feature-sync``: the ticks only.
 
 Every cycle it publishes a :class:`controller.messages.JointVelocityCommand`, and at 10 Hz a
 :class:`controller.messages.ControllerStatus` (stack, task errors, criteria, events).
@@ -58,7 +58,7 @@ from hal.arm.limits import JointLimits
 from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
 from hal.runtime.codec import all_finite
 from hal.runtime.health import now_stamp
-from vision.features import feature_error
+from vision.features import ALPHA_INDEX, wrap_alpha
 from vision.messages import FeatureSetMsg
 
 log = logging.getLogger("vservo.controller")
@@ -136,21 +136,28 @@ def check_features(fs: FeatureSetMsg) -> str:
     return ""
 
 
-def check_joint_state(state: JointStateMsg, q_min: np.ndarray, q_max: np.ndarray, v_max: np.ndarray, margin: float = JOINT_MARGIN) -> str:
+def check_joint_state(state: JointStateMsg, q_min, q_max, v_max, margin: float = JOINT_MARGIN) -> str:
     """Why a joint state cannot be used ("" when it can): not finite, a position further
-    than ``margin`` [rad or m] outside [q_min, q_max], or a speed over twice v_max."""
-    q, v = np.asarray(state.positions, float), np.asarray(state.velocities, float)
-    if not (all_finite(q) and all_finite(v)):
+    than ``margin`` [rad or m] outside [q_min, q_max], or a speed over twice v_max.
+
+    On plain floats (six joints: cheaper than numpy's calls, above all with cold caches,
+    which is how a cycle that follows a feature set finds them)."""
+    q, v = np.asarray(state.positions, float).tolist(), np.asarray(state.velocities, float).tolist()
+    if not all(map(math.isfinite, q)) or not all(map(math.isfinite, v)):
         return "invalid joint state: non-finite values"
-    out = np.flatnonzero((q < q_min - margin) | (q > q_max + margin))
-    if out.size:
-        i = int(out[0])
-        return f"invalid joint state: joint {i} at {q[i]:.4g} outside its limits [{q_min[i]:.4g}, {q_max[i]:.4g}] + {margin:g}"
-    fast = np.flatnonzero(np.abs(v) > 2.0 * v_max)
-    if fast.size:
-        i = int(fast[0])
-        return f"invalid joint state: joint {i} at {v[i]:.4g}/s, over twice its velocity limit {v_max[i]:.4g}"
+    lows, highs = _floats(q_min), _floats(q_max)
+    for i, (x, lo, hi) in enumerate(zip(q, lows, highs)):
+        if x < lo - margin or x > hi + margin:
+            return f"invalid joint state: joint {i} at {x:.4g} outside its limits [{lo:.4g}, {hi:.4g}] + {margin:g}"
+    for i, (w, w_max) in enumerate(zip(v, _floats(v_max))):
+        if abs(w) > 2.0 * w_max:
+            return f"invalid joint state: joint {i} at {w:.4g}/s, over twice its velocity limit {w_max:.4g}"
     return ""
+
+
+def _floats(values) -> list[float]:
+    """``values`` (a 1-D array or sequence) as a list of floats."""
+    return values.tolist() if isinstance(values, np.ndarray) else [float(x) for x in values]
 
 
 @dataclass
@@ -199,6 +206,7 @@ class ControllerLogic:
         self.camera_jacobian = camera_jacobian
         self.controller_id = controller_id
         self.s_star = np.asarray(s_star, dtype=float)
+        self._s_star = self.s_star.tolist()
         self.feature_timeout = feature_timeout
         self.state_timeout = state_timeout
         self.n = servo.n
@@ -288,7 +296,10 @@ class ControllerLogic:
             self.events.append(d)
             new_events.append(d)
         if fs is not None and fs.valid:
-            self.feature_error = float(np.linalg.norm(feature_error(fs.s, self.s_star)))
+            # ‖s - s*‖ with α wrapped (vision.features.feature_error), on floats
+            e = [a - b for a, b in zip(np.asarray(fs.s, float).tolist(), self._s_star)]
+            e[ALPHA_INDEX] = wrap_alpha(e[ALPHA_INDEX])
+            self.feature_error = math.hypot(*e)
         if out.holding:
             self.mode = "stopping"
             self.reason = stale_reason or (fs.lost_reason if fs is not None and not fs.valid else (out.hold_reason or "holding"))
@@ -451,11 +462,9 @@ def _run(args: argparse.Namespace) -> int:
                 last_status, last_reason = now, cycle.reason
                 node.publish(keys.controller_status, logic.status(seq, cycle.command))
 
-        wake = None
-        if not args.no_feature_sync:
-            wake = threading.Event()
-            features.listeners.append(lambda msg, _rx: wake.set() if msg.valid else None)
-        node.spin(step, args.rate, wake=wake)
+        if not args.no_feature_sync:  # a valid feature set runs the next tick's cycle at once, in its callback
+            features.listeners.append(lambda msg, _rx: node.request_cycle() if msg.valid else None)
+        node.spin(step, args.rate, early_cycles=not args.no_feature_sync)
     return 0
 
 

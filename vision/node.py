@@ -4,8 +4,10 @@ Subscribes to ``vservo/<robot>/camera/image`` (:class:`hal.messages.ImageMsg`, r
 JPEG/PNG) and ``vservo/<robot>/camera/dots`` (:class:`hal.messages.DotPixelsMsg`, the
 simulator's analytic camera; with its rendered images, vision asks it for the dots'
 projection on ``camera/reference`` to label them at acquisition, :class:`VisionLogic`),
-runs :class:`vision.pipeline.VisionPipeline` on the latest
-frame (frames that arrive while one is processed are skipped, never queued), and publishes
+runs :class:`vision.pipeline.VisionPipeline` on each frame in its Zenoh callback while
+processing is fast against the frame rate, else on the latest frame in the program's loop
+(frames that arrive while one is processed are skipped, never queued; :class:`FramePacing`),
+and publishes
 a :class:`vision.messages.FeatureSetMsg` on ``vservo/<robot>/vision/features`` — valid, or
 with the reason the target is lost.
 
@@ -94,6 +96,34 @@ def feature_message(seq: int, fs, image_seq: int, image_stamp: float) -> Feature
     return FeatureSetMsg(seq, now_stamp(), image_seq, image_stamp, False, reason, np.zeros(N_FEATURES), np.zeros((N_FEATURES, N_FEATURES)), np.zeros((0, 2)), np.zeros(0))
 
 
+class FramePacing:
+    """Whether a frame is processed in its Zenoh callback (at once) or handed to the
+    program's loop, which takes only the latest frame.
+
+    In the callback, frames that arrive during the processing wait in the transport and are
+    all processed in turn; so it is done only while a frame's processing [s] (last one) takes
+    under ``fraction`` of the interval [s] between the last two frames.  Slower than that
+    (a fast camera, a slow frame), frames go to the loop, and those that arrive while one is
+    processed are skipped, never queued.  Times on one monotonic clock [s]."""
+
+    def __init__(self, fraction: float = 0.5) -> None:
+        self.fraction = fraction
+        self.processing_s = 0.0
+        self.interval_s = float("inf")
+        self._last_rx: float | None = None
+
+    def inline(self, rx: float) -> bool:
+        """A frame arrived at ``rx`` [s]: process it in the callback?"""
+        if self._last_rx is not None:
+            self.interval_s = rx - self._last_rx
+        self._last_rx = rx
+        return self.processing_s < self.fraction * self.interval_s
+
+    def processed(self, duration_s: float) -> None:
+        """A frame's processing took ``duration_s`` [s]."""
+        self.processing_s = duration_s
+
+
 #: how long vision waits for the simulated camera's answer to a query for a reference [s]
 REFERENCE_QUERY_TIMEOUT_S = 0.1
 
@@ -128,6 +158,12 @@ class VisionLogic:
             return None
         self.reference_acquisitions += 1
         return np.asarray(uv, dtype=float)
+
+    def will_ask_reference(self, frame) -> bool:
+        """Would processing ``frame`` ask ``reference_source`` (an image frame while the
+        pipeline is about to acquire the target)?  The program then processes it in its own
+        loop rather than in a Zenoh callback, which must not wait for a query's answer."""
+        return self.reference_source is not None and isinstance(frame, ImageMsg) and self._acquiring()
 
     def _check_size(self, width: int, height: int) -> str:
         intr = self.pipeline.intrinsics
@@ -256,10 +292,15 @@ def _run(args: argparse.Namespace) -> int:
         lock = threading.Lock()
         wake = threading.Event()
 
-        def offer(msg, _rx) -> None:
+        pacing = FramePacing()
+
+        def offer(msg, rx) -> None:
             with lock:
                 latest[0] = msg
-            wake.set()
+            if node.clock is not None and pacing.inline(rx) and not logic.will_ask_reference(msg):
+                node.run_now(step)  # processed at once in the Zenoh callback: no thread to wake
+            else:  # teaching, a reference query to make (not from inside a callback), or slow frames
+                wake.set()
 
         for key, mtype in ((keys.image, ImageMsg), (keys.dots, DotPixelsMsg)):
             node.inbox(key, mtype, queue_len=1).listeners.append(offer)
@@ -298,7 +339,9 @@ def _run(args: argparse.Namespace) -> int:
             if said[0]:
                 said[0] = False
                 log.info("camera frames arriving: no longer waiting")
+            t_start = time.monotonic()
             node.publish(keys.features, logic.step(frame))
+            pacing.processed(time.monotonic() - t_start)
             return True
 
         def idle_wake() -> None:  # the loop wakes on frames only: one nudge after the notice delay

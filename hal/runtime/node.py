@@ -50,6 +50,7 @@ from hal.runtime.codec import (
     encode_parts,
 )
 from hal.runtime.config import shared_memory_enabled
+from hal.runtime.cycles import CycleGrid
 from hal.runtime.errors import RuntimeFault
 from hal.runtime.health import NodeHealth, now_stamp
 from hal.runtime.keys import Keys, is_concrete
@@ -420,6 +421,15 @@ class NodeRuntime:
         self._last_health = -1e9
         #: large messages are written into shared memory (None: the configuration says no)
         self.shm = ShmWriter(program) if shared_memory_enabled(conf) else None
+        # spin's state, shared with request_cycle and run_now (listener threads)
+        self._cycle_lock = threading.RLock()
+        self._cycle_wake = threading.Event()
+        self._grid: CycleGrid | None = None
+        self._step: Callable[[], object] | None = None
+        self._early_at: float | None = None
+        self._early_cycles = False
+        self._in_cycle = False
+        self._listener_error: BaseException | None = None
 
     # -- session -----------------------------------------------------------------
     def __enter__(self) -> NodeRuntime:
@@ -566,71 +576,143 @@ class NodeRuntime:
         )
         self.publish(self.keys.health(self.program), msg)
 
-    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, wake: threading.Event | None = None, min_gap: float = 0.3) -> None:
+    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, early_cycles: bool = False, min_gap: float = 0.3) -> None:
         """Call ``step()`` at ``rate_hz`` until SIGINT / SIGTERM / :attr:`stop`.
 
-        The cycles follow a fixed grid of ticks, one per period. With ``wake`` (an event an
-        inbox listener sets when a fresh input arrives), the cycle of the next tick runs as
-        soon as the input arrives instead of at the tick — never sooner than ``min_gap``
-        periods after the previous cycle, never more than one tick ahead of the grid — so an
-        output follows its input at once rather than up to a period later, while the
-        average rate stays exactly ``rate_hz`` (one cycle per tick; intervals between
-        ``min_gap`` and ``2 - min_gap`` periods).
+        The cycles follow a fixed grid of ticks, one per period (:class:`hal.runtime.cycles.CycleGrid`).
+        With ``early_cycles``, an input's listener calls :meth:`request_cycle` when a fresh
+        input arrives, and the cycle of the next tick runs at once, in the listener's thread
+        (no thread to wake), instead of at the tick — never sooner than ``min_gap`` periods
+        after the previous cycle (then this loop runs it when the gap is over), never more
+        than one tick ahead of the grid — so an output follows its input at once rather than
+        up to a period later, while the average rate stays exactly ``rate_hz``.  Cycles never
+        overlap: one lock serialises them.
 
         An exception of ``recoverable`` raised by ``step`` is recorded as the last error and the
-        loop goes on; any other exception propagates (after the runtime is closed by the
-        ``with`` block, which the caller's finally-code must follow with a safe stop).
+        loop goes on; any other exception propagates from this call, also when it was raised
+        in a listener's thread (after the runtime is closed by the ``with`` block, which the
+        caller's finally-code must follow with a safe stop).
         """
         if install_signals:
             self.stop.install()
         self.target_rate_hz = rate_hz
         self.clock = clock = LoopClock(rate_hz, self.program)
-        period = clock.period
         pc = time.perf_counter
-        next_t = pc() + period  # the grid tick the next cycle stands for
-        last = -float("inf")
-        while not self.stop.is_set():
-            now = pc()
-            if wake is not None and next_t - now <= period:
-                if wake.wait(max(next_t - now, 0.0)):
-                    wake.clear()
-                    earliest = last + min_gap * period
+        grid = CycleGrid.starting(pc(), clock.period, min_gap)
+        self._grid, self._step, self._early_at = grid, step, None
+        self._early_cycles = early_cycles
+        lock, wake = self._cycle_lock, self._cycle_wake
+        try:
+            while not self.stop.is_set():
+                with lock:
+                    due = grid.next_tick if self._early_at is None else self._early_at
+                delay = due - pc()
+                if delay > 0 and wake.wait(delay):
+                    wake.clear()  # an early cycle was deferred by the gap: wait for it instead
+                    continue
+                with lock:
                     now = pc()
-                    pause = min(earliest, next_t) - now
-                    if pause > 0:
-                        time.sleep(pause)
-            elif next_t > now:
-                time.sleep(next_t - now)
-            now = pc()
-            if now - next_t > 0.5 * period:
-                clock.late_cycles += 1
+                    due = grid.next_tick if self._early_at is None else self._early_at
+                    if now >= due:  # else an early cycle stood for the tick meanwhile
+                        self._early_at = None
+                        self._run_cycle(now)
+                self._raise_listener_error()
+                self.publish_health()
+        finally:
+            self._grid = self._step = None
+            self._raise_listener_error()
+
+    def request_cycle(self) -> None:
+        """A fresh input arrived (called by an input's listener, in its thread, while
+        :meth:`spin` runs with ``early_cycles``): run the next tick's cycle now in this
+        thread if the grid allows it, else have the loop run it when the gap is over (or
+        leave it to the tick when the next tick's cycle already ran early)."""
+        if not self._early_cycles or self._grid is None or self.stop.is_set():
+            return
+        with self._cycle_lock:
+            grid = self._grid
+            if grid is None or self._in_cycle:  # an input published by this cycle itself
+                return
+            now = time.perf_counter()
+            delay = grid.early_delay(now)
+            if delay is None:
+                return
+            if delay > 0:
+                self._early_at = now + delay
+                self._cycle_wake.set()
+                return
+            self._early_at = None
             try:
-                step()
-            except self.recoverable as exc:
-                self.record_error(exc)
-            last = now
+                self._run_cycle(now)
+            except BaseException as exc:  # noqa: BLE001 - raised again in spin's thread
+                self._listener_error = exc
+                self.stop.set(f"error in an early cycle: {exc!r}")
+                self._cycle_wake.set()
+
+    def _run_cycle(self, now: float) -> None:
+        """One cycle of :meth:`spin` at ``now`` [s, perf_counter] (the cycle lock held)."""
+        grid, clock = self._grid, self.clock
+        late_before = grid.late_cycles
+        self._in_cycle = True
+        try:
+            self._step()
+        except self.recoverable as exc:
+            self.record_error(exc)
+        finally:
+            self._in_cycle = False
+            grid.ran(now)
+            clock.late_cycles += grid.late_cycles - late_before
             clock.tick()
-            self.publish_health()
-            next_t += period
-            if next_t < pc() - period:  # far behind: no burst to catch up
-                next_t = pc() + period
+
+    def _raise_listener_error(self) -> None:
+        exc, self._listener_error = self._listener_error, None
+        if exc is not None:
+            raise exc
 
     def spin_on(self, wake: threading.Event, step: Callable[[], bool], *, expected_rate_hz: float = 0.0, idle_s: float = 0.1, install_signals: bool = True) -> None:
         """Event-driven loop: wait for ``wake`` (set by an inbox listener), call ``step()``
-        (returns whether it did work, for the measured rate), until SIGINT / SIGTERM."""
+        (returns whether it did work, for the measured rate), until SIGINT / SIGTERM.  A
+        listener may also call the step itself, in its own thread, with :meth:`run_now`."""
         if install_signals:
             self.stop.install()
         self.target_rate_hz = expected_rate_hz
         self.clock = LoopClock(expected_rate_hz or 1.0, self.program)
-        while not self.stop.is_set():
-            if wake.wait(idle_s):
-                wake.clear()
-                try:
-                    if step():
-                        self.clock.tick()
-                except self.recoverable as exc:
-                    self.record_error(exc)
-            self.publish_health()
+        try:
+            while not self.stop.is_set():
+                if wake.wait(idle_s):
+                    wake.clear()
+                    with self._cycle_lock:
+                        self._call_step(step)
+                self._raise_listener_error()
+                self.publish_health()
+        finally:
+            self._raise_listener_error()
+
+    def run_now(self, step: Callable[[], bool]) -> None:
+        """Call ``step()`` at once in this thread (an input's listener, while :meth:`spin_on`
+        runs: no thread to wake), never at the same time as the loop's own call; a
+        recoverable exception is recorded, any other stops the loop and is raised by it."""
+        if self.clock is None or self.stop.is_set():
+            return
+        with self._cycle_lock:
+            if self._in_cycle:  # an input published by this step itself
+                return
+            try:
+                self._call_step(step)
+            except BaseException as exc:  # noqa: BLE001 - raised again in spin_on's thread
+                self._listener_error = exc
+                self.stop.set(f"error in a listener's step: {exc!r}")
+
+    def _call_step(self, step: Callable[[], bool]) -> None:
+        """One call of an event-driven step (the cycle lock held)."""
+        self._in_cycle = True
+        try:
+            if step():
+                self.clock.tick()
+        except self.recoverable as exc:
+            self.record_error(exc)
+        finally:
+            self._in_cycle = False
 
 
 def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
