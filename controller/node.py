@@ -47,6 +47,7 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -170,6 +171,8 @@ class ControllerCycle:
     output: ControlOutput | None
     source_stamp: float
     new_events: list[dict] = field(default_factory=list)
+    #: the command was already sent by the ``send`` callback of :meth:`ControllerLogic.step`
+    sent: bool = False
 
 
 def event_dict(index: int, event: StackEvent) -> dict:
@@ -251,8 +254,14 @@ class ControllerLogic:
             text += "; latched (re-arm: SIGUSR1)"
         return text
 
-    def step(self, now: float, state: JointStateMsg | None, state_rx: float, features: FeatureSetMsg | None, features_rx: float) -> ControllerCycle:
-        """One control cycle at ``now`` [s, monotonic, same clock as the receive times]."""
+    def step(self, now: float, state: JointStateMsg | None, state_rx: float, features: FeatureSetMsg | None, features_rx: float,
+             send: Callable[[np.ndarray, float], None] | None = None) -> ControllerCycle:
+        """One control cycle at ``now`` [s, monotonic, same clock as the receive times].
+
+        ``send(command, source_stamp)``, optional: called with the command [rad/s] and the
+        image stamp of the features it follows as soon as the law's command is known, before
+        the cycle's bookkeeping (``ControllerCycle.sent`` then says so); cycles that do not
+        run the law (waiting, ramping down) do not call it."""
         zero = np.zeros(self.n)
         if state is None or now - state_rx > self.state_timeout:
             self.mode, self.reason = ("waiting", "no joint state") if state is None else ("stopping", f"joint state is {now - state_rx:.3f} s old")
@@ -288,7 +297,14 @@ class ControllerLogic:
                 fs = RejectedFeatures(features.s, features.L, bad, features.image_stamp)
         q = state.positions
         inputs = ControlInputs(stamp=now - self._t0, q=q, qdot_measured=state.velocities, features=fs, camera_jacobian=self.camera_jacobian(q))
-        out = self.servo.step(inputs)
+        source = fs.image_stamp if fs is not None else 0.0
+        sent = [False]
+
+        def on_velocity(qdot: np.ndarray) -> None:
+            send(qdot, source)
+            sent[0] = True
+
+        out = self.servo.step(inputs, None if send is None else on_velocity)
         self.last_output = out
         new_events = []
         for event in out.events:
@@ -307,8 +323,7 @@ class ControllerLogic:
             self.mode, self.reason = "converged", ""
         else:
             self.mode, self.reason = "running", ""
-        source = fs.image_stamp if fs is not None else 0.0
-        return ControllerCycle(np.asarray(out.qdot, dtype=float), self.mode, self.reason, out, source, new_events)
+        return ControllerCycle(np.asarray(out.qdot, dtype=float), self.mode, self.reason, out, source, new_events, sent[0])
 
     def _ramp_down(self) -> np.ndarray:
         """One jerk-limited step of the command towards zero, without the law."""
@@ -447,14 +462,19 @@ def _run(args: argparse.Namespace) -> int:
                     node.publish(arm_key, ArmRequest(arm_seq, now_stamp(), node.session_id))
                     if arm_seq == 1 or arm_seq % 20 == 0:
                         log.info("asked the HAL to arm for controller %s%s (%s)", node.session_id, " as a takeover" if args.takeover else "", logic.hal_summary())
-            cycle = logic.step(now, state, state_rx, fs, fs_rx)
+            seq += 1
+
+            def send(command: np.ndarray, source_stamp: float) -> None:  # the command first, then the bookkeeping
+                node.publish(keys.command, JointVelocityCommand(seq, now_stamp(), node.session_id, command, source_stamp))
+
+            cycle = logic.step(now, state, state_rx, fs, fs_rx, send)
+            if not cycle.sent:
+                send(cycle.command, cycle.source_stamp)
             for e in cycle.new_events:
                 log.info("event %s %s: %s", e["kind"], e["task"], e["reason"])
             if cycle.mode != last_mode and cycle.mode in ("stopping", "waiting") and cycle.reason:
                 log.info("%s: %s", cycle.mode, cycle.reason)
             last_mode = cycle.mode
-            seq += 1
-            node.publish(keys.command, JointVelocityCommand(seq, now_stamp(), node.session_id, cycle.command, cycle.source_stamp))
             node.state = cycle.mode
             if now - last_status >= 0.1 or cycle.new_events or cycle.reason != last_reason:
                 # at 10 Hz, and at once on an event or a new reason (a monitor sees every

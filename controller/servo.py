@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -256,9 +256,14 @@ class ServoController:
         self._requests.append((EventKind.REINSERT, name, "requested"))
 
     # ------------------------------------------------------------------ the cycle
-    def step(self, inputs: ControlInputs) -> ControlOutput:
+    def step(self, inputs: ControlInputs, on_velocity: Callable[[np.ndarray], None] | None = None) -> ControlOutput:
         """One control cycle (module doc). Raises ShapeError only for a q of wrong shape;
-        unusable features or non-finite values make the controller hold (ramp to zero)."""
+        unusable features or non-finite values make the controller hold (ramp to zero).
+
+        ``on_velocity(qdot)``, optional: called with the velocity to send [rad/s] as soon as it
+        is known, before the cycle's bookkeeping (removal criteria, the stack's decisions for
+        the next cycles, statuses), so that a program can send the command first; not called
+        when the cycle holds (the returned output then carries the velocity)."""
         t = float(inputs.stamp)
         q = np.asarray(inputs.q, dtype=float)
         if q.shape != self._q_shape:
@@ -293,13 +298,15 @@ class ServoController:
             qdot_law = continuity.apply(t, law.qdot_new)
             if continuity.offset is not None:
                 transient = qdot_law - law.qdot_new
-        sol, cfg = law.solution, self.config
+        qdot = self.smoother.step(qdot_law, q)
+        if on_velocity is not None:
+            on_velocity(qdot)
+        sol, cfg = law.solution, self.config  # the rest decides for the next cycles
         criteria = None if sol is None else removal_criteria(
             law.jacobian, law.layout.sizes, law.error, g, law.layout.gains, gram=sol.gram, jg=sol.jg,
             speed_scale=self.speed_scale, rule=cfg.removal_rule, damping_threshold=cfg.damping_threshold,
             rank_tolerance=cfg.rank_tolerance,
         )  # fmt: skip
-        qdot = self.smoother.step(qdot_law, q)
         cost_pred = self.cost.value_ahead(ql, qdot.tolist(), self.horizon)  # eq. 20
         statuses = self._statuses(law, criteria)
         speed = math.hypot(*law.qdot_new.tolist())

@@ -501,3 +501,40 @@ def test_sender_inbox_keeps_the_latest_per_sender_under_a_flood():
     got = box.drain()
     assert got["owner"][1].seq == 11 and got["owner"][2] == 11
     assert len(got) == 4 and box.drops.by_reason["evicted"] > 0 and box.drain() == {}
+
+
+def test_controller_logic_sends_the_command_before_its_bookkeeping_and_the_same_command(setup):
+    """``send`` gets the law's command before the cycle decides for the next ones (events,
+    statuses), and the commands equal those of a logic run without it, cycle by cycle."""
+    desired, robot, uv = setup
+    fs = _features(_vision(desired), uv, 1)
+    state = JointStateMsg(1, 0.0, Q_GOAL + 0.02, np.zeros(6))
+    with_send, without = _controller_logic(robot, desired), _controller_logic(robot, desired)
+    order: list[str] = []
+    decide = with_send.servo._decide
+
+    def decide_spy(*args, **kw):
+        order.append("decide")
+        return decide(*args, **kw)
+
+    with_send.servo._decide = decide_spy
+    sent: list[tuple[np.ndarray, float]] = []
+
+    def send(command, source_stamp):
+        order.append("send")
+        sent.append((command.copy(), source_stamp))
+
+    t = 0.0
+    for _ in range(60):
+        t += 0.01
+        a = with_send.step(t, state, t, fs, t, send)
+        b = without.step(t, state, t, fs, t)
+        assert a.sent and not b.sent
+        np.testing.assert_array_equal(sent[-1][0], a.command)
+        np.testing.assert_array_equal(a.command, b.command)
+        assert sent[-1][1] == a.source_stamp == fs.image_stamp
+    assert order[:2] == ["send", "decide"] and order.count("send") == 60
+    assert np.linalg.norm(sent[-1][0]) > 1e-3
+    # a cycle that does not run the law (stale joint state) leaves the sending to the caller
+    c = with_send.step(t + 1.0, state, t, fs, t + 1.0, send)
+    assert not c.sent and c.mode == "stopping" and len(sent) == 60
