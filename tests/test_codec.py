@@ -3,6 +3,7 @@
 a DecodeError, and a consumer that counts and drops."""
 
 import dataclasses
+import inspect
 import struct
 from dataclasses import dataclass
 from typing import ClassVar
@@ -358,10 +359,14 @@ def test_a_payload_length_once_decoded_is_read_whole_and_still_checked():
     good = JointStateMsg(7, 1.5, np.arange(6.0), -np.arange(6.0))
     assert _joint_state_payload(good.positions, good.velocities) == encode(good)
     _equal(decode(encode(good)), good)
-    plan = JointStateMsg.LAYOUT.plans[len(encode(good))]
-    assert plan.struct.format == "<QdBI6dBI6d"
+    plan = JointStateMsg.LAYOUT.plans_by_length[len(encode(good))]
+    assert plan is JointStateMsg.LAYOUT.plans[((6,), (6,))] and plan.size == len(encode(good))
+    assert plan.source.count("unpack_from") == 1  # every number in one unpack
+    _equal(plan.take(encode(good)), good)
     _equal(_same_outcome(encode(good)), good)  # through the plan
-    huge = _same_outcome(_joint_state_payload(np.full(6, 1e308), np.full(6, 1e308)))  # the sum overflows
+    huge_payload = _joint_state_payload(np.full(6, 1e308), np.full(6, 1e308))  # the sum overflows
+    assert plan.take(huge_payload) is None
+    huge = _same_outcome(huge_payload)
     assert huge is not None and huge.positions[0] == 1e308
     for positions, velocities in (
         (np.r_[np.nan, np.ones(5)], np.ones(6)),
@@ -371,7 +376,192 @@ def test_a_payload_length_once_decoded_is_read_whole_and_still_checked():
     ):
         payload = _joint_state_payload(positions, velocities)
         assert len(payload) == len(encode(good))
+        assert plan.take(payload) is None
         assert _same_outcome(payload) is None
-    assert JointStateMsg.LAYOUT.plans[len(encode(good))] is plan
-    assert not HalStatus.LAYOUT.plannable and not JointVelocityCommand.LAYOUT.plannable  # text or bools: field by field
+    assert JointStateMsg.LAYOUT.plans_by_length[len(encode(good))] is plan
+    assert not ImageMsg.LAYOUT.plannable and not ControllerStatus.LAYOUT.plannable  # bytes, str[]: segment by segment
+    assert HalStatus.LAYOUT.plannable and JointVelocityCommand.LAYOUT.plannable
 
+
+# -- the generated build (Layout.init) and plan reader (_Plan.take) against the generic ones
+
+
+def _plannable_examples():
+    return [m for m in examples() if type(m).LAYOUT.plannable]
+
+
+def _built_generically(cls, values):
+    """A message of ``values`` (in field order) made by the generic ``__post_init__``
+    (:meth:`Layout.prepare`) instead of the generated ``__init__``."""
+    msg = object.__new__(cls)
+    msg.__dict__.update(zip(cls.LAYOUT.names, values))
+    cls.LAYOUT.prepare(msg)
+    return msg
+
+
+def _random_values(cls, draw_rng):
+    """Valid field values of ``cls`` (plannable) of random sizes, texts and numbers."""
+    dims, values = {}, []
+    for f in cls.FIELDS:
+        if f.kind == "u64":
+            values.append(int(draw_rng.integers(0, 2**63)) * 2 + int(draw_rng.integers(0, 2)))
+        elif f.kind == "i64":
+            values.append(int(draw_rng.integers(-(2**62), 2**62)))
+        elif f.kind == "f64":
+            values.append(float(draw_rng.normal() * 10.0 ** draw_rng.integers(-3, 6)))
+        elif f.kind == "bool":
+            values.append(bool(draw_rng.integers(0, 2)))
+        elif f.kind == "f64[]":
+            shape = tuple(want if type(want) is int else dims.setdefault(want, int(draw_rng.integers(1, 9))) if want else int(draw_rng.integers(1, 9)) for want in f.shape)
+            values.append(draw_rng.normal(size=shape) * 100.0)
+        else:
+            values.append("".join(draw_rng.choice(list("abcé-Ω 0"), size=int(draw_rng.integers(1, 12)))))
+    return values
+
+
+@pytest.mark.parametrize("msg", _plannable_examples(), ids=lambda m: m.SCHEMA)
+def test_generated_build_writes_the_payload_of_the_generic_encoder(msg):
+    cls = type(msg)
+    cls.LAYOUT.plans.clear()  # a cache: room for the signatures of this test (at most _MAX_PLANS)
+    cls.LAYOUT.plans_by_length.clear()
+    r = np.random.default_rng(3)
+    for trial in range(12):
+        values = [getattr(msg, f.name) for f in cls.FIELDS] if trial == 0 else _random_values(cls, r)
+        if trial == 0:
+            values = [np.array(v) if isinstance(v, np.ndarray) else v for v in values]
+        try:
+            generic = _built_generically(cls, values)
+        except ValueError:  # the message's own validate() refuses these random values
+            with pytest.raises(ValueError):
+                cls(*values)
+            continue
+        fast = cls(*values)
+        assert fast._payload is not None and generic._payload is None  # built by the plan, kept
+        _equal(fast, generic)
+        assert encode(fast) == b"".join(cls.LAYOUT.encode_parts(generic)) == b"".join(cls.LAYOUT.encode_parts(fast))
+        for f in cls.FIELDS:
+            if f.kind == "f64[]":
+                a = getattr(fast, f.name)
+                assert a.dtype == np.float64 and not a.flags.writeable
+                with pytest.raises(ValueError):
+                    a.setflags(write=True)  # a view of the payload, which is bytes
+        out = cls.LAYOUT.plans[cls.LAYOUT.signature(values)].take(encode(fast))  # the plan the build made
+        assert out is not None and encode(out) == encode(fast)
+        _equal(out, _decode_checked(encode(fast)))
+        _equal(decode(encode(fast), cls), out)
+
+
+def _error_of(make, *args):
+    """(class, text) of the exception ``make(*args)`` raises, or None."""
+    try:
+        make(*args)
+    except Exception as exc:  # noqa: BLE001 - the class and text are compared
+        return type(exc), str(exc)
+    return None
+
+
+def test_generated_build_refuses_what_the_generic_one_refuses_with_the_same_errors():
+    q = np.linspace(-1.0, 1.0, 6)
+    bad = {
+        JointStateMsg: [
+            (1, 0.0, np.r_[np.nan, q[1:]], q), (1, 0.0, q, np.r_[q[:5], np.inf]), (1, np.inf, q, q), (1, np.nan, q, q),
+            (1, 0.0, q, q[:5]), (1, 0.0, q.reshape(2, 3), q), (-1, 0.0, q, q), (2**64, 0.0, q, q), (True, 0.0, q, q),
+            (1, "0", q, q), (1, 0.0, np.zeros(0), np.zeros(0)), (1, 0.0, np.array(["a"] * 6), q), (1, 0.0, None, q),
+        ],
+        JointVelocityCommand: [
+            (1, 0.0, "", q, 0.0), (1, 0.0, "ctl", q, np.inf), (1, 0.0, 3, q, 0.0), (1, 0.0, "ctl", np.r_[q, np.nan], 0.0),
+            (1, 0.0, "ctl", q.reshape(3, 2), 0.0),
+        ],
+        DotPixelsMsg: [(1, 0.0, 640, 480, True, np.zeros((4, 3))), (1, 0.0, 640, 480, 1, np.zeros((4, 2))), (1, 0.0, 640, -1, True, np.zeros((4, 2)))],
+        HalStatus: [(1, 0.0, "flying", "active", "", "", 0, 0), (1, 0.0, "armed", "active", "", "", -3, 0)],
+    }
+    for cls, cases in bad.items():
+        for values in cases:
+            expected = _error_of(_built_generically, cls, list(values))
+            assert expected is not None, (cls, values)
+            assert _error_of(cls, *values) == expected, (cls, values)
+
+
+def test_generated_build_falls_back_to_the_generic_checks_on_other_types_and_huge_sums():
+    q = np.full(6, 1e308)  # finite, but the one sum of the fast path overflows
+    for msg in (
+        JointStateMsg(1, 0.0, q, q),
+        JointStateMsg(np.uint64(1), 0, [0.0] * 6, np.arange(6)),  # numpy int, int stamp, a list, int elements
+        JointStateMsg(1, 0.0, np.ones(6, np.float32), np.ones(6).astype(object)),
+        DotPixelsMsg(1, 0.0, 4, 4, np.bool_(True), np.asfortranarray(np.ones((3, 2)))),
+    ):
+        assert msg._payload is None
+        _equal(decode(encode(msg)), msg)
+
+
+def test_a_rebuilt_message_writes_a_new_payload():
+    msg = JointVelocityCommand(1, 0.0, "ctl", np.zeros(6))
+    other = dataclasses.replace(msg, controller_id="other", velocities=np.ones(6))
+    assert decode(encode(other)).controller_id == "other" and decode(encode(msg)).controller_id == "ctl"
+    np.testing.assert_array_equal(decode(encode(other)).velocities, np.ones(6))
+
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(st.data())
+def test_what_a_plan_takes_the_checked_reader_reads_the_same(data):
+    msg = data.draw(st.sampled_from(_plannable_examples()))
+    raw = bytearray(encode(msg))
+    plan = type(msg).LAYOUT.plans_by_length[len(raw)]
+    for _ in range(data.draw(st.integers(1, 3))):
+        raw[data.draw(st.integers(len(type(msg).LAYOUT.header), len(raw) - 1))] = data.draw(st.integers(0, 255))
+    try:
+        taken = plan.take(bytes(raw))
+    except ValueError:  # invalid UTF-8 or JSON, or validate() refuses: as None, decode's fallback
+        taken = None
+    try:
+        checked = _decode_checked(bytes(raw))
+    except DecodeError:
+        assert taken is None
+        return
+    if taken is not None:
+        _equal(taken, checked)
+
+
+def test_the_generated_init_takes_the_dataclass_parameters():
+    for cls in registered_schemas().values():
+        if not cls.LAYOUT.plannable:
+            continue
+        parameters = list(inspect.signature(cls).parameters.values())
+        assert [p.name for p in parameters] == [f.name for f in dataclasses.fields(cls)]
+        assert [p.default for p in parameters] == [inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default for f in dataclasses.fields(cls)]
+    cmd = JointVelocityCommand(velocities=np.ones(6), controller_id="ctl", stamp=2.0, seq=4)
+    assert cmd._payload is not None and cmd.source_stamp == 0.0
+    _equal(decode(encode(cmd)), JointVelocityCommand(4, 2.0, "ctl", [1.0] * 6, 0.0))
+    with pytest.raises(TypeError):
+        JointVelocityCommand(1, 2.0, "ctl")  # velocities missing, as with the dataclass __init__
+
+
+def test_a_message_the_generator_cannot_take_keeps_the_dataclass_init_and_the_generic_checks():
+    @dataclass(frozen=True, kw_only=True)
+    class KeywordOnly(Message):
+        SCHEMA: ClassVar[str] = "vservo.test.KeywordOnly"
+        VERSION: ClassVar[int] = 1
+        seq: int = wire("u64")
+        values: np.ndarray = wire("f64[]", (None,))
+
+    @dataclass(frozen=True)
+    class NamedLikeTheGenerator(Message):
+        SCHEMA: ClassVar[str] = "vservo.test.NamedLikeTheGenerator"
+        VERSION: ClassVar[int] = 1
+        plan: int = wire("u64")
+        values: np.ndarray = wire("f64[]", (None,))
+
+    try:
+        for cls in (register(KeywordOnly), register(NamedLikeTheGenerator)):
+            assert not cls.LAYOUT.plannable and cls.LAYOUT.init is None
+            msg = cls(**{cls.FIELDS[0].name: 3, "values": np.arange(3.0)})
+            assert msg._payload is None and not msg.values.flags.writeable
+            _equal(decode(encode(msg), cls), msg)
+            with pytest.raises(InvalidField, match="values"):
+                cls(**{cls.FIELDS[0].name: 3, "values": np.array([np.nan])})
+    finally:
+        from hal.runtime import codec
+
+        for cls in (KeywordOnly, NamedLikeTheGenerator):
+            codec._REGISTRY.pop(cls.SCHEMA, None)
+            codec._LAYOUTS.pop(cls.LAYOUT.header, None)

@@ -25,16 +25,25 @@ message as dropped and carry on (see :class:`hal.runtime.node.DropCounters`).
 Speed: :func:`register` compiles each message class into a :class:`Layout` once (its
 header bytes, runs of fixed-size fields packed with one precompiled ``struct.Struct``,
 the checks of its arrays), so that encoding, decoding and building a message never
-reflect over the dataclass fields or build a dict per message.  Decoding takes the fast
-path of the layout (arrays are read-only ``np.frombuffer`` views of the payload, no copy)
-and, on anything it does not accept, hands the payload to the checked reader
-(:func:`_decode_checked`), which names the field and the reason: a bad payload costs
-more, a good one less, and both sides agree on what is valid.
+reflect over the dataclass fields or build a dict per message.  A message of numbers,
+texts and float64 arrays (no ``bytes``, no ``str[]``) goes further, because a hop's codec
+work runs after milliseconds of sleep, on cold caches, where every Python and numpy call
+counts: for each *signature* (text lengths, array shapes) a :class:`_Plan` writes and
+reads the whole payload with one precompiled ``struct.Struct``, and functions generated
+from the class's fields (its ``__init__``, see :func:`_init_source`, and the plan's
+``take``) check the values in straight-line code, finiteness by one sum.  A message built
+so keeps its payload (its arrays are read-only views of it) and :meth:`Message.encode`
+returns it.  Both fast paths only accelerate: on anything they do not accept, building
+falls back to :meth:`Layout.prepare` and decoding to the segments, then to the checked
+reader (:func:`_decode_checked`), which name the field and the reason: a bad message
+costs more, a good one less, and every path agrees on what is valid (the tests hold them
+to it).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
 import struct
@@ -167,6 +176,9 @@ class Message:
     VERSION: ClassVar[int]
     FIELDS: ClassVar[tuple[Field, ...]]
     LAYOUT: ClassVar[Layout]
+    #: the payload of a message built by a :class:`_Plan` (by the generated ``__init__``:
+    #: an instance attribute then, not a field), which :meth:`encode` returns as it is
+    _payload: ClassVar[bytes | None] = None
 
     def validate(self) -> None:  # pragma: no cover - default: nothing more to check
         return None
@@ -175,7 +187,9 @@ class Message:
         self.LAYOUT.prepare(self)
 
     def encode(self) -> bytes:
-        return encode(self)
+        """The payload of this message (see :func:`encode`)."""
+        payload = self._payload
+        return payload if payload is not None else b"".join(self.LAYOUT.encode_parts(self))
 
 
 _REGISTRY: dict[str, type[Message]] = {}
@@ -208,6 +222,8 @@ def register(cls: type[M]) -> type[M]:
             raise TypeError(f"{cls.__name__}.{f.name}: {exc}") from None
     cls.FIELDS = tuple(fields)
     cls.LAYOUT = layout = Layout(cls)
+    if layout.init is not None:
+        cls.__init__ = layout.init  # type: ignore[method-assign]
     if other is not None:
         _LAYOUTS.pop(other.LAYOUT.header, None)
     _REGISTRY[cls.SCHEMA] = cls
@@ -506,64 +522,198 @@ class _Array(_Segment):
         return start + 8 * size
 
 
-#: most :class:`_WholePlan` kept per message type (payload lengths seen)
+#: most :class:`_Plan` kept per message type (signatures seen)
 _MAX_PLANS = 16
+#: name of the instance attribute holding the payload of a message built by a :class:`_Plan`
+#: (see :meth:`Message.encode`)
+_PAYLOAD = "_payload"
+_F8 = np.dtype(np.float64)
 
 
-class _WholePlan:
-    """Every number of one payload length of a message made of numbers only (see
-    ``Layout.plannable``) read by one precompiled ``struct.Struct``: the fixed-size fields,
-    the rank and dimensions of each array (compared with the plan's ``shapes``, those of the
-    valid payload that made the plan) and the array elements (checked finite all at once,
-    then given as read-only ``np.frombuffer`` views of the payload)."""
+def _json_text(raw: bytes) -> str:
+    """The text of a ``json`` field read by a :class:`_Plan`: UTF-8 that parses as JSON."""
+    text = raw.decode()
+    json.loads(text)
+    return text
 
-    def __init__(self, layout: Layout, shapes: list[tuple[int, ...]]) -> None:
-        fmt = ["<"]
-        #: per field, in field order: (index of its value in the unpacked tuple, None) for a
-        #: fixed-size field; (byte offset in the payload, shape) for an array
-        self.fields: list[tuple[int, tuple[int, ...] | None]] = []
-        #: (first index, expected values) of each array's rank and dimensions
-        self.heads: list[tuple[int, tuple[int, ...]]] = []
-        index, offset = 0, len(layout.header)
-        arrays = iter(shapes)
-        for segment in layout.segments:
-            if type(segment) is _FixedRun:
-                n = len(segment.struct.format) - 1
-                fmt.append(segment.struct.format[1:])
-                self.fields.extend((index + k, None) for k in range(n))
-                index += n
-                offset += segment.struct.size
-                continue
-            shape = next(arrays)
-            size = math.prod(shape)
-            head = (len(shape), *shape)
-            fmt.append(f"B{'I' * len(shape)}{size}d")
-            self.heads.append((index, head))
-            offset += 1 + 4 * len(shape)
-            self.fields.append((offset, shape))
-            index += len(head) + size
-            offset += 8 * size
-        self.struct = struct.Struct("".join(fmt))
-        assert len(layout.header) + self.struct.size == offset
 
-    def take(self, buf: bytes) -> list | None:
-        """The field values of ``buf`` (of the plan's length), or None when its arrays have
-        other shapes or a number is not finite (the field-by-field reader then decides)."""
-        v = self.struct.unpack_from(buf, len(buf) - self.struct.size)
-        for index, head in self.heads:
-            if v[index : index + len(head)] != head:
-                return None
-        if not math.isfinite(sum(v)):
-            return None
-        values = []
-        for where, shape in self.fields:
-            if shape is None:
-                values.append(v[where])
-            elif len(shape) == 1:
-                values.append(np.frombuffer(buf, "<f8", shape[0], where))
+def _sum_of(indices: Sequence[int]) -> str:
+    """Source of the sum of ``v[i]`` for ``indices`` (sorted), each run as one ``sum(v[a:b])``."""
+    terms, k = [], 0
+    while k < len(indices):
+        end = k
+        while end + 1 < len(indices) and indices[end + 1] == indices[end] + 1:
+            end += 1
+        a, b = indices[k], indices[end] + 1
+        terms.append(f"v[{a}]" if b == a + 1 else f"sum(v[{a}:{b}])")
+        k = end + 1
+    return " + ".join(terms)
+
+
+class _Plan:
+    """One *signature* of a message type: the UTF-8 length [bytes] of each text field and the
+    shape of each array, in field order (see ``Layout.plannable``).  Every field then sits at
+    a fixed place of a payload of :attr:`size` bytes, written by one precompiled
+    ``struct.Struct`` (:attr:`pack`: the header, then every field with its length and
+    dimension prefixes) and read by another.
+
+    :attr:`take` is a function generated for the signature (as ``dataclasses`` generates
+    ``__init__``): one ``unpack_from`` of the whole payload, then the checks of the
+    field-by-field reader in straight-line code (the prefixes equal the plan's, bool bytes
+    0 or 1, every number of a finite field finite — by one sum, NaN or infinite as soon as
+    one element is, see :func:`all_finite` —, UTF-8 and JSON valid), then the message
+    without ``__init__`` (arrays as read-only ``np.frombuffer`` views of the payload) and
+    its ``validate()``.  ``take`` returns None on anything else (another signature of the
+    same length, a value to refuse) or raises ``ValueError`` (invalid UTF-8 or JSON, a value
+    ``validate()`` refuses): the field-by-field reader then decides.
+    """
+
+    def __init__(self, layout: Layout, signature: tuple) -> None:
+        fmt: list[str] = []
+        #: [bytes] offset of each array's data in the payload, in field order
+        self.offsets: list[int] = []
+        refused: list[str] = []  # conditions on the unpacked tuple ``v`` that refuse a payload
+        finite: list[int] = []  # indices in ``v`` of the numbers that must be finite
+        values: list[str] = []  # source of each field's decoded value
+        index, offset, numbers_only = 0, len(layout.header), True
+        variable = iter(signature)
+        for f in layout.cls.FIELDS:
+            if f.kind in _FORMAT:
+                fmt.append(_FORMAT[f.kind])
+                value = f"v[{index}]"
+                if f.kind == "bool":
+                    refused.append(f"v[{index}] > 1")
+                    value = f"v[{index}] == 1"
+                elif f.kind == "f64" and f.finite:
+                    finite.append(index)
+                elif f.kind == "f64":
+                    numbers_only = False
+                index += 1
+                offset += _FIXED[f.kind].size
+            elif f.kind == "f64[]":
+                shape = next(variable)
+                size = math.prod(shape)
+                fmt.append(f"B{'I' * len(shape)}{size}d")
+                refused += [f"v[{index + k}] != {want}" for k, want in enumerate((len(shape), *shape))]
+                index += 1 + len(shape)
+                offset += 1 + 4 * len(shape)
+                self.offsets.append(offset)
+                value = f"frombuffer(buf, F8, {size}, {offset})" + ("" if len(shape) == 1 else f".reshape({shape})")
+                if f.finite:
+                    finite += range(index, index + size)
+                else:
+                    numbers_only = False
+                index += size
+                offset += 8 * size
+            else:  # str, json
+                length = next(variable)
+                fmt.append(f"I{length}s")
+                refused.append(f"v[{index}] != {length}")
+                value = f"json_text(v[{index + 1}])" if f.kind == "json" else f"v[{index + 1}].decode()"
+                numbers_only = False
+                index += 2
+                offset += 4 + length
+            values.append(f"d[{f.name!r}] = {value}")
+        body = "".join(fmt)
+        self.pack = struct.Struct(f"<{len(layout.header)}s{body}").pack
+        unpack = struct.Struct(f"<{body}")
+        #: [bytes] the payload length of this signature
+        self.size = len(layout.header) + unpack.size
+        assert self.size == offset
+        lines = ["def take(buf):", f"    v = unpack_from(buf, {len(layout.header)})"]
+        if refused:
+            lines += [f"    if {' or '.join(refused)}:", "        return None"]
+        if finite:
+            lines += [f"    if not isfinite({'sum(v)' if numbers_only else _sum_of(finite)}):", "        return None"]
+        lines += [
+            "    msg = new(cls)",
+            "    d = msg.__dict__",
+            f"    {'; '.join(values)}",
+            "    msg.validate()",
+            "    return msg",
+        ]
+        namespace = {
+            "unpack_from": unpack.unpack_from, "isfinite": math.isfinite, "new": object.__new__,
+            "cls": layout.cls, "frombuffer": np.frombuffer, "F8": _F8, "json_text": _json_text,
+        }
+        #: the source of :attr:`take` (for reading and for the tests)
+        self.source = "\n".join(lines)
+        exec(self.source, namespace)  # noqa: S102 - generated from the class's own field declarations
+        self.take: Callable[[bytes], Message | None] = namespace["take"]
+
+
+#: names the generated ``__init__`` uses itself (and ``v_``, ``s_``, ``r_`` + a field's
+#: name), builtins included: a message with a field of one of these names keeps the
+#: dataclass ``__init__`` (and the generic checks)
+_GENERATED_NAMES = frozenset(
+    {"self", "d", "key", "plan", "payload", "offsets", "ndarray", "F8", "isfinite", "frombuffer", "HEADER", "plans", "plan_for", "prepare"}
+    | {"type", "int", "float", "bool", "str", "len", "sum"}
+)
+
+
+def _init_source(layout: Layout) -> str:
+    """Source of the ``__init__`` of ``layout.cls`` (a plannable message type), generated from
+    its fields, with the dataclass's parameters and defaults (``default_<name>``): it stores
+    the fields, then, when every value already has its wire type (exact ``int`` in range,
+    ``float``, ``bool``, ``str``, C float64 ``np.ndarray`` of the declared rank), writes the
+    payload at once with the :class:`_Plan` of the values' signature (whose shapes
+    :meth:`Layout.plan_for` has checked) after one finiteness sum, makes the arrays
+    read-only views of it, keeps it for :meth:`Message.encode` and calls ``validate()``; on
+    anything else, :meth:`Layout.prepare` (the generic ``__post_init__``, which raises the
+    specific errors)."""
+    fields = layout.cls.FIELDS
+    accepted, prepared, key, packed, finite, arrays = [], [], [], [], [], []
+    for f in fields:
+        x = f.name  # the parameter
+        if f.kind in ("u64", "i64"):
+            lo, hi = (0, 2**64 - 1) if f.kind == "u64" else (-(2**63), 2**63 - 1)
+            accepted.append(f"type({x}) is int and {lo} <= {x} <= {hi}")
+            packed.append(x)
+        elif f.kind in ("f64", "bool"):
+            accepted.append(f"type({x}) is {'float' if f.kind == 'f64' else 'bool'}")
+            packed.append(x)
+            if f.kind == "f64" and f.finite:
+                finite.append(x)
+        elif f.kind == "f64[]":
+            assert f.shape is not None
+            ndim = len(f.shape)
+            accepted.append(f"type({x}) is ndarray and {x}.dtype is F8 and {x}.ndim == {ndim}")
+            if ndim == 1:
+                prepared += [f"v_{x} = {x}.tolist()", f"s_{x} = (len(v_{x}),)"]
             else:
-                values.append(np.frombuffer(buf, "<f8", math.prod(shape), where).reshape(shape))
-        return values
+                prepared += [f"v_{x} = {x}.ravel().tolist()", f"s_{x} = {x}.shape"]
+            key.append(f"s_{x}")
+            packed += [str(ndim), f"*s_{x}", f"*v_{x}"]
+            if f.finite:
+                finite.append(f"sum(v_{x})")
+            reshape = "" if ndim == 1 else f".reshape(s_{x})"
+            arrays.append(f"d[{x!r}] = frombuffer(payload, F8, len(v_{x}), offsets[{len(arrays)}]){reshape}")
+        else:  # str, json
+            accepted.append(f"type({x}) is str")
+            prepared.append(f"r_{x} = {x}.encode()")
+            key.append(f"len(r_{x})")
+            packed += [f"len(r_{x})", f"r_{x}"]
+    ready = "plan is not None" + (f" and isfinite({' + '.join(finite)})" if finite else "")
+    defaults = {f.name: f.default for f in dataclasses.fields(layout.cls)}
+    parameters = [f.name if defaults[f.name] is dataclasses.MISSING else f"{f.name}=default_{f.name}" for f in fields]
+    lines = [
+        f"def __init__(self, {', '.join(parameters)}):",
+        "    d = self.__dict__",
+        "    " + "; ".join(f"d[{f.name!r}] = {f.name}" for f in fields),
+        f"    if {' and '.join(accepted)}:",
+        *(f"        {line}" for line in prepared),
+        f"        key = ({', '.join(key)}{',' if len(key) == 1 else ''})",
+        "        plan = plans.get(key) or plan_for(key)",
+        f"        if {ready}:",
+        f"            payload = plan.pack(HEADER, {', '.join(packed)})",
+        *(["            offsets = plan.offsets"] if arrays else []),
+        *(f"            {line}" for line in arrays),
+        f"            d[{_PAYLOAD!r}] = payload",
+        "            self.validate()",
+        "            return",
+        "    prepare(self)",
+    ]
+    return "\n".join(lines)
 
 
 _SEGMENTS = {"str": _Text, "json": _Text, "bytes": _Bytes, "str[]": _StrList, "f64[]": _Array}
@@ -574,9 +724,11 @@ class Layout:
 
     ``header``: the payload's first bytes (magic, codec version, schema, schema version);
     ``segments``: the fields in order, consecutive fixed-size ones merged into one
-    ``struct.Struct``.  :meth:`decode` is the fast path of :func:`decode`, :meth:`prepare`
-    the ``__post_init__`` of every message (arrays stored as read-only float64 copies, the
-    same checks as on decoding, then ``validate()``)."""
+    ``struct.Struct``.  :attr:`plans` (see :meth:`plan_for`) and :meth:`decode_segments`
+    are the fast paths of :func:`decode`; :attr:`init` (generated, plannable classes) the
+    ``__init__`` of the messages, :meth:`prepare` (the generic one) their ``__post_init__``
+    (arrays stored as read-only float64 copies, the same checks as on decoding, then
+    ``validate()``)."""
 
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
@@ -597,7 +749,6 @@ class Layout:
             segments.append(_FixedRun(run))
         self.segments = tuple(segments)
         self.arrays = tuple(f.name for f in cls.FIELDS if f.kind == "f64[]")
-        self.array_indices = tuple(i for i, f in enumerate(cls.FIELDS) if f.kind == "f64[]")
         self.str_lists = tuple(f.name for f in cls.FIELDS if f.kind == "str[]")
         self.bools = tuple(f.name for f in cls.FIELDS if f.kind == "bool")
         self.checks = tuple((f.name, _field_check(cls.SCHEMA, f)) for f in cls.FIELDS)
@@ -613,38 +764,89 @@ class Layout:
         #: build decoded messages without calling ``__init__`` (unless the class has its own
         #: ``__post_init__``): the fast path has made every check ``prepare`` would make
         self.direct = cls.__post_init__ is Message.__post_init__
-        #: messages made only of finite numbers (fixed-size fields but bools, and finite
-        #: float64 arrays) are read with one :class:`_WholePlan` per payload length
-        self.plannable = any(type(g) is _Array for g in self.segments) and all(
-            (type(g) is _FixedRun and not g.bools and len(g.finite) == g.struct.format.count("d"))
-            or (type(g) is _Array and g.finite)
-            for g in self.segments
+        init_parameters = list(inspect.signature(cls.__init__).parameters.values())[1:]
+        #: messages of numbers, texts and float64 arrays (no ``bytes``, no ``str[]``), whose
+        #: dataclass ``__init__`` takes the fields in order (no keyword-only fields, no
+        #: default factories, no init-only variables: see :func:`_init_source`), are built
+        #: and read by one :class:`_Plan` per signature (see :meth:`plan_for`)
+        self.plannable = (
+            self.direct
+            and [(p.name, p.kind) for p in init_parameters] == [(f.name, inspect.Parameter.POSITIONAL_OR_KEYWORD) for f in cls.FIELDS]
+            and all(f.kind not in ("bytes", "str[]") for f in cls.FIELDS)
+            and not _GENERATED_NAMES.intersection(self.names)
+            and not {f"{prefix}_{name}" for prefix in "vsr" for name in self.names}.intersection(self.names)
+            and all(f.default_factory is dataclasses.MISSING for f in dataclasses.fields(cls))
         )
-        #: :class:`_WholePlan` by payload length [bytes] (at most :data:`_MAX_PLANS`)
-        self.plans: dict[int, _WholePlan] = {}
+        #: index of each field of variable size (text, array) in field order
+        self.variable = tuple(i for i, f in enumerate(cls.FIELDS) if f.kind in ("str", "json", "f64[]"))
+        #: :class:`_Plan` by signature and by payload length [bytes] (at most :data:`_MAX_PLANS`)
+        self.plans: dict[tuple, _Plan] = {}
+        self.plans_by_length: dict[int, _Plan] = {}
+        #: the generated ``__init__`` of the class (see :func:`_init_source`), or None
+        self.init: Callable[..., None] | None = None
+        if self.plannable:
+            #: its source (for reading and for the tests)
+            self.init_source = _init_source(self)
+            namespace = {
+                "ndarray": np.ndarray, "F8": _F8, "isfinite": math.isfinite, "frombuffer": np.frombuffer,
+                "HEADER": self.header, "plans": self.plans, "plan_for": self.plan_for, "prepare": self.prepare,
+                **{f"default_{f.name}": f.default for f in dataclasses.fields(cls)},
+            }
+            exec(self.init_source, namespace)  # noqa: S102 - generated from the class's own field declarations
+            self.init = namespace["__init__"]
+            self.init.__qualname__ = f"{cls.__qualname__}.__init__"
+
+    def plan_for(self, signature: tuple) -> _Plan | None:
+        """The :class:`_Plan` of ``signature`` (per field of variable size: a text's UTF-8
+        length [bytes], an array's shape), made on first use; None when the shapes are not
+        those the fields declare (fixed sizes, named dimensions that agree), an array is
+        over :data:`_SUM_CHECK_UP_TO` elements, or :data:`_MAX_PLANS` are made already."""
+        plan = self.plans.get(signature)
+        if plan is not None or len(self.plans) >= _MAX_PLANS or not self._declared(signature):
+            return plan
+        plan = self.plans[signature] = _Plan(self, signature)
+        if len(self.plans_by_length) < _MAX_PLANS:
+            self.plans_by_length.setdefault(plan.size, plan)
+        return plan
+
+    def _declared(self, signature: tuple) -> bool:
+        """Whether the array shapes of ``signature`` are those the fields declare."""
+        dims: dict[str, int] = {}
+        for i, size in zip(self.variable, signature):
+            declared = self.cls.FIELDS[i].shape
+            if declared is None:
+                continue
+            if len(size) != len(declared) or math.prod(size) > _SUM_CHECK_UP_TO:
+                return False
+            for want, got in zip(declared, size):
+                if (type(want) is int and want != got) or (type(want) is str and dims.setdefault(want, got) != got):
+                    return False
+        return True
 
     def encode_parts(self, msg: Message) -> list:
-        """The payload of ``msg`` as a list of bytes-like parts (their concatenation)."""
+        """The payload of ``msg`` as a list of bytes-like parts (their concatenation),
+        written segment by segment."""
         parts: list = [self.header]
         for segment in self.segments:
             segment.put(msg, parts)
         return parts
 
-    def decode(self, buf: bytes) -> Message:
-        """The message of payload ``buf`` (which starts with :attr:`header`); raises one of
+    def decode_segments(self, buf: bytes) -> Message:
+        """The message of payload ``buf`` (which starts with :attr:`header`) read segment by
+        segment, for :func:`decode` when no :class:`_Plan` took it; raises one of
         :data:`_NOT_FAST` on anything not exactly valid (the checked reader then says why).
+        A valid payload makes the plan of its signature (the next one of its length is
+        then read whole)."""
+        values = self._take_segments(buf)
+        msg = self._build(values)
+        if self.plannable:
+            self.plan_for(self.signature(values))
+        return msg
 
-        A payload of a length already decoded is read by that length's :class:`_WholePlan`
-        (one ``struct`` unpack for every number of the message) when its array shapes are
-        those of the plan; any other goes field by field, and a valid one then makes the
-        plan of its length."""
-        plan = self.plans.get(len(buf))
-        values = plan.take(buf) if plan is not None else None
-        if values is None:
-            values = self._take_segments(buf)
-            if self.plannable and plan is None and len(self.plans) < _MAX_PLANS:
-                self.plans[len(buf)] = _WholePlan(self, [values[i].shape for i in self.array_indices])
-        return self._build(values)
+    def signature(self, values: Sequence) -> tuple:
+        """The signature of valid field ``values`` (in field order): per field of variable
+        size, a text's UTF-8 length [bytes] or an array's shape."""
+        return tuple(values[i].shape if type(values[i]) is np.ndarray else len(values[i].encode()) for i in self.variable)
 
     def _take_segments(self, buf: bytes) -> list:
         """The field values of ``buf``, read segment by segment, dimensions checked."""
@@ -671,7 +873,8 @@ class Layout:
         return msg
 
     def prepare(self, msg: Message) -> None:
-        """``__post_init__`` of a message built locally: arrays as read-only float64 copies
+        """``__post_init__`` of a message built locally (the generic one, also the fallback of
+        the generated :attr:`init`): arrays as read-only float64 copies
         (a frozen message is really frozen), ``str[]`` as tuples, numpy bools as bools, then
         the checks of :func:`_check_values` and the message's ``validate()``."""
         setattr_ = object.__setattr__
@@ -690,14 +893,16 @@ class Layout:
 
 
 def encode(msg: Message) -> bytes:
-    """Serialise ``msg`` (a registered message dataclass) to bytes."""
-    return b"".join(msg.LAYOUT.encode_parts(msg))
+    """Serialise ``msg`` (a registered message dataclass) to bytes: the payload its
+    :class:`_Plan` wrote when it was built, else its segments joined."""
+    return msg.encode()
 
 
 def encode_parts(msg: Message) -> list:
     """The payload of ``msg`` as bytes-like parts, for a writer that copies them into a
     buffer of its own (a shared-memory segment) instead of joining them."""
-    return msg.LAYOUT.encode_parts(msg)
+    payload = msg._payload
+    return [payload] if payload is not None else msg.LAYOUT.encode_parts(msg)
 
 
 class _Reader:
@@ -751,15 +956,19 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
     Arrays of the message are read-only views of the payload (``bytes``; any other buffer
     is copied once into one)."""
     buf = payload if type(payload) is bytes else bytes(payload)
-    if len(buf) > 3:
-        layout = _LAYOUTS.get(buf[: 6 + buf[3]])
-        if layout is not None:
-            if expected is not None and layout.cls is not expected:
-                raise WrongMessageType(layout.cls.SCHEMA, expected.SCHEMA)
-            try:
-                return layout.decode(buf)  # type: ignore[return-value]
-            except _NOT_FAST:
-                pass
+    if expected is not None:
+        layout = expected.LAYOUT
+        if layout.cls is not expected or not buf.startswith(layout.header):  # another type or version
+            layout = None
+    else:
+        layout = _LAYOUTS.get(buf[: 6 + buf[3]]) if len(buf) > 3 else None
+    if layout is not None:
+        try:
+            plan = layout.plans_by_length.get(len(buf))
+            msg = plan.take(buf) if plan is not None else None
+            return msg if msg is not None else layout.decode_segments(buf)  # type: ignore[return-value]
+        except _NOT_FAST:
+            pass
     return _decode_checked(buf, expected)
 
 

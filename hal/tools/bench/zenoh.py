@@ -1,15 +1,25 @@
 """``vservo bench zenoh``: one message hop across processes on loopback, against bare Zenoh.
 
 A helper process publishes joint-state and joint-velocity-command messages (the sizes of the
-real ones) at the control rate (100 Hz) with the real codec, Zenoh peers on
-``tcp/127.0.0.1`` (multicast scouting off); this process receives them.  Latency = receive
-time - the message's ``stamp`` (one host: every process reads the same clock,
-``time.time()``): ``hop_*`` = stamp (taken before the message is built and encoded) to the
-end of ``decode`` in the subscriber's callback.  Its **bare baseline**, in the same two
-processes, sessions and run, interleaved half a period later: bare zenoh-python ``put`` of
-a payload of the same size without the codec (the stamp packed in its first 8 bytes) to the
-callback (``bare_*``).  ``ratios.hop_over_bare``: the larger of the two message types'
-ratios of medians (target 1.5).
+real ones) with the real codec, Zenoh peers on ``tcp/127.0.0.1`` (multicast scouting off);
+this process receives them.  Latency = receive time - the message's ``stamp`` (one host:
+every process reads the same clock, ``time.time()``): ``hop_*`` = stamp (taken before the
+message is built and encoded; its data made before) to the end of ``decode`` in the
+subscriber's callback.  Its **bare baseline**, in the same two processes, sessions and run:
+bare zenoh-python ``put`` of a payload of the same size without the codec (the stamp packed
+in its first 8 bytes) to the callback with the payload copied out and the stamp unpacked
+(``bare_*``; a codec callback copies the payload out too, then decodes).
+``ratios.hop_over_bare``: the larger of the two message types' ratios of medians (target
+1.5).
+
+Order: the four streams in turn (joint state, its bare payload, command, its bare payload),
+each message the first thing the publisher does after a 5 ms sleep (a 200 Hz clock, each
+stream at :data:`_RATE_HZ`), codec and bare alike.  Not the two messages back to back: on
+a 2-core machine the first one's transit then waits for the core the publisher spends on
+the second (Zenoh sends from a thread of its own), and the second one's callback waits for
+the first one's (one receiving thread); the codec pair pays both more than the bare pair,
+for a way of sending the programs never use (joint states come from the HAL, commands from
+the controller, each process publishing once per cycle).
 
 Where a hop's time goes: ``put.<name>``: from the stamp to the return of ``put`` in the
 publisher (build + encode + put; stamp + copy + put for the bare payloads;
@@ -39,7 +49,8 @@ from hal.tools.bench import time_calls, timing_summary
 
 
 def _publisher_main(argv: list[str]) -> int:
-    """Helper process: publish joint states and commands at ``--rate`` for ``--count`` cycles."""
+    """Helper process: publish joint states, commands and their bare payloads, each stream at
+    ``--rate`` [Hz], for ``--count`` cycles."""
     import zenoh
 
     from hal.messages import JointStateMsg, JointVelocityCommand
@@ -50,7 +61,7 @@ def _publisher_main(argv: list[str]) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--listen", required=True)
     p.add_argument("--robot", default="bench")
-    p.add_argument("--rate", type=float, default=100.0)
+    p.add_argument("--rate", type=float, default=_RATE_HZ)
     p.add_argument("--count", type=int, default=1000)
     p.add_argument("--wait", type=float, default=10.0)
     a = p.parse_args(argv)
@@ -72,31 +83,37 @@ def _publisher_main(argv: list[str]) -> int:
         while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.5)
-        clock = LoopClock(2 * a.rate, "bench-publisher")  # codec and bare in turn, each at the rate
+        clock = LoopClock(4 * a.rate, "bench-publisher")  # the four streams in turn, each at the rate
         #: [s] from the stamp to the return of ``put``, by name: the publishing side of a hop
         put_times: dict[str, list[float]] = {n: [] for n in (*_NAMES, "joint_state_build", "command_build")}
         state_t, cmd_t, bare_state_t, bare_cmd_t, state_build_t, cmd_build_t = put_times.values()
+        stamp_clock = now_stamp  # the programs' stamp, codec and bare alike
+
+        def send(pub, cls, seq: int, data: tuple, times: list[float], build_times: list[float]) -> None:
+            """Stamp, build (``data``: the fields after ``seq`` and ``stamp``), encode, put."""
+            stamp = stamp_clock()
+            msg = cls(seq, stamp, *data)
+            built = stamp_clock()
+            pub.put(msg.encode())
+            times.append(stamp_clock() - stamp)
+            build_times.append(built - stamp)
+
+        def send_bare(pub, payload: bytearray, times: list[float]) -> None:
+            """Stamp into ``payload``, copy it, put."""
+            stamp = stamp_clock()
+            pack_stamp(payload, 0, stamp)
+            pub.put(bytes(payload))
+            times.append(stamp_clock() - stamp)
+
         for i in range(a.count):
             q = rng.normal(size=6)
-            stamp = now_stamp()
-            msg = JointStateMsg(i, stamp, q, q)
-            state_build_t.append(time.time() - stamp)
-            state_pub.put(msg.encode())
-            state_t.append(time.time() - stamp)
-            stamp = now_stamp()
-            msg = JointVelocityCommand(i, stamp, "bench", q * 0.1, 0.0)
-            cmd_build_t.append(time.time() - stamp)
-            cmd_pub.put(msg.encode())
-            cmd_t.append(time.time() - stamp)
+            send(state_pub, JointStateMsg, i, (q, q), state_t, state_build_t)
             clock.sleep()
-            stamp = time.time()
-            pack_stamp(bare_state, 0, stamp)
-            bare_state_pub.put(bytes(bare_state))
-            bare_state_t.append(time.time() - stamp)
-            stamp = time.time()
-            pack_stamp(bare_cmd, 0, stamp)
-            bare_cmd_pub.put(bytes(bare_cmd))
-            bare_cmd_t.append(time.time() - stamp)
+            send_bare(bare_state_pub, bare_state, bare_state_t)
+            clock.sleep()
+            send(cmd_pub, JointVelocityCommand, i, ("bench", q * 0.1, 0.0), cmd_t, cmd_build_t)  # data made before the stamp
+            clock.sleep()
+            send_bare(bare_cmd_pub, bare_cmd, bare_cmd_t)
             clock.sleep()
         ready.undeclare()
     print(json.dumps(put_times))
@@ -105,6 +122,8 @@ def _publisher_main(argv: list[str]) -> int:
 
 #: the four message streams of the hop benchmark: codec messages and their bare baselines
 _NAMES = ("joint_state", "command", "bare_joint_state", "bare_command")
+#: [Hz] rate of each stream: the four in turn, each message after a 5 ms sleep
+_RATE_HZ = 50.0
 
 
 #: the bare payloads' stamp: float64 [s, time.time()] in their first 8 bytes
@@ -138,19 +157,18 @@ class _HopReceiver:
     def _codec(self, name: str, cls):
         from hal.runtime.codec import DecodeError, decode
 
-        out, clock, decode_times, pc = self.latencies[name], time.time, self.decode_times[name], time.perf_counter
-        arrivals = self.arrivals[name]
+        out, clock, decode_times, arrivals = self.latencies[name], time.time, self.decode_times[name], self.arrivals[name]
 
         def cb(sample) -> None:
-            t0 = pc()
             entered = clock()
             try:
                 msg = decode(sample.payload.to_bytes(), cls)
             except DecodeError:
                 self.bad += 1
                 return
-            out.append(clock() - msg.stamp)
-            decode_times.append(pc() - t0)
+            done = clock()
+            out.append(done - msg.stamp)
+            decode_times.append(done - entered)
             arrivals.append(entered - msg.stamp)
 
         return cb
@@ -159,7 +177,8 @@ class _HopReceiver:
         out, clock, unpack = self.latencies[name], time.time, _STAMP.unpack_from
 
         def cb(sample) -> None:
-            out.append(clock() - unpack(sample.payload.to_bytes())[0])
+            stamp = unpack(sample.payload.to_bytes())[0]  # the payload in hand, as decode has it
+            out.append(clock() - stamp)
 
         return cb
 
@@ -175,16 +194,16 @@ def measure_hops(quick: bool) -> dict:
     from hal.runtime.processes import free_tcp_port
 
     keys = Keys("benchhop")
-    count = 300 if quick else 2000
+    count = 300 if quick else 1000
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     helper = subprocess.Popen(
-        [sys.executable, "-m", "hal.tools.bench.zenoh", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count)],
+        [sys.executable, "-m", "hal.tools.bench.zenoh", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count), "--rate", str(_RATE_HZ)],
         stdout=subprocess.PIPE,
     )
     try:
         with zenoh.open(make_config(connect=[endpoint])) as session:
             receiver = _HopReceiver(session, keys)
-            put_times = json.loads(helper.communicate(timeout=count / 100 + 60)[0])
+            put_times = json.loads(helper.communicate(timeout=count / _RATE_HZ + 60)[0])
             time.sleep(0.2)
             receiver.close()
     finally:
