@@ -28,11 +28,11 @@ as a deliberate handover (``controller/takeover``): the only way to take an arm 
 is alive (refused under TLS unless the access rules allow it).
 
 Cycles run at ``--rate`` on a fixed grid of ticks; a fresh valid feature set runs the next
-tick's cycle at once, in the thread of its Zenoh callback (no thread to wake; no sooner than 0.3 period after the previous cycle, see
+tick's cycle at once, in the thread of its Zenoh callback (no thread to wake; no sooner than 0.1 period after the previous cycle, see
 :meth:`hal.runtime.node.NodeRuntime.spin`), so a command follows its image by the processing time
 rather than up to a whole period, while the average rate stays exactly ``--rate`` (the
 smoother steps one period per cycle, so its time keeps up with the real one; single
-intervals vary between 0.3 and 2 periods). ``--no-feature-sync``: the ticks only.
+intervals vary between 0.1 and 2 periods). ``--no-feature-sync``: the ticks only.
 
 Every cycle it publishes a :class:`controller.messages.JointVelocityCommand`, and at 10 Hz a
 :class:`controller.messages.ControllerStatus` (stack, task errors, criteria, events).

@@ -141,7 +141,7 @@ def test_spin_runs_an_early_cycle_in_the_listeners_thread_and_keeps_the_rate():
     assert threads.count("listener") >= 5
     # one cycle per tick on average, early ones included (50 Hz)
     assert len(stamps) == pytest.approx(elapsed * 50.0, abs=5)
-    assert np.diff(stamps).min() >= 0.3 * 0.02 - 1e-3
+    assert np.diff(stamps).min() >= 0.1 * 0.02 - 1e-3  # the default gap, 0.1 period
 
 
 def test_an_error_in_an_early_cycle_is_raised_by_spin():

@@ -11,7 +11,11 @@ for* one tick, so the average rate stays exactly 1/P:
   (:meth:`early_delay` says how long to wait); an input that arrives when the next tick's
   cycle already ran early waits for the tick after it (never more than one tick ahead).
 
-So the intervals between cycles stay between ``min_gap`` P and 2 P.  The grid
+So the intervals between cycles stay between ``min_gap`` P and 2 P.  The default gap, 0.1 P
+(1 ms at 100 Hz), keeps a frame that arrives just after a tick from waiting long (a wait of
+up to 0.3 P, the old gap, showed in the tail of ``vservo bench latency``); two commands
+that close are no jolt for the arm, since an arm backend ramps its velocity towards each
+target at no more than a_max (:mod:`hal.arm.interface`).  The grid
 is transport-free and clock-injected (tests drive it with a fake clock);
 :meth:`hal.runtime.node.NodeRuntime.spin` runs it, and
 :meth:`hal.runtime.node.NodeRuntime.request_cycle` is what an input's listener calls.
@@ -32,7 +36,7 @@ class CycleGrid:
 
     period: float
     next_tick: float
-    min_gap: float = 0.3
+    min_gap: float = 0.1
     last_cycle: float = -float("inf")
     late_cycles: int = 0
     early_cycles: int = 0
@@ -44,7 +48,7 @@ class CycleGrid:
             raise ValueError(f"min_gap must be in [0, 1) periods, got {self.min_gap!r}")
 
     @classmethod
-    def starting(cls, now: float, period: float, min_gap: float = 0.3) -> CycleGrid:
+    def starting(cls, now: float, period: float, min_gap: float = 0.1) -> CycleGrid:
         """A grid whose first tick is one period after ``now`` [s]."""
         return cls(period, now + period, min_gap)
 

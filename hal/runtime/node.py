@@ -576,7 +576,7 @@ class NodeRuntime:
         )
         self.publish(self.keys.health(self.program), msg)
 
-    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, early_cycles: bool = False, min_gap: float = 0.3) -> None:
+    def spin(self, step: Callable[[], None], rate_hz: float, *, install_signals: bool = True, early_cycles: bool = False, min_gap: float = 0.1) -> None:
         """Call ``step()`` at ``rate_hz`` until SIGINT / SIGTERM / :attr:`stop`.
 
         The cycles follow a fixed grid of ticks, one per period (:class:`hal.runtime.cycles.CycleGrid`).
