@@ -265,3 +265,30 @@ def test_each_call_returns_its_own_arrays():
     assert not np.shares_memory(first.s, first.L)
     np.testing.assert_array_equal(first.s, s_copy)
     np.testing.assert_array_equal(first.L, L_copy)
+
+
+def test_moment_terms_gradient_is_the_derivative_of_s():
+    """moment_terms' G^T (ds/dx_k, ds/dy_k row by row) against central differences of s over
+    the normalised points, and L = G @ [L_x; L_y] from interaction_from."""
+    from vision.features import interaction_from, moment_terms
+
+    rng = np.random.default_rng(11)
+    xy = transform(*POSES["generic"], TARGET.points)
+    xy = xy[:, :2] / xy[:, 2:]
+    z = rng.uniform(0.5, 1.0, 4)
+    _, gradient_and_rows, *_ = moment_terms(*xy.T.tolist(), z.tolist(), 0, 2, area_ref=AREA_REF, depth_ref=DEPTH_REF)
+    G_T = np.array(gradient_and_rows[:48]).reshape(8, 6)
+    h = 1e-7
+    for k in range(8):
+        step = np.zeros(8)
+        step[k] = h
+        plus = moment_terms(*(xy.T.reshape(-1) + step).reshape(2, 4).tolist(), z.tolist(), 0, 2, area_ref=AREA_REF,
+                            depth_ref=DEPTH_REF)[0]
+        minus = moment_terms(*(xy.T.reshape(-1) - step).reshape(2, 4).tolist(), z.tolist(), 0, 2, area_ref=AREA_REF,
+                             depth_ref=DEPTH_REF)[0]
+        numeric = feature_error(plus, minus) / (2 * h)
+        np.testing.assert_allclose(G_T[k], numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
+    L = interaction_from(np.array(gradient_and_rows), 0, 4)
+    np.testing.assert_array_equal(L, moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF).L)
+    Lx, Ly = point_interaction_matrices(xy, z)
+    np.testing.assert_allclose(L, G_T.T @ np.vstack([Lx, Ly]), rtol=1e-13, atol=1e-15)

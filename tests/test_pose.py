@@ -142,3 +142,26 @@ def test_closed_form_rejects_what_has_no_pose():
         ippe_pose(np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.05, 0.0]]), TARGET)  # aligned
     with pytest.raises(PoseEstimationError):
         ippe_pose(xy[:3], TARGET)
+
+
+def test_ippe_floats_is_ippe_pose_on_python_floats():
+    """The tracked frames' entry point: the same numbers as ippe_pose, as Python floats, and its
+    translation the least-squares solution of x_k (r3 . X_k + t_z) = r1 . X_k + t_x (y alike)."""
+    from vision.pose import ippe_floats
+
+    rng = np.random.default_rng(5)
+    for R, t in POSES:
+        xy, _ = normalised(R, t)
+        xy = xy + rng.normal(0.0, 2e-4, xy.shape)
+        depths, R_rows, t_est, squared = ippe_floats(*xy.T.tolist(), TARGET)
+        assert all(type(v) is float for v in (*depths, *t_est, squared, *R_rows[0], *R_rows[1], *R_rows[2]))
+        ref_depths, ref = ippe_pose(xy, TARGET)
+        assert np.array_equal(depths, ref_depths) and np.array_equal(R_rows, ref.R) and np.array_equal(t_est, ref.t)
+        assert ref.reprojection_rms == np.sqrt(squared / 8.0)
+        Rm = np.array(R_rows)
+        P = TARGET.points @ Rm.T  # R X_k
+        A = np.zeros((8, 3))
+        A[:4, 0] = A[4:, 1] = -1.0
+        A[:4, 2], A[4:, 2] = xy[:, 0], xy[:, 1]
+        b = np.concatenate([P[:, 0] - xy[:, 0] * P[:, 2], P[:, 1] - xy[:, 1] * P[:, 2]])
+        np.testing.assert_allclose(t_est, np.linalg.lstsq(A, b, rcond=None)[0], rtol=1e-12, atol=1e-14)

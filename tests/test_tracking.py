@@ -203,3 +203,87 @@ def test_tracked_centre_is_the_documented_weighted_centroid():
         expected = (x0 + (w * cols).sum() / w.sum(), y0 + (w * rows).sum() / w.sum())
         np.testing.assert_allclose(uv[k], expected, atol=1e-9)
         assert np.abs(uv[k] - moved[k]).max() < 0.05
+
+
+def test_window_moments_are_opencvs_moments_of_the_weights():
+    """The tracker's (m00, m10, m01, ring weight) from one float32 product with the window's
+    moment rows equal cv2.moments of the uint8 weights max(I - t, 0) and the numpy ring sum,
+    exactly, while they stay under 2^24 (else the float64 product, used then, does), on noisy
+    discs, small to the largest window, at thresholds from 0 to 254."""
+    import cv2
+
+    from vision.tracking import _FLOAT32_EXACT, _WEIGHT_TABLES, _Window
+
+    rng = np.random.default_rng(3)
+    over = 0
+    for side in (13, 41, 57, 121):
+        image = render_discs([[side / 2 + rng.uniform(-2, 2), side / 2 + rng.uniform(-2, 2)]], side / 5.0,
+                             size=(side, side), noise_sigma=2.0, rng=side)
+        window = _Window.of(side)
+        for t in (0, 7, 19, 40, 120, 254):
+            cv2.LUT(image, _WEIGHT_TABLES[t], dst=window.weights)
+            m00, m10, m01, ring_weight = window.moment_rows.dot(window.flat).tolist()
+            weights = np.maximum(image.astype(int) - t, 0).astype(np.uint8)
+            reference = cv2.moments(weights)
+            inner = weights[1:-1, 1:-1].astype(float).sum()
+            exact = [reference["m00"], reference["m10"], reference["m01"], reference["m00"] - inner]
+            assert window.moments_float64(image, t) == exact
+            if max(m00, m10, m01) < _FLOAT32_EXACT:
+                assert [m00, m10, m01, ring_weight] == exact
+            else:
+                over += 1
+    assert over > 0  # the largest windows at low thresholds pass 2^24
+
+
+def test_sums_float32_may_round_are_computed_in_float64(monkeypatch):
+    """A window whose sums reach 2^24 (float32's exact integers) is measured again in float64:
+    with that bound at 0 every window is, and the centres and areas stay the same bits."""
+    import vision.tracking
+
+    c = np.array([[200.3, 150.6], [420.1, 160.2], [410.7, 330.4], [210.2, 320.9]])
+    radii = np.array([6.5, 9.0, 12.0, 15.0])
+    images = [render_discs(c + k * np.array([1.1, -0.7]), radii, noise_sigma=2.0, rng=k) for k in range(4)]
+
+    def tracked():
+        tracker = DotTracker()
+        tracker.start(images[0], c, np.pi * radii**2, np.zeros_like(c))
+        return [(tracker.track(img), tracker.areas) for img in images[1:]]
+
+    float32 = tracked()
+    calls = []
+    real = vision.tracking._Window.moments_float64
+    monkeypatch.setattr(vision.tracking, "_FLOAT32_EXACT", 0.0)
+    monkeypatch.setattr(vision.tracking._Window, "moments_float64",
+                        lambda self, patch, t: calls.append(t) or real(self, patch, t))
+    float64 = tracked()
+    assert len(calls) == 4 * 4  # start and three frames, four dots each
+    for (uv32, areas32), (uv64, areas64) in zip(float32, float64):
+        assert np.array_equal(uv32, uv64) and np.array_equal(areas32, areas64)
+
+
+def test_track_points_is_track_as_floats():
+    c = np.array([[200.0, 150.0], [420.0, 160.0], [410.0, 330.0], [210.0, 320.0]])
+    a, b = DotTracker(), DotTracker()
+    for tracker in (a, b):
+        tracker.start(render_discs(c, 8.0, noise_sigma=2.0, rng=0), c, np.full(4, np.pi * 64))
+    for k in range(1, 4):
+        image = render_discs(c + k * np.array([2.0, 1.0]), 8.0, noise_sigma=2.0, rng=k)
+        points = a.track_points(image)
+        assert all(type(u) is float and type(v) is float for u, v in points)
+        assert np.array_equal(np.array(points), b.track(image))
+
+
+def test_a_large_bright_dot_is_measured_in_float64(monkeypatch):
+    """Radius 45 px: the weights' m10, m01 pass 2^24, so float64 measures it, to the same accuracy."""
+    import vision.tracking
+
+    calls = []
+    real = vision.tracking._Window.moments_float64
+    monkeypatch.setattr(vision.tracking._Window, "moments_float64",
+                        lambda self, patch, t: calls.append(t) or real(self, patch, t))
+    c = np.array([[160.4, 240.7]])
+    tracker = DotTracker()
+    tracker.start(render_discs(c, 45.0, noise_sigma=2.0, rng=0), c, [np.pi * 45.0**2], np.zeros((1, 2)))
+    moved = c + (1.3, -0.6)
+    uv = tracker.track(render_discs(moved, 45.0, noise_sigma=2.0, rng=1))
+    assert len(calls) == 2 and np.abs(uv - moved).max() < 0.05

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from itertools import chain
 
 import numpy as np
 
@@ -200,6 +199,27 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
         raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
     _, _, xs, ys, zs, i, j = _checked(xy, depths, diagonal)
     n = len(xs)
+    s_values, gradient_and_rows, a, z_bar, inv_z_bar, mu = moment_terms(xs, ys, zs, i, j, area_ref=area_ref,
+                                                                         depth_ref=depth_ref, exact=method == "exact")
+    # s, G^T and [L_x; L_y] in one array (views of it): L = G @ [L_x; L_y]
+    numbers = np.fromiter([*s_values, *gradient_and_rows], float, 6 + 24 * n)
+    s = numbers[:6]
+    L = interaction_from(numbers, 6, n)
+    if method != "exact":
+        _paper_rows(L, s_values, inv_z_bar, a, mu, (xs[i], ys[i]), (xs[j], ys[j]))
+    return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
+
+
+def moment_terms(xs: list[float], ys: list[float], zs: list[float], i: int, j: int, *, area_ref: float,
+                 depth_ref: float, exact: bool = True):
+    """The numbers of :func:`moment_features` on checked input given as Python floats (N
+    normalised points xs, ys, their depths zs [m] > 0, all finite; the diagonal (i, j) two
+    distinct indices): (s as 6 floats, one list of G^T (2N, 6) then [L_x; L_y] (2N, 6), row
+    by row, G = ds/d(x_1..N, y_1..N) (:func:`interaction_from` multiplies them), a = mu20 +
+    mu02, Z_bar [m], 1 / Z_bar [1/m], the seven centred moments (mu20, mu02, mu11, mu30, mu03,
+    mu21, mu12)).  ``exact`` False: the rows L_x, L_y with the one depth Z_bar (the paper's
+    method, before :func:`_paper_rows`).  Raises DegenerateFeatures."""
+    n = len(xs)
 
     # ---- moments (centred, not normalised by N)
     xg, yg = sum(xs) / n, sum(ys) / n
@@ -216,7 +236,7 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
         mu21 += u2 * v
         mu12 += u * v2
     a = mu20 + mu02
-    scale2 = max(max(max(map(abs, xs)), max(map(abs, ys))) ** 2, 1e-300)
+    scale2 = max(max(map(abs, xs + ys)) ** 2, 1e-300)
     if not a > 1e-18 * scale2:
         raise DegenerateFeatures("area mu20 + mu02", float(a))
 
@@ -259,38 +279,33 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     inv_zs = [1.0 / v for v in zs]
     inv_z_bar = sum(inv_zs) / n
     z_bar = 1.0 / inv_z_bar
-    if method != "exact":
+    if not exact:
         inv_zs = [inv_z_bar] * n
-    # one pass over the points: G's columns for x_k and y_k, and the rows L_x, L_y of point k
-    # (see _stacked_point_matrices)
-    g_an_x, g_an_y, g_sx_x, g_sx_y, g_sy_x, g_sy_y, rows_x, rows_y = [], [], [], [], [], [], [], []
-    for x, y, u, v, iz in zip(xs, ys, xt, yt, inv_zs):
+    # one pass over the points: per point k, the rows of G^T for x_k and y_k (ds/dx_k and
+    # ds/dy_k: x_g, y_g, alpha, a_n, s_x, s_y) and the rows L_x, L_y of point k (see
+    # _stacked_point_matrices)
+    alpha_x, alpha_y = [0.0] * n, [0.0] * n
+    alpha_x[j], alpha_x[i] = -dy / l2, dy / l2
+    alpha_y[j], alpha_y[i] = dx / l2, -dx / l2
+    grad_x, grad_y, rows_x, rows_y = [], [], [], []
+    for x, y, u, v, iz, gax, gay in zip(xs, ys, xt, yt, inv_zs, alpha_x, alpha_y):
         q = (u * u - m20) - (v * v - m02)
         r = u * v - m11
-        g_an_x.append(k_an * u)
-        g_an_y.append(k_an * v)
-        g_sx_x.append(ax1 * u + ax2 * v + ax3 * r + ax4 * q)
-        g_sx_y.append(bx1 * v + ax2 * u + bx3 * q + bx4 * r)
-        g_sy_x.append(ay1 * u + ay2 * v + ay3 * r + ay4 * q)
-        g_sy_y.append(by1 * v + ay2 * u + by3 * q + by4 * r)
+        grad_x += (inv_n, 0.0, gax, k_an * u, ax1 * u + ax2 * v + ax3 * r + ax4 * q, ay1 * u + ay2 * v + ay3 * r + ay4 * q)
+        grad_y += (0.0, inv_n, gay, k_an * v, bx1 * v + ax2 * u + bx3 * q + bx4 * r, by1 * v + ay2 * u + by3 * q + by4 * r)
         xy_k = x * y
         rows_x += (-iz, 0.0, x * iz, xy_k, -(1.0 + x * x), y)
         rows_y += (0.0, -iz, y * iz, 1.0 + y * y, -xy_k, -x)
-    g_alpha = [0.0] * (2 * n)
-    g_alpha[j], g_alpha[i] = -dy / l2, dy / l2
-    g_alpha[n + j], g_alpha[n + i] = dx / l2, -dx / l2
-    zeros = [0.0] * n
-    mean = [inv_n] * n
-    # s, G's rows and [L_x; L_y] in one array (views of it): L = G @ [L_x; L_y]
-    numbers = np.fromiter(chain((xg, yg, alpha, a_n, sx, sy), mean, zeros, zeros, mean, g_alpha, g_an_x, g_an_y,
-                                g_sx_x, g_sx_y, g_sy_x, g_sy_y, rows_x, rows_y), float, 6 + 24 * n)
-    s = numbers[:6]
-    split = 6 + 12 * n
-    L = np.dot(numbers[6:split].reshape(6, 2 * n), numbers[split:].reshape(2 * n, 6))
-    if method != "exact":
-        _paper_rows(L, (xg, yg, alpha, a_n), inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12),
-                    (xs[i], ys[i]), (xs[j], ys[j]))
-    return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
+    s_values = (xg, yg, alpha, a_n, sx, sy)
+    gradient_and_rows = grad_x + grad_y + rows_x + rows_y
+    return s_values, gradient_and_rows, a, z_bar, inv_z_bar, (mu20, mu02, mu11, mu30, mu03, mu21, mu12)
+
+
+def interaction_from(numbers: np.ndarray, start: int, n: int) -> np.ndarray:
+    """L (6, 6) = G @ [L_x; L_y] of N points, G^T (2N, 6) and [L_x; L_y] (2N, 6) stored one after
+    the other, row by row, from ``numbers[start]`` (as :func:`moment_terms` lists them)."""
+    split = start + 12 * n
+    return np.dot(numbers[start:split].reshape(2 * n, 6).T, numbers[split:split + 12 * n].reshape(2 * n, 6))
 
 
 def _paper_rows(L, s, inv_z, a, mu, p_i, p_j) -> None:

@@ -35,8 +35,11 @@ desired camera-from-target pose (:meth:`DesiredFeatures.from_pose`).
 from __future__ import annotations
 
 import json
+import math
+import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -59,12 +62,15 @@ from vision.features import (
     FEATURE_NAMES,
     METHODS,
     feature_error,
+    interaction_from,
     moment_features,
+    moment_terms,
     task_rows,
+    wrap_alpha,
 )
 from vision.geometry import transform
 from vision.labelling import PointLabeller, initial_permutation
-from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
+from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, ippe_floats, pnp_depths
 from vision.target import TargetModel
 from vision.tracking import TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
 
@@ -135,6 +141,21 @@ class FeatureSet:
             raise TargetLost(self.lost_reason or "no_desired", self.lost_detail or "no desired features set")
         rows = list(task_rows(name))
         return self.error[rows], self.L[rows]
+
+
+def _frozen_instance(cls, values: tuple):
+    """``cls(*values)`` for a frozen dataclass ``cls`` without ``__post_init__`` (FeatureSet,
+    TargetPose), ``values`` one per field in declaration order, checked by the caller: one
+    dictionary update instead of the generated __init__'s object.__setattr__ per field, which
+    costs microseconds per tracked frame.  The same object as ``cls(*values)``
+    (tests/test_pipeline.py compares them)."""
+    instance = object.__new__(cls)
+    instance.__dict__.update(zip(_FIELD_NAMES[cls], values))
+    return instance
+
+
+#: the field names, in declaration order, of the dataclasses built by _frozen_instance
+_FIELD_NAMES = {cls: tuple(f.name for f in fields(cls)) for cls in (FeatureSet, TargetPose)}
 
 
 def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None, *, track_lost: str | None = None) -> FeatureSet:
@@ -318,8 +339,11 @@ class VisionPipeline:
         if intrinsics.distortion is None:  # pixel_to_normalized's arithmetic, without its checks
             self._principal = np.array([intrinsics.cx, intrinsics.cy])
             self._focal = np.array([intrinsics.fx, intrinsics.fy])
+            #: (c_x, c_y, f_x, f_y) [px] as Python floats, for the tracked frames' fast path
+            self._pixel_scale: tuple[float, float, float, float] | None = (
+                float(intrinsics.cx), float(intrinsics.cy), float(intrinsics.fx), float(intrinsics.fy))
         else:
-            self._principal = self._focal = None
+            self._principal = self._focal = self._pixel_scale = None
         self.desired: DesiredFeatures | None = None
         if desired is not None:
             self.set_desired(desired)
@@ -363,7 +387,7 @@ class VisionPipeline:
             return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": clock() - t0})
         if tracker is not None and tracker.active:
             try:
-                uv = tracker.track(grey)
+                centres = tracker.track_points(grey)
             except TrackLost as exc:
                 track_lost = exc.reason
                 self.track_counts[track_lost] += 1
@@ -372,8 +396,7 @@ class VisionPipeline:
                     self._roi = self._search_window(*tracker.lost_at)
             else:
                 self.track_counts["tracked"] += 1
-                return self._features(uv, stamp, labelled=True, check_bounds=False, t_start=t0,
-                                      timings={"detect": clock() - t0}, tracked=True)
+                return self._tracked_features(centres, stamp, t0, clock() - t0)
         self.track_counts["detected"] += 1
         try:
             detection = None
@@ -476,6 +499,59 @@ class VisionPipeline:
             return self.intrinsics.pixel_to_normalized(uv)
         return (uv - self._principal) / self._focal
 
+    def _tracked_features(self, centres: list[tuple[float, float]], stamp, t_start: float, t_detect: float) -> FeatureSet:
+        """The feature set of a tracked frame: ``centres`` the tracker's (u, v) [px], finite,
+        in label order; ``t_detect`` [s] the tracker's time.
+
+        The same numbers as :meth:`_features` (normalisation, :func:`vision.pose.ippe_floats`,
+        :func:`vision.features.moment_terms`, e = s - s* with alpha wrapped), computed on
+        Python floats from the tracker's centres to L and put in one array (s, e, uv, xy, Z,
+        R, t, and G^T and [L_x; L_y] for L = G @ [L_x; L_y]), whose views the FeatureSet holds.
+        The checks that the tracker's output makes true (shape, finite pixels, labels) are not
+        repeated.  What this path does not cover goes through :meth:`_features`: distortion,
+        depths other than PnP, the paper's method, no (or malformed) desired features, and any frame that
+        raises (no closed-form pose: cv2.solvePnP, then the prior depth; degenerate features:
+        the lost feature set), so its outcome and its reasons are :meth:`_features`' own."""
+        clock = time.perf_counter
+        desired, scale = self.desired, self._pixel_scale
+        if (scale is None or desired is None or self.depth_mode != "pnp" or self.feature_method != "exact"
+                or len(centres) != 4 or not (desired.area_ref > 0 and desired.depth_ref > 0)
+                or getattr(desired.s_star, "shape", None) != (6,)):
+            return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
+                                  timings={"detect": t_detect}, tracked=True)
+        t0 = clock()
+        cx, cy, fx, fy = scale
+        xs = [(u - cx) / fx for u, _ in centres]
+        ys = [(v - cy) / fy for _, v in centres]
+        t1 = clock()
+        i, j = desired.diagonal
+        try:
+            depths, R, t, squared = ippe_floats(xs, ys, self.target)
+            t2 = clock()
+            if not (0 <= i < 4 and 0 <= j < 4 and i != j):
+                raise InvalidPoints(f"diagonal {desired.diagonal} does not name two distinct points", (4, 2))
+            s_values, gradient_and_rows, _, _, _, _ = moment_terms(xs, ys, depths, i, j, area_ref=desired.area_ref,
+                                                                   depth_ref=desired.depth_ref)
+        except (PoseEstimationError, DegenerateFeatures, InvalidPoints):
+            return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
+                                  timings={"detect": t_detect}, tracked=True)
+        error = [value - goal for value, goal in zip(s_values, desired.s_star.tolist())]
+        error[2] = wrap_alpha(error[2])  # as feature_error
+        buffer = bytearray(_TRACKED_LAYOUT.size)
+        _TRACKED_LAYOUT.pack_into(buffer, 0, *s_values, *error, *chain.from_iterable(centres),
+                                  *chain.from_iterable(zip(xs, ys)), *depths, *R[0], *R[1], *R[2], *t, *gradient_and_rows)
+        numbers = np.frombuffer(buffer)  # float64, writable, its own memory
+        L = interaction_from(numbers, 44, 4)
+        uv = numbers[12:20].reshape(4, 2)
+        self.labeller.previous = uv  # a tracked dot keeps its label
+        self._last_perm = None
+        pose = _frozen_instance(TargetPose, (numbers[32:41].reshape(3, 3), numbers[41:44], math.sqrt(squared / 8.0)))
+        t3 = clock()
+        timings = {"detect": t_detect, "label": t1 - t0, "pose": t2 - t1, "features": t3 - t2, "total": t3 - t_start}
+        return _frozen_instance(FeatureSet, (float(stamp), True, None, None, numbers[:6], L, numbers[6:12], uv,
+                                             numbers[20:28].reshape(4, 2), numbers[28:32], "pnp", pose, timings, True,
+                                             None))
+
     def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict,
                   reference_uv=None, tracked: bool = False, track_lost: str | None = None) -> FeatureSet:
         """Labels, depths and features of the dots' pixels ``uv``; ``tracked``: they come from
@@ -564,6 +640,11 @@ class VisionPipeline:
                           depths=depths, depth_source=source, target_pose=pose, timings=timings,
                           tracked=tracked, track_lost=track_lost)
 
+
+#: the numbers _tracked_features puts in its one array, as float64: s, e (6 each), uv, xy (8
+#: each), Z (4), R (9), t (3), G^T (8 x 6), [L_x; L_y] (8 x 6) (struct packs Python floats
+#: faster than np.fromiter reads them)
+_TRACKED_LAYOUT = struct.Struct(f"={6 + 6 + 8 + 8 + 4 + 9 + 3 + 48 + 48}d")
 
 #: former private name, used by vision/node.py
 _lost = lost_feature_set

@@ -204,25 +204,84 @@ def _reprojection(R, t, object_points, xs, ys) -> tuple[float, list[float]]:
     return squared, depths
 
 
-def _least_squares_translation(R, plane_points, xs, ys) -> tuple[float, float, float]:
-    """t minimising the algebraic projection error of the plane points (X, Y, 0) [m] under R: the
-    3x3 normal equations of x_k (r3 . X_k + t_z) = r1 . X_k + t_x (and y alike), solved in closed form."""
-    (r00, r01, _), (r10, r11, _), (r20, r21, _) = R
-    n = len(xs)
-    s02 = s12 = s22 = b0 = b1 = b2 = 0.0
-    for (X, Y, _), x, y in zip(plane_points, xs, ys):
-        rx, ry, rz = r00 * X + r01 * Y, r10 * X + r11 * Y, r20 * X + r21 * Y
-        bx, by = x * rz - rx, y * rz - ry
-        s02 -= x
-        s12 -= y
-        s22 += x * x + y * y
-        b0 += bx
-        b1 += by
-        b2 -= x * bx + y * by
-    inv_det = 1.0 / (n * n * s22 - n * s12 * s12 - n * s02 * s02)
-    return (inv_det * ((n * s22 - s12 * s12) * b0 + s02 * s12 * b1 - n * s02 * b2),
-            inv_det * (s12 * s02 * b0 + (n * s22 - s02 * s02) * b1 - n * s12 * b2),
-            inv_det * (-n * s02 * b0 - n * s12 * b1 + n * n * b2))
+def ippe_floats(xs: list[float], ys: list[float], target: TargetModel):
+    """IPPE in closed form on the four normalised points given as Python floats (``xs``, ``ys``
+    in the model's order): (depths [m] along the measured rays, R as three rows, t [m],
+    sum of the squared reprojection errors [normalised units^2]), all Python floats.  The
+    core of :func:`ippe_pose` (which documents the method), for callers that hold floats
+    already (the pipeline's tracked frames).  Raises PoseEstimationError as ippe_pose.
+
+    The target's dots are (-W, -H), (W, -H), (W, H), (-W, H) [m] in its plane (W, H its half
+    width and height, :attr:`TargetModel.points`), so the sums of the least-squares
+    translation and the reprojection come out in a few products of signed sums."""
+    (x0, x1, x2, x3), (y0, y1, y2, y3) = xs, ys
+    # unit square (0,0), (1,0), (1,1), (0,1) -> the four points: H_sq = [[a, b, c], [d, e, f], [g, h, 1]]
+    sx, sy = x0 - x1 + x2 - x3, y0 - y1 + y2 - y3
+    dx1, dx2, dy1, dy2 = x1 - x2, x3 - x2, y1 - y2, y3 - y2
+    den = dx1 * dy2 - dx2 * dy1
+    if not abs(den) > 1e-15:
+        raise PoseEstimationError(f"degenerate quadrilateral (three points aligned): {den:.3g}")
+    g, h = (sx * dy2 - dx2 * sy) / den, (dx1 * sy - sx * dy1) / den
+    a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
+    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
+    # the target's plane (X, Y) [m] -> the square: u = X / width + 1/2, v = Y / height + 1/2
+    width, height = target.width, target.height
+    iw, ih = 1.0 / width, 1.0 / height
+    w_centre = 0.5 * (g + h) + 1.0
+    if not w_centre > 0:
+        raise PoseEstimationError("the target's centre would be behind the camera")
+    k = 1.0 / w_centre
+    h00, h01, h02 = a * iw * k, b * ih * k, (0.5 * (a + b) + c) * k
+    h10, h11, h12 = d * iw * k, e * ih * k, (0.5 * (d + e) + f) * k
+    h20, h21 = g * iw * k, h * ih * k
+    rotations = _ippe_rotations(h00 - h20 * h02, h01 - h21 * h02, h10 - h20 * h12, h11 - h21 * h12, h02, h12)
+    # least-squares translation: the 3x3 normal equations of x_k (r3 . X_k + t_z) = r1 . X_k + t_x
+    # (and y alike) over the points X_k = (X_k, Y_k, 0); their matrix [[n, 0, -sum x], [0, n,
+    # -sum y], [-sum x, -sum y, sum q]] (q = x^2 + y^2) does not depend on R, their right-hand
+    # side b = (r20 xX + r21 xY, r20 yX + r21 yY, r00 xX + r01 xY + r10 yX + r11 yY - r20 qX -
+    # r21 qY) with xX = sum x_k X_k and so on (sum X_k = sum Y_k = 0)
+    W, H = 0.5 * width, 0.5 * height
+    q0, q1, q2, q3 = x0 * x0 + y0 * y0, x1 * x1 + y1 * y1, x2 * x2 + y2 * y2, x3 * x3 + y3 * y3
+    xX, xY = W * (x1 + x2 - x0 - x3), H * (x2 + x3 - x0 - x1)
+    yX, yY = W * (y1 + y2 - y0 - y3), H * (y2 + y3 - y0 - y1)
+    qX, qY = W * (q1 + q2 - q0 - q3), H * (q2 + q3 - q0 - q1)
+    s02, s12, s22 = -(x0 + x1 + x2 + x3), -(y0 + y1 + y2 + y3), q0 + q1 + q2 + q3
+    inv_det = 1.0 / (16.0 * s22 - 4.0 * s12 * s12 - 4.0 * s02 * s02)
+    c00, c01, c02 = inv_det * (4.0 * s22 - s12 * s12), inv_det * s02 * s12, -4.0 * inv_det * s02
+    c11, c12, c22 = inv_det * (4.0 * s22 - s02 * s02), -4.0 * inv_det * s12, 16.0 * inv_det
+    best = None
+    for R in rotations:
+        (r00, r01, _), (r10, r11, _), (r20, r21, _) = R
+        b0, b1 = r20 * xX + r21 * xY, r20 * yX + r21 * yY
+        b2 = r00 * xX + r01 * xY + r10 * yX + r11 * yY - r20 * qX - r21 * qY
+        tx = c00 * b0 + c01 * b1 + c02 * b2
+        ty = c01 * b0 + c11 * b1 + c12 * b2
+        tz = c02 * b0 + c12 * b1 + c22 * b2
+        # the dots in the camera frame, t -+ W r1 -+ H r2 in the model's order: their depths, and
+        # the squared reprojection error when all are in front of the camera
+        az, bz = W * r20, H * r21
+        z0, z1, z2, z3 = tz - az - bz, tz + az - bz, tz + az + bz, tz - az + bz
+        if not (z0 > 0 and z1 > 0 and z2 > 0 and z3 > 0):
+            continue
+        ax, bx, ay, by = W * r00, H * r01, W * r10, H * r11
+        e0, e1, e2, e3 = (tx - ax - bx) / z0 - x0, (tx + ax - bx) / z1 - x1, (tx + ax + bx) / z2 - x2, (tx - ax + bx) / z3 - x3
+        f0, f1, f2, f3 = (ty - ay - by) / z0 - y0, (ty + ay - by) / z1 - y1, (ty + ay + by) / z2 - y2, (ty - ay + by) / z3 - y3
+        squared = e0 * e0 + f0 * f0 + e1 * e1 + f1 * f1 + e2 * e2 + f2 * f2 + e3 * e3 + f3 * f3
+        if best is None or squared < best[0]:
+            best = (squared, R, (tx, ty, tz))
+    if best is None:
+        raise PoseEstimationError("the target would be behind the camera")
+    squared, R, t = best
+    # depths where the measured rays meet the target plane n . P = n . t (n = R's third column)
+    nx, ny, nz = R[0][2], R[1][2], R[2][2]
+    d = nx * t[0] + ny * t[1] + nz * t[2]
+    depths = [d / (nx * x0 + ny * y0 + nz), d / (nx * x1 + ny * y1 + nz), d / (nx * x2 + ny * y2 + nz),
+              d / (nx * x3 + ny * y3 + nz)]
+    if not math.isfinite(sum(depths) + squared):
+        raise PoseEstimationError("no finite closed-form IPPE solution", depths)
+    if d <= 0 or min(depths) <= 0:
+        raise PoseEstimationError("the target would be behind the camera or seen from its back", depths)
+    return depths, R, t, squared
 
 
 def ippe_pose(xy, target: TargetModel) -> tuple[np.ndarray, TargetPose]:
@@ -241,41 +300,6 @@ def ippe_pose(xy, target: TargetModel) -> tuple[np.ndarray, TargetPose]:
     if p.shape != (4, 2):
         raise PoseEstimationError(f"the closed-form pose needs (4, 2) points, got {p.shape}")
     xs, ys = p.T.tolist()
-    (x0, x1, x2, x3), (y0, y1, y2, y3) = xs, ys
-    # unit square (0,0), (1,0), (1,1), (0,1) -> the four points: H_sq = [[a, b, c], [d, e, f], [g, h, 1]]
-    sx, sy = x0 - x1 + x2 - x3, y0 - y1 + y2 - y3
-    dx1, dx2, dy1, dy2 = x1 - x2, x3 - x2, y1 - y2, y3 - y2
-    den = dx1 * dy2 - dx2 * dy1
-    if not abs(den) > 1e-15:
-        raise PoseEstimationError(f"degenerate quadrilateral (three points aligned): {den:.3g}")
-    g, h = (sx * dy2 - dx2 * sy) / den, (dx1 * sy - sx * dy1) / den
-    a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
-    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
-    # the target's plane (X, Y) [m] -> the square: u = X / width + 1/2, v = Y / height + 1/2
-    iw, ih = 1.0 / target.width, 1.0 / target.height
-    w_centre = 0.5 * (g + h) + 1.0
-    if not w_centre > 0:
-        raise PoseEstimationError("the target's centre would be behind the camera")
-    k = 1.0 / w_centre
-    h00, h01, h02 = a * iw * k, b * ih * k, (0.5 * (a + b) + c) * k
-    h10, h11, h12 = d * iw * k, e * ih * k, (0.5 * (d + e) + f) * k
-    h20, h21 = g * iw * k, h * ih * k
-    rotations = _ippe_rotations(h00 - h20 * h02, h01 - h21 * h02, h10 - h20 * h12, h11 - h21 * h12, h02, h12)
-    object_list = _object_points(target)[1]
-    best = None
-    for R in rotations:
-        t = _least_squares_translation(R, object_list, xs, ys)
-        squared, point_depths = _reprojection(R, t, object_list, xs, ys)
-        if min(point_depths) > 0 and (best is None or squared < best[0]):
-            best = (squared, R, t)
-    if best is None:
-        raise PoseEstimationError("the target would be behind the camera")
-    squared, R, t = best
-    normal = [R[0][2], R[1][2], R[2][2]]
-    depths = _ray_depths(normal, t, xs, ys)
-    if not math.isfinite(sum(depths) + squared):
-        raise PoseEstimationError("no finite closed-form IPPE solution", depths)
-    if normal[0] * t[0] + normal[1] * t[1] + normal[2] * t[2] <= 0 or min(depths) <= 0:
-        raise PoseEstimationError("the target would be behind the camera or seen from its back", depths)
+    depths, R, t, squared = ippe_floats(xs, ys, target)
     pose = TargetPose(R=np.array(R), t=np.array(t), reprojection_rms=math.sqrt(squared / 8.0))
     return np.array(depths), pose

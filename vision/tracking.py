@@ -35,6 +35,7 @@ sum over the peak weight, m00 / (max - t) [px], an estimate of the dot's area in
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -111,6 +112,7 @@ class DotTracker:
         self.last_windows: list[tuple[int, int, int]] = []
         #: (centres (n, 2) [px], areas (n,) [px]) held when the last track was lost, or None
         self.lost_at: tuple[np.ndarray, np.ndarray] | None = None
+        self._windows: dict[int, _Window] = {}  # window side [px] -> its weights buffer and moment rows
 
     @property
     def active(self) -> bool:
@@ -144,7 +146,7 @@ class DotTracker:
         if uv.ndim != 2 or uv.shape[1] != 2 or areas.shape != (len(uv),):
             raise VisionError(f"start needs (n, 2) centres and (n,) areas, got {uv.shape} and {areas.shape}")
         still = [(0.0, 0.0)] * len(uv)
-        centres, measured = self._measure(grey, uv.tolist(), still, areas.tolist(), check_area=False, extra=0.0)
+        centres, measured, _ = self._measure(grey, uv.tolist(), still, areas.tolist(), check_area=False, extra=0.0)
         self._centres = centres
         if velocity is None:
             self._velocity, self._extra = still, self.config.start_margin_px
@@ -159,30 +161,40 @@ class DotTracker:
     def track(self, grey: np.ndarray) -> np.ndarray:
         """Centres (n, 2) [px] of the tracked dots in ``grey`` (uint8, the image's size), in
         label order.  Raises :class:`TrackLost` (and stops tracking) when a dot is lost."""
+        return np.array(self.track_points(grey))
+
+    def track_points(self, grey: np.ndarray) -> list[tuple[float, float]]:
+        """:meth:`track`, the centres as a list of (u, v) [px] tuples of Python floats (the
+        pipeline's tracked frames compute on floats)."""
         if self._centres is None:
             raise VisionError("DotTracker.track before start (no dots to track)")
-        prev, vel = self._centres, self._velocity
-        predicted = [(u + du, v + dv) for (u, v), (du, dv) in zip(prev, vel)]
         try:
-            centres, areas = self._measure(grey, predicted, vel, self._areas, check_area=True, extra=self._extra)
+            centres, areas, self._velocity = self._measure(grey, self._centres, self._velocity, self._areas,
+                                                           check_area=True, extra=self._extra)
         except TrackLost:
-            self.lost_at = (np.array(prev), np.array(self._areas))
+            self.lost_at = (np.array(self._centres), np.array(self._areas))
             self.reset()
             raise
-        self._velocity = [(u - pu, v - pv) for (u, v), (pu, pv) in zip(centres, prev)]
         self._centres = centres
         self._areas = areas
         self._extra = 0.0
-        return np.array(centres)
+        return list(centres)
 
     # ------------------------------------------------------------------ internals
-    def _measure(self, grey, predicted, velocity, ref_areas, *, check_area: bool, extra: float):
-        """Measure each dot in its window; (centres, areas) as lists, or raise TrackLost.
+    def _measure(self, grey, previous, velocity, ref_areas, *, check_area: bool, extra: float):
+        """Measure each dot in its window around its prediction previous + velocity [px]; (centres,
+        areas, displacements since ``previous``) as lists, or raise TrackLost.
 
-        Six OpenCV calls per dot on its (2h + 1)^2 window, no array allocated but the weights:
-        the peak (minMaxLoc), the ring's sum (sum of the window minus its interior), the
-        weights by a lookup table (row t of :data:`_WEIGHT_TABLES`), their moments and the
-        interior's sum (the ring's weight)."""
+        Five library calls per dot on its (2h + 1)^2 window, no array allocated: the peak
+        (cv2.minMaxLoc), the ring's sum (cv2.sumElems of the window minus that of its
+        interior), the weights into a float32 buffer kept per window size (cv2.LUT, row t of
+        :data:`_WEIGHT_TABLES`), and (m00, m10, m01, ring weight) in one matrix-vector product
+        with the window's moment rows (:class:`_Window`).  Exact: the weights are integers under
+        256 and the coordinates integers under 2 max_half_px + 1, so each product is an integer
+        under 2^24 (exact in float32), and so is every partial sum while the sums stay under
+        2^24 (the terms are >= 0): the same numbers as cv2.moments on the weights, which costs
+        more than the four other calls.  A sum at or over 2^24 (a large bright dot) is computed
+        again in float64, exact up to 2^53."""
         cfg = self.config
         if grey.dtype != np.uint8 or grey.ndim != 2:
             raise VisionError(f"the tracker needs a grey uint8 image, got {grey.dtype} {grey.shape}")
@@ -190,31 +202,36 @@ class DotTracker:
         base = cfg.pad_px + cfg.margin_px + extra
         frac, min_contrast, jump, edge = cfg.threshold_fraction, cfg.min_contrast, cfg.area_jump, cfg.edge_fraction
         max_half = cfg.max_half_px
-        lut, moments, min_max, sum_elems, tables = cv2.LUT, cv2.moments, cv2.minMaxLoc, cv2.sumElems, _WEIGHT_TABLES
+        lut, min_max, sum_elems, tables, exact_below = cv2.LUT, cv2.minMaxLoc, cv2.sumElems, _WEIGHT_ROWS, _FLOAT32_EXACT
+        windows_of = self._windows
         sqrt, hypot, ceil, floor, inv_pi = math.sqrt, math.hypot, math.ceil, math.floor, 1.0 / math.pi
-        centres, areas, windows = [], [], []
-        for k, ((pu, pv), (du, dv), area) in enumerate(zip(predicted, velocity, ref_areas)):
+        centres, areas, displacements, windows = [], [], [], []
+        for k, ((cu, cv), (du, dv), area) in enumerate(zip(previous, velocity, ref_areas)):
             h = ceil(sqrt(max(area, 1.0) * inv_pi) + base + 2.0 * hypot(du, dv))
             if h > max_half:
                 raise TrackLost("window_edge", k, f"window half-size {h} px over max_half_px {max_half} (too fast)")
-            cu, cv_ = floor(pu + 0.5), floor(pv + 0.5)
-            x0, y0, x1, y1 = cu - h, cv_ - h, cu + h + 1, cv_ + h + 1
-            if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
-                raise TrackLost("image_border", k, f"window [{x0}, {x1}) x [{y0}, {y1}) leaves the {width}x{height} image")
-            patch = grey[y0:y1, x0:x1]
+            x0, y0 = floor(cu + du + 0.5) - h, floor(cv + dv + 0.5) - h
+            side = 2 * h + 1
+            if x0 < 0 or y0 < 0 or x0 + side > width or y0 + side > height:
+                raise TrackLost("image_border", k, f"window [{x0}, {x0 + side}) x [{y0}, {y0 + side}) leaves the "
+                                                   f"{width}x{height} image")
+            patch = grey[y0:y0 + side, x0:x0 + side]
             hi = min_max(patch)[1]
             bg = (sum_elems(patch)[0] - sum_elems(patch[1:-1, 1:-1])[0]) / (8 * h)  # ring of 8h pixels
             if hi - bg < min_contrast:
                 raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
             t = floor(bg + frac * (hi - bg) + 0.5)
-            w = lut(patch, tables[t])  # max(I - t, 0)
-            m = moments(w)
-            m00 = m["m00"]
+            window = windows_of.get(side)
+            if window is None:
+                window = windows_of[side] = _Window.of(side)
+            lut(patch, tables[t], dst=window.weights)  # max(I - t, 0)
+            m00, m10, m01, ring_weight = window.moment_rows.dot(window.flat).tolist()
+            if m10 >= exact_below or m01 >= exact_below or m00 >= exact_below:  # float32 may have rounded: float64
+                m00, m10, m01, ring_weight = window.moments_float64(patch, t)
             if not m00 > 0:
                 raise TrackLost("lost", k, "no pixel above the threshold")
-            ring_weight = m00 - sum_elems(w[1:-1, 1:-1])[0]
             if ring_weight > edge * m00:
-                raise TrackLost("window_edge", k, f"weight {ring_weight:.0f} on the edge of the {2 * h + 1} px window "
+                raise TrackLost("window_edge", k, f"weight {ring_weight:.0f} on the edge of the {side} px window "
                                                   f"(dot moved faster than predicted, or a neighbour is entering)")
             a = m00 / (hi - t)
             if check_area:
@@ -222,12 +239,54 @@ class DotTracker:
                     raise TrackLost("merged", k, f"area {a:.1f} px up from {area:.1f} px (two dots in one window?)")
                 if a * jump < area:
                     raise TrackLost("lost", k, f"area {a:.1f} px down from {area:.1f} px (partly hidden?)")
-            centres.append((x0 + m["m10"] / m00, y0 + m["m01"] / m00))
+            u, v = x0 + m10 / m00, y0 + m01 / m00
+            centres.append((u, v))
+            displacements.append((u - cu, v - cv))
             areas.append(a)
-            windows.append((x0, y0, 2 * h + 1))
+            windows.append((x0, y0, side))
         self.last_windows = windows
-        return centres, areas
+        return centres, areas, displacements
 
 
-#: row t: the lookup table i -> max(i - t, 0) of grey levels (uint8), the weights of threshold t
-_WEIGHT_TABLES = np.maximum(np.arange(256)[None, :] - np.arange(256)[:, None], 0).astype(np.uint8)
+#: row t: the lookup table i -> max(i - t, 0) of grey levels i (float32: the weights of threshold t)
+_WEIGHT_TABLES = np.maximum(np.arange(256)[None, :] - np.arange(256)[:, None], 0).astype(np.float32)
+_WEIGHT_TABLES.setflags(write=False)
+
+#: the rows of _WEIGHT_TABLES as a list (indexing a list costs less than making a row view)
+_WEIGHT_ROWS = list(_WEIGHT_TABLES)
+
+#: 2^24: float32 holds every integer up to it, so integer sums under it are exact
+_FLOAT32_EXACT = float(2**24)
+
+
+@dataclass(frozen=True, eq=False)
+class _Window:
+    """What measuring a (side, side) window needs besides its pixels: ``weights``, the buffer the
+    weights are written to (float32), ``flat`` the same memory as a vector, ``moment_rows``
+    (4, side^2) float32 with moment_rows @ flat = (m00, m10, m01, ring weight), the sums of the
+    weights times (1, column, row, on the outer ring) [px]."""
+
+    weights: np.ndarray
+    flat: np.ndarray
+    moment_rows: np.ndarray
+
+    @classmethod
+    def of(cls, side: int) -> _Window:
+        weights = np.empty((side, side), np.float32)
+        return cls(weights, weights.reshape(-1), _moment_rows(side).astype(np.float32))
+
+    def moments_float64(self, patch: np.ndarray, t: int) -> list[float]:
+        """(m00, m10, m01, ring weight) of the weights max(I - t, 0) of ``patch`` in float64."""
+        weights = cv2.LUT(patch, _WEIGHT_TABLES[t].astype(np.float64))
+        return _moment_rows(len(patch)).dot(weights.reshape(-1)).tolist()
+
+
+@functools.lru_cache(maxsize=16)
+def _moment_rows(side: int) -> np.ndarray:
+    """(4, side^2) rows (1, column, row, on the outer ring) of the pixels of a (side, side)
+    window, flattened row by row, float64 (read-only, shared by the trackers)."""
+    rows, cols = np.divmod(np.arange(side * side, dtype=float), side)
+    on_ring = (rows == 0) | (rows == side - 1) | (cols == 0) | (cols == side - 1)
+    matrix = np.stack([np.ones(side * side), cols, rows, on_ring.astype(float)])
+    matrix.setflags(write=False)
+    return matrix
