@@ -18,8 +18,8 @@ every process reads the same clock, ``time.time()``):
                           is the pipeline alone on the same image, timed in this process
 ``features_hop``          feature set's ``stamp`` -> received here (the controller receives it
                           at the same time)
-``controller``            -> the command's ``stamp`` (built after the cycle): waking on the
-                          feature set, and the control cycle
+``controller``            -> the command's ``stamp`` (taken as soon as the law's velocity is
+                          known): the control cycle, run in the feature set's callback
 ``command_hop``           command's ``stamp`` -> received here (the HAL's side)
 ``image_to_command``      image stamp -> the first command computed from it received here
 ========================  ===============================================================
