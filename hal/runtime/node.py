@@ -619,7 +619,8 @@ class NodeRuntime:
                 self._raise_listener_error()
                 self.publish_health()
         finally:
-            self._grid = self._step = None
+            with lock:  # no early cycle after the loop: the caller's safe stop comes next
+                self._grid = self._step = None
             self._raise_listener_error()
 
     def request_cycle(self) -> None:
