@@ -271,7 +271,7 @@ def test_inbox_counts_and_drops_bad_payloads():
 
 
 # -- the compiled fast path (Layout) against the checked reader ---------------------------
-from hal.runtime.codec import _decode_checked, all_finite
+from hal.runtime.codec import _decode_checked, _nonfinite_bits, all_finite
 
 
 def _same_outcome(payload: bytes):
@@ -364,13 +364,17 @@ def test_a_payload_length_once_decoded_is_read_whole_and_still_checked():
     assert plan.source.count("unpack_from") == 1  # every number in one unpack
     _equal(plan.take(encode(good)), good)
     _equal(_same_outcome(encode(good)), good)  # through the plan
-    huge_payload = _joint_state_payload(np.full(6, 1e308), np.full(6, 1e308))  # the sum overflows
-    assert plan.take(huge_payload) is None
-    huge = _same_outcome(huge_payload)
-    assert huge is not None and huge.positions[0] == 1e308
+    huge_payload = _joint_state_payload(np.full(6, 1e308), np.full(6, -np.finfo(float).max))  # finite, whatever their sum
+    huge = plan.take(huge_payload)  # the finiteness test reads the bits: exact
+    assert huge is not None and huge.positions[0] == 1e308 and huge.velocities[0] == -np.finfo(float).max
+    _equal(_same_outcome(huge_payload), huge)
+    subnormal_payload = _joint_state_payload(np.full(6, 5e-324), np.full(6, -0.0))
+    _equal(plan.take(subnormal_payload), _decode_checked(subnormal_payload))
     for positions, velocities in (
         (np.r_[np.nan, np.ones(5)], np.ones(6)),
         (np.ones(6), np.r_[np.ones(5), -np.inf]),
+        (np.ones(6), np.r_[np.ones(5), np.inf]),
+        (np.r_[np.ones(3), -np.nan, np.ones(2)], np.ones(6)),
         (np.ones(5), np.ones(7)),  # the same length, dimension "n" disagrees
         (np.ones(0), np.ones(12)),
     ):
@@ -422,8 +426,7 @@ def _random_values(cls, draw_rng):
 @pytest.mark.parametrize("msg", _plannable_examples(), ids=lambda m: m.SCHEMA)
 def test_generated_build_writes_the_payload_of_the_generic_encoder(msg):
     cls = type(msg)
-    cls.LAYOUT.plans.clear()  # a cache: room for the signatures of this test (at most _MAX_PLANS)
-    cls.LAYOUT.plans_by_length.clear()
+    cls.LAYOUT.clear_plans()  # a cache: room for the signatures of this test (at most _MAX_PLANS)
     r = np.random.default_rng(3)
     for trial in range(12):
         values = [getattr(msg, f.name) for f in cls.FIELDS] if trial == 0 else _random_values(cls, r)
@@ -482,16 +485,51 @@ def test_generated_build_refuses_what_the_generic_one_refuses_with_the_same_erro
             assert _error_of(cls, *values) == expected, (cls, values)
 
 
-def test_generated_build_falls_back_to_the_generic_checks_on_other_types_and_huge_sums():
-    q = np.full(6, 1e308)  # finite, but the one sum of the fast path overflows
+def test_generated_build_falls_back_to_the_generic_checks_on_other_types_and_layouts():
     for msg in (
-        JointStateMsg(1, 0.0, q, q),
         JointStateMsg(np.uint64(1), 0, [0.0] * 6, np.arange(6)),  # numpy int, int stamp, a list, int elements
         JointStateMsg(1, 0.0, np.ones(6, np.float32), np.ones(6).astype(object)),
+        JointStateMsg(1, 0.0, np.arange(12.0)[::2], np.ones(6)),  # not C-contiguous: copied by the generic build
+        JointStateMsg(1, 0.0, np.ones(6), np.ones(6).astype(">f8")),  # big-endian
         DotPixelsMsg(1, 0.0, 4, 4, np.bool_(True), np.asfortranarray(np.ones((3, 2)))),
+        DotPixelsMsg(1, 0.0, 4, 4, True, np.asfortranarray(np.arange(6.0).reshape(3, 2))),  # Fortran order
     ):
         assert msg._payload is None
         _equal(decode(encode(msg)), msg)
+    np.testing.assert_array_equal(JointStateMsg(1, 0.0, np.arange(12.0)[::2], np.ones(6)).positions, np.arange(0.0, 12.0, 2.0))
+
+
+def test_the_bit_test_of_finiteness_agrees_with_numpy_on_every_kind_of_float64():
+    r = np.random.default_rng(5)
+    special = np.array([0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, np.finfo(float).max, -np.finfo(float).max, np.inf, -np.inf, np.nan, -np.nan])
+    nan_payloads = (np.uint64(0x7FF0000000000001) | r.integers(0, 2**51, size=8, dtype=np.uint64)).view(np.float64)  # quiet and signalling NaNs
+    pool = np.concatenate([special, nan_payloads, r.integers(0, 2**64, size=200, dtype=np.uint64).view(np.float64)])
+    for trial in range(300):
+        numbers = r.choice(pool, size=int(r.integers(1, 9)))
+        skip = int(r.integers(0, 6))  # numbers at any byte offset, other bytes around them
+        payload = bytes(r.integers(0, 256, size=skip, dtype=np.uint8)) + b"".join(
+            x.tobytes() + bytes(r.integers(0, 256, size=3, dtype=np.uint8)) for x in numbers
+        )
+        exponents, carries, signs = _nonfinite_bits([skip + 11 * k for k in range(len(numbers))])
+        nonfinite = bool(((int.from_bytes(payload, "little") & exponents) + carries) & signs)
+        assert nonfinite == (not np.isfinite(numbers).all()), (trial, numbers)
+    assert _nonfinite_bits([]) == (0, 0, 0)
+
+
+def test_generated_build_takes_huge_finite_numbers_and_refuses_every_non_finite_one():
+    huge = np.r_[np.full(3, np.finfo(float).max), np.full(3, -1e308)]  # finite, whatever their sum
+    msg = JointStateMsg(1, 1e308, huge, huge)
+    assert msg._payload is not None  # the fast path: its finiteness test reads the bits, exact
+    _equal(decode(encode(msg)), msg)
+    _equal(msg, _built_generically(JointStateMsg, [1, 1e308, huge, huge]))
+    for bad in (np.nan, -np.nan, np.inf, -np.inf):
+        for i in range(6):
+            values = np.ones(6)
+            values[i] = bad
+            with pytest.raises(InvalidField, match="velocities.*NaN or infinite"):
+                JointVelocityCommand(1, 0.0, "ctl", values, 0.0)
+        with pytest.raises(InvalidField, match="source_stamp.*not finite"):
+            JointVelocityCommand(1, 0.0, "ctl", np.ones(6), bad)
 
 
 def test_a_rebuilt_message_writes_a_new_payload():

@@ -28,11 +28,15 @@ the checks of its arrays), so that encoding, decoding and building a message nev
 reflect over the dataclass fields or build a dict per message.  A message of numbers,
 texts and float64 arrays (no ``bytes``, no ``str[]``) goes further, because a hop's codec
 work runs after milliseconds of sleep, on cold caches, where every Python and numpy call
-counts: for each *signature* (text lengths, array shapes) a :class:`_Plan` writes and
-reads the whole payload with one precompiled ``struct.Struct``, and functions generated
-from the class's fields (its ``__init__``, see :func:`_init_source`, and the plan's
-``take``) check the values in straight-line code, finiteness by one sum.  A message built
-so keeps its payload (its arrays are read-only views of it) and :meth:`Message.encode`
+counts: for each *signature* (text lengths, array shapes) a :class:`_Plan` places every
+field at a fixed offset, and functions generated from the class's fields (its
+``__init__``, see :func:`_init_source`, and the plan's ``take``; their names bound as
+closure variables, see :func:`_compile`) check the values in straight-line code.  The
+build joins the header, the packed numbers, the plan's prefixes and the arrays' memory as
+it is (no Python float made of them); ``take`` reads the numbers and prefixes with one
+``unpack_from``, the arrays' data skipped; both test the finiteness of every number at
+once on the payload's bits (:func:`_nonfinite_bits`, exact).  A message built so keeps its
+payload (its arrays are read-only ``np.ndarray`` views of it) and :meth:`Message.encode`
 returns it.  Both fast paths only accelerate: on anything they do not accept, building
 falls back to :meth:`Layout.prepare` and decoding to the segments, then to the checked
 reader (:func:`_decode_checked`), which name the field and the reason: a bad message
@@ -537,45 +541,72 @@ def _json_text(raw: bytes) -> str:
     return text
 
 
-def _sum_of(indices: Sequence[int]) -> str:
-    """Source of the sum of ``v[i]`` for ``indices`` (sorted), each run as one ``sum(v[a:b])``."""
-    terms, k = [], 0
-    while k < len(indices):
-        end = k
-        while end + 1 < len(indices) and indices[end + 1] == indices[end] + 1:
-            end += 1
-        a, b = indices[k], indices[end] + 1
-        terms.append(f"v[{a}]" if b == a + 1 else f"sum(v[{a}:{b}])")
-        k = end + 1
-    return " + ".join(terms)
+def _compile(source: str, name: str, bound: dict[str, Any]) -> Callable:
+    """The function ``name`` defined by ``source`` (generated code), the names of ``bound``
+    bound as closure variables: read like locals, not looked up in a globals dict (a
+    generated function runs after milliseconds of sleep, on cold caches, where each lookup
+    counts)."""
+    indented = "\n".join(f"    {line}" for line in source.splitlines())
+    factory = f"def make({', '.join(bound)}):\n{indented}\n    return {name}"
+    namespace: dict[str, Any] = {}
+    exec(factory, namespace)  # noqa: S102 - generated from a message class's own field declarations
+    return namespace["make"](**bound)
+
+
+def _nonfinite_bits(offsets: Sequence[int]) -> tuple[int, int, int]:
+    """``(exponents, carries, signs)``: the masks that find a NaN or an infinity among the
+    float64 numbers at byte ``offsets`` of a payload read as one little-endian integer
+    ``x``: ``((x & exponents) + carries) & signs`` is zero exactly when all are finite.
+
+    IEEE 754 binary64: a number is NaN or infinite exactly when its 11 exponent bits (52 to
+    62) are all ones; adding one at bit 52 to the exponent alone carries into bit 63 (the
+    sign, masked out) exactly then, and never further.  One exact test of every number at
+    once, without making a Python float or a numpy array of them."""
+    exponents = carries = signs = 0
+    for offset in offsets:
+        bit = 8 * offset
+        exponents |= 0x7FF << (bit + 52)
+        carries |= 1 << (bit + 52)
+        signs |= 1 << (bit + 63)
+    return exponents, carries, signs
 
 
 class _Plan:
     """One *signature* of a message type: the UTF-8 length [bytes] of each text field and the
     shape of each array, in field order (see ``Layout.plannable``).  Every field then sits at
-    a fixed place of a payload of :attr:`size` bytes, written by one precompiled
-    ``struct.Struct`` (:attr:`pack`: the header, then every field with its length and
-    dimension prefixes) and read by another.
+    a fixed place of a payload of :attr:`size` bytes: its numbers and prefixes are read by
+    one precompiled ``struct.Struct``, its arrays are views of it, and whether every number
+    of a finite field is finite is one exact test of its bits (:attr:`nonfinite_bits`, see
+    :func:`_nonfinite_bits`).
 
     :attr:`take` is a function generated for the signature (as ``dataclasses`` generates
-    ``__init__``): one ``unpack_from`` of the whole payload, then the checks of the
-    field-by-field reader in straight-line code (the prefixes equal the plan's, bool bytes
-    0 or 1, every number of a finite field finite — by one sum, NaN or infinite as soon as
-    one element is, see :func:`all_finite` —, UTF-8 and JSON valid), then the message
-    without ``__init__`` (arrays as read-only ``np.frombuffer`` views of the payload) and
-    its ``validate()``.  ``take`` returns None on anything else (another signature of the
-    same length, a value to refuse) or raises ``ValueError`` (invalid UTF-8 or JSON, a value
-    ``validate()`` refuses): the field-by-field reader then decides.
+    ``__init__``): one ``unpack_from`` of the payload's numbers, texts and prefixes (the
+    arrays' data skipped), then the checks of the field-by-field reader in straight-line
+    code (the prefixes equal the plan's, bool bytes 0 or 1, every number of a finite field
+    finite, UTF-8 and JSON valid), then the message without ``__init__`` (arrays as
+    read-only ``np.ndarray`` views of the payload) and its ``validate()``.  ``take``
+    returns None on anything else (another signature of the same length, a value to
+    refuse) or raises ``ValueError`` (invalid UTF-8 or JSON, a value ``validate()``
+    refuses): the field-by-field reader then decides.
+
+    The generated ``__init__`` (see :func:`_init_source`) writes a payload of the plan by
+    joining the packed numbers, :attr:`prefixes` and the texts' and arrays' bytes.
     """
 
     def __init__(self, layout: Layout, signature: tuple) -> None:
         fmt: list[str] = []
-        #: [bytes] offset of each array's data in the payload, in field order
+        #: [bytes] offset of each array's data in the payload, and its shape, in field order
         self.offsets: list[int] = []
+        self.shapes: list[tuple[int, ...]] = []
+        #: the length or dimension prefix of each text and array, in field order (constant
+        #: for the signature)
+        self.prefixes: list[bytes] = []
         refused: list[str] = []  # conditions on the unpacked tuple ``v`` that refuse a payload
-        finite: list[int] = []  # indices in ``v`` of the numbers that must be finite
+        finite: list[int] = []  # [bytes] offsets of the numbers that must be finite
+        finite_scalars: list[int] = []  # their indices in ``v``, for the f64 fields
+        finite_arrays = False
         values: list[str] = []  # source of each field's decoded value
-        index, offset, numbers_only = 0, len(layout.header), True
+        index, offset = 0, len(layout.header)
         variable = iter(signature)
         for f in layout.cls.FIELDS:
             if f.kind in _FORMAT:
@@ -585,46 +616,49 @@ class _Plan:
                     refused.append(f"v[{index}] > 1")
                     value = f"v[{index}] == 1"
                 elif f.kind == "f64" and f.finite:
-                    finite.append(index)
-                elif f.kind == "f64":
-                    numbers_only = False
+                    finite.append(offset)
+                    finite_scalars.append(index)
                 index += 1
                 offset += _FIXED[f.kind].size
             elif f.kind == "f64[]":
                 shape = next(variable)
                 size = math.prod(shape)
-                fmt.append(f"B{'I' * len(shape)}{size}d")
+                prefix = struct.Struct(f"<B{'I' * len(shape)}")
+                self.prefixes.append(prefix.pack(len(shape), *shape))
+                fmt.append(f"B{'I' * len(shape)}{8 * size}x")
                 refused += [f"v[{index + k}] != {want}" for k, want in enumerate((len(shape), *shape))]
                 index += 1 + len(shape)
-                offset += 1 + 4 * len(shape)
+                offset += prefix.size
                 self.offsets.append(offset)
-                value = f"frombuffer(buf, F8, {size}, {offset})" + ("" if len(shape) == 1 else f".reshape({shape})")
+                self.shapes.append(tuple(shape))
+                value = f"ndarray({tuple(shape)}, F8, buf, {offset})"
                 if f.finite:
-                    finite += range(index, index + size)
-                else:
-                    numbers_only = False
-                index += size
+                    finite += range(offset, offset + 8 * size, 8)
+                    finite_arrays = True
                 offset += 8 * size
             else:  # str, json
                 length = next(variable)
+                self.prefixes.append(_U32.pack(length))
                 fmt.append(f"I{length}s")
                 refused.append(f"v[{index}] != {length}")
                 value = f"json_text(v[{index + 1}])" if f.kind == "json" else f"v[{index + 1}].decode()"
-                numbers_only = False
                 index += 2
                 offset += 4 + length
             values.append(f"d[{f.name!r}] = {value}")
-        body = "".join(fmt)
-        self.pack = struct.Struct(f"<{len(layout.header)}s{body}").pack
-        unpack = struct.Struct(f"<{body}")
+        unpack = struct.Struct(f"<{''.join(fmt)}")
         #: [bytes] the payload length of this signature
         self.size = len(layout.header) + unpack.size
         assert self.size == offset
+        #: the masks of :func:`_nonfinite_bits` for every number of the payload that must be
+        #: finite (all zero when none must)
+        self.nonfinite_bits = _nonfinite_bits(finite)
         lines = ["def take(buf):", f"    v = unpack_from(buf, {len(layout.header)})"]
         if refused:
             lines += [f"    if {' or '.join(refused)}:", "        return None"]
-        if finite:
-            lines += [f"    if not isfinite({'sum(v)' if numbers_only else _sum_of(finite)}):", "        return None"]
+        if finite_arrays:
+            lines += ['    if ((from_bytes(buf, "little") & EXPONENTS) + CARRIES) & SIGNS:', "        return None"]
+        elif finite_scalars:  # a few numbers: each tested, not the whole payload's bits
+            lines += [f"    if not ({' and '.join(f'isfinite(v[{i}])' for i in finite_scalars)}):", "        return None"]
         lines += [
             "    msg = new(cls)",
             "    d = msg.__dict__",
@@ -632,68 +666,95 @@ class _Plan:
             "    msg.validate()",
             "    return msg",
         ]
+        exponents, carries, signs = self.nonfinite_bits
         namespace = {
-            "unpack_from": unpack.unpack_from, "isfinite": math.isfinite, "new": object.__new__,
-            "cls": layout.cls, "frombuffer": np.frombuffer, "F8": _F8, "json_text": _json_text,
+            "unpack_from": unpack.unpack_from, "isfinite": math.isfinite, "from_bytes": int.from_bytes, "EXPONENTS": exponents, "CARRIES": carries, "SIGNS": signs,
+            "new": object.__new__, "cls": layout.cls, "ndarray": np.ndarray, "F8": _F8, "json_text": _json_text,
         }
         #: the source of :attr:`take` (for reading and for the tests)
         self.source = "\n".join(lines)
-        exec(self.source, namespace)  # noqa: S102 - generated from the class's own field declarations
-        self.take: Callable[[bytes], Message | None] = namespace["take"]
+        self.take: Callable[[bytes], Message | None] = _compile(self.source, "take", namespace)
 
 
-#: names the generated ``__init__`` uses itself (and ``v_``, ``s_``, ``r_`` + a field's
-#: name), builtins included: a message with a field of one of these names keeps the
-#: dataclass ``__init__`` (and the generic checks)
+#: names the generated ``__init__`` uses itself (and ``n_``, ``s_``, ``r_`` + a field's
+#: name, ``pack_`` + a number), builtins included: a message with a field of one of these
+#: names keeps the dataclass ``__init__`` (and the generic checks)
 _GENERATED_NAMES = frozenset(
-    {"self", "d", "key", "plan", "payload", "offsets", "ndarray", "F8", "isfinite", "frombuffer", "HEADER", "plans", "plan_for", "prepare"}
-    | {"type", "int", "float", "bool", "str", "len", "sum"}
+    {"self", "d", "key", "plan", "payload", "prefixes", "offsets", "shapes", "exponents", "carries", "signs"}
+    | {"ndarray", "F8", "from_bytes", "isfinite", "HEADER", "keyed", "plan_for_key", "prepare", "join"}
+    | {"type", "int", "float", "bool", "str", "len", "TypeError"}
 )
 
 
-def _init_source(layout: Layout) -> str:
+def _init_source(layout: Layout) -> tuple[str, dict[str, Callable[..., bytes]]]:
     """Source of the ``__init__`` of ``layout.cls`` (a plannable message type), generated from
-    its fields, with the dataclass's parameters and defaults (``default_<name>``): it stores
-    the fields, then, when every value already has its wire type (exact ``int`` in range,
-    ``float``, ``bool``, ``str``, C float64 ``np.ndarray`` of the declared rank), writes the
-    payload at once with the :class:`_Plan` of the values' signature (whose shapes
-    :meth:`Layout.plan_for` has checked) after one finiteness sum, makes the arrays
-    read-only views of it, keeps it for :meth:`Message.encode` and calls ``validate()``; on
-    anything else, :meth:`Layout.prepare` (the generic ``__post_init__``, which raises the
-    specific errors)."""
+    its fields, with the dataclass's parameters and defaults (``default_<name>``), and the
+    ``pack_<i>`` it calls (the ``struct.Struct`` packers of the runs of numbers between the
+    texts and arrays).
+
+    It stores the fields, then, when every value already has its wire type (exact ``int``
+    in range, ``float``, ``bool``, ``str``, float64 ``np.ndarray`` of the declared rank),
+    takes the :class:`_Plan` of the values' sizes (whose shapes :meth:`Layout.plan_for`
+    has checked) and writes the payload by joining the header, the packed numbers, the
+    plan's :attr:`~_Plan.prefixes`, the texts' UTF-8 and the arrays' memory as it is
+    (C-contiguous little-endian float64: no Python float is made of them).  When every
+    number of a finite field is finite (one test of the payload's bits, see
+    :func:`_nonfinite_bits`), it makes the arrays read-only views of the payload, keeps it
+    for :meth:`Message.encode` and calls ``validate()``; on anything else (an array not
+    C-contiguous, a number not finite), :meth:`Layout.prepare` (the generic
+    ``__post_init__``, which raises the specific errors)."""
     fields = layout.cls.FIELDS
-    accepted, prepared, key, packed, finite, arrays = [], [], [], [], [], []
+    accepted, prepared, key, arrays, parts = [], [], [], [], ["HEADER"]
+    packers: dict[str, Callable[..., bytes]] = {}
+    run_format: list[str] = []
+    run_values: list[str] = []
+    prefixes = 0
+
+    def end_run() -> None:
+        if run_format:
+            name = f"pack_{len(packers)}"
+            packers[name] = struct.Struct("<" + "".join(run_format)).pack
+            parts.append(f"{name}({', '.join(run_values)})")
+            run_format.clear()
+            run_values.clear()
+
     for f in fields:
         x = f.name  # the parameter
-        if f.kind in ("u64", "i64"):
-            lo, hi = (0, 2**64 - 1) if f.kind == "u64" else (-(2**63), 2**63 - 1)
-            accepted.append(f"type({x}) is int and {lo} <= {x} <= {hi}")
-            packed.append(x)
-        elif f.kind in ("f64", "bool"):
-            accepted.append(f"type({x}) is {'float' if f.kind == 'f64' else 'bool'}")
-            packed.append(x)
-            if f.kind == "f64" and f.finite:
-                finite.append(x)
-        elif f.kind == "f64[]":
+        if f.kind in _FORMAT:
+            if f.kind in ("u64", "i64"):
+                lo, hi = (0, 2**64 - 1) if f.kind == "u64" else (-(2**63), 2**63 - 1)
+                accepted.append(f"type({x}) is int and {lo} <= {x} <= {hi}")
+            else:
+                accepted.append(f"type({x}) is {'float' if f.kind == 'f64' else 'bool'}")
+            run_format.append(_FORMAT[f.kind])
+            run_values.append(x)
+            continue
+        end_run()
+        parts.append(f"prefixes[{prefixes}]")
+        prefixes += 1
+        if f.kind == "f64[]":
             assert f.shape is not None
             ndim = len(f.shape)
             accepted.append(f"type({x}) is ndarray and {x}.dtype is F8 and {x}.ndim == {ndim}")
             if ndim == 1:
-                prepared += [f"v_{x} = {x}.tolist()", f"s_{x} = (len(v_{x}),)"]
+                prepared.append(f"n_{x} = len({x})")
+                key.append(f"n_{x}")
             else:
-                prepared += [f"v_{x} = {x}.ravel().tolist()", f"s_{x} = {x}.shape"]
-            key.append(f"s_{x}")
-            packed += [str(ndim), f"*s_{x}", f"*v_{x}"]
-            if f.finite:
-                finite.append(f"sum(v_{x})")
-            reshape = "" if ndim == 1 else f".reshape(s_{x})"
-            arrays.append(f"d[{x!r}] = frombuffer(payload, F8, len(v_{x}), offsets[{len(arrays)}]){reshape}")
+                prepared.append(f"s_{x} = {x}.shape")
+                key.append(f"s_{x}")
+            parts.append(x)
+            arrays.append(f"d[{x!r}] = ndarray(shapes[{len(arrays)}], F8, payload, offsets[{len(arrays)}])")
         else:  # str, json
             accepted.append(f"type({x}) is str")
             prepared.append(f"r_{x} = {x}.encode()")
             key.append(f"len(r_{x})")
-            packed += [f"len(r_{x})", f"r_{x}"]
-    ready = "plan is not None" + (f" and isfinite({' + '.join(finite)})" if finite else "")
+            parts.append(f"r_{x}")
+    end_run()
+    finite_arrays = any(f.finite and f.kind == "f64[]" for f in fields)
+    if finite_arrays:  # every number of a finite field, by the payload's bits
+        finite = ' and not ((from_bytes(payload, "little") & exponents) + carries) & signs'
+    else:  # a few numbers: each tested, not the whole payload's bits
+        finite = "".join(f" and isfinite({f.name})" for f in fields if f.finite and f.kind == "f64")
     defaults = {f.name: f.default for f in dataclasses.fields(layout.cls)}
     parameters = [f.name if defaults[f.name] is dataclasses.MISSING else f"{f.name}=default_{f.name}" for f in fields]
     lines = [
@@ -703,17 +764,23 @@ def _init_source(layout: Layout) -> str:
         f"    if {' and '.join(accepted)}:",
         *(f"        {line}" for line in prepared),
         f"        key = ({', '.join(key)}{',' if len(key) == 1 else ''})",
-        "        plan = plans.get(key) or plan_for(key)",
-        f"        if {ready}:",
-        f"            payload = plan.pack(HEADER, {', '.join(packed)})",
-        *(["            offsets = plan.offsets"] if arrays else []),
-        *(f"            {line}" for line in arrays),
-        f"            d[{_PAYLOAD!r}] = payload",
-        "            self.validate()",
-        "            return",
+        "        plan = keyed.get(key) or plan_for_key(key)",
+        "        if plan is not None:",
+        *(["            prefixes = plan.prefixes"] if prefixes else []),
+        "            try:",
+        f"                payload = join(({', '.join(parts)}))",
+        "            except TypeError:  # an array not C-contiguous: the generic build copies it",
+        "                payload = None",
+        *(["            exponents, carries, signs = plan.nonfinite_bits"] if finite_arrays else []),
+        f"            if payload is not None{finite}:",
+        *(["                offsets = plan.offsets", "                shapes = plan.shapes"] if arrays else []),
+        *(f"                {line}" for line in arrays),
+        f"                d[{_PAYLOAD!r}] = payload",
+        "                self.validate()",
+        "                return",
         "    prepare(self)",
     ]
-    return "\n".join(lines)
+    return "\n".join(lines), packers
 
 
 _SEGMENTS = {"str": _Text, "json": _Text, "bytes": _Bytes, "str[]": _StrList, "f64[]": _Array}
@@ -774,26 +841,29 @@ class Layout:
             and [(p.name, p.kind) for p in init_parameters] == [(f.name, inspect.Parameter.POSITIONAL_OR_KEYWORD) for f in cls.FIELDS]
             and all(f.kind not in ("bytes", "str[]") for f in cls.FIELDS)
             and not _GENERATED_NAMES.intersection(self.names)
-            and not {f"{prefix}_{name}" for prefix in "vsr" for name in self.names}.intersection(self.names)
+            and not {f"{prefix}_{name}" for prefix in "nsr" for name in self.names}.intersection(self.names)
+            and not any(name.startswith("pack_") for name in self.names)
             and all(f.default_factory is dataclasses.MISSING for f in dataclasses.fields(cls))
+            and _LITTLE_ENDIAN  # arrays are written and read as they are in memory
         )
         #: index of each field of variable size (text, array) in field order
         self.variable = tuple(i for i, f in enumerate(cls.FIELDS) if f.kind in ("str", "json", "f64[]"))
         #: :class:`_Plan` by signature and by payload length [bytes] (at most :data:`_MAX_PLANS`)
         self.plans: dict[tuple, _Plan] = {}
         self.plans_by_length: dict[int, _Plan] = {}
+        #: :class:`_Plan` by the key of the generated ``__init__`` (see :meth:`plan_for_key`)
+        self.plans_by_key: dict[tuple, _Plan] = {}
         #: the generated ``__init__`` of the class (see :func:`_init_source`), or None
         self.init: Callable[..., None] | None = None
         if self.plannable:
             #: its source (for reading and for the tests)
-            self.init_source = _init_source(self)
-            namespace = {
-                "ndarray": np.ndarray, "F8": _F8, "isfinite": math.isfinite, "frombuffer": np.frombuffer,
-                "HEADER": self.header, "plans": self.plans, "plan_for": self.plan_for, "prepare": self.prepare,
-                **{f"default_{f.name}": f.default for f in dataclasses.fields(cls)},
+            self.init_source, packers = _init_source(self)
+            bound = {
+                "ndarray": np.ndarray, "F8": _F8, "from_bytes": int.from_bytes, "isfinite": math.isfinite, "join": b"".join,
+                "HEADER": self.header, "keyed": self.plans_by_key, "plan_for_key": self.plan_for_key, "prepare": self.prepare,
+                **packers, **{f"default_{f.name}": f.default for f in dataclasses.fields(cls)},
             }
-            exec(self.init_source, namespace)  # noqa: S102 - generated from the class's own field declarations
-            self.init = namespace["__init__"]
+            self.init = _compile(self.init_source, "__init__", bound)
             self.init.__qualname__ = f"{cls.__qualname__}.__init__"
 
     def plan_for(self, signature: tuple) -> _Plan | None:
@@ -808,6 +878,24 @@ class Layout:
         if len(self.plans_by_length) < _MAX_PLANS:
             self.plans_by_length.setdefault(plan.size, plan)
         return plan
+
+    def plan_for_key(self, key: tuple) -> _Plan | None:
+        """The :class:`_Plan` of the generated ``__init__``'s ``key`` (per field of variable
+        size: a text's UTF-8 length [bytes], a 1-D array's length, another array's shape),
+        as :meth:`plan_for` that of the signature; remembered for the key (at most
+        :data:`_MAX_PLANS`)."""
+        fields = self.cls.FIELDS
+        signature = tuple((size,) if type(size) is int and fields[i].kind == "f64[]" else size for i, size in zip(self.variable, key))
+        plan = self.plan_for(signature)
+        if plan is not None and len(self.plans_by_key) < _MAX_PLANS:
+            self.plans_by_key[key] = plan
+        return plan
+
+    def clear_plans(self) -> None:
+        """Forget every :class:`_Plan` made (they are a cache: made again on first use)."""
+        self.plans.clear()
+        self.plans_by_length.clear()
+        self.plans_by_key.clear()
 
     def _declared(self, signature: tuple) -> bool:
         """Whether the array shapes of ``signature`` are those the fields declare."""
@@ -955,6 +1043,16 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
 
     Arrays of the message are read-only views of the payload (``bytes``; any other buffer
     is copied once into one)."""
+    if expected is not None and type(payload) is bytes:  # the hop's case first, in fewest steps
+        layout = expected.LAYOUT
+        plan = layout.plans_by_length.get(len(payload))
+        if plan is not None and layout.cls is expected and payload.startswith(layout.header):
+            try:
+                msg = plan.take(payload)
+            except _NOT_FAST:
+                msg = None
+            if msg is not None:
+                return msg  # type: ignore[return-value]
     buf = payload if type(payload) is bytes else bytes(payload)
     if expected is not None:
         layout = expected.LAYOUT
