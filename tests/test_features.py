@@ -267,18 +267,20 @@ def test_each_call_returns_its_own_arrays():
     np.testing.assert_array_equal(first.L, L_copy)
 
 
-def test_moment_terms_gradient_is_the_derivative_of_s():
-    """moment_terms' G^T (ds/dx_k, ds/dy_k row by row) against central differences of s over
-    the normalised points, and L = G @ [L_x; L_y] from interaction_from."""
-    from vision.features import interaction_from, moment_terms
+def test_moment_terms_interaction_is_the_chain_rule_on_the_derivative_of_s():
+    """moment_terms' L (written row by row, G never formed) against G @ [L_x; L_y] with G the
+    central differences of s over the normalised points; its last column is (y_g, -x_g, -1, 0,
+    ...) exactly, and moment_features holds the same numbers."""
+    from vision.features import moment_terms
 
     rng = np.random.default_rng(11)
     xy = transform(*POSES["generic"], TARGET.points)
     xy = xy[:, :2] / xy[:, 2:]
     z = rng.uniform(0.5, 1.0, 4)
-    _, gradient_and_rows, *_ = moment_terms(*xy.T.tolist(), z.tolist(), 0, 2, area_ref=AREA_REF, depth_ref=DEPTH_REF)
-    G_T = np.array(gradient_and_rows[:48]).reshape(8, 6)
+    s, L_values, *_ = moment_terms(*xy.T.tolist(), z.tolist(), 0, 2, area_ref=AREA_REF, depth_ref=DEPTH_REF)
+    L = np.array(L_values).reshape(6, 6)
     h = 1e-7
+    G = np.empty((6, 8))  # ds / d(x_1..4, y_1..4)
     for k in range(8):
         step = np.zeros(8)
         step[k] = h
@@ -286,9 +288,10 @@ def test_moment_terms_gradient_is_the_derivative_of_s():
                             depth_ref=DEPTH_REF)[0]
         minus = moment_terms(*(xy.T.reshape(-1) - step).reshape(2, 4).tolist(), z.tolist(), 0, 2, area_ref=AREA_REF,
                              depth_ref=DEPTH_REF)[0]
-        numeric = feature_error(plus, minus) / (2 * h)
-        np.testing.assert_allclose(G_T[k], numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
-    L = interaction_from(np.array(gradient_and_rows), 0, 4)
-    np.testing.assert_array_equal(L, moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF).L)
+        G[:, k] = feature_error(plus, minus) / (2 * h)
     Lx, Ly = point_interaction_matrices(xy, z)
-    np.testing.assert_allclose(L, G_T.T @ np.vstack([Lx, Ly]), rtol=1e-13, atol=1e-15)
+    numeric = G @ np.vstack([Lx, Ly])
+    np.testing.assert_allclose(L, numeric, rtol=0, atol=1e-6 * np.abs(numeric).max())
+    assert L[0, 5] == s[1] and L[1, 5] == -s[0] and L[2, 5] == -1.0 and L[3, 5] == 0.0
+    assert L[0, 1] == 0.0 and L[1, 0] == 0.0
+    np.testing.assert_array_equal(L, moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF).L)

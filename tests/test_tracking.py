@@ -219,7 +219,7 @@ def test_window_moments_are_opencvs_moments_of_the_weights():
     for side in (13, 41, 57, 121):
         image = render_discs([[side / 2 + rng.uniform(-2, 2), side / 2 + rng.uniform(-2, 2)]], side / 5.0,
                              size=(side, side), noise_sigma=2.0, rng=side)
-        window = _Window.of(side)
+        window = _Window.of(side, np.full(121 * 121, np.nan, np.float32))  # memory larger than the window
         for t in (0, 7, 19, 40, 120, 254):
             cv2.LUT(image, _WEIGHT_TABLES[t], dst=window.weights)
             m00, m10, m01, ring_weight = window.moment_rows.dot(window.flat).tolist()
@@ -233,6 +233,41 @@ def test_window_moments_are_opencvs_moments_of_the_weights():
             else:
                 over += 1
     assert over > 0  # the largest windows at low thresholds pass 2^24
+
+
+def test_window_peak_and_sums_are_the_exact_integers():
+    """cv2.norm's NORM_INF and NORM_L1, the tracker's peak and sums, are the uint8 window's max
+    and its exact integer sum, on image views (row stride of the image), up to the largest
+    window of bright pixels."""
+    import cv2
+
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, (480, 640), dtype=np.uint8)
+    image[100:221, 200:321] = 255
+    for y0, x0, side in ((0, 0, 3), (37, 91, 41), (100, 200, 121), (300, 500, 57)):
+        patch = image[y0:y0 + side, x0:x0 + side]
+        assert cv2.norm(patch, cv2.NORM_INF) == int(patch.max())
+        assert cv2.norm(patch, cv2.NORM_L1) == int(patch.sum(dtype=np.int64))
+        assert cv2.norm(patch[1:-1, 1:-1], cv2.NORM_L1) == int(patch[1:-1, 1:-1].sum(dtype=np.int64))
+
+
+def test_windows_of_any_size_share_the_weights_memory():
+    """One tracker's windows, of several sizes, write their weights to the same memory: each
+    dot's centre and area are those of a tracker measuring that dot alone."""
+    c = np.array([[200.3, 150.6], [420.1, 160.2], [410.7, 330.4], [210.2, 320.9]])
+    radii = np.array([6.5, 9.0, 12.0, 15.0])
+    images = [render_discs(c + k * np.array([1.1, -0.7]), radii, noise_sigma=2.0, rng=k) for k in range(4)]
+    together = DotTracker()
+    together.start(images[0], c, np.pi * radii**2, np.zeros_like(c))
+    alone = [DotTracker() for _ in c]
+    for k, tracker in enumerate(alone):
+        tracker.start(images[0], c[k:k + 1], np.pi * radii[k:k + 1] ** 2, np.zeros((1, 2)))
+    for image in images[1:]:
+        uv = together.track(image)
+        assert len({side for _, _, side in together.last_windows}) == 4
+        for k, tracker in enumerate(alone):
+            assert np.array_equal(tracker.track(image), uv[k:k + 1])
+            assert np.array_equal(tracker.areas, together.areas[k:k + 1])
 
 
 def test_sums_float32_may_round_are_computed_in_float64(monkeypatch):

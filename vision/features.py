@@ -188,23 +188,21 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     diagonal: the two point indices whose segment defines alpha; method: "exact" or "paper".
     Raises InvalidPoints on bad input and DegenerateFeatures when a feature is undefined.
 
-    N is small (4 dots), so the per-call cost dominates: the moments and the gradient are
-    Python floats accumulated in one pass over the points, and the only array operations
-    are one array filled with all the numbers (np.fromiter) and L = G @ [L_x; L_y] on two views
-    of it.
+    N is small (4 dots), so the per-call cost dominates: the moments, and L = G @ [L_x; L_y]
+    row by row, are Python floats accumulated in passes over the points (:func:`moment_terms`),
+    and the only array operation is one array filled with all the numbers (np.fromiter), s and
+    L views of it.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (area_ref > 0 and depth_ref > 0):
         raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
     _, _, xs, ys, zs, i, j = _checked(xy, depths, diagonal)
-    n = len(xs)
-    s_values, gradient_and_rows, a, z_bar, inv_z_bar, mu = moment_terms(xs, ys, zs, i, j, area_ref=area_ref,
-                                                                         depth_ref=depth_ref, exact=method == "exact")
-    # s, G^T and [L_x; L_y] in one array (views of it): L = G @ [L_x; L_y]
-    numbers = np.fromiter([*s_values, *gradient_and_rows], float, 6 + 24 * n)
+    s_values, L_values, a, z_bar, inv_z_bar, mu = moment_terms(xs, ys, zs, i, j, area_ref=area_ref,
+                                                               depth_ref=depth_ref, exact=method == "exact")
+    numbers = np.fromiter([*s_values, *L_values], float, 42)  # s and L in one array (views of it)
     s = numbers[:6]
-    L = interaction_from(numbers, 6, n)
+    L = numbers[6:].reshape(6, 6)
     if method != "exact":
         _paper_rows(L, s_values, inv_z_bar, a, mu, (xs[i], ys[i]), (xs[j], ys[j]))
     return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
@@ -214,19 +212,18 @@ def moment_terms(xs: list[float], ys: list[float], zs: list[float], i: int, j: i
                  depth_ref: float, exact: bool = True):
     """The numbers of :func:`moment_features` on checked input given as Python floats (N
     normalised points xs, ys, their depths zs [m] > 0, all finite; the diagonal (i, j) two
-    distinct indices): (s as 6 floats, one list of G^T (2N, 6) then [L_x; L_y] (2N, 6), row
-    by row, G = ds/d(x_1..N, y_1..N) (:func:`interaction_from` multiplies them), a = mu20 +
-    mu02, Z_bar [m], 1 / Z_bar [1/m], the seven centred moments (mu20, mu02, mu11, mu30, mu03,
-    mu21, mu12)).  ``exact`` False: the rows L_x, L_y with the one depth Z_bar (the paper's
-    method, before :func:`_paper_rows`).  Raises DegenerateFeatures."""
+    distinct indices): (s as 6 floats, L (6, 6) as 36 floats row by row, L = G @ [L_x; L_y]
+    with G = ds/d(x_1..N, y_1..N) (G itself is not formed), a = mu20 + mu02, Z_bar [m],
+    1 / Z_bar [1/m], the seven centred moments (mu20, mu02, mu11, mu30, mu03, mu21, mu12)).
+    ``exact`` False: L_x, L_y with the one depth Z_bar (the paper's method, before
+    :func:`_paper_rows`).  Raises DegenerateFeatures."""
     n = len(xs)
 
     # ---- moments (centred, not normalised by N)
     xg, yg = sum(xs) / n, sum(ys) / n
-    xt = [x - xg for x in xs]
-    yt = [y - yg for y in ys]
     mu20 = mu02 = mu11 = mu30 = mu03 = mu21 = mu12 = 0.0
-    for u, v in zip(xt, yt):
+    for x, y in zip(xs, ys):
+        u, v = x - xg, y - yg  # x~, y~ (computed again where needed: cheaper than keeping lists)
         u2, v2 = u * u, v * v
         mu20 += u2
         mu02 += v2
@@ -281,31 +278,58 @@ def moment_terms(xs: list[float], ys: list[float], zs: list[float], i: int, j: i
     z_bar = 1.0 / inv_z_bar
     if not exact:
         inv_zs = [inv_z_bar] * n
-    # one pass over the points: per point k, the rows of G^T for x_k and y_k (ds/dx_k and
-    # ds/dy_k: x_g, y_g, alpha, a_n, s_x, s_y) and the rows L_x, L_y of point k (see
-    # _stacked_point_matrices)
-    alpha_x, alpha_y = [0.0] * n, [0.0] * n
-    alpha_x[j], alpha_x[i] = -dy / l2, dy / l2
-    alpha_y[j], alpha_y[i] = dx / l2, -dx / l2
-    grad_x, grad_y, rows_x, rows_y = [], [], [], []
-    for x, y, u, v, iz, gax, gay in zip(xs, ys, xt, yt, inv_zs, alpha_x, alpha_y):
+    # ---- L = G @ [L_x; L_y], row by row without forming G: the row of a feature f whose gradient
+    # is (a_k, b_k) = (df/dx_k, df/dy_k) is sum_k a_k L_x,k + b_k L_y,k, with
+    # L_x,k = (-iz, 0, x iz, x y, -(1 + x^2), y) and L_y,k = (0, -iz, y iz, 1 + y^2, -x y, -x), iz = 1/Z_k:
+    # (-sum a iz, -sum b iz, sum (a x + b y) iz, sum a x y + b (1 + y^2), -sum a (1 + x^2) + b x y,
+    # sum a y - b x).  x_g, y_g: a = 1/N, b = 0 (and the reverse); alpha: only the diagonal's ends;
+    # a_n: (a, b) = k_an (x~, y~), k_an factored out.  The last column is y_g, -x_g, -1 and 0 for
+    # a_n exactly (sum x~ = sum y~ = 0: the area does not change under a rotation about the
+    # optical axis, alpha turns with it); s_x and s_y turn with it too, not invariant: summed.
+    s_iz = s_xiz = s_yiz = s_xy = s_xx = s_yy = 0.0
+    n0 = n1 = n2 = n3 = n4 = 0.0
+    x0 = x1 = x2 = x3 = x4 = x5 = y0 = y1 = y2 = y3 = y4 = y5 = 0.0
+    for x, y, iz in zip(xs, ys, inv_zs):
+        u, v = x - xg, y - yg
         q = (u * u - m20) - (v * v - m02)
         r = u * v - m11
-        grad_x += (inv_n, 0.0, gax, k_an * u, ax1 * u + ax2 * v + ax3 * r + ax4 * q, ay1 * u + ay2 * v + ay3 * r + ay4 * q)
-        grad_y += (0.0, inv_n, gay, k_an * v, bx1 * v + ax2 * u + bx3 * q + bx4 * r, by1 * v + ay2 * u + by3 * q + by4 * r)
-        xy_k = x * y
-        rows_x += (-iz, 0.0, x * iz, xy_k, -(1.0 + x * x), y)
-        rows_y += (0.0, -iz, y * iz, 1.0 + y * y, -xy_k, -x)
+        xiz, yiz, xy, xx, yy = x * iz, y * iz, x * y, x * x, y * y
+        px, py = 1.0 + xx, 1.0 + yy
+        s_iz += iz
+        s_xiz += xiz
+        s_yiz += yiz
+        s_xy += xy
+        s_xx += xx
+        s_yy += yy
+        n0 += u * iz
+        n1 += v * iz
+        n2 += u * xiz + v * yiz
+        n3 += u * xy + v * py
+        n4 += u * px + v * xy
+        # (a, b) of s_x (xa, xb) and of s_y (ya, yb), then their rows column by column (written
+        # out: a loop or a helper over the two features costs more than the sums themselves)
+        xa, xb = ax1 * u + ax2 * v + ax3 * r + ax4 * q, bx1 * v + ax2 * u + bx3 * q + bx4 * r
+        ya, yb = ay1 * u + ay2 * v + ay3 * r + ay4 * q, by1 * v + ay2 * u + by3 * q + by4 * r
+        x0, y0 = x0 + xa * iz, y0 + ya * iz
+        x1, y1 = x1 + xb * iz, y1 + yb * iz
+        x2, y2 = x2 + (xa * xiz + xb * yiz), y2 + (ya * xiz + yb * yiz)
+        x3, y3 = x3 + (xa * xy + xb * py), y3 + (ya * xy + yb * py)
+        x4, y4 = x4 + (xa * px + xb * xy), y4 + (ya * px + yb * xy)
+        x5, y5 = x5 + (xa * y - xb * x), y5 + (ya * y - yb * x)
+    # alpha: d alpha / d(x_i, y_i) = (dy, -dx) / l2 = -d alpha / d(x_j, y_j)
+    ga, gb = dy / l2, dx / l2
+    iz_i, iz_j = inv_zs[i], inv_zs[j]
+    x_i, y_i, x_j, y_j = xs[i], ys[i], xs[j], ys[j]
+    d_iz, d_xy = iz_i - iz_j, x_i * y_i - x_j * y_j
     s_values = (xg, yg, alpha, a_n, sx, sy)
-    gradient_and_rows = grad_x + grad_y + rows_x + rows_y
-    return s_values, gradient_and_rows, a, z_bar, inv_z_bar, (mu20, mu02, mu11, mu30, mu03, mu21, mu12)
-
-
-def interaction_from(numbers: np.ndarray, start: int, n: int) -> np.ndarray:
-    """L (6, 6) = G @ [L_x; L_y] of N points, G^T (2N, 6) and [L_x; L_y] (2N, 6) stored one after
-    the other, row by row, from ``numbers[start]`` (as :func:`moment_terms` lists them)."""
-    split = start + 12 * n
-    return np.dot(numbers[start:split].reshape(2 * n, 6).T, numbers[split:split + 12 * n].reshape(2 * n, 6))
+    L_values = (-s_iz * inv_n, 0.0, s_xiz * inv_n, s_xy * inv_n, -(n + s_xx) * inv_n, yg,
+                0.0, -s_iz * inv_n, s_yiz * inv_n, (n + s_yy) * inv_n, -s_xy * inv_n, -xg,
+                -ga * d_iz, gb * d_iz, ga * (x_i * iz_i - x_j * iz_j) - gb * (y_i * iz_i - y_j * iz_j),
+                ga * d_xy - gb * (y_i * y_i - y_j * y_j), gb * d_xy - ga * (x_i * x_i - x_j * x_j), -1.0,
+                -k_an * n0, -k_an * n1, k_an * n2, k_an * n3, -k_an * n4, 0.0,
+                -x0, -x1, x2, x3, -x4, x5,
+                -y0, -y1, y2, y3, -y4, y5)
+    return s_values, L_values, a, z_bar, inv_z_bar, (mu20, mu02, mu11, mu30, mu03, mu21, mu12)
 
 
 def _paper_rows(L, s, inv_z, a, mu, p_i, p_j) -> None:

@@ -39,7 +39,6 @@ import math
 import struct
 import time
 from dataclasses import dataclass, field, fields
-from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +61,6 @@ from vision.features import (
     FEATURE_NAMES,
     METHODS,
     feature_error,
-    interaction_from,
     moment_features,
     moment_terms,
     task_rows,
@@ -505,8 +503,8 @@ class VisionPipeline:
 
         The same numbers as :meth:`_features` (normalisation, :func:`vision.pose.ippe_floats`,
         :func:`vision.features.moment_terms`, e = s - s* with alpha wrapped), computed on
-        Python floats from the tracker's centres to L and put in one array (s, e, uv, xy, Z,
-        R, t, and G^T and [L_x; L_y] for L = G @ [L_x; L_y]), whose views the FeatureSet holds.
+        Python floats from the tracker's centres to L and put in one buffer (s, e, uv, xy, Z,
+        R, t, L), on whose parts the FeatureSet's arrays are.
         The checks that the tracker's output makes true (shape, finite pixels, labels) are not
         repeated.  What this path does not cover goes through :meth:`_features`: distortion,
         depths other than PnP, the paper's method, no (or malformed) desired features, and any frame that
@@ -521,8 +519,10 @@ class VisionPipeline:
                                   timings={"detect": t_detect}, tracked=True)
         t0 = clock()
         cx, cy, fx, fy = scale
-        xs = [(u - cx) / fx for u, _ in centres]
-        ys = [(v - cy) / fy for _, v in centres]
+        (u0, v0), (u1, v1), (u2, v2), (u3, v3) = centres
+        x0, x1, x2, x3 = (u0 - cx) / fx, (u1 - cx) / fx, (u2 - cx) / fx, (u3 - cx) / fx
+        y0, y1, y2, y3 = (v0 - cy) / fy, (v1 - cy) / fy, (v2 - cy) / fy, (v3 - cy) / fy
+        xs, ys = [x0, x1, x2, x3], [y0, y1, y2, y3]
         t1 = clock()
         i, j = desired.diagonal
         try:
@@ -530,27 +530,30 @@ class VisionPipeline:
             t2 = clock()
             if not (0 <= i < 4 and 0 <= j < 4 and i != j):
                 raise InvalidPoints(f"diagonal {desired.diagonal} does not name two distinct points", (4, 2))
-            s_values, gradient_and_rows, _, _, _, _ = moment_terms(xs, ys, depths, i, j, area_ref=desired.area_ref,
-                                                                   depth_ref=desired.depth_ref)
+            s_values, L_values, _, _, _, _ = moment_terms(xs, ys, depths, i, j, area_ref=desired.area_ref,
+                                                          depth_ref=desired.depth_ref)
         except (PoseEstimationError, DegenerateFeatures, InvalidPoints):
             return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
                                   timings={"detect": t_detect}, tracked=True)
-        error = [value - goal for value, goal in zip(s_values, desired.s_star.tolist())]
-        error[2] = wrap_alpha(error[2])  # as feature_error
+        g0, g1, g2, g3, g4, g5 = desired.s_star.tolist()
+        f0, f1, f2, f3, f4, f5 = s_values
         buffer = bytearray(_TRACKED_LAYOUT.size)
-        _TRACKED_LAYOUT.pack_into(buffer, 0, *s_values, *error, *chain.from_iterable(centres),
-                                  *chain.from_iterable(zip(xs, ys)), *depths, *R[0], *R[1], *R[2], *t, *gradient_and_rows)
-        numbers = np.frombuffer(buffer)  # float64, writable, its own memory
-        L = interaction_from(numbers, 44, 4)
-        uv = numbers[12:20].reshape(4, 2)
+        _TRACKED_LAYOUT.pack_into(buffer, 0, f0, f1, f2, f3, f4, f5,  # s, then e = s - s*, alpha wrapped as feature_error
+                                  f0 - g0, f1 - g1, wrap_alpha(f2 - g2), f3 - g3, f4 - g4, f5 - g5,
+                                  u0, v0, u1, v1, u2, v2, u3, v3, x0, y0, x1, y1, x2, y2, x3, y3,
+                                  *depths, *R[0], *R[1], *R[2], *t, *L_values)
+        view, f64 = np.ndarray, _FLOAT64  # float64 arrays on parts of the buffer (writable, their own memory)
+        uv = view((4, 2), f64, buffer, _UV_AT)
         self.labeller.previous = uv  # a tracked dot keeps its label
         self._last_perm = None
-        pose = _frozen_instance(TargetPose, (numbers[32:41].reshape(3, 3), numbers[41:44], math.sqrt(squared / 8.0)))
+        pose = _frozen_instance(TargetPose, (view((3, 3), f64, buffer, _R_AT), view(3, f64, buffer, _T_AT),
+                                             math.sqrt(squared / 8.0)))
         t3 = clock()
         timings = {"detect": t_detect, "label": t1 - t0, "pose": t2 - t1, "features": t3 - t2, "total": t3 - t_start}
-        return _frozen_instance(FeatureSet, (float(stamp), True, None, None, numbers[:6], L, numbers[6:12], uv,
-                                             numbers[20:28].reshape(4, 2), numbers[28:32], "pnp", pose, timings, True,
-                                             None))
+        return _frozen_instance(FeatureSet, (float(stamp), True, None, None, view(6, f64, buffer, _S_AT),
+                                             view((6, 6), f64, buffer, _L_AT), view(6, f64, buffer, _E_AT), uv,
+                                             view((4, 2), f64, buffer, _XY_AT), view(4, f64, buffer, _Z_AT), "pnp",
+                                             pose, timings, True, None))
 
     def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict,
                   reference_uv=None, tracked: bool = False, track_lost: str | None = None) -> FeatureSet:
@@ -641,10 +644,16 @@ class VisionPipeline:
                           tracked=tracked, track_lost=track_lost)
 
 
-#: the numbers _tracked_features puts in its one array, as float64: s, e (6 each), uv, xy (8
-#: each), Z (4), R (9), t (3), G^T (8 x 6), [L_x; L_y] (8 x 6) (struct packs Python floats
+#: the numbers _tracked_features puts in its one buffer, as float64, in this order, and how
+#: many: s, e (6 each), uv, xy (8 each), Z (4), R (9), t (3), L (36) (struct packs Python floats
 #: faster than np.fromiter reads them)
-_TRACKED_LAYOUT = struct.Struct(f"={6 + 6 + 8 + 8 + 4 + 9 + 3 + 48 + 48}d")
+_TRACKED_COUNTS = (6, 6, 8, 8, 4, 9, 3, 36)
+_TRACKED_LAYOUT = struct.Struct(f"={sum(_TRACKED_COUNTS)}d")
+_FLOAT64 = np.dtype(np.float64)
+#: where each of them starts in that buffer [bytes] (np.ndarray on the buffer at an offset costs
+#: less than a slice and a reshape of one array)
+_S_AT, _E_AT, _UV_AT, _XY_AT, _Z_AT, _R_AT, _T_AT, _L_AT = (
+    _FLOAT64.itemsize * sum(_TRACKED_COUNTS[:k]) for k in range(len(_TRACKED_COUNTS)))
 
 #: former private name, used by vision/node.py
 _lost = lost_feature_set

@@ -112,7 +112,9 @@ class DotTracker:
         self.last_windows: list[tuple[int, int, int]] = []
         #: (centres (n, 2) [px], areas (n,) [px]) held when the last track was lost, or None
         self.lost_at: tuple[np.ndarray, np.ndarray] | None = None
-        self._windows: dict[int, _Window] = {}  # window side [px] -> its weights buffer and moment rows
+        self._windows: dict[int, _Window] = {}  # window side [px] -> its weights (views of _weights_memory) and moment rows
+        #: the memory every window's weights are written to (each window is done with it before the next)
+        self._weights_memory = np.empty((2 * self.config.max_half_px + 1) ** 2, np.float32)
 
     @property
     def active(self) -> bool:
@@ -186,10 +188,12 @@ class DotTracker:
         areas, displacements since ``previous``) as lists, or raise TrackLost.
 
         Five library calls per dot on its (2h + 1)^2 window, no array allocated: the peak
-        (cv2.minMaxLoc), the ring's sum (cv2.sumElems of the window minus that of its
-        interior), the weights into a float32 buffer kept per window size (cv2.LUT, row t of
-        :data:`_WEIGHT_TABLES`), and (m00, m10, m01, ring weight) in one matrix-vector product
-        with the window's moment rows (:class:`_Window`).  Exact: the weights are integers under
+        (cv2.norm, NORM_INF), the ring's sum (cv2.norm, NORM_L1, of the window minus that of its
+        interior: integer sums, exact), the weights into float32 memory shared by the windows
+        (cv2.LUT, row t of :data:`_WEIGHT_TABLES`), and (m00, m10, m01, ring weight) in one
+        matrix-vector product with the window's moment rows (:class:`_Window`).  (cv2.norm
+        returns one float where cv2.minMaxLoc and cv2.sumElems build tuples: 0.6-0.7 us a call
+        against 0.9-1.1 us on a 47 px window.)  Exact: the weights are integers under
         256 and the coordinates integers under 2 max_half_px + 1, so each product is an integer
         under 2^24 (exact in float32), and so is every partial sum while the sums stay under
         2^24 (the terms are >= 0): the same numbers as cv2.moments on the weights, which costs
@@ -202,7 +206,8 @@ class DotTracker:
         base = cfg.pad_px + cfg.margin_px + extra
         frac, min_contrast, jump, edge = cfg.threshold_fraction, cfg.min_contrast, cfg.area_jump, cfg.edge_fraction
         max_half = cfg.max_half_px
-        lut, min_max, sum_elems, tables, exact_below = cv2.LUT, cv2.minMaxLoc, cv2.sumElems, _WEIGHT_ROWS, _FLOAT32_EXACT
+        lut, norm, peak, grey_sum = cv2.LUT, cv2.norm, cv2.NORM_INF, cv2.NORM_L1
+        tables, exact_below = _WEIGHT_ROWS, _FLOAT32_EXACT
         windows_of = self._windows
         sqrt, hypot, ceil, floor, inv_pi = math.sqrt, math.hypot, math.ceil, math.floor, 1.0 / math.pi
         centres, areas, displacements, windows = [], [], [], []
@@ -216,15 +221,17 @@ class DotTracker:
                 raise TrackLost("image_border", k, f"window [{x0}, {x0 + side}) x [{y0}, {y0 + side}) leaves the "
                                                    f"{width}x{height} image")
             patch = grey[y0:y0 + side, x0:x0 + side]
-            hi = min_max(patch)[1]
-            bg = (sum_elems(patch)[0] - sum_elems(patch[1:-1, 1:-1])[0]) / (8 * h)  # ring of 8h pixels
+            hi = norm(patch, peak)  # the largest grey level (|I| = I)
+            bg = (norm(patch, grey_sum) - norm(patch[1:-1, 1:-1], grey_sum)) / (8 * h)  # ring of 8h pixels
             if hi - bg < min_contrast:
                 raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
             t = floor(bg + frac * (hi - bg) + 0.5)
             window = windows_of.get(side)
             if window is None:
-                window = windows_of[side] = _Window.of(side)
-            lut(patch, tables[t], dst=window.weights)  # max(I - t, 0)
+                if side * side > len(self._weights_memory):  # a config swapped for one with larger windows
+                    self._weights_memory = np.empty(side * side, np.float32)
+                window = windows_of[side] = _Window.of(side, self._weights_memory)
+            lut(patch, tables[t], window.weights)  # max(I - t, 0), written to window.weights (dst)
             m00, m10, m01, ring_weight = window.moment_rows.dot(window.flat).tolist()
             if m10 >= exact_below or m01 >= exact_below or m00 >= exact_below:  # float32 may have rounded: float64
                 m00, m10, m01, ring_weight = window.moments_float64(patch, t)
@@ -261,8 +268,9 @@ _FLOAT32_EXACT = float(2**24)
 
 @dataclass(frozen=True, eq=False)
 class _Window:
-    """What measuring a (side, side) window needs besides its pixels: ``weights``, the buffer the
-    weights are written to (float32), ``flat`` the same memory as a vector, ``moment_rows``
+    """What measuring a (side, side) window needs besides its pixels: ``weights``, where the
+    weights are written (float32, the start of the tracker's memory shared by all its window
+    sizes: one buffer stays in cache), ``flat`` the same memory as a vector, ``moment_rows``
     (4, side^2) float32 with moment_rows @ flat = (m00, m10, m01, ring weight), the sums of the
     weights times (1, column, row, on the outer ring) [px]."""
 
@@ -271,9 +279,11 @@ class _Window:
     moment_rows: np.ndarray
 
     @classmethod
-    def of(cls, side: int) -> _Window:
-        weights = np.empty((side, side), np.float32)
-        return cls(weights, weights.reshape(-1), _moment_rows(side).astype(np.float32))
+    def of(cls, side: int, memory: np.ndarray) -> _Window:
+        """The window of ``side`` [px], its weights in the first side^2 floats of ``memory``
+        (float32, at least side^2 long)."""
+        flat = memory[:side * side]
+        return cls(flat.reshape(side, side), flat, _moment_rows(side).astype(np.float32))
 
     def moments_float64(self, patch: np.ndarray, t: int) -> list[float]:
         """(m00, m10, m01, ring weight) of the weights max(I - t, 0) of ``patch`` in float64."""
