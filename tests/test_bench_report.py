@@ -41,3 +41,20 @@ def test_table_has_the_columns_and_names_what_missed_its_target():
     assert lines[1].split() == ["group", "measurement", "median", "p99", "target", "pass"]
     assert any(line.split()[:2] == ["control", "ratios.cycle_over_pinv_law"] and line.split()[-1] == "NO" for line in lines)
     assert "1 over target: control.ratios.cycle_over_pinv_law" in lines[-1]
+
+
+def test_latency_bench_times_the_programs_steps_warm_and_after_an_idle_wait():
+    """The steps ``vservo bench latency`` times in its own process (the vision program's frame,
+    the controller's cycle), warm and after the programs' idle wait: real work, finite times."""
+    import time
+
+    from hal.tools.bench import time_calls
+    from hal.tools.bench.latency import controller_cycle, target_image, vision_processing
+
+    image, desired = target_image()
+    for summary in (vision_processing(image, desired, 5), vision_processing(image, desired, 3, idle_s=0.01),
+                    controller_cycle(image, desired, 5), controller_cycle(image, desired, 3, idle_s=0.005)):
+        assert summary["n"] in (3, 5) and 0.0 < summary["median_us"] < 1e6
+    t0 = time.perf_counter()
+    durations = time_calls(lambda: None, 4, warmup=0, idle_s=0.02)
+    assert time.perf_counter() - t0 >= 4 * 0.02 and durations.max() < 0.02  # the idle wait is not timed

@@ -43,13 +43,17 @@ def timing_summary(samples_s: Sequence[float] | np.ndarray) -> dict[str, float]:
     }
 
 
-def time_calls(fn: Callable[[], object], n: int, warmup: int = 100) -> np.ndarray:
-    """Call ``fn`` ``warmup + n`` times and return the last ``n`` durations [s]."""
+def time_calls(fn: Callable[[], object], n: int, warmup: int = 100, idle_s: float = 0.0) -> np.ndarray:
+    """Call ``fn`` ``warmup + n`` times and return the last ``n`` durations [s].  ``idle_s``
+    [s]: sleep that long before each timed call (not timed), as a program does between its
+    inputs: the call then finds cold caches."""
     for _ in range(warmup):
         fn()
     out = np.empty(n)
-    clock = time.perf_counter
+    clock, sleep = time.perf_counter, time.sleep
     for i in range(n):
+        if idle_s > 0:
+            sleep(idle_s)
         t0 = clock()
         fn()
         out[i] = clock() - t0

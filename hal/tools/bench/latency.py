@@ -64,10 +64,15 @@ def _wall(items):
     return [(rx + offset, m) for rx, m in items]
 
 
-def vision_processing(image: np.ndarray, desired: Path, n: int) -> dict:
+#: [s] idle before each call of the ``*_after_idle`` timings: the camera's and the control
+#: clock's periods, what the programs sleep between their inputs
+VISION_IDLE_S, CONTROL_IDLE_S = 1.0 / 30.0, 0.005
+
+
+def vision_processing(image: np.ndarray, desired: Path, n: int, idle_s: float = 0.0) -> dict:
     """The vision program's work on one frame, timed in this process: the image message
     decoded, the pipeline (tracking from the previous frame, as in the program) and the
-    feature message built."""
+    feature message built; ``idle_s`` [s] of sleep before each call (cold caches)."""
     from hal.messages import ImageMsg
     from hal.runtime.codec import decode
     from vision.node import VisionLogic, default_intrinsics, load_desired
@@ -75,7 +80,33 @@ def vision_processing(image: np.ndarray, desired: Path, n: int) -> dict:
 
     logic = VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=load_desired(str(desired))))
     payload = ImageMsg.from_array(1, time.time(), image).encode()
-    return timing_summary(time_calls(lambda: logic.step(decode(payload, ImageMsg)), n, warmup=20))
+    return timing_summary(time_calls(lambda: logic.step(decode(payload, ImageMsg)), n, warmup=20, idle_s=idle_s))
+
+
+def controller_cycle(image: np.ndarray, desired: Path, n: int, idle_s: float = 0.0) -> dict:
+    """The controller program's cycle on the feature set of ``image``, timed in this
+    process: :meth:`controller.node.ControllerLogic.step` (checks, camera Jacobian, the
+    servo) of the full method on the UR5e at the goal, armed; ``idle_s`` [s] of sleep before
+    each call (cold caches)."""
+    from controller.node import ControllerLogic, build_servo
+    from hal.messages import HalStatus, ImageMsg, JointStateMsg
+    from hal.robot import RobotModel
+    from sim.experiments.scenario import UR5E_GOAL
+    from vision.node import VisionLogic, default_intrinsics, load_desired
+    from vision.pipeline import VisionPipeline
+
+    goal = load_desired(str(desired))
+    features = VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=goal)).step(ImageMsg.from_array(1, time.time(), image))
+    robot = RobotModel.load("ur5e")
+    logic = ControllerLogic(build_servo(robot, "full", 100.0, 0.5, goal.s_star), robot.camera_jacobian, "bench", goal.s_star)
+    logic.on_hal_status(HalStatus(1, time.time(), "armed", "active", "bench", "", 0, 1))
+    state = JointStateMsg(1, time.time(), np.array(UR5E_GOAL), np.zeros(6))
+
+    def cycle() -> None:
+        now = time.monotonic()
+        logic.step(now, state, now, features, now)
+
+    return timing_summary(time_calls(cycle, n, warmup=20, idle_s=idle_s))
 
 
 def measure_image_to_command(quick: bool, *, feature_sync: bool = True, shm: str = "auto", image=None, desired=None) -> dict:
@@ -86,6 +117,7 @@ def measure_image_to_command(quick: bool, *, feature_sync: bool = True, shm: str
     from hal.runtime.health import now_stamp
     from hal.runtime.node import LoopClock, NodeRuntime
     from hal.runtime.processes import Program, Watcher, free_tcp_port
+    from sim.experiments.scenario import UR5E_GOAL
 
     keys = Keys("benchimg")
     if image is None:
@@ -93,7 +125,7 @@ def measure_image_to_command(quick: bool, *, feature_sync: bool = True, shm: str
     log_dir = Path(tempfile.mkdtemp(prefix="vservo-bench-latency-"))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     duration = 6.0 if quick else 20.0
-    q_goal = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+    q_goal = np.array(UR5E_GOAL)
     published: dict[float, float] = {}  # image stamp -> publish returned [s, wall clock]
     with NodeRuntime("bench", keys, make_config(listen=[endpoint], shm=shm)) as node:
         session = node.session
@@ -188,7 +220,11 @@ def run(quick: bool = False) -> dict:
     shm = measure_image_to_command(quick, image=image, desired=desired)
     plain = measure_image_to_command(quick, shm="off", image=image, desired=desired)
     clocked = measure_image_to_command(quick, feature_sync=False, image=image, desired=desired)
-    processing = vision_processing(image, desired, 100 if quick else 300)
+    n = 100 if quick else 300
+    processing = vision_processing(image, desired, n)
+    processing_idle = vision_processing(image, desired, n // 3, VISION_IDLE_S)
+    cycle = controller_cycle(image, desired, n)
+    cycle_idle = controller_cycle(image, desired, n, CONTROL_IDLE_S)
 
     def median(d: dict) -> float:
         return d["image_to_command"]["median_us"]
@@ -198,9 +234,14 @@ def run(quick: bool = False) -> dict:
         "plain": plain,
         "control_clock_only": clocked,
         "vision_processing": processing,
+        "vision_processing_after_idle": processing_idle,
+        "controller_cycle": cycle,
+        "controller_cycle_after_idle": cycle_idle,
         "ratios": {
             "plain_over_shm": median(plain) / median(shm),
             "clock_only_over_feature_sync": median(clocked) / median(shm),
+            "vision_after_idle_over_warm": processing_idle["median_us"] / processing["median_us"],
+            "controller_after_idle_over_warm": cycle_idle["median_us"] / cycle["median_us"],
         },
         "targets": {"shm.image_to_command": 3000.0},
     }
