@@ -59,7 +59,7 @@ from hal.arm.limits import JointLimits
 from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
 from hal.runtime.codec import all_finite
 from hal.runtime.health import now_stamp
-from vision.features import ALPHA_INDEX, wrap_alpha
+from vision.features import feature_error
 from vision.messages import FeatureSetMsg
 
 log = logging.getLogger("vservo.controller")
@@ -146,19 +146,14 @@ def check_joint_state(state: JointStateMsg, q_min, q_max, v_max, margin: float =
     q, v = np.asarray(state.positions, float).tolist(), np.asarray(state.velocities, float).tolist()
     if not all(map(math.isfinite, q)) or not all(map(math.isfinite, v)):
         return "invalid joint state: non-finite values"
-    lows, highs = _floats(q_min), _floats(q_max)
+    lows, highs, speeds = (np.asarray(limit, float).tolist() for limit in (q_min, q_max, v_max))
     for i, (x, lo, hi) in enumerate(zip(q, lows, highs)):
         if x < lo - margin or x > hi + margin:
             return f"invalid joint state: joint {i} at {x:.4g} outside its limits [{lo:.4g}, {hi:.4g}] + {margin:g}"
-    for i, (w, w_max) in enumerate(zip(v, _floats(v_max))):
+    for i, (w, w_max) in enumerate(zip(v, speeds)):
         if abs(w) > 2.0 * w_max:
             return f"invalid joint state: joint {i} at {w:.4g}/s, over twice its velocity limit {w_max:.4g}"
     return ""
-
-
-def _floats(values) -> list[float]:
-    """``values`` (a 1-D array or sequence) as a list of floats."""
-    return values.tolist() if isinstance(values, np.ndarray) else [float(x) for x in values]
 
 
 @dataclass
@@ -209,7 +204,6 @@ class ControllerLogic:
         self.camera_jacobian = camera_jacobian
         self.controller_id = controller_id
         self.s_star = np.asarray(s_star, dtype=float)
-        self._s_star = self.s_star.tolist()
         self.feature_timeout = feature_timeout
         self.state_timeout = state_timeout
         self.n = servo.n
@@ -312,10 +306,7 @@ class ControllerLogic:
             self.events.append(d)
             new_events.append(d)
         if fs is not None and fs.valid:
-            # ‖s - s*‖ with α wrapped (vision.features.feature_error), on floats
-            e = [a - b for a, b in zip(np.asarray(fs.s, float).tolist(), self._s_star)]
-            e[ALPHA_INDEX] = wrap_alpha(e[ALPHA_INDEX])
-            self.feature_error = math.hypot(*e)
+            self.feature_error = float(np.linalg.norm(feature_error(fs.s, self.s_star)))  # after the command was sent
         if out.holding:
             self.mode = "stopping"
             self.reason = stale_reason or (fs.lost_reason if fs is not None and not fs.valid else (out.hold_reason or "holding"))

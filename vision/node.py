@@ -148,10 +148,14 @@ class VisionLogic:
         tracker = self.pipeline.tracker
         return self.pipeline.labeller.previous is None and (tracker is None or not tracker.active)
 
+    def _will_ask(self) -> bool:
+        """Would the next image's processing ask ``reference_source``?"""
+        return self.reference_source is not None and self._acquiring()
+
     def reference_for(self, image_seq: int) -> np.ndarray | None:
         """The dots' projection [px] in image ``image_seq`` from ``reference_source`` when the
         pipeline is about to acquire the target, else None (no question asked)."""
-        if self.reference_source is None or not self._acquiring():
+        if not self._will_ask():
             return None
         uv = self.reference_source(image_seq)
         if uv is None or np.shape(uv) != (self.pipeline.target.count, 2) or not np.all(np.isfinite(uv)):
@@ -163,7 +167,7 @@ class VisionLogic:
         """Would processing ``frame`` ask ``reference_source`` (an image frame while the
         pipeline is about to acquire the target)?  The program then processes it in its own
         loop rather than in a Zenoh callback, which must not wait for a query's answer."""
-        return self.reference_source is not None and isinstance(frame, ImageMsg) and self._acquiring()
+        return isinstance(frame, ImageMsg) and self._will_ask()
 
     def _check_size(self, width: int, height: int) -> str:
         intr = self.pipeline.intrinsics
@@ -297,10 +301,9 @@ def _run(args: argparse.Namespace) -> int:
         def offer(msg, rx) -> None:
             with lock:
                 latest[0] = msg
-            if node.clock is not None and pacing.inline(rx) and not logic.will_ask_reference(msg):
-                node.run_now(step)  # processed at once in the Zenoh callback: no thread to wake
-            else:  # teaching, a reference query to make (not from inside a callback), or slow frames
-                wake.set()
+            if pacing.inline(rx) and not logic.will_ask_reference(msg) and node.run_now(step):
+                return  # processed at once in the Zenoh callback: no thread to wake
+            wake.set()  # to the loop: teaching, a reference query to make (not from inside a callback), slow frames
 
         for key, mtype in ((keys.image, ImageMsg), (keys.dots, DotPixelsMsg)):
             node.inbox(key, mtype, queue_len=1).listeners.append(offer)

@@ -643,27 +643,40 @@ class NodeRuntime:
                 self._cycle_wake.set()
                 return
             self._early_at = None
-            try:
-                self._run_cycle(now)
-            except BaseException as exc:  # noqa: BLE001 - raised again in spin's thread
-                self._listener_error = exc
-                self.stop.set(f"error in an early cycle: {exc!r}")
-                self._cycle_wake.set()
+            self._in_listener(lambda: self._run_cycle(now), "an early cycle")
 
     def _run_cycle(self, now: float) -> None:
         """One cycle of :meth:`spin` at ``now`` [s, perf_counter] (the cycle lock held)."""
         grid, clock = self._grid, self.clock
         late_before = grid.late_cycles
-        self._in_cycle = True
         try:
-            self._step()
-        except self.recoverable as exc:
-            self.record_error(exc)
+            self._call(self._step)
         finally:
-            self._in_cycle = False
             grid.ran(now)
             clock.late_cycles += grid.late_cycles - late_before
             clock.tick()
+
+    def _call(self, step: Callable[[], object]) -> object:
+        """``step()`` with the cycle lock held, marked as in a cycle (an input it publishes
+        itself starts none); a recoverable exception is recorded (then None)."""
+        self._in_cycle = True
+        try:
+            return step()
+        except self.recoverable as exc:
+            self.record_error(exc)
+            return None
+        finally:
+            self._in_cycle = False
+
+    def _in_listener(self, call: Callable[[], object], what: str) -> None:
+        """Run ``call`` in a listener's thread: an exception that is not recoverable stops
+        the loop, which raises it in its own thread."""
+        try:
+            call()
+        except BaseException as exc:  # noqa: BLE001 - raised again in the loop's thread
+            self._listener_error = exc
+            self.stop.set(f"error in {what}: {exc!r}")
+            self._cycle_wake.set()
 
     def _raise_listener_error(self) -> None:
         exc, self._listener_error = self._listener_error, None
@@ -683,37 +696,31 @@ class NodeRuntime:
                 if wake.wait(idle_s):
                     wake.clear()
                     with self._cycle_lock:
-                        self._call_step(step)
+                        self._event_step(step)
                 self._raise_listener_error()
                 self.publish_health()
         finally:
             self._raise_listener_error()
 
-    def run_now(self, step: Callable[[], bool]) -> None:
+    def run_now(self, step: Callable[[], bool]) -> bool:
         """Call ``step()`` at once in this thread (an input's listener, while :meth:`spin_on`
         runs: no thread to wake), never at the same time as the loop's own call; a
-        recoverable exception is recorded, any other stops the loop and is raised by it."""
+        recoverable exception is recorded, any other stops the loop and is raised by it.
+        Returns False, without calling it, when the loop does not run (not yet, or stopped)
+        or when called from the step itself (an input it published): leave it to the loop."""
         if self.clock is None or self.stop.is_set():
-            return
+            return False
         with self._cycle_lock:
-            if self._in_cycle:  # an input published by this step itself
-                return
-            try:
-                self._call_step(step)
-            except BaseException as exc:  # noqa: BLE001 - raised again in spin_on's thread
-                self._listener_error = exc
-                self.stop.set(f"error in a listener's step: {exc!r}")
+            if self._in_cycle:
+                return False
+            self._in_listener(lambda: self._event_step(step), "a listener's step")
+        return True
 
-    def _call_step(self, step: Callable[[], bool]) -> None:
-        """One call of an event-driven step (the cycle lock held)."""
-        self._in_cycle = True
-        try:
-            if step():
-                self.clock.tick()
-        except self.recoverable as exc:
-            self.record_error(exc)
-        finally:
-            self._in_cycle = False
+    def _event_step(self, step: Callable[[], bool]) -> None:
+        """One call of an event-driven step (the cycle lock held); one tick of the measured
+        rate when it did work."""
+        if self._call(step):
+            self.clock.tick()
 
 
 def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
