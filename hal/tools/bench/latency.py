@@ -69,16 +69,22 @@ def _wall(items):
 VISION_IDLE_S, CONTROL_IDLE_S = 1.0 / 30.0, 0.005
 
 
+def _vision_logic(desired: Path):
+    """The vision program's core for the bench's camera (UR5e intrinsics) and goal ``desired``."""
+    from vision.node import VisionLogic, default_intrinsics, load_desired
+    from vision.pipeline import VisionPipeline
+
+    return VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=load_desired(str(desired))))
+
+
 def vision_processing(image: np.ndarray, desired: Path, n: int, idle_s: float = 0.0) -> dict:
     """The vision program's work on one frame, timed in this process: the image message
     decoded, the pipeline (tracking from the previous frame, as in the program) and the
     feature message built; ``idle_s`` [s] of sleep before each call (cold caches)."""
     from hal.messages import ImageMsg
     from hal.runtime.codec import decode
-    from vision.node import VisionLogic, default_intrinsics, load_desired
-    from vision.pipeline import VisionPipeline
 
-    logic = VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=load_desired(str(desired))))
+    logic = _vision_logic(desired)
     payload = ImageMsg.from_array(1, time.time(), image).encode()
     return timing_summary(time_calls(lambda: logic.step(decode(payload, ImageMsg)), n, warmup=20, idle_s=idle_s))
 
@@ -92,11 +98,10 @@ def controller_cycle(image: np.ndarray, desired: Path, n: int, idle_s: float = 0
     from hal.messages import HalStatus, ImageMsg, JointStateMsg
     from hal.robot import RobotModel
     from sim.experiments.scenario import UR5E_GOAL
-    from vision.node import VisionLogic, default_intrinsics, load_desired
-    from vision.pipeline import VisionPipeline
 
-    goal = load_desired(str(desired))
-    features = VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=goal)).step(ImageMsg.from_array(1, time.time(), image))
+    vision = _vision_logic(desired)
+    goal = vision.pipeline.desired
+    features = vision.step(ImageMsg.from_array(1, time.time(), image))
     robot = RobotModel.load("ur5e")
     logic = ControllerLogic(build_servo(robot, "full", 100.0, 0.5, goal.s_star), robot.camera_jacobian, "bench", goal.s_star)
     logic.on_hal_status(HalStatus(1, time.time(), "armed", "active", "bench", "", 0, 1))
