@@ -433,10 +433,8 @@ class _Text(_Segment):
         end = start + _U32.unpack_from(buf, pos)[0]
         if end > len(buf):
             raise _Refused
-        text = buf[start:end].decode()
-        if self.json:
-            json.loads(text)
-        values.append(text)
+        raw = buf[start:end]
+        values.append(_json_text(raw) if self.json else raw.decode())
         return end
 
 
@@ -1047,12 +1045,11 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
         layout = expected.LAYOUT
         plan = layout.plans_by_length.get(len(payload))
         if plan is not None and layout.cls is expected and payload.startswith(layout.header):
-            try:
+            try:  # refused by the plan: the generic reader, then the checked one (not the plan again)
                 msg = plan.take(payload)
+                return msg if msg is not None else layout.decode_segments(payload)  # type: ignore[return-value]
             except _NOT_FAST:
-                msg = None
-            if msg is not None:
-                return msg  # type: ignore[return-value]
+                return _decode_checked(payload, expected)
     buf = payload if type(payload) is bytes else bytes(payload)
     if expected is not None:
         layout = expected.LAYOUT
