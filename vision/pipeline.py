@@ -512,11 +512,18 @@ class VisionPipeline:
         the lost feature set), so its outcome and its reasons are :meth:`_features`' own."""
         clock = time.perf_counter
         desired, scale = self.desired, self._pixel_scale
+
+        def general() -> FeatureSet:
+            return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
+                                  timings={"detect": t_detect}, tracked=True)
+
         if (scale is None or desired is None or self.depth_mode != "pnp" or self.feature_method != "exact"
                 or len(centres) != 4 or not (desired.area_ref > 0 and desired.depth_ref > 0)
                 or getattr(desired.s_star, "shape", None) != (6,)):
-            return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
-                                  timings={"detect": t_detect}, tracked=True)
+            return general()
+        i, j = desired.diagonal
+        if not (0 <= i < 4 and 0 <= j < 4 and i != j):  # the general path says why
+            return general()
         t0 = clock()
         cx, cy, fx, fy = scale
         (u0, v0), (u1, v1), (u2, v2), (u3, v3) = centres
@@ -524,17 +531,13 @@ class VisionPipeline:
         y0, y1, y2, y3 = (v0 - cy) / fy, (v1 - cy) / fy, (v2 - cy) / fy, (v3 - cy) / fy
         xs, ys = [x0, x1, x2, x3], [y0, y1, y2, y3]
         t1 = clock()
-        i, j = desired.diagonal
         try:
             depths, R, t, squared = ippe_floats(xs, ys, self.target)
             t2 = clock()
-            if not (0 <= i < 4 and 0 <= j < 4 and i != j):
-                raise InvalidPoints(f"diagonal {desired.diagonal} does not name two distinct points", (4, 2))
             s_values, L_values, _, _, _, _ = moment_terms(xs, ys, depths, i, j, area_ref=desired.area_ref,
                                                           depth_ref=desired.depth_ref)
         except (PoseEstimationError, DegenerateFeatures, InvalidPoints):
-            return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
-                                  timings={"detect": t_detect}, tracked=True)
+            return general()
         g0, g1, g2, g3, g4, g5 = desired.s_star.tolist()
         f0, f1, f2, f3, f4, f5 = s_values
         buffer = bytearray(_TRACKED_LAYOUT.size)

@@ -273,10 +273,9 @@ def ippe_floats(xs: list[float], ys: list[float], target: TargetModel):
         raise PoseEstimationError("the target would be behind the camera")
     squared, R, t = best
     # depths where the measured rays meet the target plane n . P = n . t (n = R's third column)
-    nx, ny, nz = R[0][2], R[1][2], R[2][2]
-    d = nx * t[0] + ny * t[1] + nz * t[2]
-    depths = [d / (nx * x0 + ny * y0 + nz), d / (nx * x1 + ny * y1 + nz), d / (nx * x2 + ny * y2 + nz),
-              d / (nx * x3 + ny * y3 + nz)]
+    normal = (R[0][2], R[1][2], R[2][2])
+    depths = _ray_depths(normal, t, xs, ys)
+    d = normal[0] * t[0] + normal[1] * t[1] + normal[2] * t[2]
     if not math.isfinite(sum(depths) + squared):
         raise PoseEstimationError("no finite closed-form IPPE solution", depths)
     if d <= 0 or min(depths) <= 0:
