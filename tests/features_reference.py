@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from vision.exceptions import DegenerateFeatures
-from vision.features import METHODS, MomentFeatures, _paper_rows, _stacked_point_matrices, _validate
+from vision.features import METHODS, MomentFeatures, _checked, _paper_rows, _stacked_point_matrices
 
 
 def moment_features_reference(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(0, 2),
@@ -23,7 +23,7 @@ def moment_features_reference(xy, depths, *, area_ref: float, depth_ref: float, 
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (area_ref > 0 and depth_ref > 0):
         raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
-    p, z, i, j = _validate(xy, depths, diagonal)
+    p, z, _, _, _, i, j = _checked(xy, depths, diagonal)
     n = p.shape[0]
     x, y = p[:, 0], p[:, 1]
 

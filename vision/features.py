@@ -146,12 +146,6 @@ def _stacked_point_matrices(xy: np.ndarray, inv_z: np.ndarray) -> np.ndarray:
     return stacked
 
 
-def _validate(xy, depths, diagonal) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Checked (points (N, 2), depths (N,), i, j) as arrays (tests/features_reference.py)."""
-    p, z, _, _, _, i, j = _checked(xy, depths, diagonal)
-    return p, z, i, j
-
-
 def _checked(xy, depths, diagonal):
     """(points (N, 2), depths (N,), xs, ys, zs as lists of floats, i, j) of checked input.
 
@@ -188,8 +182,8 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     diagonal: the two point indices whose segment defines alpha; method: "exact" or "paper".
     Raises InvalidPoints on bad input and DegenerateFeatures when a feature is undefined.
 
-    N is small (4 dots), so the per-call cost dominates: the moments, and L = G @ [L_x; L_y]
-    row by row, are Python floats accumulated in passes over the points (:func:`moment_terms`),
+    N is small (4 dots), so the per-call cost dominates: the moments and the 36 entries of L
+    are Python floats accumulated in passes over the points (:func:`moment_terms`),
     and the only array operation is one array filled with all the numbers (np.fromiter), s and
     L views of it.
     """
