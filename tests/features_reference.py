@@ -7,7 +7,13 @@ import math
 import numpy as np
 
 from vision.exceptions import DegenerateFeatures
-from vision.features import METHODS, MomentFeatures, _checked, _paper_rows, _stacked_point_matrices
+from vision.features import (
+    METHODS,
+    MomentFeatures,
+    _checked,
+    _paper_rows,
+    _stacked_point_matrices,
+)
 
 
 def moment_features_reference(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(0, 2),
