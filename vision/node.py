@@ -298,6 +298,25 @@ def _run(args: argparse.Namespace) -> int:
 
         pacing = FramePacing()
 
+        t0 = time.monotonic()  # for the waiting notice
+        said = [False]
+
+        def step() -> bool:
+            with lock:
+                frame, latest[0] = latest[0], None
+            if frame is None:
+                if not said[0] and time.monotonic() - t0 >= WAITING_NOTICE_S and logic.seq == 0:
+                    said[0] = True
+                    log.warning("waiting for the camera: no frame on %s or %s for %.0f s", keys.image, keys.dots, WAITING_NOTICE_S)
+                return False
+            if said[0]:
+                said[0] = False
+                log.info("camera frames arriving: no longer waiting")
+            t_start = time.monotonic()
+            node.publish(keys.features, logic.step(frame))
+            pacing.processed(time.monotonic() - t_start)
+            return True
+
         def offer(msg, rx) -> None:
             with lock:
                 latest[0] = msg
@@ -327,25 +346,6 @@ def _run(args: argparse.Namespace) -> int:
             taught.save(args.teach)
             print(f"desired features written to {args.teach}: s* = {np.round(taught.s_star, 4).tolist()}")
             return 0
-
-        t0 = time.monotonic()
-        said = [False]
-
-        def step() -> bool:
-            with lock:
-                frame, latest[0] = latest[0], None
-            if frame is None:
-                if not said[0] and time.monotonic() - t0 >= WAITING_NOTICE_S and logic.seq == 0:
-                    said[0] = True
-                    log.warning("waiting for the camera: no frame on %s or %s for %.0f s", keys.image, keys.dots, WAITING_NOTICE_S)
-                return False
-            if said[0]:
-                said[0] = False
-                log.info("camera frames arriving: no longer waiting")
-            t_start = time.monotonic()
-            node.publish(keys.features, logic.step(frame))
-            pacing.processed(time.monotonic() - t_start)
-            return True
 
         def idle_wake() -> None:  # the loop wakes on frames only: one nudge after the notice delay
             if not node.stop.wait(WAITING_NOTICE_S + 0.2):
