@@ -85,3 +85,13 @@ def test_registry():
     register_backend("dummy-test", Dummy)
     with pytest.raises(TypeError):
         register_backend("bad", int)
+
+
+def test_envelope_is_exactly_zero_at_or_beyond_the_limit_for_any_lookahead():
+    """At d <= 0 no speed towards the limit is allowed, also with a lookahead whose square is
+    subnormal (sqrt(t^2) - t then rounds above zero): the case Hypothesis found."""
+    for lookahead in (0.0, 3.625783876120241e-159, 1e-300, 0.1):
+        v = LIMITS.braking_envelope(np.array([0.0, -0.31, -1e-300]), lookahead)
+        assert np.all(v == 0.0), (lookahead, v)
+    guarded = LIMITS.guard(np.zeros(3), np.array([0.0, 0.0, -1.0]), 3.625783876120241e-159)
+    assert guarded[2] == 0.0

@@ -111,7 +111,8 @@ class JointLimits:
         d = np.maximum(np.asarray(distance, dtype=float), 0.0)
         a = self.a_max
         t = max(float(lookahead), 0.0)
-        return np.maximum(a * (np.sqrt(t * t + 2.0 * d / a) - t), 0.0)
+        # exactly 0 at d <= 0: with a subnormal t * t, sqrt(t^2) - t can round to a tiny v > 0
+        return np.where(d > 0.0, np.maximum(a * (np.sqrt(t * t + 2.0 * d / a) - t), 0.0), 0.0)
 
     def guard(self, q: np.ndarray, qdot: np.ndarray, lookahead: float) -> np.ndarray:
         """``qdot`` with, per joint, the speed towards a position limit clipped to the braking
