@@ -273,9 +273,11 @@ def ippe_floats(xs: list[float], ys: list[float], target: TargetModel):
         raise PoseEstimationError("the target would be behind the camera")
     squared, R, t = best
     # depths where the measured rays meet the target plane n . P = n . t (n = R's third column)
-    normal = (R[0][2], R[1][2], R[2][2])
-    depths = _ray_depths(normal, t, xs, ys)
-    d = normal[0] * t[0] + normal[1] * t[1] + normal[2] * t[2]
+    # (_ray_depths unrolled for the four points: its call and loop cost 1.5 µs of 11 here)
+    nx, ny, nz = R[0][2], R[1][2], R[2][2]
+    d = nx * t[0] + ny * t[1] + nz * t[2]
+    depths = [d / (nx * x0 + ny * y0 + nz), d / (nx * x1 + ny * y1 + nz), d / (nx * x2 + ny * y2 + nz),
+              d / (nx * x3 + ny * y3 + nz)]
     if not math.isfinite(sum(depths) + squared):
         raise PoseEstimationError("no finite closed-form IPPE solution", depths)
     if d <= 0 or min(depths) <= 0:
