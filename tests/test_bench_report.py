@@ -58,3 +58,21 @@ def test_latency_bench_times_the_programs_steps_warm_and_after_an_idle_wait():
     t0 = time.perf_counter()
     durations = time_calls(lambda: None, 4, warmup=0, idle_s=0.02)
     assert time.perf_counter() - t0 >= 4 * 0.02 and durations.max() < 0.02  # the idle wait is not timed
+
+
+def test_vision_benchs_tracked_frames_time_both_window_measurements():
+    """``vservo bench vision``'s tracked case on a few frames: every timed frame tracked, with
+    the compiled window measurement and with the OpenCV calls (its same-run baseline)."""
+    from hal.tools.bench.vision import DESIRED_POSE, _frames, tracked_case
+    from vision.camera import CameraIntrinsics
+    from vision.pipeline import DesiredFeatures
+    from vision.target import TargetModel
+    from vision.tracking import COMPILED
+
+    K, target = CameraIntrinsics.from_fovy(640, 480, 50.0), TargetModel()
+    desired = DesiredFeatures.from_pose(*DESIRED_POSE, K, target)
+    _, images = _frames(K, target, 24)  # the bench's frames: a smooth motion, tracked throughout
+    for compiled in ((None, False) if COMPILED else (False,)):
+        case = tracked_case(K, target, desired, images + images[-2:0:-1], 20, compiled=compiled)
+        assert case["total"]["n"] == 20 and case["counts"]["tracked"] >= 20
+        assert set(case["split"]) == {"detect", "label", "pose", "features", "other"}

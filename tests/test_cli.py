@@ -43,7 +43,16 @@ def test_doctor_passes_on_this_machine():
     report = json.loads(proc.stdout)
     assert report["ok"] is True
     names = {c["name"] for c in report["checks"]}
-    assert {"python", "numpy", "mujoco", "ruckig", "eclipse-zenoh", "zenoh on loopback", "offscreen rendering"} <= names
+    assert {"python", "numpy", "mujoco", "ruckig", "eclipse-zenoh", "zenoh on loopback", "offscreen rendering",
+            "compiled tracker"} <= names
+
+
+def test_doctor_reports_a_tracker_built_without_compiler_as_a_warning():
+    proc = run_vservo("doctor", "--no-render", prelude="import sys; sys.modules['vision._window_moments'] = None")
+    assert proc.returncode == 0, proc.stdout
+    line = next(l for l in proc.stdout.splitlines() if "compiled tracker" in l)
+    assert line.startswith("warn") and "OpenCV calls" in line
+    assert "apt-get install -y gcc" in proc.stdout
 
 
 def test_doctor_reports_a_missing_dependency_with_a_fix():

@@ -1,5 +1,7 @@
 """Tracked-dot fast path (vision.tracking) and its use by the pipeline (fallback on loss)."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,7 @@ from vision.geometry import rotation_about, transform, viewing_pose
 from vision.pipeline import DesiredFeatures, VisionPipeline
 from vision.synthetic import random_dot_sequence, render_discs, render_target
 from vision.target import TargetModel
-from vision.tracking import TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
+from vision.tracking import COMPILED, TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
 
 K = CameraIntrinsics.from_fovy(640, 480, 50.0)
 TARGET = TargetModel()
@@ -257,9 +259,9 @@ def test_windows_of_any_size_share_the_weights_memory():
     c = np.array([[200.3, 150.6], [420.1, 160.2], [410.7, 330.4], [210.2, 320.9]])
     radii = np.array([6.5, 9.0, 12.0, 15.0])
     images = [render_discs(c + k * np.array([1.1, -0.7]), radii, noise_sigma=2.0, rng=k) for k in range(4)]
-    together = DotTracker()
+    together = DotTracker(compiled=False)
     together.start(images[0], c, np.pi * radii**2, np.zeros_like(c))
-    alone = [DotTracker() for _ in c]
+    alone = [DotTracker(compiled=False) for _ in c]
     for k, tracker in enumerate(alone):
         tracker.start(images[0], c[k:k + 1], np.pi * radii[k:k + 1] ** 2, np.zeros((1, 2)))
     for image in images[1:]:
@@ -280,7 +282,7 @@ def test_sums_float32_may_round_are_computed_in_float64(monkeypatch):
     images = [render_discs(c + k * np.array([1.1, -0.7]), radii, noise_sigma=2.0, rng=k) for k in range(4)]
 
     def tracked():
-        tracker = DotTracker()
+        tracker = DotTracker(compiled=False)  # the OpenCV path's float32 / float64 products
         tracker.start(images[0], c, np.pi * radii**2, np.zeros_like(c))
         return [(tracker.track(img), tracker.areas) for img in images[1:]]
 
@@ -317,8 +319,116 @@ def test_a_large_bright_dot_is_measured_in_float64(monkeypatch):
     monkeypatch.setattr(vision.tracking._Window, "moments_float64",
                         lambda self, patch, t: calls.append(t) or real(self, patch, t))
     c = np.array([[160.4, 240.7]])
-    tracker = DotTracker()
+    tracker = DotTracker(compiled=False)  # the OpenCV path (the compiled one sums in integers)
     tracker.start(render_discs(c, 45.0, noise_sigma=2.0, rng=0), c, [np.pi * 45.0**2], np.zeros((1, 2)))
     moved = c + (1.3, -0.6)
     uv = tracker.track(render_discs(moved, 45.0, noise_sigma=2.0, rng=1))
     assert len(calls) == 2 and np.abs(uv - moved).max() < 0.05
+
+
+# ---------------------------------------------------------------------------- compiled measurement
+needs_compiled = pytest.mark.skipif(not COMPILED, reason="vision._window_moments was not built (no C compiler at install)")
+
+
+def _reference_window(image, x0, y0, side, fraction):
+    """The per-window numbers of the module docstring written out in numpy integers."""
+    window = image[y0:y0 + side, x0:x0 + side].astype(np.int64)
+    ring = np.ones((side, side), bool)
+    ring[1:-1, 1:-1] = False
+    peak = float(window.max())
+    b = int(window[ring].sum()) / (8 * ((side - 1) // 2))
+    t = math.floor(b + fraction * (peak - b) + 0.5)
+    w = np.maximum(window - t, 0)
+    rows, cols = np.mgrid[0:side, 0:side]
+    return (peak, b, t, float(w.sum()), float((w * cols).sum()), float((w * rows).sum()), float(w[ring].sum()))
+
+
+@needs_compiled
+def test_compiled_window_moments_are_the_exact_integers():
+    """vision._window_moments on noisy discs, uniform noise and saturated windows, sides 3 to
+    255, on views with the image's row stride: the same numbers (bits) as the integer formula."""
+    from vision._window_moments import window_moments
+
+    rng = np.random.default_rng(11)
+    noise = rng.integers(0, 256, (480, 640), dtype=np.uint8)
+    bright = np.full((300, 300), 255, np.uint8)
+    discs = render_discs([[150.3, 140.8], [60.2, 250.6]], [40.0, 9.0], size=(320, 300), noise_sigma=2.0, rng=2)
+    cases = [(noise, 0, 0, 3), (noise, 37, 91, 41), (noise, 500, 300, 121), (noise, 385, 225, 255),
+             (bright, 0, 0, 255), (bright, 10, 20, 101), (discs, 105, 95, 91), (discs, 40, 230, 41)]
+    for image, x0, y0, side in cases:
+        for fraction in (0.05, 0.2, 0.49):
+            assert window_moments(image, x0, y0, side, fraction) == _reference_window(image, x0, y0, side, fraction)
+    view = noise[10:400, 7:600]  # rows of the parent's stride, not contiguous as a whole
+    assert not view.flags.c_contiguous
+    assert window_moments(view, 30, 40, 57, 0.05) == _reference_window(view, 30, 40, 57, 0.05)
+
+
+@needs_compiled
+def test_compiled_window_moments_reject_bad_input():
+    from vision._window_moments import window_moments
+
+    image = np.zeros((48, 64), np.uint8)
+    for bad in ((image, -1, 0, 5), (image, 0, 0, 4), (image, 60, 0, 5), (image, 0, 44, 5), (image, 0, 0, 257),
+                (image.astype(np.uint16), 0, 0, 5), (image[:, ::2], 0, 0, 5), (np.zeros(64, np.uint8), 0, 0, 5)):
+        with pytest.raises(ValueError):
+            window_moments(*bad, 0.05)
+    with pytest.raises(TypeError):
+        window_moments(image, 0, 0, 5)
+    with pytest.raises(TypeError):
+        window_moments(image, 0.5, 0, 5, 0.05)
+    with pytest.raises(TypeError):
+        window_moments("image", 0, 0, 5, 0.05)
+
+
+def _track_outcomes(compiled: bool, images, uv, areas, velocity=None, config=None):
+    """Per frame: (centres, areas) or the loss (reason, dot, detail) of a tracker started on images[0]."""
+    tracker = DotTracker(config, compiled=compiled)
+    try:
+        outcomes = [("start", tracker.start(images[0], uv, areas, velocity).tolist())]
+    except TrackLost as exc:
+        return [(exc.reason, exc.dot, exc.detail)]
+    for image in images[1:]:
+        if not tracker.active:
+            tracker.start(image, uv, areas, velocity)
+        try:
+            outcomes.append((tracker.track(image).tolist(), tracker.areas.tolist(), tracker.last_windows))
+        except TrackLost as exc:
+            outcomes.append((exc.reason, exc.dot, exc.detail))
+    return outcomes
+
+
+@needs_compiled
+def test_compiled_tracker_gives_the_opencv_trackers_centres_areas_and_losses():
+    """Both measurements, frame by frame: the same centres and areas (bits), windows and loss
+    reasons (with their details) on the random sequences (radius 6-15 px) and on each loss case."""
+    for seed in range(40):
+        images, centres, radii = random_dot_sequence(seed)
+        args = (images, centres[0], np.pi * radii**2)
+        assert _track_outcomes(True, *args) == _track_outcomes(False, *args)
+    c = np.array([[200.3, 150.6], [420.1, 160.2], [410.7, 330.4], [210.2, 320.9]])
+    r, area, still = 9.0, np.full(4, np.pi * 81.0), np.zeros((4, 2))
+    base = render_discs(c, r, noise_sigma=2.0, rng=0)
+    jumped, doubled, near_edge = c.copy(), np.vstack([c, [c[3] + (0.0, 8.0)]]), c.copy()
+    jumped[1] += (14.0, 0.0)
+    near_edge[0] = (12.0, 150.0)
+    cases = [([base, render_discs(c[[0, 1, 3]], r, noise_sigma=2.0, rng=1)], c, None),
+             ([base, render_discs(jumped, r, noise_sigma=2.0, rng=2)], c, None),
+             ([base, render_discs(doubled, r, noise_sigma=2.0, rng=3)], c, TrackerConfig(margin_px=10.0)),
+             ([base, render_discs(c, [r, r, r, 0.6 * r], noise_sigma=2.0, rng=4)], c, None),
+             ([render_discs(near_edge, r)], near_edge, None),
+             ([base, np.zeros_like(base)], c, None)]
+    reasons = set()
+    for images, uv, config in cases:
+        compiled, opencv = (_track_outcomes(flag, images, uv, area, still, config) for flag in (True, False))
+        assert compiled == opencv
+        reasons.add(compiled[-1][0])
+    assert reasons == set(TRACK_LOSS_REASONS)
+
+
+def test_the_tracker_measures_with_the_compiled_code_when_it_was_built():
+    assert (DotTracker()._compiled is not None) == COMPILED
+    assert DotTracker(compiled=False)._compiled is None
+    assert DotTracker(TrackerConfig(max_half_px=200))._compiled is None  # windows over 255 px: OpenCV
+    if not COMPILED:
+        with pytest.raises(VisionError):
+            DotTracker(compiled=True)

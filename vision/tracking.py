@@ -44,6 +44,17 @@ import numpy as np
 
 from vision.exceptions import VisionError
 
+try:  # the per-window measurement in C (vision/_window_moments.c), built by the install when a compiler is there
+    from vision._window_moments import window_moments as _compiled_window_moments
+except ImportError:  # no compiler at install time: the same numbers from five OpenCV calls per dot
+    _compiled_window_moments = None
+
+#: whether the compiled per-window measurement is available (``vservo bench vision`` reports it)
+COMPILED = _compiled_window_moments is not None
+
+#: largest window side [px] the compiled measurement takes (its column sums are uint16)
+_COMPILED_MAX_SIDE = 255
+
 #: values of :attr:`TrackLost.reason`
 TRACK_LOSS_REASONS = ("image_border", "lost", "window_edge", "merged")
 
@@ -102,8 +113,16 @@ class DotTracker:
     [px] in the same order, or raises :class:`TrackLost` (the tracker then stops: start it
     again from a detection).  ``active`` says whether it holds a track."""
 
-    def __init__(self, config: TrackerConfig | None = None):
+    def __init__(self, config: TrackerConfig | None = None, *, compiled: bool | None = None):
+        """``compiled``: measure the windows with the compiled :mod:`vision._window_moments`
+        (True: required, VisionError if it was not built), with OpenCV calls (False), or the
+        compiled one when it was built (None, the default).  Both give the same numbers."""
         self.config = config or TrackerConfig()
+        if compiled and not COMPILED:
+            raise VisionError("the compiled window measurement (vision._window_moments) was not built at install time")
+        self._compiled = _compiled_window_moments if compiled is None or compiled else None
+        if 2 * self.config.max_half_px + 1 > _COMPILED_MAX_SIDE:
+            self._compiled = None
         self._centres: list[tuple[float, float]] | None = None
         self._velocity: list[tuple[float, float]] = []
         self._areas: list[float] = []
@@ -187,7 +206,8 @@ class DotTracker:
         """Measure each dot in its window around its prediction previous + velocity [px]; (centres,
         areas, displacements since ``previous``) as lists, or raise TrackLost.
 
-        Five library calls per dot on its (2h + 1)^2 window, no array allocated: the peak
+        One call per dot to the compiled :mod:`vision._window_moments` when it was built (two
+        passes over the window's pixels, integer sums: exact), else five library calls per dot on its (2h + 1)^2 window, no array allocated: the peak
         (cv2.norm, NORM_INF), the ring's sum (cv2.norm, NORM_L1, of the window minus that of its
         interior: integer sums, exact), the weights into float32 memory shared by the windows
         (cv2.LUT, row t of :data:`_WEIGHT_TABLES`), and (m00, m10, m01, ring weight) in one
@@ -203,6 +223,7 @@ class DotTracker:
         if grey.dtype != np.uint8 or grey.ndim != 2:
             raise VisionError(f"the tracker needs a grey uint8 image, got {grey.dtype} {grey.shape}")
         height, width = grey.shape
+        compiled = self._compiled if grey.strides[1] == 1 else None
         base = cfg.pad_px + cfg.margin_px + extra
         frac, min_contrast, jump, edge = cfg.threshold_fraction, cfg.min_contrast, cfg.area_jump, cfg.edge_fraction
         max_half = cfg.max_half_px
@@ -220,21 +241,26 @@ class DotTracker:
             if x0 < 0 or y0 < 0 or x0 + side > width or y0 + side > height:
                 raise TrackLost("image_border", k, f"window [{x0}, {x0 + side}) x [{y0}, {y0 + side}) leaves the "
                                                    f"{width}x{height} image")
-            patch = grey[y0:y0 + side, x0:x0 + side]
-            hi = norm(patch, peak)  # the largest grey level (|I| = I)
-            bg = (norm(patch, grey_sum) - norm(patch[1:-1, 1:-1], grey_sum)) / (8 * h)  # ring of 8h pixels
-            if hi - bg < min_contrast:
-                raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
-            t = floor(bg + frac * (hi - bg) + 0.5)
-            window = windows_of.get(side)
-            if window is None:
-                if side * side > len(self._weights_memory):  # a config swapped for one with larger windows
-                    self._weights_memory = np.empty(side * side, np.float32)
-                window = windows_of[side] = _Window.of(side, self._weights_memory)
-            lut(patch, tables[t], window.weights)  # max(I - t, 0), written to window.weights (dst)
-            m00, m10, m01, ring_weight = window.moment_rows.dot(window.flat).tolist()
-            if m10 >= exact_below or m01 >= exact_below or m00 >= exact_below:  # float32 may have rounded: float64
-                m00, m10, m01, ring_weight = window.moments_float64(patch, t)
+            if compiled is not None:  # the same numbers in one call (vision/_window_moments.c)
+                hi, bg, t, m00, m10, m01, ring_weight = compiled(grey, x0, y0, side, frac)
+                if hi - bg < min_contrast:
+                    raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
+            else:
+                patch = grey[y0:y0 + side, x0:x0 + side]
+                hi = norm(patch, peak)  # the largest grey level (|I| = I)
+                bg = (norm(patch, grey_sum) - norm(patch[1:-1, 1:-1], grey_sum)) / (8 * h)  # ring of 8h pixels
+                if hi - bg < min_contrast:
+                    raise TrackLost("lost", k, f"contrast {hi - bg:.0f} grey levels under {min_contrast:.0f}")
+                t = floor(bg + frac * (hi - bg) + 0.5)
+                window = windows_of.get(side)
+                if window is None:
+                    if side * side > len(self._weights_memory):  # a config swapped for one with larger windows
+                        self._weights_memory = np.empty(side * side, np.float32)
+                    window = windows_of[side] = _Window.of(side, self._weights_memory)
+                lut(patch, tables[t], window.weights)  # max(I - t, 0), written to window.weights (dst)
+                m00, m10, m01, ring_weight = window.moment_rows.dot(window.flat).tolist()
+                if m10 >= exact_below or m01 >= exact_below or m00 >= exact_below:  # float32 may have rounded: float64
+                    m00, m10, m01, ring_weight = window.moments_float64(patch, t)
             if not m00 > 0:
                 raise TrackLost("lost", k, "no pixel above the threshold")
             if ring_weight > edge * m00:

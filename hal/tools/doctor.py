@@ -79,6 +79,19 @@ def check_dependency(distribution: str, import_name: str) -> CheckResult:
     return CheckResult(distribution, True, f"{import_name} {version}")
 
 
+def check_compiled_tracker() -> CheckResult:
+    """The tracker's compiled window measurement (vision/_window_moments.c, built by the install
+    when a C compiler is there): optional, the tracker then uses OpenCV calls (same numbers, slower)."""
+    from vision.tracking import COMPILED
+
+    if COMPILED:
+        return CheckResult("compiled tracker", True, "vision._window_moments built", required=False)
+    return CheckResult("compiled tracker", False, "vision._window_moments not built: the tracker measures its windows "
+                       "with OpenCV calls (the same numbers, about 30 us more per frame)",
+                       "sudo apt-get install -y gcc libc6-dev python3-dev, then reinstall: python3 -m pip install -e .",
+                       required=False)
+
+
 _RENDER_PROBE = """
 import mujoco
 xml = ('<mujoco><worldbody><light pos="0 0 2"/><geom type="sphere" size=".1"/>'
@@ -201,6 +214,8 @@ def run_checks(render: bool = True) -> list[CheckResult]:
     gl_backend = os.environ.pop("MUJOCO_GL", None)
     results = [check_python()]
     results += [check_dependency(dist, mod) for dist, mod in DEPENDENCIES]
+    if all(r.ok for r in results if r.name in ("numpy", "opencv-python-headless")):
+        results.append(check_compiled_tracker())
     if gl_backend is not None:
         os.environ["MUJOCO_GL"] = gl_backend
     if render:

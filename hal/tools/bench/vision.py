@@ -17,6 +17,10 @@ The tracked-dot fast path (issue 16), beside the window-detection pipeline of th
   ``tracked_frame_split`` its stages (``other``: the rest of the frame, the total minus the
   stages); the window pipeline (``pipeline_grey_window``, tracking
   off: detection in the window around the previous dots on every frame) is its baseline;
+  ``tracked_frame_opencv_windows`` the same frames with the tracker's windows measured by its
+  five OpenCV calls per dot instead of the compiled :mod:`vision._window_moments` (the same
+  numbers; ``tracker_compiled`` says whether the install built it: without it,
+  ``tracked_frame`` is that path too);
 - ``centroid_error_px``: worst tracked centroid error [px] on anti-aliased discs of radius
   6-15 px at random sub-pixel centres, noise sigma = 2 grey levels
   (:func:`vision.synthetic.random_dot_sequence`, seeds 0..39, 3 tracked frames of 4 dots
@@ -37,6 +41,7 @@ from vision.pipeline import DesiredFeatures, VisionPipeline
 from vision.pose import estimate_pose, pnp_depths
 from vision.synthetic import random_dot_sequence, render_target
 from vision.target import TargetModel
+from vision.tracking import COMPILED as TRACKER_COMPILED
 from vision.tracking import DotTracker
 
 #: the reference desired pose used in tests and docs: centred at 0.6 m, tilted 20 deg about the
@@ -80,12 +85,14 @@ def centroid_errors(seeds) -> tuple[float, float]:
     return worst_track, worst_detect
 
 
-def tracked_case(K, target, desired, frames, n: int) -> dict:
+def tracked_case(K, target, desired, frames, n: int, compiled: bool | None = None) -> dict:
     """Time the tracking pipeline frame by frame over ``frames`` (cycled); only tracked frames
-    count in ``total`` and ``split``; ``counts`` are the pipeline's track counts over the run."""
+    count in ``total`` and ``split``; ``counts`` are the pipeline's track counts over the run;
+    ``compiled``: the tracker's window measurement (:class:`vision.tracking.DotTracker`)."""
     import time
 
     pipe = VisionPipeline(K, target, desired)
+    pipe.tracker = DotTracker(pipe.tracker.config, compiled=compiled)
     nxt_img = _cycle(frames)
     clock = time.perf_counter
     totals, stages = [], {"detect": [], "label": [], "pose": [], "features": [], "other": []}
@@ -187,6 +194,8 @@ def run(quick: bool = False) -> dict:
     out["tracked_frame"] = tracked["total"]
     out["tracked_frame_split"] = tracked["split"]
     out["tracking_counts"] = tracked["counts"]
+    out["tracker_compiled"] = TRACKER_COMPILED
+    out["tracked_frame_opencv_windows"] = tracked_case(K, target, desired, forth_and_back, n, compiled=False)["total"]
     out["pipeline_grey_window"] = pipeline_case(images)
     out["pipeline_grey_full_image"] = pipeline_case(images, roi_search=False)
     out["pipeline_bgr_window"] = pipeline_case(bgr)
@@ -209,6 +218,7 @@ def run(quick: bool = False) -> dict:
     out["summary"]["tracked_frame_median_us"] = out["tracked_frame"]["median_us"]
     out["ratios"] = {
         "window_over_tracked_frame": median / out["tracked_frame"]["median_us"],
+        "opencv_windows_over_tracked_frame": out["tracked_frame_opencv_windows"]["median_us"] / out["tracked_frame"]["median_us"],
         "tracked_over_detector_centroid_error": worst_track / worst_detect,
         "window_speedup": out["summary"]["window_speedup"],
         "paper_over_exact_features": out["summary"]["paper_over_exact_features"],
