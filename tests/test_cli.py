@@ -44,14 +44,14 @@ def test_doctor_passes_on_this_machine():
     assert report["ok"] is True
     names = {c["name"] for c in report["checks"]}
     assert {"python", "numpy", "mujoco", "ruckig", "eclipse-zenoh", "zenoh on loopback", "offscreen rendering",
-            "compiled tracker"} <= names
+            "compiled vision"} <= names
 
 
-def test_doctor_reports_a_tracker_built_without_compiler_as_a_warning():
-    proc = run_vservo("doctor", "--no-render", prelude="import sys; sys.modules['vision._window_moments'] = None")
+def test_doctor_reports_vision_built_without_compiler_as_a_warning():
+    proc = run_vservo("doctor", "--no-render", prelude="import sys; sys.modules['vision._frame_math'] = None")
     assert proc.returncode == 0, proc.stdout
-    line = next(l for l in proc.stdout.splitlines() if "compiled tracker" in l)
-    assert line.startswith("warn") and "OpenCV calls" in line
+    line = next(l for l in proc.stdout.splitlines() if "compiled vision" in l)
+    assert line.startswith("warn") and "vision._frame_math not built" in line and "_window_moments" not in line
     assert "apt-get install -y gcc" in proc.stdout
 
 

@@ -38,6 +38,11 @@ import numpy as np
 
 from vision.exceptions import DegenerateFeatures, InvalidPoints
 
+try:  # the moments and L compiled (vision/_frame_math.c), built by the install when a compiler is there
+    from vision._frame_math import moment_terms as _compiled_moment_terms
+except ImportError:
+    _compiled_moment_terms = None
+
 #: The features, in the order of s and of the rows of L (the one definition: the controller
 #: imports it).
 FEATURE_NAMES: tuple[str, ...] = ("x_g", "y_g", "alpha", "a_n", "s_x", "s_y")
@@ -210,7 +215,21 @@ def moment_terms(xs: list[float], ys: list[float], zs: list[float], i: int, j: i
     with G = ds/d(x_1..N, y_1..N) (G itself is not formed), a = mu20 + mu02, Z_bar [m],
     1 / Z_bar [1/m], the seven centred moments (mu20, mu02, mu11, mu30, mu03, mu21, mu12)).
     ``exact`` False: L_x, L_y with the one depth Z_bar (the paper's method, before
-    :func:`_paper_rows`).  Raises DegenerateFeatures."""
+    :func:`_paper_rows`).  Raises DegenerateFeatures.
+
+    Computed by the compiled :mod:`vision._frame_math` when the install built it (the same
+    operations: tests/test_frame_math.py), else by :func:`_moment_terms_python`, which also
+    raises the errors (the compiled code returns None where it would)."""
+    if _compiled_moment_terms is not None:
+        out = _compiled_moment_terms(xs, ys, zs, i, j, area_ref, depth_ref, exact)
+        if out is not None:
+            return out[:6], out[6:42], out[42], out[43], out[44], out[45:]
+    return _moment_terms_python(xs, ys, zs, i, j, area_ref=area_ref, depth_ref=depth_ref, exact=exact)
+
+
+def _moment_terms_python(xs: list[float], ys: list[float], zs: list[float], i: int, j: int, *, area_ref: float,
+                         depth_ref: float, exact: bool = True):
+    """:func:`moment_terms` in Python (the compiled module's twin)."""
     n = len(xs)
 
     # ---- moments (centred, not normalised by N)
@@ -227,7 +246,8 @@ def moment_terms(xs: list[float], ys: list[float], zs: list[float], i: int, j: i
         mu21 += u2 * v
         mu12 += u * v2
     a = mu20 + mu02
-    scale2 = max(max(map(abs, xs + ys)) ** 2, 1e-300)
+    largest = max(map(abs, xs + ys))
+    scale2 = max(largest * largest, 1e-300)
     if not a > 1e-18 * scale2:
         raise DegenerateFeatures("area mu20 + mu02", float(a))
 

@@ -25,6 +25,11 @@ import numpy as np
 from vision.exceptions import PoseEstimationError
 from vision.target import TargetModel
 
+try:  # the closed-form pose compiled (vision/_frame_math.c), built by the install when a compiler is there
+    from vision._frame_math import ippe as _compiled_ippe
+except ImportError:
+    _compiled_ippe = None
+
 DEPTH_MODES = ("pnp", "prior")
 
 _EYE3 = np.eye(3)
@@ -162,7 +167,8 @@ def _ippe_rotations(j00, j01, j10, j11, p, q):
     a10 = inv_det * (b00 * j10 - b10 * j00)
     a11 = inv_det * (b00 * j11 - b10 * j01)
     ata00, ata01, ata11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
-    gamma = math.sqrt(0.5 * (ata00 + ata11 + math.sqrt((ata00 - ata11) ** 2 + 4.0 * ata01 * ata01)))
+    spread = ata00 - ata11
+    gamma = math.sqrt(0.5 * (ata00 + ata11 + math.sqrt(spread * spread + 4.0 * ata01 * ata01)))
     if not gamma > 1e-7:
         raise PoseEstimationError(f"degenerate homography (IPPE gamma {gamma:.3g})")
     t00, t01, t10, t11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
@@ -210,6 +216,19 @@ def ippe_floats(xs: list[float], ys: list[float], target: TargetModel):
     sum of the squared reprojection errors [normalised units^2]), all Python floats.  The
     core of :func:`ippe_pose` (which documents the method), for callers that hold floats
     already (the pipeline's tracked frames).  Raises PoseEstimationError as ippe_pose.
+
+    Computed by the compiled :mod:`vision._frame_math` when the install built it (the same
+    operations: tests/test_frame_math.py), else by :func:`_ippe_floats_python`, which also
+    raises the errors (the compiled code returns None where it would)."""
+    if _compiled_ippe is not None:
+        out = _compiled_ippe(*xs, *ys, target.width, target.height)
+        if out is not None:
+            return list(out[:4]), [out[4:7], out[7:10], out[10:13]], out[13:16], out[16]
+    return _ippe_floats_python(xs, ys, target)
+
+
+def _ippe_floats_python(xs: list[float], ys: list[float], target: TargetModel):
+    """:func:`ippe_floats` in Python (the compiled module's twin).
 
     The target's dots are (-W, -H), (W, -H), (W, H), (-W, H) [m] in its plane (W, H its half
     width and height, :attr:`TargetModel.points`), so the sums of the least-squares

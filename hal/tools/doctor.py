@@ -79,15 +79,23 @@ def check_dependency(distribution: str, import_name: str) -> CheckResult:
     return CheckResult(distribution, True, f"{import_name} {version}")
 
 
-def check_compiled_tracker() -> CheckResult:
-    """The tracker's compiled window measurement (vision/_window_moments.c, built by the install
-    when a C compiler is there): optional, the tracker then uses OpenCV calls (same numbers, slower)."""
-    from vision.tracking import COMPILED
+#: the compiled modules of the tracked frames (vision/*.c, built by the install when a C compiler is there)
+COMPILED_VISION = ("vision._window_moments", "vision._frame_math")
 
-    if COMPILED:
-        return CheckResult("compiled tracker", True, "vision._window_moments built", required=False)
-    return CheckResult("compiled tracker", False, "vision._window_moments not built: the tracker measures its windows "
-                       "with OpenCV calls (the same numbers, about 30 us more per frame)",
+
+def check_compiled_vision() -> CheckResult:
+    """The tracked frames' compiled code (the tracker's windows, the pose, the features):
+    optional, their Python twins then compute the same numbers, slower."""
+    missing = []
+    for name in COMPILED_VISION:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    if not missing:
+        return CheckResult("compiled vision", True, f"{', '.join(COMPILED_VISION)} built", required=False)
+    return CheckResult("compiled vision", False, f"{', '.join(missing)} not built: tracked frames run their Python "
+                       "twins and OpenCV calls (the same numbers, slower)",
                        "sudo apt-get install -y gcc libc6-dev python3-dev, then reinstall: python3 -m pip install -e .",
                        required=False)
 
@@ -215,7 +223,7 @@ def run_checks(render: bool = True) -> list[CheckResult]:
     results = [check_python()]
     results += [check_dependency(dist, mod) for dist, mod in DEPENDENCIES]
     if all(r.ok for r in results if r.name in ("numpy", "opencv-python-headless")):
-        results.append(check_compiled_tracker())
+        results.append(check_compiled_vision())
     if gl_backend is not None:
         os.environ["MUJOCO_GL"] = gl_backend
     if render:
