@@ -3,6 +3,8 @@ target and whether it passes."""
 
 from __future__ import annotations
 
+import contextlib
+
 from hal.tools.bench import format_table, table_rows, timing_summary
 
 REPORT = {
@@ -62,8 +64,11 @@ def test_latency_bench_times_the_programs_steps_warm_and_after_an_idle_wait():
 
 def test_vision_benchs_tracked_frames_time_both_window_measurements():
     """``vservo bench vision``'s tracked case on a few frames: every timed frame tracked, with
-    the compiled window measurement and with the OpenCV calls (its same-run baseline)."""
-    from hal.tools.bench.vision import DESIRED_POSE, _frames, tracked_case
+    the compiled code and with its Python twins (the same-run baseline), which the switch
+    restores after."""
+    import vision.features
+    import vision.pose
+    from hal.tools.bench.vision import DESIRED_POSE, _frames, compiled_modules, python_twins, tracked_case
     from vision.camera import CameraIntrinsics
     from vision.pipeline import DesiredFeatures
     from vision.target import TargetModel
@@ -72,7 +77,13 @@ def test_vision_benchs_tracked_frames_time_both_window_measurements():
     K, target = CameraIntrinsics.from_fovy(640, 480, 50.0), TargetModel()
     desired = DesiredFeatures.from_pose(*DESIRED_POSE, K, target)
     _, images = _frames(K, target, 24)  # the bench's frames: a smooth motion, tracked throughout
+    assert compiled_modules()["vision._window_moments"] == COMPILED
+    saved = vision.pose._compiled_ippe, vision.features._compiled_moment_terms
     for compiled in ((None, False) if COMPILED else (False,)):
-        case = tracked_case(K, target, desired, images + images[-2:0:-1], 20, compiled=compiled)
+        with python_twins() if compiled is False else contextlib.nullcontext():
+            if compiled is False:
+                assert vision.pose._compiled_ippe is None and vision.features._compiled_moment_terms is None
+            case = tracked_case(K, target, desired, images + images[-2:0:-1], 20, compiled=compiled)
         assert case["total"]["n"] == 20 and case["counts"]["tracked"] >= 20
         assert set(case["split"]) == {"detect", "label", "pose", "features", "other"}
+    assert (vision.pose._compiled_ippe, vision.features._compiled_moment_terms) == saved

@@ -17,9 +17,10 @@ The tracked-dot fast path (issue 16), beside the window-detection pipeline of th
   ``tracked_frame_split`` its stages (``other``: the rest of the frame, the total minus the
   stages); the window pipeline (``pipeline_grey_window``, tracking
   off: detection in the window around the previous dots on every frame) is its baseline;
-  ``tracked_frame_opencv_windows`` the same frames with the tracker's windows measured by its
-  five OpenCV calls per dot instead of the compiled :mod:`vision._window_moments` (the same
-  numbers; ``tracker_compiled`` says whether the install built it: without it,
+  ``tracked_frame_python`` the same frames as an install without a C compiler runs them: the
+  tracker's windows by its five OpenCV calls per dot, the pose and the features by their Python
+  twins, instead of the compiled :mod:`vision._window_moments` and :mod:`vision._frame_math`
+  (the same numbers; ``compiled`` says which the install built: without them
   ``tracked_frame`` is that path too);
 - ``centroid_error_px``: worst tracked centroid error [px] on anti-aliased discs of radius
   6-15 px at random sub-pixel centres, noise sigma = 2 grey levels
@@ -28,6 +29,8 @@ The tracked-dot fast path (issue 16), beside the window-detection pipeline of th
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import numpy as np
 
@@ -41,7 +44,6 @@ from vision.pipeline import DesiredFeatures, VisionPipeline
 from vision.pose import estimate_pose, pnp_depths
 from vision.synthetic import random_dot_sequence, render_target
 from vision.target import TargetModel
-from vision.tracking import COMPILED as TRACKER_COMPILED
 from vision.tracking import DotTracker
 
 #: the reference desired pose used in tests and docs: centred at 0.6 m, tilted 20 deg about the
@@ -83,6 +85,35 @@ def centroid_errors(seeds) -> tuple[float, float]:
             uv = detector.detect(img).uv
             worst_detect = max(worst_detect, float(np.linalg.norm(uv[:, None] - truth[None], axis=2).min(axis=0).max()))
     return worst_track, worst_detect
+
+
+def compiled_modules() -> dict[str, bool]:
+    """Which compiled modules of the tracked frames the install built."""
+    import importlib
+
+    built = {}
+    for name in ("vision._window_moments", "vision._frame_math"):
+        try:
+            importlib.import_module(name)
+            built[name] = True
+        except ImportError:
+            built[name] = False
+    return built
+
+
+@contextlib.contextmanager
+def python_twins():
+    """The pose and the features by their Python twins while inside (what an install without a
+    compiler runs; the tracker's own switch is ``DotTracker(compiled=False)``)."""
+    import vision.features
+    import vision.pose
+
+    saved = vision.pose._compiled_ippe, vision.features._compiled_moment_terms
+    vision.pose._compiled_ippe = vision.features._compiled_moment_terms = None
+    try:
+        yield
+    finally:
+        vision.pose._compiled_ippe, vision.features._compiled_moment_terms = saved
 
 
 def tracked_case(K, target, desired, frames, n: int, compiled: bool | None = None) -> dict:
@@ -194,8 +225,9 @@ def run(quick: bool = False) -> dict:
     out["tracked_frame"] = tracked["total"]
     out["tracked_frame_split"] = tracked["split"]
     out["tracking_counts"] = tracked["counts"]
-    out["tracker_compiled"] = TRACKER_COMPILED
-    out["tracked_frame_opencv_windows"] = tracked_case(K, target, desired, forth_and_back, n, compiled=False)["total"]
+    out["compiled"] = compiled_modules()
+    with python_twins():
+        out["tracked_frame_python"] = tracked_case(K, target, desired, forth_and_back, n, compiled=False)["total"]
     out["pipeline_grey_window"] = pipeline_case(images)
     out["pipeline_grey_full_image"] = pipeline_case(images, roi_search=False)
     out["pipeline_bgr_window"] = pipeline_case(bgr)
@@ -218,7 +250,7 @@ def run(quick: bool = False) -> dict:
     out["summary"]["tracked_frame_median_us"] = out["tracked_frame"]["median_us"]
     out["ratios"] = {
         "window_over_tracked_frame": median / out["tracked_frame"]["median_us"],
-        "opencv_windows_over_tracked_frame": out["tracked_frame_opencv_windows"]["median_us"] / out["tracked_frame"]["median_us"],
+        "python_over_tracked_frame": out["tracked_frame_python"]["median_us"] / out["tracked_frame"]["median_us"],
         "tracked_over_detector_centroid_error": worst_track / worst_detect,
         "window_speedup": out["summary"]["window_speedup"],
         "paper_over_exact_features": out["summary"]["paper_over_exact_features"],
