@@ -429,6 +429,8 @@ def test_the_tracker_measures_with_the_compiled_code_when_it_was_built():
     assert (DotTracker()._compiled is not None) == COMPILED
     assert DotTracker(compiled=False)._compiled is None
     assert DotTracker(TrackerConfig(max_half_px=200))._compiled is None  # windows over 255 px: OpenCV
+    with pytest.raises(VisionError):
+        DotTracker(TrackerConfig(max_half_px=200), compiled=True)
     if not COMPILED:
         with pytest.raises(VisionError):
             DotTracker(compiled=True)

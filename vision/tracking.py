@@ -115,14 +115,17 @@ class DotTracker:
 
     def __init__(self, config: TrackerConfig | None = None, *, compiled: bool | None = None):
         """``compiled``: measure the windows with the compiled :mod:`vision._window_moments`
-        (True: required, VisionError if it was not built), with OpenCV calls (False), or the
-        compiled one when it was built (None, the default).  Both give the same numbers."""
+        (True: required, VisionError if it was not built or the windows may pass its 255 px),
+        with OpenCV calls (False), or the compiled one when it can (None, the default).  Both
+        give the same numbers."""
         self.config = config or TrackerConfig()
         if compiled and not COMPILED:
             raise VisionError("the compiled window measurement (vision._window_moments) was not built at install time")
-        self._compiled = _compiled_window_moments if compiled is None or compiled else None
-        if 2 * self.config.max_half_px + 1 > _COMPILED_MAX_SIDE:
-            self._compiled = None
+        too_large = 2 * self.config.max_half_px + 1 > _COMPILED_MAX_SIDE
+        if compiled and too_large:
+            raise VisionError(f"the compiled window measurement takes windows up to {_COMPILED_MAX_SIDE} px, "
+                              f"max_half_px {self.config.max_half_px} allows {2 * self.config.max_half_px + 1}")
+        self._compiled = None if compiled is False or too_large else _compiled_window_moments
         self._centres: list[tuple[float, float]] | None = None
         self._velocity: list[tuple[float, float]] = []
         self._areas: list[float] = []
@@ -207,7 +210,8 @@ class DotTracker:
         areas, displacements since ``previous``) as lists, or raise TrackLost.
 
         One call per dot to the compiled :mod:`vision._window_moments` when it was built (two
-        passes over the window's pixels, integer sums: exact), else five library calls per dot on its (2h + 1)^2 window, no array allocated: the peak
+        passes over the window's pixels, integer sums: exact), else five library calls per dot
+        on its (2h + 1)^2 window, no array allocated: the peak
         (cv2.norm, NORM_INF), the ring's sum (cv2.norm, NORM_L1, of the window minus that of its
         interior: integer sums, exact), the weights into float32 memory shared by the windows
         (cv2.LUT, row t of :data:`_WEIGHT_TABLES`), and (m00, m10, m01, ring weight) in one
