@@ -1041,15 +1041,6 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
 
     Arrays of the message are read-only views of the payload (``bytes``; any other buffer
     is copied once into one)."""
-    if expected is not None and type(payload) is bytes:  # the hop's case first, in fewest steps
-        layout = expected.LAYOUT
-        plan = layout.plans_by_length.get(len(payload))
-        if plan is not None and layout.cls is expected and payload.startswith(layout.header):
-            try:  # refused by the plan: the generic reader, then the checked one (not the plan again)
-                msg = plan.take(payload)
-                return msg if msg is not None else layout.decode_segments(payload)  # type: ignore[return-value]
-            except _NOT_FAST:
-                return _decode_checked(payload, expected)
     buf = payload if type(payload) is bytes else bytes(payload)
     if expected is not None:
         layout = expected.LAYOUT
@@ -1058,7 +1049,7 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
     else:
         layout = _LAYOUTS.get(buf[: 6 + buf[3]]) if len(buf) > 3 else None
     if layout is not None:
-        try:
+        try:  # refused by the plan: the generic reader, then the checked one (not the plan again)
             plan = layout.plans_by_length.get(len(buf))
             msg = plan.take(buf) if plan is not None else None
             return msg if msg is not None else layout.decode_segments(buf)  # type: ignore[return-value]
