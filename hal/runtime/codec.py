@@ -270,6 +270,10 @@ def _check_values(msg: Message) -> None:
         check(getattr(msg, name), dims)
 
 
+#: [lo, hi] of the integer kinds (the values their 8 bytes hold)
+_INT_RANGES = {"u64": (0, 2**64 - 1), "i64": (-(2**63), 2**63 - 1)}
+
+
 def _field_check(schema: str, f: Field) -> Callable[[Any, dict[str, int]], None]:
     """The check of field ``f`` of message ``schema``: ``check(value, dims)`` raises
     :class:`InvalidField`; ``dims`` collects the named dimensions seen so far."""
@@ -306,7 +310,7 @@ def _field_check(schema: str, f: Field) -> Callable[[Any, dict[str, int]], None]
 
         return check_float
     if kind in ("u64", "i64"):
-        lo, hi = (0, 2**64 - 1) if kind == "u64" else (-(2**63), 2**63 - 1)
+        lo, hi = _INT_RANGES[kind]
 
         def check_int(value: Any, _dims: dict[str, int]) -> None:
             if type(value) is not int and (not isinstance(value, (int, np.integer)) or isinstance(value, bool)):
@@ -720,7 +724,7 @@ def _init_source(layout: Layout) -> tuple[str, dict[str, Callable[..., bytes]]]:
         x = f.name  # the parameter
         if f.kind in _FORMAT:
             if f.kind in ("u64", "i64"):
-                lo, hi = (0, 2**64 - 1) if f.kind == "u64" else (-(2**63), 2**63 - 1)
+                lo, hi = _INT_RANGES[f.kind]
                 accepted.append(f"type({x}) is int and {lo} <= {x} <= {hi}")
             else:
                 accepted.append(f"type({x}) is {'float' if f.kind == 'f64' else 'bool'}")
