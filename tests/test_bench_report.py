@@ -68,7 +68,8 @@ def test_vision_benchs_tracked_frames_time_both_window_measurements():
     restores after."""
     import vision.features
     import vision.pose
-    from hal.tools.bench.vision import DESIRED_POSE, _frames, compiled_modules, python_twins, tracked_case
+    from hal.tools.bench.vision import DESIRED_POSE, _frames, python_twins, tracked_case
+    from hal.tools.doctor import compiled_vision
     from vision.camera import CameraIntrinsics
     from vision.pipeline import DesiredFeatures
     from vision.target import TargetModel
@@ -77,7 +78,7 @@ def test_vision_benchs_tracked_frames_time_both_window_measurements():
     K, target = CameraIntrinsics.from_fovy(640, 480, 50.0), TargetModel()
     desired = DesiredFeatures.from_pose(*DESIRED_POSE, K, target)
     _, images = _frames(K, target, 24)  # the bench's frames: a smooth motion, tracked throughout
-    assert compiled_modules()["vision._window_moments"] == COMPILED
+    assert compiled_vision()["vision._window_moments"] == COMPILED
     saved = vision.pose._compiled_ippe, vision.features._compiled_moment_terms
     for compiled in ((None, False) if COMPILED else (False,)):
         with python_twins() if compiled is False else contextlib.nullcontext():

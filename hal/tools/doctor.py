@@ -83,15 +83,23 @@ def check_dependency(distribution: str, import_name: str) -> CheckResult:
 COMPILED_VISION = ("vision._window_moments", "vision._frame_math")
 
 
-def check_compiled_vision() -> CheckResult:
-    """The tracked frames' compiled code (the tracker's windows, the pose, the features):
-    optional, their Python twins then compute the same numbers, slower."""
-    missing = []
+def compiled_vision() -> dict[str, bool]:
+    """Whether the install built each of :data:`COMPILED_VISION` (``vservo bench vision`` and
+    CI report it too)."""
+    built = {}
     for name in COMPILED_VISION:
         try:
             importlib.import_module(name)
+            built[name] = True
         except ImportError:
-            missing.append(name)
+            built[name] = False
+    return built
+
+
+def check_compiled_vision() -> CheckResult:
+    """The tracked frames' compiled code (the tracker's windows, the pose, the features):
+    optional, their Python twins then compute the same numbers, slower."""
+    missing = [name for name, built in compiled_vision().items() if not built]
     if not missing:
         return CheckResult("compiled vision", True, f"{', '.join(COMPILED_VISION)} built", required=False)
     return CheckResult("compiled vision", False, f"{', '.join(missing)} not built: tracked frames run their Python "

@@ -35,6 +35,7 @@ import contextlib
 import numpy as np
 
 from hal.tools.bench import time_calls, timing_summary
+from hal.tools.doctor import compiled_vision
 from vision.camera import CameraIntrinsics
 from vision.detect import DotDetector
 from vision.features import moment_features
@@ -85,20 +86,6 @@ def centroid_errors(seeds) -> tuple[float, float]:
             uv = detector.detect(img).uv
             worst_detect = max(worst_detect, float(np.linalg.norm(uv[:, None] - truth[None], axis=2).min(axis=0).max()))
     return worst_track, worst_detect
-
-
-def compiled_modules() -> dict[str, bool]:
-    """Which compiled modules of the tracked frames the install built."""
-    import importlib
-
-    built = {}
-    for name in ("vision._window_moments", "vision._frame_math"):
-        try:
-            importlib.import_module(name)
-            built[name] = True
-        except ImportError:
-            built[name] = False
-    return built
 
 
 @contextlib.contextmanager
@@ -225,7 +212,7 @@ def run(quick: bool = False) -> dict:
     out["tracked_frame"] = tracked["total"]
     out["tracked_frame_split"] = tracked["split"]
     out["tracking_counts"] = tracked["counts"]
-    out["compiled"] = compiled_modules()
+    out["compiled"] = compiled_vision()
     with python_twins():
         out["tracked_frame_python"] = tracked_case(K, target, desired, forth_and_back, n, compiled=False)["total"]
     out["pipeline_grey_window"] = pipeline_case(images)
