@@ -29,6 +29,19 @@ def tracked_errors(seed: int) -> np.ndarray:
     return np.concatenate(errors)
 
 
+def _reference_window(image, x0, y0, side, fraction):
+    """The per-window numbers of the module docstring written out in numpy integers."""
+    window = image[y0:y0 + side, x0:x0 + side].astype(np.int64)
+    ring = np.ones((side, side), bool)
+    ring[1:-1, 1:-1] = False
+    peak = float(window.max())
+    b = int(window[ring].sum()) / (8 * ((side - 1) // 2))
+    t = math.floor(b + fraction * (peak - b) + 0.5)
+    w = np.maximum(window - t, 0)
+    rows, cols = np.mgrid[0:side, 0:side]
+    return (peak, b, t, float(w.sum()), float((w * cols).sum()), float((w * rows).sum()), float(w[ring].sum()))
+
+
 def test_centroid_error_under_five_hundredths_of_a_pixel():
     """Radius 6-15 px, random sub-pixel centres, noise sigma = 2 grey levels: worst case <= 0.05 px."""
     errors = np.concatenate([tracked_errors(seed) for seed in range(60)])
@@ -195,14 +208,8 @@ def test_tracked_centre_is_the_documented_weighted_centroid():
     uv = tracker.track(image)
     fraction = tracker.config.threshold_fraction
     for k, (x0, y0, side) in enumerate(tracker.last_windows):
-        window = image[y0:y0 + side, x0:x0 + side].astype(float)
-        ring = np.ones((side, side), bool)
-        ring[1:-1, 1:-1] = False
-        b = window[ring].mean()
-        t = np.floor(b + fraction * (window.max() - b) + 0.5)
-        w = np.maximum(window - t, 0.0)
-        rows, cols = np.mgrid[0:side, 0:side]
-        expected = (x0 + (w * cols).sum() / w.sum(), y0 + (w * rows).sum() / w.sum())
+        _, _, _, m00, m10, m01, _ = _reference_window(image, x0, y0, side, fraction)
+        expected = (x0 + m10 / m00, y0 + m01 / m00)
         np.testing.assert_allclose(uv[k], expected, atol=1e-9)
         assert np.abs(uv[k] - moved[k]).max() < 0.05
 
@@ -328,19 +335,6 @@ def test_a_large_bright_dot_is_measured_in_float64(monkeypatch):
 
 # ---------------------------------------------------------------------------- compiled measurement
 needs_compiled = pytest.mark.skipif(not COMPILED, reason="vision._window_moments was not built (no C compiler at install)")
-
-
-def _reference_window(image, x0, y0, side, fraction):
-    """The per-window numbers of the module docstring written out in numpy integers."""
-    window = image[y0:y0 + side, x0:x0 + side].astype(np.int64)
-    ring = np.ones((side, side), bool)
-    ring[1:-1, 1:-1] = False
-    peak = float(window.max())
-    b = int(window[ring].sum()) / (8 * ((side - 1) // 2))
-    t = math.floor(b + fraction * (peak - b) + 0.5)
-    w = np.maximum(window - t, 0)
-    rows, cols = np.mgrid[0:side, 0:side]
-    return (peak, b, t, float(w.sum()), float((w * cols).sum()), float((w * rows).sum()), float(w[ring].sum()))
 
 
 @needs_compiled
