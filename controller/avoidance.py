@@ -14,6 +14,8 @@ null space of the stack.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from controller.exceptions import ConfigError, ShapeError
@@ -83,6 +85,27 @@ class JointLimitCost:
             d = x - lo if x < lo else x - up if x > up else x  # (a NaN propagates)
             total += d * (d * iw)
         return 0.5 * total
+
+    def depth_ahead(self, q, qdot, horizon: float) -> tuple[float, int]:
+        """How deep the prediction q + Δt q̇ of eq. 20 goes into the avoidance band, as a
+        fraction of the band: (the largest d_i = |δ_i(q_i + Δt q̇_i)| / (ρ Δq_i), its joint).
+        0 inside both thresholds, 1 at the joint limit itself, above 1 beyond it
+        (``q``, ``qdot`` (n,) arrays or lists of floats, ``horizon`` Δt [s]; joint -1 when
+        every d_i is 0; with ρ = 0 the band is empty and any δ_i != 0 counts as beyond)."""
+        if isinstance(q, np.ndarray):
+            q = q.tolist()
+        if isinstance(qdot, np.ndarray):
+            qdot = qdot.tolist()
+        rho = self.rho
+        deepest, joint = 0.0, -1
+        for i, (x, v, lo, up, w) in enumerate(zip(q, qdot, self._lo, self._up, self._w)):
+            x = x + horizon * v
+            if lo <= x <= up:
+                continue
+            d = (lo - x if x < lo else x - up) / (rho * w) if rho > 0.0 else math.inf
+            if d > deepest or d != d:  # (a NaN counts as the deepest)
+                deepest, joint = d, i
+        return deepest, joint
 
     def __call__(self, q) -> tuple[float, np.ndarray]:
         """(V(q), g(q)), eq. 37-38 (``q`` (n,): an array or a list of floats)."""

@@ -14,7 +14,8 @@ from controller.law import (
     DEFAULT_RANK_TOLERANCE,
     REMOVAL_RULES,
 )
-from controller.supervisor import RULE_NAMES, SupervisorSettings, check_rules
+from controller.alpha_branch import BRANCH_RULES
+from controller.supervisor import PAPER_RULES, RULE_NAMES, TRIGGERS, SupervisorSettings, check_rules
 from controller.tasks import Task
 
 
@@ -61,16 +62,30 @@ class ServoConfig:
     - ``avoidance_gain`` κ [rad/s]: q̇ += -κ P_k g (g is dimensionless).
     - ``rho``: fraction of each joint range where avoidance acts (eq. 37).
     - ``push_speed_threshold`` [rad/s, ‖q̇‖ over all joints]: push when the law is slower.
-    - ``removal_cost_threshold`` [rad or m, units of V]: remove when V(q(t+Δt)) exceeds it
-      (and rises, with the ``rising`` rule) while the projected gradient is null.  One joint
-      a fraction f of its range Δq past its avoidance threshold gives V = ½ f² Δq: the
+    - ``removal_trigger`` (:data:`controller.supervisor.TRIGGERS`): when a task leaves.
+      "stop" (the default): the law's prediction q + Δt q̇_new (eq. 20; q̇_new the stack and
+      the projected gradient, so it fires only when the projected gradient cannot stop the
+      approach) reaches ``removal_depth`` of a joint's avoidance band, 1 = the joint limit
+      itself; the removed task goes back once the rest of the stack has converged and the
+      law with it back predicts at most ``reinsert_depth`` of a band.  A limit is beyond any
+      goal inside the ranges, so the condition never holds at rest at the goal, however
+      deep in a band the goal lies.  "cost" (the paper's mode): V(q + Δt q̇_sent) exceeds
+      ``removal_cost_threshold``, re-inserted once V <= ``reinsert_cost_threshold``.
+    - ``removal_cost_threshold`` [rad or m, units of V] ("cost" trigger): one joint a
+      fraction f of its range Δq past its avoidance threshold gives V = ½ f² Δq: the
       default 2e-3 is f ≈ 6 % for Δq = 1 (the band is ρ = 10 %).
-    - ``removal_null_gradient`` (a fraction of ‖g‖, default 1e-6: numerically zero): a task
-      is removed only while the projected gradient can no longer act, ‖P_k g‖ <= this ·
-      ‖g‖ (the stack leaves the avoidance no freedom along g, the paper's Fig. 7;
-      :class:`controller.supervisor.Remove`); 1 removes on the threshold alone, whatever
-      the freedom left (the rule before issue 12).
-    - ``prediction_horizon`` Δt [s] of eq. 20 (default ``control_period``).
+    - ``removal_null_gradient`` (a fraction of ‖g‖; 1, the default, disables it): a task is
+      removed only while ‖P_k g‖ <= this · ‖g‖, the projected gradient null (the paper's
+      mode uses 1e-6: the reading of its Fig. 7, "le gradient projeté est nul").
+    - ``prediction_horizon`` Δt [s] of eq. 20 (default 1/λ with λ the smallest task gain:
+      for errors decaying as e^{-λt}, q + q̇/λ is where the current motion ends if nothing
+      changes; the paper's mode uses one control period).
+    - ``protected_tasks``: task names never removed (default the centre: without it the
+      target leaves the image; the paper's mode: none).
+    - ``alpha_branch`` (:data:`controller.alpha_branch.BRANCH_RULES`): "shortest" wraps the
+      error of α to (-π, π] (the paper's mode); "joint_ranges" picks, when α enters the
+      stack, the way round that the joints turning the camera about its optical axis can go
+      (:mod:`controller.alpha_branch`).
     - ``reinsert_cost_threshold`` [units of V] (default ¼ of the removal threshold) and
       ``reinsert_speed_threshold`` [rad/s] (default the push threshold): the
       re-insertion rule.
@@ -105,9 +120,14 @@ class ServoConfig:
     avoidance_gain: float = 1.0
     rho: float = 0.1
     push_speed_threshold: float = 0.01
+    removal_trigger: str = "stop"
+    removal_depth: float = 1.0
+    reinsert_depth: float = 0.5
     removal_cost_threshold: float = 2e-3
-    removal_null_gradient: float = 1e-6
+    removal_null_gradient: float = 1.0
     prediction_horizon: float | None = None
+    protected_tasks: Collection[str] = ("centre",)
+    alpha_branch: str = "shortest"
     reinsert_cost_threshold: float | None = None
     reinsert_speed_threshold: float | None = None
     min_event_interval: float | None = None
@@ -143,6 +163,17 @@ class ServoConfig:
                 raise ConfigError(name, v, "must be positive and finite (or None for the default)")
         if self.min_event_interval is not None and not (self.min_event_interval >= 0.0):
             raise ConfigError("min_event_interval", self.min_event_interval, "must be >= 0 [s]")
+        if self.removal_trigger not in TRIGGERS:
+            raise ConfigError("removal_trigger", self.removal_trigger, f"one of {TRIGGERS}")
+        if self.alpha_branch not in BRANCH_RULES:
+            raise ConfigError("alpha_branch", self.alpha_branch, f"one of {BRANCH_RULES}")
+        if isinstance(self.protected_tasks, str):
+            raise ConfigError("protected_tasks", self.protected_tasks, "a collection of task names, not one string")
+        object.__setattr__(self, "protected_tasks", tuple(self.protected_tasks))
+        if not (self.removal_depth > 0.0 and math.isfinite(self.removal_depth)):
+            raise ConfigError("removal_depth", self.removal_depth, "must be positive and finite (a fraction of the band)")
+        if not (0.0 <= self.reinsert_depth <= self.removal_depth):
+            raise ConfigError("reinsert_depth", self.reinsert_depth, f"must lie in [0, removal_depth = {self.removal_depth}]")
         if not (0.0 <= self.removal_null_gradient <= 1.0):
             raise ConfigError("removal_null_gradient", self.removal_null_gradient, "must lie in [0, 1] (a fraction of ‖g‖)")
         for name, unit in (("avoidance_gain", ""), ("band_growth_rate", " [1/s]"), ("exchange_sigma", ""), ("reinsert_horizon", " [s]")):
@@ -170,6 +201,15 @@ class ServoConfig:
             return float(self.continuity_rate)
         return 10.0 * max((t.gain for t in tasks), default=self.gain)
 
+    def resolved_prediction_horizon(self, tasks: Sequence[Task]) -> float:
+        """Δt [s] of eq. 20: the configured one, else one control period for the "cost"
+        trigger (the paper's) and 1/λ (the smallest task gain) for the "stop" one."""
+        if self.prediction_horizon is not None:
+            return float(self.prediction_horizon)
+        if self.removal_trigger == "cost":
+            return float(self.control_period)
+        return 1.0 / min((t.gain for t in tasks), default=self.gain)
+
     def supervisor_settings(self, mu: float) -> SupervisorSettings:
         """The thresholds of the supervisor's rules, the defaults resolved (μ [1/s] the
         continuity rate: the minimum interval defaults to 5/μ)."""
@@ -191,4 +231,22 @@ class ServoConfig:
             damping_threshold=self.damping_threshold,
             rank_tolerance=self.rank_tolerance,
             record_directions=self.variant.removes,
+            trigger=self.removal_trigger,
+            removal_depth=self.removal_depth,
+            reinsert_depth=self.reinsert_depth,
+            protected=frozenset(self.protected_tasks),
         )
+
+
+#: The paper's mode of the stack controller (docs/reproduction.md): the reading of section 4
+#: before the predictive trigger: eq. 20 over one control period against a fixed threshold of
+#: V, only once the projected gradient is null, any task removable, α the short way round,
+#: the plain policy.  ``replace(config, **PAPER_MODE)``.
+PAPER_MODE: dict = {
+    "removal_trigger": "cost",
+    "prediction_horizon": None,
+    "removal_null_gradient": 1e-6,
+    "protected_tasks": (),
+    "alpha_branch": "shortest",
+    "rules": PAPER_RULES,
+}

@@ -55,6 +55,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from controller.alpha_branch import AlphaBranch
 from controller.avoidance import JointLimitCost
 from controller.config import ServoConfig, Variant
 from controller.continuity import ContinuityTerm
@@ -74,6 +75,7 @@ from controller.supervisor import (
 )
 from controller.task_stack import TaskStack
 from controller.tasks import (
+    ALPHA_INDEX,
     FeaturesUnavailable,
     FeatureTask,
     StackedTasks,
@@ -83,6 +85,7 @@ from controller.tasks import (
     paper_tasks,
 )
 from hal.arm.limits import JointLimits
+from vision.features import wrap_alpha
 
 __all__ = [
     "PAPER_RULES", "RULE_NAMES", "AvoidanceReadout", "ControlInputs", "ControlOutput", "EventKind", "ServoConfig",
@@ -163,7 +166,8 @@ class ServoController:
         self._no_transient.flags.writeable = False
         self._q_shape = (self.n,)
         self.mu = config.resolved_continuity_rate(self.tasks)
-        self.horizon = config.prediction_horizon or config.control_period
+        #: Δt [s] of eq. 20 (:meth:`ServoConfig.resolved_prediction_horizon`)
+        self.horizon = config.resolved_prediction_horizon(self.tasks)
         settings = config.supervisor_settings(self.mu)
         self.min_interval = settings.min_interval
         self.reinsert_cost = settings.reinsert_cost
@@ -171,7 +175,15 @@ class ServoController:
         self.speed_scale = settings.speed_scale
         self.cost = JointLimitCost(limits.q_min, limits.q_max, config.rho)
         self.smoother = VelocitySmoother(limits, config.control_period, margin=config.limit_margin, synchronization=config.synchronization)
-        self.supervisor = Supervisor(settings, self.cost, config.active_rules)
+        self.supervisor = Supervisor(settings, self.cost, config.active_rules, horizon=self.horizon)
+        # α's branch (controller.alpha_branch): None for the wrapped error of the tasks
+        alpha_tasks = [t for t in self.tasks if isinstance(t, FeatureTask) and ALPHA_INDEX in t.rows]
+        self._alpha_tasks = frozenset(t.name for t in alpha_tasks)
+        self._alpha_star = float(alpha_tasks[0].s_star[ALPHA_INDEX]) if alpha_tasks else 0.0
+        self.alpha_branch = (
+            AlphaBranch(config.alpha_branch, self.cost.lower, self.cost.upper)
+            if alpha_tasks and config.alpha_branch != "shortest" else None
+        )  # fmt: skip
         self.continuity = ContinuityTerm(self.mu, config.continuity)
         self._kappa = config.avoidance_gain if config.variant.avoids and config.avoidance_gain > 0.0 else None
         self._layouts: dict[tuple[str, ...], StackedTasks] = {}
@@ -201,6 +213,8 @@ class ServoController:
         self._started = False
         self._readout: tuple | None = None  # (law, g, ρ or None) of the last cycle, for `avoidance`
         self._requests.clear()
+        if self.alpha_branch is not None:
+            self.alpha_branch.reset()
         self.events = []
 
     # ------------------------------------------------------------------ queries
@@ -308,9 +322,10 @@ class ServoController:
             rank_tolerance=cfg.rank_tolerance,
         )  # fmt: skip
         cost_pred = self.cost.value_ahead(ql, qdot.tolist(), self.horizon)  # eq. 20
+        depth = self.cost.depth_ahead(ql, law.qdot_new.tolist(), self.horizon)  # eq. 20 against the limits
         statuses = self._statuses(law, criteria)
         speed = math.hypot(*law.qdot_new.tolist())
-        self._decide(t, cycle, law, qdot_law, cost, cost_pred, criteria, speed, events)
+        self._decide(t, cycle, law, qdot_law, cost, cost_pred, criteria, speed, events, depth)
         # a law with no task (the first cycle, before the initial pushes apply) has q̇_new = 0
         # but has converged to nothing: convergence needs the stack this law was made of
         converged = bool(statuses) and not ts.pending and not ts.removed and speed < self.config.push_speed_threshold
@@ -335,7 +350,8 @@ class ServoController:
         self._requests[:0] = [(EventKind.PUSH, None, "start")] * count
 
     def _shared_features(self, inputs: ControlInputs):
-        """(s, L @ camera_jacobian) once per cycle for the feature tasks (or None)."""
+        """(s, L @ camera_jacobian) once per cycle for the feature tasks (or None), and α's
+        error on its branch when the controller chooses it (:mod:`controller.alpha_branch`)."""
         if not self._has_feature_tasks:
             return None
         s, lmat, jc = feature_arrays(inputs)
@@ -344,7 +360,22 @@ class ServoController:
         fj = lmat.dot(jc)  # (.dot: the same BLAS call as @, less overhead)
         if not math.isfinite(sum(s.tolist()) + sum(fj.ravel().tolist())):
             raise FeaturesUnavailable("non-finite features, interaction matrix or camera Jacobian")
-        return s, fj
+        if self.alpha_branch is None:
+            return s, fj
+        return s, fj, self.alpha_branch.error(wrap_alpha(float(s[ALPHA_INDEX]) - self._alpha_star))
+
+    def _choose_alpha_branch(self, cycle: _Cycle) -> str | None:
+        """α enters the stack: choose its branch now, once (the reason, else None)."""
+        branch = self.alpha_branch
+        if branch is None or branch.chosen is not None or cycle.shared is None:
+            return None
+        chosen = branch.choose(np.asarray(cycle.inputs.camera_jacobian, dtype=float), self._q)
+        if chosen is None:
+            return None
+        cycle.shared = (*cycle.shared[:2], branch.current)
+        for name in self._alpha_tasks:
+            cycle.cache.pop(name, None)
+        return chosen[1]
 
     def _evaluate(self, task: Task, cycle: _Cycle) -> tuple[np.ndarray, np.ndarray]:
         """(e, J) of ``task`` this cycle; FeaturesUnavailable if impossible."""
@@ -413,7 +444,7 @@ class ServoController:
         return tuple(map(_new_status, zip(layout.names, errors, sol.sigma_min, sol.rank, *crit.lists())))
 
     # ------------------------------------------------------------------ decisions
-    def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events) -> None:
+    def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events, depth=(0.0, -1)) -> None:
         """Operator requests, else the supervisor's decision; then the continuity term."""
         ts, sup = self.task_stack, self.supervisor
         facts = (t, cost, cost_pred, crit, law.layout.names)  # what the events of this cycle report
@@ -422,7 +453,10 @@ class ServoController:
             stack_speed = math.hypot(*sol.qdot.tolist()) if sol is not None else 0.0
             # ‖P_k g‖: what of the avoidance gradient the stack leaves free (the removal's gate)
             free = math.hypot(*sol.projected_gradient.tolist()) if sol is not None else math.inf
-            fields = (t, cost, cost_pred, speed, stack_speed, crit, ts.stack, ts.removed, ts.pending, self._q, None, cycle.probe, free)
+            fields = (
+                t, cost, cost_pred, speed, stack_speed, crit, ts.stack, ts.removed, ts.pending, self._q, None, cycle.probe,
+                free, *depth,
+            )  # fmt: skip
             snap = tuple.__new__(Snapshot, fields)  # Snapshot(*fields) without its Python-level __new__
             decision = sup.decide(snap)
             if not decision.actions or not self._apply(decision, cycle, facts, events):
@@ -460,8 +494,13 @@ class ServoController:
         t, cost, cost_pred, crit, names = facts
         ts = self.task_stack
         for action in decision.actions:
+            why_branch = None
+            if action.kind is not EventKind.REMOVE and action.task in self._alpha_tasks:
+                why_branch = self._choose_alpha_branch(cycle)
             if action.kind is not EventKind.REMOVE and not self._prepare(ts.task(action.task), cycle):
                 return False
+            if why_branch is not None:
+                action = action._replace(reason=f"{action.reason}; {why_branch}")
             if action.kind is EventKind.PUSH:
                 level = ts.push(action.task)
             elif action.kind is EventKind.REMOVE:

@@ -91,7 +91,10 @@ class Snapshot(NamedTuple):
     (None: they can); ``probe(name)`` the :class:`Probe` of ``name`` back in the stack,
     or None when it cannot be evaluated now; ``projected_gradient`` ‖P_k g‖ (dimensionless,
     g of the law, P_k the projector onto the null space of the whole stack): what of the
-    avoidance gradient the stack leaves free (0.0, the default: none).
+    avoidance gradient the stack leaves free (0.0, the default: none); ``depth_ahead`` how
+    deep the law's prediction q + Δt q̇_new goes into the avoidance band (a fraction of the
+    band, 1 = the joint limit, :meth:`controller.avoidance.JointLimitCost.depth_ahead`) and
+    ``depth_joint`` its joint (-1: none).
     """
 
     stamp: float
@@ -107,6 +110,8 @@ class Snapshot(NamedTuple):
     lost: str | None = None
     probe: Callable[[str], Probe | None] | None = None
     projected_gradient: float = 0.0
+    depth_ahead: float = 0.0
+    depth_joint: int = -1
 
 
 class Action(NamedTuple):
@@ -148,8 +153,13 @@ class SupervisorSettings:
     [rad/s], ``null_gradient`` (a fraction of ‖g‖: the projected gradient counts as null,
     the avoidance unable to act, when ‖P_k g‖ <= it · ‖g‖; 1 or more: the removal ignores
     P_k g), ``removal_rule`` (for the reasons), the pseudo-inverse's ``damping_threshold``
-    and ``rank_tolerance``, and ``record_directions``: remember the gradient direction of
-    each removal (the look-ahead, the band and the exchange need it)."""
+    and ``rank_tolerance``, ``record_directions``: remember the gradient direction of
+    each removal (the look-ahead, the band and the exchange need it); ``trigger``
+    (:data:`TRIGGERS`): "stop", remove when the law's prediction reaches ``removal_depth``
+    of the avoidance band (1 = the joint limit) and re-insert once the law with the task
+    back predicts at most ``reinsert_depth``; "cost", remove when the predicted V exceeds
+    ``removal_cost`` and re-insert once V <= ``reinsert_cost``; ``protected``: the tasks
+    never removed (the centre keeps the target in the image)."""
 
     push_speed: float = 0.01
     removal_cost: float = 2e-3
@@ -168,6 +178,10 @@ class SupervisorSettings:
     damping_threshold: float = DEFAULT_DAMPING_THRESHOLD
     rank_tolerance: float = DEFAULT_RANK_TOLERANCE
     record_directions: bool = True
+    trigger: str = "stop"
+    removal_depth: float = 1.0
+    reinsert_depth: float = 0.5
+    protected: frozenset[str] = frozenset()
 
 
 @dataclass
@@ -235,23 +249,44 @@ class Remove(Rule):
         """The stack leaves the avoidance no freedom: ‖P_k g‖ <= ``null_gradient`` · ‖g‖."""
         return snap.projected_gradient <= sup.settings.null_gradient * snap.criteria.gradient_norm
 
+    def danger(self, sup: Supervisor, snap: Snapshot) -> str | None:
+        """The prediction of eq. 20 in words when it calls for a removal, else None."""
+        s = sup.settings
+        if s.trigger == "stop":
+            if not snap.depth_ahead >= s.removal_depth:
+                return None
+            return (
+                f"the law's prediction q+Δt·q̇ reaches {snap.depth_ahead:.3g} of joint {snap.depth_joint}'s "
+                f"avoidance band (>= {s.removal_depth:g}; 1 = its limit)"
+            )
+        if not snap.predicted_cost > s.removal_cost:
+            return None
+        return f"V(q+Δt·q̇)={snap.predicted_cost:.4g} > threshold {s.removal_cost:.4g} (V(q)={snap.cost:.4g})"
+
     def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
         s = sup.settings
-        if not (snap.stack and snap.predicted_cost > s.removal_cost and snap.criteria is not None):
+        if not (snap.stack and snap.criteria is not None):
             return None
-        if not self.blocked(sup, snap):
+        danger = self.danger(sup, snap)
+        if danger is None:
+            return None
+        if s.null_gradient < 1.0 and not self.blocked(sup, snap):
             return None
         rising = sup.rules.get("rising")
         if rising is not None and not rising.allows(snap):
             return None
-        culprit = snap.stack[snap.criteria.culprit()]
-        word = " and rising" if rising is not None else ""
-        gnorm = snap.criteria.gradient_norm
-        reason = (
-            f"V(q+Δt·q̇)={snap.predicted_cost:.4g} > threshold {s.removal_cost:.4g}{word} "
-            f"(V(q)={snap.cost:.4g}), projected gradient null: ‖P_k g‖={snap.projected_gradient:.3g} "
-            f"<= {s.null_gradient:g}·‖g‖ ({gnorm:.3g}); largest {s.removal_rule} score"
-        )
+        score = snap.criteria.lists()[2]
+        candidates = [i for i, name in enumerate(snap.stack) if name not in s.protected]
+        if not candidates:
+            return None
+        culprit = snap.stack[max(candidates, key=score.__getitem__)]
+        word = ", rising" if rising is not None else ""
+        gate = ""
+        if s.null_gradient < 1.0:
+            gnorm = snap.criteria.gradient_norm
+            gate = f", projected gradient null: ‖P_k g‖={snap.projected_gradient:.3g} <= {s.null_gradient:g}·‖g‖ ({gnorm:.3g})"
+        kept = f" (never {', '.join(sorted(s.protected))})" if s.protected else ""
+        reason = f"{danger}{word}{gate}; largest {s.removal_rule} score{kept}"
         return Decision((Action(EventKind.REMOVE, culprit, reason),))
 
 
@@ -305,9 +340,13 @@ class Reinsert(Rule):
         if not snap.removed:
             return None
         remaining = snap.stack_speed if st.band_rho is not None else snap.speed
-        if not (snap.cost <= s.reinsert_cost and remaining < s.reinsert_speed):
+        if not remaining < s.reinsert_speed:
             return None
         task = snap.removed[-1]
+        if s.trigger == "stop":
+            return self._stop_passed(sup, snap, task, remaining)
+        if not snap.cost <= s.reinsert_cost:
+            return None
         direction = st.directions.get(task)
         partner = None
         if direction is None:
@@ -337,6 +376,23 @@ class Reinsert(Rule):
         if partner is None:
             return Decision((back,))
         return Decision((Action(EventKind.REMOVE, partner, f"exchange with {task}: {detail}", exchange_for=task), back))
+
+    @staticmethod
+    def _stop_passed(sup: Supervisor, snap: Snapshot, task: str, remaining: float) -> Decision | None:
+        """The "stop" trigger's re-insertion: the remaining stack has converged and the law
+        with ``task`` back predicts at most ``reinsert_depth`` of a band over the horizon
+        (:meth:`Supervisor.look_ahead`; while it does not, the band grows with ``band_growth``)."""
+        s = sup.settings
+        check = sup.look_ahead(snap)
+        if check is None:
+            return None
+        depth, _ = check
+        reason = (
+            f"danger passed: the rest of the stack has converged (‖q̇‖={remaining:.4g} < {s.reinsert_speed:.4g}) "
+            f"and the law with {task} back predicts {depth:.3g} of a band <= {s.reinsert_depth:g} "
+            f"over {sup.horizon:.3g} s"
+        )
+        return Decision((Action(EventKind.REINSERT, task, reason),))
 
 
 class MinInterval(Rule):
@@ -369,6 +425,9 @@ RULE_NAMES: tuple[str, ...] = tuple(RULES)
 #: the paper's plain policy: no "rising" condition, no look-ahead, band growth, exchange or
 #: minimum interval between events (each an extension, an option)
 PAPER_RULES: tuple[str, ...] = ("push", "remove", "reinsert", "hold")
+#: when a task leaves (:attr:`SupervisorSettings.trigger`): "stop" (the law's prediction
+#: reaches a joint limit) or "cost" (the predicted V exceeds a threshold)
+TRIGGERS: tuple[str, ...] = ("stop", "cost")
 #: the rules that propose a stack event, in the order they are tried
 _PROPOSERS = ("remove", "reinsert", "push")
 
@@ -390,14 +449,21 @@ class Supervisor:
     avoidance gradient, calls :meth:`decide` and reports every action it applied with
     :meth:`record`."""
 
-    def __init__(self, settings: SupervisorSettings, cost: JointLimitCost, rules: Iterable[str] = RULE_NAMES) -> None:
+    def __init__(
+        self, settings: SupervisorSettings, cost: JointLimitCost, rules: Iterable[str] = RULE_NAMES, horizon: float = 2.0
+    ) -> None:
+        if settings.trigger not in TRIGGERS:
+            raise ConfigError("trigger", settings.trigger, f"one of {TRIGGERS}")
         self.settings = settings
         self.cost = cost
+        #: Δt [s] of the "stop" trigger's predictions (the removal's and the re-insertion's)
+        self.horizon = float(horizon)
         names = check_rules(rules)
         self.rules: dict[str, Rule] = {name: cls() for name, cls in RULES.items() if name in names}
         self._proposers = [self.rules[name] for name in _PROPOSERS if name in self.rules]
         self._interval = self.rules.get("min_interval")
-        self._grows = "band_growth" in names and "lookahead" in names and settings.band_growth_rate > 0.0
+        looks = "lookahead" in names or settings.trigger == "stop"  # the "stop" re-insertion always looks ahead
+        self._grows = "band_growth" in names and looks and settings.band_growth_rate > 0.0
         self.state = SupervisorState()
 
     def enabled(self, name: str) -> bool:
@@ -456,17 +522,26 @@ class Supervisor:
 
     def look_ahead(self, snap: Snapshot) -> tuple[float | None, Probe] | None:
         """The look-ahead of the last removed task: None when it would drive back into
-        the limit it left (the band then grows) or cannot be evaluated now, else (V
-        ahead, or None without the ``lookahead`` rule; the probe)."""
+        the limit it left (the band then grows) or cannot be evaluated now, else (what
+        it predicts, or None without the ``lookahead`` rule; the probe).  With the "stop"
+        trigger the prediction is the depth of q + Δt q̇_with in the bands (it must stay
+        <= ``reinsert_depth``), with "cost" V ahead on the limit's side (<= the
+        re-insertion threshold)."""
         st = self.state
-        direction = st.directions.get(snap.removed[-1])
-        probe = snap.probe(snap.removed[-1]) if direction is not None and snap.probe is not None else None
+        task = snap.removed[-1]
+        stop = self.settings.trigger == "stop"
+        direction = st.directions.get(task)
+        probe = snap.probe(task) if (stop or direction is not None) and snap.probe is not None else None
         if probe is None:
             return None
         st.last_check = st.last_stamp if st.last_stamp is not None else 0.0
-        rule = self.rules.get("lookahead")
-        climb = None if rule is None else rule.climb(self, snap, probe, direction)
-        if climb is not None and climb > self.settings.reinsert_cost:
+        if stop:
+            climb, limit = self.cost.depth_ahead(snap.q, probe.qdot_new, self.horizon)[0], self.settings.reinsert_depth
+        else:
+            rule = self.rules.get("lookahead")
+            climb = None if rule is None else rule.climb(self, snap, probe, direction)
+            limit = self.settings.reinsert_cost
+        if climb is not None and climb > limit:
             st.band_growing = self._grows and st.band_rho is not None
             return None
         st.band_growing = False

@@ -139,12 +139,16 @@ class FeatureTask(Task):
         s, lmat, jc = feature_arrays(inputs)
         return self.error_and_jacobian(s, lmat.dot(jc))
 
-    def error_and_jacobian(self, s: np.ndarray, feature_jacobian: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(e, J) from the features ``s`` (6,) and ``feature_jacobian`` = L @ camera_jacobian (6, n)."""
+    def error_and_jacobian(
+        self, s: np.ndarray, feature_jacobian: np.ndarray, alpha_error: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(e, J) from the features ``s`` (6,) and ``feature_jacobian`` = L @ camera_jacobian
+        (6, n); ``alpha_error`` [rad], when given, is α's error (on the branch the controller
+        chose, :mod:`controller.alpha_branch`) instead of the wrapped s - s*."""
         idx = self._index
         e = s[idx] - self.s_star[idx]
         if self._alpha_pos is not None:
-            e[self._alpha_pos] = wrap_alpha(float(e[self._alpha_pos]))
+            e[self._alpha_pos] = wrap_alpha(float(e[self._alpha_pos])) if alpha_error is None else alpha_error
         return e, feature_jacobian[idx]
 
 
@@ -222,14 +226,17 @@ class StackedTasks:
             self._s_star = np.concatenate([t.s_star[list(t.rows)] for t in tasks])
             self._alpha = tuple(k for k, r in enumerate(rows) if r == ALPHA_INDEX)
 
-    def gather(self, s: np.ndarray, feature_jacobian: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def gather(
+        self, s: np.ndarray, feature_jacobian: np.ndarray, alpha_error: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(e (M,), J (M, n)) of a stack of FeatureTasks from the features ``s`` (6,) and
-        ``feature_jacobian`` = L @ camera_jacobian (6, n)."""
+        ``feature_jacobian`` = L @ camera_jacobian (6, n); ``alpha_error`` as in
+        :meth:`FeatureTask.error_and_jacobian`."""
         idx = self._index
         if idx is None:
             err, jac = s - self._s_star, feature_jacobian
         else:
             err, jac = s[idx] - self._s_star, feature_jacobian[idx]
         for k in self._alpha:
-            err[k] = wrap_alpha(float(err[k]))
+            err[k] = wrap_alpha(float(err[k])) if alpha_error is None else alpha_error
         return err, jac

@@ -2,8 +2,10 @@
 
 - ``mode="analytic"``: no image; the four target dots (sites ``target_dot0..3``) are
   projected through the optical frame (site ``camera_optical``) with the pinhole model
-  ``u = fx X/Z + cx, v = fy Y/Z + cy``. No GL needed, microseconds per frame. Occlusions
-  are ignored (nothing in the scenes occludes the target from the camera in practice).
+  ``u = fx X/Z + cx, v = fy Y/Z + cy``. No GL needed, microseconds per frame. The dots are
+  printed on the plate's face: a camera behind the plate's plane sees none of them (as the
+  rendered camera would not); other occlusions are ignored (nothing in the scenes occludes
+  the target from the camera in practice).
 - ``mode="rendered"``: MuJoCo's offscreen ``Renderer`` draws the ``eye_in_hand`` camera
   (``height x width x 3`` uint8 in OpenCV's BGR order, row 0 at the top, like every
   vision.sources image source); software Mesa takes ~10-30 ms a
@@ -51,7 +53,8 @@ class DotProjection:
     """The four target dots seen from the camera at time ``stamp`` [s].
 
     uv (4, 2) [px] (NaN where not in front), depths (4,) = Z in the optical frame [m],
-    points_camera (4, 3) [m], in_front (4,) Z > MIN_DEPTH, in_image (4,) inside the image."""
+    points_camera (4, 3) [m], in_front (4,) Z > MIN_DEPTH and the camera on the printed side
+    of the plate, in_image (4,) inside the image."""
 
     stamp: float
     uv: np.ndarray
@@ -164,7 +167,9 @@ class SimCamera(ImageSource):
         R, p = self.world.camera_pose()
         points = (self.world.dot_positions() - p) @ R  # rows: R^T (x - p)
         depths = points[:, 2].copy()
-        in_front = depths > MIN_DEPTH
+        R_t, p_t = self.world.target_pose()
+        faces_camera = float((p - p_t).dot(R_t[:, 2])) < 0.0  # the camera on the printed side
+        in_front = (depths > MIN_DEPTH) & faces_camera
         uv = np.full((len(points), 2), np.nan)
         if np.any(in_front):
             uv[in_front] = self.intrinsics.project(points[in_front])

@@ -33,11 +33,23 @@ class SimWorld:
 
     ``robot``: model name in sim/models ("ur5e", "afma6"); ``scene``: another scene file
     that includes the robot file (default ``<robot>_scene.xml``); ``rendering``: import
-    mujoco with an offscreen GL backend if it is not imported yet (see sim.gl).
+    mujoco with an offscreen GL backend if it is not imported yet (see sim.gl);
+    ``target_pose``: (pos (3,) [m], quat (w, x, y, z)) of the target body in the world, in
+    place of the scene's (a scenario that moves the target to match its goal);
+    ``unlimited``: MuJoCo ignores the joints' ranges (the servo "with the joint limits
+    ignored" of a scenario rule; the arm's own guard must be widened too).
     The world starts at the ``home`` keyframe.
     """
 
-    def __init__(self, robot: str = "ur5e", scene: str | Path | None = None, *, rendering: bool = False) -> None:
+    def __init__(
+        self,
+        robot: str = "ur5e",
+        scene: str | Path | None = None,
+        *,
+        rendering: bool = False,
+        target_pose: tuple | None = None,
+        unlimited: bool = False,
+    ) -> None:
         mujoco = import_mujoco(rendering=rendering)
         self.mujoco = mujoco
         self.robot_name = robot
@@ -69,10 +81,32 @@ class SimWorld:
             self.camera_id = m.camera(MUJOCO_CAMERA).id
             self.camera_site_id = m.site(CAMERA_SITE).id
             self.dot_site_ids = np.array([m.site(name).id for name in TARGET_DOT_SITES])
+            self.target_site_id = m.site(TARGET_SITE).id
         except KeyError as exc:
             raise ModelError(f"scene does not follow the conventions: {exc}", str(self.scene_path)) from None
         self.timestep = float(m.opt.timestep)
+        if target_pose is not None:
+            self.place_target(*target_pose)
+        if unlimited:
+            m.jnt_limited[joint_ids] = 0
         self.reset()
+
+    def place_target(self, pos, quat) -> None:
+        """Move the (fixed) target body to world position ``pos`` (3,) [m] and orientation
+        ``quat`` (w, x, y, z); its dots follow.  Raises ModelError on a bad pose."""
+        pos = np.asarray(pos, dtype=float).reshape(-1)
+        quat = np.asarray(quat, dtype=float).reshape(-1)
+        norm = float(np.linalg.norm(quat)) if quat.shape == (4,) else 0.0
+        if pos.shape != (3,) or not np.all(np.isfinite(pos)) or not (norm > 0.0 and np.isfinite(norm)):
+            raise ModelError(f"target pose needs pos (3,) and a non-zero quat (4,), got {pos} {quat}", str(self.scene_path))
+        try:
+            body = self.model.body(TARGET_SITE).id
+        except KeyError:
+            raise ModelError("scene has no target body", str(self.scene_path)) from None
+        with self.lock:
+            self.model.body_pos[body] = pos
+            self.model.body_quat[body] = quat / norm
+            self.mujoco.mj_forward(self.model, self.data)
 
     # ------------------------------------------------------------------ state
     @property
@@ -143,6 +177,13 @@ class SimWorld:
     def dot_positions(self) -> np.ndarray:
         """(4, 3) world positions [m] of the target dots target_dot0..3."""
         return self.data.site_xpos[self.dot_site_ids].copy()
+
+    def target_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World-from-target (R (3,3), p (3,) [m]) of the ``target`` site on the plate's face:
+        its z is the plate normal pointing away from the side the dots are printed on
+        (after :meth:`sync_kinematics`)."""
+        s = self.target_site_id
+        return self.data.site_xmat[s].reshape(3, 3).copy(), self.data.site_xpos[s].copy()
 
     def camera_fovy(self) -> float:
         """Vertical field of view [deg] of the eye_in_hand camera."""

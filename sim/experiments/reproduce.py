@@ -94,6 +94,9 @@ __all__ = [
 #: the target is lost).  The extensions (``rising``, ``lookahead``, ``band_growth``,
 #: ``exchange``, ``min_interval``) are options: ``--rules`` (docs/reproduction.md, the ablation).
 PAPER_POLICY: tuple[str, ...] = PAPER_RULES
+#: with ``ReproduceSettings.ignore_limits`` every range is widened by this many times its
+#: width on each side (the arm never reaches the widened limits in a 90 s run)
+IGNORED_LIMITS_WIDENING = 2.0
 
 
 # ---------------------------------------------------------------------------- settings
@@ -120,6 +123,11 @@ class ReproduceSettings:
     Outcome: ``convergence_tolerance`` on max |e| (feature units), ``pose_tolerance_m`` [m] and
     ``pose_tolerance_rad`` [rad] on the camera pose at convergence, ``limit_tolerance``
     (fraction of each joint's range, beyond the arm's own stop margin), ``lost_timeout`` [s].
+
+    ``ignore_limits``: the servo "with the joint limits ignored" of a scenario rule: the arm,
+    MuJoCo and the controller get ranges widened by :data:`IGNORED_LIMITS_WIDENING` times each
+    range on both sides, so nothing stops or avoids at the real limits; the run records where
+    it crosses them (:attr:`RunResult.limit_crossings`) instead of ending there.
     """
 
     controller: ServoConfig = field(default_factory=lambda: ServoConfig(rules=PAPER_POLICY))
@@ -134,6 +142,7 @@ class ReproduceSettings:
     pose_tolerance_rad: float = 0.02
     limit_tolerance: float = 1e-3
     lost_timeout: float = 0.5
+    ignore_limits: bool = False
 
     def __post_init__(self) -> None:
         if self.features not in FEATURE_MODES:
@@ -162,8 +171,16 @@ class _Simulation:
         from vision.target import TargetModel
 
         rendered = settings.camera == "rendered"
-        self.world = SimWorld(scenario.robot, scenario.scene, rendering=rendered)
+        self.world = SimWorld(
+            scenario.robot, scenario.scene, rendering=rendered, target_pose=scenario.target,
+            unlimited=settings.ignore_limits,
+        )  # fmt: skip
         self.robot = self.world.robot
+        #: the limits the arm and the controller obey: the robot's, or widened (ignore_limits)
+        self.limits = JointLimits.from_robot(self.robot)
+        if settings.ignore_limits:
+            wide = IGNORED_LIMITS_WIDENING * self.limits.range
+            self.limits = replace(self.limits, q_min=self.limits.q_min - wide, q_max=self.limits.q_max + wide)
         self.camera = SimCamera(
             self.world, settings.camera, settings.width, settings.height, rate=settings.camera_rate
         )
@@ -183,7 +200,9 @@ class _Simulation:
             self.pipeline = VisionPipeline(
                 self.camera.intrinsics, TargetModel(), self.desired, depth_mode="prior", feature_method="paper"
             )
-        self.arm = MujocoArm(world=self.world, clock="stepped", q_initial=np.asarray(scenario.q_start, dtype=float))
+        self.arm = MujocoArm(
+            world=self.world, clock="stepped", limits=self.limits, q_initial=np.asarray(scenario.q_start, dtype=float)
+        )
         self.pipeline.reset()
 
     def view(self, frame) -> CameraView:
@@ -234,7 +253,7 @@ def run_variant(
     wall0 = time.perf_counter()
     sim = _Simulation(scenario, settings)
     robot = sim.robot
-    limits = JointLimits.from_robot(robot)
+    limits = sim.limits
     controller = ServoController.for_features(settings.servo_config(variant), limits, sim.desired.s_star)
     period = settings.period
     width = robot.q_max - robot.q_min
@@ -246,6 +265,8 @@ def run_variant(
     margin_min = np.full(robot.n, np.inf)
     # the arm's guard stops a joint position_margin inside its range: that is "at the limit"
     stop_distance = np.asarray(sim.arm.limits.position_margin) + settings.limit_tolerance * width
+    crossings: list[dict] = []  # ignore_limits: where the run crosses the real limits
+    beyond = np.zeros(robot.n, dtype=bool)
     last_error = np.full(6, np.nan)
     goal_pose = robot.camera_pose(np.asarray(scenario.q_goal, dtype=float))
     q = np.asarray(scenario.q_start, dtype=float)  # the last measured joints [rad or m]
@@ -303,6 +324,16 @@ def run_variant(
             active = out.stack[-1] if out.stack else None
 
             at_limit = np.flatnonzero(margin <= stop_distance)
+            if settings.ignore_limits:
+                now_beyond = margin <= stop_distance
+                for j in np.flatnonzero(now_beyond & ~beyond):
+                    side = "lower" if q[j] - robot.q_min[j] < robot.q_max[j] - q[j] else "upper"
+                    crossings.append({
+                        "time_s": t, "joint": robot.joint_names[j], "side": side, "stack": list(out.stack),
+                        "pending": list(out.pending), "removed": list(out.removed),
+                    })  # fmt: skip
+                beyond = now_beyond
+                at_limit = at_limit[:0]
             if at_limit.size:
                 j = int(at_limit[np.argmin(margin[at_limit] / width[at_limit])])
                 side = "lower" if q[j] - robot.q_min[j] < robot.q_max[j] - q[j] else "upper"
@@ -368,6 +399,7 @@ def run_variant(
         damping_threshold=settings.controller.damping_threshold,
         start_view=start_view,
         goal_view=sim.goal_view,
+        limit_crossings=crossings,
     )
 
 

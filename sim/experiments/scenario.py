@@ -20,7 +20,9 @@ class Scenario:
 
     ``robot``: model name in sim/models; ``q_start``, ``q_goal`` (6,) [rad or m]; ``duration``
     [s] of simulated time before a run is a timeout; ``description``: what was chosen and why;
-    ``scene``: another scene file with this robot (default ``sim/models/<robot>_scene.xml``).
+    ``scene``: another scene file with this robot (default ``sim/models/<robot>_scene.xml``);
+    ``target``: (pos (3,) [m], quat (w, x, y, z)) of the target in the world, in place of the
+    scene's (a scenario whose goal was drawn with the target placed to match it).
     """
 
     robot: str
@@ -29,6 +31,7 @@ class Scenario:
     duration: float
     description: str
     scene: str | None = None
+    target: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
 
 AFMA6 = Scenario(

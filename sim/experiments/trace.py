@@ -84,7 +84,9 @@ class RunResult:
     ``features`` the interaction matrices the vision pipeline computed ("exact", or "paper":
     the paper's approximations with an a-priori depth, :func:`vision.features.moment_features`);
     ``damping_threshold`` σ_d of the law's pseudo-inverse; ``start_view`` and ``goal_view``
-    the camera's view at the start and at the goal (:class:`CameraView`, the paper's Fig. 4).
+    the camera's view at the start and at the goal (:class:`CameraView`, the paper's Fig. 4);
+    ``limit_crossings`` (a run with the joint limits ignored) each time a joint crossed one of
+    the real limits: time, joint, side and the stack then.
     The figures (:mod:`sim.experiments.figures`) draw it; :meth:`summary` is its JSON form.
     A run that does not measure something (the demo measures no limit margins) leaves the
     default."""
@@ -116,6 +118,7 @@ class RunResult:
     damping_threshold: float | None = None
     start_view: CameraView | None = None
     goal_view: CameraView | None = None
+    limit_crossings: list[dict] = field(default_factory=list)
 
     @property
     def label(self) -> str:
@@ -143,6 +146,7 @@ class RunResult:
             "depth_prior_fallback_frames": self.depth_fallbacks,
             "pose_error_m": self.pose_error_m,
             "pose_error_rad": self.pose_error_rad,
+            "limit_crossings": self.limit_crossings,
         }
 
 
