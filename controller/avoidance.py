@@ -150,3 +150,35 @@ def joint_limit_cost(q, q_min, q_max, rho: float = 0.1) -> tuple[float, np.ndarr
     if q.shape != cost.q_min.shape:
         raise ShapeError("q", str(cost.q_min.shape), q.shape)
     return cost(q)
+
+
+#: the rules of the avoidance gain κ of eq. 19 (``ServoConfig.avoidance_rule``)
+AVOIDANCE_RULES: tuple[str, ...] = ("fixed", "cancel")
+
+
+def cancelling_gain(
+    task_velocity, projected_gradient, gradient, rho: float, *, base: float, tune: float, ramp: float, ceiling: float
+) -> float:
+    """The avoidance gain κ of q̇ = q̇_k - κ P_k g (eq. 19) that cancels the approach of a limit
+    when the projected gradient can (the "cancel" rule; Chaumette & Marchand 2001, as ViSP's
+    ``vpServo::secondaryTaskJointLimitAvoidance`` after Marey & Chaumette 2010).
+
+    For each joint i inside its avoidance band whose task velocity v_i = q̇_k,i heads for its
+    limit (v_i g_i > 0) while the projected gradient p = P_k g can act on it (p_i g_i > 0), the
+    gain that turns it back is κ_i = (1 + ``tune``) v_i / p_i: joint i then moves at
+    -``tune`` v_i, away from the limit.  κ_i is weighted by a smooth ramp s(d_i) of the
+    joint's depth d_i = |g_i| / ρ in its band (3x² - 2x³ of d/``ramp``, 1 beyond), so that κ
+    grows continuously from ``base`` at the band's edge.  Returns max(``base``, s_i κ_i over
+    the joints), at most ``ceiling``.  ``task_velocity``, ``projected_gradient``, ``gradient``
+    (n,) lists or arrays; ``rho`` the band (fraction of each range)."""
+    kappa = base
+    if rho <= 0.0:
+        return kappa
+    for v, p, g in zip(task_velocity, projected_gradient, gradient):
+        if g == 0.0 or v * g <= 0.0 or p * g <= 0.0:
+            continue
+        x = min(abs(g) / (rho * ramp), 1.0) if ramp > 0.0 else 1.0
+        k = (3.0 - 2.0 * x) * x * x * (1.0 + tune) * v / p
+        if k > kappa:
+            kappa = k
+    return min(kappa, ceiling)

@@ -15,8 +15,13 @@ from controller.law import (
     REMOVAL_RULES,
 )
 from controller.alpha_branch import BRANCH_RULES
-from controller.supervisor import PAPER_RULES, RULE_NAMES, TRIGGERS, SupervisorSettings, check_rules
+from controller.avoidance import AVOIDANCE_RULES
+from controller.supervisor import DEFAULT_RULES, PAPER_RULES, RULE_NAMES, TRIGGERS, SupervisorSettings, check_rules
 from controller.tasks import Task
+
+
+#: the "stop" trigger's default horizon, in time constants 1/μ of the continuity term
+STOP_HORIZON_TIME_CONSTANTS = 3.0
 
 
 class Variant(str, Enum):
@@ -60,6 +65,13 @@ class ServoConfig:
       (:meth:`~controller.servo.ServoController.for_features`).
     - ``continuity_rate`` μ [1/s] of the continuity term (default 10 × the largest λ).
     - ``avoidance_gain`` κ [rad/s]: q̇ += -κ P_k g (g is dimensionless).
+    - ``avoidance_rule`` (:data:`controller.avoidance.AVOIDANCE_RULES`): "fixed" κ (the
+      paper's mode), or "cancel" (the default): κ raised, joint by joint, to the gain that
+      turns back a joint heading for its limit when the projected gradient can act on it
+      (:func:`controller.avoidance.cancelling_gain`, Chaumette & Marchand 2001), with
+      ``avoidance_tune`` (the joint then moves away at that fraction of its approach speed),
+      ``avoidance_ramp`` (the fraction of the band over which the gain ramps up from κ) and
+      ``avoidance_gain_max`` (its ceiling).
     - ``rho``: fraction of each joint range where avoidance acts (eq. 37).
     - ``push_speed_threshold`` [rad/s, ‖q̇‖ over all joints]: push when the law is slower.
     - ``removal_trigger`` (:data:`controller.supervisor.TRIGGERS`): when a task leaves.
@@ -77,9 +89,10 @@ class ServoConfig:
     - ``removal_null_gradient`` (a fraction of ‖g‖; 1, the default, disables it): a task is
       removed only while ‖P_k g‖ <= this · ‖g‖, the projected gradient null (the paper's
       mode uses 1e-6: the reading of its Fig. 7, "le gradient projeté est nul").
-    - ``prediction_horizon`` Δt [s] of eq. 20 (default 1/λ with λ the smallest task gain:
-      for errors decaying as e^{-λt}, q + q̇/λ is where the current motion ends if nothing
-      changes; the paper's mode uses one control period).
+    - ``prediction_horizon`` Δt [s] of eq. 20 (default 3/μ, μ the continuity rate: after a
+      removal the old velocity fades as e^{-μt}, so the new law holds the velocity after
+      about three of its time constants, 0.6 s at λ = 0.5; the paper's mode uses one control
+      period; docs/reproduction.md has the ablation).
     - ``protected_tasks``: task names never removed (default the centre: without it the
       target leaves the image; the paper's mode: none).
     - ``alpha_branch`` (:data:`controller.alpha_branch.BRANCH_RULES`): "shortest" wraps the
@@ -106,8 +119,9 @@ class ServoConfig:
       look-ahead q + H q̇_with of the re-insertion test.  ``exchange_sigma`` [units of
       J]: a task whose level would be nearly singular when re-inserted (σ_min of J̃
       below it) goes back in exchange for another task; 0 disables.
-    - ``rules``: the names of the stack controller's rules switched on
-      (:data:`controller.supervisor.RULE_NAMES`, the default: all; e.g.
+    - ``rules``: the names of the stack controller's rules switched on (among
+      :data:`controller.supervisor.RULE_NAMES`; the default
+      :data:`controller.supervisor.DEFAULT_RULES`;
       :data:`controller.supervisor.PAPER_RULES` for the paper's plain policy); the
       variant allows a subset of them (:attr:`Variant.rules`), see :attr:`active_rules`.
     """
@@ -118,6 +132,10 @@ class ServoConfig:
     gains: Mapping[str, float] = field(default_factory=dict)
     continuity_rate: float | None = None
     avoidance_gain: float = 1.0
+    avoidance_rule: str = "cancel"
+    avoidance_tune: float = 0.5
+    avoidance_ramp: float = 0.5
+    avoidance_gain_max: float = 20.0
     rho: float = 0.1
     push_speed_threshold: float = 0.01
     removal_trigger: str = "stop"
@@ -142,7 +160,7 @@ class ServoConfig:
     reinsert_horizon: float = 1.0
     max_rho: float = 0.45
     exchange_sigma: float = 0.05
-    rules: Collection[str] = RULE_NAMES
+    rules: Collection[str] = DEFAULT_RULES
 
     def __post_init__(self) -> None:
         try:
@@ -163,6 +181,12 @@ class ServoConfig:
                 raise ConfigError(name, v, "must be positive and finite (or None for the default)")
         if self.min_event_interval is not None and not (self.min_event_interval >= 0.0):
             raise ConfigError("min_event_interval", self.min_event_interval, "must be >= 0 [s]")
+        if self.avoidance_rule not in AVOIDANCE_RULES:
+            raise ConfigError("avoidance_rule", self.avoidance_rule, f"one of {AVOIDANCE_RULES}")
+        for name in ("avoidance_tune", "avoidance_ramp", "avoidance_gain_max"):
+            v = getattr(self, name)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ConfigError(name, v, "must be >= 0 and finite")
         if self.removal_trigger not in TRIGGERS:
             raise ConfigError("removal_trigger", self.removal_trigger, f"one of {TRIGGERS}")
         if self.alpha_branch not in BRANCH_RULES:
@@ -203,12 +227,13 @@ class ServoConfig:
 
     def resolved_prediction_horizon(self, tasks: Sequence[Task]) -> float:
         """Δt [s] of eq. 20: the configured one, else one control period for the "cost"
-        trigger (the paper's) and 1/λ (the smallest task gain) for the "stop" one."""
+        trigger (the paper's) and :data:`STOP_HORIZON_TIME_CONSTANTS` / μ for the "stop" one
+        (μ the continuity rate: the time a stack event takes to act on the velocity)."""
         if self.prediction_horizon is not None:
             return float(self.prediction_horizon)
         if self.removal_trigger == "cost":
             return float(self.control_period)
-        return 1.0 / min((t.gain for t in tasks), default=self.gain)
+        return STOP_HORIZON_TIME_CONSTANTS / self.resolved_continuity_rate(tasks)
 
     def supervisor_settings(self, mu: float) -> SupervisorSettings:
         """The thresholds of the supervisor's rules, the defaults resolved (μ [1/s] the
@@ -248,5 +273,6 @@ PAPER_MODE: dict = {
     "removal_null_gradient": 1e-6,
     "protected_tasks": (),
     "alpha_branch": "shortest",
+    "avoidance_rule": "fixed",
     "rules": PAPER_RULES,
 }

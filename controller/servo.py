@@ -56,7 +56,7 @@ from typing import NamedTuple
 import numpy as np
 
 from controller.alpha_branch import AlphaBranch
-from controller.avoidance import JointLimitCost
+from controller.avoidance import JointLimitCost, cancelling_gain
 from controller.config import ServoConfig, Variant
 from controller.continuity import ContinuityTerm
 from controller.events import ControlOutput, EventKind, StackEvent, TaskStatus
@@ -186,6 +186,10 @@ class ServoController:
         )  # fmt: skip
         self.continuity = ContinuityTerm(self.mu, config.continuity)
         self._kappa = config.avoidance_gain if config.variant.avoids and config.avoidance_gain > 0.0 else None
+        #: the "cancel" rule's settings (controller.avoidance.cancelling_gain), None for a fixed κ
+        self._cancel = None if config.avoidance_rule == "fixed" else {
+            "tune": config.avoidance_tune, "ramp": config.avoidance_ramp, "ceiling": config.avoidance_gain_max,
+        }  # fmt: skip
         self._layouts: dict[tuple[str, ...], StackedTasks] = {}
         self._requests: list[tuple[EventKind, str | None, str]] = []
         #: every event since the start (or the last reset), in order.
@@ -426,6 +430,8 @@ class ServoController:
         if kappa is None:
             qdot = sol.qdot
         else:  # eq. 19: q̇ = q̇_k - κ P_k g
+            if self._cancel is not None:  # κ that turns back a joint heading for its limit, when P_k g can
+                kappa = cancelling_gain(sol.qdot.tolist(), sol.projected_gradient.tolist(), g.tolist(), self.cost.rho, base=kappa, **self._cancel)
             qdot = sol.qdot - (sol.projected_gradient if kappa == 1.0 else kappa * sol.projected_gradient)
         return tuple.__new__(_Law, (layout, qdot, sol, jac, err))  # _Law(...), hot path
 

@@ -425,6 +425,9 @@ RULE_NAMES: tuple[str, ...] = tuple(RULES)
 #: the paper's plain policy: no "rising" condition, no look-ahead, band growth, exchange or
 #: minimum interval between events (each an extension, an option)
 PAPER_RULES: tuple[str, ...] = ("push", "remove", "reinsert", "hold")
+#: the default policy (``ServoConfig.rules``): the paper's plain rules with the band growth
+#: (a joint's band widens while the task it left for waits, so that it can come back)
+DEFAULT_RULES: tuple[str, ...] = ("push", "remove", "reinsert", "hold", "band_growth")
 #: when a task leaves (:attr:`SupervisorSettings.trigger`): "stop" (the law's prediction
 #: reaches a joint limit) or "cost" (the predicted V exceeds a threshold)
 TRIGGERS: tuple[str, ...] = ("stop", "cost")

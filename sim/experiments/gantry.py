@@ -101,11 +101,16 @@ def _fk(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, p
 
 
-def choose_goal(q_min, q_max, *, seed: int = 0, samples: int = 20000, margin: float = 0.02, goal_band: float = 0.1):
+def choose_goal(
+    q_min, q_max, *, seed=0, samples: int = 20000, margin: float = 0.02, goal_band: float = 0.1,
+    accept_goal=None, accept_start=None,
+):
     """(q_goal, q_start, target world pose (R, p), score) by the rule of the module doc, or
     ValueError if no sample is feasible.  ``q_min``/``q_max``: the joint limits; the start is
     at least ``margin`` and the goal at least ``goal_band`` (the avoidance band ρ: a goal inside
-    it would be fought by the avoidance) of each range inside the limits."""
+    it would be fought by the avoidance) of each range inside the limits; ``seed`` an int or a
+    sequence of ints (numpy's seed); ``accept_goal(q_goal)`` / ``accept_start(q_start)``: further
+    conditions of a family of scenarios (:mod:`sim.experiments.scenario_rules`)."""
     q_min, q_max = np.asarray(q_min, dtype=float), np.asarray(q_max, dtype=float)
     width = q_max - q_min
     lo, hi = q_min + margin * width, q_max - margin * width
@@ -113,6 +118,8 @@ def choose_goal(q_min, q_max, *, seed: int = 0, samples: int = 20000, margin: fl
     R_ct, t_ct = target_in_camera()
     best = None
     for q_goal in rng.uniform(q_min + goal_band * width, q_max - goal_band * width, size=(samples, 6)):
+        if accept_goal is not None and not accept_goal(q_goal):
+            continue
         R_g, p_g = _fk(q_goal)
         target_p = p_g + R_g @ t_ct
         if not TARGET_HEIGHT[0] <= target_p[2] <= TARGET_HEIGHT[1]:
@@ -122,6 +129,8 @@ def choose_goal(q_min, q_max, *, seed: int = 0, samples: int = 20000, margin: fl
             if np.any(q_start < lo) or np.any(q_start > hi):
                 continue
             if (q_start[4] > math.pi / 2) != (q_goal[4] > math.pi / 2):  # another wrist branch
+                continue
+            if accept_start is not None and not accept_start(q_start):
                 continue
             score = float(np.sum(np.abs(q_start - q_goal) / width))
             if best is None or score > best[3]:

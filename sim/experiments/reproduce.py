@@ -130,7 +130,7 @@ class ReproduceSettings:
     it crosses them (:attr:`RunResult.limit_crossings`) instead of ending there.
     """
 
-    controller: ServoConfig = field(default_factory=lambda: ServoConfig(rules=PAPER_POLICY))
+    controller: ServoConfig = field(default_factory=ServoConfig)
     control_period: float | None = None
     camera: str = "analytic"
     width: int = 640
