@@ -79,7 +79,9 @@ class ServoConfig:
       the projected gradient, so it fires only when the projected gradient cannot stop the
       approach) reaches ``removal_depth`` of a joint's avoidance band, 1 = the joint limit
       itself; the removed task goes back once the rest of the stack has converged and the
-      law with it back predicts at most ``reinsert_depth`` of a band.  A limit is beyond any
+      law with it back, over the longer ``reinsert_horizon``, predicts at most
+      ``reinsert_depth`` of a band (default 1: the limit; the longer horizon is the
+      hysteresis, and a goal inside a band does not forbid the re-insertion).  A limit is beyond any
       goal inside the ranges, so the condition never holds at rest at the goal, however
       deep in a band the goal lies.  "cost" (the paper's mode): V(q + Δt q̇_sent) exceeds
       ``removal_cost_threshold``, re-inserted once V <= ``reinsert_cost_threshold``.
@@ -103,7 +105,7 @@ class ServoConfig:
       ``reinsert_speed_threshold`` [rad/s] (default the push threshold): the
       re-insertion rule.
     - ``min_event_interval`` [s]: minimum time between two stack events (default 5/μ).
-    - ``removal_rule``: "sum" (default), "c1" or "c2" (:func:`controller.law.removal_scores`);
+    - ``removal_rule``: "sum" (default), "c1", "c2" or "lowest" (:func:`controller.law.removal_scores`);
       ``criterion_speed_scale`` v_ref [rad/s] of the "sum" rule (default the push
       threshold).
     - ``damping_threshold`` σ_d and ``rank_tolerance`` of the pseudo-inverse
@@ -140,12 +142,12 @@ class ServoConfig:
     push_speed_threshold: float = 0.01
     removal_trigger: str = "stop"
     removal_depth: float = 1.0
-    reinsert_depth: float = 0.5
+    reinsert_depth: float = 1.0
     removal_cost_threshold: float = 2e-3
     removal_null_gradient: float = 1.0
     prediction_horizon: float | None = None
     protected_tasks: Collection[str] = ("centre",)
-    alpha_branch: str = "shortest"
+    alpha_branch: str = "joint_ranges"
     reinsert_cost_threshold: float | None = None
     reinsert_speed_threshold: float | None = None
     min_event_interval: float | None = None

@@ -356,8 +356,8 @@ class RemovalCriteria(tuple):
 
 
 #: removal rules: "sum" (the default, see removal_scores), "c1" (largest C1 only),
-#: "c2" (smallest C2 only).
-REMOVAL_RULES = ("sum", "c1", "c2")
+#: "c2" (smallest C2 only), "lowest" (the lowest-priority task, whatever C1 and C2).
+REMOVAL_RULES = ("sum", "c1", "c2", "lowest")
 
 
 def removal_scores(c1, c2, climb, motion, gradient_norm: float, speed_scale: float, rule: str = "sum") -> np.ndarray:
@@ -382,9 +382,13 @@ def removal_scores(c1, c2, climb, motion, gradient_norm: float, speed_scale: flo
     C2 as small but a negative C1, so the sum separates them.
 
     ``climb`` (k,) is -<λ_i J_i⁺ e_i, g> and ``motion`` (k,) is m_i.  ``rule="c1"``:
-    largest C1 (eq. 22) only; ``rule="c2"``: smallest C2 only.  With g = 0 every "sum"
-    score is 0.  Raises ConfigError for an unknown rule.
+    largest C1 (eq. 22) only; ``rule="c2"``: smallest C2 only; ``rule="lowest"``: the score
+    is the task's level (0 the highest priority), so the lowest-priority task leaves, the
+    last one the stack took in (the hierarchy's own order, no criterion).  With g = 0 every
+    "sum" score is 0.  Raises ConfigError for an unknown rule.
     """
+    if rule == "lowest":
+        return np.arange(len(c1), dtype=float)
     if rule == "c1":
         return np.array(c1, dtype=float)
     if rule == "c2":

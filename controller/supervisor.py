@@ -13,17 +13,20 @@ The policy is a set of small named rules, each switched on or off by name
 
 - ``push``: the next pending task when no task is removed and ‖q̇_new‖ < the push
   threshold (every task of the stack is done as well as it can be);
-- ``remove``: V(q(t + Δt)) > the removal threshold (eq. 20) while the projected gradient
-  can no longer act, ‖P_k g‖ <= ``null_gradient`` · ‖g‖ (the stack leaves the avoidance no
-  freedom along g, the paper's Fig. 7): the task with the largest combined score
-  (:func:`controller.law.removal_scores`) leaves.  While P_k g still has freedom the
-  projected gradient keeps the robot off the limit (the paper's section 3: "le gradient
-  projeté est utilisé pour garder le robot hors des obstacles tant que cela est possible")
-  and a removal would only give up a task; see :class:`Remove`;
+- ``remove``: the prediction of eq. 20 calls for it (:attr:`SupervisorSettings.trigger`):
+  with "stop" (the default) the law's own prediction q + Δt q̇_new (stack + avoidance, Δt
+  the look-ahead horizon, 3/μ by default) reaches ``removal_depth`` of a joint's avoidance
+  band, 1 = its limit: the projected gradient cannot stop the approach; with "cost" (the
+  paper's reading) V(q + Δt q̇) > the removal threshold.  Optionally (``null_gradient`` < 1,
+  the paper's mode) only while ‖P_k g‖ <= ``null_gradient`` · ‖g‖.  The task with the largest
+  combined score (:func:`controller.law.removal_scores`) among those not ``protected``
+  leaves; see :class:`Remove`;
 - ``rising``: ... only while the cost rises, V(q(t + Δt)) > V(q);
-- ``reinsert``: the last removed task goes back at its level once the danger has passed:
-  V(q) <= the re-insertion threshold and the remaining stack has converged (its own
-  ‖q̇‖, without the avoidance term, while a band is widened);
+- ``reinsert``: the last removed task goes back at its level once the danger has passed
+  and the remaining stack has converged (its own ‖q̇‖, without the avoidance term, while a
+  band is widened): with "stop", the law with the task back does not reach
+  ``reinsert_depth`` of a band within the re-insertion horizon H (q + H q̇_with); with
+  "cost", V(q) <= the re-insertion threshold;
 - ``lookahead``: ... only if the law with it back, q + H q̇_with (H = the re-insertion
   horizon), keeps V — counted on the joints and sides whose limit made it leave — under
   the re-insertion threshold;
@@ -41,8 +44,8 @@ The policy is a set of small named rules, each switched on or off by name
   reason) and the law resumes continuously when they come back ("resume"); without it a
   lost target is an error (:class:`~controller.tasks.FeaturesUnavailable` propagates).
 
-:data:`PAPER_RULES` is the paper's plain policy: push, remove on the threshold once the
-projected gradient is null, re-insert when the danger has passed.
+:data:`PAPER_RULES` is the paper's plain policy: push, remove, re-insert when the danger
+has passed, hold; :data:`DEFAULT_RULES` adds the band growth.
 """
 
 from __future__ import annotations
@@ -180,7 +183,7 @@ class SupervisorSettings:
     record_directions: bool = True
     trigger: str = "stop"
     removal_depth: float = 1.0
-    reinsert_depth: float = 0.5
+    reinsert_depth: float = 1.0
     protected: frozenset[str] = frozenset()
 
 
@@ -390,7 +393,7 @@ class Reinsert(Rule):
         reason = (
             f"danger passed: the rest of the stack has converged (‖q̇‖={remaining:.4g} < {s.reinsert_speed:.4g}) "
             f"and the law with {task} back predicts {depth:.3g} of a band <= {s.reinsert_depth:g} "
-            f"over {sup.horizon:.3g} s"
+            f"over {s.reinsert_horizon:.3g} s"
         )
         return Decision((Action(EventKind.REINSERT, task, reason),))
 
@@ -539,7 +542,8 @@ class Supervisor:
             return None
         st.last_check = st.last_stamp if st.last_stamp is not None else 0.0
         if stop:
-            climb, limit = self.cost.depth_ahead(snap.q, probe.qdot_new, self.horizon)[0], self.settings.reinsert_depth
+            climb = self.cost.depth_ahead(snap.q, probe.qdot_new, self.settings.reinsert_horizon)[0]
+            limit = self.settings.reinsert_depth
         else:
             rule = self.rules.get("lookahead")
             climb = None if rule is None else rule.climb(self, snap, probe, direction)

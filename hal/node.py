@@ -41,7 +41,7 @@ from hal.messages import (
     JointVelocityCommand,
 )
 from hal.node_logic import FAULT, REQUESTED, HalLogic, RecoveryRule
-from hal.runtime.cli_args import UsageError, apply_priority, finite_float, guarded, positive_float, rate_hz
+from hal.runtime.cli_args import UsageError, apply_priority, existing_scene, finite_float, guarded, positive_float, rate_hz
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
@@ -61,6 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-recovery", action="store_true", help="every stop latches until an explicit re-arm (default: after a transient stop the same owner resumes by the recovery rule, docs/deploying.md)")
     parser.add_argument("--resume-backoff", type=positive_float, default=RecoveryRule.backoff, help=f"recovery: wait after a first transient stop [s], doubled for each further one (default {RecoveryRule.backoff:g})")
     parser.add_argument("--acl-allow-takeover", action="append", default=[], metavar="IDENTITY", help="with --tls: the access rules let IDENTITY (e.g. controller) send takeover requests (default: none, takeovers refused)")
+    parser.add_argument("--scene", type=existing_scene, help="sim: MuJoCo scene file of the model, e.g. another target placement (default sim/models/<model>_scene.xml)")
     parser.add_argument("--q-start", type=finite_float, nargs="+", default=None, metavar="Q", help="sim: initial joint positions [rad] (default the home keyframe)")
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
     parser.add_argument("--camera-rate", type=rate_hz, default=30.0, help="sim: camera rate [Hz] (default 30)")
@@ -276,6 +277,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
             command_timeout=max(5.0 / args.rate, 0.1),  # the backend's own watchdog (the HAL loop stalled): the interface's 0.1 s, or 5 HAL cycles
             q_initial=args.q_start,
             rendering=camera_mode == "rendered",
+            scene=args.scene,
         )
         return arm, arm.shutdown
     from hal.arm.backends import make_arm

@@ -66,12 +66,13 @@ class MujocoArm(ArmInterface):
         q_initial=None,
         realtime_factor: float = 1.0,
         rendering: bool = False,
+        scene=None,
     ) -> None:
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         if realtime_factor <= 0:
             raise ValueError(f"realtime_factor must be > 0, got {realtime_factor}")
-        self.world = world if world is not None else SimWorld(robot, rendering=rendering)
+        self.world = world if world is not None else SimWorld(robot, scene, rendering=rendering)
         super().__init__(self.world.robot, limits, command_timeout=command_timeout)
         self._lock = self.world.lock  # one lock for the arm, the physics thread and the camera
         self.clock = clock

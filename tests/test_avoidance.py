@@ -1,5 +1,7 @@
 """Joint-limit cost V and gradient g (eq. 37-38): pure math."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -95,3 +97,48 @@ def test_band_gradient_and_directed_value_are_eq_37_38():
         assert cost.directed_value(q, -g) == 0.0
         wide = cost.gradient(q, np.full(6, 0.3))
         assert np.all(np.abs(wide) >= np.abs(g) - 1e-15)
+
+
+def test_depth_ahead_is_the_predicted_depth_in_the_band():
+    """d = |δ(q + Δt q̇)| / (ρ Δq): 0 inside the thresholds, 1 at the limit, its joint."""
+    cost = JointLimitCost(Q_MIN, Q_MAX, 0.1)
+    width = Q_MAX - Q_MIN
+    q = (Q_MIN + Q_MAX) / 2
+    assert cost.depth_ahead(q, np.zeros(6), 1.0) == (0.0, -1)
+    q = q.copy()
+    q[4] = Q_MAX[4] - 0.05 * width[4]  # half-way into the upper band of joint 4
+    qdot = np.zeros(6)
+    qdot[4] = 0.05 * width[4]  # reaches the limit in 1 s
+    d, joint = cost.depth_ahead(q, qdot, 0.0)
+    assert joint == 4 and d == pytest.approx(0.5)
+    d, joint = cost.depth_ahead(q, qdot, 1.0)
+    assert joint == 4 and d == pytest.approx(1.0)
+    assert cost.depth_ahead(q.tolist(), (-qdot).tolist(), 2.0) == (0.0, -1)  # heading back inside
+
+
+def test_cancelling_gain_turns_back_a_joint_heading_for_its_limit():
+    """With κ from cancelling_gain, q̇ = q̇_k - κ P_k g moves the deepest approaching joint
+    away from its limit at ``tune`` times its approach speed, once past the ramp."""
+    from controller.avoidance import cancelling_gain
+
+    rho = 0.1
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        v = rng.normal(size=6)
+        p = rng.normal(size=6)
+        g = np.zeros(6)
+        i = int(rng.integers(6))
+        g[i] = math.copysign(rho, v[i])  # deep in the band (past the ramp), on the side v approaches
+        p[i] = math.copysign(abs(p[i]) + 0.1, g[i])  # P g can act on it
+        kappa = cancelling_gain(v.tolist(), p.tolist(), g.tolist(), rho, base=1.0, tune=0.5, ramp=0.5, ceiling=1e9)
+        qdot = v - kappa * p
+        if kappa > 1.0:
+            assert qdot[i] == pytest.approx(-0.5 * v[i])
+        else:
+            assert abs(qdot[i]) <= abs(v[i]) * 1.0 + abs(p[i])
+    # nothing approaches: the base gain; a joint moving away: the base gain; the ceiling holds
+    assert cancelling_gain([0.0] * 6, [1.0] * 6, [0.1] * 6, rho, base=1.0, tune=0.5, ramp=0.5, ceiling=20) == 1.0
+    assert cancelling_gain([-1.0] + [0.0] * 5, [1.0] * 6, [0.1] + [0.0] * 5, rho, base=1.0, tune=0.5, ramp=0.5, ceiling=20) == 1.0
+    assert cancelling_gain([100.0] + [0.0] * 5, [0.1] * 6, [0.1] + [0.0] * 5, rho, base=1.0, tune=0.5, ramp=0.5, ceiling=20) == 20
+    # at the band's edge (depth 0) the ramp gives the base gain: κ continuous on entering the band
+    assert cancelling_gain([1.0] + [0.0] * 5, [0.1] * 6, [1e-9] + [0.0] * 5, rho, base=1.0, tune=0.5, ramp=0.5, ceiling=20) == pytest.approx(1.0)

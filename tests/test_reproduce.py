@@ -79,12 +79,39 @@ def test_afma6_scenario_and_scene_follow_the_stated_rule():
 
 
 @pytest.mark.slow
-def test_ur5e_start_is_the_unique_displaced_solution_inside_the_ranges():
-    from sim.experiments.scenario import ur5e_start_by_rule
+def test_ur5e_scenario_and_scene_follow_the_stated_rule():
+    """The UR5e's start, goal and target placement come from the rule of
+    sim/experiments/scenario_rules.py (the gantry's, on the UR5e), not from a hand pick."""
+    from sim.experiments.scenario_rules import ur5e_scenario
 
-    starts = ur5e_start_by_rule()
-    assert len(starts) == 1
-    np.testing.assert_allclose(starts[0], UR5E.q_start, atol=1e-4)
+    found = ur5e_scenario()
+    np.testing.assert_allclose(found.q_goal, UR5E.q_goal, atol=1e-7)
+    np.testing.assert_allclose(found.q_start, UR5E.q_start, atol=1e-7)
+    model = mujoco.MjModel.from_xml_path(UR5E.scene)
+    np.testing.assert_allclose(model.body("target").pos, found.target[0], atol=1e-6)
+    np.testing.assert_allclose(np.abs(model.body("target").quat @ np.array(found.target[1])), 1.0, atol=1e-6)
+    robot = RobotModel.load("ur5e")
+    qn_start = (np.asarray(UR5E.q_start) - robot.q_min) / (robot.q_max - robot.q_min)
+    qn_goal = (np.asarray(UR5E.q_goal) - robot.q_min) / (robot.q_max - robot.q_min)
+    assert np.all((qn_goal > 0.1) & (qn_goal < 0.9)) and np.all((qn_start > 0.02) & (qn_start < 0.98))
+
+
+def test_near_limit_family_is_deterministic_and_follows_its_rule():
+    """Member k of seed S depends on (S, k) only; each has a goal joint and a start joint in
+    their avoidance bands and V(q*) below the paper's removal threshold."""
+    from controller.avoidance import JointLimitCost
+    from sim.experiments.scenario_rules import GOAL_COST_MAX, in_band, near_limit_family
+
+    first = near_limit_family("afma6", 3, seed=5)
+    assert near_limit_family("afma6", 3, seed=5) == first
+    assert near_limit_family("afma6", 2, seed=5) == first[:2]
+    assert near_limit_family("afma6", 3, seed=6) != first
+    robot = RobotModel.load("afma6")
+    cost = JointLimitCost(robot.q_min, robot.q_max, 0.1)
+    for member in first:
+        assert in_band(robot, member.q_goal) and in_band(robot, member.q_start)
+        assert cost.value(np.asarray(member.q_goal)) < GOAL_COST_MAX
+        assert member.target is not None and "near-limit family" in member.description
 
 
 def test_gantry_inverse_kinematics_inverts_the_model():
@@ -368,3 +395,37 @@ def test_cli_sweep_takes_one_feature_mode(capsys):
 
     assert main(["reproduce", "--sweep", "2", "--features", "both"]) == 2
     assert "one feature mode" in capsys.readouterr().err
+
+
+#: the UR5e case of issue 22: the former scenario, in the UR5e's own cell, where α's wrapped
+#: error (+119.5 deg here) asks for the image turn the joints cannot make, while the joint
+#: path from start to goal turns it the other way (about 235 deg)
+FORMER_UR5E = dict(
+    robot="ur5e", q_start=(-2.86469457, -1.55834042, 1.96424629, -1.33995331, -0.94002354, 2.52140806),
+    q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
+    duration=7.0, description="the former UR5e scenario (issue 22)",
+)  # fmt: skip
+
+
+@pytest.mark.sim
+def test_alpha_branch_from_the_joint_ranges_turns_the_image_the_way_the_joints_can():
+    """With alpha_branch="joint_ranges" the α task, once pushed, turns the image the longer way
+    round (the joints' way, the reason said at the push); with "shortest" the other way."""
+    from controller.servo import ServoConfig
+    from sim.experiments.scenario import Scenario
+    from vision.features import ALPHA_INDEX
+
+    case = Scenario(**FORMER_UR5E)
+    turns = {}
+    for rule in ("shortest", "joint_ranges"):
+        r = run_variant(case, "stack+gradient", ReproduceSettings(controller=ServoConfig(alpha_branch=rule)))
+        push = next(e for e in r.events if e["kind"] == "push" and e["task"] == "alpha")
+        t = np.array(r.record.t)
+        alpha = np.unwrap(np.array(r.record.error)[:, ALPHA_INDEX])
+        i0, i1 = np.searchsorted(t, push["time_s"]), np.searchsorted(t, push["time_s"] + 2.0)
+        turns[rule] = alpha[i1] - alpha[i0]  # the change of the α error over 2 s after its push
+        if rule == "joint_ranges":
+            assert "the longer way round" in push["reason"] and "-240.5 deg" in push["reason"]
+        else:
+            assert "way round" not in push["reason"]
+    assert turns["shortest"] < -0.1 and turns["joint_ranges"] > 0.1  # e_α → 0 from +119.5 vs from -240.5 deg

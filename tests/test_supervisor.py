@@ -16,6 +16,7 @@ from controller.exceptions import ConfigError, NonFiniteInput
 from controller.law import RemovalCriteria
 from controller.servo import ControlInputs, ServoConfig, ServoController
 from controller.supervisor import (
+    DEFAULT_RULES,
     NOTHING,
     PAPER_RULES,
     RULE_NAMES,
@@ -33,7 +34,9 @@ COST = JointLimitCost(-np.ones(3), np.ones(3), 0.1)
 #: the thresholds: removal 1e-3, re-insertion 2.5e-4 (¼), speeds 0.01, interval 0.5 s,
 #: look-ahead every 0.1 s; the band growth (0.02 /s), the re-insertion horizon (1 s) and
 #: the exchange threshold (σ 0.05) are ServoConfig's defaults
-BASE = dict(control_period=0.01, push_speed_threshold=0.01, removal_cost_threshold=1e-3, min_event_interval=0.5)
+#: the cost trigger (the paper's) and no protected task: the stop trigger has its own tests below
+BASE = dict(control_period=0.01, push_speed_threshold=0.01, removal_cost_threshold=1e-3, min_event_interval=0.5,
+            removal_trigger="cost", protected_tasks=())
 Q = np.array([0.7, 0.0, 0.0])  # back inside the band of joint 0
 G_AT_REMOVAL = np.array([0.05, 0.0, 0.0])  # joint 0 was past its upper threshold
 
@@ -111,9 +114,10 @@ def test_remove_only_once_the_projected_gradient_is_null():
     "à cause du manque de ddl, le gradient projeté est nul"); V above the threshold while
     the stack leaves most of g free (‖P_k g‖ = 0.04 of ‖g‖ = 0.05) removes nothing."""
     free = Snapshot(1.0, cost=1e-3, predicted_cost=2e-3, stack=("a", "b"), criteria=criteria([0.1, 1.2]), projected_gradient=0.04)
-    assert not supervisor().decide(free)
-    assert kinds(supervisor().decide(free._replace(projected_gradient=1e-12))) == [(R, "b")]  # null, to rounding
-    assert kinds(supervisor(removal_null_gradient=1.0).decide(free)) == [(R, "b")]  # the threshold alone
+    gated = dict(removal_null_gradient=1e-6)  # the paper's mode's gate (off by default)
+    assert not supervisor(**gated).decide(free)
+    assert kinds(supervisor(**gated).decide(free._replace(projected_gradient=1e-12))) == [(R, "b")]  # null, to rounding
+    assert kinds(supervisor().decide(free)) == [(R, "b")]  # the threshold alone
 
 
 def test_controller_keeps_its_only_task_when_it_starts_inside_an_avoidance_zone():
@@ -130,8 +134,24 @@ def test_controller_keeps_its_only_task_when_it_starts_inside_an_avoidance_zone(
             controller.step(ControlInputs(k * 0.01, q, np.zeros(3)))
         return [e.task for e in controller.events if e.kind is R]
 
-    assert removals() == []
-    assert removals(removal_null_gradient=1.0) == ["a"]
+    assert removals(removal_null_gradient=1e-6) == []
+    assert removals() == ["a"]  # the gate off (the default), the cost trigger removes it
+
+
+def test_stop_trigger_removes_when_the_look_ahead_reaches_a_limit_and_never_a_protected_task():
+    """The "stop" trigger (the default): a task leaves when the law's prediction q + Δt·q̇
+    reaches ``removal_depth`` (1 = the limit) of a joint's band, whatever V; the largest score
+    among the tasks not protected (the centre by default: its removal loses the target)."""
+    stop = dict(removal_trigger="stop", protected_tasks=("a",))
+    near = Snapshot(1.0, cost=1e-5, predicted_cost=1e-5, stack=("a", "b", "c"), criteria=criteria([2.0, 0.4, 1.2]),
+                    depth_ahead=1.02, depth_joint=0)
+    decision = supervisor(DEFAULT_RULES, **stop).decide(near)
+    assert kinds(decision) == [(R, "c")]  # "a" scores highest but is protected
+    assert "reaches 1.02 of joint 0's avoidance band" in decision.actions[0].reason
+    assert not supervisor(DEFAULT_RULES, **stop).decide(near._replace(depth_ahead=0.98))  # the prediction stops short
+    assert kinds(supervisor(DEFAULT_RULES, removal_trigger="stop", protected_tasks=()).decide(near)) == [(R, "a")]
+    only_protected = near._replace(stack=("a",), criteria=criteria([2.0]))
+    assert not supervisor(DEFAULT_RULES, **stop).decide(only_protected)
 
 
 # ----------------------------------------------------------------------------- reinsert
@@ -238,11 +258,12 @@ def test_hold_while_the_features_are_lost_then_resume():
 
 # ----------------------------------------------------------------------------- configuration
 def test_rules_are_configured_from_servo_config():
-    assert ServoConfig().rules == frozenset(RULE_NAMES)
+    assert ServoConfig().rules == frozenset(DEFAULT_RULES)
     with pytest.raises(ConfigError) as err:
         ServoConfig(rules=("push", "bogus"))
     assert err.value.field == "rules"
-    assert ServoConfig(variant="stack").active_rules == {"push", "min_interval", "hold"}
+    assert ServoConfig(variant="stack", rules=RULE_NAMES).active_rules == {"push", "min_interval", "hold"}
+    assert ServoConfig(variant="stack").active_rules == {"push", "hold"}
     assert ServoConfig(rules=PAPER_RULES).active_rules == set(PAPER_RULES)
     controller = ServoController.for_features(ServoConfig(rules=without("exchange")), plant.LIMITS, plant.S_STAR)
     assert not controller.supervisor.enabled("exchange") and controller.supervisor.enabled("lookahead")

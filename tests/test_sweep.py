@@ -45,8 +45,9 @@ def test_the_sweep_is_deterministic_for_a_seed():
     strip = lambda runs: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in runs]  # noqa: E731
     assert strip(first["runs"]) == strip(second["runs"])
     assert set(first["summary"]) == {"classical", "stack"}
-    assert all(set(counts) == set(OUTCOMES) for counts in first["summary"].values())
-    assert sum(sum(c.values()) for c in first["summary"].values()) == 4
+    assert all(set(OUTCOMES) <= set(counts) for counts in first["summary"].values())
+    assert sum(c[o] for c in first["summary"].values() for o in OUTCOMES) == 4
+    assert all(c["runs"] == 2 and c["removals_per_run"] == 0.0 for c in first["summary"].values())
 
 
 @pytest.mark.sim
@@ -74,3 +75,34 @@ def test_a_134_deg_turn_converges_to_the_true_pose_and_a_half_turn_wrap_to_the_t
     twin = run_variant(scenario, "classical", ReproduceSettings())
     assert twin.outcome == "wrong_pose", twin.detail
     assert twin.pose_error_rad > np.radians(150.0)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_goal_near_limits_sweeps_the_family_and_says_its_rule(tmp_path, capsys):
+    """``vservo reproduce --goal-near-limits --sweep N``: the family's first N scenarios (their
+    start, goal and target in the JSON) and the rule that made them."""
+    import json
+
+    from hal.tools.cli import main
+    from sim.experiments.scenario_rules import FAMILY_RULE, near_limit_family
+
+    code = main(["reproduce", "--goal-near-limits", "--robot", "afma6", "--sweep", "2", "--seed", "3",
+                 "--variant", "stack", "--workers", "1", "--json", "--run-dir", str(tmp_path)])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)["sweep"]
+    assert report["family"] == "goal-near-limits" and report["rule"] == FAMILY_RULE and report["seed"] == 3
+    family = near_limit_family("afma6", 2, 3)
+    assert [s["q_goal"] for s in report["scenarios"]] == [list(m.q_goal) for m in family]
+    assert report["summary"]["stack"]["runs"] == 2 and len(report["runs"]) == 2
+    assert report["controller"]["removal_trigger"] == "stop"
+    assert (tmp_path / "sweep.json").exists()
+
+
+def test_lost_after_removal_counts_a_loss_soon_after_a_removal():
+    from sim.experiments.sweep import lost_after_removal
+
+    run = {"outcome": "target_lost", "duration_s": 10.0, "events": [{"kind": "remove", "time_s": 8.5}]}
+    assert lost_after_removal(run)
+    assert not lost_after_removal({**run, "duration_s": 12.0})
+    assert not lost_after_removal({**run, "outcome": "converged"})

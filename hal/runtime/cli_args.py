@@ -58,6 +58,16 @@ def finite_float(text: str) -> float:
     return value
 
 
+def existing_scene(text: str) -> str:
+    """The path of an existing MJCF scene file (argparse type), absolute."""
+    from pathlib import Path
+
+    path = Path(text).expanduser()
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a file")
+    return str(path.resolve())
+
+
 def positive_float(text: str) -> float:
     """A finite float > 0 (argparse type), e.g. a timeout [s] or a gain [1/s]."""
     value = finite_float(text)

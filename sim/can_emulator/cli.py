@@ -54,6 +54,7 @@ import time
 
 import numpy as np
 
+from hal.runtime.cli_args import existing_scene
 from hal.runtime.config import add_zenoh_arguments
 from sim.can_emulator.camera import CAMERA_MODES
 
@@ -88,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="ur5e", help="MuJoCo robot model of the joints (default ur5e)")
     parser.add_argument("--kinematic", action="store_true", help="ideal joints instead of MuJoCo physics")
     parser.add_argument("--q-start", type=float, nargs="+", metavar="Q", help="initial joint positions [rad]")
+    parser.add_argument("--scene", type=existing_scene, help="MuJoCo scene file of the model (default sim/models/<model>_scene.xml)")
     parser.add_argument("--clock", choices=("realtime", "stepped"), default="realtime")
     parser.add_argument("--rate", type=_positive, default=250.0, help="driver cycle rate [Hz] (stepped clock period)")
     parser.add_argument("--node-ids", type=_node_ids, default=[1, 2, 3, 4, 5, 6], help="CiA 402 node ids in joint order")
@@ -216,7 +218,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"vservo emulate-arm: {exc}", file=sys.stderr)
         return 1
     try:
-        joints = make_joints(None if args.kinematic else args.model, q_initial=args.q_start, rendering=camera_mode == "rendered")
+        joints = make_joints(None if args.kinematic else args.model, q_initial=args.q_start, rendering=camera_mode == "rendered",
+                             scene=args.scene)
         emulator = make_emulator(args.protocol, bus, joints, **options)
     except Exception as exc:  # an unknown model, a wrong number of node ids or joints...
         bus.shutdown()

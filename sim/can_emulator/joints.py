@@ -92,11 +92,14 @@ class MujocoJoints:
         self._leftover = 0.0
 
     @classmethod
-    def for_robot(cls, robot: str = "ur5e", q_initial=None, command_timeout: float = 0.02, rendering: bool = False) -> MujocoJoints:
-        """``rendering``: load the world for offscreen rendering (a rendered camera)."""
+    def for_robot(cls, robot: str = "ur5e", q_initial=None, command_timeout: float = 0.02, rendering: bool = False,
+                  scene=None) -> MujocoJoints:
+        """``rendering``: load the world for offscreen rendering (a rendered camera); ``scene``
+        another scene file of the robot (default sim/models/<robot>_scene.xml)."""
         from sim.mujoco_arm import MujocoArm
 
-        return cls(MujocoArm(robot, clock="stepped", q_initial=q_initial, command_timeout=command_timeout, rendering=rendering))
+        return cls(MujocoArm(robot, clock="stepped", q_initial=q_initial, command_timeout=command_timeout,
+                             rendering=rendering, scene=scene))
 
     def positions(self) -> np.ndarray:
         return self.arm.world.joint_positions()

@@ -37,14 +37,15 @@ def unique_virtual_channel(prefix: str = "vservo") -> str:
     return f"{prefix}-{os.getpid()}-{next(_channel_numbers)}"
 
 
-def make_joints(robot: str | None = "ur5e", q_initial=None, kinematic_n: int = 6, rendering: bool = False):
-    """The MuJoCo arm's joints (``robot``), or ideal joints when ``robot`` is None;
-    ``rendering``: a world loaded for offscreen rendering (a rendered camera)."""
+def make_joints(robot: str | None = "ur5e", q_initial=None, kinematic_n: int = 6, rendering: bool = False, scene=None):
+    """The MuJoCo arm's joints (``robot``, in ``scene``, default its own scene file), or ideal
+    joints when ``robot`` is None; ``rendering``: a world loaded for offscreen rendering (a
+    rendered camera)."""
     from sim.can_emulator.joints import KinematicJoints, MujocoJoints
 
     if robot is None:
         return KinematicJoints(q_initial if q_initial is not None else [0.0] * kinematic_n)
-    return MujocoJoints.for_robot(robot, q_initial=q_initial, rendering=rendering)
+    return MujocoJoints.for_robot(robot, q_initial=q_initial, rendering=rendering, scene=scene)
 
 
 def make_emulator(protocol: str, bus: can.BusABC, joints, **options):

@@ -88,13 +88,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     can.add_argument("--can-port", type=cli_args.port_number, default=0, help="TCP port of the virtual bus on 127.0.0.1 (default: a free one)")
 
 
-def teach_goal(q_goal, camera_mode: str, run_dir: Path):
-    """Desired features of the view at ``q_goal``; returns (DesiredFeatures, camera mode used)."""
+def teach_goal(q_goal, camera_mode: str, run_dir: Path, scene=None):
+    """Desired features of the view at ``q_goal`` (in ``scene``, default the UR5e's own);
+    returns (DesiredFeatures, camera mode used)."""
     from sim.camera import SimCamera
     from sim.world import SimWorld
     from vision.pipeline import VisionPipeline
 
-    world = SimWorld("ur5e", rendering=camera_mode == "rendered")
+    world = SimWorld("ur5e", scene, rendering=camera_mode == "rendered")
     world.reset(q=np.asarray(q_goal, dtype=float))
     with SimCamera(world, camera_mode) as cam:
         pipeline = VisionPipeline(cam.intrinsics)
@@ -240,10 +241,10 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
         scenario = DEMO_SCENARIOS[args.scenario]
         q_start, q_goal = np.array(scenario.q_start), np.array(scenario.q_goal)
         if not stop:
-            desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
+            desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir, scenario.scene)
             say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
         if not stop:
-            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say)
+            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say, scenario.scene)
         if live is not None and not stop:
             _supervise(args, programs, live, summary, stop, say)
     except DemoStartupError as exc:  # a program that did not come up: said in the summary, with its log
@@ -291,7 +292,7 @@ def _let_them_stop(programs: list, grace_s: float) -> None:
         time.sleep(0.05)
 
 
-def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say):
+def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say, scene=None):
     """Start hal, vision and controller (appended to ``programs`` as they start, for the
     caller to stop whatever happens), open the demo's Zenoh session and the recording (and
     the live view with ``--viz``); returns (session, live), (None, None) when ``stop`` was
@@ -320,9 +321,10 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
             tls_args[p] = ["--tls", str(certs), "--identity", p]
     desired_path = str(run_dir / "desired.json")
     env = {"MUJOCO_GL": "egl"} if camera_mode == "rendered" else {}
-    hal_argv = ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]]
+    scene_args = [] if scene is None else ["--scene", str(scene)]
+    hal_argv = ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), *scene_args, "--listen", hal_endpoint, *common, *tls_args["hal"]]
     if args.backend == "can":
-        if not _start_can_world(args, run_dir, camera_mode, q_start, hal_endpoint, common, tls_args["camera"], env, programs, stop, say):
+        if not _start_can_world(args, run_dir, camera_mode, q_start, hal_endpoint, common, tls_args["camera"], env, programs, stop, say, scene_args):
             return None, None
         hal_argv = ["hal", "--backend", "can", "--can-protocol", args.can_protocol, "--can-interface", "remote", "--can-channel", programs[0].url,
                     "--can-rate", str(args.can_rate), "--rate", str(args.rate), "--listen", hal_endpoint, *common, *tls_args["hal"],
@@ -404,10 +406,10 @@ def _wait_for_log_line(program, prefix: str, timeout_s: float, stop: Interrupts)
 
 
 def _start_can_world(args, run_dir: Path, camera_mode: str, q_start, hal_endpoint: str, common: list, tls: list, env: dict,
-                     programs: list, stop: Interrupts, say) -> bool:
+                     programs: list, stop: Interrupts, say, scene_args: list = ()) -> bool:
     """``--backend can``: start ``vservo can-bus`` (``programs[0]``, its ``url`` set) and
     ``vservo emulate-arm`` (the drives on MuJoCo joints at ``q_start``, publishing the camera
-    over Zenoh to the HAL's endpoint), each waited for until ready, so that the HAL's
+    over Zenoh to the HAL's endpoint; ``scene_args`` its ``--scene``), each waited for until ready, so that the HAL's
     bring-up finds the drives; False when ``stop`` was set meanwhile."""
     from hal.runtime.processes import Program, free_tcp_port
 
@@ -420,7 +422,7 @@ def _start_can_world(args, run_dir: Path, camera_mode: str, q_start, hal_endpoin
     bus.url = f"ws://127.0.0.1:{port}/"
     emulator = Program("emulate-arm", [
         "emulate-arm", "--protocol", args.can_protocol, "--interface", "remote", "--channel", bus.url,
-        "--rate", str(args.can_rate), "--q-start", *map(str, q_start), "--status", "5",
+        "--rate", str(args.can_rate), "--q-start", *map(str, q_start), *scene_args, "--status", "5",
         "--camera", camera_mode, "--connect", hal_endpoint, *common, *tls,
     ], run_dir, env)  # fmt: skip
     programs.append(emulator)

@@ -78,11 +78,12 @@ def inverse_kinematics(R: np.ndarray, p: np.ndarray) -> list[np.ndarray]:
     return solutions
 
 
-def target_in_camera() -> tuple[np.ndarray, np.ndarray]:
-    """Camera-from-target pose (R, t) of the desired view (module doc): the target frame's z
-    is the plate normal pointing away from the camera (sim/models/README.md)."""
+def target_in_camera(depth: float = GOAL_DEPTH) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-from-target pose (R, t) of the desired view (module doc), the target centred at
+    ``depth`` [m]: the target frame's z is the plate normal pointing away from the camera
+    (sim/models/README.md)."""
     R = _rotation(np.radians([GOAL_TILT_DEG, 0.0, 0.0]))  # about the target's long side (its x)
-    return R, np.array([0.0, 0.0, GOAL_DEPTH])
+    return R, np.array([0.0, 0.0, depth])
 
 
 def start_from_goal(R_goal: np.ndarray, p_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

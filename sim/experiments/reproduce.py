@@ -66,7 +66,11 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.alpha_branch import BRANCH_RULES
+from controller.avoidance import AVOIDANCE_RULES
+from controller.config import PAPER_MODE
 from controller.servo import PAPER_RULES, ControlInputs, ServoConfig, ServoController, Variant
+from controller.supervisor import DEFAULT_RULES, TRIGGERS
 from controller.tasks import CLASSICAL_TASK
 from hal.arm.errors import ArmError
 from hal.arm.limits import JointLimits
@@ -410,17 +414,19 @@ def run_all(
     *,
     features: Sequence[str] | None = None,
     progress: Callable[[RunResult], None] | None = None,
+    scenarios: dict[str, Scenario] | None = None,
 ) -> list[RunResult]:
-    """Every variant on every robot's scenario, in order; with ``features`` (modes of
-    :data:`FEATURE_MODES`, default the settings' one) every variant once per mode, the
-    modes in the order given."""
+    """Every variant on every robot's scenario (``scenarios``, default :data:`SCENARIOS`), in
+    order; with ``features`` (modes of :data:`FEATURE_MODES`, default the settings' one) every
+    variant once per mode, the modes in the order given."""
     settings = settings or ReproduceSettings()
     modes = (settings.features,) if features is None else tuple(features)
+    scenarios = SCENARIOS if scenarios is None else scenarios
     results = []
     for robot in robots:
         for mode in modes:
             for variant in variants:
-                result = run_variant(SCENARIOS[robot], variant, replace(settings, features=mode))
+                result = run_variant(scenarios[robot], variant, replace(settings, features=mode))
                 if progress is not None:
                     progress(result)
                 results.append(result)
@@ -478,12 +484,14 @@ def _jsonable(value):
     return value
 
 
-def report(results: Sequence[RunResult], settings: ReproduceSettings) -> dict:
-    """The JSON report: {"runs": [...], "scenarios": {...}, "settings": {...}}."""
+def report(results: Sequence[RunResult], settings: ReproduceSettings, scenarios: dict[str, Scenario] | None = None) -> dict:
+    """The JSON report: {"runs": [...], "scenarios": {...}, "settings": {...}} (``scenarios``
+    the ones run, default :data:`SCENARIOS`)."""
+    scenarios = SCENARIOS if scenarios is None else scenarios
     robots = sorted({r.robot for r in results}, key=list(SCENARIOS).index)
     return _jsonable({
         "runs": [r.summary() for r in results],
-        "scenarios": {name: asdict(SCENARIOS[name]) for name in robots},
+        "scenarios": {name: asdict(scenarios[name]) for name in robots},
         # the feature modes of the runs ("exact", "paper" or "exact,paper" with --features both)
         "settings": {**asdict(settings), "control_period": settings.period,
                      "features": ",".join(dict.fromkeys(r.features for r in results)) or settings.features},
@@ -520,10 +528,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default ./vservo-reproduce/<UTC time>)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     parser.add_argument("--rules", help="the stack controller's rules in the full variant, comma-separated "
-                        f"(default the paper's plain policy: {','.join(PAPER_POLICY)}; 'all' for every extension too)")
+                        f"(default {','.join(DEFAULT_RULES)}; the paper's: {','.join(PAPER_POLICY)}; 'all' for every extension)")
+    parser.add_argument("--mode", choices=("default", "paper"), default="default",
+                        help="the controller's settings: vservo's defaults, or the paper's mode (controller.config.PAPER_MODE: "
+                        "the cost trigger over one period, the null-gradient gate, no protected task, the shortest alpha, "
+                        "a fixed avoidance gain, the plain rules); the options below override either")
+    parser.add_argument("--removal-trigger", choices=TRIGGERS, help="when a task leaves: stop (the look-ahead reaches a "
+                        "joint limit) or cost (the predicted V exceeds its threshold)")
+    parser.add_argument("--alpha-branch", choices=BRANCH_RULES, help="the branch of the alpha error: shortest "
+                        "(the wrapped one) or joint_ranges (the way the joints can turn the camera)")
+    parser.add_argument("--avoidance-rule", choices=AVOIDANCE_RULES, help="the avoidance gain: fixed, or cancel "
+                        "(raised to turn back a joint heading for its limit)")
+    parser.add_argument("--protect", metavar="TASKS", help="tasks never removed, comma-separated ('' for none; default centre)")
+    parser.add_argument("--goal-near-limits", action="store_true",
+                        help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario "
+                        "(--seed); with --sweep N, its first N scenarios")
     sweep = parser.add_argument_group("sweep: every variant from many starts around the scenario's (sim/experiments/sweep.py)")
     sweep.add_argument("--sweep", type=int, metavar="N", help="run the sweep with N starts (one robot: --robot, default afma6)")
-    sweep.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
+    sweep.add_argument("--seed", type=int, default=0, help="seed of the starts, or of the near-limit family (default 0)")
     sweep.add_argument("--rotation-deg", type=float, default=20.0, help="rotation R: magnitude uniform in [R/2, R] [deg] (default 20)")
     sweep.add_argument("--translation-m", type=float, default=0.05, help="translation T: uniform in ±T per axis [m] (default 0.05)")
     sweep.add_argument("--near-limits", action="store_true", help="every start has a joint inside its avoidance zone")
@@ -531,9 +553,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
 
 
+def controller_settings(args: argparse.Namespace) -> ServoConfig:
+    """The controller's configuration of ``--mode`` with the options that override it
+    (ConfigError on a bad combination)."""
+    from controller.supervisor import RULE_NAMES
+
+    options = dict(PAPER_MODE) if args.mode == "paper" else {}
+    for name, value in (("removal_trigger", args.removal_trigger), ("alpha_branch", args.alpha_branch),
+                        ("avoidance_rule", args.avoidance_rule)):
+        if value is not None:
+            options[name] = value
+    if args.protect is not None:
+        options["protected_tasks"] = tuple(t.strip() for t in args.protect.split(",") if t.strip())
+    if args.rules:
+        options["rules"] = RULE_NAMES if args.rules == "all" else tuple(r.strip() for r in args.rules.split(",") if r.strip())
+    return ServoConfig(**options)
+
+
+def _progress_line(total: int):
+    done = []
+
+    def progress(record: dict) -> None:
+        done.append(record)
+        print(f"  [{len(done):3d}/{total}] start {record['start_index']:3d} {record['variant']:15s} {record['outcome']}",
+              file=sys.stderr)
+
+    return progress
+
+
 def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, variants: list[str]) -> int:
-    """``--sweep N``: the table of outcome counts (or the JSON report) of one robot's sweep."""
-    from sim.experiments.sweep import SweepSettings, StartsUnavailable, format_sweep, run_sweep
+    """``--sweep N``: the table of outcome counts (or the JSON report) of one robot's sweep,
+    or with ``--goal-near-limits`` of the first N scenarios of its near-limit family."""
+    from sim.experiments.scenario_rules import FAMILY_RULE, near_limit_family
+    from sim.experiments.sweep import SweepSettings, StartsUnavailable, format_sweep, run_family, run_sweep
 
     robot = "afma6" if args.robot == "all" else args.robot
     try:
@@ -545,20 +597,23 @@ def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, var
         print(f"vservo reproduce: {exc}", file=sys.stderr)
         return 2
     total = sweep.n * len(variants)
-    done = []
-
-    def progress(record: dict) -> None:
-        done.append(record)
-        print(f"  [{len(done):3d}/{total}] start {record['start_index']:3d} {record['variant']:15s} {record['outcome']}",
-              file=sys.stderr)
-
-    print(f"vservo reproduce --sweep {sweep.n}: {robot}, {total} runs on {sweep.workers} processes", file=sys.stderr)
+    progress = _progress_line(total)
     try:
-        data = run_sweep(SCENARIOS[robot], sweep, variants, settings, progress=progress)
-    except StartsUnavailable as exc:
+        if args.goal_near_limits:
+            print(f"vservo reproduce --goal-near-limits --sweep {sweep.n}: the {robot} near-limit family, seed "
+                  f"{sweep.seed}, {total} runs on {sweep.workers} processes", file=sys.stderr)
+            family = near_limit_family(robot, sweep.n, sweep.seed)
+            data = run_family(family, variants, settings, rule=FAMILY_RULE, seed=sweep.seed, workers=sweep.workers,
+                              progress=progress)
+        else:
+            print(f"vservo reproduce --sweep {sweep.n}: {robot}, {total} runs on {sweep.workers} processes",
+                  file=sys.stderr)
+            data = run_sweep(SCENARIOS[robot], sweep, variants, settings, progress=progress)
+    except (StartsUnavailable, ValueError) as exc:
         print(f"vservo reproduce: {exc}", file=sys.stderr)
         return 1
     data["sweep"]["features"] = settings.features  # the interaction matrices of every run
+    data["sweep"]["controller"] = _jsonable(asdict(settings.controller))
     if args.run_dir:
         args.run_dir.mkdir(parents=True, exist_ok=True)
         (args.run_dir / "sweep.json").write_text(json.dumps(data, indent=2) + "\n")
@@ -567,6 +622,8 @@ def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, var
 
 
 def run(args: argparse.Namespace) -> int:
+    from controller.exceptions import ConfigError
+
     if args.camera == "rendered":
         import os
 
@@ -574,25 +631,27 @@ def run(args: argparse.Namespace) -> int:
     robots = list(SCENARIOS) if args.robot == "all" else [args.robot]
     variants = args.variant or list(VARIANTS)
     modes = FEATURE_MODES if args.features == "both" else (args.features,)
+    try:
+        controller = controller_settings(args)
+    except ConfigError as exc:
+        print(f"vservo reproduce: {exc}", file=sys.stderr)
+        return 2
     settings = ReproduceSettings(
-        camera=args.camera, camera_rate=args.camera_rate, control_period=args.period, features=modes[0]
-    )
-    if args.rules:
-        from controller.supervisor import RULE_NAMES
-        from controller.exceptions import ConfigError
-
-        rules = RULE_NAMES if args.rules == "all" else tuple(r.strip() for r in args.rules.split(",") if r.strip())
-        try:
-            settings = replace(settings, controller=replace(settings.controller, rules=rules))
-        except ConfigError as exc:
-            print(f"vservo reproduce: --rules: {exc}", file=sys.stderr)
-            return 2
+        controller=controller, camera=args.camera, camera_rate=args.camera_rate, control_period=args.period,
+        features=modes[0],
+    )  # fmt: skip
     if args.sweep is not None:
         if len(modes) > 1:
             print("vservo reproduce: --sweep runs one feature mode at a time (--features exact or paper)",
                   file=sys.stderr)
             return 2
         return run_sweep_command(args, settings, variants)
+    scenarios = dict(SCENARIOS)
+    if args.goal_near_limits:
+        from sim.experiments.scenario_rules import near_limit_family
+
+        for robot in robots:
+            scenarios[robot] = near_limit_family(robot, 1, args.seed)[0]
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -605,8 +664,8 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"vservo reproduce: {len(robots) * len(variants) * len(modes)} runs, camera {args.camera}, "
           f"control period {settings.period:g} s, features {'/'.join(modes)}", file=sys.stderr)
-    results = run_all(robots, variants, settings, features=modes, progress=progress)
-    data = report(results, settings)
+    results = run_all(robots, variants, settings, features=modes, progress=progress, scenarios=scenarios)
+    data = report(results, settings, scenarios)
     (run_dir / "results.json").write_text(json.dumps(data, indent=2) + "\n")
     figures: list[Path] = []
     if not args.no_figures:

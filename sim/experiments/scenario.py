@@ -5,12 +5,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hal.robot import MODELS_DIR
 from sim.experiments.gantry import DISPLACEMENT_T as AFMA6_DISPLACEMENT_T
 from sim.experiments.gantry import DISPLACEMENT_UTHETA_DEG as AFMA6_DISPLACEMENT_UTHETA_DEG
 
 __all__ = [
     "AFMA6", "AFMA6_DISPLACEMENT_T", "AFMA6_DISPLACEMENT_UTHETA_DEG", "DEMO_SCENARIOS", "SCENARIOS", "UR5E",
-    "UR5E_DEMO", "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario", "ur5e_start_by_rule",
+    "UR5E_DEMO", "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario", "UR5E_REPRODUCE_SCENE",
 ]
 
 
@@ -55,33 +56,32 @@ AFMA6 = Scenario(
     ),
 )
 
+#: the UR5e reproduction's scene: the cell of sim/models/ur5e_scene.xml with the target where
+#: the UR5e rule put it (sim.experiments.scenario_rules.write_ur5e_scene)
+UR5E_REPRODUCE_SCENE = "ur5e_reproduce_scene.xml"
+
 UR5E = Scenario(
     robot="ur5e",
-    # the unique inverse-kinematics solution inside the ranges (tests/test_reproduce.py checks it)
-    q_start=(-2.86469457, -1.55834042, 1.96424629, -1.33995331, -0.94002354, 2.52140806),
-    # camera above the ur5e scene's target, centred at 0.45 m, tilted 20 deg about its long side
-    q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
+    # by the UR5e rule of sim/experiments/scenario_rules.py (python -m sim.experiments.scenario_rules
+    # prints them and writes the scene; tests/test_reproduce.py checks that the rule gives them)
+    q_start=(-0.10836603, -1.02734467, 1.38094958, -0.44217992, -2.93946902, 2.59489532),
+    q_goal=(-2.42208501, -2.31654279, 1.74295392, -0.85950873, -0.43166013, 0.29120392),
     duration=90.0,
     description=(
-        "UR5e with the cell-restricted joint ranges of sim/models/ur5e.xml. Goal: target centred "
-        "at 0.45 m, tilted 20 deg about its long side. Start: the goal camera displaced by the same "
-        "sMd as the gantry's (the paper's displacement with t_x negated); of 300 inverse-kinematics "
-        "runs from random joints, every one that ends inside the ranges finds the same solution. "
-        "The shoulder pan starts inside its avoidance zone; nothing was chosen for an outcome."
+        "UR5e with the cell-restricted joint ranges of sim/models/ur5e.xml, by the gantry's rule "
+        "(sim/experiments/scenario_rules.py): among 2000 goals drawn uniformly 10 % inside every range "
+        "(seed 0), the target placed in front of the goal camera (centred at 0.45 m, tilted 20 deg about "
+        "its long side, 0.2-1.0 m above the floor, 0.3 m or more from the base's axis), the start the goal "
+        "camera displaced by the paper's sMd (t_x negated, as on the gantry) on the goal's inverse-kinematics "
+        "branch, 2 % inside every range; corner to corner, the first from which the servo with the joint "
+        "limits ignored reaches the true pose. Nothing in the rule looks at a compared controller."
     ),
+    scene=str(MODELS_DIR / UR5E_REPRODUCE_SCENE),
 )
 
-#: The demo's joint-limits start [rad] (``vservo demo``, the default): the target seen obliquely,
-#: turned by about 85 deg, the shoulder lift 3 % of its range from its lower limit, so that the
-#: demo shows a removal and a re-insertion; picked for the demo among random starts that see the
-#: target (a demonstration of the programs, not evidence about the method: that is the sweep's).
-UR5E_DEMO = Scenario(
-    robot="ur5e",
-    q_start=(-1.0009, -3.0539, 2.5216, -1.6909, -2.0075, -1.3257),
-    q_goal=UR5E.q_goal,
-    duration=90.0,
-    description="UR5e demo start: the target seen obliquely and turned by about 85 deg, the shoulder lift in its avoidance zone.",
-)
+#: The demo's joint-limits start (``vservo demo``, the default): the reproduction's UR5e
+#: scenario, in its scene (its start has the shoulder pan and wrist 2 in their avoidance zones).
+UR5E_DEMO = UR5E
 
 #: the reproduction's scenarios, by robot (``vservo reproduce --robot``)
 SCENARIOS: dict[str, Scenario] = {"afma6": AFMA6, "ur5e": UR5E}
@@ -105,27 +105,3 @@ UR5E_OFFSET = Scenario(
 #: limit; a task leaves only if the full stack leaves the avoidance no freedom, and then goes
 #: back) or "offset" (:data:`UR5E_OFFSET`).
 DEMO_SCENARIOS: dict[str, Scenario] = {"joint-limits": UR5E_DEMO, "offset": UR5E_OFFSET}
-
-
-def ur5e_start_by_rule(attempts: int = 300, seed: int = 0) -> list[tuple[float, ...]]:
-    """The UR5e starts by the rule of :data:`UR5E`: the goal camera displaced by the gantry's
-    sMd, solved by inverse kinematics from ``attempts`` random joint vectors (``seed``); the
-    distinct solutions at least 2 % of each range inside the limits [rad]."""
-    import numpy as np
-
-    from hal.robot import RobotModel
-    from sim.experiments.gantry import start_from_goal
-    from sim.experiments.sweep import inverse_kinematics
-
-    robot = RobotModel.load("ur5e")
-    width = robot.q_max - robot.q_min
-    R_s, p_s = start_from_goal(*robot.camera_pose(np.asarray(UR5E.q_goal)))
-    rng = np.random.default_rng(seed)
-    found: list[np.ndarray] = []
-    for _ in range(attempts):
-        q = inverse_kinematics(robot, (R_s, p_s), rng.uniform(robot.q_min, robot.q_max), iterations=300, max_step=0.3)
-        if q is None or np.any(q < robot.q_min + 0.02 * width) or np.any(q > robot.q_max - 0.02 * width):
-            continue
-        if not any(np.allclose(q, f, atol=1e-4) for f in found):
-            found.append(q)
-    return [tuple(float(v) for v in q) for q in found]

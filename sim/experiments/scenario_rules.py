@@ -39,7 +39,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from sim.experiments.scenario import Scenario
+from sim.experiments.scenario import UR5E_REPRODUCE_SCENE, Scenario
 
 #: the desired view on the UR5e: the target centred at this depth [m] (GOAL_TILT_DEG as the gantry's)
 UR5E_GOAL_DEPTH = 0.45
@@ -84,63 +84,53 @@ def reaches_true_pose_with_limits_ignored(scenario: Scenario) -> bool:
 
 
 # ------------------------------------------------------------------------------------ ur5e
-def _camera_from_target_rotation(gamma: float) -> np.ndarray:
-    """R_ct of the desired view: the target tilted GOAL_TILT_DEG about its long side, the image
-    turned by ``gamma`` [rad] about the optical axis."""
-    from sim.experiments.gantry import GOAL_TILT_DEG, _rotation, _rz
-
-    return _rz(gamma) @ _rotation(np.radians([GOAL_TILT_DEG, 0.0, 0.0]))
+#: the target's centre lies between these heights above the floor [m] (a stand in the cell)
+UR5E_TARGET_HEIGHT = (0.2, 1.0)
+#: and at least this far from the base's vertical axis [m] (outside the arm's own column)
+UR5E_TARGET_MIN_REACH = 0.3
 
 
-def _distinct_solutions(robot, pose, rng, lower, upper, seeds: int) -> list[np.ndarray]:
+def ur5e_candidates(rng, samples: int, *, goal_margin: float, accept_goal=None, accept_start=None):
+    """(score, q_goal, q_start, target pose (R, p)) of the UR5e rule (module doc) over
+    ``samples`` goals drawn uniformly from ``rng``, best (corner to corner) first."""
+    from hal.robot import RobotModel
+    from sim.experiments.gantry import start_from_goal, target_in_camera
     from sim.experiments.sweep import inverse_kinematics
 
-    found: list[np.ndarray] = []
-    for _ in range(seeds):
-        q = inverse_kinematics(robot, pose, rng.uniform(robot.q_min, robot.q_max), iterations=200, max_step=0.3)
-        if q is None or np.any(q < lower) or np.any(q > upper):
-            continue
-        if not any(np.allclose(q, f, atol=1e-3) for f in found):
-            found.append(q)
-    return found
-
-
-def ur5e_candidates(rng, gammas: int, *, goal_margin: float, accept_goal=None, accept_start=None, ik_seeds: int = 8):
-    """(score, q_goal, q_start) of the UR5e rule (module doc) for ``gammas`` angles γ drawn from
-    ``rng``, best (corner to corner) first."""
-    from sim.experiments.gantry import start_from_goal
-    from sim.world import SimWorld
-
-    world = SimWorld("ur5e")
-    robot = world.robot
-    world.sync_kinematics()
-    R_t, p_t = world.target_pose()
+    robot = RobotModel.load("ur5e")
     width = robot.q_max - robot.q_min
+    lo, hi = robot.q_min + START_MARGIN * width, robot.q_max - START_MARGIN * width
+    R_ct, t_ct = target_in_camera(UR5E_GOAL_DEPTH)
     out = []
-    for gamma in rng.uniform(-math.pi, math.pi, size=gammas):
-        R_ct = _camera_from_target_rotation(float(gamma))
-        R_g = R_t @ R_ct.T  # world-from-camera: target = camera · (R_ct, t_ct)
-        p_g = p_t - R_g @ np.array([0.0, 0.0, UR5E_GOAL_DEPTH])
-        goals = _distinct_solutions(robot, (R_g, p_g), rng, robot.q_min + goal_margin * width,
-                                    robot.q_max - goal_margin * width, ik_seeds)
-        goals = [q for q in goals if accept_goal is None or accept_goal(q)]
-        if not goals:
+    for q_goal in rng.uniform(robot.q_min + goal_margin * width, robot.q_max - goal_margin * width, size=(samples, 6)):
+        if accept_goal is not None and not accept_goal(q_goal):
             continue
-        starts = _distinct_solutions(robot, start_from_goal(R_g, p_g), rng, robot.q_min + START_MARGIN * width,
-                                     robot.q_max - START_MARGIN * width, ik_seeds)
-        starts = [q for q in starts if accept_start is None or accept_start(q)]
-        for q_goal in goals:
-            for q_start in starts:
-                out.append((float(np.sum(np.abs(q_start - q_goal) / width)), q_goal, q_start))
+        R_g, p_g = robot.camera_pose(q_goal)
+        target_p = p_g + R_g @ t_ct
+        if not UR5E_TARGET_HEIGHT[0] <= target_p[2] <= UR5E_TARGET_HEIGHT[1]:
+            continue
+        if math.hypot(target_p[0], target_p[1]) < UR5E_TARGET_MIN_REACH:
+            continue
+        # the start on the goal's branch: inverse kinematics from the goal joints
+        q_start = inverse_kinematics(robot, start_from_goal(R_g, p_g), q_goal, iterations=300, max_step=0.05)
+        if q_start is None or np.any(q_start < lo) or np.any(q_start > hi):
+            continue
+        if accept_start is not None and not accept_start(q_start):
+            continue
+        score = float(np.sum(np.abs(q_start - q_goal) / width))
+        out.append((score, q_goal.copy(), q_start, (R_g @ R_ct, target_p)))
     out.sort(key=lambda c: -c[0])
     return out
 
 
 def _ur5e_pick(candidates, description: str, duration: float = 90.0) -> Scenario | None:
-    for _, q_goal, q_start in candidates:
+    from sim.experiments.gantry import _quat_wxyz
+
+    for _, q_goal, q_start, (R_t, p_t) in candidates:
         scenario = Scenario(
             robot="ur5e", q_start=tuple(float(v) for v in q_start), q_goal=tuple(float(v) for v in q_goal),
             duration=duration, description=description,
+            target=(tuple(float(v) for v in p_t), tuple(float(v) for v in _quat_wxyz(R_t))),
         )  # fmt: skip
         if reaches_true_pose_with_limits_ignored(scenario):
             return scenario
@@ -155,10 +145,10 @@ UR5E_RULE = (
 )
 
 
-def ur5e_scenario(seed: int = 0, gammas: int = 64) -> Scenario:
+def ur5e_scenario(seed: int = 0, samples: int = 2000) -> Scenario:
     """The UR5e's scenario by the rule of the module doc (``python -m sim.experiments.scenario_rules``
     prints it; :data:`sim.experiments.scenario.UR5E` holds the result).  ValueError if none."""
-    candidates = ur5e_candidates(np.random.default_rng(seed), gammas, goal_margin=RHO)
+    candidates = ur5e_candidates(np.random.default_rng(seed), samples, goal_margin=RHO)
     found = _ur5e_pick(candidates, UR5E_RULE)
     if found is None:
         raise ValueError(f"no UR5e scenario among {len(candidates)} candidates (seed {seed})")
@@ -189,14 +179,14 @@ def _afma6_member(seed: int, k: int, samples: int = 2000) -> Scenario | None:
     )  # fmt: skip
 
 
-def _ur5e_member(seed: int, k: int, gammas: int = 24) -> Scenario | None:
+def _ur5e_member(seed: int, k: int, samples: int = 500) -> Scenario | None:
     from controller.avoidance import JointLimitCost
     from hal.robot import RobotModel
 
     robot = RobotModel.load("ur5e")
     cost = JointLimitCost(robot.q_min, robot.q_max, RHO)
     candidates = ur5e_candidates(
-        np.random.default_rng((seed, k)), gammas, goal_margin=FAMILY_GOAL_MARGIN,
+        np.random.default_rng((seed, k)), samples, goal_margin=FAMILY_GOAL_MARGIN,
         accept_goal=_goal_near_limit(robot, cost), accept_start=lambda q: in_band(robot, q),
     )  # fmt: skip
     return _ur5e_pick(candidates[:4], f"ur5e near-limit family, seed {seed}, member {k}: {FAMILY_RULE}")
@@ -222,7 +212,31 @@ def near_limit_family(robot: str, n: int, seed: int = 0, *, max_draws: int | Non
     return out
 
 
+def write_ur5e_scene(target, path=None) -> None:
+    """Write the UR5e reproduction's scene: sim/models/ur5e_scene.xml with the target body at
+    ``target`` = (pos (3,) [m], quat (w, x, y, z)), to ``path`` (default
+    :data:`UR5E_REPRODUCE_SCENE` in the models directory)."""
+    import re
+
+    from hal.robot import MODELS_DIR, scene_path
+
+    text = scene_path("ur5e").read_text()
+    fmt = lambda a: " ".join(f"{v:.7g}" for v in a)  # noqa: E731
+    text, n = re.subn(r'(<body name="target" pos=")[^"]*(" quat=")[^"]*(")',
+                      lambda m: f"{m.group(1)}{fmt(target[0])}{m.group(2)}{fmt(target[1])}{m.group(3)}", text)
+    if n != 1:
+        raise ValueError(f"ur5e_scene.xml: expected one target body, found {n}")
+    header = (
+        "<!--\n  Written by `python -m sim.experiments.scenario_rules` (do not edit): the UR5e cell of\n"
+        "  ur5e_scene.xml with the target placed by the UR5e scenario rule (sim/experiments/scenario_rules.py),\n"
+        "  on a stand, for `vservo reproduce` and `vservo demo`.\n-->\n"
+    )
+    (MODELS_DIR / UR5E_REPRODUCE_SCENE if path is None else path).write_text(header + text)
+
+
 if __name__ == "__main__":  # python -m sim.experiments.scenario_rules: the UR5e scenario by its rule
     found = ur5e_scenario()
+    write_ur5e_scene(found.target)
     print("q_start =", tuple(round(v, 8) for v in found.q_start))
     print("q_goal  =", tuple(round(v, 8) for v in found.q_goal))
+    print("target  =", tuple(tuple(round(v, 7) for v in a) for a in found.target))

@@ -116,7 +116,7 @@ def draw_starts(
     from sim.camera import SimCamera
     from sim.world import SimWorld
 
-    world = SimWorld(scenario.robot, scenario.scene)
+    world = SimWorld(scenario.robot, scenario.scene, target_pose=scenario.target)
     robot = world.robot
     camera = SimCamera(world, "analytic")
     q_nominal = np.asarray(scenario.q_start, dtype=float)
@@ -165,26 +165,94 @@ def draw_starts(
     return starts
 
 
+#: a target lost this soon [s] after a removal counts against the removal (issue 22's target)
+LOST_AFTER_REMOVAL_S = 2.0
+
+
 def _one_run(args) -> dict:
-    """Worker: one run of the sweep, as its JSON record."""
+    """Worker: one run, as its JSON record (``label`` names the controller: the variant, or
+    an ablation's name for the variant with other settings)."""
     from sim.experiments.reproduce import run_variant
 
-    index, scenario, variant, settings = args
+    index, scenario, variant, settings, label = args
     result = run_variant(scenario, variant, settings)
+    kinds = [e["kind"] for e in result.events]
     return {
         "start_index": index,
-        "variant": result.variant,
+        "variant": label,
         "outcome": result.outcome,
         "final_error": result.final_error,
         "pose_error_m": result.pose_error_m,
         "pose_error_rad": result.pose_error_rad,
         "converge_time_s": result.converge_time_s,
+        "duration_s": result.duration_s,
         "limit_joint": result.limit_joint,
         "failed_task": result.failed_task,
         "detail": result.detail,
+        "removals": kinds.count("remove"),
+        "reinsertions": kinds.count("reinsert"),
         "events": result.events,
+        "limit_crossings": result.limit_crossings,
         "wall_time_s": result.wall_time_s,
     }
+
+
+def run_jobs(jobs: Sequence[tuple], workers: int, progress: Callable[[dict], None] | None = None) -> list[dict]:
+    """Every job (start index, scenario, variant, ReproduceSettings, label) run, on ``workers``
+    processes, as records in job order."""
+    runs: list[dict] = []
+    if workers == 1:
+        for job in jobs:
+            runs.append(_one_run(job))
+            if progress:
+                progress(runs[-1])
+        return runs
+    # spawn: a fresh interpreter per worker (MuJoCo and threads do not like fork)
+    env_threads = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            for record in pool.map(_one_run, jobs):
+                runs.append(record)
+                if progress:
+                    progress(record)
+    finally:
+        for k, v in env_threads.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return runs
+
+
+def lost_after_removal(record: dict, within: float = LOST_AFTER_REMOVAL_S) -> bool:
+    """Did the run end with the target lost within ``within`` [s] of a removal?"""
+    if record["outcome"] != "target_lost":
+        return False
+    end = record["duration_s"]
+    return any(e["kind"] == "remove" and 0.0 <= end - e["time_s"] <= within for e in record["events"])
+
+
+def summarise(runs: Sequence[dict], variants: Sequence[str]) -> dict:
+    """Per controller: the count of each outcome, the removals and re-insertions per run (mean
+    and max), the median time to the goal [s] of the converged runs, and the runs that lost
+    the target within :data:`LOST_AFTER_REMOVAL_S` of a removal."""
+    out = {}
+    for v in variants:
+        mine = [r for r in runs if r["variant"] == v]
+        times = sorted(r["converge_time_s"] for r in mine if r["converge_time_s"] is not None)
+        removals = [r["removals"] for r in mine]
+        out[v] = {
+            **{o: sum(r["outcome"] == o for r in mine) for o in OUTCOMES},
+            "runs": len(mine),
+            "removals_per_run": round(float(np.mean(removals)), 3) if mine else 0.0,
+            "max_removals": max(removals, default=0),
+            "runs_with_removal": sum(n > 0 for n in removals),
+            "median_time_to_goal_s": round(float(np.median(times)), 2) if times else None,
+            "lost_after_removal": sum(lost_after_removal(r) for r in mine),
+        }
+    return out
 
 
 def run_sweep(
@@ -198,39 +266,36 @@ def run_sweep(
     """Every variant from every start (module doc); the ``{"sweep": {...}}`` report of
     ``vservo reproduce --sweep --json``.  ``settings``: the runs' ReproduceSettings."""
     starts = draw_starts(scenario, sweep, rho=settings.controller.rho)
-    jobs = [(i, replace(scenario, q_start=q), v, settings) for i, q in enumerate(starts) for v in variants]
-    runs: list[dict] = []
-    if sweep.workers == 1:
-        for job in jobs:
-            runs.append(_one_run(job))
-            if progress:
-                progress(runs[-1])
-    else:
-        # spawn: a fresh interpreter per worker (MuJoCo and threads do not like fork)
-        env_threads = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-        os.environ.setdefault("OMP_NUM_THREADS", "1")
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-        try:
-            with ProcessPoolExecutor(max_workers=sweep.workers, mp_context=get_context("spawn")) as pool:
-                for record in pool.map(_one_run, jobs):
-                    runs.append(record)
-                    if progress:
-                        progress(record)
-        finally:
-            for k, v in env_threads.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-    summary = {v: {o: 0 for o in OUTCOMES} for v in variants}
-    for r in runs:
-        summary[r["variant"]][r["outcome"]] += 1
+    jobs = [(i, replace(scenario, q_start=q), v, settings, v) for i, q in enumerate(starts) for v in variants]
+    runs = run_jobs(jobs, sweep.workers, progress)
     return {
         "sweep": {
             **{k: v for k, v in asdict(sweep).items() if k != "workers"},
             "robot": scenario.robot,
             "starts": [list(q) for q in starts],
-            "summary": summary,
+            "summary": summarise(runs, variants),
+            "runs": runs,
+        }
+    }
+
+
+def run_family(
+    scenarios: Sequence[Scenario], variants: Sequence[str], settings, *, rule: str, seed: int, workers: int = 2,
+    progress: Callable[[dict], None] | None = None,
+) -> dict:
+    """Every variant on every scenario of a family (``vservo reproduce --goal-near-limits``):
+    the ``{"sweep": {...}}`` report, with the ``rule`` that made the scenarios and each one's
+    start, goal and target."""
+    jobs = [(i, sc, v, settings, v) for i, sc in enumerate(scenarios) for v in variants]
+    runs = run_jobs(jobs, workers, progress)
+    return {
+        "sweep": {
+            "family": "goal-near-limits", "rule": rule, "n": len(scenarios), "seed": seed,
+            "robot": scenarios[0].robot if scenarios else None,
+            "scenarios": [{"q_start": list(sc.q_start), "q_goal": list(sc.q_goal),
+                           "target": [list(sc.target[0]), list(sc.target[1])] if sc.target else None}
+                          for sc in scenarios],
+            "summary": summarise(runs, variants),
             "runs": runs,
         }
     }
@@ -239,11 +304,15 @@ def run_sweep(
 def format_sweep(report: dict) -> str:
     """The table of outcome counts per variant of a sweep report."""
     s = report["sweep"]
-    header = ("variant", *OUTCOMES)
-    rows = [(v, *(str(counts[o]) for o in OUTCOMES)) for v, counts in s["summary"].items()]
+    header = ("variant", *OUTCOMES, "removals/run", "median t [s]", "lost<2s")
+    rows = [
+        (v, *(str(c[o]) for o in OUTCOMES), f"{c['removals_per_run']:g}",
+         "-" if c["median_time_to_goal_s"] is None else f"{c['median_time_to_goal_s']:g}", str(c["lost_after_removal"]))
+        for v, c in s["summary"].items()
+    ]  # fmt: skip
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))  # noqa: E731
-    title = (
+    title = f"{s['n']} {s['robot']} scenarios of the near-limit family, seed {s['seed']} ({s['rule']})" if "family" in s else (
         f"sweep: {s['n']} starts around the {s['robot']} start, seed {s['seed']}, rotation "
         f"[{s['rotation_deg'] / 2:g}, {s['rotation_deg']:g}] deg about a random axis through the target, "
         f"translation ±{s['translation_m']:g} m" + (", a joint in its avoidance zone" if s["near_limits"] else "")
