@@ -57,6 +57,7 @@ from controller.messages import ControllerStatus
 from controller.servo import ControlOutput, ServoConfig, ServoController, StackEvent
 from hal.arm.limits import JointLimits
 from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
+from hal.robot import available_robots
 from hal.runtime.codec import all_finite
 from hal.runtime.health import now_stamp
 from vision.features import feature_error
@@ -342,11 +343,11 @@ VARIANTS = ("classical", "stack", "stack+gradient", "full")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hal.runtime.cli_args import positive_float, rate_hz
+    from hal.runtime.cli_args import add_robot_model_argument, positive_float, rate_hz
     from hal.runtime.config import add_zenoh_arguments
 
     parser.add_argument("--desired", required=True, help="desired features JSON (made by `vservo vision --teach`)")
-    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    add_robot_model_argument(parser, available_robots)
     parser.add_argument("--variant", choices=VARIANTS, default="full", help="classical, stack, stack+gradient or full (default full)")
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--gain", type=positive_float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
@@ -407,7 +408,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         robot = RobotModel.load(args.robot_model)
     except Exception as exc:  # noqa: BLE001 - an unknown model: one line
-        raise UsageError("--model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
+        raise UsageError("--robot-model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
     try:
         servo = build_servo(robot, args.variant, args.rate, args.gain, desired.s_star)
     except VservoError as exc:

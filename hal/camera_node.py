@@ -77,8 +77,9 @@ def _run(args: argparse.Namespace) -> int:
             source.close()
             source = open_source(args.source, width=args.width, height=args.height)
     except SourceError as exc:
-        log.error("cannot open the image source: %s", exc)
-        return 1
+        from hal.runtime.cli_args import ProgramError
+
+        raise ProgramError(f"cannot open the image source: {exc}") from None
     seq = 0
     with source, NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
         node.stop.install()

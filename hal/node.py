@@ -41,7 +41,20 @@ from hal.messages import (
     JointVelocityCommand,
 )
 from hal.node_logic import FAULT, REQUESTED, HalLogic, RecoveryRule
-from hal.runtime.cli_args import UsageError, apply_priority, finite_float, guarded, positive_float, rate_hz
+from hal.robot import available_robots
+from hal.runtime.cli_args import (
+    ProgramError,
+    UsageError,
+    add_robot_model_argument,
+    apply_priority,
+    finite_float,
+    guarded,
+    key_value,
+    one_of,
+    positive_float,
+    positive_int,
+    rate_hz,
+)
 from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
 from hal.runtime.keys import Keys
@@ -52,9 +65,23 @@ log = logging.getLogger("vservo.hal")
 PROGRAM = "hal"
 
 
+def backend_names() -> list[str]:
+    """The names ``--backend`` takes: ``sim`` (the MuJoCo arm), ``can``, and every other
+    registered backend (the registry's own name of the MuJoCo arm, ``mujoco``, is ``sim`` here)."""
+    from hal.arm.backends import available_backends
+
+    return ["sim", "can", *sorted(n for n in available_backends() if n not in ("sim", "can", "mujoco"))]
+
+
+def _can_protocol_names() -> list[str]:
+    from hal.can.protocol import available_protocols
+
+    return sorted(available_protocols())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
-    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    parser.add_argument("--backend", type=one_of("arm backend", backend_names), default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
+    add_robot_model_argument(parser, available_robots)
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--command-timeout", type=positive_float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
     parser.add_argument("--decel", type=positive_float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
@@ -65,16 +92,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
     parser.add_argument("--camera-rate", type=rate_hz, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
-    parser.add_argument("--can-protocol", default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
+    parser.add_argument("--can-protocol", type=one_of("CAN protocol", _can_protocol_names), default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
     parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan; remote: the shared virtual bus of `vservo can-bus`)")
     parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0; remote: ws://127.0.0.1:54701/)")
-    parser.add_argument("--can-bitrate", type=int, default=None, help="can: bitrate [bit/s] (default: the interface's)")
-    parser.add_argument("--can-rate", type=float, default=250.0, help="can: driver cycle rate [Hz] (default 250)")
+    parser.add_argument("--can-bitrate", type=positive_int, default=None, help="can: bitrate [bit/s] (default: the interface's)")
+    parser.add_argument("--can-rate", type=rate_hz, default=250.0, help="can: driver cycle rate [Hz] (default 250)")
     parser.add_argument("--can-emulate", action="store_true", help="can: also run emulated drives on the bus in this process (python-can virtual interface: the whole chain without hardware)")
     parser.add_argument("--can-supervision", choices=("auto", "strict", "relaxed"), default="auto", help="can: supervision deadlines: strict (hardware: 3 cycles, 80 ms heartbeat, 50 ms RPDO deadline), relaxed (frames through other processes: 10 cycles, 250 ms), auto: relaxed on the remote interface (default)")
-    parser.add_argument("--can-protocol-option", action="append", default=[], metavar="KEY=VALUE", help="can: a protocol option, e.g. heartbeat_period=0.05 or node_ids=1,2,3,4,5,6 (repeatable)")
-    parser.add_argument("--can-switch-interval", type=float, default=None, metavar="S", help="can: the thread switch interval [s] while the arm runs (e.g. 0.0005; default: the interpreter's, 5 ms)")
-    parser.add_argument("--backend-arg", action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
+    parser.add_argument("--can-protocol-option", type=key_value, action="append", default=[], metavar="KEY=VALUE", help="can: a protocol option, e.g. heartbeat_period=0.05 or node_ids=1,2,3,4,5,6 (repeatable)")
+    parser.add_argument("--can-switch-interval", type=positive_float, default=None, metavar="S", help="can: the thread switch interval [s] while the arm runs (e.g. 0.0005; default: the interpreter's, 5 ms)")
+    parser.add_argument("--backend-arg", type=key_value, action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
     parser.add_argument("--verbose", "-v", action="store_true")
     _add_priority(parser)
     add_zenoh_arguments(parser)
@@ -194,7 +221,7 @@ def _parse_backend_args(items: list[str]) -> dict[str, object]:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep:
-            raise SystemExit(f"vservo hal: --backend-arg {item!r}: expected KEY=VALUE")
+            raise UsageError("--backend-arg", f"{item!r}: expected KEY=VALUE")
         for cast in (int, float):
             try:
                 out[key] = cast(value)
@@ -208,7 +235,7 @@ def _parse_backend_args(items: list[str]) -> dict[str, object]:
 
 def _can_options(args: argparse.Namespace) -> dict:
     """CanArm keyword arguments from the --can-* options and --backend-arg (a bad value:
-    SystemExit with one line)."""
+    :class:`UsageError`)."""
     from hal.can.driver import relaxed_supervision
 
     options = _parse_backend_args(args.backend_arg)
@@ -218,7 +245,7 @@ def _can_options(args: argparse.Namespace) -> dict:
             try:
                 value = [int(x, 0) for x in str(value).split(",")]
             except ValueError:
-                raise SystemExit(f"vservo hal: --can-protocol-option node_ids={value}: expected comma-separated ids") from None
+                raise UsageError("--can-protocol-option", f"node_ids={value}: expected comma-separated ids") from None
         proto[key] = value
     if proto:
         options["protocol_options"] = {**options.get("protocol_options", {}), **proto}
@@ -293,7 +320,7 @@ def _check_q_start(args: argparse.Namespace) -> None:
     try:
         robot = RobotModel.load(args.robot_model)
     except Exception as exc:  # noqa: BLE001 - an unknown model: said in one line
-        raise UsageError("--model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
+        raise UsageError("--robot-model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
     q = np.asarray(args.q_start, dtype=float)
     if q.shape != (robot.n,):
         raise UsageError("--q-start", f"{q.size} value(s) given, the {args.robot_model} has {robot.n} joints")
@@ -344,9 +371,10 @@ def _run(args: argparse.Namespace) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         arm, cleanup = make_backend(args, camera_mode)
-    except Exception as exc:  # a missing bus, an unknown model...: say so, no traceback
-        log.error("cannot open the %s arm: %s: %s", args.backend, type(exc).__name__, exc)
-        return 1
+    except UsageError:
+        raise
+    except Exception as exc:  # a missing bus, an unknown model...: say so in one line, no traceback
+        raise ProgramError(f"cannot open the {args.backend} arm: {type(exc).__name__}: {exc}") from None
     limits = arm.limits
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
     rule = None if args.no_recovery else RecoveryRule(backoff=args.resume_backoff, max_backoff=max(RecoveryRule.max_backoff, args.resume_backoff))

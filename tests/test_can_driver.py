@@ -477,8 +477,8 @@ def two_process_bus(request):
 def emulator_process(two_process_bus):
     interface, channel, _ = two_process_bus
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hal.tools.cli", "emulate-arm", "--protocol", "cia402", "--interface", interface,
-         "--channel", channel, "--kinematic", "--q-start", *map(str, RobotModel.load("ur5e").q_home),
+        [sys.executable, "-m", "hal.tools.cli", "emulate-arm", "--can-protocol", "cia402", "--can-interface", interface,
+         "--can-channel", channel, "--kinematic", "--q-start", *map(str, RobotModel.load("ur5e").q_home),
          "--rate", str(two_process_bus[2]["rate"])],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )

@@ -331,8 +331,8 @@ def test_socketcan_without_kernel_support_says_what_to_do_instead():
     "args, words",
     [
         (["emulate-arm"], ["no CAN interface given"]),
-        (["emulate-arm", "--interface", "remote", "--channel", "ws://127.0.0.1:1/"], ["connection refused"]),
-        (["can-monitor", "--interface", "remote"], ["needs the server's address"]),
+        (["emulate-arm", "--can-interface", "remote", "--can-channel", "ws://127.0.0.1:1/"], ["connection refused"]),
+        (["can-monitor", "--can-interface", "remote"], ["needs the server's address"]),
         (["emulate-arm", "--node-ids", "1,x"], ["node ids"]),
     ],
 )

@@ -63,7 +63,7 @@ def test_monitor_decodes_live_traffic_and_faults(capsys):
     try:
         parser = argparse.ArgumentParser()
         add_arguments(parser)
-        args = parser.parse_args(["--interface", "virtual", "--channel", pair.channel, "--duration", "1.0",
+        args = parser.parse_args(["--can-interface", "virtual", "--can-channel", pair.channel, "--duration", "1.0",
                                   "--summary", "0.5", "--no-sync"])
         thread = threading.Thread(target=monitor_run, args=(args,))
         thread.start()
@@ -90,14 +90,14 @@ def test_monitor_decodes_live_traffic_and_faults(capsys):
 @pytest.mark.hil
 def test_programs_start_and_stop_as_commands():
     base = [sys.executable, "-m", "hal.tools.cli"]
-    emu = subprocess.run(base + ["emulate-arm", "--protocol", "piper", "--kinematic", "--interface", "virtual",
-                                 "--channel", "cmdtest", "--duration", "0.3", "--status", "0.1"],
+    emu = subprocess.run(base + ["emulate-arm", "--can-protocol", "piper", "--kinematic", "--can-interface", "virtual",
+                                 "--can-channel", "cmdtest", "--duration", "0.3", "--status", "0.1"],
                          capture_output=True, text=True, timeout=60)
     assert emu.returncode == 0, emu.stderr
     assert "emulated piper arm" in emu.stdout and "states=" in emu.stdout
-    mon = subprocess.run(base + ["can-monitor", "--interface", "virtual", "--channel", "cmdtest", "--duration", "0.2"],
+    mon = subprocess.run(base + ["can-monitor", "--can-interface", "virtual", "--can-channel", "cmdtest", "--duration", "0.2"],
                          capture_output=True, text=True, timeout=60)
     assert mon.returncode == 0 and "0 frames" in mon.stdout
-    bad = subprocess.run(base + ["can-monitor", "--interface", "no-such-interface", "--duration", "0.1"],
+    bad = subprocess.run(base + ["can-monitor", "--can-interface", "no-such-interface", "--duration", "0.1"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "cannot open CAN bus" in bad.stderr

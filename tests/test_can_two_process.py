@@ -79,7 +79,7 @@ class Emulator(Program):
     """``vservo emulate-arm --control`` on the bus ``url``."""
 
     def __init__(self, url: str, protocol: str) -> None:
-        super().__init__(["emulate-arm", "--protocol", protocol, "--interface", "remote", "--channel", url, "--kinematic",
+        super().__init__(["emulate-arm", "--can-protocol", protocol, "--can-interface", "remote", "--can-channel", url, "--kinematic",
                           "--q-start", *map(str, Q_HOME), "--rate", str(RATE), "--status", "0", "--control"], stdin=True)
         self.wait_line(lambda line: line.startswith("# emulated"))
 

@@ -457,9 +457,10 @@ def test_replay_refuses_an_unfinished_recording(tmp_path, setup, capsys):
     write_recording(tmp_path / "messages.mcap", setup)
     raw = (tmp_path / "messages.mcap").read_bytes()
     (tmp_path / "messages.mcap").write_bytes(raw[: len(raw) // 2])  # killed while writing: no summary, no footer
-    assert main(["replay", str(tmp_path)]) == 2
-    assert "messages.mcap" in capsys.readouterr().err
-    assert main(["replay", str(tmp_path / "nothing-here")]) == 2
+    assert main(["replay", str(tmp_path)]) == 1  # a file of the wrong kind: a runtime failure (docs/cli.md)
+    err = capsys.readouterr().err
+    assert "messages.mcap" in err and "unfinished recording" in err
+    assert main(["replay", str(tmp_path / "nothing-here")]) == 1
 
 
 def test_replay_serves_the_recording_to_a_websocket_client(tmp_path, setup):

@@ -155,7 +155,7 @@ class CameraIntrinsics:
     def load(cls, path: str | Path) -> CameraIntrinsics:
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 text at all (an image)
             raise InvalidIntrinsics("file", str(path), f"cannot read intrinsics JSON: {exc}") from exc
         if not isinstance(data, dict):
             raise InvalidIntrinsics("file", str(path), "intrinsics JSON must be an object")

@@ -58,6 +58,9 @@ def load_desired(path: str):
     from vision.exceptions import VisionError
     from vision.pipeline import DesiredFeatures
 
+    problem = cli_args.file_problem(path)  # a FIFO would block the read for ever
+    if problem:
+        raise InvalidDesired(path, problem)
     try:
         desired = DesiredFeatures.load(path)
     except VisionError as exc:
@@ -74,6 +77,24 @@ def load_desired(path: str):
         if not (np.isfinite(value) and value > 0):
             raise InvalidDesired(path, f"{name} = {value!r} must be finite and > 0")
     return desired
+
+
+def load_intrinsics(path: str):
+    """:class:`vision.camera.CameraIntrinsics` from the JSON file ``path``, checked
+    (:func:`check_intrinsics`); :class:`ValueError` naming the file for anything else: no
+    such file, not a regular file, not JSON (an image given by mistake), bad values."""
+    from hal.errors import VservoError
+    from vision.camera import CameraIntrinsics
+
+    problem = cli_args.file_problem(path)
+    if problem:
+        raise ValueError(f"intrinsics {path}: {problem}")
+    try:
+        intrinsics = CameraIntrinsics.load(path)
+    except VservoError as exc:
+        raise ValueError(f"intrinsics {path}: {exc}") from None
+    check_intrinsics(intrinsics, str(path))
+    return intrinsics
 
 
 def check_intrinsics(intr, source: str) -> None:
@@ -235,7 +256,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--desired", default=None, help="desired features JSON (for the feature error; made by --teach)")
     parser.add_argument("--teach", default=None, metavar="FILE", help="record the next frame as the goal into FILE and exit")
     parser.add_argument("--intrinsics", default=None, help="camera intrinsics JSON (default: the simulated ur5e camera, 640x480)")
-    parser.add_argument("--sim-arm", default="ur5e", help="simulated robot whose camera gives the default intrinsics (default ur5e)")
+    from hal.robot import available_robots
+
+    cli_args.add_robot_model_argument(parser, available_robots, help="simulated robot whose camera gives the default intrinsics", old=("--sim-arm",))
     parser.add_argument("--depth-mode", choices=("pnp", "prior"), default="pnp", help="depths from the target's pose (pnp, default) or one a-priori depth")
     parser.add_argument("--teach-timeout", type=cli_args.positive_float, default=10.0, help="--teach: give up when no frame came for this long [s] (default 10)")
     parser.add_argument("--verbose", "-v", action="store_true")
@@ -268,7 +291,6 @@ def _run(args: argparse.Namespace) -> int:
     from hal.runtime.config import config_from_args
     from hal.runtime.keys import Keys
     from hal.runtime.node import NodeRuntime, setup_logging
-    from vision.camera import CameraIntrinsics
     from vision.pipeline import VisionPipeline
 
     setup_logging(args.verbose)
@@ -277,17 +299,15 @@ def _run(args: argparse.Namespace) -> int:
     apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
+    if args.teach:
+        cli_args.output_file(args.teach, "--teach")
     if args.intrinsics:
-        try:
-            intrinsics = CameraIntrinsics.load(args.intrinsics)
-        except VservoError as exc:
-            raise ValueError(f"intrinsics {args.intrinsics}: {exc}") from None
-        check_intrinsics(intrinsics, args.intrinsics)
+        intrinsics = load_intrinsics(args.intrinsics)
     else:
         try:
-            intrinsics = default_intrinsics(args.sim_arm)
+            intrinsics = default_intrinsics(args.robot_model)
         except (OSError, LookupError, ValueError, VservoError) as exc:
-            raise UsageError("--sim-arm", f"no default intrinsics for {args.sim_arm!r}: {exc}") from None
+            raise UsageError("--robot-model", f"no default intrinsics for {args.robot_model!r}: {exc}") from None
     desired = load_desired(args.desired) if args.desired else None
     pipeline = VisionPipeline(intrinsics, desired=desired, depth_mode=args.depth_mode)
     logic = VisionLogic(pipeline)

@@ -263,7 +263,7 @@ class DesiredFeatures:
     def load(cls, path: str | Path) -> DesiredFeatures:
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 text at all (an image)
             raise DesiredFormatError(str(path), f"cannot read JSON: {exc}") from exc
         return cls.from_dict(data, str(path))
 

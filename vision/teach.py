@@ -75,7 +75,9 @@ def _intrinsics(args) -> CameraIntrinsics:
     """The camera of ``--intrinsics``, else of ``--fovy`` and ``--size`` (``run`` has checked
     that one is given; ``--size`` is already ``WIDTHxHEIGHT``, :func:`cli_args.image_size`)."""
     if args.intrinsics is not None:
-        return CameraIntrinsics.load(args.intrinsics)
+        from vision.node import load_intrinsics
+
+        return load_intrinsics(str(args.intrinsics))
     width, height = (int(v) for v in args.size.split("x"))
     return CameraIntrinsics.from_fovy(width, height, args.fovy)
 
@@ -95,9 +97,21 @@ def _summary(desired: DesiredFeatures, intrinsics: CameraIntrinsics, target: Tar
 def run(args: argparse.Namespace) -> int:
     """``vservo teach``: exit 0 written, 1 runtime error (unreadable image, unwritable
     output), 2 usage (no camera given), 3 refused (badly conditioned goal)."""
+    from vision.node import cli_args
+
+    return cli_args.guarded("teach", lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from vision.node import cli_args
+
     if args.intrinsics is None and args.fovy is None:
-        print("vservo teach: give the camera: --intrinsics FILE or --fovy DEG [--size WxH]", file=sys.stderr)
-        return 2
+        raise cli_args.UsageError("", "give the camera: --intrinsics FILE or --fovy DEG [--size WxH]")
+    if args.depth_mode == "prior" and args.depth is None and args.image is not None:
+        raise cli_args.UsageError("--depth-mode prior", "needs --depth Z [m], the a-priori depth of the dots")
+    cli_args.output_file(args.output, "--output")  # before any work: its folder must exist (vservo creates none)
+    if args.image is not None:
+        cli_args.input_file(args.image, "--image")
     try:
         intrinsics = _intrinsics(args)
         target = TargetModel(args.target_width, args.target_height, args.dot_radius)
@@ -106,9 +120,9 @@ def run(args: argparse.Namespace) -> int:
             R = rotation_from_vector(np.radians(args.pose[3:]))
             desired = DesiredFeatures.from_pose(R, np.array(args.pose[:3]), intrinsics, target)
         else:
-            image = cv2.imread(str(args.image), cv2.IMREAD_UNCHANGED) if args.image.is_file() else None
+            image = cv2.imread(str(args.image), cv2.IMREAD_UNCHANGED)
             if image is None:
-                raise VisionError(f"cannot read image {args.image}")
+                raise VisionError(f"cannot read image {args.image}: OpenCV reads no image from it (not PNG, JPEG, ...)")
             pipeline = VisionPipeline(intrinsics, target, depth_mode=args.depth_mode, depth_prior=args.depth,
                                       detector_config=DetectorConfig(threshold=threshold))
             desired = pipeline.teach(image=image)
@@ -118,17 +132,14 @@ def run(args: argparse.Namespace) -> int:
         else:
             depths, _ = pnp_depths(xy, target)
         summary = _summary(desired, intrinsics, target, depths)
-    except VisionError as exc:
-        print(f"vservo teach: {exc}", file=sys.stderr)
-        return 1
+    except (VisionError, ValueError) as exc:
+        raise cli_args.ProgramError(str(exc)) from None
     refused = summary["condition_number"] > args.max_condition and not args.force
     if not refused:
         try:
-            args.output.parent.mkdir(parents=True, exist_ok=True)
             desired.save(args.output)
         except OSError as exc:
-            print(f"vservo teach: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
-            return 1
+            raise cli_args.ProgramError(f"cannot write {args.output}: {exc.strerror or exc}") from None
     summary["written"] = None if refused else str(args.output)
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -18,7 +18,7 @@ from hal.arm.errors import ArmCommunicationError, ArmError
 #: what the CAN programs suggest when no bus is available on this machine
 VIRTUAL_BUS_ADVICE = (
     "for a virtual bus between processes run `vservo can-bus` and pass "
-    "--interface remote --channel ws://127.0.0.1:54701/"
+    "--can-interface remote --can-channel ws://127.0.0.1:54701/"
 )
 
 
@@ -60,7 +60,7 @@ def resolve_config(interface: str | None = None, channel: Any = None, bitrate: i
         if kwargs.get("interface") is None:
             raise CanBusError(
                 None, kwargs.get("channel"), "no CAN interface given",
-                "pass --interface and --channel (e.g. socketcan can0), or set CAN_INTERFACE / ~/.canrc; "
+                "pass --can-interface and --can-channel (e.g. socketcan can0), or set CAN_INTERFACE / ~/.canrc; "
                 + VIRTUAL_BUS_ADVICE,
             ) from exc
         raise CanBusError(
@@ -69,7 +69,7 @@ def resolve_config(interface: str | None = None, channel: Any = None, bitrate: i
         ) from exc
     if config.get("interface") == "remote" and not config.get("channel"):
         raise CanBusError("remote", None, "the remote interface needs the server's address",
-                          "pass --channel ws://HOST:PORT/ (what `vservo can-bus` prints)")
+                          "pass --can-channel ws://HOST:PORT/ (what `vservo can-bus` prints)")
     return config
 
 

@@ -5,8 +5,8 @@ Every frame becomes one line (time, id, service, decoded fields in joint units);
 operational) are marked ``!!``.  Every ``--summary`` seconds a table per joint: state,
 position, velocity, last command, frames seen.
 
-    vservo can-monitor --interface socketcan --channel can0 --protocol cia402
-    vservo can-monitor --channel vcan0 --protocol piper --faults-only
+    vservo can-monitor --can-interface socketcan --can-channel can0 --can-protocol cia402
+    vservo can-monitor --can-channel vcan0 --can-protocol piper --faults-only
 
 The frame decoder :class:`TrafficDecoder` is pure (a ``can.Message`` in, a
 :class:`DecodedFrame` out) and shared with the tests.
@@ -224,18 +224,22 @@ def sigterm_as_interrupt() -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--interface", help="python-can interface (socketcan, pcan, ...; default: python-can config)")
-    parser.add_argument("--channel", help="channel (can0, vcan0, ...; default: python-can config)")
-    parser.add_argument("--bitrate", type=int, help="bit rate [bit/s] where the interface sets it")
-    parser.add_argument("--protocol", choices=PROTOCOL_CHOICES, default="auto")
-    parser.add_argument("--node-ids", default="1,2,3,4,5,6", help="CiA 402 node ids, joint order (default 1..6)")
-    parser.add_argument("--counts-per-rad", type=float, default=co.AxisScaling().counts_per_unit,
+    from hal.runtime import cli_args
+
+    cli_args.add_can_bus_arguments(
+        parser,
+        interface=(None, "python-can interface (socketcan, pcan, remote, ...; default: python-can config)"),
+        channel=(None, "channel (can0, vcan0, ws://127.0.0.1:54701/ ...; default: python-can config)"),
+    )
+    cli_args.add_can_protocol_argument(parser, PROTOCOL_CHOICES, default="auto", help="protocol to decode (auto: told by the frames)")
+    parser.add_argument("--node-ids", type=cli_args.can_node_ids, default=[1, 2, 3, 4, 5, 6], help="CiA 402 node ids, joint order (default 1,2,3,4,5,6)")
+    parser.add_argument("--counts-per-rad", type=cli_args.positive_float, default=co.AxisScaling().counts_per_unit,
                         help="CiA 402 position units per rad (default: 20-bit encoder per turn)")
     parser.add_argument("--faults-only", action="store_true", help="print only fault lines (and the summaries)")
     parser.add_argument("--no-sync", action="store_true", help="do not print SYNC frames")
-    parser.add_argument("--summary", type=float, default=1.0, help="joint table every this many seconds (0: never)")
-    parser.add_argument("--duration", type=float, help="stop after this many seconds")
-    parser.add_argument("--count", type=int, help="stop after this many frames")
+    parser.add_argument("--summary", type=cli_args.nonnegative_float, default=1.0, help="joint table every this many seconds (0: never)")
+    parser.add_argument("--duration", type=cli_args.positive_float, help="stop after this many seconds")
+    parser.add_argument("--count", type=cli_args.positive_int, help="stop after this many frames")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -243,13 +247,12 @@ def run(args: argparse.Namespace) -> int:
     from hal.can.driver import open_bus
 
     try:
-        node_ids = tuple(int(x, 0) for x in args.node_ids.split(","))
-        decoder = TrafficDecoder(args.protocol, node_ids, args.counts_per_rad)
+        decoder = TrafficDecoder(args.can_protocol, tuple(args.node_ids), args.counts_per_rad)
     except ValueError as exc:
         print(f"vservo can-monitor: {exc}", file=sys.stderr)
         return 2
     try:
-        bus = open_bus(args.interface, args.channel, args.bitrate)
+        bus = open_bus(args.can_interface, args.can_channel, args.can_bitrate)
     except ArmCommunicationError as exc:
         print(f"vservo can-monitor: {exc}", file=sys.stderr)
         return 1
@@ -257,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     next_summary = t0 + args.summary if args.summary > 0 else math.inf
     frames = faults = 0
-    print(f"# can-monitor on {bus.channel_info} ({args.protocol}); Ctrl-C to stop", flush=True)
+    print(f"# can-monitor on {bus.channel_info} ({args.can_protocol}); Ctrl-C to stop", flush=True)
     try:
         while True:
             now = time.monotonic()

@@ -8,7 +8,7 @@ every client is an ordinary python-can bus of python-can-remote's ``remote`` int
     can.Bus(interface="remote", channel="ws://127.0.0.1:54701/")
 
 so the CAN driver, ``canopen``, ``vservo emulate-arm`` and ``vservo can-monitor`` work on it
-unchanged (``--interface remote --channel ws://127.0.0.1:54701/``).  A frame sent by one
+unchanged (``--can-interface remote --can-channel ws://127.0.0.1:54701/``).  A frame sent by one
 client reaches every other client (not itself, like a CAN controller without loop-back),
 with its flags (extended id, remote, error, FD) and data as sent, stamped at reception.
 
@@ -25,7 +25,7 @@ process to another (``vservo bench can`` measures it) instead of ~0.1 ms on a re
 
     vservo can-bus                       # ws://127.0.0.1:54701/, until Ctrl-C
     vservo can-bus --port 0              # a free port, printed on the first line
-    vservo can-bus --host 0.0.0.0 --interface socketcan --channel can0   # share a real bus
+    vservo can-bus --host 0.0.0.0 --can-interface socketcan --can-channel can0   # share a real bus
 """
 
 from __future__ import annotations
@@ -408,7 +408,7 @@ class PythonCanRemoteBus:
     """python-can-remote's own server (``python -m can_remote``) sharing the bus
     ``interface``/``channel``/``bitrate`` (default a private ``virtual`` channel): each
     client gets two threads and its own python-can bus in the server.  It is what shares a
-    real bus (``--interface socketcan --channel can0``) with other machines; for a virtual
+    real bus (``--can-interface socketcan --can-channel can0``) with other machines; for a virtual
     bus :class:`VirtualCanBus` relays the same protocol faster.  Same methods."""
 
     kind = "python-can-remote server"
@@ -468,14 +468,20 @@ class PythonCanRemoteBus:
 
 # ------------------------------------------------------------------ the command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default=DEFAULT_HOST,
+    from hal.runtime.cli_args import host_name
+
+    parser.add_argument("--host", type=host_name, default=DEFAULT_HOST,
                         help=f"address to listen on (default {DEFAULT_HOST}: this machine only; 0.0.0.0: every network)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+    from hal.runtime import cli_args
+
+    parser.add_argument("--port", type=cli_args.port_number, default=DEFAULT_PORT,
                         help=f"TCP port (default {DEFAULT_PORT}; 0: a free port, printed on the first line)")
-    parser.add_argument("--interface", default="virtual",
-                        help="the bus shared: python-can interface (default virtual: a bus that exists only in this server)")
-    parser.add_argument("--channel", help="its channel (e.g. can0 to share a real bus with other machines)")
-    parser.add_argument("--bitrate", type=int, help="its bit rate [bit/s], where the interface sets one")
+    cli_args.add_can_bus_arguments(
+        parser,
+        interface=("virtual", "the bus shared: python-can interface (default virtual: a bus that exists only in this server)"),
+        channel=(None, "its channel (e.g. can0 to share a real bus with other machines)"),
+        bitrate_help="its bit rate [bit/s], where the interface sets one",
+    )
     parser.add_argument("--server", choices=("vservo", "python-can-remote"), default=None,
                         help="vservo: the one-thread relay (default for the virtual bus); python-can-remote: its own "
                         "server (always, to share a real bus)")
@@ -501,24 +507,24 @@ def run(args: argparse.Namespace) -> int:
 
     configure_can_logging(args.verbose)
     logging.getLogger("can_remote").setLevel(logging.INFO if args.verbose else logging.WARNING)
-    if args.interface != "virtual":
+    if args.can_interface != "virtual":
         from hal.can.bus import CanBusError, open_bus
 
         try:  # check the shared bus opens, for a one-line error instead of one per client
-            open_bus(args.interface, args.channel, args.bitrate).shutdown()
+            open_bus(args.can_interface, args.can_channel, args.can_bitrate).shutdown()
         except CanBusError as exc:
             print(f"vservo can-bus: {exc}", file=sys.stderr)
             return 1
     try:
-        server = make_server(args.host, args.port, interface=args.interface, channel=args.channel,
-                             bitrate=args.bitrate, server=args.server)
+        server = make_server(args.host, args.port, interface=args.can_interface, channel=args.can_channel,
+                             bitrate=args.can_bitrate, server=args.server)
     except (VirtualBusError, ValueError) as exc:
         print(f"vservo can-bus: {exc}", file=sys.stderr)
         return 1
     sigterm_as_interrupt()
-    shared = "a virtual bus" if args.interface == "virtual" else f"{args.interface} {args.channel or ''}".strip()
+    shared = "a virtual bus" if args.can_interface == "virtual" else f"{args.can_interface} {args.can_channel or ''}".strip()
     shared += f", {server.kind}"
-    print(f"# vservo can-bus: {server.url} ({shared}); clients: --interface remote --channel {server.url}; Ctrl-C to stop",
+    print(f"# vservo can-bus: {server.url} ({shared}); clients: --can-interface remote --can-channel {server.url}; Ctrl-C to stop",
           flush=True)
     try:
         server.serve_forever()

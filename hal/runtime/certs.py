@@ -55,7 +55,7 @@ def _san(hosts: Sequence[str]):
 def _out_dir(out: Path) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise CertificateError(f"writing into {out}", f"{out} exists and is not a directory; choose another --out")
+        raise CertificateError(f"writing into {out}", f"{out} exists and is not a directory; choose another --output")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -199,14 +199,19 @@ def write_router_config(out: Path, robot: str = "arm", listen: str = "tls/0.0.0.
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hal.runtime.cli_args import one_line_errors
+    from hal.runtime import cli_args
+    from hal.runtime.config import robot_name
 
-    one_line_errors(parser)
-    parser.add_argument("--out", "-o", type=Path, default=Path("vservo-certs"), help="directory to write (default ./vservo-certs)")
+    cli_args.one_line_errors(parser)
+    output = parser.add_argument("--output", "-o", type=Path, default=Path("vservo-certs"), metavar="DIR",
+                                 help="folder to write (default ./vservo-certs; made if missing, its parent must exist)")  # fmt: skip
+    cli_args.add_deprecated_alias(parser, "--out", output)
     parser.add_argument("--identity", action="append", default=None, help=f"identity to issue (repeatable; default all: {', '.join(IDENTITIES)})")
-    parser.add_argument("--host", action="append", default=None, help="host name or IP the certificates are valid for (repeatable; default localhost, 127.0.0.1)")
+    hostname = parser.add_argument("--hostname", action="append", type=cli_args.host_name, default=None, metavar="HOST",
+                                   help="host name or IP address the certificates are valid for (repeatable; default localhost, 127.0.0.1)")  # fmt: skip
+    cli_args.add_deprecated_alias(parser, "--host", hostname)
     parser.add_argument("--new-ca", action="store_true", help="replace an existing CA (invalidates every certificate it signed)")
-    parser.add_argument("--robot", default="arm", help="robot name for the access-control rules of zenohd-router.json5 (default arm)")
+    parser.add_argument("--robot", type=robot_name, default="arm", help="robot name for the access-control rules of zenohd-router.json5 (default arm)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -216,25 +221,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from hal.runtime.cli_args import UsageError
-    from hal.runtime.keys import InvalidRobotName, Keys
+    from hal.runtime.cli_args import UsageError, output_folder
 
-    try:
-        Keys(args.robot)
-    except InvalidRobotName as exc:
-        raise UsageError("--robot", str(exc)) from None
     for identity in args.identity or ():
         if not identity.replace("-", "").replace("_", "").isalnum():
             raise UsageError("--identity", f"{identity!r} is not a valid identity: use letters, digits, '_' and '-'")
+    output_folder(args.output, "--output")
     try:
         identities = args.identity or IDENTITIES
-        files = generate(args.out, identities, args.host or DEFAULT_HOSTS, new_ca=args.new_ca)
+        files = generate(args.output, identities, args.hostname or DEFAULT_HOSTS, new_ca=args.new_ca)
         if "router" in identities:
-            files.append(write_router_config(args.out, args.robot))
+            files.append(write_router_config(args.output, args.robot))
     except (CertificateError, OSError) as exc:
         print(f"vservo certs: {exc}", file=sys.stderr)
         return 1
     for f in files:
         print(f)
-    print(f"run each program with --tls {args.out} (and --identity NAME when it is not the program's name)")
+    print(f"run each program with --tls {args.output} (and --identity NAME when it is not the program's name)")
     return 0

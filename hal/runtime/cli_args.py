@@ -8,17 +8,31 @@
   for a mistake it finds later (a file that does not exist, a value that does not fit the
   robot), with the data that explains it;
 - :func:`guarded`: runs a program's body so that every error ends as one line on stderr
-  and an exit status (2 usage, 1 runtime), never a traceback (``-v`` shows it too).
+  and an exit status (2 usage, 1 runtime), never a traceback (``-v`` shows it too);
+- the checks at the edge of a program, before it starts anything or writes anything
+  (:class:`ProgramError`, exit 1): :func:`input_file` (an existing regular file: never a
+  folder, a FIFO that would block the read, a device), :func:`output_file` and
+  :func:`output_folder` (its folder must exist: a program creates only what it was asked
+  for, never the missing folders above), :func:`check_port_free` (a TCP port another
+  program holds);
+- :func:`add_deprecated_alias`: an old spelling of a renamed option, which still works for
+  one release and says so on stderr (docs/cli.md lists the names).
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import logging
 import math
+import os
+import re
+import socket
+import stat
 import sys
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from hal.runtime.errors import RuntimeFault
 
@@ -58,20 +72,21 @@ def finite_float(text: str) -> float:
     return value
 
 
+def _sign_checked(value, text: str, *, zero: bool):
+    """``value`` if it is > 0 (or >= 0 with ``zero``), else argparse's error naming ``text``."""
+    if value < 0 or (value == 0 and not zero):
+        raise argparse.ArgumentTypeError(f"{text!r} must be {'>=' if zero else '>'} 0")
+    return value
+
+
 def positive_float(text: str) -> float:
     """A finite float > 0 (argparse type), e.g. a timeout [s] or a gain [1/s]."""
-    value = finite_float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return value
+    return _sign_checked(finite_float(text), text, zero=False)
 
 
 def nonnegative_float(text: str) -> float:
     """A finite float >= 0 (argparse type)."""
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return value
+    return _sign_checked(finite_float(text), text, zero=True)
 
 
 def rate_hz(text: str) -> float:
@@ -127,14 +142,266 @@ def port_number(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """An integer > 0 (argparse type), e.g. a count."""
+    return _sign_checked(_integer(text), text, zero=False)
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer >= 0 (argparse type)."""
+    return _sign_checked(_integer(text), text, zero=True)
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def one_of(kind: str, names: Callable[[], Sequence[str]]) -> Callable[[str], str]:
+    """An argparse type: a name among ``names()`` (read when a value comes: a registry's
+    built-in and plug-in names), e.g. an arm backend; the error lists them and says which
+    one was probably meant."""
+
+    def parse(text: str) -> str:
+        known = list(names())
+        if text in known:
+            return text
+        close = difflib.get_close_matches(text, known, n=1, cutoff=0.6)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise argparse.ArgumentTypeError(f"unknown {kind} {text!r}{hint}; known: {', '.join(known)}")
+
+    return parse
+
+
+def key_value(text: str) -> str:
+    """``KEY=VALUE`` with a non-empty key (argparse type), returned as given."""
+    key, sep, _value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
+    return text
+
+
+_HOST_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+
+
+def host_problem(host: str) -> str:
+    """Why ``host`` is neither an IP address nor a DNS host name ("" when it is one): an
+    empty name, spaces, ``256.1.1.1``, ``robot_1..lan``."""
+    import ipaddress
+
+    if not host:
+        return "an empty host name"
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ipaddress.ip_address(bare)
+        return ""
+    except ValueError:
+        pass
+    if re.fullmatch(r"[0-9.]+", bare):
+        return f"{host!r} is not an IPv4 address (four numbers 0..255)"
+    if ":" in bare:
+        return f"{host!r} is not an IPv6 address"
+    labels = bare.rstrip(".").split(".")
+    if len(bare) > 253 or not all(_HOST_LABEL.match(label) for label in labels):
+        return f"{host!r} is not a host name (letters, digits and '-' between dots) nor an IP address"
+    return ""
+
+
+def host_name(text: str) -> str:
+    """An IP address or a DNS host name (argparse type)."""
+    problem = host_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+# ------------------------------------------------------------------ checks at the edge
+def file_problem(path: str | Path) -> str:
+    """Why ``path`` cannot be read as a file ("" when it can): it does not exist, is a
+    folder, or is not a regular file (a FIFO, whose read would wait for a writer; a device)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return "no such file"
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if stat.S_ISDIR(mode):
+        return "a folder, not a file"
+    if not stat.S_ISREG(mode):
+        return "not a regular file (a FIFO or a device)"
+    if not os.access(path, os.R_OK):
+        return "not readable (permission denied)"
+    return ""
+
+
+def input_file(path: str | Path, what: str) -> Path:
+    """``path`` if it is an existing, readable regular file; else :class:`ProgramError`
+    ``"<what> <path>: <why>"`` (:func:`file_problem`)."""
+    problem = file_problem(path)
+    if problem:
+        raise ProgramError(f"{what} {path}: {problem}")
+    return Path(path)
+
+
+def _folder_of(path: Path, what: str) -> None:
+    parent = path.parent
+    if not parent.exists():
+        raise ProgramError(f"{what} {path}: the folder {parent} does not exist (create it first; vservo creates no folders above what it writes)")
+    if not parent.is_dir():
+        raise ProgramError(f"{what} {path}: {parent} is not a folder")
+
+
+def output_file(path: str | Path, what: str, *, exist_ok: bool = True) -> Path:
+    """``path`` if a file can be written there: not a folder, in a folder that exists (and
+    not an existing file unless ``exist_ok``); else :class:`ProgramError`. Creates nothing."""
+    path = Path(path)
+    if path.is_dir():
+        raise ProgramError(f"{what} {path}: a folder; name a file in it")
+    if path.exists() and not exist_ok:
+        raise ProgramError(f"{what} {path}: the file exists; choose another name")
+    _folder_of(path, what)
+    return path
+
+
+def output_folder(path: str | Path, what: str) -> Path:
+    """``path`` if it is a folder or can be made as one (its parent exists); else
+    :class:`ProgramError`. Creates nothing (the caller makes ``path`` itself, no parents)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ProgramError(f"{what} {path}: exists and is not a folder")
+    if not path.exists():
+        _folder_of(path, what)
+    return path
+
+
+def check_port_free(port: int, what: str, host: str = "127.0.0.1") -> None:
+    """:class:`ProgramError` when TCP ``port`` on ``host`` is in use (another program, a
+    second demo); port 0 (a free one) always passes."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free; a listener is not
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            busy = exc.errno in (98, 48)  # EADDRINUSE (Linux, macOS)
+            reason = "in use (another program listens there: a second demo? choose another port, or 0 for a free one)" if busy else (exc.strerror or str(exc))
+            raise ProgramError(f"{what}: port {port} on {host} is {reason}" if busy else f"{what}: cannot listen on {host}:{port}: {reason}") from None
+
+
 def one_line_errors(parser: argparse.ArgumentParser) -> None:
     """Make ``parser`` report a mistake in one line, ``vservo X: error: ... (see --help)``,
-    with exit status 2, instead of argparse's usage block followed by the error."""
+    with exit status 2, instead of argparse's usage block followed by the error; an unknown
+    option or choice close to a known one says which was meant (:func:`suggestion`)."""
+    if getattr(parser, "_one_line_errors", False):
+        return
 
     def error(message: str):
-        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message} (see {parser.prog} --help)\n")
+        hint = suggestion(parser, message)
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message}{hint} (see {parser.prog} --help)\n")
 
     parser.error = error  # type: ignore[method-assign]
+    parser._one_line_errors = True  # type: ignore[attr-defined]
+
+
+_UNRECOGNIZED = re.compile(r"unrecognized arguments: (?P<args>.*)$")
+_INVALID_CHOICE = re.compile(r"invalid choice: '(?P<value>[^']*)' \(choose from (?P<choices>.*)\)$")
+
+
+def suggestion(parser: argparse.ArgumentParser, message: str) -> str:
+    """``" (did you mean --gain?)"`` for an argparse ``message`` about an unknown option
+    close to one of ``parser``'s (or an invalid choice close to a valid one), else ""."""
+    m = _UNRECOGNIZED.search(message)
+    if m:
+        known = [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
+        for word in m["args"].split():
+            option = word.split("=", 1)[0]
+            if option.startswith("--"):
+                close = difflib.get_close_matches(option, known, n=1, cutoff=0.6)
+                if close:
+                    return f" (did you mean {close[0]}?)"
+        return ""
+    m = _INVALID_CHOICE.search(message)
+    if m:
+        choices = re.findall(r"'([^']*)'", m["choices"])
+        close = difflib.get_close_matches(m["value"], choices, n=1, cutoff=0.6)
+        return f" (did you mean {close[0]}?)" if close else ""
+    return ""
+
+
+class _DeprecatedAlias(argparse.Action):
+    """An old spelling of ``target`` (an action): warns once on stderr, then does what the
+    new spelling does."""
+
+    def __init__(self, option_strings, dest, target: argparse.Action | None = None, **kwargs) -> None:
+        self.target = target
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        new = self.target.option_strings[0]
+        print(f"{parser.prog}: warning: {option_string} is deprecated, use {new} (the old spelling goes in the next release)", file=sys.stderr)
+        self.target(parser, namespace, values, new)
+
+
+def add_deprecated_alias(container, old: str, target: argparse.Action) -> None:
+    """Accept ``old`` (e.g. ``--model``) as a deprecated spelling of the option ``target``
+    (the action ``add_argument`` returned, e.g. for ``--robot-model``), hidden from
+    ``--help``; ``target``'s help names the old spelling. ``container``: the parser or the
+    argument group of ``target``."""
+    container.add_argument(old, action=_DeprecatedAlias, target=target, dest=target.dest, nargs=target.nargs,
+                           type=target.type, choices=target.choices, metavar=target.metavar,
+                           default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # fmt: skip
+    if target.help and target.help is not argparse.SUPPRESS:
+        target.help += f"; formerly {old}"
+
+
+def add_robot_model_argument(container, names: Callable[[], Sequence[str]], *, default: str = "ur5e", help: str = "robot model",
+                             old: Sequence[str] = ("--model",)) -> argparse.Action:  # fmt: skip
+    """``--robot-model MODEL``, one of ``names()`` (:func:`hal.robot.available_robots`;
+    ``old``: its deprecated spellings): the kinematic model, never the Zenoh robot name
+    (``--robot``)."""
+    action = container.add_argument("--robot-model", dest="robot_model", type=one_of("robot model", names), default=default, metavar="MODEL",
+                                    help=f"{help} (a sim/models name; default {default})")  # fmt: skip
+    for spelling in old:
+        add_deprecated_alias(container, spelling, action)
+    return action
+
+
+def add_can_bus_arguments(container, *, interface: tuple[str | None, str], channel: tuple[str | None, str],
+                          bitrate_help: str = "bit rate [bit/s], where the interface sets one", old: bool = True) -> None:  # fmt: skip
+    """``--can-interface --can-channel --can-bitrate`` (``args.can_interface`` ...), the same
+    names in every program that opens a CAN bus; ``interface`` and ``channel`` are (default,
+    help); with ``old``, ``--interface --channel --bitrate`` are their deprecated spellings."""
+    actions = {
+        "--interface": container.add_argument("--can-interface", default=interface[0], metavar="INTERFACE", help=interface[1]),
+        "--channel": container.add_argument("--can-channel", default=channel[0], metavar="CHANNEL", help=channel[1]),
+        "--bitrate": container.add_argument("--can-bitrate", type=positive_int, default=None, metavar="BITS_PER_S", help=bitrate_help),
+    }
+    if old:
+        for spelling, action in actions.items():
+            add_deprecated_alias(container, spelling, action)
+
+
+def add_can_protocol_argument(container, choices: Sequence[str], *, default: str = "cia402", help: str = "protocol of the drives",
+                              old: bool = True) -> argparse.Action:  # fmt: skip
+    """``--can-protocol`` (``args.can_protocol``; ``--protocol`` its deprecated spelling with ``old``)."""
+    action = container.add_argument("--can-protocol", choices=tuple(choices), default=default, help=f"{help} (default {default})")
+    if old:
+        add_deprecated_alias(container, "--protocol", action)
+    return action
+
+
+def can_node_ids(text: str) -> list[int]:
+    """Comma-separated CANopen node ids, distinct, 1..127, e.g. ``1,2,3,4,5,6`` (argparse type)."""
+    try:
+        ids = [int(x, 0) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated node ids (e.g. 1,2,3,4,5,6), got {text!r}") from None
+    if not all(1 <= i <= 127 for i in ids) or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"CANopen node ids are distinct, 1..127; got {text!r}")
+    return ids
 
 
 #: a niceness that puts the control loop (HAL, camera, vision, controller) before background

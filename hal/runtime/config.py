@@ -62,15 +62,23 @@ class ZenohConfigError(RuntimeFault, ValueError):
 
 def check_endpoint(endpoint: str) -> tuple[str, str]:
     """(protocol, address) of a Zenoh endpoint ``<protocol>/<address>``, e.g.
-    ``tcp/192.168.1.10:7447``; :class:`ZenohConfigError` if it is not one."""
+    ``tcp/192.168.1.10:7447``; :class:`ZenohConfigError` if it is not one: no protocol (it
+    says which endpoint was probably meant), a port outside 0..65535, a host that is neither
+    an IP address nor a host name (``256.1.1.1``: Zenoh would retry it for ever)."""
+    from hal.runtime.cli_args import host_problem
+
     m = _ENDPOINT.match(endpoint.strip())
     if m is None or m["proto"] not in PROTOCOLS:
-        raise ZenohConfigError(f"endpoint {endpoint!r} is not <protocol>/<host>:<port> with a protocol among {', '.join(PROTOCOLS[:5])} (e.g. tcp/127.0.0.1:7447)")
+        hint = f"; did you mean tcp/{endpoint.strip()}?" if re.fullmatch(r"[^/\s]+:\d+", endpoint.strip()) else ""
+        raise ZenohConfigError(f"endpoint {endpoint!r} is not <protocol>/<host>:<port> with a protocol among {', '.join(PROTOCOLS[:5])} (e.g. tcp/127.0.0.1:7447){hint}")
     proto, address = m["proto"], m["address"]
     if proto in ("tcp", "udp", "tls", "quic", "ws"):
         host, sep, port = address.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
             raise ZenohConfigError(f"endpoint {endpoint!r}: the address must be <host>:<port> with a port in 0..65535")
+        problem = host_problem(host)
+        if problem:
+            raise ZenohConfigError(f"endpoint {endpoint!r}: {problem}")
     return proto, address
 
 
@@ -116,7 +124,12 @@ def make_config(
     if shm not in SHM_MODES:
         raise ZenohConfigError(f"shared memory mode {shm!r}: one of {', '.join(SHM_MODES)}")
     if config_file is not None:
+        from hal.runtime.cli_args import file_problem
+
         path = Path(config_file)
+        problem = file_problem(path)
+        if problem:  # a FIFO would block the read; a folder reads as an obscure error
+            raise ZenohConfigError(f"cannot read the Zenoh configuration {path}: {problem}", usage=False)
         try:
             file_text = path.read_text()
             conf = zenoh.Config.from_file(str(path))
@@ -276,4 +289,7 @@ def _config_from_args(args: argparse.Namespace, program: str, mode: str | None) 
         for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl, takeover=takeover).items():
             conf.insert_json5(key, json.dumps(value))
         return conf
+    tls_endpoints = [e for e in listen + connect if e.strip().startswith(("tls/", "quic/"))]
+    if tls_endpoints and args.config is None:  # Zenoh would wait for ever for certificates it has none of
+        raise ZenohConfigError(f"endpoint {tls_endpoints[0]!r} needs TLS certificates: add --tls DIR (made by vservo certs), or use a tcp/ endpoint")
     return make_config(mode=mode, connect=connect, listen=listen, config_file=args.config, shm=getattr(args, "shm", "auto"))

@@ -42,9 +42,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.mode is not None:
+        from hal.runtime.cli_args import UsageError
+
+        raise UsageError("--mode", f"{args.mode}: vservo router always runs in router mode (the programs take --mode client); drop --mode")
     setup_logging(args.verbose)
-    if args.mode not in (None, "peer"):
-        log.info("--mode %s ignored: vservo router runs in router mode", args.mode)
     if not args.listen and args.config is None:
         scheme = "tls" if args.tls is not None else "tcp"
         args.listen = [f"{scheme}/127.0.0.1:{DEFAULT_PORT}"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -39,10 +40,13 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hal.runtime.cli_args import one_line_errors
+
     parser = argparse.ArgumentParser(
         prog="vservo",
         description="Visual servoing of a six-axis arm with a stack of tasks, over Zenoh.",
     )
+    one_line_errors(parser)
     parser.add_argument("--version", action="version", version=f"vservo {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in SUBCOMMANDS.items():
@@ -54,23 +58,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: exit status after Ctrl-C (SIGINT) interrupted a command: the shell's 128 + 2
+EXIT_INTERRUPTED = 130
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """Run one subcommand; its exit status. Whatever goes wrong ends as one line on stderr:
+    argparse's errors (status 2), an error that escapes a program (1, by
+    :func:`hal.runtime.cli_args.guarded`), Ctrl-C at any point, even while the program's
+    modules load (130), a reader that closed the pipe (``vservo replay ... | head``)."""
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader of stdout went away: say nothing more (Python would complain at exit)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+
+
+def _main(argv: list[str]) -> int:
+    from hal.runtime.cli_args import guarded, one_line_errors
+
     parser = build_parser()
     # First pass: find the subcommand without parsing its own options.
     known, _ = parser.parse_known_args(argv)
     if known.command is None:
+        if argv:  # options but no command, e.g. `vservo --fast`
+            parser.error(f"unrecognized arguments: {' '.join(argv)}; give a COMMAND first")
         parser.print_help()
+        print("vservo: error: give a COMMAND (see vservo --help)", file=sys.stderr)
         return 2
     module_name, help_text = SUBCOMMANDS[known.command]
     module = importlib.import_module(module_name)
     sub_parser = argparse.ArgumentParser(prog=f"vservo {known.command}", description=help_text)
+    one_line_errors(sub_parser)
     module.add_arguments(sub_parser)
     args = sub_parser.parse_args(argv[argv.index(known.command) + 1 :])
-    try:
-        return int(module.run(args) or 0)
-    except KeyboardInterrupt:
-        return 130
+    return guarded(known.command, lambda: module.run(args))
 
 
 if __name__ == "__main__":  # pragma: no cover

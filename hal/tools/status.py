@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.add_argument("--expect", action="append", default=[], metavar="PROGRAM", help="fail unless this program is alive (repeatable)")
     add_zenoh_arguments(parser)
+    parser.set_defaults(robot=None)  # unset: the robot of a running demo (hal.runtime.discovery), else arm
+
+
+#: the programs of vservo, for --expect's hint
+PROGRAMS = ("hal", "camera", "vision", "controller", "router")
 
 
 def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
@@ -125,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from hal.runtime.node import SessionOpenError, zenoh_error_text
 
+    from hal.runtime.discovery import apply_discovery
+
+    apply_discovery(args, PROGRAM)
     if args.tls is not None and args.identity is None:
         args.identity = "monitor"
     keys = Keys(args.robot)
@@ -142,7 +150,9 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
     else:
         if not report["programs"]:
-            print(f"no vservo program alive for robot {keys.robot!r} (are you connected to the right endpoints?)")
+            where = ", ".join(args.connect) or "no endpoint (--connect)"
+            print(f"vservo status: no vservo program alive for robot {keys.robot!r} through {where}: are --robot and --connect right? "
+                  "(a running vservo demo is found with no flags)", file=sys.stderr)  # fmt: skip
         else:
             print(f"{'program':<12}{'alive':<7}{'state':<11}{'rate [Hz]':>14}{'late':>7}{'dropped':>9}  last error")
             for name, p in report["programs"].items():
@@ -164,8 +174,11 @@ def _run(args: argparse.Namespace) -> int:
             c = report["controller"]
             err = "-" if c["feature_error"] is None else f"{c['feature_error']:.2e}"
             print(f"controller: {c['mode']} stack [{', '.join(c['stack'])}] |s-s*| {err}, {c['events']} event(s)" + (f" ({c['reason']})" if c["reason"] else ""))
-        if missing:
-            print(f"missing: {', '.join(missing)}", file=sys.stderr)
+        if missing and report["programs"]:
+            import difflib
+
+            hints = [f"{m} (did you mean {close[0]}?)" if (close := difflib.get_close_matches(m, PROGRAMS, n=1)) and m not in PROGRAMS else m for m in missing]
+            print(f"vservo status: missing: {', '.join(hints)}", file=sys.stderr)
     if missing or not alive:
         return 1
     return 0

@@ -1,18 +1,18 @@
 """``vservo emulate-arm``: an emulated CAN arm on a bus, for a CAN arm driver to talk to.
 
     vservo can-bus &                                  # the shared virtual bus (no vcan needed)
-    vservo emulate-arm --interface remote --channel ws://127.0.0.1:54701/
-    vservo emulate-arm --protocol cia402 --interface socketcan --channel vcan0
-    vservo emulate-arm --protocol piper --channel vcan0 --model ur5e --status 2
-    vservo emulate-arm --interface remote --channel ws://127.0.0.1:54701/ \
+    vservo emulate-arm --can-interface remote --can-channel ws://127.0.0.1:54701/
+    vservo emulate-arm --can-protocol cia402 --can-interface socketcan --can-channel vcan0
+    vservo emulate-arm --can-protocol piper --can-channel vcan0 --robot-model ur5e --status 2
+    vservo emulate-arm --can-interface remote --can-channel ws://127.0.0.1:54701/ \
         --camera analytic --robot demo --connect tcp/127.0.0.1:7447      # + the camera over Zenoh
 
 CiA 402 (six drives, node ids ``--node-ids``) or the AgileX PiPER controller, whose joints
-are the MuJoCo arm (``--model``; ``--kinematic`` for ideal joints without MuJoCo).  The
+are the MuJoCo arm (``--robot-model``; ``--kinematic`` for ideal joints without MuJoCo).  The
 real-time clock follows the wall clock; ``--clock stepped`` advances one ``1/--rate`` per
 SYNC (CiA 402) or per 0x151 frame (PiPER), for a stepped driver in another process.
 Runs until Ctrl-C / SIGTERM (or ``--duration``).  python-can's ``virtual`` interface only
-reaches the same process: across processes use ``vservo can-bus`` (``--interface remote``),
+reaches the same process: across processes use ``vservo can-bus`` (``--can-interface remote``),
 SocketCAN (e.g. vcan0) or real hardware.
 
 ``--camera analytic|rendered|auto``: the process owns the simulated world, so it also
@@ -21,7 +21,7 @@ pixels on ``vservo/<robot>/camera/dots``, rendered images on ``camera/image``; p
 ``camera``), for ``vservo vision`` and the controller to see the arm the CAN driver moves
 (:mod:`sim.can_emulator.camera`).  The Zenoh options are the programs' usual ones
 (``--robot`` = the robot name in the keys, ``--connect``, ``--listen``, ``--tls``...);
-the MuJoCo model is ``--model``.
+the MuJoCo model is ``--robot-model``.
 
 ``--control``: fault drills.  Commands are read from standard input, one a line, and each
 is answered by one JSON line on standard output (``{"ok": true, "t": ..., "q": [...],
@@ -58,44 +58,27 @@ from hal.runtime.config import add_zenoh_arguments
 from sim.can_emulator.camera import CAMERA_MODES
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-
-def _node_ids(text: str) -> list[int]:
-    try:
-        ids = [int(x, 0) for x in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated node ids (e.g. 1,2,3,4,5,6), got {text!r}") from None
-    if not all(1 <= i <= 127 for i in ids) or len(set(ids)) != len(ids):
-        raise argparse.ArgumentTypeError(f"CANopen node ids are distinct, 1..127; got {text!r}")
-    return ids
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--protocol", choices=("cia402", "piper"), default="cia402")
-    parser.add_argument("--interface", help="python-can interface: remote (with `vservo can-bus`), socketcan, ... "
-                        "(default: python-can configuration)")
-    parser.add_argument("--channel", help="channel: ws://127.0.0.1:54701/ (remote), vcan0, can0 ... "
-                        "(default: python-can configuration)")
-    parser.add_argument("--bitrate", type=int)
-    parser.add_argument("--model", default="ur5e", help="MuJoCo robot model of the joints (default ur5e)")
+    from hal.robot import available_robots
+    from hal.runtime import cli_args
+
+    cli_args.add_can_protocol_argument(parser, ("cia402", "piper"))
+    cli_args.add_can_bus_arguments(
+        parser,
+        interface=(None, "python-can interface: remote (with `vservo can-bus`), socketcan, ... (default: python-can configuration)"),
+        channel=(None, "channel: ws://127.0.0.1:54701/ (remote), vcan0, can0 ... (default: python-can configuration)"),
+    )
+    cli_args.add_robot_model_argument(parser, available_robots, help="MuJoCo robot model of the joints")
     parser.add_argument("--kinematic", action="store_true", help="ideal joints instead of MuJoCo physics")
-    parser.add_argument("--q-start", type=float, nargs="+", metavar="Q", help="initial joint positions [rad]")
+    parser.add_argument("--q-start", type=cli_args.finite_float, nargs="+", metavar="Q", help="initial joint positions [rad]")
     parser.add_argument("--clock", choices=("realtime", "stepped"), default="realtime")
-    parser.add_argument("--rate", type=_positive, default=250.0, help="driver cycle rate [Hz] (stepped clock period)")
-    parser.add_argument("--node-ids", type=_node_ids, default=[1, 2, 3, 4, 5, 6], help="CiA 402 node ids in joint order")
-    parser.add_argument("--status", type=float, default=1.0, help="print the drive states every this many s (0: never)")
-    parser.add_argument("--duration", type=_positive, help="stop after this many seconds")
+    parser.add_argument("--rate", type=cli_args.rate_hz, default=250.0, help="the drives' cycle rate [Hz] (stepped clock period; default 250)")
+    parser.add_argument("--node-ids", type=cli_args.can_node_ids, default=[1, 2, 3, 4, 5, 6], help="CiA 402 node ids in joint order")
+    parser.add_argument("--status", type=cli_args.nonnegative_float, default=1.0, help="print the drive states every this many s (0: never)")
+    parser.add_argument("--duration", type=cli_args.positive_float, help="stop after this many seconds")
     parser.add_argument("--control", action="store_true", help="read fault-drill commands from standard input (see the module doc)")
     parser.add_argument("--verbose", "-v", action="store_true", help="canopen's and python-can's logs too")
-    parser.add_argument("--switch-interval", type=_positive, default=0.0005, metavar="S",
+    parser.add_argument("--switch-interval", type=cli_args.positive_float, default=0.0005, metavar="S",
                         help="this process's thread switch interval [s] (default 0.0005: the bus reader gets the "
                              "interpreter within 0.5 ms of a frame, not the 5 ms of CPython's default, while the "
                              "physics and the camera threads run)")
@@ -103,7 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cam.add_argument("--camera", choices=CAMERA_MODES, default="none",
                      help="publish the simulated eye-in-hand camera: analytic dot pixels, rendered images, "
                           "auto (rendered if offscreen GL works); default none (no Zenoh session)")
-    cam.add_argument("--camera-rate", type=_positive, default=30.0, help="camera frames per second [Hz] (default 30)")
+    cam.add_argument("--camera-rate", type=cli_args.rate_hz, default=30.0, help="camera frames per second [Hz] (default 30)")
     cam.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw",
                      help="rendered camera: image encoding (raw on one host)")
     add_zenoh_arguments(parser)
@@ -204,20 +187,20 @@ def run(args: argparse.Namespace) -> int:
         camera_mode = choose_camera_mode(camera_mode)
         if camera_mode == "rendered":
             os.environ.setdefault("MUJOCO_GL", "egl")
-    if args.interface == "virtual":
+    if args.can_interface == "virtual":
         print("vservo emulate-arm: note: the 'virtual' interface only reaches this process "
-              "(across processes: `vservo can-bus` and --interface remote)", file=sys.stderr)
+              "(across processes: `vservo can-bus` and --can-interface remote)", file=sys.stderr)
     options: dict = {"clock": args.clock, "period": 1.0 / args.rate}
-    if args.protocol == "cia402":
+    if args.can_protocol == "cia402":
         options["node_ids"] = args.node_ids
     try:
-        bus = open_bus(args.interface, args.channel, args.bitrate)
+        bus = open_bus(args.can_interface, args.can_channel, args.can_bitrate)
     except CanBusError as exc:
         print(f"vservo emulate-arm: {exc}", file=sys.stderr)
         return 1
     try:
-        joints = make_joints(None if args.kinematic else args.model, q_initial=args.q_start, rendering=camera_mode == "rendered")
-        emulator = make_emulator(args.protocol, bus, joints, **options)
+        joints = make_joints(None if args.kinematic else args.robot_model, q_initial=args.q_start, rendering=camera_mode == "rendered")
+        emulator = make_emulator(args.can_protocol, bus, joints, **options)
     except Exception as exc:  # an unknown model, a wrong number of node ids or joints...
         bus.shutdown()
         print(f"vservo emulate-arm: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -230,11 +213,11 @@ def run(args: argparse.Namespace) -> int:
         if camera_mode != "none":
             camera = _open_camera(args, joints, camera_mode)
         cam_note = f"; camera {camera.mode} on vservo/{args.robot}/camera/*" if camera is not None else ""
-        print(f"# emulated {args.protocol} arm on {bus.channel_info} ({args.clock} clock){cam_note}; Ctrl-C to stop", flush=True)
+        print(f"# emulated {args.can_protocol} arm on {bus.channel_info} ({args.clock} clock){cam_note}; Ctrl-C to stop", flush=True)
         t0 = time.monotonic()
         last_status = time.monotonic()
         if args.control:
-            _control_loop(emulator, args.protocol)
+            _control_loop(emulator, args.can_protocol)
         else:
             while args.duration is None or time.monotonic() - t0 < args.duration:
                 time.sleep(0.2)
@@ -270,9 +253,9 @@ def _camera_problem(args: argparse.Namespace) -> str:
     if args.camera == "none":
         from hal.robot import available_robots
 
-        if args.robot in available_robots() and args.robot != args.model:
+        if args.robot in available_robots() and args.robot != args.robot_model:
             return (f"--robot {args.robot} names the Zenoh robot (keys vservo/<robot>/...); "
-                    f"the MuJoCo model of the joints is --model {args.robot}")
+                    f"the MuJoCo model of the joints is --robot-model {args.robot}")
         return ""
     if args.kinematic:
         return "--camera needs the MuJoCo joints: drop --kinematic"

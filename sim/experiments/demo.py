@@ -72,8 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gain", type=cli_args.positive_float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
     parser.add_argument("--rate", type=cli_args.rate_hz, default=100.0, help="control rate of HAL and controller [Hz] (default 100)")
     parser.add_argument("--run-dir", type=Path, default=None, help="where to write the run (default runs/demo-<UTC time>)")
-    parser.add_argument("--robot", type=robot_name, default="demo", help="robot name in the key expressions (default demo)")
-    parser.add_argument("--port", type=cli_args.port_number, default=0, help="HAL's TCP port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--robot", type=robot_name, default="demo", help="robot name: every key lives under vservo/<robot>/ (default demo: "
+                        "a demo never shares keys with a robot of the default name, arm)")
+    cli_args.add_deprecated_alias(parser, "--port", parser.add_argument(
+        "--hal-port", type=cli_args.port_number, default=0, help="the HAL's TCP port on 127.0.0.1 (default 0: a free one)"))
     parser.add_argument("--tls", action="store_true", help="run over mutual TLS with access control (certificates made in the run directory)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     parser.add_argument("--viz", action="store_true", help="serve the live view on a Foxglove WebSocket (ws://127.0.0.1:--viz-port; layout: foxglove_layout.json in the run directory)")
@@ -223,11 +225,13 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, stop: Interrupts) -> int:
     t_start = time.monotonic()
+    _check_edges(args)
     run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%dT%H%M%SZ", time.gmtime())
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(parents=args.run_dir is None, exist_ok=True)  # the default's runs/ folder, never a named one's parents
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else (lambda *a: print(*a, flush=True))
     summary: dict = {"converged": False, "final_error": None, "events": [], "duration_s": 0.0, "run_dir": str(run_dir.resolve())}
     programs: list = []
+    announced: list = []  # the discovery file, once written (hal.runtime.discovery)
     live = None
     session = None
     camera_mode = args.camera
@@ -243,7 +247,7 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
             desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
             say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
         if not stop:
-            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say)
+            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say, announced)
         if live is not None and not stop:
             _supervise(args, programs, live, summary, stop, say)
     except DemoStartupError as exc:  # a program that did not come up: said in the summary, with its log
@@ -257,6 +261,10 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
         # sees it go), then take their last log lines and finish the recording
         if stop.signal_name == "SIGINT":
             _let_them_stop(programs, SIGINT_GRACE_S)
+        from hal.runtime.discovery import withdraw
+
+        for path in announced:
+            withdraw(path)
         codes = {p.name: p.stop() for p in reversed(programs)}
         try:
             if live is not None:
@@ -281,6 +289,24 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
     return 0 if summary["converged"] and summary["clean_stop"] else 1
 
 
+def _check_edges(args: argparse.Namespace) -> None:
+    """What can be known wrong before anything starts or is written: the ports (one demo
+    holds them already?), the run directory's folder; :class:`~hal.runtime.cli_args.ProgramError`
+    or :class:`~hal.runtime.cli_args.UsageError`."""
+    from hal.runtime import cli_args
+
+    ports = {"--hal-port": args.hal_port, "--viz-port": args.viz_port if args.viz else 0, "--can-port": args.can_port if args.backend == "can" else 0}
+    chosen = [(flag, port) for flag, port in ports.items() if port]
+    for i, (flag, port) in enumerate(chosen):
+        for other, other_port in chosen[i + 1 :]:
+            if port == other_port:
+                raise cli_args.UsageError(other, f"{flag} and {other} name the same port {port}")
+    for flag, port in chosen:
+        cli_args.check_port_free(port, flag)
+    if args.run_dir is not None:
+        cli_args.output_folder(args.run_dir, "--run-dir")
+
+
 def _let_them_stop(programs: list, grace_s: float) -> None:
     """Wait up to ``grace_s`` [s] for the programs to exit by themselves. Ctrl-C in a terminal
     sends SIGINT to the whole process group, the programs included: each is already stopping,
@@ -291,11 +317,12 @@ def _let_them_stop(programs: list, grace_s: float) -> None:
         time.sleep(0.05)
 
 
-def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say):
+def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say, announced: list):
     """Start hal, vision and controller (appended to ``programs`` as they start, for the
     caller to stop whatever happens), open the demo's Zenoh session and the recording (and
-    the live view with ``--viz``); returns (session, live), (None, None) when ``stop`` was
-    set before they opened."""
+    the live view with ``--viz``), announce the demo for discovery (its file appended to
+    ``announced``); returns (session, live), (None, None) when ``stop`` was set before they
+    opened."""
     import zenoh
 
     from hal.robot import RobotModel
@@ -306,7 +333,7 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     from vision.node import default_intrinsics
 
     keys = Keys(args.robot)
-    port = args.port or free_tcp_port()
+    port = args.hal_port or free_tcp_port()
     scheme = "tls" if args.tls else "tcp"
     hal_endpoint = f"{scheme}/127.0.0.1:{port}"
     common = ["--robot", keys.robot]
@@ -360,6 +387,15 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
         if session is not None:
             session.close()
         raise
+    from hal.runtime.discovery import DiscoveryError, announce
+
+    viz = f"ws://127.0.0.1:{live.ws_port}" if live.ws_port is not None else ""
+    try:
+        announced.append(announce(keys.robot, hal_endpoint, run_dir, desired=run_dir / "desired.json", viz=viz, tls=run_dir / "certs" if args.tls else None))
+        found = "vservo status and vservo viz find it with no flags"
+    except (DiscoveryError, OSError) as exc:
+        found = f"not announced for discovery ({exc}): vservo status --robot {keys.robot} --connect {hal_endpoint}"
+    say(f"robot {keys.robot!r}, the HAL on {hal_endpoint}: {found}")
     if live.ws_port is not None:
         say(f"live view: ws://127.0.0.1:{live.ws_port} (Foxglove: Open connection → Foxglove WebSocket; layout: {run_dir / 'foxglove_layout.json'})")
     return session, live
@@ -419,7 +455,7 @@ def _start_can_world(args, run_dir: Path, camera_mode: str, q_start, hal_endpoin
         return False
     bus.url = f"ws://127.0.0.1:{port}/"
     emulator = Program("emulate-arm", [
-        "emulate-arm", "--protocol", args.can_protocol, "--interface", "remote", "--channel", bus.url,
+        "emulate-arm", "--can-protocol", args.can_protocol, "--can-interface", "remote", "--can-channel", bus.url,
         "--rate", str(args.can_rate), "--q-start", *map(str, q_start), "--status", "5",
         "--camera", camera_mode, "--connect", hal_endpoint, *common, *tls,
     ], run_dir, env)  # fmt: skip

@@ -2,7 +2,8 @@
 
 Reads with the official MCAP reader (``mcap``) and decodes with ``mcap-protobuf-support``
 (Foxglove's protobuf schemas travel in the file) or as JSON: nothing of vservo is needed
-to read a recording, and this module imports nothing of vservo.
+to read a recording, and the reading functions import nothing of vservo (the command line
+uses vservo's argument checks, :mod:`hal.runtime.cli_args`).
 
 - ``vservo replay RUN_DIR``: the channels (topic, schema, encoding, messages, rate), the
   duration and the metadata;
@@ -39,13 +40,39 @@ class ReplayError(Exception):
         super().__init__(f"{path}: {reason}")
 
 
+#: the bytes an MCAP file starts and ends with
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
 def recording_path(path: str | Path) -> Path:
-    """``path`` itself if it is a file, ``path/messages.mcap`` if it is a run directory."""
+    """``path`` itself if it is a file, ``path/messages.mcap`` if it is a run directory;
+    :class:`ReplayError` when it is not a finished MCAP file: missing, not a regular file
+    (a FIFO would block the read), not MCAP at all, or unfinished (a recording still being
+    written, or cut short: no footer, hence no summary)."""
+    import os
+    import stat
+
     p = Path(path)
     if p.is_dir():
         p = p / "messages.mcap"
-    if not p.is_file():
-        raise ReplayError(str(p), "no such recording (give a run directory or an .mcap file)")
+        if not p.exists():
+            raise ReplayError(str(p), "no such recording: the folder has no messages.mcap (give a run directory or an .mcap file)")
+    try:
+        mode = os.stat(p).st_mode
+    except OSError as exc:
+        raise ReplayError(str(p), f"no such recording ({exc.strerror}; give a run directory or an .mcap file)") from None
+    if not stat.S_ISREG(mode):
+        raise ReplayError(str(p), "not a regular file (a FIFO or a device): give a run directory or an .mcap file")
+    size = p.stat().st_size
+    with open(p, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+        f.seek(max(0, size - len(MCAP_MAGIC)))
+        tail = f.read()
+    if head != MCAP_MAGIC:
+        raise ReplayError(str(p), "not an MCAP file (it does not start with the MCAP magic bytes)")
+    if tail != MCAP_MAGIC or size < 2 * len(MCAP_MAGIC):
+        raise ReplayError(str(p), f"an unfinished recording ({size} bytes, no footer): still being written, or its writer "
+                                  "stopped before closing it; read it once the recording has ended")  # fmt: skip
     return p
 
 
@@ -227,44 +254,59 @@ def _table(info: dict) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime import cli_args
+
     parser.add_argument("path", type=Path, help="a run directory (its messages.mcap) or an MCAP file")
     parser.add_argument("--json", action="store_true", help="print the summary (or --check's findings) as JSON")
     parser.add_argument("--check", action="store_true", help="decode every message; exit 1 if one does not or a channel has no schema")
     parser.add_argument("--topic", action="append", default=[], help="print the decoded messages of this topic as JSON lines (repeatable)")
-    parser.add_argument("--limit", type=int, default=0, help="with --topic: at most this many messages (default 0: all)")
+    parser.add_argument("--limit", type=cli_args.nonnegative_int, default=0, help="with --topic: at most this many messages (default 0: all)")
     parser.add_argument("--serve", action="store_true", help="play the recording on a Foxglove WebSocket")
-    parser.add_argument("--port", type=int, default=8765, help="--serve: WebSocket port on 127.0.0.1 (default 8765)")
-    parser.add_argument("--speed", type=float, default=1.0, help="--serve: times real time (default 1)")
+    parser.add_argument("--port", type=cli_args.port_number, default=8765, help="--serve: the WebSocket's port on 127.0.0.1 (default 8765; 0: a free one)")
+    parser.add_argument("--speed", type=cli_args.positive_float, default=1.0, help="--serve: times real time (default 1)")
     parser.add_argument("--loop", action="store_true", help="--serve: start again at the end")
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        if args.topic:
-            for n, (topic, t_ns, msg) in enumerate(decoded_messages(args.path, args.topic)):
-                if args.limit and n >= args.limit:
-                    break
-                print(json.dumps({"topic": topic, "log_time_ns": t_ns, "message": msg}, ensure_ascii=False))
-            return 0
-        if args.serve:
-            stop = threading.Event()  # SIGINT / SIGTERM end the playback
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
-            sent = serve(args.path, port=args.port, speed=args.speed, loop=args.loop, should_stop=stop.is_set,
-                         on_start=lambda s: print(f"playing {recording_path(args.path)} on ws://127.0.0.1:{s.port} (Foxglove: Open connection → Foxglove WebSocket)", flush=True))  # fmt: skip
-            print(f"{sent} message(s) played")
-            return 0
-        if args.check:
-            info, problems = check(args.path)
-            if args.json:
-                print(json.dumps({"summary": info, "problems": problems}, indent=2))
-            else:
-                print(_table(info))
-                print("\n".join(problems) if problems else f"check: every one of the {info['messages']} messages decodes with its channel's schema")
-            return 1 if problems else 0
-        info = summarise(args.path)
-        print(json.dumps(info, indent=2) if args.json else _table(info))
+    """0 read (and, with ``--check``, every message decodes), 1 a problem found or a path
+    that is not a finished recording, 2 a usage mistake (argparse)."""
+    from hal.runtime.cli_args import check_port_free, guarded
+
+    def body() -> int:
+        try:
+            return _run(args, check_port_free)
+        except ReplayError as exc:
+            print(f"vservo replay: {exc}", file=sys.stderr)
+            return 1
+
+    return guarded("replay", body)
+
+
+def _run(args: argparse.Namespace, check_port_free) -> int:
+    if args.topic:
+        for n, (topic, t_ns, msg) in enumerate(decoded_messages(args.path, args.topic)):
+            if args.limit and n >= args.limit:
+                break
+            print(json.dumps({"topic": topic, "log_time_ns": t_ns, "message": msg}, ensure_ascii=False))
         return 0
-    except ReplayError as exc:
-        print(f"vservo replay: {exc}", file=sys.stderr)
-        return 2
+    if args.serve:
+        recording_path(args.path)
+        check_port_free(args.port, "--port")
+        stop = threading.Event()  # SIGINT / SIGTERM end the playback
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        sent = serve(args.path, port=args.port, speed=args.speed, loop=args.loop, should_stop=stop.is_set,
+                     on_start=lambda s: print(f"playing {recording_path(args.path)} on ws://127.0.0.1:{s.port} (Foxglove: Open connection → Foxglove WebSocket)", flush=True))  # fmt: skip
+        print(f"{sent} message(s) played")
+        return 0
+    if args.check:
+        info, problems = check(args.path)
+        if args.json:
+            print(json.dumps({"summary": info, "problems": problems}, indent=2))
+        else:
+            print(_table(info))
+            print("\n".join(problems) if problems else f"check: every one of the {info['messages']} messages decodes with its channel's schema")
+        return 1 if problems else 0
+    info = summarise(args.path)
+    print(json.dumps(info, indent=2) if args.json else _table(info))
+    return 0

@@ -460,9 +460,11 @@ def report(results: Sequence[RunResult], settings: ReproduceSettings) -> dict:
 
 # ---------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--robot", choices=(*SCENARIOS, "all"), default="all", help="which scenario to run (default: both)"
-    )
+    from hal.runtime import cli_args
+
+    cli_args.add_deprecated_alias(parser, "--robot", parser.add_argument(
+        "--robot-model", dest="robot", choices=(*SCENARIOS, "all"), default="all", help="which scenario's robot to run (default all: both)"
+    ))  # fmt: skip
     parser.add_argument(
         "--variant",
         action="append",
@@ -482,20 +484,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="interaction matrices: exact (default), paper (the paper's approximations, a-priori depth Z*) "
         "or both (every variant in both modes, one row each)",
     )
-    parser.add_argument("--camera-rate", type=float, default=25.0, help="rendered camera frame rate [Hz]")
-    parser.add_argument("--period", type=float, help="control period [s] (default 0.01, or the frame period)")
+    parser.add_argument("--camera-rate", type=cli_args.rate_hz, default=25.0, help="rendered camera frame rate [Hz] (default 25)")
+    parser.add_argument("--period", type=cli_args.positive_float, help="control period [s] (default 0.01, or the frame period)")
     parser.add_argument("--run-dir", type=Path, help="directory for the figures and results.json "
                         "(default ./vservo-reproduce/<UTC time>)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     parser.add_argument("--rules", help="the stack controller's rules in the full variant, comma-separated "
                         f"(default the paper's plain policy: {','.join(PAPER_POLICY)}; 'all' for every extension too)")
     sweep = parser.add_argument_group("sweep: every variant from many starts around the scenario's (sim/experiments/sweep.py)")
-    sweep.add_argument("--sweep", type=int, metavar="N", help="run the sweep with N starts (one robot: --robot, default afma6)")
-    sweep.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
-    sweep.add_argument("--rotation-deg", type=float, default=20.0, help="rotation R: magnitude uniform in [R/2, R] [deg] (default 20)")
-    sweep.add_argument("--translation-m", type=float, default=0.05, help="translation T: uniform in ±T per axis [m] (default 0.05)")
+    sweep.add_argument("--sweep", type=cli_args.positive_int, metavar="N", help="run the sweep with N starts (one robot: --robot-model, default afma6)")
+    sweep.add_argument("--seed", type=cli_args.nonnegative_int, default=0, help="seed of the starts (default 0)")
+    sweep.add_argument("--rotation-deg", type=cli_args.nonnegative_float, default=20.0, help="rotation R: magnitude uniform in [R/2, R] [deg] (default 20)")
+    sweep.add_argument("--translation-m", type=cli_args.nonnegative_float, default=0.05, help="translation T: uniform in ±T per axis [m] (default 0.05)")
     sweep.add_argument("--near-limits", action="store_true", help="every start has a joint inside its avoidance zone")
-    sweep.add_argument("--workers", type=int, default=2, help="processes running the sweep's runs (default 2)")
+    sweep.add_argument("--workers", type=cli_args.positive_int, default=2, help="processes running the sweep's runs (default 2)")
     parser.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
 
 
@@ -528,13 +530,17 @@ def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, var
         return 1
     data["sweep"]["features"] = settings.features  # the interaction matrices of every run
     if args.run_dir:
-        args.run_dir.mkdir(parents=True, exist_ok=True)
+        args.run_dir.mkdir(exist_ok=True)
         (args.run_dir / "sweep.json").write_text(json.dumps(data, indent=2) + "\n")
     print(json.dumps(data, indent=2) if args.json else format_sweep(data))
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.run_dir is not None:  # before any run: a named folder's parent must exist (nothing made above it)
+        from hal.runtime.cli_args import output_folder
+
+        output_folder(args.run_dir, "--run-dir")
     if args.camera == "rendered":
         import os
 
@@ -562,7 +568,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         return run_sweep_command(args, settings, variants)
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(parents=args.run_dir is None, exist_ok=True)
 
     def progress(r: RunResult) -> None:
         print(

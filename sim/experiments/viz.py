@@ -22,32 +22,59 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.robot import available_robots
+    from hal.runtime import cli_args
     from hal.runtime.config import add_zenoh_arguments
 
-    parser.add_argument("--port", type=int, default=8765, help="WebSocket port on --host (default 8765; 0: a free one)")
-    parser.add_argument("--host", default="127.0.0.1", help="WebSocket address (default 127.0.0.1: this machine only)")
-    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model for the camera pose and the joint limits (default ur5e)")
-    parser.add_argument("--desired", type=Path, default=None, help="desired features JSON: desired dots and s* (default: none shown)")
+    parser.add_argument("--port", type=cli_args.port_number, default=8765, help="the WebSocket's port on --host (default 8765; 0: a free one)")
+    parser.add_argument("--host", type=cli_args.host_name, default="127.0.0.1", help="the WebSocket's address (default 127.0.0.1: this machine only)")
+    cli_args.add_robot_model_argument(parser, available_robots, help="robot model for the camera pose and the joint limits")
+    parser.add_argument("--desired", type=Path, default=None, help="desired features JSON: desired dots and s* (default: a discovered demo's, else none shown)")
     parser.add_argument("--intrinsics", type=Path, default=None, help="camera intrinsics JSON (default: the model's simulated camera)")
-    parser.add_argument("--image-rate", type=float, default=5.0, help="images served per second [Hz] (default 5; 0: every one)")
-    parser.add_argument("--rho", type=float, default=0.1, help="avoidance band drawn on the normalised joints (default 0.1)")
-    parser.add_argument("--record", type=Path, default=None, metavar="FILE", help="also record to this MCAP file (must not exist)")
-    parser.add_argument("--logs", type=Path, default=None, metavar="DIR", help="follow DIR/*.log (the demo's program logs) into /log")
-    parser.add_argument("--duration", type=float, default=0.0, help="stop after this long [s] (default 0: until SIGINT / SIGTERM)")
+    parser.add_argument("--image-rate", type=cli_args.nonnegative_float, default=5.0, help="images served per second [Hz] (default 5; 0: every one)")
+    parser.add_argument("--rho", type=cli_args.float_between(0.0, 0.5), default=0.1, help="avoidance band drawn on the normalised joints, a fraction of each range in (0, 0.5) (default 0.1)")
+    parser.add_argument("--record", type=Path, default=None, metavar="FILE", help="also record to this MCAP file (must not exist; its folder must)")
+    parser.add_argument("--logs", type=Path, default=None, metavar="DIR", help="follow DIR/*.log (the demo's program logs) into /log (default: a discovered demo's)")
+    parser.add_argument("--duration", type=cli_args.nonnegative_float, default=0.0, help="stop after this long [s] (default 0: until SIGINT / SIGTERM)")
     parser.add_argument("--write-layout", type=Path, default=None, metavar="FILE", help="write the Foxglove layout to FILE and exit")
     add_zenoh_arguments(parser)
+    parser.set_defaults(robot=None)  # unset: the robot of a running demo (discovery), else arm
+
+
+#: with no message from the robot for this long [s], say so (once)
+QUIET_NOTICE_S = 5.0
 
 
 def run(args: argparse.Namespace) -> int:
+    from hal.runtime.cli_args import guarded
+
+    return guarded("viz", lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from hal.runtime import cli_args
     from sim.experiments.foxglove_view import layout_path
 
     if args.write_layout is not None:
+        cli_args.output_file(args.write_layout, "--write-layout")
         shutil.copyfile(layout_path(), args.write_layout)
         print(f"wrote {args.write_layout}")
         return 0
-    if args.record is not None and args.record.exists():
-        print(f"vservo viz: {args.record} exists; choose another file", file=sys.stderr)
-        return 2
+    if args.record is not None:
+        cli_args.output_file(args.record, "--record", exist_ok=False)
+    if args.logs is not None and not args.logs.is_dir():
+        raise cli_args.ProgramError(f"--logs {args.logs}: the folder does not exist" if not args.logs.exists() else f"--logs {args.logs}: not a folder")
+    from hal.runtime.discovery import apply_discovery
+
+    demo = apply_discovery(args, "viz")
+    if demo is not None:
+        args.desired = args.desired or demo.desired
+        args.logs = args.logs or demo.run_dir
+    from vision.node import default_intrinsics, load_desired, load_intrinsics
+
+    intrinsics = load_intrinsics(str(args.intrinsics)) if args.intrinsics else default_intrinsics(args.robot_model)
+    desired = load_desired(str(args.desired)) if args.desired else None
+    cli_args.check_port_free(args.port, "--port", args.host)
 
     import zenoh
 
@@ -56,27 +83,29 @@ def run(args: argparse.Namespace) -> int:
     from hal.runtime.keys import Keys
     from hal.runtime.node import StopFlag
     from sim.experiments.record import LiveSession
-    from vision.camera import CameraIntrinsics
-    from vision.node import default_intrinsics
-    from vision.pipeline import DesiredFeatures
 
     keys = Keys(args.robot)
     robot = RobotModel.load(args.robot_model)
-    intrinsics = CameraIntrinsics.load(args.intrinsics) if args.intrinsics else default_intrinsics(args.robot_model)
-    desired = DesiredFeatures.load(args.desired) if args.desired else None
+    conf = config_from_args(args, "viz")
     logs = {p.stem: p for p in sorted(args.logs.glob("*.log"))} if args.logs else {}
     stop = StopFlag()
     stop.install()
-    with zenoh.open(config_from_args(args, "viz")) as session, LiveSession(
+    with zenoh.open(conf) as session, LiveSession(
         session, keys, robot, intrinsics, desired, mcap_path=args.record, ws_port=args.port, ws_host=args.host, log_paths=logs,
         image_rate_hz=args.image_rate, rho=args.rho, metadata={"program": "vservo viz"},
     ) as live:  # fmt: skip
         print(f"live view of vservo/{keys.robot}: ws://{args.host}:{live.ws_port} (Foxglove: Open connection → Foxglove WebSocket)", flush=True)
         print(f"layout: {layout_path()}", flush=True)
         t0 = time.monotonic()
+        quiet_said = False
         while not stop.is_set():
-            if args.duration and time.monotonic() - t0 >= args.duration:
+            elapsed = time.monotonic() - t0
+            if args.duration and elapsed >= args.duration:
                 break
+            if not quiet_said and elapsed >= QUIET_NOTICE_S and live.recorder.received == 0:
+                quiet_said = True
+                print(f"vservo viz: nothing received on vservo/{keys.robot}/** for {QUIET_NOTICE_S:g} s: is the robot running, "
+                      "and are --robot and --connect right? (vservo status says what runs)", file=sys.stderr, flush=True)  # fmt: skip
             live.poll_logs()
             stop.wait(0.25)
         received = live.recorder.received

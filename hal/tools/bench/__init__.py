@@ -1,9 +1,13 @@
-"""Benchmark harness: ``vservo bench [GROUP ...] [--json] [--output FILE]``.
+"""Benchmark harness: ``vservo bench [GROUP ...] [--json] [--output FILE] [--check]``.
 
 Each group is a function ``run(quick: bool) -> dict`` in a module of this package
 (``control``, ``vision``, ``sim``, ``can``, ``zenoh``, ``latency``); it returns plain JSON-able data.  Timings are reported as medians and
 99th percentiles, and comparisons are made side by side in the same run: these
 machines are shared and noisy, so a single wall-clock figure means little.
+
+A group may state targets (:func:`table_rows`); plain ``vservo bench`` reports how each
+measurement stands against its target and exits 0; ``--check`` also exits 1 when one misses
+it (a gate for CI or a deployment check).
 """
 
 from __future__ import annotations
@@ -71,22 +75,31 @@ def machine_info() -> dict[str, str]:
     }
 
 
+def group_name(text: str) -> str:
+    """A benchmark group of :data:`GROUPS` (argparse type)."""
+    if text not in GROUPS:
+        raise argparse.ArgumentTypeError(f"unknown group {text!r}; known: {', '.join(GROUPS)}")
+    return text
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "groups",
         nargs="*",
+        type=group_name,
         metavar="GROUP",
         help=f"benchmark groups to run (default: all of {', '.join(GROUPS) or 'none yet'})",
     )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
-    parser.add_argument("--output", "-o", type=Path, help="also write the JSON report to this file")
+    parser.add_argument("--output", "-o", type=Path, help="also write the JSON report to this file (its folder must exist)")
     parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run, not figures to quote)")
+    parser.add_argument("--check", action="store_true", help="exit 1 when a measurement misses its target (plain bench only reports)")
 
 
 def run_groups(names: Sequence[str], quick: bool = False) -> dict:
     unknown = [n for n in names if n not in GROUPS]
     if unknown:
-        raise SystemExit(f"vservo bench: unknown group(s) {unknown}; known: {sorted(GROUPS)}")
+        raise ValueError(f"unknown benchmark group(s) {unknown}; known: {sorted(GROUPS)}")
     report: dict = {"machine": machine_info(), "groups": {}}
     for name in names:
         module_name, func_name = GROUPS[name].split(":")
@@ -152,23 +165,37 @@ def format_table(report: dict) -> str:
         line(tuple("-" * w for w in widths)),
         *(line(r) for r in body),
     ]
-    failed = [f"{g}.{m}" for g, m, *_rest, ok in table_rows(report) if ok is False]
+    failed = missed_targets(report)
     lines.append(f"{len(body)} measurements; " + (f"{len(failed)} over target: {', '.join(failed)}" if failed else "all within their targets"))
     return "\n".join(lines)
 
 
+def missed_targets(report: dict) -> list[str]:
+    """``group.measurement`` of every measurement over its target (:func:`table_rows`)."""
+    return [f"{g}.{m}" for g, m, *_rest, ok in table_rows(report) if ok is False]
+
+
 def run(args: argparse.Namespace) -> int:
+    """0 measured (with ``--check``: and every target met), 1 a target missed under
+    ``--check`` or an output that cannot be written, 2 a usage mistake (argparse)."""
+    from hal.runtime.cli_args import output_file
+
     names = args.groups or list(GROUPS)
     if not names:
         print("vservo bench: no benchmark groups are installed", file=sys.stderr)
         return 1
+    if args.output:
+        output_file(args.output, "--output")  # before the measurements, not after them
     report = run_groups(names, quick=args.quick)
     text = json.dumps(report, indent=2)
     if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(text + "\n")
     if args.json:
         print(text)
     else:
         print(format_table(report))
+    missed = missed_targets(report)
+    if args.check and missed:
+        print(f"vservo bench --check: {len(missed)} measurement(s) over target: {', '.join(missed)}", file=sys.stderr)
+        return 1
     return 0
