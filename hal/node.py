@@ -14,7 +14,7 @@ Every control period (``--rate``, default 100 Hz) it
 With ``--backend sim`` it also owns the MuJoCo world (a real-time clock) and publishes the
 eye-in-hand camera (``--camera rendered`` images on ``camera/image`` when offscreen GL
 works, answering vision's queries on ``camera/reference`` with the model's projection of
-the dots, for its labelling; ``analytic`` dot pixels on ``camera/dots`` otherwise;
+the dots, for its labelling; ``analytic`` dot pixels on ``camera/dots``, the default as in every program;
 ``--camera auto`` chooses), from a thread at ``--camera-rate``. On SIGINT / SIGTERM, or
 any error, the arm is braked to rest before the program exits.
 """
@@ -89,7 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume-backoff", type=positive_float, default=RecoveryRule.backoff, help=f"recovery: wait after a first transient stop [s], doubled for each further one (default {RecoveryRule.backoff:g})")
     parser.add_argument("--acl-allow-takeover", action="append", default=[], metavar="IDENTITY", help="with --tls: the access rules let IDENTITY (e.g. controller) send takeover requests (default: none, takeovers refused)")
     parser.add_argument("--q-start", type=finite_float, nargs="+", default=None, metavar="Q", help="sim: initial joint positions [rad] (default the home keyframe)")
-    parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
+    from sim.gl import DEFAULT_CAMERA_MODE
+
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default=DEFAULT_CAMERA_MODE,
+                        help=f"sim: camera mode (default {DEFAULT_CAMERA_MODE}: the dots projected; rendered: MuJoCo's images; auto: rendered if offscreen GL works)")
     parser.add_argument("--camera-rate", type=rate_hz, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
     parser.add_argument("--can-protocol", type=one_of("CAN protocol", _can_protocol_names), default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")

@@ -17,6 +17,10 @@ import threading
 from hal.errors import VservoError
 
 DEFAULT_GL_BACKEND = "egl"
+#: the simulated camera of every program given no ``--camera`` (vservo demo, hal, reproduce):
+#: the dots projected, the same run on every machine, no GL needed; ``rendered`` (MuJoCo's
+#: images through the detector) and ``auto`` (rendered where offscreen GL works) on request
+DEFAULT_CAMERA_MODE = "analytic"
 
 _lock = threading.Lock()
 _import_failure: str | None = None

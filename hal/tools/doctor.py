@@ -123,35 +123,28 @@ print("rendered", img.shape)
 """
 
 
-def check_offscreen_rendering(timeout_s: float = 60.0) -> CheckResult:
-    """Render one small frame in a child process (MUJOCO_GL is read at import time)."""
-    backend = os.environ.get("MUJOCO_GL", "egl")
-    env = dict(os.environ, MUJOCO_GL=backend)
+def _render_probe(backend: str, timeout_s: float) -> tuple[bool, str]:
+    """(renders, why not) with ``MUJOCO_GL=backend``, in a child process (MUJOCO_GL is
+    read when mujoco is first imported)."""
     try:
-        proc = subprocess.run(
-            [sys.executable, "-c", _RENDER_PROBE],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=timeout_s,
-        )
+        proc = subprocess.run([sys.executable, "-c", _RENDER_PROBE], env=dict(os.environ, MUJOCO_GL=backend),
+                              capture_output=True, text=True, timeout=timeout_s)  # fmt: skip
     except subprocess.TimeoutExpired:
-        proc = None
-    if proc is not None and proc.returncode == 0:
-        return CheckResult(
-            "offscreen rendering",
-            True,
-            f"MUJOCO_GL={backend}: MuJoCo renders offscreen; the simulated camera can be 'rendered'",
-            required=False,
-        )
-    reason = "timed out" if proc is None else (proc.stderr.strip().splitlines() or ["no output"])[-1]
-    return CheckResult(
-        "offscreen rendering",
-        False,
-        f"MUJOCO_GL={backend}: cannot render ({reason}); the simulated camera falls back to 'analytic'",
-        f"sudo apt-get install -y {GL_PACKAGES}   (software Mesa; then MUJOCO_GL=egl)",
-        required=False,
-    )
+        return False, "timed out"
+    return proc.returncode == 0, (proc.stderr.strip().splitlines() or ["no output"])[-1]
+
+
+def check_offscreen_rendering(timeout_s: float = 60.0) -> CheckResult:
+    """Render one small frame with the user's MUJOCO_GL (default egl); when another backend
+    fails, try egl too: the fix is then the variable, not packages already installed."""
+    backend = os.environ.get("MUJOCO_GL", "egl")
+    ok, reason = _render_probe(backend, timeout_s)
+    if ok:
+        return CheckResult("offscreen rendering", True, f"MUJOCO_GL={backend}: MuJoCo renders offscreen; --camera rendered works", required=False)
+    detail = f"MUJOCO_GL={backend}: cannot render ({reason}); --camera rendered fails, --camera auto gives 'analytic'"
+    if backend != "egl" and _render_probe("egl", timeout_s)[0]:
+        return CheckResult("offscreen rendering", False, detail, "MUJOCO_GL=egl renders here: unset MUJOCO_GL or export MUJOCO_GL=egl", required=False)
+    return CheckResult("offscreen rendering", False, detail, f"sudo apt-get install -y {GL_PACKAGES}   (software Mesa; then MUJOCO_GL=egl)", required=False)
 
 
 def check_zenoh_loopback(timeout_s: float = 5.0) -> CheckResult:
@@ -197,14 +190,16 @@ def check_zenoh_loopback(timeout_s: float = 5.0) -> CheckResult:
 _SIM_CAMERA_PROBE = """
 from hal.robot import available_robots
 from sim.camera import camera_mode_report
+from sim.gl import DEFAULT_CAMERA_MODE
 mode, reason = camera_mode_report("rendered")
-print(mode, "|", reason, "|", ",".join(available_robots()))
+print(DEFAULT_CAMERA_MODE, "|", mode, "|", reason, "|", ",".join(available_robots()))
 """
 
 
 def check_sim_camera(timeout_s: float = 60.0) -> CheckResult:
-    """Which mode a simulated camera asked to render will use (sim.camera), in a child
-    process with this environment; also lists the robot models found."""
+    """The camera mode the programs will really use: their default (``vservo demo``,
+    ``hal``, ``reproduce`` without ``--camera``), and what ``--camera auto`` gives here (a
+    child process with this environment); also lists the robot models found."""
     try:
         proc = subprocess.run(
             [sys.executable, "-c", _SIM_CAMERA_PROBE], capture_output=True, text=True, timeout=timeout_s
@@ -214,11 +209,12 @@ def check_sim_camera(timeout_s: float = 60.0) -> CheckResult:
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
         return CheckResult("sim camera", False, f"cannot load the simulator: {last}", "pip install -e .")
-    mode, reason, robots = (part.strip() for part in proc.stdout.strip().splitlines()[-1].split("|"))
+    default, auto, reason, robots = (part.strip() for part in proc.stdout.strip().splitlines()[-1].split("|"))
     return CheckResult(
         "sim camera",
         True,
-        f"camera mode {mode!r} ({reason}); robot models: {robots or 'none'}",
+        f"the programs use the {default!r} camera (demo, hal, reproduce without --camera); --camera auto gives {auto!r} here ({reason}); "
+        f"robot models: {robots or 'none'}",
         required=True,
     )
 

@@ -62,8 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hal.runtime.config import robot_name
 
     cli_args.one_line_errors(parser)
-    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="analytic",
-                        help="simulated camera (default analytic: the dots projected, in their physical order; rendered: "
+    from sim.gl import DEFAULT_CAMERA_MODE
+
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default=DEFAULT_CAMERA_MODE,
+                        help=f"simulated camera (default {DEFAULT_CAMERA_MODE}: the dots projected, in their physical order; rendered: "
                         "images through the detector, the first frame labelled by the model's projection of the dots; "
                         "auto: rendered if offscreen GL works)")
     parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, kept off the limit by the projected gradient; offset: home offset on every joint)")

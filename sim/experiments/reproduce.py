@@ -471,10 +471,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=VARIANTS,
         help="run only this variant (repeatable; default: the four)",
     )
+    from sim.gl import DEFAULT_CAMERA_MODE
+
     parser.add_argument(
         "--camera",
         choices=("analytic", "rendered"),
-        default="analytic",
+        default=DEFAULT_CAMERA_MODE,
         help="analytic projection of the dots (default) or rendered images (MUJOCO_GL=egl, slower)",
     )
     parser.add_argument(
