@@ -354,9 +354,16 @@ def test_viz_writes_the_layout(tmp_path):
 
 
 # --------------------------------------------------------------------------------- live view
-async def _first_message_of_every_channel(port: int, expect: set[str], timeout: float) -> dict[str, object]:
-    """Connect to the Foxglove WebSocket, subscribe to every channel advertised and decode
-    the first message of each (protobuf through the schema the server sent, JSON parsed)."""
+#: what Foxglove's app offers (both names), what its SDK clients offer, what older clients
+#: (Lichtblick before 1.22, @foxglove/ws-protocol) offer
+SUBPROTOCOL_OFFERS = (("foxglove.sdk.v1", "foxglove.websocket.v1"), ("foxglove.sdk.v1",), ("foxglove.websocket.v1",))
+
+
+async def _first_message_of_every_channel(port: int, expect: set[str], timeout: float,
+                                          subprotocols=SUBPROTOCOL_OFFERS[0]) -> dict[str, object]:  # fmt: skip
+    """Connect to the Foxglove WebSocket offering ``subprotocols``, subscribe to every channel
+    advertised and decode the first message of each (protobuf through the schema the server
+    sent, JSON parsed)."""
     import websockets
     from mcap.records import Schema
 
@@ -366,7 +373,8 @@ async def _first_message_of_every_channel(port: int, expect: set[str], timeout: 
     decoders: dict[int, object] = {}
     got: dict[str, object] = {}
     sub_ids: dict[int, int] = {}
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None) as ws:
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=list(subprotocols), max_size=None) as ws:
+        assert ws.subprotocol in subprotocols  # the server answers a name the client offered
         while time.monotonic() < deadline and not (expect <= set(got)):
             try:
                 frame = await asyncio.wait_for(ws.recv(), max(0.1, deadline - time.monotonic()))
@@ -398,7 +406,8 @@ async def _first_message_of_every_channel(port: int, expect: set[str], timeout: 
     return got
 
 
-def test_live_view_serves_every_channel_to_a_websocket_client(setup):
+@pytest.mark.parametrize("offer", SUBPROTOCOL_OFFERS, ids=["app", "sdk", "websocket-v1-only"])
+def test_live_view_serves_every_channel_to_a_websocket_client(setup, offer):
     from sim.experiments.foxglove_view import CHANNELS, LogEntry, start_live_server
 
     ctx = foxglove.Context()
@@ -422,7 +431,7 @@ def test_live_view_serves_every_channel_to_a_websocket_client(setup):
     feeder = threading.Thread(target=publish, daemon=True)
     feeder.start()
     try:
-        got = asyncio.run(_first_message_of_every_channel(server.port, set(CHANNELS), timeout=30))
+        got = asyncio.run(_first_message_of_every_channel(server.port, set(CHANNELS), timeout=30, subprotocols=offer))
     finally:
         stop.set()
         feeder.join(5)
@@ -432,6 +441,27 @@ def test_live_view_serves_every_channel_to_a_websocket_client(setup):
     assert got["/camera/image"].format == "jpeg" and len(got["/camera/desired_dots"].circles) == 4
     assert got["/controller/stack"]["levels"][0]["task"] == "centre"
     assert got["/log"].message == "armed"
+
+
+def test_live_view_refuses_a_client_of_another_protocol_and_a_busy_port():
+    """A client offering neither name of Foxglove's protocol gets the SDK's 400; a port in
+    use is an OSError at start (the programs say it in one line)."""
+    import websockets
+
+    from sim.experiments.foxglove_view import start_live_server
+
+    server = start_live_server(foxglove.Context(), port=0)
+    try:
+        async def connect():
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=["mqtt"]):
+                pass
+
+        with pytest.raises(websockets.exceptions.InvalidStatus, match="400"):
+            asyncio.run(connect())
+        with pytest.raises(OSError):
+            start_live_server(foxglove.Context(), port=server.port)
+    finally:
+        server.stop()
 
 
 # ------------------------------------------------------------------------------------ replay

@@ -483,7 +483,8 @@ def open_recording(path: Path, context, *, allow_overwrite: bool = False):
 
 def start_live_server(context, *, host: str = "127.0.0.1", port: int = 8765, name: str = "vservo"):
     """The Foxglove WebSocket server on ``context`` (open ``ws://host:port`` in Foxglove;
-    port 0: a free one, see ``server.port``)."""
-    import foxglove
+    port 0: a free one, see ``server.port``), for clients of either subprotocol name,
+    ``foxglove.sdk.v1`` or ``foxglove.websocket.v1`` (:class:`sim.experiments.live_server.LiveServer`)."""
+    from sim.experiments.live_server import LiveServer
 
-    return foxglove.start_server(context=context, host=host, port=port, name=name)
+    return LiveServer(context, host=host, port=port, name=name)

@@ -206,7 +206,9 @@ def serve(path: str | Path, *, port: int = 8765, host: str = "127.0.0.1", speed:
         raise ReplayError(str(path), f"speed must be > 0, got {speed}")
     info = summarise(path)
     ctx = foxglove.Context()
-    server = foxglove.start_server(context=ctx, host=host, port=port, name=f"vservo replay {Path(info['path']).parent.name}")
+    from sim.experiments.live_server import LiveServer  # both names of Foxglove's subprotocol, like the live view
+
+    server = LiveServer(ctx, host=host, port=port, name=f"vservo replay {Path(info['path']).parent.name}")
     sent = 0
     try:
         channels = {}
