@@ -169,7 +169,7 @@ def _run(args: argparse.Namespace) -> int:
             if h["last_stop"]:
                 print(f"hal last stop: {h['last_stop']}" + (" [latched: re-arm needed]" if h["latched"] else "") + (f"; {h['recovery']}" if h["recovery"] else ""))
             print(f"hal counters: {h['arm_count']} arming(s), {h['resumes']} automatic resume(s), {h['refused_requests']} arm request(s) refused, "
-                  f"{h['foreign_commands']} command(s) of other controllers dropped")  # fmt: skip
+                  f"{h['foreign_commands']} command(s) from a controller not owning the arm dropped (before its arming, or another controller's)")  # fmt: skip
         if "controller" in report:
             c = report["controller"]
             err = "-" if c["feature_error"] is None else f"{c['feature_error']:.2e}"
