@@ -87,3 +87,20 @@ def test_check_dependency_of_an_absent_module():
 def test_run_checks_without_render_lists_every_dependency():
     results = run_checks(render=False)
     assert all(r.ok for r in results), [r for r in results if not r.ok]
+
+
+def test_docs_cli_md_holds_the_shared_options_table_as_the_programs_define_it():
+    """docs/cli.md's tables are what ``python -m hal.tools.flags`` prints from the programs'
+    own parsers: every option two programs share has one meaning, and a reason where the
+    defaults differ; no meaning or reason is written for an option that is not shared."""
+    from pathlib import Path
+
+    from hal.tools.flags import DEFAULT_REASONS, MEANINGS, shared_options, tables
+
+    shared, aliases = shared_options()
+    assert not [o for o in shared if o not in MEANINGS], "a shared option without its meaning in hal/tools/flags.py"
+    differ = {o for o, d in shared.items() if len(set(d.values())) > 1}
+    assert differ == set(DEFAULT_REASONS), (differ ^ set(DEFAULT_REASONS))
+    assert set(MEANINGS) <= set(shared) | {o for d in aliases.values() for o in d.values()}
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    assert tables() in doc, "docs/cli.md is not up to date: python -m hal.tools.flags"
