@@ -23,6 +23,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -544,3 +545,52 @@ def test_programs_waiting_for_a_peer_say_so(tmp_path):
     finally:
         codes = [ctl.stop(), vis.stop()]
     assert codes == [0, 0]
+
+
+#: programs that run until stopped: Ctrl-C is how a user ends them, a clean stop (status 0)
+SERVERS = {
+    "controller": ["controller", "--desired", D, "--connect", "tcp/127.0.0.1:{free}"],
+    "router": ["router", "--listen", "tcp/127.0.0.1:{free}"],
+    "viz": ["viz", "--port", "0", "--connect", "tcp/127.0.0.1:{free}"],
+    "can-bus": ["can-bus", "--port", "0"],
+    "hal": ["hal", "--camera", "none", "--listen", "tcp/127.0.0.1:{free}"],
+    "vision": ["vision", "--connect", "tcp/127.0.0.1:{free}"],
+    "replay-serve": ["replay", "{mcap}", "--serve", "--port", "0", "--loop"],
+}
+
+
+@pytest.mark.multiproc
+@pytest.mark.parametrize("program", sorted(SERVERS))
+def test_ctrl_c_stops_a_server_cleanly(program, files, busy_port, tmp_path):
+    c = Case(f"{program}-ctrl-c", tuple(SERVERS[program]), 0, None, proc=True, interrupt=3.0)
+    code, out, err = _run_process(c, _argv(c, files, busy_port), tmp_path)
+    assert code == 0, f"{program}: exit {code}\n{out}{err}"
+    assert "Traceback" not in out + err, out + err
+
+
+def test_old_spellings_still_work_and_say_so(capsys):
+    """Each renamed option's old spelling parses to the same value, with one warning line."""
+    import argparse
+    import importlib
+
+    from hal.tools.cli import SUBCOMMANDS
+
+    cases = [
+        ("hal", ["--model", "afma6"], "robot_model", "afma6", "--robot-model"),
+        ("vision", ["--sim-arm", "afma6"], "robot_model", "afma6", "--robot-model"),
+        ("reproduce", ["--robot", "ur5e"], "robot", "ur5e", "--robot-model"),
+        ("demo", ["--port", "7000"], "hal_port", 7000, "--hal-port"),
+        ("can-monitor", ["--interface", "virtual"], "can_interface", "virtual", "--can-interface"),
+        ("can-monitor", ["--protocol", "piper"], "can_protocol", "piper", "--can-protocol"),
+        ("emulate-arm", ["--channel", "x"], "can_channel", "x", "--can-channel"),
+        ("can-bus", ["--bitrate", "500000"], "can_bitrate", 500000, "--can-bitrate"),
+        ("certs", ["--out", "c"], "output", Path("c"), "--output"),
+        ("certs", ["--host", "robot.lan"], "hostname", ["robot.lan"], "--hostname"),
+    ]
+    for program, argv, dest, value, new in cases:
+        parser = argparse.ArgumentParser(prog=f"vservo {program}")
+        importlib.import_module(SUBCOMMANDS[program][0]).add_arguments(parser)
+        assert getattr(parser.parse_args(argv), dest) == value, (program, argv)
+        err = capsys.readouterr().err
+        assert f"vservo {program}: warning: {argv[0]} is deprecated, use {new}" in err, err
+        assert not re.search(rf"{re.escape(argv[0])}(?![-\w])", parser.format_usage()), (program, argv[0])  # hidden from the usage

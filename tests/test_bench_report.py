@@ -88,3 +88,31 @@ def test_vision_benchs_tracked_frames_time_both_window_measurements():
         assert case["total"]["n"] == 20 and case["counts"]["tracked"] >= 20
         assert set(case["split"]) == {"detect", "label", "pose", "features", "other"}
     assert (vision.pose._compiled_ippe, vision.features._compiled_moment_terms) == saved
+
+
+def _fake_group(quick: bool = False) -> dict:
+    """A group whose one measurement misses its target and whose other meets it."""
+    return {"slow_step": timing_summary([200e-6] * 3), "fast_step": timing_summary([10e-6] * 3),
+            "targets": {"slow_step": 100.0, "fast_step": 100.0}}  # fmt: skip
+
+
+def test_check_exits_1_on_a_missed_target_and_plain_bench_only_reports(monkeypatch, capsys, tmp_path):
+    import sys
+    import types
+
+    from hal.tools import bench
+    from hal.tools.cli import main
+
+    module = types.ModuleType("fake_bench_group")
+    module.run = _fake_group
+    monkeypatch.setitem(sys.modules, "fake_bench_group", module)
+    monkeypatch.setitem(bench.GROUPS, "fake", "fake_bench_group:run")
+    assert main(["bench", "fake"]) == 0  # reports, the table marks it
+    assert "1 over target: fake.slow_step" in capsys.readouterr().out
+    out = tmp_path / "report.json"
+    assert main(["bench", "fake", "--check", "--output", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "vservo bench --check: 1 measurement(s) over target: fake.slow_step" in err
+    assert out.is_file()  # the report is written before the verdict
+    module.run = lambda quick=False: {"fast_step": timing_summary([10e-6] * 3), "targets": {"fast_step": 100.0}}
+    assert main(["bench", "fake", "--check"]) == 0

@@ -25,9 +25,12 @@ class Demo:
     def __init__(self, run_dir: Path, *extra: str) -> None:
         self.run_dir = run_dir
         self.lines: list[str] = []
+        # its own runtime folder: the demo announces itself there (hal.runtime.discovery), and
+        # no other demo of this machine is found by the status below
+        self.env = {**os.environ, "XDG_RUNTIME_DIR": str(run_dir.parent)}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "hal.tools.cli", "demo", "--camera", "analytic", "--scenario", "offset", "--run-dir", str(run_dir), "--timeout", "80", *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True, env=self.env,
         )  # fmt: skip
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -130,9 +133,17 @@ def test_ctrl_c_in_the_middle_of_a_run_stops_everything_and_leaves_a_complete_ru
     assert d.line_with("running", 60), d.output()
     children = d.programs()
     assert set(children) == {"hal", "vision", "controller"}, children
-    time.sleep(1.0)
+    assert any("robot 'demo', the HAL on tcp/127.0.0.1:" in ln for ln in d.lines), d.output()  # the demo says where it is
+    # `vservo status` with no flags finds the running demo (its discovery file)
+    status = subprocess.run([sys.executable, "-m", "hal.tools.cli", "status", "--json", "--wait", "1"], env=d.env,
+                            capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert status.returncode == 0, status.stderr
+    report = json.loads(status.stdout)
+    assert report["robot"] == "demo" and {"hal", "vision", "controller"} <= set(report["programs"]), report
+    assert f"found the demo of pid {d.proc.pid}" in status.stderr
     os.killpg(d.proc.pid, signal.SIGINT)  # like Ctrl-C in a terminal: the demo and its programs
     summary = _check_interrupted(d, d.finish(), "SIGINT", children)
+    assert not list((d.run_dir.parent / "vservo").glob("demo-*.json"))  # its discovery file went with it
     assert summary["clean_stop"] is True, summary["exit_codes"]  # each program stopped on its SIGINT
     assert summary["recording"]["messages"] > 100 and summary["recording"]["channels"]["/joints/state"] > 50
     assert len(summary["figures"]) == 2
