@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -192,6 +193,12 @@ def test_a_hold_and_resume_shows_in_the_events_and_the_figures(demo):
     kinds = [e["kind"] for e in summary["events"]]
     assert "hold" in kinds and "resume" in kinds[kinds.index("hold"):], kinds
     assert rc == 0 and summary["converged"], out[-3000:]
+    # one clock for the figures, the progress lines, the events and the convergence (issue 27:
+    # the figures put the events at 3.7 and 11.7 s where the printout said 0 and 8 s)
+    times = [e["run_time_s"] for e in summary["events"]]
+    assert times == sorted(times) and 0 < times[0] and times[-1] <= summary["converged_at_s"] < summary["duration_s"], summary
+    last_progress = max(float(m) for m in re.findall(r"^\[\s*([\d.]+) s\]", out, re.MULTILINE))
+    assert abs(last_progress - summary["converged_at_s"]) < 2.0, (last_progress, summary["converged_at_s"])
     assert "figures_error" not in summary, summary["figures_error"]
     assert [Path(f).name for f in summary["figures"]] == ["demo_joints.png", "demo_errors.png"]
     for f in summary["figures"]:

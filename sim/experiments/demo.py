@@ -135,21 +135,29 @@ def draw_figures(recorder, robot, s_star, events: list[dict], summary: dict, run
         record.t.append(t)
         record.q.append(q)
         record.error.append(err.copy())
-    timed = []
-    for e in events:  # events carry the controller's clock: place each at the first status announcing it
-        t_e = next((t for t, st in sts if st.event_count > e["index"]), None)
-        if t_e is not None:
-            timed.append({**e, "time_s": t_e})
+    timed = [{**e, "time_s": e["run_time_s"]} for e in events_on_the_recording_clock(events, sts) if "run_time_s" in e]
     converged = bool(summary["converged"])
     outcome = "converged" if converged else ("interrupted" if summary.get("interrupted") else "timeout")
     result = RunResult(
         robot="ur5e demo", variant="full (hal, vision, controller over Zenoh)",
         joint_names=tuple(robot.joint_names), q_min=robot.q_min, q_max=robot.q_max, rho=0.1, record=record,
         outcome=outcome, events=timed,
-        final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if converged else None,
+        final_error=summary["final_error"] or float("nan"), converge_time_s=summary.get("converged_at_s") if converged else None,
         detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"],
     )  # fmt: skip
     return [joints_figure([result], run_dir / "demo_joints.png"), errors_figure([result], run_dir / "demo_errors.png")]
+
+
+def events_on_the_recording_clock(events: list[dict], statuses: list) -> list[dict]:
+    """``events`` (each on the controller's clock, ``time_s``: 0 at the controller's start)
+    with ``run_time_s`` added: the time of the first status announcing it on the recording's
+    clock [s since the recorder started], the clock of the figures, of the progress lines and
+    of ``converged_at_s``; an event no status announced yet has none."""
+    out = []
+    for e in events:
+        t_e = next((t for t, st in statuses if st.event_count > e["index"]), None)
+        out.append(e if t_e is None else {**e, "run_time_s": round(float(t_e), 2)})
+    return out
 
 
 def _progress_line(elapsed: float, status) -> str:
@@ -473,7 +481,7 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
     recorder = live.recorder
     tty = sys.stdout.isatty() and not args.json
     t_run = time.monotonic()
-    below_since = None
+    below_since = below_since_run = None
     last_print = last_logs = 0.0
     try:
         while not stop:
@@ -488,9 +496,11 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
                 break
             status = recorder.latest_status()
             if status is not None and status.mode == "converged" and 0 <= status.feature_error < args.tolerance:
-                below_since = below_since or now
+                if below_since is None:
+                    below_since, below_since_run = now, time.time() - recorder.t0
                 if now - below_since >= 0.5:
                     summary["converged"] = True
+                    summary["converged_at_s"] = round(below_since_run, 2)  # the recording's clock, as the figures
                     break
             else:
                 below_since = None
@@ -499,7 +509,7 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
                 live.poll_logs()
             if now - last_print >= (0.2 if tty else 1.0):
                 last_print = now
-                line = _progress_line(now - t_run, status)
+                line = _progress_line(time.time() - recorder.t0, status)  # the recording's clock
                 if tty:
                     print("\r" + line[:150].ljust(150), end="", flush=True)
                 else:
@@ -513,7 +523,9 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
 def _collect(live, summary: dict) -> None:
     """Events (every one seen, from every status) and the final error into the summary."""
     status = live.recorder.latest_status()
-    summary["events"] = live.view.events
+    with live.recorder.lock:
+        statuses = list(live.recorder.statuses)
+    summary["events"] = events_on_the_recording_clock(live.view.events, statuses)
     summary["final_error"] = None if status is None or status.feature_error < 0 else float(status.feature_error)
 
 
@@ -552,12 +564,14 @@ def _finish(args, summary: dict, live, desired, camera_mode, run_dir: Path, t_st
         if summary.get("interrupted"):
             verdict = f"INTERRUPTED ({summary['interrupted']})"
         else:
-            verdict = "CONVERGED" if summary["converged"] else "FAILED"
+            verdict = f"CONVERGED at {summary['converged_at_s']:.1f} s" if summary["converged"] else "FAILED"
             if summary.get("failure"):
                 verdict += f" ({summary['failure']})"
-        print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), {summary['duration_s']} s")
+        print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), "
+              f"{summary['duration_s']} s in all with start-up and shutdown (times: the recording's clock, as the figures)")
         for e in summary["events"]:
-            print(f"  t={event_time(e):6.2f} s  {e['kind']:<8} {e.get('task') or '-':<12} {e.get('reason', '')}")
+            at = f"{e['run_time_s']:6.2f} s" if "run_time_s" in e else "     - s"
+            print(f"  t={at}  {e['kind']:<8} {e.get('task') or '-':<12} {e.get('reason', '')} (controller clock {event_time(e):.2f} s)")
         if summary.get("figures_error"):
             print(f"figures not drawn: {summary['figures_error']}")
         print(f"run directory: {summary['run_dir']} ({', '.join(_files_left(run_dir))})")
