@@ -62,8 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hal.runtime.config import robot_name
 
     cli_args.one_line_errors(parser)
-    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default="analytic",
-                        help="simulated camera (default analytic: the dots projected, in their physical order; rendered: "
+    from sim.gl import DEFAULT_CAMERA_MODE
+
+    parser.add_argument("--camera", choices=("auto", "rendered", "analytic"), default=DEFAULT_CAMERA_MODE,
+                        help=f"simulated camera (default {DEFAULT_CAMERA_MODE}: the dots projected, in their physical order; rendered: "
                         "images through the detector, the first frame labelled by the model's projection of the dots; "
                         "auto: rendered if offscreen GL works)")
     parser.add_argument("--scenario", choices=sorted(DEMO_SCENARIOS), default="joint-limits", help="start and goal (default joint-limits: a start in a joint's avoidance zone, kept off the limit by the projected gradient; offset: home offset on every joint)")
@@ -72,8 +74,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gain", type=cli_args.positive_float, default=1.0, help="task gain lambda [1/s] (default 1.0)")
     parser.add_argument("--rate", type=cli_args.rate_hz, default=100.0, help="control rate of HAL and controller [Hz] (default 100)")
     parser.add_argument("--run-dir", type=Path, default=None, help="where to write the run (default runs/demo-<UTC time>)")
-    parser.add_argument("--robot", type=robot_name, default="demo", help="robot name in the key expressions (default demo)")
-    parser.add_argument("--port", type=cli_args.port_number, default=0, help="HAL's TCP port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--robot", type=robot_name, default="demo", help="robot name: every key lives under vservo/<robot>/ (default demo: "
+                        "a demo never shares keys with a robot of the default name, arm)")
+    cli_args.add_deprecated_alias(parser, "--port", parser.add_argument(
+        "--hal-port", type=cli_args.port_number, default=0, help="the HAL's TCP port on 127.0.0.1 (default 0: a free one)"))
     parser.add_argument("--tls", action="store_true", help="run over mutual TLS with access control (certificates made in the run directory)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     parser.add_argument("--viz", action="store_true", help="serve the live view on a Foxglove WebSocket (ws://127.0.0.1:--viz-port; layout: foxglove_layout.json in the run directory)")
@@ -132,21 +136,29 @@ def draw_figures(recorder, robot, s_star, events: list[dict], summary: dict, run
         record.t.append(t)
         record.q.append(q)
         record.error.append(err.copy())
-    timed = []
-    for e in events:  # events carry the controller's clock: place each at the first status announcing it
-        t_e = next((t for t, st in sts if st.event_count > e["index"]), None)
-        if t_e is not None:
-            timed.append({**e, "time_s": t_e})
+    timed = [{**e, "time_s": e["run_time_s"]} for e in events_on_the_recording_clock(events, sts) if "run_time_s" in e]
     converged = bool(summary["converged"])
     outcome = "converged" if converged else ("interrupted" if summary.get("interrupted") else "timeout")
     result = RunResult(
         robot="ur5e demo", variant="full (hal, vision, controller over Zenoh)",
         joint_names=tuple(robot.joint_names), q_min=robot.q_min, q_max=robot.q_max, rho=0.1, record=record,
         outcome=outcome, events=timed,
-        final_error=summary["final_error"] or float("nan"), converge_time_s=js[-1][0] if converged else None,
+        final_error=summary["final_error"] or float("nan"), converge_time_s=summary.get("converged_at_s") if converged else None,
         detail=summary.get("failure", ""), duration_s=js[-1][0], wall_time_s=summary["duration_s"],
     )  # fmt: skip
     return [joints_figure([result], run_dir / "demo_joints.png"), errors_figure([result], run_dir / "demo_errors.png")]
+
+
+def events_on_the_recording_clock(events: list[dict], statuses: list) -> list[dict]:
+    """``events`` (each on the controller's clock, ``time_s``: 0 at the controller's start)
+    with ``run_time_s`` added: the time of the first status announcing it on the recording's
+    clock [s since the recorder started], the clock of the figures, of the progress lines and
+    of ``converged_at_s``; an event no status announced yet has none."""
+    out = []
+    for e in events:
+        t_e = next((t for t, st in statuses if st.event_count > e["index"]), None)
+        out.append(e if t_e is None else {**e, "run_time_s": round(float(t_e), 2)})
+    return out
 
 
 def _progress_line(elapsed: float, status) -> str:
@@ -224,11 +236,13 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, stop: Interrupts) -> int:
     t_start = time.monotonic()
+    _check_edges(args)
     run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%dT%H%M%SZ", time.gmtime())
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(parents=args.run_dir is None, exist_ok=True)  # the default's runs/ folder, never a named one's parents
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else (lambda *a: print(*a, flush=True))
     summary: dict = {"converged": False, "final_error": None, "events": [], "duration_s": 0.0, "run_dir": str(run_dir.resolve())}
     programs: list = []
+    announced: list = []  # the discovery file, once written (hal.runtime.discovery)
     live = None
     session = None
     camera_mode = args.camera
@@ -244,7 +258,7 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
             desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir, scenario.scene)
             say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
         if not stop:
-            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say, scenario.scene)
+            session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say, announced, scenario.scene)
         if live is not None and not stop:
             _supervise(args, programs, live, summary, stop, say)
     except DemoStartupError as exc:  # a program that did not come up: said in the summary, with its log
@@ -258,6 +272,10 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
         # sees it go), then take their last log lines and finish the recording
         if stop.signal_name == "SIGINT":
             _let_them_stop(programs, SIGINT_GRACE_S)
+        from hal.runtime.discovery import withdraw
+
+        for path in announced:
+            withdraw(path)
         codes = {p.name: p.stop() for p in reversed(programs)}
         try:
             if live is not None:
@@ -282,6 +300,24 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
     return 0 if summary["converged"] and summary["clean_stop"] else 1
 
 
+def _check_edges(args: argparse.Namespace) -> None:
+    """What can be known wrong before anything starts or is written: the ports (one demo
+    holds them already?), the run directory's folder; :class:`~hal.runtime.cli_args.ProgramError`
+    or :class:`~hal.runtime.cli_args.UsageError`."""
+    from hal.runtime import cli_args
+
+    ports = {"--hal-port": args.hal_port, "--viz-port": args.viz_port if args.viz else 0, "--can-port": args.can_port if args.backend == "can" else 0}
+    chosen = [(flag, port) for flag, port in ports.items() if port]
+    for i, (flag, port) in enumerate(chosen):
+        for other, other_port in chosen[i + 1 :]:
+            if port == other_port:
+                raise cli_args.UsageError(other, f"{flag} and {other} name the same port {port}")
+    for flag, port in chosen:
+        cli_args.check_port_free(port, flag)
+    if args.run_dir is not None:
+        cli_args.output_folder(args.run_dir, "--run-dir")
+
+
 def _let_them_stop(programs: list, grace_s: float) -> None:
     """Wait up to ``grace_s`` [s] for the programs to exit by themselves. Ctrl-C in a terminal
     sends SIGINT to the whole process group, the programs included: each is already stopping,
@@ -292,11 +328,12 @@ def _let_them_stop(programs: list, grace_s: float) -> None:
         time.sleep(0.05)
 
 
-def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say, scene=None):
+def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: list, stop: Interrupts, say, announced: list, scene=None):
     """Start hal, vision and controller (appended to ``programs`` as they start, for the
     caller to stop whatever happens), open the demo's Zenoh session and the recording (and
-    the live view with ``--viz``); returns (session, live), (None, None) when ``stop`` was
-    set before they opened."""
+    the live view with ``--viz``), announce the demo for discovery (its file appended to
+    ``announced``); returns (session, live), (None, None) when ``stop`` was set before they
+    opened."""
     import zenoh
 
     from hal.robot import RobotModel
@@ -307,7 +344,7 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     from vision.node import default_intrinsics
 
     keys = Keys(args.robot)
-    port = args.port or free_tcp_port()
+    port = args.hal_port or free_tcp_port()
     scheme = "tls" if args.tls else "tcp"
     hal_endpoint = f"{scheme}/127.0.0.1:{port}"
     common = ["--robot", keys.robot]
@@ -362,6 +399,15 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
         if session is not None:
             session.close()
         raise
+    from hal.runtime.discovery import DiscoveryError, announce
+
+    viz = f"ws://127.0.0.1:{live.ws_port}" if live.ws_port is not None else ""
+    try:
+        announced.append(announce(keys.robot, hal_endpoint, run_dir, desired=run_dir / "desired.json", viz=viz, tls=run_dir / "certs" if args.tls else None))
+        found = "vservo status and vservo viz find it with no flags"
+    except (DiscoveryError, OSError) as exc:
+        found = f"not announced for discovery ({exc}): vservo status --robot {keys.robot} --connect {hal_endpoint}"
+    say(f"robot {keys.robot!r}, the HAL on {hal_endpoint}: {found}")
     if live.ws_port is not None:
         say(f"live view: ws://127.0.0.1:{live.ws_port} (Foxglove: Open connection → Foxglove WebSocket; layout: {run_dir / 'foxglove_layout.json'})")
     return session, live
@@ -421,7 +467,7 @@ def _start_can_world(args, run_dir: Path, camera_mode: str, q_start, hal_endpoin
         return False
     bus.url = f"ws://127.0.0.1:{port}/"
     emulator = Program("emulate-arm", [
-        "emulate-arm", "--protocol", args.can_protocol, "--interface", "remote", "--channel", bus.url,
+        "emulate-arm", "--can-protocol", args.can_protocol, "--can-interface", "remote", "--can-channel", bus.url,
         "--rate", str(args.can_rate), "--q-start", *map(str, q_start), *scene_args, "--status", "5",
         "--camera", camera_mode, "--connect", hal_endpoint, *common, *tls,
     ], run_dir, env)  # fmt: skip
@@ -437,7 +483,7 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
     recorder = live.recorder
     tty = sys.stdout.isatty() and not args.json
     t_run = time.monotonic()
-    below_since = None
+    below_since = below_since_run = None
     last_print = last_logs = 0.0
     try:
         while not stop:
@@ -452,9 +498,11 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
                 break
             status = recorder.latest_status()
             if status is not None and status.mode == "converged" and 0 <= status.feature_error < args.tolerance:
-                below_since = below_since or now
+                if below_since is None:
+                    below_since, below_since_run = now, time.time() - recorder.t0
                 if now - below_since >= 0.5:
                     summary["converged"] = True
+                    summary["converged_at_s"] = round(below_since_run, 2)  # the recording's clock, as the figures
                     break
             else:
                 below_since = None
@@ -463,7 +511,7 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
                 live.poll_logs()
             if now - last_print >= (0.2 if tty else 1.0):
                 last_print = now
-                line = _progress_line(now - t_run, status)
+                line = _progress_line(time.time() - recorder.t0, status)  # the recording's clock
                 if tty:
                     print("\r" + line[:150].ljust(150), end="", flush=True)
                 else:
@@ -477,7 +525,9 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
 def _collect(live, summary: dict) -> None:
     """Events (every one seen, from every status) and the final error into the summary."""
     status = live.recorder.latest_status()
-    summary["events"] = live.view.events
+    with live.recorder.lock:
+        statuses = list(live.recorder.statuses)
+    summary["events"] = events_on_the_recording_clock(live.view.events, statuses)
     summary["final_error"] = None if status is None or status.feature_error < 0 else float(status.feature_error)
 
 
@@ -516,12 +566,14 @@ def _finish(args, summary: dict, live, desired, camera_mode, run_dir: Path, t_st
         if summary.get("interrupted"):
             verdict = f"INTERRUPTED ({summary['interrupted']})"
         else:
-            verdict = "CONVERGED" if summary["converged"] else "FAILED"
+            verdict = f"CONVERGED at {summary['converged_at_s']:.1f} s" if summary["converged"] else "FAILED"
             if summary.get("failure"):
                 verdict += f" ({summary['failure']})"
-        print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), {summary['duration_s']} s")
+        print(f"{verdict}: final ‖s−s*‖ = {summary['final_error']}, {len(summary['events'])} event(s), "
+              f"{summary['duration_s']} s in all with start-up and shutdown (times: the recording's clock, as the figures)")
         for e in summary["events"]:
-            print(f"  t={event_time(e):6.2f} s  {e['kind']:<8} {e.get('task') or '-':<12} {e.get('reason', '')}")
+            at = f"{e['run_time_s']:6.2f} s" if "run_time_s" in e else "     - s"
+            print(f"  t={at}  {e['kind']:<8} {e.get('task') or '-':<12} {e.get('reason', '')} (controller clock {event_time(e):.2f} s)")
         if summary.get("figures_error"):
             print(f"figures not drawn: {summary['figures_error']}")
         print(f"run directory: {summary['run_dir']} ({', '.join(_files_left(run_dir))})")

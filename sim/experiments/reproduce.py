@@ -500,19 +500,23 @@ def report(results: Sequence[RunResult], settings: ReproduceSettings, scenarios:
 
 # ---------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--robot", choices=(*SCENARIOS, "all"), default="all", help="which scenario to run (default: both)"
-    )
+    from hal.runtime import cli_args
+
+    cli_args.add_deprecated_alias(parser, "--robot", parser.add_argument(
+        "--robot-model", dest="robot", choices=(*SCENARIOS, "all"), default="all", help="which scenario's robot to run (default all: both)"
+    ))  # fmt: skip
     parser.add_argument(
         "--variant",
         action="append",
         choices=VARIANTS,
         help="run only this variant (repeatable; default: the four)",
     )
+    from sim.gl import DEFAULT_CAMERA_MODE
+
     parser.add_argument(
         "--camera",
         choices=("analytic", "rendered"),
-        default="analytic",
+        default=DEFAULT_CAMERA_MODE,
         help="analytic projection of the dots (default) or rendered images (MUJOCO_GL=egl, slower)",
     )
     parser.add_argument(
@@ -522,8 +526,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="interaction matrices: exact (default), paper (the paper's approximations, a-priori depth Z*) "
         "or both (every variant in both modes, one row each)",
     )
-    parser.add_argument("--camera-rate", type=float, default=25.0, help="rendered camera frame rate [Hz]")
-    parser.add_argument("--period", type=float, help="control period [s] (default 0.01, or the frame period)")
+    parser.add_argument("--camera-rate", type=cli_args.rate_hz, default=25.0, help="rendered camera frame rate [Hz] (default 25)")
+    parser.add_argument("--period", type=cli_args.positive_float, help="control period [s] (default 0.01, or the frame period)")
     parser.add_argument("--run-dir", type=Path, help="directory for the figures and results.json "
                         "(default ./vservo-reproduce/<UTC time>)")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
@@ -544,12 +548,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario "
                         "(--seed); with --sweep N, its first N scenarios")
     sweep = parser.add_argument_group("sweep: every variant from many starts around the scenario's (sim/experiments/sweep.py)")
-    sweep.add_argument("--sweep", type=int, metavar="N", help="run the sweep with N starts (one robot: --robot, default afma6)")
-    sweep.add_argument("--seed", type=int, default=0, help="seed of the starts, or of the near-limit family (default 0)")
-    sweep.add_argument("--rotation-deg", type=float, default=20.0, help="rotation R: magnitude uniform in [R/2, R] [deg] (default 20)")
-    sweep.add_argument("--translation-m", type=float, default=0.05, help="translation T: uniform in ±T per axis [m] (default 0.05)")
+    sweep.add_argument("--sweep", type=cli_args.positive_int, metavar="N", help="run the sweep with N starts (one robot: --robot-model, default afma6)")
+    sweep.add_argument("--seed", type=cli_args.nonnegative_int, default=0, help="seed of the starts, or of the near-limit family (default 0)")
+    sweep.add_argument("--rotation-deg", type=cli_args.nonnegative_float, default=20.0, help="rotation R: magnitude uniform in [R/2, R] [deg] (default 20)")
+    sweep.add_argument("--translation-m", type=cli_args.nonnegative_float, default=0.05, help="translation T: uniform in ±T per axis [m] (default 0.05)")
     sweep.add_argument("--near-limits", action="store_true", help="every start has a joint inside its avoidance zone")
-    sweep.add_argument("--workers", type=int, default=2, help="processes running the sweep's runs (default 2)")
+    sweep.add_argument("--workers", type=cli_args.positive_int, default=2, help="processes running the sweep's runs (default 2)")
     parser.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
 
 
@@ -615,7 +619,7 @@ def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, var
     data["sweep"]["features"] = settings.features  # the interaction matrices of every run
     data["sweep"]["controller"] = _jsonable(asdict(settings.controller))
     if args.run_dir:
-        args.run_dir.mkdir(parents=True, exist_ok=True)
+        args.run_dir.mkdir(exist_ok=True)
         (args.run_dir / "sweep.json").write_text(json.dumps(data, indent=2) + "\n")
     print(json.dumps(data, indent=2) if args.json else format_sweep(data))
     return 0
@@ -624,6 +628,10 @@ def run_sweep_command(args: argparse.Namespace, settings: ReproduceSettings, var
 def run(args: argparse.Namespace) -> int:
     from controller.exceptions import ConfigError
 
+    if args.run_dir is not None:  # before any run: a named folder's parent must exist (nothing made above it)
+        from hal.runtime.cli_args import output_folder
+
+        output_folder(args.run_dir, "--run-dir")
     if args.camera == "rendered":
         import os
 
@@ -653,7 +661,7 @@ def run(args: argparse.Namespace) -> int:
         for robot in robots:
             scenarios[robot] = near_limit_family(robot, 1, args.seed)[0]
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(parents=args.run_dir is None, exist_ok=True)
 
     def progress(r: RunResult) -> None:
         print(
