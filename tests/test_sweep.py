@@ -87,7 +87,7 @@ def test_goal_near_limits_sweeps_the_family_and_says_its_rule(tmp_path, capsys):
     from hal.tools.cli import main
     from sim.experiments.scenario_rules import FAMILY_RULE, near_limit_family
 
-    code = main(["reproduce", "--goal-near-limits", "--robot", "afma6", "--sweep", "2", "--seed", "3",
+    code = main(["reproduce", "--goal-near-limits", "--robot-model", "afma6", "--sweep", "2", "--seed", "3",
                  "--variant", "stack", "--workers", "1", "--json", "--run-dir", str(tmp_path)])
     assert code == 0
     report = json.loads(capsys.readouterr().out)["sweep"]
