@@ -30,6 +30,7 @@ import numpy as np
 
 from hal.arm.limits import JointLimits
 from hal.errors import ModelError
+from hal.mount import CameraMount, is_mount_file
 
 #: directory of the MJCF models (override with $VSERVO_MODELS_DIR)
 MODELS_DIR = Path(os.environ.get("VSERVO_MODELS_DIR", Path(__file__).resolve().parents[1] / "sim" / "models"))
@@ -52,6 +53,53 @@ def robot_path(name: str) -> Path:
 def scene_path(name: str) -> Path:
     """``sim/models/<name>_scene.xml``: the scene that includes the robot file."""
     return MODELS_DIR / f"{name}_scene.xml"
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What a ``--model`` value names: the robot MJCF ``path``, its ``scene`` (or None), and a
+    measured camera ``mount`` to load over the MJCF's camera site (or None)."""
+
+    path: Path
+    scene: Path | None
+    mount: CameraMount | None = None
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+
+def resolve_model(spec: str | Path) -> ModelSpec:
+    """A ``--model`` value: a robot name of MODELS_DIR (``ur5e``), the path of a robot MJCF file
+    (its scene, if any, is ``<stem>_scene.xml`` beside it), or a camera-mount JSON file
+    (:mod:`hal.mount`: its ``robot``, a name or a path relative to the mount file, with the
+    measured mount). Raises ModelError naming what is missing."""
+    text = str(spec)
+    path = Path(text).expanduser()
+    if is_mount_file(path):
+        mount = CameraMount.load(path)
+        if not mount.robot:
+            raise ModelError("the camera mount does not say which robot it belongs to (\"robot\")", str(path))
+        inner = mount.robot
+        if not robot_path(inner).exists() and not Path(inner).is_absolute():
+            inner = str(path.parent / inner)
+        if is_mount_file(inner):
+            raise ModelError("a camera mount's robot cannot be another mount file", str(path))
+        resolved = resolve_model(inner)
+        return ModelSpec(resolved.path, resolved.scene, mount)
+    if path.suffix.lower() == ".json":
+        raise ModelError("not a camera mount file (no \"format\": \"vservo-camera-mount/1\")" if path.is_file() else "no such file", str(path))
+    if path.suffix.lower() == ".xml" or os.sep in text or "/" in text:
+        if not path.is_file():
+            raise ModelError("robot MJCF file not found", str(path))
+        scene = path.with_name(f"{path.stem}_scene.xml")
+        return ModelSpec(path, scene if scene.is_file() else None)
+    robot = robot_path(text)
+    if not robot.exists():
+        known = ", ".join(available_robots()) or "none"
+        raise ModelError(f"no robot model {text!r} (available: {known}; or give an MJCF file or a camera mount file)", str(robot))
+    scene = scene_path(text)
+    return ModelSpec(robot, scene if scene.exists() else None)
 
 
 def available_robots() -> list[str]:
@@ -110,7 +158,8 @@ class RobotModel:
     world_from_universe (pinocchio.SE3).
     """
 
-    def __init__(self, path: str | Path, scene: str | Path | None = None, camera_site: str = CAMERA_SITE) -> None:
+    def __init__(self, path: str | Path, scene: str | Path | None = None, camera_site: str = CAMERA_SITE,
+                 mount: CameraMount | None = None) -> None:  # fmt: skip
         import pinocchio as pin
 
         self.path = Path(path)
@@ -169,6 +218,15 @@ class RobotModel:
             raise ModelError(f"no site {camera_site!r} (the camera optical frame)", str(self.path))
         self.camera_frame_id = self.model.getFrameId(camera_site)
         self.camera_site = camera_site
+        camera = self.model.frames[self.camera_frame_id]
+        #: the body carrying the camera: the frame a camera mount is expressed in
+        self.flange_frame = self.model.frames[camera.parentFrame].name
+        self.flange_frame_id = int(camera.parentFrame)
+        #: the camera mount of the MJCF file (its site's placement in the flange)
+        self.mjcf_mount = self._current_mount()
+        self._mount_in_use = self.mjcf_mount
+        if mount is not None:
+            self.set_mount(mount)
         q0 = np.clip(np.zeros(self.n), self.q_min, self.q_max)
         pin.framesForwardKinematics(self.model, self.data, q0)
         if not self.model.existFrame(root_name):
@@ -185,14 +243,12 @@ class RobotModel:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def load(cls, name: str) -> RobotModel:
-        """The robot ``name`` of sim/models (``"ur5e"``, ``"afma6"``)."""
-        path = robot_path(name)
-        if not path.exists():
-            known = ", ".join(available_robots()) or "none"
-            raise ModelError(f"no robot model {name!r} (available: {known})", str(path))
-        scene = scene_path(name)
-        return cls(path, scene if scene.exists() else None)
+    def load(cls, spec: str | Path) -> RobotModel:
+        """The robot a ``--model`` value names (:func:`resolve_model`): a name of sim/models
+        (``"ur5e"``, ``"afma6"``), an MJCF file, or a camera-mount file (that robot with the
+        measured mount)."""
+        resolved = resolve_model(spec)
+        return cls(resolved.path, resolved.scene, mount=resolved.mount)
 
     @classmethod
     def from_mjcf(cls, path: str | Path, scene: str | Path | None = None) -> RobotModel:
@@ -220,6 +276,54 @@ class RobotModel:
         if NUMERIC_HOME in numerics:
             return numerics[NUMERIC_HOME]
         return 0.5 * (self.q_min + self.q_max)
+
+    # ------------------------------------------------------------------ the camera mount
+    def _current_mount(self) -> CameraMount:
+        flange = self.model.frames[self.flange_frame_id].placement
+        camera = self.model.frames[self.camera_frame_id].placement
+        T = flange.inverse() * camera
+        return CameraMount(self.flange_frame, T.rotation.copy(), T.translation.copy(), self.name, {"source": "mjcf"})
+
+    @property
+    def mount(self) -> CameraMount:
+        """The camera mount in use (flange_from_camera): the MJCF's, or the one loaded over it."""
+        return self._mount_in_use
+
+    def set_mount(self, mount: CameraMount) -> None:
+        """Place the camera's optical frame at ``mount`` in the flange (over the MJCF's site)."""
+        import pinocchio as pin
+
+        if mount.parent != self.flange_frame:
+            raise ModelError(f"the camera mount is on {mount.parent!r}, the camera of this robot is on {self.flange_frame!r}", str(self.path))
+        flange = self.model.frames[self.flange_frame_id].placement
+        self.model.frames[self.camera_frame_id].placement = flange * pin.SE3(mount.rotation, mount.translation)
+        self.data = self.model.createData()
+        self._mount_in_use = mount
+
+    def flange_pose(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """World-from-flange (R (3,3), p (3,) [m]) at joint positions q: the hand of hand-eye calibration."""
+        return self.frame_pose(self.flange_frame, q)
+
+    def solve_camera_pose(self, R, p, q_start, *, iterations: int = 400, tolerance: float = 1e-10,
+                          damping: float = 1e-6, max_step: float = 0.1) -> np.ndarray | None:  # fmt: skip
+        """Joints [rad or m] putting the camera's optical frame at world pose (R (3, 3), p (3,) [m]),
+        by damped Gauss-Newton from ``q_start`` on the camera's body twist error (Pinocchio log6),
+        each step at most ``max_step`` [rad or m] per joint so that it stays on ``q_start``'s branch
+        of the solutions; None when it does not converge within ``iterations``. The joint limits
+        are not enforced here (the caller checks them)."""
+        import pinocchio as pin
+
+        R_goal, p_goal = np.asarray(R, dtype=float), np.asarray(p, dtype=float)
+        q = np.array(self._check_q(q_start), dtype=float)
+        for _ in range(iterations):
+            Rc, pc = self.camera_pose(q)
+            error = pin.log6(pin.SE3(Rc.T @ R_goal, Rc.T @ (p_goal - pc))).vector  # (v, w) in the camera frame
+            if float(error @ error) < tolerance:
+                return q
+            J = self.camera_jacobian(q)
+            step = np.linalg.solve(J.T @ J + damping * np.eye(self.n), J.T @ error)
+            q = q + step * min(1.0, max_step / max(float(np.max(np.abs(step))), 1e-300))
+        return None
 
     # ------------------------------------------------------------------ kinematics
     def _check_q(self, q) -> np.ndarray:

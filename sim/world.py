@@ -19,8 +19,7 @@ from hal.robot import (
     HOME_KEYFRAME,
     MUJOCO_CAMERA,
     RobotModel,
-    robot_path,
-    scene_path,
+    resolve_model,
 )
 from sim.gl import import_mujoco
 
@@ -31,22 +30,34 @@ TARGET_SITE = "target"
 class SimWorld:
     """One MuJoCo scene with one robot in it.
 
-    ``robot``: model name in sim/models ("ur5e", "afma6"); ``scene``: another scene file
-    that includes the robot file (default ``<robot>_scene.xml``); ``rendering``: import
-    mujoco with an offscreen GL backend if it is not imported yet (see sim.gl).
+    ``robot``: a ``--model`` value (:func:`hal.robot.resolve_model`: a model name of sim/models
+    such as "ur5e", a robot MJCF with its ``<stem>_scene.xml``, or a camera-mount file: the
+    simulated camera then sits at that mount); ``scene``: another scene file that includes the
+    robot file (default the robot's scene); ``rendering``: import mujoco with an offscreen GL
+    backend if it is not imported yet (see sim.gl); ``board``: a
+    :class:`vision.calibration.CalibrationBoard` to lay on the target (:mod:`sim.board`).
     The world starts at the ``home`` keyframe.
     """
 
-    def __init__(self, robot: str = "ur5e", scene: str | Path | None = None, *, rendering: bool = False) -> None:
+    def __init__(self, robot: str = "ur5e", scene: str | Path | None = None, *, rendering: bool = False, board=None) -> None:
         mujoco = import_mujoco(rendering=rendering)
         self.mujoco = mujoco
-        self.robot_name = robot
-        self.scene_path = Path(scene) if scene is not None else scene_path(robot)
-        if not self.scene_path.exists():
-            raise ModelError(f"no scene for robot {robot!r}", str(self.scene_path))
-        self.robot = RobotModel(robot_path(robot), self.scene_path)
+        spec = resolve_model(robot)
+        self.robot_name = spec.name
+        self.scene_path = Path(scene) if scene is not None else spec.scene
+        if self.scene_path is None or not self.scene_path.exists():
+            raise ModelError(f"no scene for robot {robot!r} (a <name>_scene.xml beside the robot file)", str(self.scene_path or spec.path))
+        self.robot = RobotModel(spec.path, self.scene_path, mount=spec.mount)
+        self.board = board
         try:
-            self.model = mujoco.MjModel.from_xml_path(str(self.scene_path))
+            if board is None:
+                self.model = mujoco.MjModel.from_xml_path(str(self.scene_path))
+            else:
+                from sim.board import add_board
+
+                mj_spec = mujoco.MjSpec.from_file(str(self.scene_path))
+                add_board(mj_spec, board)
+                self.model = mj_spec.compile()
         except ValueError as exc:
             raise ModelError(f"MuJoCo cannot compile it: {exc}", str(self.scene_path)) from exc
         self.data = mujoco.MjData(self.model)
@@ -71,8 +82,33 @@ class SimWorld:
             self.dot_site_ids = np.array([m.site(name).id for name in TARGET_DOT_SITES])
         except KeyError as exc:
             raise ModelError(f"scene does not follow the conventions: {exc}", str(self.scene_path)) from None
+        if spec.mount is not None:
+            self.place_camera(spec.mount)
         self.timestep = float(m.opt.timestep)
         self.reset()
+
+    def place_camera(self, mount) -> None:
+        """Put the simulated camera (site ``camera_optical`` and MuJoCo camera ``eye_in_hand``) at
+        ``mount`` (:class:`hal.mount.CameraMount`, flange_from_camera) on its body, and give the
+        world's robot model the same mount."""
+        from hal.mount import matrix_to_quat
+
+        m = self.model
+        body = m.site_bodyid[self.camera_site_id]
+        if m.body(body).name != mount.parent or m.cam_bodyid[self.camera_id] != body:
+            raise ModelError(f"the camera mount is on {mount.parent!r}, the simulated camera is on {m.body(body).name!r}", str(self.scene_path))
+        quat = matrix_to_quat(mount.rotation)
+        m.site_pos[self.camera_site_id] = mount.translation
+        m.site_quat[self.camera_site_id] = quat
+        m.site_sameframe[self.camera_site_id] = 0  # the compiler's shortcut for a site at its body's frame no longer holds
+        m.cam_pos[self.camera_id] = mount.translation
+        camera_quat = np.zeros(4)
+        self.mujoco.mju_mulQuat(camera_quat, quat, np.array([0.0, 1.0, 0.0, 0.0]))  # MuJoCo cameras look along -z
+        m.cam_quat[self.camera_id] = camera_quat
+        if self.robot.mount is not mount:
+            self.robot.set_mount(mount)
+        with self.lock:
+            self.mujoco.mj_forward(m, self.data)
 
     # ------------------------------------------------------------------ state
     @property

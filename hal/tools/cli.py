@@ -29,6 +29,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "certs": ("hal.runtime.certs", "generate a CA and per-program certificates for TLS and access control"),
     "camera": ("hal.camera_node", "a camera (OpenCV VideoCapture) or a folder of images -> image messages over Zenoh"),
     "vision": ("vision.node", "camera images (or simulated dot pixels) -> visual feature sets, over Zenoh"),
+    "calibrate": ("hal.tools.calibrate", "measure a new cell's camera: intrinsics from a board, the hand-eye transform (camera mount), board images to print"),
     "teach": ("vision.teach", "record the servoing goal (desired features JSON) from an image or a desired pose"),
     "demo": ("sim.experiments.demo", "the whole method as separate programs over Zenoh on loopback, to convergence; writes a run directory"),
     "viz": ("sim.experiments.viz", "the live view: a robot's messages on a Foxglove WebSocket (camera, dots, stack, joints, errors, criteria, logs)"),

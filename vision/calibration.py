@@ -1,0 +1,699 @@
+"""Camera calibration, transport-free: the board, its detection, the intrinsics, the hand-eye transform.
+
+The board (:class:`CalibrationBoard`) is data: a ChArUco board (OpenCV's ``cv2.aruco``) or a
+chessboard, stored as a small JSON file (docs/deploying.md gives the format)::
+
+    {"kind": "charuco", "squares": [9, 6], "square_length_m": 0.04, "marker_length_m": 0.03,
+     "dictionary": "DICT_5X5_100"}
+
+Board frame (OpenCV's ChArUco convention, the same layout as the servo target's): origin at the
+board's outer top-left corner of the squares, x along the ``squares[0]`` side to the right, y along
+the other side downwards in an upright view, z into the board (away from the viewer); the inner
+corners lie at ``((i + 1) s, (j + 1) s, 0)``, corner id ``j (nx - 1) + i``.
+
+- :class:`IntrinsicsCalibrator` takes images one by one (from a folder, a camera, the simulator),
+  reports each view (corners found, where in the image, coverage so far, this view's and the
+  running reprojection error once four views give an estimate) and calibrates with
+  ``cv2.calibrateCameraExtended``; :meth:`IntrinsicsCalibrator.calibrate` refuses too few views
+  (:class:`CalibrationError`, one line).
+- :func:`board_pose`: the board's pose in the camera (``cv2.solvePnP``, IPPE then
+  Levenberg-Marquardt) from a detection and the intrinsics.
+- :func:`solve_hand_eye`: eye-in-hand, ``cv2.calibrateHandEye`` with its five methods (Tsai, Park,
+  Horaud, Andreff, Daniilidis) from stations (flange pose in the robot base, board pose in the
+  camera); each method's result, their spread, and the choice by a stated rule
+  (:data:`SELECTION_RULE`).
+
+Poses are (R (3, 3), t (3,) [m]) with P_a = R P_b + t for "a_from_b".
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vision.camera import CameraIntrinsics
+from vision.exceptions import VisionError
+
+BOARD_KINDS = ("charuco", "chessboard")
+#: the ArUco dictionaries a ChArUco board may use (OpenCV's predefined ones)
+DICTIONARIES = tuple(sorted(name for name in dir(cv2.aruco) if name.startswith("DICT_")))
+
+#: distortion models of :class:`IntrinsicsCalibrator`: name -> cv2.calibrateCamera flags
+#: (ROS names: ``plumb_bob`` k1 k2 p1 p2 k3, ``rational_polynomial`` k1..k6 p1 p2)
+DISTORTION_MODELS = {
+    "none": cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "radial": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "plumb_bob": 0,
+    "rational_polynomial": cv2.CALIB_RATIONAL_MODEL,
+}
+
+#: the hand-eye methods of cv2.calibrateHandEye, by name
+HAND_EYE_METHODS = {
+    "tsai": cv2.CALIB_HAND_EYE_TSAI,
+    "park": cv2.CALIB_HAND_EYE_PARK,
+    "horaud": cv2.CALIB_HAND_EYE_HORAUD,
+    "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
+}
+
+SELECTION_RULE = (
+    "the method whose flange->camera transform keeps the board most still in the robot base: "
+    "the smallest RMS distance [m] of the board's corners, mapped to the base at every station, "
+    "from their mean positions"
+)
+
+#: views a first estimate needs (before that, views are reported without errors)
+FIRST_ESTIMATE_VIEWS = 4
+
+
+class CalibrationError(VisionError, ValueError):
+    """A calibration cannot be made from this input: ``reason`` says why (one line)."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+# ---------------------------------------------------------------------------------- the board
+@dataclass(frozen=True)
+class CalibrationBoard:
+    """A planar calibration board.
+
+    kind: ``"charuco"`` or ``"chessboard"``; squares_x, squares_y: squares along x and y;
+    square_length [m]; marker_length [m] (ChArUco: the ArUco markers' side); dictionary: an
+    OpenCV predefined ArUco dictionary name (ChArUco); legacy_pattern: OpenCV < 4.6's ChArUco
+    layout (boards printed by old OpenCV versions with an even number of rows)."""
+
+    kind: str = "charuco"
+    squares_x: int = 9
+    squares_y: int = 6
+    square_length: float = 0.04
+    marker_length: float | None = 0.03
+    dictionary: str = "DICT_5X5_100"
+    legacy_pattern: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in BOARD_KINDS:
+            raise CalibrationError(f"board kind {self.kind!r} is not one of {', '.join(BOARD_KINDS)}")
+        for name in ("squares_x", "squares_y"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 3:
+                raise CalibrationError(f"board {name} = {value!r}: needs an integer >= 3 (squares, not inner corners)")
+            object.__setattr__(self, name, int(value))
+        if not (math.isfinite(self.square_length) and self.square_length > 0):
+            raise CalibrationError(f"board square length {self.square_length!r} m must be > 0")
+        if self.kind == "chessboard":
+            object.__setattr__(self, "marker_length", None)
+            return
+        if self.marker_length is None or not (0 < self.marker_length < self.square_length):
+            raise CalibrationError(
+                f"ChArUco marker length {self.marker_length!r} m must be > 0 and below the square length {self.square_length} m"
+            )
+        if self.dictionary not in DICTIONARIES:
+            raise CalibrationError(f"unknown ArUco dictionary {self.dictionary!r} (OpenCV's: {', '.join(DICTIONARIES)})")
+        markers = (self.squares_x * self.squares_y) // 2
+        available = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary)).bytesList.shape[0]
+        if markers > available:
+            raise CalibrationError(f"a {self.squares_x}x{self.squares_y} ChArUco board needs {markers} markers, {self.dictionary} has {available}")
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def inner_corners(self) -> tuple[int, int]:
+        """Inner corners along x and y."""
+        return self.squares_x - 1, self.squares_y - 1
+
+    @property
+    def corner_count(self) -> int:
+        nx, ny = self.inner_corners
+        return nx * ny
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """Width and height of the squares' area [m]."""
+        return self.squares_x * self.square_length, self.squares_y * self.square_length
+
+    @property
+    def centre(self) -> np.ndarray:
+        """(3,) centre of the squares' area in the board frame [m]."""
+        w, h = self.size
+        return np.array([w / 2.0, h / 2.0, 0.0])
+
+    def corner_points(self) -> np.ndarray:
+        """(N, 3) inner corners in the board frame [m], in id order."""
+        nx, ny = self.inner_corners
+        i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+        s = self.square_length
+        return np.column_stack(((i.ravel() + 1) * s, (j.ravel() + 1) * s, np.zeros(nx * ny)))
+
+    def describe(self) -> str:
+        w, h = self.size
+        text = f"{self.kind} {self.squares_x}x{self.squares_y} squares of {self.square_length * 1000:g} mm ({w * 1000:g} x {h * 1000:g} mm)"
+        if self.kind == "charuco":
+            text += f", markers {self.marker_length * 1000:g} mm {self.dictionary}"
+        return text
+
+    # ------------------------------------------------------------------ detection
+    def detect(self, image: np.ndarray, min_corners: int | None = None) -> BoardDetection | None:
+        """The board's corners in ``image`` (grey or BGR uint8), or None when fewer than
+        ``min_corners`` (default: 6 for ChArUco, all for a chessboard) are found."""
+        grey = _grey(image)
+        height, width = grey.shape
+        if self.kind == "chessboard":
+            found, corners = cv2.findChessboardCornersSB(grey, self.inner_corners, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            if not found:
+                return None
+            ids = np.arange(self.corner_count)
+            uv = corners.reshape(-1, 2).astype(float)
+        else:
+            corners, ids, _markers, _marker_ids = _charuco_detector(self).detectBoard(grey)
+            need = 6 if min_corners is None else min_corners
+            if ids is None or len(ids) < max(need, 4):
+                return None
+            ids = ids.ravel().astype(int)
+            uv = corners.reshape(-1, 2).astype(float)
+        return BoardDetection(uv, self.corner_points()[ids], ids, (width, height))
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, px_per_square: int = 100, margin_squares: float = 0.5) -> np.ndarray:
+        """The board as a grey uint8 image, ``px_per_square`` pixels a square and a white margin
+        of ``margin_squares`` squares all round (for printing, and the simulator's texture)."""
+        s = int(px_per_square)
+        margin = int(round(margin_squares * s))
+        width, height = self.squares_x * s + 2 * margin, self.squares_y * s + 2 * margin
+        if self.kind == "charuco":
+            return _cv_charuco(self).generateImage((width, height), marginSize=margin, borderBits=1)
+        image = np.full((height, width), 255, np.uint8)
+        for j in range(self.squares_y):
+            for i in range(self.squares_x):
+                if (i + j) % 2 == 0:
+                    image[margin + j * s : margin + (j + 1) * s, margin + i * s : margin + (i + 1) * s] = 0
+        return image
+
+    # ------------------------------------------------------------------ file
+    def to_dict(self) -> dict:
+        data = {"kind": self.kind, "squares": [self.squares_x, self.squares_y], "square_length_m": self.square_length}
+        if self.kind == "charuco":
+            data.update(marker_length_m=self.marker_length, dictionary=self.dictionary)
+            if self.legacy_pattern:
+                data["legacy_pattern"] = True
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "board") -> CalibrationBoard:
+        if not isinstance(data, dict):
+            raise CalibrationError(f"{source}: a board is a JSON object")
+        unknown = sorted(set(data) - {"kind", "squares", "square_length_m", "marker_length_m", "dictionary", "legacy_pattern"})
+        if unknown:
+            raise CalibrationError(f"{source}: unknown board field(s) {unknown}")
+        squares = data.get("squares")
+        if not (isinstance(squares, list) and len(squares) == 2):
+            raise CalibrationError(f"{source}: 'squares' must be [squares_x, squares_y], got {squares!r}")
+        try:
+            return cls(
+                kind=data.get("kind", "charuco"), squares_x=squares[0], squares_y=squares[1],
+                square_length=float(data["square_length_m"]),
+                marker_length=None if data.get("marker_length_m") is None else float(data["marker_length_m"]),
+                dictionary=data.get("dictionary", "DICT_5X5_100"), legacy_pattern=bool(data.get("legacy_pattern", False)),
+            )  # fmt: skip
+        except KeyError as exc:
+            raise CalibrationError(f"{source}: missing board field {exc}") from None
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, CalibrationError):
+                raise CalibrationError(f"{source}: {exc.reason}") from None
+            raise CalibrationError(f"{source}: {exc}") from None
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> CalibrationBoard:
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CalibrationError(f"cannot read the board file {path}: {exc}") from None
+        return cls.from_dict(data, str(path))
+
+
+@functools.lru_cache(maxsize=8)
+def _cv_charuco(board: CalibrationBoard):
+    cv_board = cv2.aruco.CharucoBoard(
+        (board.squares_x, board.squares_y), board.square_length, board.marker_length,
+        cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary)),
+    )  # fmt: skip
+    cv_board.setLegacyPattern(board.legacy_pattern)
+    return cv_board
+
+
+@functools.lru_cache(maxsize=8)
+def _charuco_detector(board: CalibrationBoard):
+    return cv2.aruco.CharucoDetector(_cv_charuco(board))
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    a = np.asarray(image)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3):
+        raise CalibrationError(f"an image must be a grey or BGR uint8 array, got {a.dtype} of shape {a.shape}")
+    if a.ndim == 3:
+        return cv2.cvtColor(a, cv2.COLOR_BGR2GRAY) if a.shape[2] == 3 else a[:, :, 0]
+    return a
+
+
+@dataclass(frozen=True)
+class BoardDetection:
+    """Board corners found in one image: image_points (N, 2) [px], object_points (N, 3) in the
+    board frame [m], ids (N,), image_size (width, height) [px]."""
+
+    image_points: np.ndarray
+    object_points: np.ndarray
+    ids: np.ndarray
+    image_size: tuple[int, int]
+
+    @property
+    def count(self) -> int:
+        return len(self.ids)
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """Mean corner position as a fraction of the image width and height."""
+        u, v = self.image_points.mean(axis=0)
+        return float(u / self.image_size[0]), float(v / self.image_size[1])
+
+    @property
+    def size(self) -> float:
+        """sqrt(area of the corners' convex hull / image area): how much of the image the board fills."""
+        hull = cv2.convexHull(self.image_points.astype(np.float32))
+        return float(math.sqrt(cv2.contourArea(hull) / (self.image_size[0] * self.image_size[1])))
+
+
+# ---------------------------------------------------------------------------------- coverage
+class Coverage:
+    """Which cells of a ``cols`` x ``rows`` grid over the image hold at least one board corner."""
+
+    def __init__(self, width: int, height: int, cols: int = 8, rows: int = 6) -> None:
+        self.width, self.height = width, height
+        self.cells = np.zeros((rows, cols), dtype=bool)
+
+    def add(self, image_points: np.ndarray) -> None:
+        rows, cols = self.cells.shape
+        c = np.clip((image_points[:, 0] / self.width * cols).astype(int), 0, cols - 1)
+        r = np.clip((image_points[:, 1] / self.height * rows).astype(int), 0, rows - 1)
+        self.cells[r, c] = True
+
+    @property
+    def fraction(self) -> float:
+        return float(self.cells.mean())
+
+    def picture(self) -> str:
+        """The grid as text, one line a row: ``#`` covered, ``.`` not."""
+        return "\n".join("".join("#" if c else "." for c in row) for row in self.cells)
+
+
+# ---------------------------------------------------------------------------------- intrinsics
+@dataclass(frozen=True)
+class ViewReport:
+    """What one image gave: ``accepted`` with the board's ``corners``, ``centre`` (fractions of
+    the image), ``size`` (:attr:`BoardDetection.size`), the ``coverage`` fraction after it and,
+    once an estimate exists, this view's reprojection RMS ``view_error_px``, the running
+    ``rms_px`` over all views and the board's ``tilt_deg`` (its normal against the optical
+    axis); or not accepted, with the ``reason``."""
+
+    name: str
+    accepted: bool
+    reason: str = ""
+    corners: int = 0
+    centre: tuple[float, float] = (math.nan, math.nan)
+    size: float = math.nan
+    coverage: float = 0.0
+    view_error_px: float = math.nan
+    rms_px: float = math.nan
+    tilt_deg: float = math.nan
+
+    def line(self) -> str:
+        if not self.accepted:
+            return f"{self.name}: skipped ({self.reason})"
+        text = (f"{self.name}: {self.corners} corners at ({self.centre[0]:.2f}, {self.centre[1]:.2f}) of the image, "
+                f"size {self.size:.2f}, coverage {self.coverage * 100:.0f} %")  # fmt: skip
+        if math.isfinite(self.view_error_px):
+            text += f", tilt {self.tilt_deg:.0f} deg, this view {self.view_error_px:.3f} px, all views {self.rms_px:.3f} px RMS"
+        return text
+
+
+@dataclass(frozen=True)
+class IntrinsicsResult:
+    """A calibration: ``intrinsics``, the overall reprojection ``rms_px``, one RMS a view
+    (``view_errors_px``, in the order of ``view_names``), the standard deviations [px] of fx,
+    fy, cx, cy (``std_px``), the image ``coverage`` fraction, the distortion model, and each
+    view's ``camera_from_board`` pose."""
+
+    intrinsics: CameraIntrinsics
+    rms_px: float
+    view_errors_px: tuple[float, ...]
+    view_names: tuple[str, ...]
+    std_px: dict
+    coverage: float
+    distortion_model: str
+    camera_from_board: tuple = field(repr=False, default=())
+
+    def to_dict(self) -> dict:
+        return {
+            "intrinsics": self.intrinsics.to_dict(), "rms_px": self.rms_px, "views": len(self.view_names),
+            "view_errors_px": dict(zip(self.view_names, self.view_errors_px)), "std_px": self.std_px,
+            "coverage": self.coverage, "distortion_model": self.distortion_model,
+        }  # fmt: skip
+
+
+class IntrinsicsCalibrator:
+    """Collects views of ``board`` and calibrates the camera (see the module docstring).
+
+    distortion: a :data:`DISTORTION_MODELS` name; min_views: :meth:`calibrate` refuses fewer;
+    min_corners: a view with fewer corners is skipped (default 6 for ChArUco)."""
+
+    def __init__(self, board: CalibrationBoard, *, distortion: str = "plumb_bob", min_views: int = 10,
+                 min_corners: int | None = None) -> None:  # fmt: skip
+        if distortion not in DISTORTION_MODELS:
+            raise CalibrationError(f"distortion model {distortion!r} is not one of {', '.join(DISTORTION_MODELS)}")
+        if min_views < FIRST_ESTIMATE_VIEWS:
+            raise CalibrationError(f"at least {FIRST_ESTIMATE_VIEWS} views are needed, min_views = {min_views}")
+        self.board = board
+        self.distortion = distortion
+        self.min_views = int(min_views)
+        self.min_corners = min_corners
+        self.image_size: tuple[int, int] | None = None
+        self.detections: list[BoardDetection] = []
+        self.names: list[str] = []
+        self.skipped: list[tuple[str, str]] = []
+        self.coverage: Coverage | None = None
+        self._estimate: IntrinsicsResult | None = None
+
+    def add(self, image: np.ndarray, name: str = "") -> ViewReport:
+        """Detect the board in one image and report it. An image of another size than the
+        first raises :class:`CalibrationError`; an image without the board is skipped."""
+        name = name or f"view {len(self.names) + len(self.skipped) + 1}"
+        height, width = _grey(image).shape
+        if self.image_size is None:
+            self.image_size = (width, height)
+            self.coverage = Coverage(width, height)
+        elif (width, height) != self.image_size:
+            w0, h0 = self.image_size
+            raise CalibrationError(f"image {name} is {width}x{height}, the first image was {w0}x{h0}: one camera, one image size")
+        detection = self.board.detect(image, self.min_corners)
+        if detection is None:
+            reason = "board not found" if self.board.kind == "chessboard" else "board not found (or too few corners)"
+            self.skipped.append((name, reason))
+            return ViewReport(name, False, reason)
+        return self.add_detection(detection, name)
+
+    def add_detection(self, detection: BoardDetection, name: str) -> ViewReport:
+        """Add a view already detected (e.g. by a live loop that showed it)."""
+        if self.image_size is None:
+            self.image_size = detection.image_size
+            self.coverage = Coverage(*detection.image_size)
+        self.detections.append(detection)
+        self.names.append(name)
+        self.coverage.add(detection.image_points)
+        report = dict(corners=detection.count, centre=detection.centre, size=detection.size, coverage=self.coverage.fraction)
+        if len(self.detections) >= FIRST_ESTIMATE_VIEWS:
+            self._estimate = self._calibrate()
+            R, _t = self._estimate.camera_from_board[-1]
+            tilt = math.degrees(math.acos(min(1.0, abs(float(R[2, 2])))))
+            report.update(view_error_px=self._estimate.view_errors_px[-1], rms_px=self._estimate.rms_px, tilt_deg=tilt)
+        return ViewReport(name, True, **report)
+
+    @property
+    def views(self) -> int:
+        return len(self.detections)
+
+    @property
+    def estimate(self) -> IntrinsicsResult | None:
+        """The latest estimate (after each added view, from :data:`FIRST_ESTIMATE_VIEWS` views on)."""
+        return self._estimate
+
+    def calibrate(self) -> IntrinsicsResult:
+        """The calibration from every view; :class:`CalibrationError` with fewer than ``min_views``."""
+        if self.views < self.min_views:
+            seen = self.views + len(self.skipped)
+            raise CalibrationError(
+                f"too few views: the board was found in {self.views} of {seen} image(s), {self.min_views} are needed "
+                "(tilt the board, move it over the whole image)"
+            )
+        if self._estimate is None or len(self._estimate.view_names) != self.views:
+            self._estimate = self._calibrate()
+        return self._estimate
+
+    def _calibrate(self) -> IntrinsicsResult:
+        obj = [d.object_points.astype(np.float32) for d in self.detections]
+        img = [d.image_points.astype(np.float32).reshape(-1, 1, 2) for d in self.detections]
+        try:
+            rms, K, dist, rvecs, tvecs, std_in, _std_ex, per_view = cv2.calibrateCameraExtended(
+                obj, img, self.image_size, None, None, flags=DISTORTION_MODELS[self.distortion]
+            )
+        except cv2.error as exc:
+            raise CalibrationError(f"cv2.calibrateCamera failed: {' '.join(str(exc).split())[-160:]}") from None
+        width, height = self.image_size
+        coeffs = dist.ravel().tolist()
+        coeffs = coeffs[:8] if self.distortion == "rational_polynomial" else coeffs[:5]
+        intr = CameraIntrinsics(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(coeffs))
+        std = std_in.ravel()
+        poses = tuple((cv2.Rodrigues(r)[0], t.ravel().astype(float)) for r, t in zip(rvecs, tvecs))
+        return IntrinsicsResult(
+            intr, float(rms), tuple(float(e) for e in per_view.ravel()), tuple(self.names),
+            {"fx": float(std[0]), "fy": float(std[1]), "cx": float(std[2]), "cy": float(std[3])},
+            self.coverage.fraction, self.distortion, poses,
+        )  # fmt: skip
+
+
+def intrinsics_errors(measured: CameraIntrinsics, truth: CameraIntrinsics) -> dict:
+    """``fx_rel_error``, ``fy_rel_error`` (relative, signed), ``cx_px_error``, ``cy_px_error`` [px, signed]."""
+    return {
+        "fx_rel_error": measured.fx / truth.fx - 1.0, "fy_rel_error": measured.fy / truth.fy - 1.0,
+        "cx_px_error": measured.cx - truth.cx, "cy_px_error": measured.cy - truth.cy,
+    }  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------- poses
+def board_pose(detection: BoardDetection, intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, float]:
+    """camera_from_board (R, t [m]) and the reprojection RMS [px] of one detection: PnP (IPPE for
+    a planar board, then Levenberg-Marquardt refinement on every corner)."""
+    if detection.count < 4:
+        raise CalibrationError(f"a board pose needs >= 4 corners, {detection.count} found")
+    obj = detection.object_points.astype(np.float64)
+    img = detection.image_points.astype(np.float64).reshape(-1, 1, 2)
+    dist = intrinsics.distortion_array
+    ok, rvec, tvec = cv2.solvePnP(obj, img, intrinsics.K, dist, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise CalibrationError("cv2.solvePnP found no board pose")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, intrinsics.K, dist, rvec, tvec)
+    projected, _ = cv2.projectPoints(obj, rvec, tvec, intrinsics.K, dist)
+    rms = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - detection.image_points) ** 2, axis=1))))
+    return cv2.Rodrigues(rvec)[0], tvec.ravel().astype(float), rms
+
+
+def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """The angle [rad] of the rotation between two rotation matrices."""
+    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
+    return float(math.acos(max(-1.0, min(1.0, c))))
+
+
+# ---------------------------------------------------------------------------------- where to look from
+def _axis_rotation(axis, angle_rad: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=float)
+    return cv2.Rodrigues(a / np.linalg.norm(a) * float(angle_rad))[0]
+
+
+def calibration_views(board: CalibrationBoard, count: int, *, seed: int = 0, distance: tuple[float, float] = (0.38, 0.6),
+                      max_tilt_deg: float = 45.0, max_roll_deg: float = 30.0, aim_spread: float = 0.35) -> list:  # fmt: skip
+    """``count`` camera poses for an intrinsics calibration, as board_from_camera (R, t [m]).
+
+    Zhang's recipe: the board seen from tilts spread over [0, ``max_tilt_deg``] (stratified, so
+    every view adds a different tilt) in every direction (azimuths on a golden-angle spiral),
+    at distances in ``distance`` [m], rolled by up to ``max_roll_deg`` about the optical axis,
+    and aimed at a point up to ``aim_spread`` of the board's size off its centre (the board
+    then lies in different parts of the image, its edge corners near the image's edges).
+    Reproducible by ``seed``; nothing here knows a camera or a robot."""
+    rng = np.random.default_rng(seed)
+    w, h = board.size
+    tilts = np.radians(max_tilt_deg) * np.sqrt((rng.permutation(count) + rng.uniform(size=count)) / count)
+    views = []
+    for i in range(count):
+        azimuth = i * math.pi * (3.0 - math.sqrt(5.0)) + rng.uniform(-0.2, 0.2)
+        aim = board.centre + np.array([rng.uniform(-1, 1) * aim_spread * w, rng.uniform(-1, 1) * aim_spread * h, 0.0])
+        d = rng.uniform(*distance)
+        tilt = tilts[i]
+        # the camera on the viewer's side of the board (negative board z), looking at the aim point
+        direction = np.array([math.sin(tilt) * math.cos(azimuth), math.sin(tilt) * math.sin(azimuth), -math.cos(tilt)])
+        position = aim + d * direction
+        z = -direction
+        x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+        x /= np.linalg.norm(x)
+        R = np.column_stack((x, np.cross(z, x), z)) @ _axis_rotation([0, 0, 1], math.radians(rng.uniform(-max_roll_deg, max_roll_deg)))
+        views.append((R, position))
+    return views
+
+
+def orbit_stations(pivot, count: int, *, tilts_deg: tuple[float, ...] = (12.0, 24.0), roll_deg: float = 20.0) -> list:
+    """``count`` camera poses for a hand-eye calibration around the current one, as
+    current_from_station (R, t [m]): the current pose first, then rotations of the camera about
+    ``pivot`` (a point in the current camera frame [m], e.g. the board's centre), which stays
+    where it is in the image: on rings of tilt ``tilts_deg`` about axes normal to the line of
+    sight (azimuths spread over the turn, staggered between rings) with a roll of
+    ``roll_deg`` about the line of sight, alternating in sign (two axes of rotation at least,
+    as the hand-eye methods need)."""
+    c = np.asarray(pivot, dtype=float)
+    sight = c / np.linalg.norm(c)
+    side = np.cross(sight, [0.0, 1.0, 0.0] if abs(sight[1]) < 0.9 else [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    up = np.cross(sight, side)
+    stations = [(np.eye(3), np.zeros(3))]
+    others = count - 1
+    rings = len(tilts_deg)
+    for k in range(others):
+        ring = k % rings
+        azimuth = 2 * math.pi * (k // rings) / math.ceil(others / rings) + ring * math.pi / max(1, math.ceil(others / rings))
+        axis = math.cos(azimuth) * side + math.sin(azimuth) * up
+        R = _axis_rotation(axis, math.radians(tilts_deg[ring])) @ _axis_rotation(sight, math.radians(roll_deg * (1 if k % 2 == 0 else -1)))
+        stations.append((R, c - R @ c))
+    return stations
+
+
+# ---------------------------------------------------------------------------------- hand-eye
+@dataclass(frozen=True)
+class HandEyeStation:
+    """One station: the flange in the robot base (base_from_flange) from the joint state and the
+    kinematic model, and the board in the camera (camera_from_board) from the image."""
+
+    base_from_flange: tuple[np.ndarray, np.ndarray]
+    camera_from_board: tuple[np.ndarray, np.ndarray]
+    reprojection_px: float = math.nan
+    q: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class HandEyeMethodResult:
+    """One method's flange_from_camera (rotation (3, 3), translation (3,) [m]) and how still it
+    keeps the board in the base: ``scatter_m`` (the selection rule's number) and the RMS angle
+    ``rotation_scatter_rad`` of the board's orientations about their mean."""
+
+    name: str
+    rotation: np.ndarray
+    translation: np.ndarray
+    scatter_m: float
+    rotation_scatter_rad: float
+
+    def to_dict(self) -> dict:
+        return {
+            "translation_m": self.translation.tolist(), "rotation_vector_rad": cv2.Rodrigues(self.rotation)[0].ravel().tolist(),
+            "scatter_m": self.scatter_m, "rotation_scatter_rad": self.rotation_scatter_rad,
+        }  # fmt: skip
+
+
+@dataclass(frozen=True)
+class HandEyeResult:
+    """Every method's result, the chosen one (by :data:`SELECTION_RULE`), the methods' spread
+    about the chosen one (largest translation distance [m] and rotation angle [rad]), the
+    largest rotation between two stations [rad], and the methods that failed (name -> OpenCV's
+    reason: e.g. Andreff's linear solution is not always a rotation on noisy stations)."""
+
+    methods: dict
+    chosen: str
+    spread_translation_m: float
+    spread_rotation_rad: float
+    stations: int
+    rotation_span_rad: float
+    failed: dict = field(default_factory=dict)
+
+    @property
+    def best(self) -> HandEyeMethodResult:
+        return self.methods[self.chosen]
+
+    def to_dict(self) -> dict:
+        return {
+            "method": self.chosen, "rule": SELECTION_RULE, "stations": self.stations,
+            "spread_translation_m": self.spread_translation_m, "spread_rotation_rad": self.spread_rotation_rad,
+            "rotation_span_rad": self.rotation_span_rad, "methods": {k: m.to_dict() for k, m in self.methods.items()},
+            "failed": self.failed,
+        }  # fmt: skip
+
+
+def _station_rotation_span(stations: list[HandEyeStation]) -> tuple[float, float]:
+    """(largest rotation between two stations' flanges [rad], smallest angle [rad] between the
+    axes of the large relative rotations, folded to [0, pi/2]): the motions must rotate, about
+    at least two different axes."""
+    rotations = [s.base_from_flange[0] for s in stations]
+    largest, axes = 0.0, []
+    for i in range(len(rotations)):
+        for j in range(i + 1, len(rotations)):
+            rel = rotations[i].T @ rotations[j]
+            angle = rotation_angle(np.eye(3), rel)
+            largest = max(largest, angle)
+            if angle > math.radians(2.0):
+                axes.append(cv2.Rodrigues(rel)[0].ravel() / angle)
+    if len(axes) < 2:
+        return largest, 0.0
+    A = np.array(axes)
+    # the axes span at least a plane when the second singular value is not negligible
+    sv = np.linalg.svd(A, compute_uv=False)
+    return largest, float(math.asin(min(1.0, sv[1] / sv[0])))
+
+
+def solve_hand_eye(stations: list[HandEyeStation], board: CalibrationBoard, *, min_rotation_deg: float = 10.0) -> HandEyeResult:
+    """Eye-in-hand calibration (flange_from_camera) by every method of :data:`HAND_EYE_METHODS`.
+
+    Refuses (:class:`CalibrationError`) fewer than 3 stations, or stations whose flange
+    rotations are too similar (the largest below ``min_rotation_deg``) or all about one axis."""
+    if len(stations) < 3:
+        raise CalibrationError(f"hand-eye calibration needs >= 3 stations, got {len(stations)}")
+    span, axes_angle = _station_rotation_span(stations)
+    if span < math.radians(min_rotation_deg):
+        raise CalibrationError(
+            f"the stations barely rotate the camera: the largest rotation between two is {math.degrees(span):.1f} deg, "
+            f"{min_rotation_deg:g} deg are needed"
+        )
+    if axes_angle < math.radians(5.0):
+        raise CalibrationError("the stations rotate the camera about one axis only: tilt it about two different axes")
+    R_g2b = [s.base_from_flange[0] for s in stations]
+    t_g2b = [s.base_from_flange[1].reshape(3, 1) for s in stations]
+    R_t2c = [s.camera_from_board[0] for s in stations]
+    t_t2c = [s.camera_from_board[1].reshape(3, 1) for s in stations]
+    corners = board.corner_points()
+    methods, failed = {}, {}
+    for name, flag in HAND_EYE_METHODS.items():
+        try:
+            R, t = cv2.calibrateHandEye(R_g2b, t_g2b, R_t2c, t_t2c, method=flag)
+        except cv2.error as exc:
+            failed[name] = (exc.err or str(exc)).strip()
+            continue
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            failed[name] = "a result that is not finite"
+            continue
+        methods[name] = _score(name, R, t.ravel(), stations, corners)
+    if not methods:
+        raise CalibrationError(f"every hand-eye method failed on these stations: {failed}")
+    chosen = min(methods, key=lambda k: methods[k].scatter_m)
+    best = methods[chosen]
+    spread_t = max(float(np.linalg.norm(m.translation - best.translation)) for m in methods.values())
+    spread_r = max(rotation_angle(m.rotation, best.rotation) for m in methods.values())
+    return HandEyeResult(methods, chosen, spread_t, spread_r, len(stations), span, failed)
+
+
+def _score(name: str, R: np.ndarray, t: np.ndarray, stations: list[HandEyeStation], corners: np.ndarray) -> HandEyeMethodResult:
+    """The board's corners and orientation mapped to the base at each station through (R, t)."""
+    points, orientations = [], []
+    for s in stations:
+        R_bf, t_bf = s.base_from_flange
+        R_cb, t_cb = s.camera_from_board
+        R_base_board = R_bf @ R @ R_cb
+        t_base_board = R_bf @ (R @ t_cb + t) + t_bf
+        points.append(corners @ R_base_board.T + t_base_board)
+        orientations.append(R_base_board)
+    P = np.array(points)
+    scatter = float(np.sqrt(np.mean(np.sum((P - P.mean(axis=0)) ** 2, axis=2))))
+    U, _s, Vt = np.linalg.svd(np.sum(orientations, axis=0))
+    mean_R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    rot_scatter = float(np.sqrt(np.mean([rotation_angle(mean_R, Ro) ** 2 for Ro in orientations])))
+    return HandEyeMethodResult(name, np.asarray(R, dtype=float), np.asarray(t, dtype=float), scatter, rot_scatter)
