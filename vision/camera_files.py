@@ -1,7 +1,7 @@
 """Intrinsics files in three formats, read and written: a user's existing calibration works unchanged.
 
 - ``vservo``: the JSON of :class:`vision.camera.CameraIntrinsics` (``.json``);
-- ``opencv``: OpenCV's calibration YAML (``%YAML:1.0``, ``!!opencv-matrix``; the keys of
+- ``opencv``: OpenCV's calibration YAML (a ``%YAML`` header, ``!!opencv-matrix``; the keys of
   OpenCV's calibration sample: ``image_width``, ``image_height``, ``camera_matrix``,
   ``distortion_coefficients``), read and written by ``cv2.FileStorage``;
 - ``ros``: ROS's ``camera_info`` YAML (camera_calibration_parsers: ``image_width``,
