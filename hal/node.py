@@ -65,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", choices=("auto", "rendered", "analytic", "none"), default="auto", help="sim: camera mode (default auto: rendered if GL works)")
     parser.add_argument("--camera-rate", type=rate_hz, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
+    parser.add_argument("--calibration-board", nargs="?", const="default", default=None, metavar="FILE", help="sim: lay a calibration board on the target (the default ChArUco board, or the board FILE of `vservo calibrate board`), for `vservo calibrate`")
     parser.add_argument("--can-protocol", default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
     parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan; remote: the shared virtual bus of `vservo can-bus`)")
     parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0; remote: ws://127.0.0.1:54701/)")
@@ -272,6 +273,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
 
         arm = MujocoArm(
             args.robot_model,
+            board=_calibration_board(args.calibration_board),
             clock="realtime",
             command_timeout=max(5.0 / args.rate, 0.1),  # the backend's own watchdog (the HAL loop stalled): the interface's 0.1 s, or 5 HAL cycles
             q_initial=args.q_start,
@@ -282,6 +284,18 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
 
     arm = make_arm(args.backend, **_parse_backend_args(args.backend_arg))
     return arm, arm.shutdown
+
+
+def _calibration_board(spec: str | None):
+    """The board of ``--calibration-board`` (None without it; UsageError for a bad file)."""
+    if spec is None:
+        return None
+    from vision.calibration import CalibrationBoard, CalibrationError
+
+    try:
+        return CalibrationBoard() if spec == "default" else CalibrationBoard.load(spec)
+    except CalibrationError as exc:
+        raise UsageError("--calibration-board", exc.reason) from None
 
 
 def _check_q_start(args: argparse.Namespace) -> None:
@@ -339,6 +353,7 @@ def _run(args: argparse.Namespace) -> int:
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
     _check_q_start(args)
+    _calibration_board(args.calibration_board)  # a bad board file: refused before anything starts
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":
         os.environ.setdefault("MUJOCO_GL", "egl")

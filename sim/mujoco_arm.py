@@ -51,7 +51,8 @@ class MujocoArm(ArmInterface):
 
     ``clock``: "stepped" or "realtime" (see the module docstring); ``command_timeout`` [s]:
     watchdog and guard look-ahead; ``limits``: default the robot's; ``q_initial``: start
-    joint positions (default the ``home`` keyframe)."""
+    joint positions (default the ``home`` keyframe); ``board``: a calibration board on the
+    target (:class:`vision.calibration.CalibrationBoard`, :mod:`sim.board`)."""
 
     backend_name = "mujoco"
 
@@ -66,12 +67,13 @@ class MujocoArm(ArmInterface):
         q_initial=None,
         realtime_factor: float = 1.0,
         rendering: bool = False,
+        board=None,
     ) -> None:
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         if realtime_factor <= 0:
             raise ValueError(f"realtime_factor must be > 0, got {realtime_factor}")
-        self.world = world if world is not None else SimWorld(robot, rendering=rendering)
+        self.world = world if world is not None else SimWorld(robot, rendering=rendering, board=board)
         super().__init__(self.world.robot, limits, command_timeout=command_timeout)
         self._lock = self.world.lock  # one lock for the arm, the physics thread and the camera
         self.clock = clock

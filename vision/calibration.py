@@ -67,6 +67,9 @@ SELECTION_RULE = (
     "the smallest RMS distance [m] of the board's corners, mapped to the base at every station, "
     "from their mean positions"
 )
+#: a method whose board scatter exceeds the best's by this factor (plus 1 mm) disagrees with the
+#: stations: listed as inconsistent, left out of the spread
+INCONSISTENT_SCATTER = 3.0
 
 #: views a first estimate needs (before that, views are reported without errors)
 FIRST_ESTIMATE_VIEWS = 4
@@ -594,10 +597,12 @@ class HandEyeMethodResult:
 
 @dataclass(frozen=True)
 class HandEyeResult:
-    """Every method's result, the chosen one (by :data:`SELECTION_RULE`), the methods' spread
-    about the chosen one (largest translation distance [m] and rotation angle [rad]), the
-    largest rotation between two stations [rad], and the methods that failed (name -> OpenCV's
-    reason: e.g. Andreff's linear solution is not always a rotation on noisy stations)."""
+    """Every method's result, the chosen one (by :data:`SELECTION_RULE`), the spread of the
+    consistent methods about the chosen one (largest translation distance [m] and rotation
+    angle [rad]; ``inconsistent``: the methods whose board scatter is over
+    :data:`INCONSISTENT_SCATTER` times the best's plus 1 mm), the largest rotation between two
+    stations [rad], and the methods that failed (name -> OpenCV's reason: e.g. Andreff's linear
+    solution is not always a rotation on noisy stations)."""
 
     methods: dict
     chosen: str
@@ -606,6 +611,7 @@ class HandEyeResult:
     stations: int
     rotation_span_rad: float
     failed: dict = field(default_factory=dict)
+    inconsistent: tuple = ()
 
     @property
     def best(self) -> HandEyeMethodResult:
@@ -616,7 +622,7 @@ class HandEyeResult:
             "method": self.chosen, "rule": SELECTION_RULE, "stations": self.stations,
             "spread_translation_m": self.spread_translation_m, "spread_rotation_rad": self.spread_rotation_rad,
             "rotation_span_rad": self.rotation_span_rad, "methods": {k: m.to_dict() for k, m in self.methods.items()},
-            "failed": self.failed,
+            "inconsistent": list(self.inconsistent), "failed": self.failed,
         }  # fmt: skip
 
 
@@ -676,9 +682,12 @@ def solve_hand_eye(stations: list[HandEyeStation], board: CalibrationBoard, *, m
         raise CalibrationError(f"every hand-eye method failed on these stations: {failed}")
     chosen = min(methods, key=lambda k: methods[k].scatter_m)
     best = methods[chosen]
-    spread_t = max(float(np.linalg.norm(m.translation - best.translation)) for m in methods.values())
-    spread_r = max(rotation_angle(m.rotation, best.rotation) for m in methods.values())
-    return HandEyeResult(methods, chosen, spread_t, spread_r, len(stations), span, failed)
+    bound = INCONSISTENT_SCATTER * best.scatter_m + 1e-3
+    consistent = [m for m in methods.values() if m.scatter_m <= bound]
+    inconsistent = tuple(k for k, m in methods.items() if m.scatter_m > bound)
+    spread_t = max(float(np.linalg.norm(m.translation - best.translation)) for m in consistent)
+    spread_r = max(rotation_angle(m.rotation, best.rotation) for m in consistent)
+    return HandEyeResult(methods, chosen, spread_t, spread_r, len(stations), span, failed, inconsistent)
 
 
 def _score(name: str, R: np.ndarray, t: np.ndarray, stations: list[HandEyeStation], corners: np.ndarray) -> HandEyeMethodResult:

@@ -122,17 +122,48 @@ class SimDriver:
 
 
 class HalClient:
-    """A running ``vservo hal`` and camera over Zenoh, driven like any controller (see the module docstring)."""
+    """A running ``vservo hal`` and camera over Zenoh, driven like any controller (see the module
+    docstring). A thread sends the move's latest command every 10 ms, or zeros when the move has
+    not refreshed it for :data:`COMMAND_FRESH_S` (the loop busy with an image): the HAL's gate
+    stays armed and the arm never runs on without feedback."""
+
+    COMMAND_FRESH_S = 0.05
+    PERIOD_S = 0.01
 
     def __init__(self, node, keys, limits, settle: float, timeout: float, command: bool) -> None:
+        import threading
+
         from hal.messages import HalStatus, ImageMsg, JointStateMsg
 
         self.node, self.keys, self.limits, self.settle, self.timeout = node, keys, limits, settle, timeout
         self.states = node.inbox(keys.joint_state, JointStateMsg, queue_len=1)
         self.status = node.inbox(keys.hal_status, HalStatus, queue_len=1)
         self.images = node.inbox(keys.image, ImageMsg, queue_len=1)
-        self.command_enabled = command
         self._seq = 0
+        self._lock = threading.Lock()
+        self._command = np.zeros(limits.n)
+        self._command_at = -np.inf
+        self._thread = None
+        if command:
+            self._thread = threading.Thread(target=self._send_loop, name="calibrate-commands", daemon=True)
+            self._thread.start()
+
+    def _send_loop(self) -> None:
+        from hal.messages import JointVelocityCommand
+        from hal.runtime.health import now_stamp
+
+        while not self.node.stop.wait(self.PERIOD_S):
+            with self._lock:
+                fresh = time.monotonic() - self._command_at < self.COMMAND_FRESH_S
+                velocities = self._command if fresh else np.zeros(self.limits.n)
+                self._seq += 1
+                seq = self._seq
+            self.node.publish(self.keys.command, JointVelocityCommand(seq, now_stamp(), self.node.session_id, velocities))
+
+    def _set_command(self, velocities) -> None:
+        with self._lock:
+            self._command = np.asarray(velocities, dtype=float)
+            self._command_at = time.monotonic()
 
     def _wait_for(self, box, what: str):
         deadline = time.monotonic() + self.timeout
@@ -152,79 +183,74 @@ class HalClient:
             raise UsageError("--model", f"the HAL's arm has {msg.positions.size} joints, the model {self.limits.n}")
         return np.asarray(msg.positions, dtype=float), np.asarray(msg.velocities, dtype=float)
 
-    def _send(self, velocities) -> None:
-        from hal.messages import JointVelocityCommand
-        from hal.runtime.health import now_stamp
-
-        self._seq += 1
-        self.node.publish(self.keys.command, JointVelocityCommand(self._seq, now_stamp(), self.node.session_id, np.asarray(velocities, dtype=float)))
+    def _armed(self):
+        """(armed for this program, the HAL's status or None); MoveAborted when the arm faulted
+        or the HAL latched a stop (a fault is never driven through)."""
+        status, _rx = self.status.latest()
+        if status is None:
+            return False, None
+        if status.lifecycle == "faulted" or (status.latched and status.gate != "armed"):
+            raise MoveAborted(f"the HAL stopped the arm: {status.stop_reason or status.last_stop or status.lifecycle}")
+        return status.gate == "armed" and status.controller_id == self.node.session_id, status
 
     def _arm(self) -> None:
-        """Ask the HAL to follow this program's commands; zeros until it does."""
+        """Ask the HAL to follow this program's commands (again after a transient stop: its
+        recovery rule); zeros are sent meanwhile."""
         from hal.messages import ArmRequest
         from hal.runtime.health import now_stamp
 
         deadline = time.monotonic() + self.timeout
         asked = -1.0
         while True:
-            status, _rx = self.status.latest()
-            if status is not None and status.gate == "armed" and status.controller_id == self.node.session_id:
+            armed, status = self._armed()
+            if armed:
                 return
-            if status is not None and status.lifecycle == "faulted":
-                raise MoveAborted(f"the HAL's arm is faulted ({status.stop_reason})")
             now = time.monotonic()
             if now - asked > 0.5:
-                self._seq += 1
-                self.node.publish(self.keys.arm_request, ArmRequest(self._seq, now_stamp(), self.node.session_id))
+                with self._lock:
+                    self._seq += 1
+                    seq = self._seq
+                self.node.publish(self.keys.arm_request, ArmRequest(seq, now_stamp(), self.node.session_id))
                 asked = now
             if now > deadline:
                 raise ProgramError(f"the HAL did not arm for this program within {self.timeout:g} s ({'no status' if status is None else status.gate})")
-            self._send(np.zeros(self.limits.n))
-            if self.node.stop.wait(0.01):
+            if self.node.stop.wait(0.02):
                 raise MoveAborted("stop requested")
 
     def move_to(self, q_goal, settings: MoveSettings):
         from hal.arm.moves import JointMove
 
         move = JointMove(self.limits, q_goal, settings)
-        self._arm()
         start = time.monotonic()
-        period = 0.01
-        while True:
-            q, qd = self.joint_state()
-            if move.reached(q, qd):
-                return q
-            status, _rx = self.status.latest()
-            if status is None or status.gate != "armed" or status.controller_id != self.node.session_id:
-                self._send(np.zeros(self.limits.n))
-                raise MoveAborted(f"the HAL stopped following this program ({'no status' if status is None else f'{status.gate}: {status.stop_reason}'})", q)
-            if self.node.stop.is_set():
-                self._send(np.zeros(self.limits.n))
-                raise MoveAborted("stop requested", q)
-            if time.monotonic() - start > settings.timeout:
-                self._send(np.zeros(self.limits.n))
-                raise MoveAborted(f"the goal was not reached within {settings.timeout:g} s", q)
-            self._send(move.command(q))
-            self.node.stop.wait(period)
+        try:
+            while True:
+                self._arm()  # at once when armed; after a transient stop, the HAL's recovery rule
+                q, qd = self.joint_state()
+                if move.reached(q, qd):
+                    return q
+                if self.node.stop.is_set():
+                    raise MoveAborted("stop requested", q)
+                if time.monotonic() - start > settings.timeout:
+                    raise MoveAborted(f"the goal was not reached within {settings.timeout:g} s", q)
+                self._set_command(move.command(q))
+                self.node.stop.wait(self.PERIOD_S)
+        finally:
+            self._set_command(np.zeros(self.limits.n))
 
     def image(self):
-        """A camera image taken after ``settle`` s at rest (zeros sent meanwhile when commanding)."""
-        end = time.monotonic() + self.settle
-        while time.monotonic() < end:
-            if self.command_enabled:
-                self._send(np.zeros(self.limits.n))
-            self.node.stop.wait(0.01)
+        """A camera image taken after ``settle`` s at rest."""
+        self.node.stop.wait(self.settle)
         t_ask = time.monotonic()
         while True:
             msg, rx = self._wait_for(self.images, f"the camera: no image on {self.keys.image}")
             if rx >= t_ask:
                 return msg.to_array()
-            if self.command_enabled:
-                self._send(np.zeros(self.limits.n))
             self.node.stop.wait(0.01)
 
     def close(self) -> None:
-        pass
+        if self._thread is not None:
+            self.node.stop.set()
+            self._thread.join(1.0)
 
 
 # ---------------------------------------------------------------------------------- stations
@@ -396,6 +422,8 @@ def _live(args, model, board, intrinsics, say) -> int:
                 stations = collect_automatic(driver, model, intrinsics, board, args, say)
         except MoveAborted as exc:
             raise ProgramError(f"stopped: {exc.reason}") from None
+        finally:
+            driver.close()
     return _solve_and_write(args, model, board, stations, say, None)
 
 
@@ -412,7 +440,7 @@ def _solve_and_write(args, model, board, stations, say, truth) -> int:
     say(f"{'method':<11} {'translation [mm]':>28} {'board scatter [mm]':>19}")
     report = result.to_dict()
     for name, m in result.methods.items():
-        mark = " <- chosen" if name == result.chosen else ""
+        mark = " <- chosen" if name == result.chosen else " (inconsistent: left out of the spread)" if name in result.inconsistent else ""
         line = f"{name:<11} {np.array2string(m.translation * 1000, precision=2, suppress_small=True):>28} {m.scatter_m * 1000:>19.3f}"
         if truth is not None:
             t_err = float(np.linalg.norm(m.translation - truth.translation))
@@ -422,7 +450,7 @@ def _solve_and_write(args, model, board, stations, say, truth) -> int:
         say(line + mark)
     for name, reason in result.failed.items():
         say(f"{name:<11} failed in OpenCV: {reason}")
-    say(f"spread of the methods about the chosen one: {result.spread_translation_m * 1000:.3f} mm, {math.degrees(result.spread_rotation_rad):.4f} deg")
+    say(f"spread of the consistent methods about the chosen one: {result.spread_translation_m * 1000:.3f} mm, {math.degrees(result.spread_rotation_rad):.4f} deg")
     say(f"rule: {SELECTION_RULE}")
     best = result.best
     robot = model.name if model.path.parent.resolve() == Path(MODELS_DIR).resolve() else str(model.path.resolve())
