@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from hal.errors import ModelError
+from hal.files import read_json, write_json
 
 MOUNT_FORMAT = "vservo-camera-mount/1"
 
@@ -73,8 +74,9 @@ class CameraMount:
     # ------------------------------------------------------------------ comparisons
     def difference(self, other: CameraMount) -> tuple[float, float]:
         """(translation distance [m], rotation angle [rad]) between two mounts."""
-        c = (np.trace(self.rotation.T @ other.rotation) - 1.0) / 2.0
-        return float(np.linalg.norm(self.translation - other.translation)), float(math.acos(max(-1.0, min(1.0, c))))
+        from vision.geometry import rotation_angle  # numpy only
+
+        return float(np.linalg.norm(self.translation - other.translation)), rotation_angle(self.rotation, other.rotation)
 
     def perturbed(self, translation_m: float, rotation_deg: float, seed: int = 0) -> CameraMount:
         """This mount moved by ``translation_m`` [m] in a random direction and turned by
@@ -122,15 +124,11 @@ class CameraMount:
             raise ModelError(exc.reason, source) from None
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        write_json(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> CameraMount:
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ModelError(f"cannot read the camera mount: {exc}", str(path)) from None
-        return cls.from_dict(data, str(path))
+        return cls.from_dict(read_json(path, ModelError, "the camera mount"), str(path))
 
 
 def is_mount_file(path: str | Path) -> bool:
@@ -139,7 +137,7 @@ def is_mount_file(path: str | Path) -> bool:
     if p.suffix.lower() != ".json" or not p.is_file():
         return False
     try:
-        data = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError):
+        data = read_json(p, ValueError)
+    except ValueError:
         return False
     return isinstance(data, dict) and data.get("format") == MOUNT_FORMAT

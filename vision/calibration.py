@@ -29,7 +29,6 @@ Poses are (R (3, 3), t (3,) [m]) with P_a = R P_b + t for "a_from_b".
 from __future__ import annotations
 
 import functools
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,8 +36,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hal.files import read_json, write_json
 from vision.camera import CameraIntrinsics
 from vision.exceptions import VisionError
+from vision.geometry import rotation_angle
 
 BOARD_KINDS = ("charuco", "chessboard")
 #: the ArUco dictionaries a ChArUco board may use (OpenCV's predefined ones)
@@ -232,15 +233,11 @@ class CalibrationBoard:
             raise CalibrationError(f"{source}: {exc}") from None
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        write_json(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> CalibrationBoard:
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CalibrationError(f"cannot read the board file {path}: {exc}") from None
-        return cls.from_dict(data, str(path))
+        return cls.from_dict(read_json(path, CalibrationError, "the board file"), str(path))
 
 
 @functools.lru_cache(maxsize=8)
@@ -495,12 +492,6 @@ def board_pose(detection: BoardDetection, intrinsics: CameraIntrinsics) -> tuple
     projected, _ = cv2.projectPoints(obj, rvec, tvec, intrinsics.K, dist)
     rms = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - detection.image_points) ** 2, axis=1))))
     return cv2.Rodrigues(rvec)[0], tvec.ravel().astype(float), rms
-
-
-def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """The angle [rad] of the rotation between two rotation matrices."""
-    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
-    return float(math.acos(max(-1.0, min(1.0, c))))
 
 
 # ---------------------------------------------------------------------------------- where to look from

@@ -24,6 +24,7 @@ import itertools
 import numpy as np
 
 from vision.exceptions import InvalidPoints, PoseEstimationError
+from vision.geometry import rotation_angle
 from vision.labelling import order_by_angle
 from vision.pose import estimate_pose
 from vision.target import TargetModel
@@ -68,12 +69,6 @@ def assign_to_reference(uv, reference_uv) -> np.ndarray:
         if cost < best_cost:
             best, best_cost = perm, cost
     return np.asarray(best, dtype=int)
-
-
-def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle [rad] of the rotation between two rotation matrices."""
-    cos = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
-    return float(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def pose_consistent_permutation(xy, target: TargetModel, taught_xy) -> np.ndarray:

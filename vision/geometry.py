@@ -18,6 +18,12 @@ def rotation_about(axis, angle_rad: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
 
 
+def rotation_angle(R_a, R_b) -> float:
+    """Angle [rad] of the rotation between two rotation matrices."""
+    cos = (np.trace(np.asarray(R_a, dtype=float).T @ np.asarray(R_b, dtype=float)) - 1.0) / 2.0
+    return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def rotation_from_vector(rvec) -> np.ndarray:
     """Rotation matrix from a rotation vector u*theta [rad]."""
     r = np.asarray(rvec, dtype=float).reshape(3)

@@ -78,24 +78,11 @@ class SweepSettings:
 def inverse_kinematics(
     robot, pose, q0, *, iterations: int = 400, tolerance: float = 1e-10, damping: float = 1e-6, max_step: float = 0.1
 ):
-    """Joints [rad or m] putting the camera at ``pose`` = (R (3, 3), p (3,)) world-from-optical,
-    by damped Gauss-Newton from ``q0`` on the camera's body twist error (Pinocchio log6), each
-    step at most ``max_step`` [rad or m] per joint so that it stays on ``q0``'s branch of the
-    solutions; ``None`` when it does not converge within ``iterations``.  Joint limits are
-    not enforced here (the caller checks them)."""
-    import pinocchio as pin
-
-    R_goal, p_goal = (np.asarray(a, dtype=float) for a in pose)
-    q = np.array(q0, dtype=float)
-    for _ in range(iterations):
-        R, p = robot.camera_pose(q)
-        error = pin.log6(pin.SE3(R.T @ R_goal, R.T @ (p_goal - p))).vector  # (v, ω) in the camera frame
-        if float(error @ error) < tolerance:
-            return q
-        J = robot.camera_jacobian(q)
-        step = np.linalg.solve(J.T @ J + damping * np.eye(robot.n), J.T @ error)
-        q = q + step * min(1.0, max_step / max(float(np.max(np.abs(step))), 1e-300))
-    return None
+    """Joints [rad or m] putting the camera at ``pose`` = (R (3, 3), p (3,)) world-from-optical
+    from ``q0``: :meth:`hal.robot.RobotModel.solve_camera_pose` (``None`` when it does not
+    converge; joint limits not enforced here, the caller checks them)."""
+    R_goal, p_goal = pose
+    return robot.solve_camera_pose(R_goal, p_goal, q0, iterations=iterations, tolerance=tolerance, damping=damping, max_step=max_step)
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
