@@ -403,9 +403,11 @@ def test_hal_with_the_can_backend_on_emulated_drives_moves_on_command(tmp_path):
 @pytest.mark.slow
 def test_through_a_router_with_the_camera_program_as_image_source(tmp_path, desired_file):
     """Star topology: every program is a client of a router (a zenohd stand-in: a Zenoh
-    session in router mode); images come from `vservo camera` replaying a folder."""
+    session in router mode); images come from `vservo camera` replaying a folder, a real
+    camera's images for vision: it is given their intrinsics."""
     import cv2
 
+    from vision.node import default_intrinsics
     from vision.pipeline import DesiredFeatures
     from vision.synthetic import render_discs
 
@@ -414,6 +416,8 @@ def test_through_a_router_with_the_camera_program_as_image_source(tmp_path, desi
     folder.mkdir()
     for i in range(3):
         cv2.imwrite(str(folder / f"{i:03d}.png"), render_discs(desired.uv + np.array([60.0 + i, -30.0]), 7.0, (640, 480)))
+    intrinsics = tmp_path / "intrinsics.json"
+    default_intrinsics("ur5e").save(intrinsics)
     robot = "routed"
     keys = Keys(robot)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -425,7 +429,7 @@ def test_through_a_router_with_the_camera_program_as_image_source(tmp_path, desi
         progs = [
             Program("hal", ["hal", "--camera", "none", "--q-start", *map(str, Q_GOAL), *client], tmp_path),
             Program("camera", ["camera", str(folder), "--loop", "--rate", "20", "--encoding", "jpeg", *client], tmp_path),
-            Program("vision", ["vision", "--desired", str(desired_file), *client], tmp_path),
+            Program("vision", ["vision", "--desired", str(desired_file), "--intrinsics", str(intrinsics), *client], tmp_path),
             Program("controller", ["controller", "--desired", str(desired_file), "--request-arm", *client], tmp_path),
         ]
         try:

@@ -211,22 +211,33 @@ def dot_reference_key(keys) -> str:
     return f"{keys.root}/camera/reference"
 
 
-def query_reference(session, keys, image_seq: int) -> np.ndarray | None:
-    """Ask the simulated camera (``vservo hal --camera rendered``, :func:`dot_reference_key`)
-    for the dots' projection [px] in its image ``image_seq``: (4, 2) when all four are visible,
-    None when no camera answers within :data:`REFERENCE_QUERY_TIMEOUT_S` (a real camera)."""
+def _reference_replies(session, keys, image_seq: int):
+    """The simulated camera's answers (:class:`hal.messages.DotPixelsMsg`) to ``camera/reference?seq=N``."""
     from hal.runtime.codec import DecodeError, decode
 
     for reply in session.get(f"{dot_reference_key(keys)}?seq={int(image_seq)}", timeout=REFERENCE_QUERY_TIMEOUT_S):
         if reply.ok is None:
             continue
         try:
-            msg = decode(reply.ok.payload.to_bytes(), DotPixelsMsg)
+            yield decode(reply.ok.payload.to_bytes(), DotPixelsMsg)
         except DecodeError:
             continue
+
+
+def query_reference(session, keys, image_seq: int) -> np.ndarray | None:
+    """Ask the simulated camera (``vservo hal --camera rendered``, :func:`dot_reference_key`)
+    for the dots' projection [px] in its image ``image_seq``: (4, 2) when all four are visible,
+    None when no camera answers within :data:`REFERENCE_QUERY_TIMEOUT_S` (a real camera)."""
+    for msg in _reference_replies(session, keys, image_seq):
         if msg.seq == image_seq and msg.visible:
             return np.asarray(msg.uv, dtype=float)
     return None
+
+
+def camera_is_simulated(session, keys, image_seq: int) -> bool:
+    """Does a simulated camera answer for its image ``image_seq`` (:func:`dot_reference_key`)? A real
+    camera (``vservo camera``) does not: its images need measured intrinsics (``--intrinsics``)."""
+    return any(msg.seq == image_seq for msg in _reference_replies(session, keys, image_seq))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -234,13 +245,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--desired", default=None, help="desired features JSON (for the feature error; made by --teach)")
     parser.add_argument("--teach", default=None, metavar="FILE", help="record the next frame as the goal into FILE and exit")
-    parser.add_argument("--intrinsics", default=None, help="camera intrinsics JSON (default: the simulated ur5e camera, 640x480)")
+    parser.add_argument("--intrinsics", default=None, help="camera intrinsics (vservo JSON, ROS camera_info or OpenCV YAML; default: the simulated camera of --sim-arm, 640x480, which only a simulated camera's images may use)")
+    parser.add_argument("--target", default=None, metavar="FILE", help="target file (vision/target.py format; default: the one stored in --desired, else the 0.20 x 0.14 m rectangle)")
     parser.add_argument("--sim-arm", default="ur5e", help="simulated robot whose camera gives the default intrinsics (default ur5e)")
     parser.add_argument("--depth-mode", choices=("pnp", "prior"), default="pnp", help="depths from the target's pose (pnp, default) or one a-priori depth")
     parser.add_argument("--teach-timeout", type=cli_args.positive_float, default=10.0, help="--teach: give up when no frame came for this long [s] (default 10)")
     parser.add_argument("--verbose", "-v", action="store_true")
     _add_priority(parser)
     add_zenoh_arguments(parser)
+
+
+def _target(path: str | None, desired):
+    """The target to measure with: ``--target FILE``, else the goal's (refused when they differ)."""
+    from vision.target import TargetModel
+
+    from hal.runtime.cli_args import UsageError
+    from vision.exceptions import VisionError
+
+    if path is None:
+        return desired.target if desired is not None and desired.target is not None else TargetModel()
+    try:
+        target = TargetModel.load(path)
+    except VisionError as exc:
+        raise UsageError("--target", str(exc)) from None
+    if desired is not None and desired.target is not None and desired.target != target:
+        raise UsageError("--target", f"{path} is {target.describe()}, the goal was taught with {desired.target.describe()}")
+    return target
 
 
 def default_intrinsics(robot: str, width: int = 640, height: int = 480):
@@ -289,7 +319,9 @@ def _run(args: argparse.Namespace) -> int:
         except (OSError, LookupError, ValueError, VservoError) as exc:
             raise UsageError("--sim-arm", f"no default intrinsics for {args.sim_arm!r}: {exc}") from None
     desired = load_desired(args.desired) if args.desired else None
-    pipeline = VisionPipeline(intrinsics, desired=desired, depth_mode=args.depth_mode)
+    target = _target(args.target, desired)
+    log.info("target: %s%s", target.describe(), f" (from {args.target})" if args.target else " (from the desired features)" if desired is not None and desired.target is not None else " (the default: the goal file does not say)")
+    pipeline = VisionPipeline(intrinsics, target, desired=desired, depth_mode=args.depth_mode)
     logic = VisionLogic(pipeline)
     with NodeRuntime(PROGRAM, keys, conf, recoverable=(VservoError,)) as node:
         latest: list = [None]
@@ -300,10 +332,27 @@ def _run(args: argparse.Namespace) -> int:
 
         t0 = time.monotonic()  # for the waiting notice
         said = [False]
+        # without --intrinsics the simulated camera's are used, for its own images only: the
+        # first image's source is asked (a real camera's images are refused, never measured)
+        unverified = [args.intrinsics is None]
+        refused: list[str] = []
+
+        def source_checked(frame) -> bool:
+            if not unverified[0]:
+                return True
+            if isinstance(frame, DotPixelsMsg) or camera_is_simulated(node.session, keys, frame.seq):
+                unverified[0] = False
+                return True
+            refused.append(f"vservo vision: the images on {keys.image} come from a real camera (it does not answer {dot_reference_key(keys)}): "
+                           "give its intrinsics with --intrinsics FILE (`vservo calibrate intrinsics` writes them)")  # fmt: skip
+            node.stop.set()
+            return False
 
         def step() -> bool:
             with lock:
                 frame, latest[0] = latest[0], None
+            if frame is not None and not source_checked(frame):
+                return False
             if frame is None:
                 if not said[0] and time.monotonic() - t0 >= WAITING_NOTICE_S and logic.seq == 0:
                     said[0] = True
@@ -320,7 +369,7 @@ def _run(args: argparse.Namespace) -> int:
         def offer(msg, rx) -> None:
             with lock:
                 latest[0] = msg
-            if pacing.inline(rx) and not logic.will_ask_reference(msg) and node.run_now(step):
+            if pacing.inline(rx) and not unverified[0] and not logic.will_ask_reference(msg) and node.run_now(step):
                 return  # processed at once in the Zenoh callback: no thread to wake
             wake.set()  # to the loop: teaching, a reference query to make (not from inside a callback), slow frames
 
@@ -335,6 +384,9 @@ def _run(args: argparse.Namespace) -> int:
                     print(f"vservo vision --teach: waiting for the camera: no frame on {keys.image} or {keys.dots} for {args.teach_timeout:g} s", file=sys.stderr)
                     return 1
             frame = latest[0]
+            if not source_checked(frame):
+                print(refused[-1], file=sys.stderr)
+                return 2
             try:
                 if isinstance(frame, DotPixelsMsg):
                     taught = pipeline.teach(uv=frame.uv, labelled=True)
@@ -353,6 +405,9 @@ def _run(args: argparse.Namespace) -> int:
 
         threading.Thread(target=idle_wake, name="vision-waiting", daemon=True).start()
         node.spin_on(wake, step, expected_rate_hz=30.0)
+        if refused:
+            print(refused[-1], file=sys.stderr)
+            return 2
         if logic.reference_acquisitions:
             log.info("%d target acquisition(s) labelled by the simulated camera's projection of the dots", logic.reference_acquisitions)
     return 0

@@ -168,8 +168,9 @@ def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None, *, 
 @dataclass(frozen=True, eq=False)
 class DesiredFeatures:
     """The goal: s_star (6,), area_ref a* = mu20 + mu02 and depth_ref Z* [m] at the desired
-    view (a_n* = Z*), uv (4, 2) its labelled pixels, diagonal used for alpha, and how the depths
-    were obtained ("pose", "pnp" or "prior")."""
+    view (a_n* = Z*), uv (4, 2) its labelled pixels, diagonal used for alpha, how the depths
+    were obtained ("pose", "pnp" or "prior"), and the ``target`` it was taught with (stored in
+    the file: ``vservo vision`` measures with that target; None in files from before it was)."""
 
     s_star: np.ndarray
     area_ref: float
@@ -177,13 +178,14 @@ class DesiredFeatures:
     uv: np.ndarray
     diagonal: tuple[int, int] = (0, 2)
     depth_mode: str = "pnp"
+    target: TargetModel | None = None
 
     SCHEMA = "vservo.vision.desired"
     VERSION = 1
 
     @classmethod
-    def from_normalized(cls, uv, xy, depths, *, diagonal=(0, 2), depth_mode: str) -> DesiredFeatures:
-        """From labelled pixels, their normalised coordinates and depths [m]."""
+    def from_normalized(cls, uv, xy, depths, *, diagonal=(0, 2), depth_mode: str, target: TargetModel | None = None) -> DesiredFeatures:
+        """From labelled pixels, their normalised coordinates and depths [m] (of ``target``)."""
         z = np.asarray(depths, dtype=float)
         depth_ref = float(1.0 / np.mean(1.0 / z))
         xy = np.asarray(xy, dtype=float)
@@ -191,7 +193,7 @@ class DesiredFeatures:
         area_ref = float(np.sum(xt * xt))
         f = moment_features(xy, z, area_ref=area_ref, depth_ref=depth_ref, diagonal=diagonal)
         return cls(s_star=f.s, area_ref=area_ref, depth_ref=depth_ref, uv=np.asarray(uv, dtype=float),
-                   diagonal=tuple(int(i) for i in diagonal), depth_mode=depth_mode)
+                   diagonal=tuple(int(i) for i in diagonal), depth_mode=depth_mode, target=target)
 
     @classmethod
     def from_pixels(cls, uv, intrinsics: CameraIntrinsics, target: TargetModel | None = None, *,
@@ -213,7 +215,7 @@ class DesiredFeatures:
             depths = np.full(len(xy), float(depth_prior))
         else:
             raise VisionError(f"depth_mode must be one of {DEPTH_MODES}, got {depth_mode!r}")
-        return cls.from_normalized(uv, xy, depths, diagonal=diagonal, depth_mode=depth_mode)
+        return cls.from_normalized(uv, xy, depths, diagonal=diagonal, depth_mode=depth_mode, target=target)
 
     @classmethod
     def from_pose(cls, R, t, intrinsics: CameraIntrinsics, target: TargetModel | None = None, *,
@@ -226,7 +228,7 @@ class DesiredFeatures:
             raise VisionError(f"desired pose puts target dots behind the camera (depths {P[:, 2].tolist()})")
         xy = P[:, :2] / P[:, 2:3]
         uv = intrinsics.normalized_to_pixel(xy)
-        return cls.from_normalized(uv, xy, P[:, 2], diagonal=diagonal, depth_mode="pose")
+        return cls.from_normalized(uv, xy, P[:, 2], diagonal=diagonal, depth_mode="pose", target=target)
 
     # ---- JSON
     def to_dict(self) -> dict:
@@ -236,6 +238,7 @@ class DesiredFeatures:
             "area_ref": self.area_ref, "depth_ref": self.depth_ref,
             "uv": np.asarray(self.uv, dtype=float).tolist(), "diagonal": list(self.diagonal),
             "depth_mode": self.depth_mode,
+            **({} if self.target is None else {"target": self.target.to_dict()}),
         }
 
     @classmethod
@@ -253,8 +256,12 @@ class DesiredFeatures:
             raise DesiredFormatError(source, f"bad or missing field: {exc}") from exc
         if s_star.shape != (6,) or uv.ndim != 2 or uv.shape[1] != 2 or not (area_ref > 0 and depth_ref > 0):
             raise DesiredFormatError(source, "s_star must have 6 values, uv (N, 2), area_ref and depth_ref > 0")
+        try:
+            target = None if data.get("target") is None else TargetModel.from_dict(data["target"], f"{source}: target")
+        except VisionError as exc:
+            raise DesiredFormatError(source, str(exc)) from None
         return cls(s_star=s_star, area_ref=area_ref, depth_ref=depth_ref, uv=uv, diagonal=diagonal,
-                   depth_mode=str(data.get("depth_mode", "pnp")))
+                   depth_mode=str(data.get("depth_mode", "pnp")), target=target)
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -313,7 +320,8 @@ class VisionPipeline:
         if feature_method not in METHODS:
             raise VisionError(f"feature_method must be one of {METHODS}, got {feature_method!r}")
         self.intrinsics = intrinsics
-        self.target = target or TargetModel()
+        # the goal's own target when it says which (a desired-features file stores it)
+        self.target = target or (desired.target if desired is not None and desired.target is not None else TargetModel())
         self.depth_mode = depth_mode
         self.feature_method = feature_method
         self._depth_prior = depth_prior
@@ -356,6 +364,10 @@ class VisionPipeline:
         return None if self.desired is None else float(self.desired.depth_ref)
 
     def set_desired(self, desired: DesiredFeatures | None) -> None:
+        """Set the goal; one taught with another target than this pipeline's is refused (its
+        depths, hence its features, would be wrong)."""
+        if desired is not None and desired.target is not None and desired.target != self.target:
+            raise VisionError(f"the goal was taught with another target ({desired.target.describe()}) than this pipeline's ({self.target.describe()})")
         self.desired = desired
 
     def reset(self) -> None:

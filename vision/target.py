@@ -12,14 +12,27 @@ it, away from the viewer.  The dots lie in the z = 0 plane, in this fixed order:
                                                the diagonal (0, 2) is the one used for alpha.
 
 The simulator puts sites ``target_dot0..3`` at :attr:`TargetModel.points`.
+
+As data (a target file, and the ``target`` of a desired-features file written by ``vservo
+teach``, which ``vservo vision`` reads), the dots' centres in the target frame [m], in the order
+above, and their diameter [m]::
+
+    {"format": "vservo-target/1", "dots_m": [[-0.10, -0.07], [0.10, -0.07], [0.10, 0.07], [-0.10, 0.07]],
+     "dot_diameter_m": 0.024}
+
+The dots must be the corners of a rectangle centred on the target frame's origin, its long side
+along x, in that order (what the labelling and the pose rely on); anything else is refused with
+the reason.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from hal.files import read_json, write_json
 from vision.exceptions import VisionError
 
 
@@ -50,8 +63,49 @@ class TargetModel:
         return 4
 
     def to_dict(self) -> dict:
-        return {"width": self.width, "height": self.height, "dot_radius": self.dot_radius}
+        """The documented target format (module docstring)."""
+        return {"format": TARGET_FORMAT, "dots_m": self.points[:, :2].tolist(), "dot_diameter_m": 2.0 * self.dot_radius}
 
     @classmethod
-    def from_dict(cls, data: dict) -> TargetModel:
-        return cls(float(data["width"]), float(data["height"]), float(data.get("dot_radius", 0.012)))
+    def from_dict(cls, data: dict, source: str = "target") -> TargetModel:
+        """From the documented format (or the older ``width``, ``height``, ``dot_radius`` [m])."""
+        if not isinstance(data, dict):
+            raise VisionError(f"{source}: a target is a JSON object")
+        if "dots_m" not in data:
+            try:
+                return cls(float(data["width"]), float(data["height"]), float(data.get("dot_radius", 0.012)))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise VisionError(f"{source}: a target needs dots_m and dot_diameter_m ({exc})") from None
+        if data.get("format", TARGET_FORMAT) != TARGET_FORMAT:
+            raise VisionError(f"{source}: target format {data.get('format')!r}, this code reads {TARGET_FORMAT!r}")
+        try:
+            dots = np.asarray(data["dots_m"], dtype=float)
+            diameter = float(data["dot_diameter_m"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise VisionError(f"{source}: bad or missing target field: {exc}") from None
+        if dots.shape != (4, 2) or not np.all(np.isfinite(dots)):
+            raise VisionError(f"{source}: dots_m must be 4 [x, y] pairs [m], got shape {dots.shape}")
+        w, h = dots[1, 0] - dots[0, 0], dots[3, 1] - dots[0, 1]
+        try:
+            rectangle = cls(float(w), float(h), diameter / 2.0) if w > 0 and h > 0 and diameter > 0 else None
+        except VisionError as exc:
+            raise VisionError(f"{source}: {exc}") from None
+        if rectangle is None or not np.allclose(rectangle.points[:, :2], dots, atol=1e-6):
+            raise VisionError(
+                f"{source}: the dots must be the corners of a rectangle centred on the target's origin, in the order "
+                "(-w/2,-h/2) (w/2,-h/2) (w/2,h/2) (-w/2,h/2) with w >= h, and a diameter > 0 (vision/target.py)"
+            )
+        return rectangle
+
+    def save(self, path: str | Path) -> None:
+        write_json(path, self.to_dict())
+
+    @classmethod
+    def load(cls, path: str | Path) -> TargetModel:
+        return cls.from_dict(read_json(path, VisionError, "the target file"), str(path))
+
+    def describe(self) -> str:
+        return f"4 dots of {2000 * self.dot_radius:g} mm at the corners of {1000 * self.width:g} x {1000 * self.height:g} mm"
+
+
+TARGET_FORMAT = "vservo-target/1"

@@ -47,10 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cam.add_argument("--intrinsics", type=Path, help="camera intrinsics JSON (vision.camera format)")
     cam.add_argument("--fovy", type=cli_args.float_between(0.0, 180.0), help="vertical field of view [deg] (square pixels, centred)")
     cam.add_argument("--size", type=cli_args.image_size, default="640x480", help="image size WIDTHxHEIGHT [px] with --fovy (default 640x480)")
-    tgt = parser.add_argument_group("target")
-    tgt.add_argument("--target-width", type=cli_args.positive_float, default=TargetModel.width, help="long side [m] (default 0.20)")
-    tgt.add_argument("--target-height", type=cli_args.positive_float, default=TargetModel.height, help="short side [m] (default 0.14)")
-    tgt.add_argument("--dot-radius", type=cli_args.positive_float, default=TargetModel.dot_radius, help="dot radius [m] (default 0.012)")
+    tgt = parser.add_argument_group("target (stored in the desired-features file: `vservo vision` measures with it)")
+    tgt.add_argument("--target", type=Path, default=None, metavar="FILE", help="target file (vision/target.py format: the dots' positions and diameter); or the three sizes below")
+    tgt.add_argument("--target-width", type=cli_args.positive_float, default=None, help="long side [m] (default 0.20)")
+    tgt.add_argument("--target-height", type=cli_args.positive_float, default=None, help="short side [m] (default 0.14)")
+    tgt.add_argument("--dot-radius", type=cli_args.positive_float, default=None, help="dot radius [m] (default 0.012)")
     parser.add_argument("--depth-mode", choices=DEPTH_MODES, default="pnp", help="depths by PnP (default) or prior")
     parser.add_argument("--depth", type=cli_args.positive_float, help="a-priori depth [m] for --depth-mode prior")
     parser.add_argument("--threshold", type=threshold_setting, default="otsu", help="detection threshold: otsu, adaptive or a grey level 0..255")
@@ -98,9 +99,17 @@ def run(args: argparse.Namespace) -> int:
     if args.intrinsics is None and args.fovy is None:
         print("vservo teach: give the camera: --intrinsics FILE or --fovy DEG [--size WxH]", file=sys.stderr)
         return 2
+    sizes = (args.target_width, args.target_height, args.dot_radius)
+    if args.target is not None and any(v is not None for v in sizes):
+        print("vservo teach: give the target as --target FILE or by its sizes, not both", file=sys.stderr)
+        return 2
     try:
         intrinsics = _intrinsics(args)
-        target = TargetModel(args.target_width, args.target_height, args.dot_radius)
+        if args.target is not None:
+            target = TargetModel.load(args.target)
+        else:
+            d = TargetModel()
+            target = TargetModel(*(d_v if v is None else v for v, d_v in zip(sizes, (d.width, d.height, d.dot_radius))))
         threshold = int(args.threshold) if str(args.threshold).isdigit() else args.threshold
         if args.pose is not None:
             R = rotation_from_vector(np.radians(args.pose[3:]))
