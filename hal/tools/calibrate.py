@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hal.runtime.cli_args import UsageError, guarded, nonnegative_float, one_line_errors, positive_float
+from hal.runtime.cli_args import UsageError, finite_float, guarded, nonnegative_float, one_line_errors, positive_float
 
 log = logging.getLogger("vservo.calibrate")
 PROGRAM = "calibrate"
@@ -148,6 +148,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--dpi", type=positive_float, default=300.0, help="printer resolution [dots per inch] (default 300): print at 100 %% scale")
     b.add_argument("--verbose", "-v", action="store_true")
 
+    m = sub.add_parser("mount", help="a robot model's camera mount as a file (to edit from a drawing, or moved for a simulated study)",
+                       description="Write the camera mount of a robot model (its MJCF site, or a mount file) as a mount file, optionally moved.")  # fmt: skip
+    one_line_errors(m)
+    m.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF file or a camera mount file (default ur5e)")
+    m.add_argument("--perturb", type=finite_float, nargs=2, default=None, metavar=("M", "DEG"), help="move it this far [m] in a random direction and turn it this much [deg] about a random axis")
+    m.add_argument("--seed", type=int, default=0, help="--perturb: seed of the direction and the axis (default 0)")
+    m.add_argument("--output", "-o", type=Path, required=True, help="camera mount file to write (JSON)")
+    m.add_argument("--verbose", "-v", action="store_true")
+
     c = sub.add_parser("convert", help="an intrinsics file in another format (vservo JSON, ROS camera_info YAML, OpenCV YAML)",
                        description="Read an intrinsics file (any of the three formats) and write it in another.")  # fmt: skip
     one_line_errors(c)
@@ -169,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
         from hal.tools import calibrate_hand_eye
 
         return guarded(PROGRAM, lambda: calibrate_hand_eye.run(args), verbose=args.verbose, log=log)
-    body = {"intrinsics": _intrinsics, "board": _board, "convert": _convert}[args.what]
+    body = {"intrinsics": _intrinsics, "board": _board, "convert": _convert, "mount": _mount}[args.what]
     return guarded(PROGRAM, lambda: body(args), verbose=args.verbose, log=log)
 
 
@@ -203,6 +212,39 @@ def _write(path: Path, write) -> None:
         from hal.runtime.cli_args import ProgramError
 
         raise ProgramError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def load_model(spec: str):
+    """The :class:`hal.robot.RobotModel` of a ``--model`` value (UsageError if it cannot be loaded)."""
+    from hal.errors import ModelError
+    from hal.robot import RobotModel
+
+    try:
+        return RobotModel.load(spec)
+    except ModelError as exc:
+        raise UsageError("--model", str(exc)) from None
+
+
+def mount_robot_name(model) -> str:
+    """What a mount file's ``robot`` says for ``model``: its name in sim/models, else its MJCF's absolute path."""
+    from hal.robot import MODELS_DIR
+
+    return model.name if model.path.parent.resolve() == Path(MODELS_DIR).resolve() else str(model.path.resolve())
+
+
+def _mount(args: argparse.Namespace) -> int:
+    from hal.mount import CameraMount
+
+    model = load_model(args.robot_model)
+    mount = model.mount
+    if args.perturb is not None:
+        mount = mount.perturbed(args.perturb[0], args.perturb[1], seed=args.seed)
+    mount = CameraMount(mount.parent, mount.rotation, mount.translation, mount_robot_name(model), mount.measured)
+    _write(args.output, mount.save)
+    dt, dr = mount.difference(model.mount)
+    print(f"written {args.output}: camera on {mount.parent} at {np.round(mount.translation * 1000, 2).tolist()} mm, "
+          f"{dt * 1000:.1f} mm and {math.degrees(dr):.2f} deg from {args.robot_model}'s")  # fmt: skip
+    return 0
 
 
 def _load_intrinsics(path: Path, option: str):

@@ -62,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-joint-step", type=positive_float, default=1.2, metavar="RAD", help="automatic stations: no joint further than this from the start [rad or m] (default 1.2)")
     parser.add_argument("--settle", type=positive_float, default=0.3, metavar="S", help="wait at rest this long before an image [s] (default 0.3)")
     parser.add_argument("--timeout", type=positive_float, default=120.0, metavar="S", help="--live: give up when the HAL, the camera or (--manual) a new station has not come for this long [s] (default 120)")
+    parser.add_argument("--cell", default=None, metavar="MODEL", help="--simulate: the simulated cell, e.g. a camera mount file where the simulated camera really is (default: --model)")
     parser.add_argument("--perturb-mount", type=finite_float, nargs=2, default=None, metavar=("M", "DEG"), help="--simulate: the simulated camera this far [m] and turned this much [deg] from the model's mount")
     parser.add_argument("--output", "-o", type=Path, default=None, help="camera mount file to write (JSON; load it with --model FILE)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout (progress lines go to stderr)")
@@ -357,23 +358,19 @@ def collect_manual(driver, model, intrinsics, board, args, say):
 
 # ---------------------------------------------------------------------------------- the program
 def run(args: argparse.Namespace) -> int:
-    from hal.errors import ModelError
-    from hal.robot import RobotModel
-    from hal.tools.calibrate import _load_intrinsics, board_from_args
+    from hal.tools.calibrate import _load_intrinsics, board_from_args, load_model
 
     if args.manual and not args.live:
         raise UsageError("--manual", "stations moved by hand need --live (the joint state of a running `vservo hal`)")
-    if args.perturb_mount is not None and not args.simulate:
-        raise UsageError("--perturb-mount", "only with --simulate (a real camera's mount is what it is)")
+    for option, value in (("--perturb-mount", args.perturb_mount), ("--cell", args.cell)):
+        if value is not None and not args.simulate:
+            raise UsageError(option, "only with --simulate (a real camera's mount is what it is)")
     if not args.simulate and args.intrinsics is None:
         raise UsageError("--intrinsics", "give the camera's intrinsics (`vservo calibrate intrinsics` writes them)")
     board = board_from_args(args)
     if board.kind != "charuco":
         raise UsageError("--board", "hand-eye calibration needs a ChArUco board: a chessboard's corner order can flip between views")
-    try:
-        model = RobotModel.load(args.robot_model)
-    except ModelError as exc:
-        raise UsageError("--model", str(exc)) from None
+    model = load_model(args.robot_model)
     intrinsics = None if args.intrinsics is None else _load_intrinsics(args.intrinsics, "--intrinsics")
     say = lambda text: _say(args, text)  # noqa: E731
     say(f"board: {board.describe()}; model {model.name}, camera on {model.flange_frame}")
@@ -385,9 +382,14 @@ def run(args: argparse.Namespace) -> int:
 def _simulate(args, model, board, intrinsics, say) -> int:
     from hal.tools.calibrate import _sim_cell
 
-    truth_mount = None
+    from hal.tools.calibrate import load_model
+
+    cell_model = model if args.cell is None else load_model(args.cell)
+    if cell_model.name != model.name:
+        raise UsageError("--cell", f"the cell's robot is {cell_model.name}, the model's {model.name}")
+    truth_mount = cell_model.mount
     if args.perturb_mount is not None:
-        truth_mount = model.mount.perturbed(args.perturb_mount[0], args.perturb_mount[1], seed=args.seed)
+        truth_mount = truth_mount.perturbed(args.perturb_mount[0], args.perturb_mount[1], seed=args.seed)
     cell = _sim_cell(args, board, true_mount=truth_mount)
     driver = SimDriver(cell, args.settle)
     try:
@@ -429,7 +431,6 @@ def _live(args, model, board, intrinsics, say) -> int:
 
 def _solve_and_write(args, model, board, stations, say, truth) -> int:
     from hal.mount import CameraMount
-    from hal.robot import MODELS_DIR
     from vision.calibration import CalibrationError, SELECTION_RULE, rotation_angle, solve_hand_eye
 
     try:
@@ -452,8 +453,10 @@ def _solve_and_write(args, model, board, stations, say, truth) -> int:
         say(f"{name:<11} failed in OpenCV: {reason}")
     say(f"spread of the consistent methods about the chosen one: {result.spread_translation_m * 1000:.3f} mm, {math.degrees(result.spread_rotation_rad):.4f} deg")
     say(f"rule: {SELECTION_RULE}")
+    from hal.tools.calibrate import mount_robot_name
+
     best = result.best
-    robot = model.name if model.path.parent.resolve() == Path(MODELS_DIR).resolve() else str(model.path.resolve())
+    robot = mount_robot_name(model)
     measured = {
         "method": result.chosen, "stations": result.stations, "scatter_m": best.scatter_m,
         "spread_translation_m": result.spread_translation_m, "spread_rotation_rad": result.spread_rotation_rad,

@@ -80,6 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--viz-port", type=cli_args.port_number, default=8765, help="port of the live view's WebSocket on 127.0.0.1 (default 8765; 0: a free one)")
     parser.add_argument("--image-rate", type=cli_args.nonnegative_float, default=5.0, help="camera images recorded (and served) per second [Hz] (default 5; 0: every frame)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--cell", default="ur5e", metavar="MODEL", help="the simulated cell (the HAL's --model): ur5e, or a camera mount file that puts the simulated camera there (default ur5e)")
+    parser.add_argument("--model", dest="controller_model", default=None, metavar="MODEL", help="the robot model the controller believes (its --model: e.g. a measured camera mount; default the cell's)")
     can = parser.add_argument_group("CAN hardware-in-the-loop (--backend can)")
     can.add_argument("--backend", choices=("sim", "can"), default="sim", help="sim: the HAL owns the MuJoCo arm; can: the HAL drives emulated CAN drives "
                      "through a shared virtual bus, each in its own process (vservo can-bus, vservo emulate-arm --camera, vservo hal --backend can); default sim")
@@ -88,13 +90,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     can.add_argument("--can-port", type=cli_args.port_number, default=0, help="TCP port of the virtual bus on 127.0.0.1 (default: a free one)")
 
 
-def teach_goal(q_goal, camera_mode: str, run_dir: Path):
-    """Desired features of the view at ``q_goal``; returns (DesiredFeatures, camera mode used)."""
+def teach_goal(q_goal, camera_mode: str, run_dir: Path, cell: str = "ur5e"):
+    """Desired features of the view at ``q_goal`` in the simulated ``cell`` (a ``--model``
+    value); returns (DesiredFeatures, camera mode used)."""
     from sim.camera import SimCamera
     from sim.world import SimWorld
     from vision.pipeline import VisionPipeline
 
-    world = SimWorld("ur5e", rendering=camera_mode == "rendered")
+    world = SimWorld(cell, rendering=camera_mode == "rendered")
     world.reset(q=np.asarray(q_goal, dtype=float))
     with SimCamera(world, camera_mode) as cam:
         pipeline = VisionPipeline(cam.intrinsics)
@@ -240,7 +243,7 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
         scenario = DEMO_SCENARIOS[args.scenario]
         q_start, q_goal = np.array(scenario.q_start), np.array(scenario.q_goal)
         if not stop:
-            desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir)
+            desired, camera_mode = teach_goal(q_goal, camera_mode, run_dir, args.cell)
             say(f"goal taught ({camera_mode} camera): s* = {np.round(desired.s_star, 4).tolist()}")
         if not stop:
             session, live = _start(args, run_dir, camera_mode, q_start, desired, programs, stop, say)
@@ -263,7 +266,7 @@ def _run(args: argparse.Namespace, stop: Interrupts) -> int:
                 live.close()
         finally:
             if live is not None:
-                _collect(live, summary)
+                _collect(live, summary, args.cell, DEMO_SCENARIOS[args.scenario].q_goal)
             if session is not None:
                 session.close()
         summary["exit_codes"] = codes
@@ -320,7 +323,7 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
             tls_args[p] = ["--tls", str(certs), "--identity", p]
     desired_path = str(run_dir / "desired.json")
     env = {"MUJOCO_GL": "egl"} if camera_mode == "rendered" else {}
-    hal_argv = ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--listen", hal_endpoint, *common, *tls_args["hal"]]
+    hal_argv = ["hal", "--camera", camera_mode, "--rate", str(args.rate), "--q-start", *map(str, q_start), "--model", args.cell, "--listen", hal_endpoint, *common, *tls_args["hal"]]
     if args.backend == "can":
         if not _start_can_world(args, run_dir, camera_mode, q_start, hal_endpoint, common, tls_args["camera"], env, programs, stop, say):
             return None, None
@@ -330,7 +333,8 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     argvs = {
         "hal": hal_argv,
         "vision": ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]],
-        "controller": ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--connect", hal_endpoint, *common, *tls_args["controller"]],
+        "controller": ["controller", "--desired", desired_path, "--request-arm", "--gain", str(args.gain), "--rate", str(args.rate), "--model", args.controller_model or args.cell,
+                       "--connect", hal_endpoint, *common, *tls_args["controller"]],
     }  # fmt: skip
     for name, argv in argvs.items():
         if stop:
@@ -453,6 +457,7 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
                 below_since = below_since or now
                 if now - below_since >= 0.5:
                     summary["converged"] = True
+                    summary["converge_time_s"] = round(now - t_run, 2)
                     break
             else:
                 below_since = None
@@ -472,11 +477,22 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
             print()
 
 
-def _collect(live, summary: dict) -> None:
-    """Events (every one seen, from every status) and the final error into the summary."""
+def _collect(live, summary: dict, cell: str = "ur5e", q_goal=None) -> None:
+    """Events (every one seen, from every status), the final error, and how far the simulated
+    camera ended from the taught pose (``pose_error_m``, ``pose_error_rad``: the ``cell``'s
+    true camera at the last joint state against at ``q_goal``) into the summary."""
+    from hal.robot import RobotModel
+    from sim.experiments.trace import pose_error
+
     status = live.recorder.latest_status()
     summary["events"] = live.view.events
     summary["final_error"] = None if status is None or status.feature_error < 0 else float(status.feature_error)
+    with live.recorder.lock:
+        last = live.recorder.joint_states[-1] if live.recorder.joint_states else None
+    if last is not None and q_goal is not None:
+        truth = RobotModel.load(cell)
+        dp, dr = pose_error(truth.camera_pose(np.asarray(last[1], dtype=float)), truth.camera_pose(np.asarray(q_goal, dtype=float)))
+        summary["pose_error_m"], summary["pose_error_rad"] = dp, dr
 
 
 def _finish(args, summary: dict, live, desired, camera_mode, run_dir: Path, t_start: float, programs: list, say) -> None:
