@@ -346,7 +346,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hal.runtime.config import add_zenoh_arguments
 
     parser.add_argument("--desired", required=True, help="desired features JSON (made by `vservo vision --teach`)")
-    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, the user's MJCF or URDF file, or a camera mount file (default ur5e)")
     parser.add_argument("--variant", choices=VARIANTS, default="full", help="classical, stack, stack+gradient or full (default full)")
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--gain", type=positive_float, default=0.5, help="task gain lambda [1/s] (default 0.5)")

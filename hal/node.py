@@ -54,7 +54,7 @@ PROGRAM = "hal"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
-    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model (sim/models name; default ur5e)")
+    parser.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, the user's MJCF or URDF file (URDF: --backend can only), or a camera mount file (default ur5e)")
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--command-timeout", type=positive_float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
     parser.add_argument("--decel", type=positive_float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
@@ -298,9 +298,10 @@ def _calibration_board(spec: str | None):
         raise UsageError("--calibration-board", exc.reason) from None
 
 
-def _check_q_start(args: argparse.Namespace) -> None:
-    """--q-start: as many joints as the model, finite, inside its joint ranges (UsageError)."""
-    if args.q_start is None or args.backend not in ("sim", "can"):
+def _check_model(args: argparse.Namespace) -> None:
+    """--model loads (the simulator: an MJCF robot with its scene, not a URDF) and --q-start has
+    as many joints as the model, finite, inside its joint ranges (UsageError)."""
+    if args.backend not in ("sim", "can"):
         return
     from hal.robot import RobotModel
 
@@ -308,6 +309,11 @@ def _check_q_start(args: argparse.Namespace) -> None:
         robot = RobotModel.load(args.robot_model)
     except Exception as exc:  # noqa: BLE001 - an unknown model: said in one line
         raise UsageError("--model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
+    if args.backend == "sim" and (robot.format != "mjcf" or robot.scene is None):
+        what = "a URDF has the kinematics only" if robot.format == "urdf" else f"no {robot.path.stem}_scene.xml beside {robot.path}"
+        raise UsageError("--model", f"the simulator needs an MJCF robot and its scene ({what}); a URDF serves --backend can")
+    if args.q_start is None:
+        return
     q = np.asarray(args.q_start, dtype=float)
     if q.shape != (robot.n,):
         raise UsageError("--q-start", f"{q.size} value(s) given, the {args.robot_model} has {robot.n} joints")
@@ -352,7 +358,7 @@ def _run(args: argparse.Namespace) -> int:
     apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
-    _check_q_start(args)
+    _check_model(args)
     _calibration_board(args.calibration_board)  # a bad board file: refused before anything starts
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":

@@ -16,6 +16,23 @@ of an MJCF tree (its "universe" is the root body's frame), so this class re-appl
 MuJoCo in tests/test_models.py).  MJCF sites become Pinocchio operational frames of the same
 name; the camera's is ``camera_optical`` (OpenCV optical frame: z forward, x right, y down).
 
+A URDF file (``--model arm.urdf``, or an ``.xml`` whose root element is ``<robot>``) is read
+with ``pinocchio.buildModelFromUrdf``: the kinematics and the limits, for the controller, the
+CAN HAL and the calibration, not the simulator (it needs an MJCF and its scene). Its world frame
+is its root link's (a fixed joint from a ``world`` link places the robot); the joints'
+``<limit lower upper velocity>`` give q_min, q_max, v_max; the acceleration and jerk limits
+(and optionally v_max, q_home) are the same numerics as an MJCF's, in a ``<vservo>`` element::
+
+    <robot name="arm"> ...
+      <vservo>
+        <numeric name="vservo/acceleration_limit" data="4 4 4 6 6 6"/>
+        <numeric name="vservo/jerk_limit" data="40 40 40 60 60 60"/>
+      </vservo>
+    </robot>
+
+The camera's optical frame is a link ``camera_optical`` (OpenCV axes), fixed to the flange link;
+the camera mount is expressed in that flange link.
+
 Not thread-safe: one instance per thread (it holds one ``pinocchio.Data``).
 """
 
@@ -71,7 +88,8 @@ class ModelSpec:
 
 def resolve_model(spec: str | Path) -> ModelSpec:
     """A ``--model`` value: a robot name of MODELS_DIR (``ur5e``), the path of a robot MJCF file
-    (its scene, if any, is ``<stem>_scene.xml`` beside it), or a camera-mount JSON file
+    anywhere (its scene, if any, is ``<stem>_scene.xml`` beside it), the path of a URDF file
+    (kinematics only: no scene, no simulator; module docstring), or a camera-mount JSON file
     (:mod:`hal.mount`: its ``robot``, a name or a path relative to the mount file, with the
     measured mount). Raises ModelError naming what is missing."""
     text = str(spec)
@@ -89,11 +107,11 @@ def resolve_model(spec: str | Path) -> ModelSpec:
         return ModelSpec(resolved.path, resolved.scene, mount)
     if path.suffix.lower() == ".json":
         raise ModelError("not a camera mount file (no \"format\": \"vservo-camera-mount/1\")" if path.is_file() else "no such file", str(path))
-    if path.suffix.lower() == ".xml" or os.sep in text or "/" in text:
+    if path.suffix.lower() in (".xml", ".urdf") or os.sep in text or "/" in text:
         if not path.is_file():
-            raise ModelError("robot MJCF file not found", str(path))
+            raise ModelError("robot model file (MJCF or URDF) not found", str(path))
         scene = path.with_name(f"{path.stem}_scene.xml")
-        return ModelSpec(path, scene if scene.is_file() else None)
+        return ModelSpec(path, scene if scene.is_file() and not is_urdf(path) else None)
     robot = robot_path(text)
     if not robot.exists():
         known = ", ".join(available_robots()) or "none"
@@ -140,6 +158,41 @@ def _placement(body: ET.Element, path: Path):
     return pin.SE3(quat.matrix(), pos)
 
 
+def _mjcf_root(root_xml: ET.Element, path: Path):
+    """(name, world_from_root pinocchio.SE3) of an MJCF robot's one fixed root body."""
+    worldbody = root_xml.find("worldbody")
+    roots = [] if worldbody is None else worldbody.findall("body")
+    if len(roots) != 1:
+        raise ModelError(f"expected exactly one body under <worldbody>, found {len(roots)}", str(path))
+    root = roots[0]
+    if root.find("joint") is not None or root.find("freejoint") is not None:
+        raise ModelError("the root body must be fixed (no joint)", str(path))
+    return root.get("name", ""), _placement(root, path)
+
+
+def _urdf_root(root_xml: ET.Element, path: Path):
+    """(name, identity) of a URDF's root link: the world frame is the root link's (a fixed joint
+    from a ``world`` link places the robot)."""
+    import pinocchio as pin
+
+    children = {j.find("child").get("link") for j in root_xml.findall("joint") if j.find("child") is not None}
+    roots = [link.get("name") for link in root_xml.findall("link") if link.get("name") not in children]
+    if len(roots) != 1:
+        raise ModelError(f"expected exactly one root link, found {roots}", str(path))
+    return roots[0], pin.SE3.Identity()
+
+
+def is_urdf(path: str | Path) -> bool:
+    """Is this robot file a URDF (``.urdf``, or XML whose root element is ``<robot>``)?"""
+    p = Path(path)
+    if p.suffix.lower() == ".urdf":
+        return True
+    try:
+        return p.suffix.lower() == ".xml" and next(ET.iterparse(p, events=("start",)))[1].tag == "robot"
+    except (OSError, ET.ParseError, StopIteration):
+        return False
+
+
 @dataclass(frozen=True)
 class JointInfo:
     """One actuated joint: name, kind ("revolute" [rad] or "prismatic" [m]), index in q."""
@@ -165,13 +218,16 @@ class RobotModel:
         self.path = Path(path)
         self.scene = Path(scene) if scene is not None else None
         if not self.path.exists():
-            raise ModelError("robot MJCF file not found", str(self.path))
+            raise ModelError("robot model file not found", str(self.path))
         root_xml = _parse_xml(self.path)
         self.name = self.path.stem
+        #: "urdf" or "mjcf": what the robot file is (a URDF gives the kinematics only, no simulator)
+        self.format = "urdf" if is_urdf(self.path) else "mjcf"
+        builder = pin.buildModelFromUrdf if self.format == "urdf" else pin.buildModelFromMJCF
         try:
-            self.model = pin.buildModelFromMJCF(str(self.path))
+            self.model = builder(str(self.path))
         except Exception as exc:  # pinocchio raises plain RuntimeError / ValueError
-            raise ModelError(f"pinocchio.buildModelFromMJCF failed: {exc}", str(self.path)) from exc
+            raise ModelError(f"pinocchio.{builder.__name__} failed: {exc}", str(self.path)) from exc
         self.data = self.model.createData()
 
         joints = []
@@ -190,6 +246,8 @@ class RobotModel:
         if unlimited:
             raise ModelError(f"joints {unlimited} have no range", str(self.path))
         numerics = _numerics(root_xml)
+        if self.format == "urdf" and NUMERIC_VELOCITY not in numerics:
+            numerics[NUMERIC_VELOCITY] = self.model.velocityLimit.copy()  # the joints' <limit velocity=...>
         #: the arm's one joint-limit model (positions, velocity, acceleration, jerk)
         self.limits = JointLimits(
             q_min,
@@ -201,27 +259,21 @@ class RobotModel:
         self.q_home = self._home(numerics)
 
         # root body placement in the world (constant: the root body has no joint)
-        worldbody = root_xml.find("worldbody")
-        roots = [] if worldbody is None else worldbody.findall("body")
-        if len(roots) != 1:
-            raise ModelError(f"expected exactly one body under <worldbody>, found {len(roots)}", str(self.path))
-        root = roots[0]
-        if root.find("joint") is not None or root.find("freejoint") is not None:
-            raise ModelError("the root body must be fixed (no joint)", str(self.path))
-        world_from_root = _placement(root, self.path)
-        root_name = root.get("name", "")
+        root_name, world_from_root = _urdf_root(root_xml, self.path) if self.format == "urdf" else _mjcf_root(root_xml, self.path)
         #: name of the robot's fixed root body, and its (constant) placement in the world
         self.base_body = root_name
         self.world_from_base = world_from_root
 
         if not self.model.existFrame(camera_site):
-            raise ModelError(f"no site {camera_site!r} (the camera optical frame)", str(self.path))
+            raise ModelError(f"no site (MJCF) or link (URDF) {camera_site!r}: the camera's optical frame", str(self.path))
         self.camera_frame_id = self.model.getFrameId(camera_site)
         self.camera_site = camera_site
-        camera = self.model.frames[self.camera_frame_id]
-        #: the body carrying the camera: the frame a camera mount is expressed in
-        self.flange_frame = self.model.frames[camera.parentFrame].name
-        self.flange_frame_id = int(camera.parentFrame)
+        #: the body carrying the camera: the frame a camera mount is expressed in (a URDF's
+        #: fixed joint between the flange link and the camera link is passed over)
+        self.flange_frame_id = int(self.model.frames[self.camera_frame_id].parentFrame)
+        while self.model.frames[self.flange_frame_id].type == pin.FrameType.FIXED_JOINT:
+            self.flange_frame_id = int(self.model.frames[self.flange_frame_id].parentFrame)
+        self.flange_frame = self.model.frames[self.flange_frame_id].name
         #: the camera mount of the MJCF file (its site's placement in the flange)
         self.mjcf_mount = self._current_mount()
         self._mount_in_use = self.mjcf_mount
@@ -282,7 +334,7 @@ class RobotModel:
         flange = self.model.frames[self.flange_frame_id].placement
         camera = self.model.frames[self.camera_frame_id].placement
         T = flange.inverse() * camera
-        return CameraMount(self.flange_frame, T.rotation.copy(), T.translation.copy(), self.name, {"source": "mjcf"})
+        return CameraMount(self.flange_frame, T.rotation.copy(), T.translation.copy(), self.name, {"source": self.format})
 
     @property
     def mount(self) -> CameraMount:
