@@ -1,6 +1,6 @@
 """``vservo calibrate``: measure a new cell's camera: its intrinsics, then where it sits on the flange.
 
-Subcommands (docs/deploying.md walks through them):
+Subcommands (docs/calibration.md walks through them):
 
 - ``intrinsics``: images of a calibration board (ChArUco or chessboard, :mod:`vision.calibration`)
   from a folder (``--images DIR``), live from ``vservo camera`` over Zenoh (``--live``), or
@@ -151,7 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m = sub.add_parser("mount", help="a robot model's camera mount as a file (to edit from a drawing, or moved for a simulated study)",
                        description="Write the camera mount of a robot model (its MJCF site, or a mount file) as a mount file, optionally moved.")  # fmt: skip
     one_line_errors(m)
-    m.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF file or a camera mount file (default ur5e)")
+    m.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF or URDF file, or a camera mount file (default ur5e)")
     m.add_argument("--perturb", type=finite_float, nargs=2, default=None, metavar=("M", "DEG"), help="move it this far [m] in a random direction and turn it this much [deg] about a random axis")
     m.add_argument("--seed", type=int, default=0, help="--perturb: seed of the direction and the axis (default 0)")
     m.add_argument("--output", "-o", type=Path, required=True, help="camera mount file to write (JSON)")
@@ -167,7 +167,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_simulation_arguments(group) -> None:
-    group.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF file or a camera mount file (default ur5e)")
+    group.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF or URDF file, or a camera mount file (default ur5e)")
     group.add_argument("--noise", type=nonnegative_float, default=2.0, metavar="SIGMA", help="--simulate: Gaussian image noise [grey levels] (default 2)")
     group.add_argument("--seed", type=int, default=0, help="--simulate: seed of the views and the noise (default 0)")
     group.add_argument("--size", default="640x480", help="--simulate: image size WIDTHxHEIGHT [px] (default 640x480)")
