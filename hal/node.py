@@ -97,6 +97,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"sim: camera mode (default {DEFAULT_CAMERA_MODE}: the dots projected; rendered: MuJoCo's images; auto: rendered if offscreen GL works)")
     parser.add_argument("--camera-rate", type=rate_hz, default=30.0, help="sim: camera rate [Hz] (default 30)")
     parser.add_argument("--image-encoding", choices=("raw", "jpeg", "png"), default="raw", help="sim rendered camera: image encoding (raw on one host)")
+    parser.add_argument("--calibration-board", nargs="?", const="default", default=None, metavar="FILE", help="sim: lay a calibration board on the target (the default ChArUco board, or the board FILE of `vservo calibrate board`), for `vservo calibrate`")
     parser.add_argument("--can-protocol", type=one_of("CAN protocol", _can_protocol_names), default="cia402", help="can: protocol of the drives (cia402, piper; default cia402)")
     parser.add_argument("--can-interface", default="socketcan", help="can: python-can interface (default socketcan; remote: the shared virtual bus of `vservo can-bus`)")
     parser.add_argument("--can-channel", default="can0", help="can: bus channel (default can0; remote: ws://127.0.0.1:54701/)")
@@ -304,6 +305,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
 
         arm = MujocoArm(
             args.robot_model,
+            board=_calibration_board(args.calibration_board),
             clock="realtime",
             command_timeout=max(5.0 / args.rate, 0.1),  # the backend's own watchdog (the HAL loop stalled): the interface's 0.1 s, or 5 HAL cycles
             q_initial=args.q_start,
@@ -317,9 +319,22 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
     return arm, arm.shutdown
 
 
-def _check_q_start(args: argparse.Namespace) -> None:
-    """--q-start: as many joints as the model, finite, inside its joint ranges (UsageError)."""
-    if args.q_start is None or args.backend not in ("sim", "can"):
+def _calibration_board(spec: str | None):
+    """The board of ``--calibration-board`` (None without it; UsageError for a bad file)."""
+    if spec is None:
+        return None
+    from vision.calibration import CalibrationBoard, CalibrationError
+
+    try:
+        return CalibrationBoard() if spec == "default" else CalibrationBoard.load(spec)
+    except CalibrationError as exc:
+        raise UsageError("--calibration-board", exc.reason) from None
+
+
+def _check_model(args: argparse.Namespace) -> None:
+    """--model loads (the simulator: an MJCF robot with its scene, not a URDF) and --q-start has
+    as many joints as the model, finite, inside its joint ranges (UsageError)."""
+    if args.backend not in ("sim", "can"):
         return
     from hal.robot import RobotModel
 
@@ -327,6 +342,11 @@ def _check_q_start(args: argparse.Namespace) -> None:
         robot = RobotModel.load(args.robot_model)
     except Exception as exc:  # noqa: BLE001 - an unknown model: said in one line
         raise UsageError("--robot-model", f"cannot load robot model {args.robot_model!r}: {exc}") from None
+    if args.backend == "sim" and (robot.format != "mjcf" or robot.scene is None):
+        what = "a URDF has the kinematics only" if robot.format == "urdf" else f"no {robot.path.stem}_scene.xml beside {robot.path}"
+        raise UsageError("--robot-model", f"the simulator needs an MJCF robot and its scene ({what}); a URDF serves --backend can")
+    if args.q_start is None:
+        return
     q = np.asarray(args.q_start, dtype=float)
     if q.shape != (robot.n,):
         raise UsageError("--q-start", f"{q.size} value(s) given, the {args.robot_model} has {robot.n} joints")
@@ -371,7 +391,8 @@ def _run(args: argparse.Namespace) -> int:
     apply_priority(args.nice, log)
     keys = Keys(args.robot)
     conf = config_from_args(args, PROGRAM)
-    _check_q_start(args)
+    _check_model(args)
+    _calibration_board(args.calibration_board)  # a bad board file: refused before anything starts
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":
         os.environ.setdefault("MUJOCO_GL", "egl")

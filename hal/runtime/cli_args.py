@@ -369,11 +369,20 @@ def add_deprecated_alias(container, old: str, target: argparse.Action) -> None:
 
 def add_robot_model_argument(container, names: Callable[[], Sequence[str]], *, default: str = "ur5e", help: str = "robot model",
                              old: Sequence[str] = ("--model",)) -> argparse.Action:  # fmt: skip
-    """``--robot-model MODEL``, one of ``names()`` (:func:`hal.robot.available_robots`;
-    ``old``: its deprecated spellings): the kinematic model, never the Zenoh robot name
-    (``--robot``)."""
-    action = container.add_argument("--robot-model", dest="robot_model", type=one_of("robot model", names), default=default, metavar="MODEL",
-                                    help=f"{help} (a sim/models name; default {default})")  # fmt: skip
+    """``--robot-model MODEL``, one of ``names()`` (:func:`hal.robot.available_robots`) or the
+    path of an existing file (the user's MJCF or URDF, or a camera-mount file:
+    :func:`hal.robot.resolve_model`; ``old``: its deprecated spellings): the kinematic model,
+    never the Zenoh robot name (``--robot``)."""
+    by_name = one_of("robot model", names)
+
+    def model(text: str) -> str:
+        from pathlib import Path
+
+        path = Path(text).expanduser()
+        return str(path.resolve()) if path.is_file() else by_name(text)
+
+    action = container.add_argument("--robot-model", dest="robot_model", type=model, default=default, metavar="MODEL",
+                                    help=f"{help} (a sim/models name, or the path of an MJCF, URDF or camera-mount file; default {default})")  # fmt: skip
     for spelling in old:
         add_deprecated_alias(container, spelling, action)
     return action
