@@ -40,7 +40,7 @@ def test_afma6_start_is_the_documented_displacement_from_the_goal():
 def test_scenario_goal_and_start_are_within_limits_and_see_the_target(name):
     scenario = SCENARIOS[name]
     robot = RobotModel.load(scenario.robot)
-    model = mujoco.MjModel.from_xml_path(str(scene_path(scenario.robot)))
+    model = mujoco.MjModel.from_xml_path(str(scenario.scene or scene_path(scenario.robot)))
     data = mujoco.MjData(model)
     for q in (scenario.q_start, scenario.q_goal):
         q = np.asarray(q)
@@ -429,3 +429,27 @@ def test_alpha_branch_from_the_joint_ranges_turns_the_image_the_way_the_joints_c
         else:
             assert "way round" not in push["reason"]
     assert turns["shortest"] < -0.1 and turns["joint_ranges"] > 0.1  # e_α → 0 from +119.5 vs from -240.5 deg
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_in_the_papers_situation_full_removes_reinserts_and_converges_where_the_gradient_stops():
+    """The family's figure scenario (the first member, seed 0, whose plain stack with the limits
+    ignored crosses a limit in the last phase).  With the paper's fixed avoidance gain,
+    stack+gradient ends at a joint limit and full reaches the true pose after removals, each
+    followed by a re-insertion; with the default (cancelling) gain the projected gradient
+    alone suffices there and full removes nothing."""
+    from controller.servo import ServoConfig
+    from sim.experiments.scenario_rules import situation_member
+
+    k, member = situation_member("afma6", 0)
+    assert k == 3
+    fixed = ReproduceSettings(controller=ServoConfig(avoidance_rule="fixed"))
+    assert run_variant(member, "stack+gradient", fixed).outcome == "joint_limit"
+    full = run_variant(member, "full", fixed)
+    assert full.outcome == "converged", full.detail
+    kinds = [e["kind"] for e in full.events if e["kind"] in ("remove", "reinsert")]
+    assert kinds and kinds[0] == "remove" and kinds.count("remove") == kinds.count("reinsert")
+    assert all(e["task"] != "centre" for e in full.events if e["kind"] == "remove")  # protected
+    default = run_variant(member, "full", ReproduceSettings())
+    assert default.outcome == "converged" and not any(e["kind"] == "remove" for e in default.events)

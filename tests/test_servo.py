@@ -19,10 +19,15 @@ from controller.servo import (
     ServoController,
     Variant,
 )
+from controller.supervisor import RULE_NAMES
 from hal.arm.limits import JointLimits
 from controller.tasks import Task
 
-BASE = dict(control_period=0.01, gain=1.0, push_speed_threshold=0.02, removal_cost_threshold=2e-4, avoidance_gain=10.0)
+#: the paper's removal mechanism on the plant: the cost trigger, a fixed avoidance gain, no
+#: protected task, α's wrapped error (the defaults' stop trigger has its own tests below)
+BASE = dict(control_period=0.01, gain=1.0, push_speed_threshold=0.02, removal_cost_threshold=2e-4, avoidance_gain=10.0,
+            removal_trigger="cost", avoidance_rule="fixed", protected_tasks=(), alpha_branch="shortest",
+            removal_null_gradient=1e-6, rules=RULE_NAMES)
 
 
 def make(variant="full", **overrides):
@@ -273,7 +278,8 @@ def test_controller_removes_the_task_driving_into_the_limit_like_fig_1(rule, exp
         LinearTask("e3", a3, np.dot(a3, q) + 0.3),  # e3 = -0.3: moves up, into the limit
     ]
     cfg = ServoConfig(
-        variant="full", control_period=0.01, gain=1.0, removal_cost_threshold=1e-4, push_speed_threshold=1e-3, removal_rule=rule
+        variant="full", control_period=0.01, gain=1.0, removal_cost_threshold=1e-4, push_speed_threshold=1e-3, removal_rule=rule,
+        removal_trigger="cost", protected_tasks=(), avoidance_rule="fixed", removal_null_gradient=1e-6, rules=RULE_NAMES,
     )
     controller = ServoController(cfg, limits, tasks)
     controller.request_push("e2")

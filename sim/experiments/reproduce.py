@@ -545,8 +545,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(raised to turn back a joint heading for its limit)")
     parser.add_argument("--protect", metavar="TASKS", help="tasks never removed, comma-separated ('' for none; default centre)")
     parser.add_argument("--goal-near-limits", action="store_true",
-                        help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario "
-                        "(--seed); with --sweep N, its first N scenarios")
+                        help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario in "
+                        "the paper's situation (the plain stack with the limits ignored crosses one in the last phase; "
+                        "--seed); with --sweep N, its first N scenarios")
     sweep = parser.add_argument_group("sweep: every variant from many starts around the scenario's (sim/experiments/sweep.py)")
     sweep.add_argument("--sweep", type=cli_args.positive_int, metavar="N", help="run the sweep with N starts (one robot: --robot-model, default afma6)")
     sweep.add_argument("--seed", type=cli_args.nonnegative_int, default=0, help="seed of the starts, or of the near-limit family (default 0)")
@@ -656,10 +657,17 @@ def run(args: argparse.Namespace) -> int:
         return run_sweep_command(args, settings, variants)
     scenarios = dict(SCENARIOS)
     if args.goal_near_limits:
-        from sim.experiments.scenario_rules import near_limit_family
+        from sim.experiments.scenario_rules import SITUATION_RULE, situation_member
 
         for robot in robots:
-            scenarios[robot] = near_limit_family(robot, 1, args.seed)[0]
+            try:
+                k, member = situation_member(robot, args.seed)
+            except ValueError as exc:
+                print(f"vservo reproduce: {exc}", file=sys.stderr)
+                return 1
+            print(f"vservo reproduce --goal-near-limits: {robot} member {k} of seed {args.seed} ({SITUATION_RULE})",
+                  file=sys.stderr)
+            scenarios[robot] = replace(member, description=f"member {k}: {SITUATION_RULE}; {member.description}")
     run_dir = args.run_dir or Path("vservo-reproduce") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     run_dir.mkdir(parents=args.run_dir is None, exist_ok=True)
 

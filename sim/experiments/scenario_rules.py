@@ -194,12 +194,12 @@ def _ur5e_member(seed: int, k: int, samples: int = 500) -> Scenario | None:
 
 def near_limit_family(robot: str, n: int, seed: int = 0, *, max_draws: int | None = None) -> list[Scenario]:
     """The first ``n`` members of the near-limit family of ``robot`` for ``seed`` (module doc): a
-    draw that yields no member is skipped (``max_draws`` draws at most, default 4 n; ValueError
+    draw that yields no member is skipped (``max_draws`` draws at most, default 8 n; ValueError
     when fewer than ``n`` members came out)."""
     member = {"afma6": _afma6_member, "ur5e": _ur5e_member}.get(robot)
     if member is None:
         raise ValueError(f"no near-limit family for robot {robot!r}")
-    draws = 4 * n if max_draws is None else max_draws
+    draws = 8 * n if max_draws is None else max_draws
     out: list[Scenario] = []
     k = 0
     while len(out) < n and k < draws:
@@ -210,6 +210,31 @@ def near_limit_family(robot: str, n: int, seed: int = 0, *, max_draws: int | Non
     if len(out) < n:
         raise ValueError(f"only {len(out)} near-limit {robot} scenarios in {draws} draws (seed {seed})")
     return out
+
+
+def crosses_a_limit_in_the_last_phase(scenario: Scenario) -> bool:
+    """The paper's situation (its Fig. 6): the plain stack with the joint limits ignored crosses
+    a limit after its last push (all six rows stacked, nothing left for the avoidance)."""
+    from sim.experiments.reproduce import ReproduceSettings, run_variant
+
+    run = run_variant(scenario, "stack", ReproduceSettings(ignore_limits=True))
+    pushes = [e["time_s"] for e in run.events if e["kind"] == "push"]
+    return len(pushes) == 4 and any(c["time_s"] >= pushes[-1] for c in run.limit_crossings)
+
+
+#: how the figures' scenario of the family is chosen (``vservo reproduce --goal-near-limits``)
+SITUATION_RULE = (
+    "the first member of the near-limit family (seed S) from which the plain stack with the joint limits "
+    "ignored crosses a limit after its last push (the paper's Fig. 6 situation); no compared controller runs"
+)
+
+
+def situation_member(robot: str, seed: int = 0, max_members: int = 20) -> tuple[int, Scenario]:
+    """(k, member k) of :data:`SITUATION_RULE`; ValueError if none among ``max_members``."""
+    for k, member in enumerate(near_limit_family(robot, max_members, seed)):
+        if crosses_a_limit_in_the_last_phase(member):
+            return k, member
+    raise ValueError(f"no {robot} member of seed {seed} in the paper's situation among the first {max_members}")
 
 
 def write_ur5e_scene(target, path=None) -> None:

@@ -90,7 +90,7 @@ def _controller(s_star: np.ndarray) -> ServoController:
         control_period=PERIOD,
         gain=0.5,
         push_speed_threshold=1e-12,  # never push by itself: the stack is filled below
-        removal_cost_threshold=1e9,  # never remove: every cycle does the same work
+        removal_depth=1e9,  # never remove (the stop trigger's prediction never goes that deep): every cycle does the same work
     )
     ctrl = ServoController.for_features(cfg, LIMITS, s_star)
     return ctrl
