@@ -156,15 +156,17 @@ def test_gantry_nominal_outcomes_are_the_documented_ones(gantry_runs):
 @pytest.mark.sim
 @pytest.mark.slow
 def test_gantry_removal_on_the_threshold_alone_gives_up_the_only_task_and_loses_the_target():
-    """The removal rule's gate (controller.supervisor.Remove): with it off
-    (``removal_null_gradient=1``, the threshold alone, the rule before issue 12) the start,
-    inside the avoidance zones, makes the full method remove the centre task, the only one
-    in the stack, at once, though the projected gradient still has freedom; the target is
-    lost.  Each removal is the task of the largest score above the threshold."""
-    import dataclasses
+    """The paper's cost trigger without its gate (``removal_null_gradient=1``, the threshold
+    alone, the rule before issue 12; the paper's mode otherwise): the start, inside the
+    avoidance zones, makes the full method remove the centre task, the only one in the stack,
+    at once, though the projected gradient still has freedom; the target is lost.  Each
+    removal is the task of the largest score above the threshold.  (The default "stop"
+    trigger and the protected centre exist because of this case.)"""
+    from controller.config import PAPER_MODE
+    from controller.servo import ServoConfig
 
-    settings = ReproduceSettings()
-    ungated = dataclasses.replace(settings, controller=dataclasses.replace(settings.controller, removal_null_gradient=1.0))
+    settings = ReproduceSettings(controller=ServoConfig(**{**PAPER_MODE, "removal_null_gradient": 1.0}))
+    ungated = settings
     full = run_variant(AFMA6, "full", ungated)
     assert full.outcome == "target_lost", full.detail
     removed = [e for e in full.events if e["kind"] == "remove"]
@@ -191,7 +193,7 @@ def test_gantry_velocity_sent_is_continuous_at_the_events(gantry_runs):
 @pytest.mark.slow
 def test_ur5e_runs_never_converge_at_a_wrong_pose():
     results = [run_variant(UR5E, v, duration=30.0) for v in ("classical", "full")]
-    assert results[0].outcome == "joint_limit", results[0].detail
+    assert results[0].outcome == "target_lost", results[0].detail  # docs/reproduction.md, the nominal table
     assert all(r.outcome != "wrong_pose" for r in results)
     table = format_table(results)
     assert "ur5e" in table
