@@ -10,8 +10,8 @@ placement is measured (``vservo calibrate hand-eye``) and written as a small JSO
      "measured": {"method": "park", "stations": 15, "scatter_m": 0.0003}}
 
 ``robot`` names the model it belongs to (a name of ``sim/models`` or a path, relative to the
-mount file), so ``--model mount.json`` means "that robot with this measured mount" to every
-program taking ``--model``. ``parent`` is the flange body, ``translation_m`` and
+mount file), so ``--robot-model mount.json`` means "that robot with this measured mount" to every
+program taking ``--robot-model``. ``parent`` is the flange body, ``translation_m`` and
 ``rotation_quat_wxyz`` give flange_from_camera: P_flange = R P_camera + t [m]. ``measured`` is
 free-form (how the mount was obtained).
 """

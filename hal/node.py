@@ -332,7 +332,7 @@ def _calibration_board(spec: str | None):
 
 
 def _check_model(args: argparse.Namespace) -> None:
-    """--model loads (the simulator: an MJCF robot with its scene, not a URDF) and --q-start has
+    """--robot-model loads (the simulator: an MJCF robot with its scene, not a URDF) and --q-start has
     as many joints as the model, finite, inside its joint ranges (UsageError)."""
     if args.backend not in ("sim", "can"):
         return

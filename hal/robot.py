@@ -16,7 +16,7 @@ of an MJCF tree (its "universe" is the root body's frame), so this class re-appl
 MuJoCo in tests/test_models.py).  MJCF sites become Pinocchio operational frames of the same
 name; the camera's is ``camera_optical`` (OpenCV optical frame: z forward, x right, y down).
 
-A URDF file (``--model arm.urdf``, or an ``.xml`` whose root element is ``<robot>``) is read
+A URDF file (``--robot-model arm.urdf``, or an ``.xml`` whose root element is ``<robot>``) is read
 with ``pinocchio.buildModelFromUrdf``: the kinematics and the limits, for the controller, the
 CAN HAL and the calibration, not the simulator (it needs an MJCF and its scene). Its world frame
 is its root link's (a fixed joint from a ``world`` link places the robot); the joints'
@@ -74,7 +74,7 @@ def scene_path(name: str) -> Path:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """What a ``--model`` value names: the robot MJCF ``path``, its ``scene`` (or None), and a
+    """What a ``--robot-model`` value names: the robot MJCF ``path``, its ``scene`` (or None), and a
     measured camera ``mount`` to load over the MJCF's camera site (or None)."""
 
     path: Path
@@ -87,7 +87,7 @@ class ModelSpec:
 
 
 def resolve_model(spec: str | Path) -> ModelSpec:
-    """A ``--model`` value: a robot name of MODELS_DIR (``ur5e``), the path of a robot MJCF file
+    """A ``--robot-model`` value: a robot name of MODELS_DIR (``ur5e``), the path of a robot MJCF file
     anywhere (its scene, if any, is ``<stem>_scene.xml`` beside it), the path of a URDF file
     (kinematics only: no scene, no simulator; module docstring), or a camera-mount JSON file
     (:mod:`hal.mount`: its ``robot``, a name or a path relative to the mount file, with the
@@ -296,7 +296,7 @@ class RobotModel:
     # ------------------------------------------------------------------ construction
     @classmethod
     def load(cls, spec: str | Path) -> RobotModel:
-        """The robot a ``--model`` value names (:func:`resolve_model`): a name of sim/models
+        """The robot a ``--robot-model`` value names (:func:`resolve_model`): a name of sim/models
         (``"ur5e"``, ``"afma6"``), an MJCF file, or a camera-mount file (that robot with the
         measured mount)."""
         resolved = resolve_model(spec)

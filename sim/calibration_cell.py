@@ -30,7 +30,7 @@ def add_noise(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.n
 
 
 class SimCalibrationCell:
-    """See the module docstring. ``robot``: a ``--model`` value; ``true_mount``: a
+    """See the module docstring. ``robot``: a ``--robot-model`` value; ``true_mount``: a
     :class:`hal.mount.CameraMount` for the simulated camera (default: the model's)."""
 
     def __init__(self, robot: str, board: CalibrationBoard, *, width: int = 640, height: int = 480,

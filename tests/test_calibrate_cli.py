@@ -102,7 +102,9 @@ def _refusal_cases(folder, tmp):
         (he + ["--live"], "give the camera's intrinsics"),
         (he + ["--simulate", "--manual"], "need --live"),
         (he + ["--live", "--intrinsics", out, "--perturb-mount", "0.02", "5"], "only with --simulate"),
-        (he + ["--simulate", "--model", "nosuchrobot"], "no robot model 'nosuchrobot'"),
+        (he + ["--simulate", "--robot-model", "nosuchrobot"], "unknown robot model 'nosuchrobot'"),
+        (he + ["--simulate", "--robot-model", str(tmp / "missing.urdf")], "no such file"),
+        (he + ["--simulate", "--cell", "nosuchrobot"], "--cell"),
         (he + ["--simulate", "--stations", "2"], ">= 3 stations"),
         (he + ["--live", "--intrinsics", str(tmp / "missing.json")], "no such file"),
         (["calibrate"], "WHAT"),
@@ -151,7 +153,7 @@ def test_intrinsics_target_in_simulation(capsys, seed):
 @pytest.mark.parametrize("perturb", [None, ("0.02", "5")], ids=["model-mount", "perturbed-2cm-5deg"])
 def test_hand_eye_target_in_simulation(capsys, tmp_path, perturb):
     """15 automatic stations, sigma = 2: within 1 mm and 0.1 deg of the simulator's mount; the
-    written mount file is what --model loads."""
+    written mount file is what --robot-model loads."""
     _rendering()
     argv = ["calibrate", "hand-eye", "--simulate", "--stations", "15", "--noise", "2", "--json", "-o", str(tmp_path / "mount.json")]
     if perturb:

@@ -57,7 +57,7 @@ def test_hand_eye_live_through_a_running_hal(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     hal = Program("hal", ["hal", "--calibration-board", "--camera", "rendered", "--camera-rate", "15", "--listen", endpoint], tmp_path)
     try:
-        r = calibrate(["hand-eye", "--live", "--intrinsics", str(tmp_path / "cam.json"), "--stations", "5", "--speed", "0.3",
+        r = calibrate(["hand-eye", "--live", "--intrinsics", str(tmp_path / "cam.json"), "--stations", "5", "--joint-speed", "0.3",
                        "--connect", endpoint, "--json", "-o", str(tmp_path / "mount.json")], timeout=180)  # fmt: skip
     finally:
         code = hal.stop()

@@ -86,8 +86,9 @@ def test_the_docs_show_commands_of_every_program():
 
 
 #: what argparse says of an argument left out: an inline mention of a program (``vservo
-#: camera``, ``vservo replay --serve``) names it and the options it shows, not a whole command
-_LEFT_OUT = re.compile(r"the following arguments are required|expected one argument")
+#: camera``, ``vservo replay --serve``, ``vservo calibrate intrinsics``) names it and the
+#: options it shows, not a whole command
+_LEFT_OUT = re.compile(r"the following arguments are required|one of the arguments .* is required|expected one argument")
 
 
 @pytest.mark.parametrize(("argv", "inline"), CASES)

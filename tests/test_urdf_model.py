@@ -1,4 +1,4 @@
-"""--model PATH: the user's own robot file outside the package, MJCF or URDF (hal/robot.py).
+"""--robot-model PATH: the user's own robot file outside the package, MJCF or URDF (hal/robot.py).
 
 The URDF here is written from sim/models/ur5e.xml by a small converter (bodies -> links,
 hinges -> revolute joints, sites -> fixed links), so the two readings of the same arm must give
@@ -134,9 +134,9 @@ def _vservo(*argv, timeout=60):
 
 
 def test_the_cli_takes_a_urdf_and_the_simulator_refuses_it(urdf_file, tmp_path):
-    r = _vservo("calibrate", "mount", "--model", str(urdf_file), "-o", str(tmp_path / "m.json"))
+    r = _vservo("calibrate", "mount", "--robot-model", str(urdf_file), "-o", str(tmp_path / "m.json"))
     assert r.returncode == 0, r.stderr
     assert CameraMount.load(tmp_path / "m.json").robot == str(urdf_file.resolve())
-    r = _vservo("hal", "--model", str(urdf_file), "--rate", "50")
+    r = _vservo("hal", "--robot-model", str(urdf_file), "--rate", "50")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "MJCF" in r.stderr

@@ -37,6 +37,10 @@ def _refuse(path, reason: str) -> InvalidIntrinsics:
     return InvalidIntrinsics("file", str(path), reason)
 
 
+#: what a file that is none of :data:`FORMATS` is told
+NOT_INTRINSICS = "neither vservo JSON, OpenCV calibration YAML nor ROS camera_info YAML"
+
+
 def detect_format(text: str) -> str:
     """``vservo``, ``opencv`` or ``ros`` from a file's text (:class:`ValueError` otherwise)."""
     head = text.lstrip()
@@ -46,15 +50,18 @@ def detect_format(text: str) -> str:
         return "opencv"
     if "camera_matrix" in text:
         return "ros"
-    raise ValueError("neither vservo JSON, OpenCV calibration YAML nor ROS camera_info YAML")
+    raise ValueError(NOT_INTRINSICS)
 
 
 def load_intrinsics(path: str | Path) -> CameraIntrinsics:
-    """Intrinsics from a file of any of :data:`FORMATS` (told by its content)."""
+    """Intrinsics from a file of any of :data:`FORMATS` (told by its content); a binary file
+    (an image given by mistake) is refused as none of them."""
     try:
         text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _refuse(path, f"cannot read intrinsics: {exc}") from None
+    except UnicodeDecodeError:
+        raise _refuse(path, f"a binary file (an image?), {NOT_INTRINSICS}") from None
+    except OSError as exc:
+        raise _refuse(path, f"cannot read intrinsics: {exc.strerror or exc}") from None
     try:
         fmt = detect_format(text)
     except ValueError as exc:

@@ -376,10 +376,12 @@ def add_robot_model_argument(container, names: Callable[[], Sequence[str]], *, d
     by_name = one_of("robot model", names)
 
     def model(text: str) -> str:
-        from pathlib import Path
-
         path = Path(text).expanduser()
-        return str(path.resolve()) if path.is_file() else by_name(text)
+        if path.is_file():
+            return str(path.resolve())
+        if "/" in text or os.sep in text or path.suffix.lower() in (".xml", ".urdf", ".json"):
+            raise argparse.ArgumentTypeError(f"{text!r}: {file_problem(path)} (a robot model file: MJCF, URDF or camera mount)")
+        return by_name(text)
 
     action = container.add_argument("--robot-model", dest="robot_model", type=model, default=default, metavar="MODEL",
                                     help=f"{help} (a sim/models name, or the path of an MJCF, URDF or camera-mount file; default {default})")  # fmt: skip

@@ -28,7 +28,17 @@ from pathlib import Path
 
 import numpy as np
 
-from hal.runtime.cli_args import UsageError, finite_float, guarded, nonnegative_float, one_line_errors, positive_float
+from hal.runtime.cli_args import (
+    UsageError,
+    add_robot_model_argument,
+    finite_float,
+    guarded,
+    image_size,
+    nonnegative_float,
+    nonnegative_int,
+    one_line_errors,
+    positive_float,
+)
 
 log = logging.getLogger("vservo.calibrate")
 PROGRAM = "calibrate"
@@ -151,9 +161,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m = sub.add_parser("mount", help="a robot model's camera mount as a file (to edit from a drawing, or moved for a simulated study)",
                        description="Write the camera mount of a robot model (its MJCF site, or a mount file) as a mount file, optionally moved.")  # fmt: skip
     one_line_errors(m)
-    m.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF or URDF file, or a camera mount file (default ur5e)")
+    _add_robot_model_argument(m)
     m.add_argument("--perturb", type=finite_float, nargs=2, default=None, metavar=("M", "DEG"), help="move it this far [m] in a random direction and turn it this much [deg] about a random axis")
-    m.add_argument("--seed", type=int, default=0, help="--perturb: seed of the direction and the axis (default 0)")
+    m.add_argument("--seed", type=nonnegative_int, default=0, help="--perturb: seed of the direction and the axis (default 0)")
     m.add_argument("--output", "-o", type=Path, required=True, help="camera mount file to write (JSON)")
     m.add_argument("--verbose", "-v", action="store_true")
 
@@ -166,11 +176,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--verbose", "-v", action="store_true")
 
 
+def _add_robot_model_argument(container) -> None:
+    """``--robot-model``, as every program takes it (a new program: no old spelling)."""
+    from hal.robot import available_robots
+
+    add_robot_model_argument(container, available_robots, old=())
+
+
 def _add_simulation_arguments(group) -> None:
-    group.add_argument("--model", dest="robot_model", default="ur5e", help="robot model: a sim/models name, an MJCF or URDF file, or a camera mount file (default ur5e)")
+    _add_robot_model_argument(group)
     group.add_argument("--noise", type=nonnegative_float, default=2.0, metavar="SIGMA", help="--simulate: Gaussian image noise [grey levels] (default 2)")
-    group.add_argument("--seed", type=int, default=0, help="--simulate: seed of the views and the noise (default 0)")
-    group.add_argument("--size", default="640x480", help="--simulate: image size WIDTHxHEIGHT [px] (default 640x480)")
+    group.add_argument("--seed", type=nonnegative_int, default=0, help="--simulate: seed of the views and the noise (default 0)")
+    group.add_argument("--size", type=image_size, default="640x480", help="--simulate: image size WIDTHxHEIGHT [px] (default 640x480)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -214,15 +231,16 @@ def _write(path: Path, write) -> None:
         raise ProgramError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
-def load_model(spec: str):
-    """The :class:`hal.robot.RobotModel` of a ``--model`` value (UsageError if it cannot be loaded)."""
+def load_model(spec: str, option: str = "--robot-model"):
+    """The :class:`hal.robot.RobotModel` of a ``--robot-model`` value (or of ``option``'s, e.g.
+    ``--cell``; UsageError naming ``option`` if it cannot be loaded)."""
     from hal.errors import ModelError
     from hal.robot import RobotModel
 
     try:
         return RobotModel.load(spec)
     except ModelError as exc:
-        raise UsageError("--model", str(exc)) from None
+        raise UsageError(option, str(exc)) from None
 
 
 def mount_robot_name(model) -> str:
@@ -381,27 +399,23 @@ def _from_simulation(args: argparse.Namespace, calibrator):
             _say(args, f"warning: {calibrator.views} of {args.views} views: the arm does not reach the others")
         return cell.truth
     except ModelError as exc:
-        raise UsageError("--model", str(exc)) from None
+        raise UsageError("--robot-model", str(exc)) from None
     finally:
         cell.close()
 
 
 def _sim_cell(args: argparse.Namespace, board, **options):
     from hal.errors import ModelError
-    from hal.runtime.cli_args import image_size
     from sim.calibration_cell import SimCalibrationCell
     from sim.gl import RenderingUnavailable
 
-    try:
-        width, height = (int(v) for v in image_size(args.size).split("x"))
-    except argparse.ArgumentTypeError as exc:
-        raise UsageError("--size", str(exc)) from None
+    width, height = (int(v) for v in args.size.split("x"))  # image_size checked it
     try:
         return SimCalibrationCell(args.robot_model, board, width=width, height=height, noise=args.noise, seed=args.seed, **options)
     except RenderingUnavailable as exc:
         raise UsageError("--simulate", f"needs offscreen rendering ({exc.reason}): see `vservo doctor`") from None
     except ModelError as exc:
-        raise UsageError("--model", str(exc)) from None
+        raise UsageError("--robot-model", str(exc)) from None
 
 
 # ---------------------------------------------------------------------------------- live

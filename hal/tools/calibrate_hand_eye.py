@@ -12,7 +12,7 @@ Stations:
   every direction, rolls of +-20 deg: :func:`vision.calibration.orbit_stations`), each found by
   inverse kinematics on the model, kept only inside the joint ranges (minus a margin), within
   ``--max-joint-step`` of the start and with the board predicted in view; every move is a straight
-  line in joint space at ``--speed`` of v_max (:class:`hal.arm.moves.JointMove`), stopping on any
+  line in joint space at ``--joint-speed`` of v_max (:class:`hal.arm.moves.JointMove`), stopping on any
   fault, then the arm goes back to the start. ``--simulate``: the simulated arm in this process;
   ``--live``: through a running ``vservo hal`` (any backend) like any controller (its liveliness
   token, an arm request, commands at 100 Hz, the HAL's gate and watchdogs), the images from
@@ -58,13 +58,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--manual", action="store_true", help="--live: the stations are where the user moves the arm (nothing is commanded)")
     parser.add_argument("--intrinsics", type=Path, default=None, help="the camera's intrinsics (vservo JSON, ROS or OpenCV YAML); --simulate: default the simulator's")
     parser.add_argument("--stations", type=_stations, default=DEFAULT_STATIONS, help=f"stations to use (default {DEFAULT_STATIONS})")
-    parser.add_argument("--speed", type=_fraction, default=0.2, metavar="FRACTION", help="automatic stations: joint speed as a fraction of v_max (default 0.2)")
+    parser.add_argument("--joint-speed", type=_fraction, default=0.2, metavar="FRACTION", help="automatic stations: joint speed as a fraction of v_max (default 0.2)")
     parser.add_argument("--max-joint-step", type=positive_float, default=1.2, metavar="RAD", help="automatic stations: no joint further than this from the start [rad or m] (default 1.2)")
     parser.add_argument("--settle", type=positive_float, default=0.3, metavar="S", help="wait at rest this long before an image [s] (default 0.3)")
     parser.add_argument("--timeout", type=positive_float, default=120.0, metavar="S", help="--live: give up when the HAL, the camera or (--manual) a new station has not come for this long [s] (default 120)")
-    parser.add_argument("--cell", default=None, metavar="MODEL", help="--simulate: the simulated cell, e.g. a camera mount file where the simulated camera really is (default: --model)")
+    parser.add_argument("--cell", default=None, metavar="MODEL", help="--simulate: the simulated cell, e.g. a camera mount file where the simulated camera really is (default: --robot-model)")
     parser.add_argument("--perturb-mount", type=finite_float, nargs=2, default=None, metavar=("M", "DEG"), help="--simulate: the simulated camera this far [m] and turned this much [deg] from the model's mount")
-    parser.add_argument("--output", "-o", type=Path, default=None, help="camera mount file to write (JSON; load it with --model FILE)")
+    parser.add_argument("--output", "-o", type=Path, default=None, help="camera mount file to write (JSON; load it with --robot-model FILE)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout (progress lines go to stderr)")
 
 
@@ -181,7 +181,7 @@ class HalClient:
     def joint_state(self):
         msg, _rx = self._wait_for(self.states, f"the HAL: no joint state on {self.keys.joint_state}")
         if msg.positions.shape != (self.limits.n,):
-            raise UsageError("--model", f"the HAL's arm has {msg.positions.size} joints, the model {self.limits.n}")
+            raise UsageError("--robot-model", f"the HAL's arm has {msg.positions.size} joints, the model {self.limits.n}")
         return np.asarray(msg.positions, dtype=float), np.asarray(msg.velocities, dtype=float)
 
     def _armed(self):
@@ -302,7 +302,7 @@ def plan_stations(model, intrinsics, board, q0, camera_from_board, count: int, m
 def collect_automatic(driver, model, intrinsics, board, args, say):
     from vision.calibration import HandEyeStation
 
-    settings = MoveSettings(speed_fraction=args.speed)
+    settings = MoveSettings(speed_fraction=args.joint_speed)
     q0, _qd = driver.joint_state()
     first = _board_station(board, intrinsics, driver.image(), say, "start")
     if first is None:
@@ -384,7 +384,7 @@ def _simulate(args, model, board, intrinsics, say) -> int:
 
     from hal.tools.calibrate import load_model
 
-    cell_model = model if args.cell is None else load_model(args.cell)
+    cell_model = model if args.cell is None else load_model(args.cell, "--cell")
     if cell_model.name != model.name:
         raise UsageError("--cell", f"the cell's robot is {cell_model.name}, the model's {model.name}")
     truth_mount = cell_model.mount
@@ -477,7 +477,7 @@ def _solve_and_write(args, model, board, stations, say, truth) -> int:
         except OSError as exc:
             raise ProgramError(f"cannot write {args.output}: {exc.strerror or exc}") from None
         report["written"] = str(args.output)
-        say(f"written {args.output}: use it as --model {args.output}")
+        say(f"written {args.output}: use it as --robot-model {args.output}")
     if args.json:
         print(json.dumps(report, indent=2))
     return 0

@@ -1,7 +1,8 @@
 """The options that several ``vservo`` programs share: one meaning each, their defaults.
 
 ``python -m hal.tools.flags`` prints the tables of docs/cli.md (made by it; a test checks
-that the file holds them as printed): every option that two programs or more take, with
+that the file holds them as printed): every option that two programs or more take (each
+subcommand of ``vservo calibrate`` counting as a program), with
 its one meaning (:data:`MEANINGS`) and its default in each program, read from the programs'
 own parsers; where the defaults differ, the reason (:data:`DEFAULT_REASONS`); and the old
 spellings that still work for one release (deprecated aliases, read from the parsers too).
@@ -18,8 +19,8 @@ from hal.runtime.cli_args import _DeprecatedAlias
 #: option -> its one meaning, whatever the program
 MEANINGS: dict[str, str] = {
     "--robot": "the robot's name: every Zenoh key lives under `vservo/<robot>/`",
-    "--robot-model": "the kinematic model (a `sim/models` name: `ur5e`, `afma6`); never the Zenoh name",
-    "--mode": "Zenoh mode: `peer`, or `client` of a router",
+    "--robot-model": "the kinematic model: a `sim/models` name (`ur5e`, `afma6`), or an MJCF, URDF or camera mount file; never the Zenoh name",
+    "--mode": "Zenoh mode: `peer`, or `client` of a router (reproduce: another option, below)",
     "--connect": "a Zenoh endpoint to connect to, `<protocol>/<host>:<port>` (repeatable)",
     "--listen": "a Zenoh endpoint to listen on (repeatable)",
     "--config": "a Zenoh JSON5 configuration file (the options above override it)",
@@ -45,7 +46,23 @@ MEANINGS: dict[str, str] = {
     "--q-start": "the simulated arm's initial joint positions [rad]",
     "--node-ids": "CiA 402 node ids in joint order",
     "--desired": "the goal: a desired-features JSON file (made by `vservo teach` or `vservo vision --teach`)",
-    "--intrinsics": "camera intrinsics JSON file",
+    "--intrinsics": "the camera's intrinsics file: vservo JSON, ROS `camera_info` YAML or OpenCV calibration YAML",
+    "--target": "the target file: the dots' positions on the target and their diameter (vision/target.py format)",
+    "--scene": "the MuJoCo scene file of the model (default `sim/models/<model>_scene.xml`)",
+    "--cell": "the simulated cell: a robot model (`--robot-model`'s values), e.g. a camera mount file where the simulated camera really is",
+    "--board": "the calibration board's definition file (written by `vservo calibrate board`)",
+    "--charuco": "a ChArUco calibration board of NX x NY squares",
+    "--chessboard": "a chessboard calibration board of NX x NY squares",
+    "--square": "the calibration board's square side [m]",
+    "--marker": "the ChArUco board's marker side [m]",
+    "--dictionary": "the ChArUco board's ArUco dictionary",
+    "--simulate": "run against the simulated arm and camera (offscreen rendering), the truth known",
+    "--live": "run against the live programs over Zenoh (`vservo camera`, `vservo hal`)",
+    "--noise": "`--simulate`: Gaussian image noise [grey levels]",
+    "--seed": "the seed of what is drawn at random",
+    "--size": "the image size WIDTHxHEIGHT [px]",
+    "--timeout": "give up after this long without what is waited for [s]",
+    "--format": "the format of the intrinsics file written: `vservo`, `opencv`, `ros` (default by its suffix)",
     "--depth-mode": "the dots' depths: `pnp` (the target's pose) or `prior` (one a-priori depth)",
     "--gain": "the task gain λ [1/s]",
     "--variant": "the controller: `classical`, `stack`, `stack+gradient`, `full`",
@@ -65,6 +82,11 @@ DEFAULT_REASONS: dict[str, str] = {
     "--robot": "the demo runs as `demo` so that it never shares keys with a robot of the default name, `arm`; "
     "`status` and `viz` with no `--robot` and no endpoint find a running demo (none: `arm`)",
     "--robot-model": "`reproduce` runs both of the paper's scenarios unless told one",
+    "--mode": "a clash, not a default: `reproduce --mode` is the controller's settings (`default` or `paper`), "
+    "not Zenoh's mode (reproduce has no Zenoh session); one of the two is to be renamed",
+    "--timeout": "the demo gives up on its whole run after 90 s (it converges in about 30 s); "
+    "calibration waits up to 120 s for frames, the HAL or the user's next station",
+    "--cell": "the demo always simulates a cell (the UR5e); `calibrate hand-eye` only with `--simulate`, by default the `--robot-model`",
     "--rate": "each program's own loop: control at 100 Hz, camera frames at 30 Hz, CAN drives at 250 Hz",
     "--camera": "`emulate-arm` is a drive emulator first: it publishes a camera only when asked",
     "--camera-rate": "`reproduce` renders at 25 Hz, the rate of the paper's camera; the live programs at 30 Hz",
@@ -90,6 +112,10 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
         parser = argparse.ArgumentParser(prog=f"vservo {name}")
         importlib.import_module(module_name).add_arguments(parser)
         out[name] = parser
+        for action in parser._actions:  # a program of subcommands (calibrate): each is a program here
+            if isinstance(action, argparse._SubParsersAction):
+                del out[name]
+                out.update({f"{name} {what}": sub for what, sub in action.choices.items()})
     return out
 
 
