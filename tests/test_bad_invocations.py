@@ -406,7 +406,7 @@ def _tree(root: Path) -> set[str]:
 def _run_in_process(argv: list[str], cwd: Path) -> tuple[int | None, str, str]:
     """:func:`hal.tools.cli.main` in ``cwd``; (status, stdout, stderr). A SIGALRM after
     :data:`HANG_S` ends a hang (status None). The signal handlers, the working folder and
-    the root logger's handlers are put back after."""
+    the root logger's handlers, their filters and its level are put back after."""
     from hal.tools.cli import main
 
     out, err = io.StringIO(), io.StringIO()
@@ -414,6 +414,9 @@ def _run_in_process(argv: list[str], cwd: Path) -> tuple[int | None, str, str]:
     import logging
 
     root_handlers = list(logging.getLogger().handlers)
+    # setup_logging filters the root's handlers, pytest's own (caplog's, session-wide) among them
+    handler_filters = {h: list(h.filters) for h in root_handlers}
+    root_level = logging.getLogger().level  # and sets the root's level
 
     class Hang(BaseException):
         pass
@@ -453,6 +456,9 @@ def _run_in_process(argv: list[str], cwd: Path) -> tuple[int | None, str, str]:
         for s, h in handlers.items():
             signal.signal(s, h)
         logging.getLogger().handlers[:] = root_handlers
+        for h, filters in handler_filters.items():
+            h.filters[:] = filters
+        logging.getLogger().setLevel(root_level)
     return code, out.getvalue(), err.getvalue()
 
 

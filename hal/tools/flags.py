@@ -20,7 +20,7 @@ from hal.runtime.cli_args import _DeprecatedAlias
 MEANINGS: dict[str, str] = {
     "--robot": "the robot's name: every Zenoh key lives under `vservo/<robot>/`",
     "--robot-model": "the kinematic model: a `sim/models` name (`ur5e`, `afma6`), or an MJCF, URDF or camera mount file; never the Zenoh name",
-    "--mode": "Zenoh mode: `peer`, or `client` of a router (reproduce: another option, below)",
+    "--mode": "Zenoh mode: `peer`, or `client` of a router",
     "--connect": "a Zenoh endpoint to connect to, `<protocol>/<host>:<port>` (repeatable)",
     "--listen": "a Zenoh endpoint to listen on (repeatable)",
     "--config": "a Zenoh JSON5 configuration file (the options above override it)",
@@ -82,8 +82,6 @@ DEFAULT_REASONS: dict[str, str] = {
     "--robot": "the demo runs as `demo` so that it never shares keys with a robot of the default name, `arm`; "
     "`status` and `viz` with no `--robot` and no endpoint find a running demo (none: `arm`)",
     "--robot-model": "`reproduce` runs both of the paper's scenarios unless told one",
-    "--mode": "a clash, not a default: `reproduce --mode` is the controller's settings (`default` or `paper`), "
-    "not Zenoh's mode (reproduce has no Zenoh session); one of the two is to be renamed",
     "--timeout": "the demo gives up on its whole run after 90 s (it converges in about 30 s); "
     "calibration waits up to 120 s for frames, the HAL or the user's next station",
     "--cell": "the demo always simulates a cell (the UR5e); `calibrate hand-eye` only with `--simulate`, by default the `--robot-model`",

@@ -533,7 +533,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     parser.add_argument("--rules", help="the stack controller's rules in the full variant, comma-separated "
                         f"(default {','.join(DEFAULT_RULES)}; the paper's: {','.join(PAPER_POLICY)}; 'all' for every extension)")
-    parser.add_argument("--mode", choices=("default", "paper"), default="default",
+    parser.add_argument("--settings", choices=("default", "paper"), default="default",
                         help="the controller's settings: vservo's defaults, or the paper's mode (controller.config.PAPER_MODE: "
                         "the cost trigger over one period, the null-gradient gate, no protected task, the shortest alpha, "
                         "a fixed avoidance gain, the plain rules); the options below override either")
@@ -559,11 +559,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def controller_settings(args: argparse.Namespace) -> ServoConfig:
-    """The controller's configuration of ``--mode`` with the options that override it
+    """The controller's configuration of ``--settings`` with the options that override it
     (ConfigError on a bad combination)."""
     from controller.supervisor import RULE_NAMES
 
-    options = dict(PAPER_MODE) if args.mode == "paper" else {}
+    options = dict(PAPER_MODE) if args.settings == "paper" else {}
     for name, value in (("removal_trigger", args.removal_trigger), ("alpha_branch", args.alpha_branch),
                         ("avoidance_rule", args.avoidance_rule)):
         if value is not None:
