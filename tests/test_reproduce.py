@@ -16,7 +16,7 @@ import pytest
 from hal.robot import RobotModel, scene_path
 from sim.experiments.reproduce import VARIANTS, ReproduceSettings, format_table, run_variant
 from sim.experiments.trace import OUTCOMES
-from sim.experiments.scenario import AFMA6, AFMA6_DISPLACEMENT_T, AFMA6_DISPLACEMENT_UTHETA_DEG, SCENARIOS, UR5E
+from sim.experiments.scenario import AFMA6, AFMA6_DISPLACEMENT_T, AFMA6_DISPLACEMENT_UTHETA_DEG, SCENARIOS, UR5E, UR5E_DEMO_GOAL
 
 
 def _rotation_vector(R: np.ndarray) -> np.ndarray:
@@ -404,8 +404,7 @@ def test_cli_sweep_takes_one_feature_mode(capsys):
 #: path from start to goal turns it the other way (about 235 deg)
 FORMER_UR5E = dict(
     robot="ur5e", q_start=(-2.86469457, -1.55834042, 1.96424629, -1.33995331, -0.94002354, 2.52140806),
-    q_goal=(-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751),
-    duration=7.0, description="the former UR5e scenario (issue 22)",
+    q_goal=UR5E_DEMO_GOAL, duration=7.0, description="the former UR5e scenario (issue 22)",
 )  # fmt: skip
 
 

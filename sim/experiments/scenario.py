@@ -11,7 +11,7 @@ from sim.experiments.gantry import DISPLACEMENT_UTHETA_DEG as AFMA6_DISPLACEMENT
 
 __all__ = [
     "AFMA6", "AFMA6_DISPLACEMENT_T", "AFMA6_DISPLACEMENT_UTHETA_DEG", "DEMO_SCENARIOS", "SCENARIOS", "UR5E",
-    "UR5E_DEMO", "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario", "UR5E_REPRODUCE_SCENE",
+    "UR5E_DEMO", "UR5E_DEMO_GOAL", "UR5E_GOAL", "UR5E_OFFSET", "UR5E_START_OFFSET", "Scenario", "UR5E_REPRODUCE_SCENE",
 ]
 
 
@@ -79,9 +79,22 @@ UR5E = Scenario(
     scene=str(MODELS_DIR / UR5E_REPRODUCE_SCENE),
 )
 
-#: The demo's joint-limits start (``vservo demo``, the default): the reproduction's UR5e
-#: scenario, in its scene (its start has the shoulder pan and wrist 2 in their avoidance zones).
-UR5E_DEMO = UR5E
+#: The demo's joint-limits scenario (``vservo demo``, the default), in the UR5e's own cell: the
+#: goal the target centred at 0.45 m and tilted 20 deg, the start seeing the target obliquely,
+#: turned by about 85 deg, the shoulder lift 3 % of its range from its lower limit; picked for the
+#: demo among random starts that see the target (a demonstration of the programs, not evidence
+#: about the method: that is the sweeps').  Not the reproduction's UR5e scenario: from that one
+#: the distributed demo (30 Hz frames over Zenoh) loses the target when third_order is pushed
+#: (at about 42 s, on the sim and CAN paths), where the in-process reproduction converges
+#: (docs/reproduction.md).
+UR5E_DEMO_GOAL = (-1.4984653252, -0.8746139102, 0.5411396626, -0.8899343048, -1.6056976788, -0.0960773751)
+UR5E_DEMO = Scenario(
+    robot="ur5e",
+    q_start=(-1.0009, -3.0539, 2.5216, -1.6909, -2.0075, -1.3257),
+    q_goal=UR5E_DEMO_GOAL,
+    duration=90.0,
+    description="UR5e demo start: the target seen obliquely and turned by about 85 deg, the shoulder lift in its avoidance zone.",
+)
 
 #: the reproduction's scenarios, by robot (``vservo reproduce --robot``)
 SCENARIOS: dict[str, Scenario] = {"afma6": AFMA6, "ur5e": UR5E}
@@ -100,8 +113,8 @@ UR5E_OFFSET = Scenario(
     description="UR5e home pose as the goal, the start offset on every joint: the four tasks are pushed, no removal.",
 )
 
-#: ``vservo demo --scenario``: "joint-limits" (the default: the reproduction's UR5e start and
-#: goal, the shoulder lift in its avoidance zone, which the projected gradient keeps off its
+#: ``vservo demo --scenario``: "joint-limits" (the default, :data:`UR5E_DEMO`: the shoulder lift
+#: in its avoidance zone, which the projected gradient keeps off its
 #: limit; a task leaves only if the full stack leaves the avoidance no freedom, and then goes
 #: back) or "offset" (:data:`UR5E_OFFSET`).
 DEMO_SCENARIOS: dict[str, Scenario] = {"joint-limits": UR5E_DEMO, "offset": UR5E_OFFSET}
