@@ -115,6 +115,6 @@ UR5E_OFFSET = Scenario(
 
 #: ``vservo demo --scenario``: "joint-limits" (the default, :data:`UR5E_DEMO`: the shoulder lift
 #: in its avoidance zone, which the projected gradient keeps off its
-#: limit; a task leaves only if the full stack leaves the avoidance no freedom, and then goes
+#: limit; a task leaves only if the law, the avoidance included, still reaches a limit, and then goes
 #: back) or "offset" (:data:`UR5E_OFFSET`).
 DEMO_SCENARIOS: dict[str, Scenario] = {"joint-limits": UR5E_DEMO, "offset": UR5E_OFFSET}
