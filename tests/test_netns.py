@@ -252,7 +252,7 @@ def test_e_mutual_tls_across_namespaces(deploy, scenario, tmp_path):
         [*topo.prefix("controller"), sys.executable, "-m", "hal.tools.cli", "status", "--connect", f"tcp/{topo.addr('hal')}:{PORT}", "--robot", dep.robot, "--wait", "1"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
-    assert plain.returncode == 1 and "no vservo program alive" in plain.stdout, plain.stdout + plain.stderr
+    assert plain.returncode == 1 and "no vservo program alive" in plain.stderr, plain.stdout + plain.stderr
     _assert_converges(dep, "(e) mutual TLS across namespaces")
 
 
