@@ -69,6 +69,7 @@ import numpy as np
 from controller.alpha_branch import BRANCH_RULES
 from controller.avoidance import AVOIDANCE_RULES
 from controller.config import PAPER_MODE
+from controller.law import REMOVAL_RULES
 from controller.servo import PAPER_RULES, ControlInputs, ServoConfig, ServoController, Variant
 from controller.supervisor import DEFAULT_RULES, TRIGGERS
 from controller.tasks import CLASSICAL_TASK
@@ -543,6 +544,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(the wrapped one) or joint_ranges (the way the joints can turn the camera)")
     parser.add_argument("--avoidance-rule", choices=AVOIDANCE_RULES, help="the avoidance gain: fixed, or cancel "
                         "(raised to turn back a joint heading for its limit)")
+    parser.add_argument("--removal-rule", choices=REMOVAL_RULES, help="which task leaves: sum (C1 and C2, the default), "
+                        "c1, c2, or lowest (the lowest-priority task)")
     parser.add_argument("--protect", metavar="TASKS", help="tasks never removed, comma-separated ('' for none; default centre)")
     parser.add_argument("--goal-near-limits", action="store_true",
                         help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario in "
@@ -565,7 +568,7 @@ def controller_settings(args: argparse.Namespace) -> ServoConfig:
 
     options = dict(PAPER_MODE) if args.settings == "paper" else {}
     for name, value in (("removal_trigger", args.removal_trigger), ("alpha_branch", args.alpha_branch),
-                        ("avoidance_rule", args.avoidance_rule)):
+                        ("avoidance_rule", args.avoidance_rule), ("removal_rule", args.removal_rule)):
         if value is not None:
             options[name] = value
     if args.protect is not None:
