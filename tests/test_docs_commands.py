@@ -17,59 +17,18 @@ import contextlib
 import importlib
 import io
 import re
-import shlex
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-_FENCE = re.compile(r"^```")
-_INLINE = re.compile(r"`(vservo [^`]+)`")
-#: words the docs use for the reader's own values: a command holding one is not parsed
-_PLACEHOLDER = re.compile(r"<[^>]*>|…|\.\.\.|\||\[|\]|\bGROUP\b|\bRUN_DIR\b|\bDIR\b|\bFILE\b|\bNAME\b|\bOLD\b|\bNEW\b|COMMAND")
-
-
-def _command_lines(path: Path) -> list[tuple[int, str, bool]]:
-    """(line number, command, whether inline) of every ``vservo ...`` in a code block or in
-    inline code (where ``vservo camera`` may name the program, not run it)."""
-    out, in_block = [], False
-    lines = path.read_text().splitlines()
-    for number, line in enumerate(lines, 1):
-        if _FENCE.match(line.strip()):
-            in_block = not in_block
-            continue
-        if in_block:
-            text = re.sub(r"^\s*(\$|sudo|[A-Z_]+=\S+)\s+", "", line.strip())
-            text = re.sub(r"^(?:[A-Z_]+=\S+\s+)+", "", text)
-            if text.startswith("vservo "):
-                out.append((number, text, False))
-        else:
-            out.extend((number, m.group(1), True) for m in _INLINE.finditer(line))
-    return out
-
-
-def _words(command: str) -> list[str] | None:
-    """The argv after ``vservo`` (comment, ``&`` and pipes cut), None when a placeholder."""
-    command = re.split(r"\s+#\s", command, maxsplit=1)[0]
-    command = re.split(r"\s+(?:&&|;|&)\s*|\s+&$", command, maxsplit=1)[0].strip()
-    command = re.sub(r"(?<=/demo-)…", "20261217-000000", command)  # a run directory's time stamp
-    if _PLACEHOLDER.search(command):
-        return None
-    try:
-        words = shlex.split(command)
-    except ValueError:
-        return None
-    return words[1:]
+from docs_commands import DOCS, ROOT, command_lines, words
 
 
 def _cases() -> list:
     cases = []
     for path in DOCS:
-        for number, command, inline in _command_lines(path):
-            words = _words(command)
-            if words:
-                cases.append(pytest.param(words, inline, id=f"{path.relative_to(ROOT)}:{number}"))
+        for number, command, inline in command_lines(path):
+            argv = words(command)
+            if argv:
+                cases.append(pytest.param(argv, inline, id=f"{path.relative_to(ROOT)}:{number}"))
     return cases
 
 
