@@ -17,6 +17,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
+def python_module(module: str) -> list[str]:
+    """The command that runs ``python -m module`` in this interpreter, without the working
+    folder on ``sys.path`` (``-P``): a ``hal/``, ``vision/``, ``sim/`` or ``controller/``
+    folder where the user runs vservo must not hide vservo's packages from the children."""
+    return [sys.executable, "-P", "-m", module]
+
+
 def free_tcp_port() -> int:
     """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -41,7 +48,7 @@ class Program:
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(
-            [*prefix, sys.executable, "-m", "hal.tools.cli", *self.argv],
+            [*prefix, *python_module("hal.tools.cli"), *self.argv],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

@@ -276,6 +276,7 @@ def round_trip(n: int = 300) -> dict:
     import threading
 
     from hal.can.bus import open_bus
+    from hal.runtime.processes import python_module
 
     report: dict = {}
     # in-process virtual bus: an echo thread
@@ -298,7 +299,7 @@ def round_trip(n: int = 300) -> dict:
         a.shutdown()
         b.shutdown()
     for server in ("vservo", "python-can-remote"):
-        bus_proc = subprocess.Popen([sys.executable, "-m", "hal.tools.cli", "can-bus", "--port", "0", "--server", server],
+        bus_proc = subprocess.Popen([*python_module("hal.tools.cli"), "can-bus", "--port", "0", "--server", server],
                                     stdout=subprocess.PIPE, text=True)
         echo_proc = None
         try:

@@ -191,13 +191,13 @@ def measure_hops(quick: bool) -> dict:
     import zenoh
 
     from hal.runtime.config import make_config
-    from hal.runtime.processes import free_tcp_port
+    from hal.runtime.processes import free_tcp_port, python_module
 
     keys = Keys("benchhop")
     count = 300 if quick else 1000
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     helper = subprocess.Popen(
-        [sys.executable, "-m", "hal.tools.bench.zenoh", "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count), "--rate", str(_RATE_HZ)],
+        [*python_module("hal.tools.bench.zenoh"), "publish", "--listen", endpoint, "--robot", keys.robot, "--count", str(count), "--rate", str(_RATE_HZ)],
         stdout=subprocess.PIPE,
     )
     try:
