@@ -3,7 +3,8 @@
 Test layers (markers, see pyproject.toml): unmarked tests are pure math and
 codecs; ``sim`` closed loop on MuJoCo; ``hil`` CAN driver against emulated
 drives on python-can's virtual bus; ``multiproc`` real programs over Zenoh on
-loopback; ``slow`` anything that takes more than a few seconds.
+loopback; ``docs`` the docs' commands run as written; ``slow`` anything that takes
+more than a few seconds.
 """
 
 import os

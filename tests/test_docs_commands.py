@@ -5,9 +5,9 @@ Each command line of a code block (and each inline one in backticks) that starts
 (:data:`hal.tools.cli.SUBCOMMANDS`): an unknown option, a value of the wrong type or out of
 range, a missing argument, or an old spelling (a deprecated alias, which warns) fails here.
 Placeholders the docs write for the reader's own values (``<host>``, ``…``, ``...``,
-``a|b`` alternatives) are left out, and only the parsing is run: the commands that need
-hardware, a network or minutes of simulation are not started here (the programs' own runs
-are tested in their test files; the bad invocations in tests/test_bad_invocations.py).
+``a|b`` alternatives) are left out, and only the parsing is run here: the commands of the
+code blocks are run as written in tests/test_docs_run.py (the ``docs`` layer); the bad
+invocations are in tests/test_bad_invocations.py.
 """
 
 from __future__ import annotations
