@@ -63,8 +63,8 @@ SKIP_PATTERNS: list[tuple[re.Pattern, str]] = [
 SKIP_LINES: dict[tuple[str, int], str] = {
     ("docs/calibration.md", 31): "a folder of the reader's own photos of the board (shots/)",
     ("docs/calibration.md", 34): "converts camera.yaml, which line 31 makes from the reader's photos",
-    ("docs/can.md", 91): "the CAN demo to convergence (~100 s on 2 cores, over this test's budget): "
-                         "run as written, with --json and a --run-dir, in tests/test_can_hil_demo.py (hil)",
+    ("docs/can.md", 91): "the CAN demo to convergence, over this test's budget (90 s and more on 2 cores): "
+                         "tests/test_can_hil_demo.py (hil) runs it, with --timeout 150 --json --no-figures --run-dir",
 }
 
 #: (document, line) -> the exit status the document gives that command
