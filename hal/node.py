@@ -106,6 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-emulate", action="store_true", help="can: also run emulated drives on the bus in this process (python-can virtual interface: the whole chain without hardware)")
     parser.add_argument("--can-supervision", choices=("auto", "strict", "relaxed"), default="auto", help="can: supervision deadlines: strict (hardware: 3 cycles, 80 ms heartbeat, 50 ms RPDO deadline), relaxed (frames through other processes: 10 cycles, 250 ms), auto: relaxed on the remote interface (default)")
     parser.add_argument("--can-protocol-option", type=key_value, action="append", default=[], metavar="KEY=VALUE", help="can: a protocol option, e.g. heartbeat_period=0.05 or node_ids=1,2,3,4,5,6 (repeatable)")
+    parser.add_argument("--can-drives", default=None, metavar="FILE", help="can, cia402: the drive file, each joint's counts per rad, gear ratio, direction and offset (docs/deploying.md; default: 2^20 counts per rev, direct, no offset)")
     parser.add_argument("--can-switch-interval", type=positive_float, default=None, metavar="S", help="can: the thread switch interval [s] while the arm runs (e.g. 0.0005; default: the interpreter's, 5 ms)")
     parser.add_argument("--backend-arg", type=key_value, action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
     parser.add_argument("--verbose", "-v", action="store_true")
@@ -255,6 +256,8 @@ def _can_options(args: argparse.Namespace) -> dict:
         proto[key] = value
     if proto:
         options["protocol_options"] = {**options.get("protocol_options", {}), **proto}
+    if getattr(args, "drive_scalings", None) is not None:
+        options["protocol_options"] = {**options.get("protocol_options", {}), "scaling": args.drive_scalings}
     if args.can_switch_interval is not None:
         options["switch_interval"] = args.can_switch_interval
     supervision = args.can_supervision
@@ -290,6 +293,7 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
             args.can_protocol, args.robot_model, clock="realtime", rate=args.can_rate,
             interface=args.can_interface, channel=channel, q_initial=args.q_start,
             driver_options=_can_options(args),
+            emulator_options={"scaling": scalings} if (scalings := getattr(args, "drive_scalings", None)) is not None else None,
         )  # fmt: skip
         return pair.arm, pair.close
     if args.backend == "can":
@@ -331,10 +335,30 @@ def _calibration_board(spec: str | None):
         raise UsageError("--calibration-board", exc.reason) from None
 
 
+def _drive_scalings(args: argparse.Namespace, n_joints: int):
+    """The per-joint scalings of ``--can-drives`` (None without it; UsageError for a bad file, or the
+    option given to another backend or protocol)."""
+    if args.can_drives is None:
+        return None
+    if args.backend != "can" or args.can_protocol != "cia402":
+        raise UsageError("--can-drives", f"a CiA 402 drive file serves --backend can --can-protocol cia402, not --backend {args.backend}"
+                         + (f" --can-protocol {args.can_protocol}" if args.backend == "can" else ""))
+    from hal.can.drive_file import DriveFileError, load_drive_file
+
+    try:
+        return load_drive_file(args.can_drives, n_joints)
+    except DriveFileError as exc:
+        raise UsageError("--can-drives", str(exc)) from None
+
+
 def _check_model(args: argparse.Namespace) -> None:
-    """--robot-model loads (the simulator: an MJCF robot with its scene, not a URDF) and --q-start has
-    as many joints as the model, finite, inside its joint ranges (UsageError)."""
+    """--robot-model loads (the simulator: an MJCF robot with its scene, not a URDF), --q-start has
+    as many joints as the model, finite, inside its joint ranges, and --can-drives is a drive file for
+    as many joints (``args.drive_scalings``) (UsageError)."""
+    args.drive_scalings = None
     if args.backend not in ("sim", "can"):
+        if args.can_drives is not None:
+            _drive_scalings(args, 0)
         return
     from hal.robot import RobotModel
 
@@ -345,6 +369,7 @@ def _check_model(args: argparse.Namespace) -> None:
     if args.backend == "sim" and (robot.format != "mjcf" or robot.scene is None):
         what = "a URDF has the kinematics only" if robot.format == "urdf" else f"no {robot.path.stem}_scene.xml beside {robot.path}"
         raise UsageError("--robot-model", f"the simulator needs an MJCF robot and its scene ({what}); a URDF serves --backend can")
+    args.drive_scalings = _drive_scalings(args, robot.n)
     if args.q_start is None:
         return
     q = np.asarray(args.q_start, dtype=float)

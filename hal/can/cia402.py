@@ -31,6 +31,7 @@ faults also arrive as EMCY.
 from __future__ import annotations
 
 import enum
+import math
 import struct
 from dataclasses import dataclass
 
@@ -388,15 +389,48 @@ def classify(arbitration_id: int) -> tuple[str, int]:
 class AxisScaling:
     """Conversion between joint units and drive units for one axis.
 
-    ``counts_per_unit``: position units (encoder counts) per rad (or per m); velocities
-    are in counts/s, accelerations in counts/s^2 (the drive's 0x60FF / 0x606C / 0x6085
-    units once its factor group is set so).  Default: a 20-bit encoder per revolution.
+    ``counts_per_unit``: the drive's position units (encoder counts) per rad (or per m) of the
+    motor; ``gear_ratio``: motor rad per joint rad (> 0); ``direction``: +1 when the motor turns
+    the joint's positive way, -1 otherwise; ``offset``: the joint position [rad] at which the
+    drive reads 0 counts.  Positions: ``counts = direction * gear_ratio * counts_per_unit *
+    (q - offset)``; velocities [counts/s] and accelerations [counts/s^2] (the drive's 0x60FF /
+    0x606C / 0x6085 units once its factor group is set so) without the offset.  Default: a
+    20-bit encoder per revolution, direct drive.  The drive file (:mod:`hal.can.drive_file`)
+    holds one per joint.
     """
 
     counts_per_unit: float = 2**20 / (2 * 3.141592653589793)
+    gear_ratio: float = 1.0
+    direction: int = 1
+    offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.counts_per_unit) and self.counts_per_unit > 0):
+            raise ValueError(f"counts per unit must be finite and > 0, got {self.counts_per_unit!r}")
+        if not (math.isfinite(self.gear_ratio) and self.gear_ratio > 0):
+            raise ValueError(f"the gear ratio must be finite and > 0, got {self.gear_ratio!r}")
+        if self.direction not in (1, -1):
+            raise ValueError(f"the direction must be 1 or -1, got {self.direction!r}")
+        if not math.isfinite(self.offset):
+            raise ValueError(f"the offset must be finite, got {self.offset!r}")
+
+    @property
+    def counts_per_joint_unit(self) -> float:
+        """Signed drive counts per joint rad (or m): direction * gear ratio * counts per unit."""
+        return self.direction * self.gear_ratio * self.counts_per_unit
 
     def to_counts(self, value: float) -> int:
-        return int(round(value * self.counts_per_unit))
+        """A joint velocity [rad/s] (or acceleration, or position difference) in drive counts."""
+        return int(round(value * self.counts_per_joint_unit))
 
     def from_counts(self, counts: int) -> float:
-        return counts / self.counts_per_unit
+        """The inverse of :meth:`to_counts`."""
+        return counts / self.counts_per_joint_unit
+
+    def position_to_counts(self, q: float) -> int:
+        """A joint position [rad] as the drive's position (0x6064, 0x607D) [counts]."""
+        return int(round((q - self.offset) * self.counts_per_joint_unit))
+
+    def position_from_counts(self, counts: int) -> float:
+        """The joint position [rad] of a drive position [counts]."""
+        return counts / self.counts_per_joint_unit + self.offset

@@ -112,8 +112,11 @@ class Cia402Protocol(CanProtocol):
         if scaling is None:
             scaling = co.AxisScaling()
         self.scaling = tuple(scaling) if isinstance(scaling, Sequence) else (scaling,) * self.n
-        self.counts = np.array([s.counts_per_unit for s in self.scaling], dtype=float)
-        self.position_resolution = 1.0 / self.counts
+        if len(self.scaling) != self.n:
+            raise ValueError(f"need {self.n} axis scalings, got {len(self.scaling)}")
+        #: signed drive counts per joint rad (direction * gear ratio * counts per motor rad)
+        self.counts = np.array([s.counts_per_joint_unit for s in self.scaling], dtype=float)
+        self.position_resolution = 1.0 / np.abs(self.counts)
         self.master_node_id = int(master_node_id)
         self.heartbeat_period = float(heartbeat_period)
         self.heartbeat_timeout = float(heartbeat_timeout if heartbeat_timeout is not None else 4 * heartbeat_period)
@@ -124,6 +127,7 @@ class Cia402Protocol(CanProtocol):
         self.bringup_timeout = float(bringup_timeout)
         self._axis_of_node = {node: i for i, node in enumerate(self.node_ids)}
         self._counts = self.counts.tolist()  # Python floats: numpy scalars cost µs each per frame
+        self._offsets = [float(s.offset) for s in self.scaling]  # [rad] at 0 counts
         self._rpdo1_ids = [co.RPDO1_BASE + node for node in self.node_ids]
         self._master_heartbeat = co.heartbeat_frame(self.master_node_id, 0x05)
         #: decode's dispatch table: a drive's transmit COB-ID -> (service, joint, node id, DLC;
@@ -170,7 +174,10 @@ class Cia402Protocol(CanProtocol):
         device_type = struct.unpack("<L", node.sdo.upload(0x1000, 0).ljust(4, b"\0")[:4])[0]
         if device_type & 0xFFFF != 402:
             raise BringUpError("device type 0x1000", f"profile {device_type & 0xFFFF}, expected 402", node.id)
-        c = self.counts[axis]
+        scaling = self.scaling[axis]
+        c = abs(self.counts[axis])  # magnitudes: deceleration, speed
+        # the limits in counts: a reversed axis (direction -1) swaps them
+        lo, hi = sorted((scaling.position_to_counts(limits.q_min[axis]), scaling.position_to_counts(limits.q_max[axis])))
         hb_ms = max(1, round(self.heartbeat_period * 1000))
         timeout_ms = max(1, round(self.heartbeat_timeout * 1000))
         write(co.OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
@@ -178,8 +185,8 @@ class Cia402Protocol(CanProtocol):
         write(co.OD_ABORT_CONNECTION, 0, "<h", co.ABORT_FAULT)
         write(co.OD_QUICK_STOP_OPTION, 0, "<h", 2)  # quick-stop ramp, then switch on disabled
         write(co.OD_QUICK_STOP_DECELERATION, 0, "<L", int(round(limits.a_max[axis] * c)))
-        write(co.OD_SOFTWARE_POSITION_LIMIT, 1, "<l", int(round(limits.q_min[axis] * c)))
-        write(co.OD_SOFTWARE_POSITION_LIMIT, 2, "<l", int(round(limits.q_max[axis] * c)))
+        write(co.OD_SOFTWARE_POSITION_LIMIT, 1, "<l", lo)
+        write(co.OD_SOFTWARE_POSITION_LIMIT, 2, "<l", hi)
         write(co.OD_MAX_MOTOR_SPEED, 0, "<L", int(round(limits.v_max[axis] * c)))
         write(co.OD_MODES_OF_OPERATION, 0, "<b", co.MODE_CSV)
         node_id = node.id
@@ -279,7 +286,7 @@ class Cia402Protocol(CanProtocol):
         if service == "tpdo1":
             pos, vel = _TPDO1.unpack(data)
             counts = self._counts[axis]
-            cache.positions[axis] = pos / counts
+            cache.positions[axis] = pos / counts + self._offsets[axis]
             cache.velocities[axis] = vel / counts
             cache.mark_fresh(axis, now)
         elif service == "tpdo2":

@@ -43,6 +43,7 @@ MEANINGS: dict[str, str] = {
     "--can-bitrate": "the CAN bus's bit rate [bit/s], where the interface sets one",
     "--can-protocol": "the drives' protocol: `cia402` or `piper` (can-monitor: also `auto`)",
     "--can-rate": "the CAN driver's cycle rate [Hz]",
+    "--can-drives": "the CiA 402 drive file: each joint's counts per rad, gear ratio, direction and offset (docs/can-deploy.md)",
     "--q-start": "the simulated arm's initial joint positions [rad]",
     "--node-ids": "CiA 402 node ids in joint order",
     "--desired": "the goal: a desired-features JSON file (made by `vservo teach` or `vservo vision --teach`)",

@@ -232,7 +232,7 @@ class EmulatedDrive:
         if index == 0x6041:
             return self.statusword()
         if index == 0x6064:
-            return self.scaling.to_counts(self.emulator.joints.positions()[self.axis])
+            return self.scaling.position_to_counts(self.emulator.joints.positions()[self.axis])
         if index == 0x606C:
             return self.scaling.to_counts(self.emulator.joints.velocities()[self.axis])
         if index == 0x6061:
@@ -399,17 +399,17 @@ class EmulatedDrive:
         values = self.values
         from_counts = self.scaling.from_counts
         if self.state is S.OPERATION_ENABLED:
-            vmax = from_counts(values[(0x6080, 0)])
+            vmax = abs(from_counts(values[(0x6080, 0)]))
             target = min(max(from_counts(values[(0x60FF, 0)]), -vmax), vmax)
             q = self.emulator.joints_q[self.axis]
-            lo = from_counts(values[(0x607D, 1)])
-            hi = from_counts(values[(0x607D, 2)])
+            position = self.scaling.position_from_counts  # a reversed axis swaps the limits
+            lo, hi = sorted((position(values[(0x607D, 1)]), position(values[(0x607D, 2)])))
             self.internal_limit = (q >= hi and target > 0) or (q <= lo and target < 0)
             if self.internal_limit:
                 target = 0.0
             self.setpoint = target  # CSV: the drive follows the target velocity
         elif self.state in (S.QUICK_STOP_ACTIVE, S.FAULT_REACTION_ACTIVE):
-            step = from_counts(values[(0x6085, 0)]) * dt
+            step = abs(from_counts(values[(0x6085, 0)])) * dt
             s = self.setpoint
             self.setpoint = s - step if s > step else (s + step if s < -step else 0.0)
             if self.setpoint == 0.0:

@@ -76,6 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clock", choices=("realtime", "stepped"), default="realtime")
     parser.add_argument("--rate", type=cli_args.rate_hz, default=250.0, help="the drives' cycle rate [Hz] (stepped clock period; default 250)")
     parser.add_argument("--node-ids", type=cli_args.can_node_ids, default=[1, 2, 3, 4, 5, 6], help="CiA 402 node ids in joint order")
+    parser.add_argument("--can-drives", default=None, metavar="FILE", help="CiA 402: the drive file (counts per rad, gear ratio, direction, offset per joint), the same as the driver's `vservo hal --can-drives` (default: 2^20 counts per rev, direct, no offset)")
     parser.add_argument("--status", type=cli_args.nonnegative_float, default=1.0, help="print the drive states every this many s (0: never)")
     parser.add_argument("--duration", type=cli_args.positive_float, help="stop after this many seconds")
     parser.add_argument("--control", action="store_true", help="read fault-drill commands from standard input (see the module doc)")
@@ -189,12 +190,25 @@ def run(args: argparse.Namespace) -> int:
         camera_mode = choose_camera_mode(camera_mode)
         if camera_mode == "rendered":
             os.environ.setdefault("MUJOCO_GL", "egl")
+    scalings = None
+    if args.can_drives is not None:
+        from hal.can.drive_file import DriveFileError, load_drive_file
+
+        try:
+            if args.can_protocol != "cia402":
+                raise DriveFileError(f"a CiA 402 drive file, not for --can-protocol {args.can_protocol}")
+            scalings = load_drive_file(args.can_drives, len(args.node_ids))
+        except DriveFileError as exc:
+            print(f"vservo emulate-arm: --can-drives: {exc}", file=sys.stderr)
+            return 2
     if args.can_interface == "virtual":
         print("vservo emulate-arm: note: the 'virtual' interface only reaches this process "
               "(across processes: `vservo can-bus` and --can-interface remote)", file=sys.stderr)
     options: dict = {"clock": args.clock, "period": 1.0 / args.rate}
     if args.can_protocol == "cia402":
         options["node_ids"] = args.node_ids
+    if scalings is not None:
+        options["scaling"] = scalings
     try:
         bus = open_bus(args.can_interface, args.can_channel, args.can_bitrate)
     except CanBusError as exc:
