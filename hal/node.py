@@ -403,6 +403,15 @@ class RefusalLog:
             self._last = {k: v for k, v in self._last.items() if now - v < 10 * self.period}
 
 
+def limits_json(limits, decel) -> str:
+    """The HAL's answer on :attr:`Keys.hal_limits`: the arm's joint limits and the gate's stop
+    deceleration, JSON ``{"q_min": [...], "q_max", "v_max", "a_max", "decel"}`` [rad, rad/s, rad/s^2]."""
+    import json
+
+    fields = {"q_min": limits.q_min, "q_max": limits.q_max, "v_max": limits.v_max, "a_max": limits.a_max, "decel": decel}
+    return json.dumps({k: [float(x) for x in np.asarray(v, dtype=float)] for k, v in fields.items()})
+
+
 #: how long the HAL waits before saying that no controller is alive [s]
 WAITING_NOTICE_S = 5.0
 
@@ -446,6 +455,8 @@ def _run(args: argparse.Namespace) -> int:
             requests = node.sender_inbox(keys.arm_request, ArmRequest, sender)
             takeovers = node.sender_inbox(keys.takeover_request, ArmRequest, sender)
             node.watch_instances("controller", lambda cid, alive: events.append((cid, alive)))
+            limits_payload = limits_json(limits, decel).encode()
+            limits_queryable = node.session.declare_queryable(keys.hal_limits, lambda query: query.reply(query.key_expr, limits_payload))
             if camera_mode in ("rendered", "analytic"):
                 camera_publisher = SimCameraPublisher(node, arm.world, camera_mode, args.camera_rate, args.image_encoding)
                 camera_publisher.start()
@@ -510,6 +521,7 @@ def _run(args: argparse.Namespace) -> int:
             gate.request_stop(f"HAL shutting down ({node.stop.signal_name or 'stop requested'})", time.monotonic(), REQUESTED)
             for tr in gate.drain_transitions():
                 log.info("%s", tr)
+            limits_queryable.undeclare()
             if camera_publisher is not None:
                 camera_publisher.join()  # before the session closes under its last publication
     except ArmError as exc:

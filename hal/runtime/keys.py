@@ -68,6 +68,11 @@ class Keys:
         return f"{self.root}/hal/status"
 
     @property
+    def hal_limits(self) -> str:
+        """Where the HAL answers queries with its arm's joint limits (JSON; ``vservo doctor --cell``)."""
+        return f"{self.root}/hal/limits"
+
+    @property
     def image(self) -> str:
         return f"{self.root}/camera/image"
 

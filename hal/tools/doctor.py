@@ -239,11 +239,22 @@ def run_checks(render: bool = True) -> list[CheckResult]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime.config import add_zenoh_arguments
+    from hal.tools import doctor_cell
+
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--no-render", action="store_true", help="skip the offscreen rendering check")
+    parser.add_argument("--cell", action="store_true", help="check a deployed cell live instead: a running vservo hal and vision over Zenoh "
+                        "(files, target, predicted image motion, limits, stop; hal/tools/doctor_cell.py)")
+    doctor_cell.add_arguments(parser.add_argument_group("the cell (--cell)"))
+    add_zenoh_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.cell:
+        from hal.tools import doctor_cell
+
+        return doctor_cell.run(args)
     results = run_checks(render=not args.no_render)
     failed = [r for r in results if r.required and not r.ok]
     if args.json:
