@@ -35,6 +35,18 @@ def test_from_a_new_cell_to_the_first_servo(tmp_path):
     if not ok:
         pytest.skip(f"offscreen rendering unavailable: {why}")
     d = tmp_path
+    # 0. the drive file: the HAL's CAN backend and its emulated drives read it, the HAL comes up
+    from hal.can.cia402 import AxisScaling
+    from hal.can.drive_file import save_drive_file
+
+    save_drive_file(d / "drives.json", [AxisScaling(2**20 / (2 * np.pi), 100.0, (-1) ** j, 0.1 * j) for j in range(6)])
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    hal = Program("hal", ["hal", "--backend", "can", "--can-emulate", "--can-interface", "virtual", "--can-drives", str(d / "drives.json"),
+                          "--listen", endpoint], d)
+    try:
+        vservo("status", "--expect", "hal", "--robot", "arm", "--connect", endpoint, "--wait", "2", timeout=60)
+    finally:
+        assert hal.stop() == 0, hal.log_tail()
     # 1. the board to print
     vservo("calibrate", "board", "-o", d / "board.png")
     assert (d / "board.json").is_file()
