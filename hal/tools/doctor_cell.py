@@ -299,6 +299,8 @@ def _run(args: argparse.Namespace) -> int:
     bad = [j for j in joints if not 0 <= j < model.n]
     if bad:
         raise UsageError("--joints", f"joint {bad[0]}: the {model.name} has joints 0..{model.n - 1}")
+    if args.tls is not None and args.identity is None:
+        args.identity = "controller"  # it commands the arm as a controller does (its certificate and access rules)
     keys = Keys(args.robot)
     with NodeRuntime("controller", keys, config_from_args(args, "doctor"), instance_token=True) as node:
         node.stop.install()
