@@ -54,7 +54,7 @@ class Demo:
         return self.wait_for(lambda: any(text in ln for ln in self.lines), timeout)
 
     def programs(self) -> dict[str, int]:
-        """name -> pid of the demo's live children (``python -m hal.tools.cli NAME ...``)."""
+        """name -> pid of the demo's live children (``python [-P] -m hal.tools.cli NAME ...``)."""
         out = {}
         for stat in Path("/proc").glob("[0-9]*/stat"):
             try:
@@ -64,8 +64,8 @@ class Demo:
                 argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
             except (OSError, IndexError, ValueError):
                 continue
-            if len(argv) > 3 and argv[2] == b"hal.tools.cli":
-                out[argv[3].decode()] = int(stat.parent.name)
+            if b"hal.tools.cli" in argv[:-1]:
+                out[argv[argv.index(b"hal.tools.cli") + 1].decode()] = int(stat.parent.name)
         return out
 
     def finish(self, timeout: float = 90) -> int:

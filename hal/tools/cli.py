@@ -63,11 +63,25 @@ def build_parser() -> argparse.ArgumentParser:
 EXIT_INTERRUPTED = 130
 
 
+def _stop_on_sigint() -> None:
+    """SIGINT stops every vservo program, whoever started it: a command started in the
+    background of a non-interactive shell inherits SIGINT ignored (POSIX), and Python then
+    keeps it ignored, so that ``vservo can-bus &`` in a script, or the CAN demo's children,
+    would outlive the Ctrl-C (or the demo's SIGINT) that stops the rest.  Restores Python's
+    handler (KeyboardInterrupt) when SIGINT is ignored; from another thread, nothing."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; its exit status. Whatever goes wrong ends as one line on stderr:
     argparse's errors (status 2), an error that escapes a program (1, by
     :func:`hal.runtime.cli_args.guarded`), Ctrl-C at any point, even while the program's
     modules load (130), a reader that closed the pipe (``vservo replay ... | head``)."""
+    _stop_on_sigint()
     try:
         return _main(list(sys.argv[1:] if argv is None else argv))
     except KeyboardInterrupt:
