@@ -61,15 +61,35 @@ SKIP_PATTERNS: list[tuple[re.Pattern, str]] = [
 
 #: (document, line) -> why it is not run: what it needs comes from a skipped command
 SKIP_LINES: dict[tuple[str, int], str] = {
-    ("docs/calibration.md", 31): "a folder of the reader's own photos of the board (shots/)",
-    ("docs/calibration.md", 34): "converts camera.yaml, which line 31 makes from the reader's photos",
+    ("docs/calibration.md", 34): "a folder of the reader's own photos of the board (shots/)",
     ("docs/can.md", 91): "the CAN demo to convergence, over this test's budget (90 s and more on 2 cores): "
                          "tests/test_can_hil_demo.py (hil) runs it, with --timeout 150 --json --no-figures --run-dir",
 }
 
+#: (document, section heading) -> why that section's commands are not run here
+SKIP_SECTIONS: dict[tuple[str, str], str] = {
+    ("docs/deploying.md", "## From a new cell to the first servo"): (
+        "the cell guide: each step needs the arm, the camera and the files of the steps before; "
+        "tests/test_deploying.py runs its simulated sequence in that order"
+    ),
+}
+
+
+def _section_lines(doc: str, heading: str) -> range:
+    """The line numbers (1-based) of ``heading``'s section in ``doc``, up to the next heading
+    of the same level."""
+    lines = (ROOT / doc).read_text().splitlines()
+    start = lines.index(heading) + 1
+    level = heading.split(" ", 1)[0] + " "
+    end = next((i + 1 for i in range(start, len(lines)) if lines[i].startswith(level)), len(lines) + 1)
+    return range(start, end)
+
+
+SKIP_LINES[("docs/calibration.md", 37)] = "converts camera.yaml, which line 34 makes from the reader's photos"  # noqa: E501
+
 #: (document, line) -> the exit status the document gives that command
 EXPECTED_STATUS: dict[tuple[str, int], int] = {
-    ("docs/deploying.md", 37): 2,  # "refused: exit 2, says why"
+    ("docs/deploying.md", 126): 2,  # "refused: exit 2, says why"
 }
 
 #: (document, line) -> options appended to shorten a long command, each one the docs give
@@ -166,6 +186,10 @@ def _skip_reason(c: Command, certs_made: bool) -> str | None:
     return None
 
 
+SKIP_LINES.update({
+    (doc, n): reason for (doc, heading), reason in SKIP_SECTIONS.items() for n in _section_lines(doc, heading)
+    if (doc, n) in {c.key for c in _commands(ROOT / doc)}
+})
 DOC_COMMANDS = {str(p.relative_to(ROOT)): _commands(p) for p in DOCS}
 DOC_COMMANDS = {doc: cs for doc, cs in DOC_COMMANDS.items() if cs}
 
