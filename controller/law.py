@@ -346,9 +346,14 @@ class RemovalCriteria(tuple):
             return c1, c2, score
         return tuple(np.asarray(v, dtype=float).tolist() for v in (c1, c2, score))
 
-    def culprit(self) -> int:
-        """Index (in stack order) of the task to remove: the largest score."""
-        return int(np.argmax(self[2]))
+    def culprit(self, skip: Sequence[int] = ()) -> int | None:
+        """Index (in stack order) of the task to remove: the largest score among the tasks
+        not in ``skip`` (indices of protected tasks); None when every task is skipped."""
+        score = np.array(self[2], dtype=float)
+        if len(set(skip)) >= score.size:
+            return None
+        score[list(skip)] = -np.inf
+        return int(np.argmax(score))
 
     def __repr__(self) -> str:
         c1, c2, score = self.lists()

@@ -147,6 +147,9 @@ class _Cycle:
         return self.probes[name]
 
 
+#: (depth, joint) of a look-ahead not computed: nothing in a band (Snapshot.depth_ahead)
+_NO_DEPTH = (0.0, -1)
+
 class ServoController:
     """Stack-of-tasks visual servoing with a stack controller (module doc).
 
@@ -175,7 +178,9 @@ class ServoController:
         self.speed_scale = settings.speed_scale
         self.cost = JointLimitCost(limits.q_min, limits.q_max, config.rho)
         self.smoother = VelocitySmoother(limits, config.control_period, margin=config.limit_margin, synchronization=config.synchronization)
-        self.supervisor = Supervisor(settings, self.cost, config.active_rules, horizon=self.horizon)
+        self.supervisor = Supervisor(settings, self.cost, config.active_rules)
+        #: the supervisor removes on the law's look-ahead (the "stop" trigger of a variant that removes)
+        self._stop_trigger = config.variant.removes and config.removal_trigger == "stop"
         # α's branch (controller.alpha_branch): None for the wrapped error of the tasks
         alpha_tasks = [t for t in self.tasks if isinstance(t, FeatureTask) and ALPHA_INDEX in t.rows]
         self._alpha_tasks = frozenset(t.name for t in alpha_tasks)
@@ -326,7 +331,8 @@ class ServoController:
             rank_tolerance=cfg.rank_tolerance,
         )  # fmt: skip
         cost_pred = self.cost.value_ahead(ql, qdot.tolist(), self.horizon)  # eq. 20
-        depth = self.cost.depth_ahead(ql, law.qdot_new.tolist(), self.horizon)  # eq. 20 against the limits
+        # eq. 20 against the limits, for the "stop" trigger's removal only
+        depth = self.cost.depth_ahead(ql, law.qdot_new.tolist(), self.horizon) if self._stop_trigger else _NO_DEPTH
         statuses = self._statuses(law, criteria)
         speed = math.hypot(*law.qdot_new.tolist())
         self._decide(t, cycle, law, qdot_law, cost, cost_pred, criteria, speed, events, depth)
@@ -450,7 +456,7 @@ class ServoController:
         return tuple(map(_new_status, zip(layout.names, errors, sol.sigma_min, sol.rank, *crit.lists())))
 
     # ------------------------------------------------------------------ decisions
-    def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events, depth=(0.0, -1)) -> None:
+    def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events, depth) -> None:
         """Operator requests, else the supervisor's decision; then the continuity term."""
         ts, sup = self.task_stack, self.supervisor
         facts = (t, cost, cost_pred, crit, law.layout.names)  # what the events of this cycle report

@@ -278,11 +278,10 @@ class Remove(Rule):
         rising = sup.rules.get("rising")
         if rising is not None and not rising.allows(snap):
             return None
-        score = snap.criteria.lists()[2]
-        candidates = [i for i, name in enumerate(snap.stack) if name not in s.protected]
-        if not candidates:
+        level = snap.criteria.culprit(skip=[i for i, name in enumerate(snap.stack) if name in s.protected])
+        if level is None:
             return None
-        culprit = snap.stack[max(candidates, key=score.__getitem__)]
+        culprit = snap.stack[level]
         word = ", rising" if rising is not None else ""
         gate = ""
         if s.null_gradient < 1.0:
@@ -383,8 +382,8 @@ class Reinsert(Rule):
     @staticmethod
     def _stop_passed(sup: Supervisor, snap: Snapshot, task: str, remaining: float) -> Decision | None:
         """The "stop" trigger's re-insertion: the remaining stack has converged and the law
-        with ``task`` back predicts at most ``reinsert_depth`` of a band over the horizon
-        (:meth:`Supervisor.look_ahead`; while it does not, the band grows with ``band_growth``)."""
+        with ``task`` back predicts at most ``reinsert_depth`` of a band over the re-insertion
+        horizon (:meth:`Supervisor.look_ahead`; while it does not, the band grows with ``band_growth``)."""
         s = sup.settings
         check = sup.look_ahead(snap)
         if check is None:
@@ -455,15 +454,11 @@ class Supervisor:
     avoidance gradient, calls :meth:`decide` and reports every action it applied with
     :meth:`record`."""
 
-    def __init__(
-        self, settings: SupervisorSettings, cost: JointLimitCost, rules: Iterable[str] = RULE_NAMES, horizon: float = 2.0
-    ) -> None:
+    def __init__(self, settings: SupervisorSettings, cost: JointLimitCost, rules: Iterable[str] = RULE_NAMES) -> None:
         if settings.trigger not in TRIGGERS:
             raise ConfigError("trigger", settings.trigger, f"one of {TRIGGERS}")
         self.settings = settings
         self.cost = cost
-        #: Δt [s] of the "stop" trigger's predictions (the removal's and the re-insertion's)
-        self.horizon = float(horizon)
         names = check_rules(rules)
         self.rules: dict[str, Rule] = {name: cls() for name, cls in RULES.items() if name in names}
         self._proposers = [self.rules[name] for name in _PROPOSERS if name in self.rules]

@@ -226,6 +226,11 @@ class _Simulation:
         self.camera.close()
 
 
+def _limit_side(robot, q: np.ndarray, j: int) -> str:
+    """Which of joint ``j``'s limits ``q`` is nearer: "lower" or "upper"."""
+    return "lower" if q[j] - robot.q_min[j] < robot.q_max[j] - q[j] else "upper"
+
+
 def _task_rows(out) -> tuple[list, list, list, list]:
     """(C1, C2, score) per paper task (columns :data:`TASK_NAMES`, NaN when not in the stack
     or when the gradient is zero) and σ_min of J̃_i per task's level (columns
@@ -328,22 +333,19 @@ def run_variant(
                 record.band.append(avoidance.band)
             active = out.stack[-1] if out.stack else None
 
-            at_limit = np.flatnonzero(margin <= stop_distance)
-            if settings.ignore_limits:
-                now_beyond = margin <= stop_distance
-                for j in np.flatnonzero(now_beyond & ~beyond):
-                    side = "lower" if q[j] - robot.q_min[j] < robot.q_max[j] - q[j] else "upper"
+            at_stop = margin <= stop_distance
+            if settings.ignore_limits:  # the run goes on: record each crossing of a real limit
+                for j in np.flatnonzero(at_stop & ~beyond):
                     crossings.append({
-                        "time_s": t, "joint": robot.joint_names[j], "side": side, "stack": list(out.stack),
+                        "time_s": t, "joint": robot.joint_names[j], "side": _limit_side(robot, q, j), "stack": list(out.stack),
                         "pending": list(out.pending), "removed": list(out.removed),
                     })  # fmt: skip
-                beyond = now_beyond
-                at_limit = at_limit[:0]
-            if at_limit.size:
+                beyond = at_stop
+            elif at_stop.any():
+                at_limit = np.flatnonzero(at_stop)
                 j = int(at_limit[np.argmin(margin[at_limit] / width[at_limit])])
-                side = "lower" if q[j] - robot.q_min[j] < robot.q_max[j] - q[j] else "upper"
                 outcome, limit_joint, limit_time, failed_task = "joint_limit", robot.joint_names[j], t, active
-                detail = f"{robot.joint_names[j]} at its {side} limit ({q[j]:.4f}) at t = {t:.2f} s"
+                detail = f"{robot.joint_names[j]} at its {_limit_side(robot, q, j)} limit ({q[j]:.4f}) at t = {t:.2f} s"
                 break
             if not features.valid:
                 lost_since = t if lost_since is None else lost_since

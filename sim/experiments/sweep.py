@@ -30,6 +30,7 @@ import numpy as np
 
 from hal.errors import VservoError
 from sim.experiments.scenario import Scenario
+from sim.experiments.scenario_rules import in_band
 from sim.experiments.trace import OUTCOMES
 
 
@@ -138,8 +139,7 @@ def draw_starts(
         if np.any(q < robot.q_min + stop) or np.any(q > robot.q_max - stop):
             refused["outside the joint limits"] += 1
             continue
-        qn = (q - robot.q_min) / width
-        if settings.near_limits and not np.any((qn < rho) | (qn > 1.0 - rho)):
+        if settings.near_limits and not in_band(robot, q, rho):
             refused["no joint in its avoidance zone"] += 1
             continue
         world.reset(q=q)
