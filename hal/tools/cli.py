@@ -36,7 +36,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "viz": ("sim.experiments.viz", "the live view: a robot's messages on a Foxglove WebSocket (camera, dots, stack, joints, errors, criteria, logs)"),
     "replay": ("sim.experiments.replay", "read a recording back (a run directory's messages.mcap): channels, --check, --topic, --serve to Foxglove"),
     "controller": ("controller.node", "feature sets + joint state -> smoothed joint velocity commands (stack controller)"),
-    "reproduce": ("sim.experiments.reproduce", "the paper's experiment on the simulator: four controllers on the gantry and the UR5e, table + figures"),
+    "reproduce": ("sim.experiments.reproduce_cli", "the paper's experiment on the simulator: four controllers on the gantry and the UR5e, table + figures"),
 }
 
 
