@@ -15,22 +15,33 @@ from controller.law import (
     REMOVAL_RULES,
 )
 from controller.alpha_branch import BRANCH_RULES
+from controller.hqp import SOLVERS
 from controller.avoidance import AVOIDANCE_RULES
 from controller.supervisor import DEFAULT_RULES, PAPER_RULES, RULE_NAMES, TRIGGERS, SupervisorSettings, check_rules
 from controller.tasks import Task
 
 
+#: the orders of the pushes (``ServoConfig.push_order``)
+PUSH_ORDERS: tuple[str, ...] = ("fixed", "online")
+#: what the push rule reads (``ServoConfig.push_rule``)
+PUSH_RULES: tuple[str, ...] = ("stack", "law")
+#: the task gains (``ServoConfig.gain_rule``)
+GAIN_RULES: tuple[str, ...] = ("adaptive", "fixed")
 #: the "stop" trigger's default horizon, in time constants 1/μ of the continuity term
 STOP_HORIZON_TIME_CONSTANTS = 3.0
 
 
 class Variant(str, Enum):
-    """The four controllers of the paper's experiment (section 5)."""
+    """The four controllers of the paper's experiment (section 5), and the hierarchical QP
+    with the joint limits as hard bounds, alone and under the stack controller
+    (:mod:`controller.hqp`)."""
 
     CLASSICAL = "classical"  #: every task in the stack from the start, no avoidance
     STACK = "stack"  #: tasks pushed one by one, no avoidance
     STACK_GRADIENT = "stack+gradient"  #: pushed one by one + projected gradient
     FULL = "full"  #: + stack controller: removal and re-insertion
+    HQP = "hqp"  #: pushed one by one, the limits hard (velocity damper) in a hierarchical QP
+    HQP_STACK = "hqp+stack"  #: + the stack controller on a stall against a bound
 
     @property
     def pushes(self) -> bool:
@@ -38,11 +49,17 @@ class Variant(str, Enum):
 
     @property
     def avoids(self) -> bool:
+        """The law adds the projected gradient -κ P_k g (eq. 19)."""
         return self in (Variant.STACK_GRADIENT, Variant.FULL)
 
     @property
     def removes(self) -> bool:
-        return self is Variant.FULL
+        return self in (Variant.FULL, Variant.HQP_STACK)
+
+    @property
+    def bounded(self) -> bool:
+        """The law is the hierarchical QP with the limits as hard bounds (:mod:`controller.hqp`)."""
+        return self in (Variant.HQP, Variant.HQP_STACK)
 
     @property
     def rules(self) -> frozenset[str]:
@@ -121,6 +138,27 @@ class ServoConfig:
       look-ahead q + H q̇_with of the re-insertion test.  ``exchange_sigma`` [units of
       J]: a task whose level would be nearly singular when re-inserted (σ_min of J̃
       below it) goes back in exchange for another task; 0 disables.
+    - ``hqp_horizon`` T [s] and ``hqp_margin`` m [a fraction of each joint's range] of the
+      velocity damper q_min + m <= q + T q̇ <= q_max - m of the HQP variants' level 0
+      (:func:`controller.hqp.damper_bounds`); ``hqp_solver``: a name of
+      :data:`controller.hqp.SOLVERS`.  ``hqp+stack`` removes on a stall (trigger "stall",
+      whatever ``removal_trigger`` says: its law never predicts a limit): a damped bound
+      is active, nothing is pending and the stack's error ‖e‖ (above ``stall_residual``) has
+      not fallen by ``stall_progress`` (a fraction) over ``stall_window`` [s]; the culprit is
+      chosen by the criteria against the active bounds' normal instead of g, and while a
+      task is out the avoidance -κ g acts as the HQP's last level, in what the tasks leave
+      free (with the band growth of ``band_growth_rate``).
+    - ``push_rule``: "stack" (the default) pushes when ‖q̇‖ of the stack alone is below
+      ``push_speed_threshold``, ignoring the avoidance term -κ P_k g (which decays slowly and
+      would hold the push back); "law" (the paper's) reads the whole law's ‖q̇_new‖.  The
+      HQP variants read their own velocity (they have no avoidance term).
+    - ``gain_rule``: "adaptive" (the default) λ_i(x) = λ_i (1 + (r - 1) e^{-x / x_0}), x =
+      max |e_i| (ViSP's ``vpAdaptiveGain`` with λ(0) = r λ_i, λ(∞) = λ_i, λ'(0) = (r - 1) λ_i
+      / x_0): ``adaptive_gain_ratio`` r and ``adaptive_gain_scale`` x_0 [units of e]; the
+      last part of each phase converges r times faster; "fixed" (the paper's) λ_i.
+    - ``push_order``: "fixed" (the paper's: the tasks' order) or "online": at each push the
+      pending task whose law, pushed, predicts the smallest V(q + H q̇_with) over the
+      re-insertion horizon H (ties keep the fixed order; docs/controller.md).
     - ``rules``: the names of the stack controller's rules switched on (among
       :data:`controller.supervisor.RULE_NAMES`; the default
       :data:`controller.supervisor.DEFAULT_RULES`;
@@ -162,6 +200,17 @@ class ServoConfig:
     reinsert_horizon: float = 1.0
     max_rho: float = 0.45
     exchange_sigma: float = 0.05
+    hqp_horizon: float = 3.0
+    hqp_margin: float = 0.01
+    hqp_solver: str = "quadprog"
+    stall_window: float = 1.0
+    stall_progress: float = 0.05
+    stall_residual: float = 1e-3
+    push_order: str = "fixed"
+    push_rule: str = "stack"
+    gain_rule: str = "adaptive"
+    adaptive_gain_ratio: float = 4.0
+    adaptive_gain_scale: float = 0.02
     rules: Collection[str] = DEFAULT_RULES
 
     def __post_init__(self) -> None:
@@ -210,11 +259,36 @@ class ServoConfig:
             raise ConfigError("rho", self.rho, "must lie in [0, 0.5]")
         if not self.rho <= self.max_rho <= 0.5:
             raise ConfigError("max_rho", self.max_rho, "must lie in [rho, 0.5]")
+        for name in ("hqp_horizon", "stall_window", "stall_residual"):
+            v = getattr(self, name)
+            if not (v > 0.0 and math.isfinite(v)):
+                raise ConfigError(name, v, "must be positive and finite")
+        if not 0.0 <= self.hqp_margin < 0.5:
+            raise ConfigError("hqp_margin", self.hqp_margin, "must lie in [0, 0.5) (a fraction of each range)")
+        if not 0.0 < self.stall_progress < 1.0:
+            raise ConfigError("stall_progress", self.stall_progress, "must lie in (0, 1) (a fraction of ‖e‖)")
+        if self.hqp_solver not in SOLVERS:
+            raise ConfigError("hqp_solver", self.hqp_solver, f"one of {sorted(SOLVERS)}")
+        if self.push_rule not in PUSH_RULES:
+            raise ConfigError("push_rule", self.push_rule, f"one of {PUSH_RULES}")
+        if self.gain_rule not in GAIN_RULES:
+            raise ConfigError("gain_rule", self.gain_rule, f"one of {GAIN_RULES}")
+        if not (self.adaptive_gain_ratio >= 1.0 and math.isfinite(self.adaptive_gain_ratio)):
+            raise ConfigError("adaptive_gain_ratio", self.adaptive_gain_ratio, "must be >= 1 and finite")
+        if not (self.adaptive_gain_scale > 0.0 and math.isfinite(self.adaptive_gain_scale)):
+            raise ConfigError("adaptive_gain_scale", self.adaptive_gain_scale, "must be positive and finite [units of e]")
+        if self.push_order not in PUSH_ORDERS:
+            raise ConfigError("push_order", self.push_order, f"one of {PUSH_ORDERS}")
         if self.removal_rule not in REMOVAL_RULES:
             raise ConfigError("removal_rule", self.removal_rule, f"one of {REMOVAL_RULES}")
         for name, g in self.gains.items():
             if not (g > 0.0 and math.isfinite(g)):
                 raise ConfigError(f"gains[{name!r}]", g, "must be positive and finite [1/s]")
+
+    @property
+    def trigger(self) -> str:
+        """The removal trigger in force: "stall" for ``hqp+stack``, else ``removal_trigger``."""
+        return "stall" if Variant(self.variant).bounded else self.removal_trigger
 
     @property
     def active_rules(self) -> frozenset[str]:
@@ -233,7 +307,7 @@ class ServoConfig:
         (μ the continuity rate: the time a stack event takes to act on the velocity)."""
         if self.prediction_horizon is not None:
             return float(self.prediction_horizon)
-        if self.removal_trigger == "cost":
+        if self.trigger == "cost":
             return float(self.control_period)
         return STOP_HORIZON_TIME_CONSTANTS / self.resolved_continuity_rate(tasks)
 
@@ -258,7 +332,11 @@ class ServoConfig:
             damping_threshold=self.damping_threshold,
             rank_tolerance=self.rank_tolerance,
             record_directions=self.variant.removes,
-            trigger=self.removal_trigger,
+            trigger=self.trigger,
+            push_rule="law" if Variant(self.variant).bounded else self.push_rule,
+            stall_window=self.stall_window,
+            stall_progress=self.stall_progress,
+            stall_residual=self.stall_residual,
             removal_depth=self.removal_depth,
             reinsert_depth=self.reinsert_depth,
             protected=frozenset(self.protected_tasks),
@@ -277,4 +355,7 @@ PAPER_MODE: dict = {
     "alpha_branch": "shortest",
     "avoidance_rule": "fixed",
     "rules": PAPER_RULES,
+    "push_order": "fixed",
+    "push_rule": "law",
+    "gain_rule": "fixed",
 }

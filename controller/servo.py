@@ -61,6 +61,7 @@ from controller.config import ServoConfig, Variant
 from controller.continuity import ContinuityTerm
 from controller.events import ControlOutput, EventKind, StackEvent, TaskStatus
 from controller.exceptions import NonFiniteInput, ShapeError, StackError
+from controller.hqp import HierarchicalQP, HQPFailure, HQPSolution, damper_bounds
 from controller.inputs import ControlInputs
 from controller.law import RemovalCriteria, StackSolution, removal_criteria, solve_stack
 from controller.smoothing import VelocitySmoother
@@ -119,6 +120,7 @@ class _Law(NamedTuple):
     solution: StackSolution | None
     jacobian: np.ndarray | None  # stacked J (M, n)
     error: np.ndarray | None  # stacked e (M,)
+    bounded: HQPSolution | None = None  # the HQP variants' solution (its active bounds)
 
     def task_arrays(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(e_i, J_i) per level."""
@@ -180,7 +182,14 @@ class ServoController:
         self.smoother = VelocitySmoother(limits, config.control_period, margin=config.limit_margin, synchronization=config.synchronization)
         self.supervisor = Supervisor(settings, self.cost, config.active_rules)
         #: the supervisor removes on the law's look-ahead (the "stop" trigger of a variant that removes)
-        self._stop_trigger = config.variant.removes and config.removal_trigger == "stop"
+        self._stop_trigger = config.variant.removes and config.trigger == "stop"
+        #: the HQP variants' solver and level 0's damper margin m (n,) [rad or m] (controller.hqp)
+        self._hqp = HierarchicalQP(config.hqp_solver) if config.variant.bounded else None
+        self._hqp_margin = config.hqp_margin * limits.range
+        #: (ratio, scale) of the adaptive gain (ServoConfig.gain_rule), None for fixed gains
+        self._adaptive = (config.adaptive_gain_ratio, config.adaptive_gain_scale) if config.gain_rule == "adaptive" else None
+        #: the online push order's look-ahead (ServoConfig.push_order), None for the fixed order
+        self._online = config.push_order == "online" and config.variant.pushes
         # α's branch (controller.alpha_branch): None for the wrapped error of the tasks
         alpha_tasks = [t for t in self.tasks if isinstance(t, FeatureTask) and ALPHA_INDEX in t.rows]
         self._alpha_tasks = frozenset(t.name for t in alpha_tasks)
@@ -219,6 +228,7 @@ class ServoController:
         self.continuity.clear()
         self._q = np.zeros(self.n)
         self._g_cost = np.zeros(self.n)
+        self._g_removal = self._g_cost  # what a removal's direction is: g, or the active bounds' normal
         self._started = False
         self._readout: tuple | None = None  # (law, g, ρ or None) of the last cycle, for `avoidance`
         self._requests.clear()
@@ -325,8 +335,13 @@ class ServoController:
         if on_velocity is not None:
             on_velocity(qdot)
         sol, cfg = law.solution, self.config  # the rest decides for the next cycles
+        g_crit, jg, bound_joint = g, (None if sol is None else sol.jg), -1
+        if law.bounded is not None and law.bounded.active.any():  # the criteria against the bounds' normal
+            g_crit, jg = law.bounded.bound_normal, None
+            bound_joint = int(np.flatnonzero(law.bounded.active)[0])
+        self._g_removal = g_cost if bound_joint < 0 else g_crit
         criteria = None if sol is None else removal_criteria(
-            law.jacobian, law.layout.sizes, law.error, g, law.layout.gains, gram=sol.gram, jg=sol.jg,
+            law.jacobian, law.layout.sizes, law.error, g_crit, law.layout.gains, gram=sol.gram, jg=jg,
             speed_scale=self.speed_scale, rule=cfg.removal_rule, damping_threshold=cfg.damping_threshold,
             rank_tolerance=cfg.rank_tolerance,
         )  # fmt: skip
@@ -335,10 +350,11 @@ class ServoController:
         depth = self.cost.depth_ahead(ql, law.qdot_new.tolist(), self.horizon) if self._stop_trigger else _NO_DEPTH
         statuses = self._statuses(law, criteria)
         speed = math.hypot(*law.qdot_new.tolist())
-        self._decide(t, cycle, law, qdot_law, cost, cost_pred, criteria, speed, events, depth)
+        self._decide(t, cycle, law, qdot_law, cost, cost_pred, criteria, speed, events, depth, bound_joint)
         # a law with no task (the first cycle, before the initial pushes apply) has q̇_new = 0
         # but has converged to nothing: convergence needs the stack this law was made of
         converged = bool(statuses) and not ts.pending and not ts.removed and speed < self.config.push_speed_threshold
+        converged = converged and bound_joint < 0  # at rest against a bound of the HQP: a stall, not the goal
         gnorm = criteria.gradient_norm if criteria is not None else math.hypot(*g.tolist())
         fields = (
             t, qdot.copy(), qdot_law, ts.stack, ts.removed, ts.pending, statuses, tuple(events), cost, cost_pred,
@@ -413,14 +429,20 @@ class ServoController:
             return False
         return True
 
-    def _law(self, levels: Sequence[Task], cycle: _Cycle, g: np.ndarray, names: tuple[str, ...] | None = None) -> _Law:
-        """The law of the stack ``levels`` (``names``) this cycle, with the avoidance gradient ``g``."""
+    def _law(
+        self, levels: Sequence[Task], cycle: _Cycle, g: np.ndarray, names: tuple[str, ...] | None = None, bounded: bool = True
+    ) -> _Law:
+        """The law of the stack ``levels`` (``names``) this cycle, with the avoidance gradient
+        ``g``: the stack law (eq. 6-8, 19), or for the HQP variants (unless ``bounded`` is
+        False: the probes' unbounded prediction) the hierarchical QP (:mod:`controller.hqp`)."""
         key = tuple(t.name for t in levels) if names is None else names
         layout = self._layouts.get(key)
         if layout is None:
             layout = self._layouts[key] = StackedTasks(levels)
         if not levels:
             qdot = -self._kappa * g if self._kappa is not None else np.zeros(self.n)
+            if self._hqp is not None and bounded:
+                qdot = np.clip(qdot, *self._damper()[:2])
             return _Law(layout, qdot, None, None, None)
         if layout.features and cycle.shared is not None:  # one gather from the features
             err, jac = layout.gather(*cycle.shared)
@@ -431,7 +453,8 @@ class ServoController:
             err = np.concatenate([e for e, _ in pairs])
             jac = np.concatenate([j for _, j in pairs])
         cfg = self.config
-        sol = solve_stack(jac, layout.sizes, layout.neg_row_gains * err, g, damping_threshold=cfg.damping_threshold, rank_tolerance=cfg.rank_tolerance)
+        rates = layout.neg_row_gains * err if self._adaptive is None else layout.adaptive_rates(err, *self._adaptive)
+        sol = solve_stack(jac, layout.sizes, rates, g, damping_threshold=cfg.damping_threshold, rank_tolerance=cfg.rank_tolerance)
         kappa = self._kappa
         if kappa is None:
             qdot = sol.qdot
@@ -439,7 +462,20 @@ class ServoController:
             if self._cancel is not None:  # κ that turns back a joint heading for its limit, when P_k g can
                 kappa = cancelling_gain(sol.qdot.tolist(), sol.projected_gradient.tolist(), g.tolist(), self.cost.rho, base=kappa, **self._cancel)
             qdot = sol.qdot - (sol.projected_gradient if kappa == 1.0 else kappa * sol.projected_gradient)
-        return tuple.__new__(_Law, (layout, qdot, sol, jac, err))  # _Law(...), hot path
+        if self._hqp is None or not bounded:
+            return tuple.__new__(_Law, (layout, qdot, sol, jac, err, None))  # _Law(...), hot path
+        # the HQP: while a task is out (hqp+stack) the avoidance acts in what the tasks leave free
+        posture = -cfg.avoidance_gain * g if self.task_stack.removed else None
+        try:
+            hqp = self._hqp.solve(jac, layout.sizes, rates, self._damper(), posture, stack_qdot=sol.qdot if sol.fast else None)
+        except HQPFailure as exc:  # never crashes the loop: the command ramps to zero, with the reason
+            raise FeaturesUnavailable(f"no command: {exc}") from None
+        return _Law(layout, hqp.qdot, sol, jac, err, hqp)
+
+    def _damper(self):
+        """Level 0's bounds at the current q (:func:`controller.hqp.damper_bounds`)."""
+        lim, cfg = self.limits, self.config
+        return damper_bounds(self._q, lim.q_min, lim.q_max, lim.v_max, cfg.hqp_horizon, self._hqp_margin)
 
     def _law_gradient(self, q: np.ndarray, g: np.ndarray) -> np.ndarray:
         """The avoidance gradient of the law: g of eq. 38, or while a task is out that of
@@ -456,7 +492,7 @@ class ServoController:
         return tuple(map(_new_status, zip(layout.names, errors, sol.sigma_min, sol.rank, *crit.lists())))
 
     # ------------------------------------------------------------------ decisions
-    def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events, depth) -> None:
+    def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events, depth, bound_joint=-1) -> None:
         """Operator requests, else the supervisor's decision; then the continuity term."""
         ts, sup = self.task_stack, self.supervisor
         facts = (t, cost, cost_pred, crit, law.layout.names)  # what the events of this cycle report
@@ -465,9 +501,11 @@ class ServoController:
             stack_speed = math.hypot(*sol.qdot.tolist()) if sol is not None else 0.0
             # ‖P_k g‖: what of the avoidance gradient the stack leaves free (the removal's gate)
             free = math.hypot(*sol.projected_gradient.tolist()) if sol is not None else math.inf
+            residual = math.sqrt(float(law.error.dot(law.error))) if law.error is not None else 0.0
+            choose = functools.partial(self._choose_next, cycle) if self._online else None
             fields = (
                 t, cost, cost_pred, speed, stack_speed, crit, ts.stack, ts.removed, ts.pending, self._q, None, cycle.probe,
-                free, *depth,
+                free, *depth, residual, bound_joint, choose,
             )  # fmt: skip
             snap = tuple.__new__(Snapshot, fields)  # Snapshot(*fields) without its Python-level __new__
             decision = sup.decide(snap)
@@ -519,7 +557,7 @@ class ServoController:
                 level = ts.remove(action.task)
             else:
                 level = ts.reinsert(action.task)
-            self.supervisor.record(action, t, self._g_cost, bool(ts.removed))
+            self.supervisor.record(action, t, self._g_removal, bool(ts.removed))
             criteria = {} if crit is None else {
                 name: {"c1": c1, "c2": c2, "score": sc}
                 for name, c1, c2, sc in zip(names, *crit.lists())
@@ -533,12 +571,34 @@ class ServoController:
             return None
         levels, level = ts.with_task(name)
         g = self._g_cost if len(ts.removed) == 1 else self._law_gradient(self._q, self._g_cost)
-        law = self._law(levels, cycle, g)
+        law = self._law(levels, cycle, g, bounded=False)  # the HQP's bounds would hide the danger
         arrays = law.task_arrays()
         return Probe(
             law.layout.names, level, law.qdot_new, law.solution.sigma_min,
             tuple(j for _, j in arrays), tuple(e for e, _ in arrays), law.layout.gains,
         )  # fmt: skip
+
+    def _choose_next(self, cycle: _Cycle, pending: tuple[str, ...]) -> tuple[str, str] | None:
+        """The online push order (``ServoConfig.push_order``): the pending task whose law,
+        pushed now, predicts the smallest V(q + H q̇_with) over the re-insertion horizon H
+        (the law without the HQP's bounds, which would hide the danger); ties (V within
+        1e-12, e.g. every joint outside its band) keep the fixed order.  None when no
+        candidate can be evaluated now."""
+        ts, scores = self.task_stack, []
+        horizon = self.config.reinsert_horizon
+        for name in pending:
+            task = ts.task(name)
+            if not self._prepare(task, cycle):
+                continue
+            levels, _ = ts.with_task(name)  # at its priority level: the order of addition changes, not the priorities
+            law = self._law(levels, cycle, self._law_gradient(self._q, self._g_cost), bounded=False)
+            scores.append((self.cost.value(self._q + horizon * law.qdot_new), name))
+        if not scores:
+            return None
+        best = min(v for v, _ in scores)
+        name = next(n for v, n in scores if v <= best + 1e-12)
+        listed = ", ".join(f"{n} {v:.3g}" for v, n in scores)
+        return name, f"online order: smallest V(q+{horizon:g}s·q̇_with) among {listed}"
 
     def _record(self, event: StackEvent) -> StackEvent:
         self.events.append(event)

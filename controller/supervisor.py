@@ -11,8 +11,9 @@ applied action back (:meth:`Supervisor.record`).
 The policy is a set of small named rules, each switched on or off by name
 (``Supervisor(rules=...)``, ``ServoConfig.rules``; :data:`RULE_NAMES`):
 
-- ``push``: the next pending task when no task is removed and ‖q̇_new‖ < the push
-  threshold (every task of the stack is done as well as it can be);
+- ``push``: the next pending task (or the online order's choice) when no task is removed
+  and ‖q̇_new‖ < the push threshold (every task of the stack is done as well as it can be;
+  ``push_rule`` "stack": ‖q̇‖ of the stack alone, without the avoidance term);
 - ``remove``: the prediction of eq. 20 calls for it (:attr:`SupervisorSettings.trigger`):
   with "stop" (the default) the law's own prediction q + Δt q̇_new (stack + avoidance, Δt
   the look-ahead horizon, 3/μ by default) reaches ``removal_depth`` of a joint's avoidance
@@ -21,6 +22,10 @@ The policy is a set of small named rules, each switched on or off by name
   the paper's mode) only while ‖P_k g‖ <= ``null_gradient`` · ‖g‖.  The task with the largest
   combined score (:func:`controller.law.removal_scores`) among those not ``protected``
   leaves; see :class:`Remove`;
+  With "stall" (the ``hqp+stack`` variant, whose law never reaches a limit) a damped bound
+  of the HQP is active, nothing is pending, and the stack's error ‖e‖ has not fallen by
+  ``stall_progress`` over ``stall_window``; the criteria are then computed against the
+  active bounds' normal;
 - ``rising``: ... only while the cost rises, V(q(t + Δt)) > V(q);
 - ``reinsert``: the last removed task goes back at its level once the danger has passed
   and the remaining stack has converged (its own ‖q̇‖, without the avoidance term, while a
@@ -97,7 +102,10 @@ class Snapshot(NamedTuple):
     avoidance gradient the stack leaves free (0.0, the default: none); ``depth_ahead`` how
     deep the law's prediction q + Δt q̇_new goes into the avoidance band (a fraction of the
     band, 1 = the joint limit, :meth:`controller.avoidance.JointLimitCost.depth_ahead`) and
-    ``depth_joint`` its joint (-1: none).
+    ``depth_joint`` its joint (-1: none); ``residual`` ‖e‖ of the whole stack and
+    ``bound_joint`` a joint on an active damped bound of the HQP (-1: none), for the
+    "stall" trigger; ``choose(pending)`` the online push order's choice (the task and
+    why), None for the fixed order.
     """
 
     stamp: float
@@ -115,6 +123,9 @@ class Snapshot(NamedTuple):
     projected_gradient: float = 0.0
     depth_ahead: float = 0.0
     depth_joint: int = -1
+    residual: float = 0.0
+    bound_joint: int = -1
+    choose: Callable[[tuple[str, ...]], tuple[str, str] | None] | None = None
 
 
 class Action(NamedTuple):
@@ -185,6 +196,10 @@ class SupervisorSettings:
     removal_depth: float = 1.0
     reinsert_depth: float = 1.0
     protected: frozenset[str] = frozenset()
+    push_rule: str = "law"
+    stall_window: float = 1.0
+    stall_progress: float = 0.05
+    stall_residual: float = 1e-3
 
 
 @dataclass
@@ -192,7 +207,8 @@ class SupervisorState:
     """The policy's memory: ``directions`` task -> unit cost gradient (n,) at its removal;
     ``exchanged`` tasks that left by exchange; the widened band ``band_rho`` (n,) of the
     joints ``band_joints`` (None: the fixed ρ), ``band_growing``; stamps [s] of the last
-    stack event, of the last look-ahead and of the last cycle; ``holding``/``hold_reason``."""
+    stack event, of the last look-ahead and of the last cycle; ``holding``/``hold_reason``;
+    ``stall_since`` (stamp [s], ‖e‖) when the "stall" trigger's window began."""
 
     directions: dict[str, np.ndarray] = field(default_factory=dict)
     exchanged: set[str] = field(default_factory=set)
@@ -204,6 +220,7 @@ class SupervisorState:
     last_stamp: float | None = None
     holding: bool = False
     hold_reason: str | None = None
+    stall_since: tuple[float, float] | None = None
 
 
 # ----------------------------------------------------------------------------- rules
@@ -218,8 +235,13 @@ class Push(Rule):
 
     def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
         s = sup.settings
-        if snap.pending and not snap.removed and snap.speed < s.push_speed:
-            return Decision((Action(EventKind.PUSH, snap.pending[0], f"‖q̇‖={snap.speed:.4g} < push threshold {s.push_speed:.4g}"),))
+        speed, what = (snap.stack_speed, " of the stack") if s.push_rule == "stack" else (snap.speed, "")
+        if snap.pending and not snap.removed and speed < s.push_speed:
+            reason = f"‖q̇{what}‖={speed:.4g} < push threshold {s.push_speed:.4g}"
+            chosen = snap.choose(snap.pending) if snap.choose is not None and len(snap.pending) > 1 else None
+            if chosen is None:
+                return Decision((Action(EventKind.PUSH, snap.pending[0], reason),))
+            return Decision((Action(EventKind.PUSH, chosen[0], f"{reason}; {chosen[1]}"),))
         return None
 
 
@@ -255,6 +277,8 @@ class Remove(Rule):
     def danger(self, sup: Supervisor, snap: Snapshot) -> str | None:
         """The prediction of eq. 20 in words when it calls for a removal, else None."""
         s = sup.settings
+        if s.trigger == STALL:
+            return self.stall(sup, snap)
         if s.trigger == "stop":
             if not snap.depth_ahead >= s.removal_depth:
                 return None
@@ -265,6 +289,25 @@ class Remove(Rule):
         if not snap.predicted_cost > s.removal_cost:
             return None
         return f"V(q+Δt·q̇)={snap.predicted_cost:.4g} > threshold {s.removal_cost:.4g} (V(q)={snap.cost:.4g})"
+
+    @staticmethod
+    def stall(sup: Supervisor, snap: Snapshot) -> str | None:
+        """The "stall" trigger in words when it fires, else None (its window restarts
+        whenever ‖e‖ falls by ``stall_progress``, no bound is active or a task is pending)."""
+        s, st = sup.settings, sup.state
+        if snap.bound_joint < 0 or snap.pending or not snap.residual > s.stall_residual:
+            st.stall_since = None
+            return None
+        since = st.stall_since
+        if since is None or snap.residual < (1.0 - s.stall_progress) * since[1]:
+            st.stall_since = (snap.stamp, snap.residual)
+            return None
+        if snap.stamp - since[0] < s.stall_window:
+            return None
+        return (
+            f"stall: ‖e‖={snap.residual:.3g} has not fallen by {s.stall_progress:.0%} in {snap.stamp - since[0]:.3g} s "
+            f"(from {since[1]:.3g}) while joint {snap.bound_joint}'s damped bound is active"
+        )
 
     def propose(self, sup: Supervisor, snap: Snapshot) -> Decision | None:
         s = sup.settings
@@ -345,7 +388,7 @@ class Reinsert(Rule):
         if not remaining < s.reinsert_speed:
             return None
         task = snap.removed[-1]
-        if s.trigger == "stop":
+        if s.trigger != "cost":
             return self._stop_passed(sup, snap, task, remaining)
         if not snap.cost <= s.reinsert_cost:
             return None
@@ -433,6 +476,8 @@ DEFAULT_RULES: tuple[str, ...] = ("push", "remove", "reinsert", "hold", "band_gr
 #: when a task leaves (:attr:`SupervisorSettings.trigger`): "stop" (the law's prediction
 #: reaches a joint limit) or "cost" (the predicted V exceeds a threshold)
 TRIGGERS: tuple[str, ...] = ("stop", "cost")
+#: the ``hqp+stack`` variant's trigger: a stall against a bound of its hard level
+STALL = "stall"
 #: the rules that propose a stack event, in the order they are tried
 _PROPOSERS = ("remove", "reinsert", "push")
 
@@ -455,15 +500,15 @@ class Supervisor:
     :meth:`record`."""
 
     def __init__(self, settings: SupervisorSettings, cost: JointLimitCost, rules: Iterable[str] = RULE_NAMES) -> None:
-        if settings.trigger not in TRIGGERS:
-            raise ConfigError("trigger", settings.trigger, f"one of {TRIGGERS}")
+        if settings.trigger not in (*TRIGGERS, STALL):
+            raise ConfigError("trigger", settings.trigger, f"one of {(*TRIGGERS, STALL)}")
         self.settings = settings
         self.cost = cost
         names = check_rules(rules)
         self.rules: dict[str, Rule] = {name: cls() for name, cls in RULES.items() if name in names}
         self._proposers = [self.rules[name] for name in _PROPOSERS if name in self.rules]
         self._interval = self.rules.get("min_interval")
-        looks = "lookahead" in names or settings.trigger == "stop"  # the "stop" re-insertion always looks ahead
+        looks = "lookahead" in names or settings.trigger != "cost"  # the "stop"/"stall" re-insertion always looks ahead
         self._grows = "band_growth" in names and looks and settings.band_growth_rate > 0.0
         self.state = SupervisorState()
 
@@ -530,7 +575,7 @@ class Supervisor:
         re-insertion threshold)."""
         st = self.state
         task = snap.removed[-1]
-        stop = self.settings.trigger == "stop"
+        stop = self.settings.trigger != "cost"
         direction = st.directions.get(task)
         probe = snap.probe(task) if (stop or direction is not None) and snap.probe is not None else None
         if probe is None:
@@ -562,6 +607,7 @@ class Supervisor:
             st.holding, st.hold_reason = False, None
             return
         st.last_event = stamp
+        st.stall_since = None  # a new stack: a new window
         if kind is EventKind.REMOVE:
             gn = math.sqrt(float(gradient.dot(gradient)))
             if gn > 0.0 and self.settings.record_directions:

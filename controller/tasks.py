@@ -217,6 +217,7 @@ class StackedTasks:
         self.bounds = _bounds(self.sizes)
         self.gains = tuple(t.gain for t in tasks)
         self.neg_row_gains = -np.repeat(self.gains, self.sizes) if tasks else np.zeros(0)
+        self._starts = np.cumsum((0, *self.sizes[:-1])) if tasks else np.zeros(0, dtype=int)
         self.features = bool(tasks) and all(isinstance(t, FeatureTask) for t in tasks)
         if self.features:
             rows = [r for t in tasks for r in t.rows]
@@ -225,6 +226,14 @@ class StackedTasks:
             self._index = None if whole else slice(rows[0], rows[0] + len(rows)) if contiguous else np.array(rows)
             self._s_star = np.concatenate([t.s_star[list(t.rows)] for t in tasks])
             self._alpha = tuple(k for k, r in enumerate(rows) if r == ALPHA_INDEX)
+
+    def adaptive_rates(self, err: np.ndarray, ratio: float, scale: float) -> np.ndarray:
+        """ė* = -λ_i(x_i) e (M,) with the adaptive gain λ_i(x) = λ_i (1 + (ratio - 1)
+        e^{-x / scale}), x_i = max |e_i| of each task (``ServoConfig.gain_rule``, ViSP's
+        vpAdaptiveGain)."""
+        x = np.maximum.reduceat(np.abs(err), self._starts) if err.size else err
+        boost = 1.0 + (ratio - 1.0) * np.exp(-x / scale)
+        return self.neg_row_gains * np.repeat(boost, self.sizes) * err
 
     def gather(
         self, s: np.ndarray, feature_jacobian: np.ndarray, alpha_error: float | None = None

@@ -24,10 +24,11 @@ from hal.arm.limits import JointLimits
 from controller.tasks import Task
 
 #: the paper's removal mechanism on the plant: the cost trigger, a fixed avoidance gain, no
-#: protected task, α's wrapped error (the defaults' stop trigger has its own tests below)
+#: protected task, α's wrapped error, the push on the whole law and fixed gains (the defaults'
+#: stop trigger, push rule and adaptive gain have their own tests below)
 BASE = dict(control_period=0.01, gain=1.0, push_speed_threshold=0.02, removal_cost_threshold=2e-4, avoidance_gain=10.0,
             removal_trigger="cost", avoidance_rule="fixed", protected_tasks=(), alpha_branch="shortest",
-            removal_null_gradient=1e-6, rules=RULE_NAMES)
+            removal_null_gradient=1e-6, rules=RULE_NAMES, push_rule="law", gain_rule="fixed")
 
 
 def make(variant="full", **overrides):

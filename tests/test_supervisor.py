@@ -87,7 +87,7 @@ def kinds(decision):
 def test_push_the_next_pending_task_when_the_stack_has_converged():
     snap = Snapshot(1.0, speed=0.005, stack=("a",), pending=("b", "c"))
     assert kinds(supervisor().decide(snap)) == [(P, "b")]
-    assert not supervisor().decide(snap._replace(speed=0.02))  # still moving
+    assert not supervisor().decide(snap._replace(speed=0.02, stack_speed=0.02))  # still moving
     assert not supervisor(without("reinsert")).decide(snap._replace(removed=("x",)))  # a task is out
     assert not supervisor(without("push")).decide(snap)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from controller.alpha_branch import BRANCH_RULES
 from controller.avoidance import AVOIDANCE_RULES
-from controller.config import PAPER_MODE
+from controller.config import GAIN_RULES, PAPER_MODE, PUSH_ORDERS, PUSH_RULES
 from controller.law import REMOVAL_RULES
 from controller.servo import ServoConfig, Variant
 from controller.supervisor import DEFAULT_RULES, TRIGGERS
@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--variant",
         action="append",
         choices=VARIANTS,
-        help="run only this variant (repeatable; default: the four)",
+        help="run only this variant (repeatable; default: every one)",
     )
     from sim.gl import DEFAULT_CAMERA_MODE
 
@@ -77,6 +77,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(raised to turn back a joint heading for its limit)")
     parser.add_argument("--removal-rule", choices=REMOVAL_RULES, help="which task leaves: sum (C1 and C2, the default), "
                         "c1, c2, or lowest (the lowest-priority task)")
+    parser.add_argument("--push-order", choices=PUSH_ORDERS, help="the order of the pushes: fixed (the tasks' order, "
+                        "the default) or online (the pending task whose law predicts the smallest V ahead)")
+    parser.add_argument("--push-rule", choices=PUSH_RULES, help="what the push reads: stack (its velocity without "
+                        "the avoidance term, the default) or law (the whole law's, the paper's)")
+    parser.add_argument("--gain-rule", choices=GAIN_RULES, help="the task gains: adaptive (raised near convergence, "
+                        "the default) or fixed (the paper's)")
+    parser.add_argument("--hqp-horizon", type=cli_args.positive_float, metavar="T",
+                        help="the HQP variants' damper horizon T [s] (default 3)")
+    parser.add_argument("--hqp-margin", type=cli_args.nonnegative_float, metavar="M",
+                        help="the HQP variants' damper margin, a fraction of each joint range (default 0.01)")
     parser.add_argument("--protect", metavar="TASKS", help="tasks never removed, comma-separated ('' for none; default centre)")
     parser.add_argument("--goal-near-limits", action="store_true",
                         help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario in "
@@ -99,7 +109,9 @@ def controller_settings(args: argparse.Namespace) -> ServoConfig:
 
     options = dict(PAPER_MODE) if args.settings == "paper" else {}
     for name, value in (("removal_trigger", args.removal_trigger), ("alpha_branch", args.alpha_branch),
-                        ("avoidance_rule", args.avoidance_rule), ("removal_rule", args.removal_rule)):
+                        ("avoidance_rule", args.avoidance_rule), ("removal_rule", args.removal_rule),
+                        ("push_order", args.push_order), ("push_rule", args.push_rule), ("gain_rule", args.gain_rule),
+                        ("hqp_horizon", args.hqp_horizon), ("hqp_margin", args.hqp_margin)):
         if value is not None:
             options[name] = value
     if args.protect is not None:
