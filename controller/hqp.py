@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import numpy as np
+from scipy.linalg.lapack import dgeqrf, dorgqr, dposv
 
 from controller.exceptions import ConfigError
 
@@ -151,10 +152,11 @@ def _null_bases(jacobian: np.ndarray, sizes: Sequence[int]) -> list[np.ndarray]:
     to one SVD per level."""
     n = jacobian.shape[1]
     rows = np.cumsum(sizes).tolist()
-    if jacobian.shape[0] <= n:
-        q, r = np.linalg.qr(jacobian.T, mode="complete")
-        d = np.abs(np.diag(r))
-        if d.size == 0 or d.min() > NULL_SPACE_TOLERANCE * max(d.max(), 1.0):
+    if 0 < jacobian.shape[0] <= n:
+        qr, tau, _, info = dgeqrf(np.pad(jacobian.T, ((0, 0), (0, n - jacobian.shape[0]))))  # Jᵀ padded square
+        d = np.abs(np.diagonal(qr)[: jacobian.shape[0]])
+        if info == 0 and d.min() > NULL_SPACE_TOLERANCE * max(d.max(), 1.0):
+            q = dorgqr(qr, tau)[0]
             return [q[:, m:] for m in rows]
     bases = []
     for m in rows:
@@ -176,6 +178,13 @@ class HierarchicalQP:
         self.solver_name = solver
         self._solve_qp = SOLVERS[solver]
         self.regularisation = float(regularisation)
+        self._identities: dict[int, np.ndarray] = {}
+
+    def _identity(self, n: int) -> np.ndarray:
+        found = self._identities.get(n)
+        if found is None:
+            found = self._identities[n] = np.eye(n)
+        return found
 
     def solve(
         self,
@@ -207,7 +216,7 @@ class HierarchicalQP:
         if posture is not None:
             levels.append((np.eye(n), np.asarray(posture, dtype=float)))
             bases.append(bases[-1] if len(sizes) else np.eye(n))
-        for k, ((j, rate), basis) in enumerate(zip(levels, [np.eye(n), *bases])):
+        for k, ((j, rate), basis) in enumerate(zip(levels, [self._identity(n), *bases])):
             r = basis.shape[1]
             if r == 0:
                 continue
@@ -215,21 +224,23 @@ class HierarchicalQP:
             h = a.T.dot(a)
             h.flat[:: r + 1] += self.regularisation
             f = a.T.dot(j.dot(qdot) - rate)
-            step = basis.dot(np.linalg.solve(h, -f))  # the level without the bounds
-            trial = qdot + step
-            if np.all(trial <= upper) and np.all(trial >= lower):
-                qdot = trial
-            else:
-                c = np.concatenate([basis, -basis])
-                # z = 0 feasible despite round-off, and a vertex of level 0 not degenerate for the solver
-                b = np.maximum(np.concatenate([upper - qdot, qdot - lower]), 0.0) + BOUND_SLACK
-                try:
-                    z = np.asarray(self._solve_qp(h, f, c, b), dtype=float)
-                except ValueError as exc:  # quadprog: "constraints are inconsistent"
-                    raise HQPFailure(self.solver_name, f"level {k + 1}: {exc}") from None
-                if z.shape != (r,) or not np.all(np.isfinite(z)):
-                    raise HQPFailure(self.solver_name, f"level {k + 1}: no finite solution")
-                qdot = np.clip(qdot + basis.dot(z), lower, upper)
+            _, z, info = dposv(h, -f)  # the level without the bounds (Cholesky, one LAPACK call)
+            if info == 0:
+                trial = qdot + basis.dot(z)
+                if (trial <= upper).all() and (trial >= lower).all():
+                    qdot = trial
+                    continue
+            c = np.concatenate((basis, -basis))
+            # z = 0 feasible despite round-off, and a vertex of level 0 not degenerate for the solver
+            b = np.maximum(np.concatenate((upper - qdot, qdot - lower)), 0.0) + BOUND_SLACK
+            try:
+                z = np.asarray(self._solve_qp(h, f, c, b), dtype=float)
+            except ValueError as exc:  # quadprog: "constraints are inconsistent"
+                raise HQPFailure(self.solver_name, f"level {k + 1}: {exc}") from None
+            if z.shape != (r,) or not math.isfinite(float(z.sum())):
+                raise HQPFailure(self.solver_name, f"level {k + 1}: no finite solution")
+            qdot = qdot + basis.dot(z)
+        qdot = np.clip(qdot, lower, upper)  # the slack and round-off
         tol = ACTIVE_TOLERANCE
         active = np.where(bounds.damped_upper & (qdot >= upper - tol), 1, 0) + np.where(
             bounds.damped_lower & (qdot <= lower + tol), -1, 0

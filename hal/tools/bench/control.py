@@ -21,6 +21,15 @@ Measured, side by side in the same run (median and p99 [µs]):
   projected pseudo-inverse by ``pinv``, the criteria by ``pinv`` per task.
 - ``pinv_law``: the one-task law of classical servoing, ``np.linalg.pinv(J) @ (-λ e)``
   for a 6x6 J: the yardstick of ``ratios.cycle_over_pinv_law`` (the whole cycle over it).
+- ``controller_step_hqp``: the ``hqp`` variant's step on the same inputs, timed in
+  alternating blocks with ``controller_step_full`` (variant "full", again): the cycle with
+  the hierarchical QP (its fast path where the stack law keeps the bounds, the QPs where it
+  does not; ``qp_share`` the fraction of cycles that ran the QPs); ``controller_step_hqp_bounded``:
+  the same with a damper horizon so long (T = 30 s) that the bounds are tight at every
+  cycle (``active_bound_share``: the cycles that end on a bound).
+- ``hqp_solvers``: the HQP's cascade (:class:`controller.hqp.HierarchicalQP`) with each QP
+  solver of :data:`controller.hqp.SOLVERS` on the same problems with active bounds (median
+  [µs], failures, and the largest difference from quadprog's velocity).
 - ``stack_law``: :func:`controller.law.solve_stack` on well-conditioned stacks
   (``fast``: task space), near a singularity (``near_singularity``: the recursion from
   the bad level) and ``naive``; ``criteria``: :func:`controller.law.removal_criteria`
@@ -84,9 +93,10 @@ def make_inputs(count: int = 64, seed: int = 0, conflicting: bool = False) -> li
     return out
 
 
-def _controller(s_star: np.ndarray) -> ServoController:
+def _controller(s_star: np.ndarray, variant: str = "full", **config) -> ServoController:
     cfg = ServoConfig(
-        variant="full",
+        variant=variant,
+        **config,
         control_period=PERIOD,
         gain=0.5,
         push_speed_threshold=1e-12,  # never push by itself: the stack is filled below
@@ -96,8 +106,8 @@ def _controller(s_star: np.ndarray) -> ServoController:
     return ctrl
 
 
-def _filled_controller(inputs: list[ControlInputs], s_star: np.ndarray) -> ServoController:
-    ctrl = _controller(s_star)
+def _filled_controller(inputs: list[ControlInputs], s_star: np.ndarray, variant: str = "full", **config) -> ServoController:
+    ctrl = _controller(s_star, variant, **config)
     ctrl.step(inputs[0])
     for _ in range(3):
         ctrl.request_push()
@@ -194,6 +204,83 @@ def _alternating(fa, fb, n: int, block: int = 500, warmup: int = 100) -> tuple[n
                 fn()
                 out[i] = clock() - t0
     return a, b
+
+
+def _stamped(inputs: list[ControlInputs], count: int) -> list[ControlInputs]:
+    return [
+        ControlInputs(1.0 + k * PERIOD, inp.q, inp.qdot_measured, inp.features, inp.camera_jacobian)
+        for k, inp in enumerate(inputs[k % len(inputs)] for k in range(count + 200))
+    ]
+
+
+def _hqp_results(inputs: list[ControlInputs], s_star: np.ndarray, cycles: int) -> dict:
+    """``controller_step_hqp`` / ``_full`` / ``_hqp_bounded`` and ``hqp_solvers`` (module doc)."""
+    from controller.hqp import SOLVERS, HierarchicalQP, HQPFailure, damper_bounds
+
+    out: dict = {}
+    hqp, full = _filled_controller(inputs, s_star, "hqp"), _filled_controller(inputs, s_star, "full")
+    nxt_h, nxt_f = _cycler(_stamped(inputs, cycles)), _cycler(_stamped(inputs, cycles))
+    bounded = {"qp": 0, "all": 0}
+    qp_cycles = {"qp": 0, "all": 0}
+
+    def step_hqp():
+        hqp.step(nxt_h())
+        qp_cycles["all"] += 1
+        qp_cycles["qp"] += int(hqp._readout[0].bounded.qdot is not hqp._readout[0].solution.qdot)
+
+    def step_full():
+        full.step(nxt_f())
+
+    a, b = _alternating(step_hqp, step_full, cycles)
+    out["controller_step_hqp"], out["controller_step_full"] = timing_summary(a), timing_summary(b)
+    out["controller_step_hqp"]["qp_share"] = qp_cycles["qp"] / max(qp_cycles["all"], 1)
+    tight = _filled_controller(inputs, s_star, "hqp", hqp_horizon=30.0)
+    nxt_t = _cycler(_stamped(inputs, cycles // 2))
+    law = type(tight)._law
+
+    def counted(self, *args, **kwargs):  # which cycles ran the QPs (an active bound, or the fast path declined)
+        result = law(self, *args, **kwargs)
+        if result.bounded is not None:
+            bounded["all"] += 1
+            bounded["qp"] += int(result.bounded.active.any())
+        return result
+
+    tight._law = counted.__get__(tight)
+    out["controller_step_hqp_bounded"] = timing_summary(time_calls(lambda: tight.step(nxt_t()), cycles // 2))
+    out["controller_step_hqp_bounded"]["active_bound_share"] = bounded["qp"] / max(bounded["all"], 1)
+    # the solvers on the same problems: the paper's four tasks with rates fast enough to meet the bounds
+    problems = []
+    tasks = paper_tasks(s_star, gain=0.5)
+    width = LIMITS.q_max - LIMITS.q_min
+    for inp in inputs:
+        fj = inp.features.L @ inp.camera_jacobian
+        ej = [t.error_and_jacobian(inp.features.s, fj) for t in tasks]
+        jac = np.concatenate([j for _, j in ej])
+        rates = -5.0 * np.concatenate([e for e, _ in ej])
+        problems.append((jac, rates, damper_bounds(inp.q, LIMITS.q_min, LIMITS.q_max, LIMITS.v_max, 1.0, 0.01 * width)))
+    reference = [HierarchicalQP("quadprog").solve(j, SIZES, r, bd).qdot for j, r, bd in problems]
+    solvers = {}
+    for name in SOLVERS:
+        cascade = HierarchicalQP(name)
+        failures, worst = 0, 0.0
+        for (j, r, bd), ref in zip(problems, reference):
+            try:
+                worst = max(worst, float(np.abs(cascade.solve(j, SIZES, r, bd).qdot - ref).max()))
+            except HQPFailure:
+                failures += 1
+        cases = _cycler(problems)
+
+        def solve(cascade=cascade, cases=cases):
+            j, r, bd = cases()
+            try:
+                cascade.solve(j, SIZES, r, bd)
+            except HQPFailure:
+                pass
+
+        solvers[name] = {**timing_summary(time_calls(solve, max(cycles // 5, 500))), "failures": failures,
+                         "problems": len(problems), "max_abs_difference_vs_quadprog": worst}  # fmt: skip
+    out["hqp_solvers"] = solvers
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -294,6 +381,7 @@ def run(quick: bool = False) -> dict:
         "ours": timing_summary(time_calls(crit_ours, sub)),
         "naive": timing_summary(time_calls(crit_naive, sub)),
     }
+    results.update(_hqp_results(inputs, s_star, cycles))
     smoother = VelocitySmoother(LIMITS, PERIOD)
     targets = _cycler([0.2 * np.sin(np.arange(6) + k) for k in range(64)])
     q_mid = 0.5 * (LIMITS.q_min + LIMITS.q_max)
@@ -318,6 +406,8 @@ def run(quick: bool = False) -> dict:
         "naive_stack_over_stack_law_near_singularity": law["naive"]["median_us"] / law["near_singularity"]["median_us"],
         "naive_criteria_over_criteria": crit["naive"]["median_us"] / crit["ours"]["median_us"],
     }
+    results["ratios"]["hqp_over_full"] = results["controller_step_hqp"]["median_us"] / results["controller_step_full"]["median_us"]
     results["target_median_us"] = 100.0
+    results["target_hqp_over_full"] = 3.0
     results["meets_target"] = bool(med("controller_step") < 100.0 and med("controller_step") < med("naive_kernel"))
     return results
