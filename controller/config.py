@@ -145,8 +145,10 @@ class ServoConfig:
       whatever ``removal_trigger`` says: its law never predicts a limit): a damped bound
       is active, nothing is pending and the stack's error ‖e‖ (above ``stall_residual``) has
       not fallen by ``stall_progress`` (a fraction) over ``stall_window`` [s]; the culprit is
-      chosen by the criteria against the active bounds' normal instead of g, and while a
-      task is out the avoidance -κ g acts as the HQP's last level, in what the tasks leave
+      chosen by ``stall_removal_rule`` (a :func:`controller.law.removal_scores` rule, default
+      "lowest": the lowest-priority task, the one the bound stops while the levels above hold
+      what they achieved; "sum", "c1", "c2": the criteria against the active bounds' normal
+      instead of g; docs/reproduction.md has the ablation), and while a task is out the avoidance -κ g acts as the HQP's last level, in what the tasks leave
       free (with the band growth of ``band_growth_rate``).
     - ``push_rule``: "stack" (the default) pushes when ‖q̇‖ of the stack alone is below
       ``push_speed_threshold``, ignoring the avoidance term -κ P_k g (which decays slowly and
@@ -206,6 +208,7 @@ class ServoConfig:
     stall_window: float = 1.0
     stall_progress: float = 0.05
     stall_residual: float = 1e-3
+    stall_removal_rule: str = "lowest"
     push_order: str = "fixed"
     push_rule: str = "stack"
     gain_rule: str = "adaptive"
@@ -279,6 +282,8 @@ class ServoConfig:
             raise ConfigError("adaptive_gain_scale", self.adaptive_gain_scale, "must be positive and finite [units of e]")
         if self.push_order not in PUSH_ORDERS:
             raise ConfigError("push_order", self.push_order, f"one of {PUSH_ORDERS}")
+        if self.stall_removal_rule not in REMOVAL_RULES:
+            raise ConfigError("stall_removal_rule", self.stall_removal_rule, f"one of {REMOVAL_RULES}")
         if self.removal_rule not in REMOVAL_RULES:
             raise ConfigError("removal_rule", self.removal_rule, f"one of {REMOVAL_RULES}")
         for name, g in self.gains.items():
@@ -289,6 +294,12 @@ class ServoConfig:
     def trigger(self) -> str:
         """The removal trigger in force: "stall" for ``hqp+stack``, else ``removal_trigger``."""
         return "stall" if Variant(self.variant).bounded else self.removal_trigger
+
+    @property
+    def resolved_removal_rule(self) -> str:
+        """The rule that picks the task to remove: ``stall_removal_rule`` for the HQP variants
+        (their trigger is the stall), else ``removal_rule``."""
+        return self.stall_removal_rule if Variant(self.variant).bounded else self.removal_rule
 
     @property
     def active_rules(self) -> frozenset[str]:
@@ -328,7 +339,7 @@ class ServoConfig:
             check_period=10.0 * self.control_period,  # the look-ahead while the band grows
             speed_scale=self.criterion_speed_scale or self.push_speed_threshold,
             null_gradient=self.removal_null_gradient,
-            removal_rule=self.removal_rule,
+            removal_rule=self.resolved_removal_rule,
             damping_threshold=self.damping_threshold,
             rank_tolerance=self.rank_tolerance,
             record_directions=self.variant.removes,

@@ -54,7 +54,7 @@ import numpy as np
 
 from controller.inputs import ControlInputs
 from controller.messages import ControllerStatus
-from controller.servo import ControlOutput, ServoConfig, ServoController, StackEvent
+from controller.servo import ControlOutput, ServoConfig, ServoController, StackEvent, Variant
 from hal.arm.limits import JointLimits
 from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityCommand
 from hal.robot import available_robots
@@ -339,7 +339,7 @@ class ControllerLogic:
 
 
 # ----------------------------------------------------------------------------------- program
-VARIANTS = ("classical", "stack", "stack+gradient", "full")
+VARIANTS = tuple(v.value for v in Variant)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -348,7 +348,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--desired", required=True, help="desired features JSON (made by `vservo vision --teach`)")
     add_robot_model_argument(parser, available_robots)
-    parser.add_argument("--variant", choices=VARIANTS, default="full", help="classical, stack, stack+gradient or full (default full)")
+    parser.add_argument("--variant", choices=VARIANTS, default="full", help="classical, stack, stack+gradient, full, hqp or hqp+stack (default full)")
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--gain", type=positive_float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
     parser.add_argument("--feature-timeout", type=positive_float, default=0.25, help="features older than this are stale [s] (default 0.25)")

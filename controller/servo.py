@@ -186,6 +186,8 @@ class ServoController:
         #: the HQP variants' solver and level 0's damper margin m (n,) [rad or m] (controller.hqp)
         self._hqp = HierarchicalQP(config.hqp_solver) if config.variant.bounded else None
         self._hqp_margin = config.hqp_margin * limits.range
+        #: the rule of the removal's scores (ServoConfig.resolved_removal_rule)
+        self._removal_rule = config.resolved_removal_rule
         #: (ratio, scale) of the adaptive gain (ServoConfig.gain_rule), None for fixed gains
         self._adaptive = (config.adaptive_gain_ratio, config.adaptive_gain_scale) if config.gain_rule == "adaptive" else None
         #: the online push order's look-ahead (ServoConfig.push_order), None for the fixed order
@@ -342,7 +344,7 @@ class ServoController:
         self._g_removal = g_cost if bound_joint < 0 else g_crit
         criteria = None if sol is None else removal_criteria(
             law.jacobian, law.layout.sizes, law.error, g_crit, law.layout.gains, gram=sol.gram, jg=jg,
-            speed_scale=self.speed_scale, rule=cfg.removal_rule, damping_threshold=cfg.damping_threshold,
+            speed_scale=self.speed_scale, rule=self._removal_rule, damping_threshold=cfg.damping_threshold,
             rank_tolerance=cfg.rank_tolerance,
         )  # fmt: skip
         cost_pred = self.cost.value_ahead(ql, qdot.tolist(), self.horizon)  # eq. 20

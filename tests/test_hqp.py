@@ -116,7 +116,7 @@ def test_a_rank_deficient_stack_is_solved_level_by_level():
 def test_bad_settings_are_refused():
     with pytest.raises(ConfigError):
         HierarchicalQP("gurobi")
-    for field, value in (("hqp_horizon", 0.0), ("hqp_margin", 0.6), ("hqp_solver", "x"), ("stall_progress", 1.0),
+    for field, value in (("stall_removal_rule", "x"), ("hqp_horizon", 0.0), ("hqp_margin", 0.6), ("hqp_solver", "x"), ("stall_progress", 1.0),
                          ("push_order", "random"), ("push_rule", "x"), ("gain_rule", "x"), ("adaptive_gain_ratio", 0.5)):
         with pytest.raises(ConfigError):
             ServoConfig(**{field: value})
@@ -169,7 +169,13 @@ def test_hqp_keeps_the_bounds_and_stalls_where_the_way_crosses_a_limit():
 
 
 def test_hqp_stack_removes_the_blocking_task_and_converges():
-    controller, qs, outs, error = run_plant("hqp+stack")
+    """With the criteria against the bound's normal (``stall_removal_rule="sum"``) the area,
+    which holds the radius the arc cannot turn at, leaves; the default rule ("lowest",
+    chosen on the visual-servoing family, docs/reproduction.md) removes the third-order task
+    instead, which never comes back here: the plant is the case where the criteria matter."""
+    lowest, _, _, stuck = run_plant("hqp+stack")
+    assert [e.task for e in lowest.events if e.kind.value == "remove"][:1] == ["third_order"] and stuck > 0.5
+    controller, qs, outs, error = run_plant("hqp+stack", stall_removal_rule="sum")
     kinds = [(e.kind.value, e.task) for e in controller.events if e.kind.is_stack_event]
     assert ("remove", "area") in kinds and ("reinsert", "area") in kinds
     assert error < 1e-6 and outs[-1].converged

@@ -8,6 +8,7 @@ camera and the vision pipeline, and the controller's ServoController).
 from __future__ import annotations
 
 import json
+import re
 
 import mujoco
 import numpy as np
@@ -142,7 +143,7 @@ def test_gantry_nominal_outcomes_are_the_documented_ones(gantry_runs):
     with the gradient converges at the taught pose, and so does the full method, with no
     removal (the projected gradient is never null on this start: the paper's result 4, a
     removal that saves the run, does not appear)."""
-    classical, stack, gradient, full = (gantry_runs[v] for v in VARIANTS)
+    classical, stack, gradient, full = (gantry_runs[v] for v in ("classical", "stack", "stack+gradient", "full"))
     assert classical.outcome == "joint_limit", classical.detail
     assert stack.outcome == "joint_limit" and stack.failed_task == "alpha", stack.detail
     assert [e["task"] for e in stack.events if e["kind"] == "push"] == ["centre", "alpha"]
@@ -151,6 +152,9 @@ def test_gantry_nominal_outcomes_are_the_documented_ones(gantry_runs):
         assert run.pose_error_m < 5e-3 and run.pose_error_rad < 0.02
     assert not any(e["kind"] == "remove" for e in stack.events + gradient.events + full.events)
     assert [e["task"] for e in full.events] == [e["task"] for e in gradient.events]
+    for name in ("hqp", "hqp+stack"):  # the limits hard: the HQP converges at the pose too
+        run = gantry_runs[name]
+        assert run.outcome == "converged" and run.pose_error_m < 5e-3, run.detail
 
 
 @pytest.mark.sim
@@ -426,7 +430,9 @@ def test_alpha_branch_from_the_joint_ranges_turns_the_image_the_way_the_joints_c
         i0, i1 = np.searchsorted(t, push["time_s"]), np.searchsorted(t, push["time_s"] + 2.0)
         turns[rule] = alpha[i1] - alpha[i0]  # the change of the α error over 2 s after its push
         if rule == "joint_ranges":
-            assert "the longer way round" in push["reason"] and "-240.5 deg" in push["reason"]
+            assert "the longer way round" in push["reason"]
+            needed = float(re.search(r"α error (-?[0-9.]+) deg", push["reason"]).group(1))
+            assert -245.0 < needed < -235.0  # the long way: about -240 deg (the state at the push sets the digits)
         else:
             assert "way round" not in push["reason"]
     assert turns["shortest"] < -0.1 and turns["joint_ranges"] > 0.1  # e_α → 0 from +119.5 vs from -240.5 deg

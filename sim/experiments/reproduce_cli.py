@@ -87,6 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the HQP variants' damper horizon T [s] (default 3)")
     parser.add_argument("--hqp-margin", type=cli_args.nonnegative_float, metavar="M",
                         help="the HQP variants' damper margin, a fraction of each joint range (default 0.01)")
+    parser.add_argument("--stall-removal-rule", choices=REMOVAL_RULES, help="which task hqp+stack removes on a stall: "
+                        "lowest (the lowest-priority task, the default), or sum/c1/c2 (the criteria against the bound's normal)")
     parser.add_argument("--protect", metavar="TASKS", help="tasks never removed, comma-separated ('' for none; default centre)")
     parser.add_argument("--goal-near-limits", action="store_true",
                         help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario in "
@@ -111,7 +113,8 @@ def controller_settings(args: argparse.Namespace) -> ServoConfig:
     for name, value in (("removal_trigger", args.removal_trigger), ("alpha_branch", args.alpha_branch),
                         ("avoidance_rule", args.avoidance_rule), ("removal_rule", args.removal_rule),
                         ("push_order", args.push_order), ("push_rule", args.push_rule), ("gain_rule", args.gain_rule),
-                        ("hqp_horizon", args.hqp_horizon), ("hqp_margin", args.hqp_margin)):
+                        ("hqp_horizon", args.hqp_horizon), ("hqp_margin", args.hqp_margin),
+                        ("stall_removal_rule", args.stall_removal_rule)):
         if value is not None:
             options[name] = value
     if args.protect is not None:
