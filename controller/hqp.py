@@ -61,19 +61,21 @@ class DamperBounds(NamedTuple):
     damped_upper: np.ndarray
 
 
-def damper_bounds(q, q_min, q_max, v_max, horizon: float, margin) -> DamperBounds:
+def damper_bounds(q, q_min, q_max, v_max, horizon: float, margin=0.0) -> DamperBounds:
     """Level 0's bounds at ``q`` (module doc): ``horizon`` T [s], ``margin`` m (n,) or scalar
-    [rad or m].  Where q is already past q_min + m (or q_max - m) the damper asks for the
-    velocity that brings it back within T; the bounds never cross (lower <= upper)."""
+    [rad or m] (or 0 with ``q_min``/``q_max`` already moved in by it).  Where q is already past
+    q_min + m (or q_max - m) the damper asks for the velocity that brings it back within T;
+    the bounds never cross (lower <= upper)."""
     q = np.asarray(q, dtype=float)
-    to_low = (np.asarray(q_min, dtype=float) + margin - q) / horizon
-    to_high = (np.asarray(q_max, dtype=float) - margin - q) / horizon
+    rate = 1.0 / horizon
+    to_low = (q_min + margin - q) * rate
+    to_high = (q_max - margin - q) * rate
     v = np.asarray(v_max, dtype=float)
-    lower = np.maximum(-v, to_low)
-    upper = np.minimum(v, to_high)
     damped_lower, damped_upper = to_low > -v, to_high < v
+    lower = np.where(damped_lower, to_low, -v)
+    upper = np.where(damped_upper, to_high, v)
     crossed = lower > upper  # past both, or faster than v_max needed: the nearest bound wins
-    if np.any(crossed):
+    if crossed.any():
         mid = np.where(crossed, np.clip(0.5 * (to_low + to_high), -v, v), 0.0)
         lower = np.where(crossed, mid, lower)
         upper = np.where(crossed, mid, upper)
@@ -100,16 +102,30 @@ QPSolver = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray
 
 
 def _quadprog(h, f, c, b):
-    import quadprog
+    return _import("quadprog").solve_qp(h, -f, -c.T, -b, 0)[0]
 
-    return quadprog.solve_qp(h, -f, -c.T, -b, 0)[0]
+
+def _import(name: str):
+    """A solver's module, imported on first use (a solver not used need not be installed)."""
+    module = _MODULES.get(name)
+    if module is None:
+        import importlib
+
+        module = _MODULES[name] = importlib.import_module(name)
+    return module
+
+
+_MODULES: dict = {}
+
+
+def _inside(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """lower <= x <= upper everywhere (lower <= upper): one product, one reduction."""
+    return float(((x - lower) * (upper - x)).min()) >= 0.0
 
 
 def _qpsolvers(name: str) -> QPSolver:
     def solve(h, f, c, b):
-        import qpsolvers
-
-        x = qpsolvers.solve_qp(h, f, c, b, solver=name)
+        x = _import("qpsolvers").solve_qp(h, f, c, b, solver=name)
         if x is None:
             raise HQPFailure(name, "no solution returned")
         return x
@@ -119,9 +135,7 @@ def _qpsolvers(name: str) -> QPSolver:
 
 
 def _proxsuite(h, f, c, b):
-    import proxsuite
-
-    result = proxsuite.proxqp.dense.solve(h, f, None, None, c, np.full(b.shape[0], -1e20), b, eps_abs=1e-9)
+    result = _import("proxsuite").proxqp.dense.solve(h, f, None, None, c, np.full(b.shape[0], -1e20), b, eps_abs=1e-9)
     return result.x
 
 
@@ -153,11 +167,13 @@ def _null_bases(jacobian: np.ndarray, sizes: Sequence[int]) -> list[np.ndarray]:
     n = jacobian.shape[1]
     rows = np.cumsum(sizes).tolist()
     if 0 < jacobian.shape[0] <= n:
-        qr, tau, _, info = dgeqrf(np.pad(jacobian.T, ((0, 0), (0, n - jacobian.shape[0]))))  # Jᵀ padded square
-        d = np.abs(np.diagonal(qr)[: jacobian.shape[0]])
+        m = jacobian.shape[0]
+        square = jacobian.T if m == n else np.concatenate((jacobian.T, np.zeros((n, n - m))), axis=1)
+        qr, tau, _, info = dgeqrf(square)  # Jᵀ, padded square
+        d = np.abs(np.diagonal(qr)[:m])
         if info == 0 and d.min() > NULL_SPACE_TOLERANCE * max(d.max(), 1.0):
             q = dorgqr(qr, tau)[0]
-            return [q[:, m:] for m in rows]
+            return [q[:, k:] for k in rows]
     bases = []
     for m in rows:
         _, s, vt = np.linalg.svd(jacobian[:m], full_matrices=True)
@@ -179,6 +195,8 @@ class HierarchicalQP:
         self._solve_qp = SOLVERS[solver]
         self.regularisation = float(regularisation)
         self._identities: dict[int, np.ndarray] = {}
+        #: ε I_r for r = 0..6 and beyond on demand
+        self._regularisers = _Regularisers(self.regularisation)
 
     def _identity(self, n: int) -> np.ndarray:
         found = self._identities.get(n)
@@ -208,7 +226,7 @@ class HierarchicalQP:
         tests/test_hqp.py."""
         lower, upper = bounds.lower, bounds.upper
         n = lower.shape[0]
-        if stack_qdot is not None and posture is None and np.all(stack_qdot <= upper) and np.all(stack_qdot >= lower):
+        if stack_qdot is not None and posture is None and _inside(stack_qdot, lower, upper):
             return HQPSolution(stack_qdot, np.zeros(n, dtype=int))
         qdot = np.clip(np.zeros(n), lower, upper)  # level 0 alone
         bases = _null_bases(jacobian, sizes)
@@ -221,13 +239,12 @@ class HierarchicalQP:
             if r == 0:
                 continue
             a = j.dot(basis)
-            h = a.T.dot(a)
-            h.flat[:: r + 1] += self.regularisation
+            h = a.T.dot(a) + self._regularisers[r]
             f = a.T.dot(j.dot(qdot) - rate)
             _, z, info = dposv(h, -f)  # the level without the bounds (Cholesky, one LAPACK call)
             if info == 0:
                 trial = qdot + basis.dot(z)
-                if (trial <= upper).all() and (trial >= lower).all():
+                if _inside(trial, lower, upper):
                     qdot = trial
                     continue
             c = np.concatenate((basis, -basis))
@@ -246,6 +263,18 @@ class HierarchicalQP:
             bounds.damped_lower & (qdot <= lower + tol), -1, 0
         )
         return HQPSolution(qdot, active)
+
+
+class _Regularisers(dict):
+    """ε I_r by r, made once."""
+
+    def __init__(self, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def __missing__(self, r: int) -> np.ndarray:
+        self[r] = self.eps * np.eye(r)
+        return self[r]
 
 
 def _offsets(sizes: Sequence[int]):

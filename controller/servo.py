@@ -185,7 +185,8 @@ class ServoController:
         self._stop_trigger = config.variant.removes and config.trigger == "stop"
         #: the HQP variants' solver and level 0's damper margin m (n,) [rad or m] (controller.hqp)
         self._hqp = HierarchicalQP(config.hqp_solver) if config.variant.bounded else None
-        self._hqp_margin = config.hqp_margin * limits.range
+        margin = config.hqp_margin * limits.range
+        self._damped_range = (limits.q_min + margin, limits.q_max - margin)  # [q_min + m, q_max - m]
         #: the rule of the removal's scores (ServoConfig.resolved_removal_rule)
         self._removal_rule = config.resolved_removal_rule
         #: (ratio, scale) of the adaptive gain (ServoConfig.gain_rule), None for fixed gains
@@ -477,7 +478,7 @@ class ServoController:
     def _damper(self):
         """Level 0's bounds at the current q (:func:`controller.hqp.damper_bounds`)."""
         lim, cfg = self.limits, self.config
-        return damper_bounds(self._q, lim.q_min, lim.q_max, lim.v_max, cfg.hqp_horizon, self._hqp_margin)
+        return damper_bounds(self._q, *self._damped_range, lim.v_max, cfg.hqp_horizon)
 
     def _law_gradient(self, q: np.ndarray, g: np.ndarray) -> np.ndarray:
         """The avoidance gradient of the law: g of eq. 38, or while a task is out that of

@@ -27,6 +27,8 @@ Measured, side by side in the same run (median and p99 [µs]):
   does not; ``qp_share`` the fraction of cycles that ran the QPs); ``controller_step_hqp_bounded``:
   the same with a damper horizon so long (T = 30 s) that the bounds are tight at every
   cycle (``active_bound_share``: the cycles that end on a bound).
+- ``controller_step_by_variant``: each variant's whole cycle (every task in the stack) on the
+  same inputs, one variant after the other in the same run.
 - ``hqp_solvers``: the HQP's cascade (:class:`controller.hqp.HierarchicalQP`) with each QP
   solver of :data:`controller.hqp.SOLVERS` on the same problems with active bounds (median
   [µs], failures, and the largest difference from quadprog's velocity).
@@ -280,6 +282,19 @@ def _hqp_results(inputs: list[ControlInputs], s_star: np.ndarray, cycles: int) -
         solvers[name] = {**timing_summary(time_calls(solve, max(cycles // 5, 500))), "failures": failures,
                          "problems": len(problems), "max_abs_difference_vs_quadprog": worst}  # fmt: skip
     out["hqp_solvers"] = solvers
+    # every variant's whole cycle on the same inputs, one after the other in this run
+    from controller.config import Variant
+
+    by_variant = {}
+    for variant in Variant:
+        if variant is Variant.CLASSICAL:
+            ctrl = _controller(s_star, variant.value)
+            ctrl.step(inputs[0])
+        else:
+            ctrl = _filled_controller(inputs, s_star, variant.value)
+        nxt_v = _cycler(_stamped(inputs, cycles // 4))
+        by_variant[variant.value] = timing_summary(time_calls(lambda c=ctrl, n=nxt_v: c.step(n()), cycles // 4))
+    out["controller_step_by_variant"] = by_variant
     return out
 
 
