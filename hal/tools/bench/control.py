@@ -423,6 +423,7 @@ def run(quick: bool = False) -> dict:
     }
     results["ratios"]["hqp_over_full"] = results["controller_step_hqp"]["median_us"] / results["controller_step_full"]["median_us"]
     results["target_median_us"] = 100.0
-    results["target_hqp_over_full"] = 3.0
+    #: issue 23: the whole cycle within 100 µs, and the HQP's within 3 × full's (same run)
+    results["targets"] = {"controller_step": 100.0, "ratios.hqp_over_full": 3.0}
     results["meets_target"] = bool(med("controller_step") < 100.0 and med("controller_step") < med("naive_kernel"))
     return results
