@@ -51,7 +51,6 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
 
 import numpy as np
 
@@ -59,11 +58,12 @@ from controller.alpha_branch import AlphaBranch
 from controller.avoidance import JointLimitCost, cancelling_gain
 from controller.config import ServoConfig, Variant
 from controller.continuity import ContinuityTerm
+from controller.cycle import AvoidanceReadout, Cycle, Law
 from controller.events import ControlOutput, EventKind, StackEvent, TaskStatus
 from controller.exceptions import NonFiniteInput, ShapeError, StackError
-from controller.hqp import HierarchicalQP, HQPFailure, HQPSolution, damper_bounds
+from controller.hqp import HierarchicalQP, HQPFailure, damper_bounds
 from controller.inputs import ControlInputs
-from controller.law import RemovalCriteria, StackSolution, removal_criteria, solve_stack
+from controller.law import RemovalCriteria, removal_criteria, solve_stack
 from controller.smoothing import VelocitySmoother
 from controller.supervisor import (
     PAPER_RULES,
@@ -96,57 +96,6 @@ __all__ = [
 
 #: TaskStatus(*fields) without its Python-level __new__ (the cycle's hot path)
 _new_status = functools.partial(tuple.__new__, TaskStatus)
-
-
-class AvoidanceReadout(NamedTuple):
-    """The avoidance of the last cycle's law (:attr:`ServoController.avoidance`), read-only.
-
-    ``gradient`` g (n,) of eq. 38 the law used (dimensionless; that of the widened band while
-    a task is out); ``projected_gradient`` P_k g (n,), P_k the projector onto the null space
-    of the whole stack (eq. 19 before the gain κ; P_0 = I for an empty stack), so
-    ‖P_k g‖ <= ‖g‖; ``band`` ρ (n,) per joint: the fraction of each range, at both ends,
-    where the law's avoidance acts (the fixed ρ, or the band widened by ``band_growth``)."""
-
-    gradient: np.ndarray
-    projected_gradient: np.ndarray
-    band: np.ndarray
-
-
-class _Law(NamedTuple):
-    """The law at one stamp for one stack (``solution`` None for an empty stack)."""
-
-    layout: StackedTasks
-    qdot_new: np.ndarray  # stack + avoidance, without the continuity term
-    solution: StackSolution | None
-    jacobian: np.ndarray | None  # stacked J (M, n)
-    error: np.ndarray | None  # stacked e (M,)
-    bounded: HQPSolution | None = None  # the HQP variants' solution (its active bounds)
-
-    def task_arrays(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(e_i, J_i) per level."""
-        return [(self.error[b], self.jacobian[b]) for b in self.layout.bounds]
-
-
-class _Cycle:
-    """What one step knows: its inputs, the shared (s, L @ camera_jacobian) of the feature
-    tasks, the (e, J) of the other tasks evaluated so far, and the probes made."""
-
-    __slots__ = ("cache", "controller", "inputs", "probes", "shared")
-
-    def __init__(self, controller: ServoController, inputs: ControlInputs) -> None:
-        self.controller = controller
-        self.inputs = inputs
-        self.shared = None
-        self.cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        self.probes: dict[str, Probe | None] | None = None  # made on the first probe
-
-    def probe(self, name: str) -> Probe | None:
-        """The snapshot's ``probe``: the law with removed task ``name`` back (once a cycle)."""
-        if self.probes is None:
-            self.probes = {}
-        if name not in self.probes:
-            self.probes[name] = self.controller._probe(name, self)
-        return self.probes[name]
 
 
 #: (depth, joint) of a look-ahead not computed: nothing in a band (Snapshot.depth_ahead)
@@ -316,7 +265,7 @@ class ServoController:
         ts, sup, continuity = self.task_stack, self.supervisor, self.continuity
         rho = sup.advance(t, bool(ts.removed))  # None, or the widened band while a task is out
         g = g_cost if rho is None else self.cost.gradient(q, rho)
-        cycle = _Cycle(self, inputs)
+        cycle = Cycle(self, inputs)
         try:
             cycle.shared = self._shared_features(inputs)
             law = self._law(ts.levels, cycle, g, ts.stack)
@@ -393,7 +342,7 @@ class ServoController:
             return s, fj
         return s, fj, self.alpha_branch.error(wrap_alpha(float(s[ALPHA_INDEX]) - self._alpha_star))
 
-    def _choose_alpha_branch(self, cycle: _Cycle) -> str | None:
+    def _choose_alpha_branch(self, cycle: Cycle) -> str | None:
         """α enters the stack: choose its branch now, once (the reason, else None)."""
         branch = self.alpha_branch
         if branch is None or branch.chosen is not None or cycle.shared is None:
@@ -406,7 +355,7 @@ class ServoController:
             cycle.cache.pop(name, None)
         return chosen[1]
 
-    def _evaluate(self, task: Task, cycle: _Cycle) -> tuple[np.ndarray, np.ndarray]:
+    def _evaluate(self, task: Task, cycle: Cycle) -> tuple[np.ndarray, np.ndarray]:
         """(e, J) of ``task`` this cycle; FeaturesUnavailable if impossible."""
         found = cycle.cache.get(task.name)
         if found is not None:
@@ -424,7 +373,7 @@ class ServoController:
         cycle.cache[task.name] = (e, j)
         return e, j
 
-    def _prepare(self, task: Task, cycle: _Cycle) -> bool:
+    def _prepare(self, task: Task, cycle: Cycle) -> bool:
         """Can ``task`` enter the stack this cycle (its e and J evaluated)?"""
         try:
             self._evaluate(task, cycle)
@@ -433,8 +382,8 @@ class ServoController:
         return True
 
     def _law(
-        self, levels: Sequence[Task], cycle: _Cycle, g: np.ndarray, names: tuple[str, ...] | None = None, bounded: bool = True
-    ) -> _Law:
+        self, levels: Sequence[Task], cycle: Cycle, g: np.ndarray, names: tuple[str, ...] | None = None, bounded: bool = True
+    ) -> Law:
         """The law of the stack ``levels`` (``names``) this cycle, with the avoidance gradient
         ``g``: the stack law (eq. 6-8, 19), or for the HQP variants (unless ``bounded`` is
         False: the probes' unbounded prediction) the hierarchical QP (:mod:`controller.hqp`)."""
@@ -446,7 +395,7 @@ class ServoController:
             qdot = -self._kappa * g if self._kappa is not None else np.zeros(self.n)
             if self._hqp is not None and bounded:
                 qdot = np.clip(qdot, *self._damper()[:2])
-            return _Law(layout, qdot, None, None, None)
+            return Law(layout, qdot, None, None, None)
         if layout.features and cycle.shared is not None:  # one gather from the features
             err, jac = layout.gather(*cycle.shared)
         else:
@@ -466,14 +415,14 @@ class ServoController:
                 kappa = cancelling_gain(sol.qdot.tolist(), sol.projected_gradient.tolist(), g.tolist(), self.cost.rho, base=kappa, **self._cancel)
             qdot = sol.qdot - (sol.projected_gradient if kappa == 1.0 else kappa * sol.projected_gradient)
         if self._hqp is None or not bounded:
-            return tuple.__new__(_Law, (layout, qdot, sol, jac, err, None))  # _Law(...), hot path
+            return tuple.__new__(Law, (layout, qdot, sol, jac, err, None))  # Law(...), hot path
         # the HQP: while a task is out (hqp+stack) the avoidance acts in what the tasks leave free
         posture = -cfg.avoidance_gain * g if self.task_stack.removed else None
         try:
             hqp = self._hqp.solve(jac, layout.sizes, rates, self._damper(), posture, stack_qdot=sol.qdot if sol.fast else None)
         except HQPFailure as exc:  # never crashes the loop: the command ramps to zero, with the reason
             raise FeaturesUnavailable(f"no command: {exc}") from None
-        return _Law(layout, hqp.qdot, sol, jac, err, hqp)
+        return Law(layout, hqp.qdot, sol, jac, err, hqp)
 
     def _damper(self):
         """Level 0's bounds at the current q (:func:`controller.hqp.damper_bounds`)."""
@@ -487,7 +436,7 @@ class ServoController:
         return g if rho is None else self.cost.gradient(q, rho)
 
     @staticmethod
-    def _statuses(law: _Law, crit: RemovalCriteria | None) -> tuple[TaskStatus, ...]:
+    def _statuses(law: Law, crit: RemovalCriteria | None) -> tuple[TaskStatus, ...]:
         if crit is None:
             return ()
         sol, layout = law.solution, law.layout
@@ -518,7 +467,7 @@ class ServoController:
         new_law = self._law(ts.levels, cycle, self._law_gradient(self._q, self._g_cost), ts.stack)
         self.continuity.start(t, qdot_law, new_law.qdot_new)
 
-    def _serve_requests(self, cycle: _Cycle, facts, events: list[StackEvent]) -> bool:
+    def _serve_requests(self, cycle: Cycle, facts, events: list[StackEvent]) -> bool:
         """Apply the operator requests that can be (a task entering the stack must be
         evaluable now, else the request waits); True if the stack changed."""
         changed = False
@@ -540,7 +489,7 @@ class ServoController:
             name = pool[0] if pool and kind is EventKind.PUSH else None
         return ts.task(name) if name in pool else None
 
-    def _apply(self, decision: Decision, cycle: _Cycle, facts, events: list[StackEvent]) -> bool:
+    def _apply(self, decision: Decision, cycle: Cycle, facts, events: list[StackEvent]) -> bool:
         """Apply the stack actions of ``decision``; False (and nothing more done) when a
         task to enter the stack cannot be evaluated now.  ``facts``: (t, V(q), V ahead,
         the criteria, the names of the stack they were computed on) for the events."""
@@ -568,7 +517,7 @@ class ServoController:
             events.append(self._record(StackEvent(t, action.kind, action.task, action.reason, level, cost, cost_pred, criteria)))
         return True
 
-    def _probe(self, name: str, cycle: _Cycle) -> Probe | None:
+    def _probe(self, name: str, cycle: Cycle) -> Probe | None:
         ts = self.task_stack
         if not self._prepare(ts.task(name), cycle):
             return None
@@ -581,7 +530,7 @@ class ServoController:
             tuple(j for _, j in arrays), tuple(e for e, _ in arrays), law.layout.gains,
         )  # fmt: skip
 
-    def _choose_next(self, cycle: _Cycle, pending: tuple[str, ...]) -> tuple[str, str] | None:
+    def _choose_next(self, cycle: Cycle, pending: tuple[str, ...]) -> tuple[str, str] | None:
         """The online push order (``ServoConfig.push_order``): the pending task whose law,
         pushed now, predicts the smallest V(q + H q̇_with) over the re-insertion horizon H
         (the law without the HQP's bounds, which would hide the danger); ties (V within
