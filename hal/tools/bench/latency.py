@@ -123,6 +123,8 @@ def measure_image_to_command(quick: bool, *, feature_sync: bool = True, shm: str
     from hal.runtime.node import LoopClock, NodeRuntime
     from hal.runtime.processes import Program, Watcher, free_tcp_port
     from sim.experiments.scenario import UR5E_GOAL
+    from vision.camera_files import save_intrinsics
+    from vision.node import default_intrinsics
 
     keys = Keys("benchimg")
     if image is None:
@@ -145,8 +147,12 @@ def measure_image_to_command(quick: bool, *, feature_sync: bool = True, shm: str
         arm_sub = session.declare_subscriber(keys.arm_request, on_arm)
         w = Watcher(session, [keys.command, keys.features])
         common = ["--robot", keys.robot, "--connect", endpoint, "--shm", shm]
+        # this camera is not the simulator's (it does not answer the dot reference query): the
+        # vision program is told its intrinsics, as for a real camera
+        intrinsics = log_dir / "intrinsics.json"
+        save_intrinsics(default_intrinsics("ur5e"), intrinsics)
         programs = [
-            Program("vision", ["vision", "--desired", str(desired), *common], log_dir),
+            Program("vision", ["vision", "--desired", str(desired), "--intrinsics", str(intrinsics), *common], log_dir),
             Program("controller", ["controller", "--desired", str(desired), "--request-arm", *common, *([] if feature_sync else ["--no-feature-sync"])], log_dir),
         ]
         clock = LoopClock(100.0, "bench-hal")
