@@ -64,11 +64,11 @@ def test_latency_bench_times_the_programs_steps_warm_and_after_an_idle_wait():
 
 def test_vision_benchs_tracked_frames_time_both_window_measurements():
     """``vservo bench vision``'s tracked case on a few frames: every timed frame tracked, with
-    the compiled code and with its Python twins (the same-run baseline), which the switch
+    the compiled code and with the portable paths (the same-run baseline), which the switch
     restores after."""
     import vision.features
     import vision.pose
-    from hal.tools.bench.vision import DESIRED_POSE, _frames, python_twins, tracked_case
+    from hal.tools.bench.vision import DESIRED_POSE, _frames, portable_paths, tracked_case
     from hal.tools.doctor import compiled_vision
     from vision.camera import CameraIntrinsics
     from vision.pipeline import DesiredFeatures
@@ -81,7 +81,7 @@ def test_vision_benchs_tracked_frames_time_both_window_measurements():
     assert compiled_vision()["vision._window_moments"] == COMPILED
     saved = vision.pose._compiled_ippe, vision.features._compiled_moment_terms
     for compiled in ((None, False) if COMPILED else (False,)):
-        with python_twins() if compiled is False else contextlib.nullcontext():
+        with portable_paths() if compiled is False else contextlib.nullcontext():
             if compiled is False:
                 assert vision.pose._compiled_ippe is None and vision.features._compiled_moment_terms is None
             case = tracked_case(K, target, desired, images + images[-2:0:-1], 20, compiled=compiled)

@@ -237,24 +237,6 @@ def test_degenerate_and_invalid_inputs_raise_specific_errors():
         moment_features(good, np.ones(4), area_ref=1, depth_ref=1, method="nope")
 
 
-@pytest.mark.parametrize("method", ["exact", "paper"])
-def test_scalar_implementation_reproduces_the_numpy_reference(method):
-    """moment_features (Python floats, one matmul) against its former vectorised version."""
-    from features_reference import moment_features_reference
-
-    rng = np.random.default_rng(7)
-    for n in (3, 4, 5, 9):
-        for _ in range(200):
-            xy = rng.uniform(-0.5, 0.5, (n, 2))
-            z = rng.uniform(0.3, 2.0, n)
-            new = moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF, method=method)
-            ref = moment_features_reference(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF, method=method)
-            if n < 8:  # same operations in the same order: the same bits
-                assert np.array_equal(new.s, ref.s) and new.area == ref.area and new.depth == ref.depth
-            np.testing.assert_allclose(new.s, ref.s, rtol=1e-13, atol=1e-15)
-            np.testing.assert_allclose(new.L, ref.L, rtol=0, atol=1e-13 * np.abs(ref.L).max())
-
-
 def test_each_call_returns_its_own_arrays():
     """s and L are fresh per call (a caller may keep or modify them): no shared buffer."""
     xy = transform(*POSES["generic"], TARGET.points)
@@ -267,31 +249,34 @@ def test_each_call_returns_its_own_arrays():
     np.testing.assert_array_equal(first.L, L_copy)
 
 
-def test_moment_terms_interaction_is_the_chain_rule_on_the_derivative_of_s():
-    """moment_terms' L (written row by row, G never formed) against G @ [L_x; L_y] with G the
-    central differences of s over the normalised points; its last column is (y_g, -x_g, -1, 0,
-    ...) exactly, and moment_features holds the same numbers."""
-    from vision.features import moment_terms
+@pytest.mark.parametrize("path", ["installed", "numpy"])
+def test_interaction_is_the_chain_rule_on_the_derivative_of_s(path, monkeypatch):
+    """L (the compiled one, written row by row with G never formed, where the install built it;
+    and the numpy one) against G @ [L_x; L_y] with G the central differences of s over the
+    normalised points; its last column is (y_g, -x_g, -1, 0, ...) exactly."""
+    import vision.features
 
+    if path == "numpy":
+        monkeypatch.setattr(vision.features, "_compiled_moment_terms", None)
     rng = np.random.default_rng(11)
     xy = transform(*POSES["generic"], TARGET.points)
     xy = xy[:, :2] / xy[:, 2:]
     z = rng.uniform(0.5, 1.0, 4)
-    s, L_values, *_ = moment_terms(*xy.T.tolist(), z.tolist(), 0, 2, area_ref=AREA_REF, depth_ref=DEPTH_REF)
-    L = np.array(L_values).reshape(6, 6)
+    f = moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF)
+    s, L = f.s, f.L
     h = 1e-7
     G = np.empty((6, 8))  # ds / d(x_1..4, y_1..4)
     for k in range(8):
         step = np.zeros(8)
         step[k] = h
-        plus = moment_terms(*(xy.T.reshape(-1) + step).reshape(2, 4).tolist(), z.tolist(), 0, 2, area_ref=AREA_REF,
-                            depth_ref=DEPTH_REF)[0]
-        minus = moment_terms(*(xy.T.reshape(-1) - step).reshape(2, 4).tolist(), z.tolist(), 0, 2, area_ref=AREA_REF,
-                             depth_ref=DEPTH_REF)[0]
+        plus = moment_features((xy.T.reshape(-1) + step).reshape(2, 4).T, z, area_ref=AREA_REF, depth_ref=DEPTH_REF).s
+        minus = moment_features((xy.T.reshape(-1) - step).reshape(2, 4).T, z, area_ref=AREA_REF, depth_ref=DEPTH_REF).s
         G[:, k] = feature_error(plus, minus) / (2 * h)
     Lx, Ly = point_interaction_matrices(xy, z)
     numeric = G @ np.vstack([Lx, Ly])
     np.testing.assert_allclose(L, numeric, rtol=0, atol=1e-6 * np.abs(numeric).max())
-    assert L[0, 5] == s[1] and L[1, 5] == -s[0] and L[2, 5] == -1.0 and L[3, 5] == 0.0
-    assert L[0, 1] == 0.0 and L[1, 0] == 0.0
-    np.testing.assert_array_equal(L, moment_features(xy, z, area_ref=AREA_REF, depth_ref=DEPTH_REF).L)
+    if path == "installed" and vision.features._compiled_moment_terms is not None:  # written out in C
+        assert L[0, 5] == s[1] and L[1, 5] == -s[0] and L[2, 5] == -1.0 and L[3, 5] == 0.0
+        assert L[0, 1] == 0.0 and L[1, 0] == 0.0
+    else:
+        np.testing.assert_allclose(L[:4, 5], [s[1], -s[0], -1.0, 0.0], rtol=0, atol=1e-12)

@@ -218,15 +218,15 @@ def test_first_view_labels_follow_the_model_under_strong_perspective(desired):
     np.testing.assert_allclose(fs.target_pose.t, t, atol=1e-9)
 
 
-def test_tracked_frames_have_opencvs_ippe_depths_and_the_reference_features(desired):
-    """A tracked frame's depths are OpenCV's IPPE solution (to rounding), its s and L the
-    vectorised reference's (tests/features_reference.py) on those depths."""
-    from features_reference import moment_features_reference
-
+def test_tracked_frames_have_opencvs_ippe_depths_and_the_numpy_features(desired, monkeypatch):
+    """A tracked frame (the compiled pose and features where the install built them) has
+    OpenCV's IPPE solution's depths (to rounding), its s and L those of the portable numpy
+    path of moment_features on those depths."""
+    import vision.features
     from vision.pose import estimate_pose
 
     pipe = VisionPipeline(K, TARGET, desired)
-    tracked = 0
+    frames = []
     for k in range(12):
         R = rotation_about((0, 0, 1), 0.04 * k) @ rotation_about((1, 0.4, 0), 0.3 + 0.01 * k)
         t = np.array([0.002 * k, 0.001 * k, 0.75 - 0.004 * k])
@@ -234,14 +234,18 @@ def test_tracked_frames_have_opencvs_ippe_depths_and_the_reference_features(desi
         assert fs.valid and fs.depth_source == "pnp"
         if not fs.tracked:
             continue
-        tracked += 1
+        frames.append(fs)
         reference_pose = estimate_pose(fs.xy, TARGET)
         np.testing.assert_allclose(fs.depths, reference_pose.depths_along_rays(fs.xy), rtol=1e-10)
         np.testing.assert_allclose(fs.target_pose.R, reference_pose.R, atol=1e-10)
-        ref = moment_features_reference(fs.xy, fs.depths, area_ref=desired.area_ref, depth_ref=desired.depth_ref)
+    assert len(frames) == 11
+    monkeypatch.setattr(vision.features, "_compiled_moment_terms", None)  # the numpy path
+    for fs in frames:
+        ref = moment_features(fs.xy, fs.depths, area_ref=desired.area_ref, depth_ref=desired.depth_ref)
         np.testing.assert_allclose(fs.s, ref.s, rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(fs.L, ref.L, rtol=0, atol=1e-12 * np.abs(ref.L).max())
-    assert tracked == 11
+        np.testing.assert_array_equal(fs.error, feature_error(fs.s, desired.s_star))
+        np.testing.assert_array_equal(fs.xy, K.pixel_to_normalized(fs.uv))
 
 
 def tracked_frames(pipe, count=10):
@@ -258,57 +262,11 @@ def tracked_frames(pipe, count=10):
     return frames
 
 
-def test_tracked_fast_path_equals_the_general_path(desired):
-    """A tracked frame's floats-only path (VisionPipeline._tracked_features) against the
-    general one (_features: normalisation, pnp_depths, moment_features, feature_error) on the
-    same pixels: the same numbers, bit for bit, and the same kind of FeatureSet."""
-    from dataclasses import fields
-
-    pipe = VisionPipeline(K, TARGET, desired)
-    general = VisionPipeline(K, TARGET, desired)
-    for fs in tracked_frames(pipe):
-        ref = general._features(fs.uv.copy(), fs.stamp, labelled=True, check_bounds=False, t_start=0.0,
-                                timings={}, tracked=True)
-        assert type(fs) is type(ref) and ref.tracked and ref.valid
-        for name in ("s", "L", "error", "uv", "xy", "depths"):
-            assert np.array_equal(getattr(fs, name), getattr(ref, name)), name
-            assert getattr(fs, name).flags.writeable
-        assert np.array_equal(fs.target_pose.R, ref.target_pose.R) and np.array_equal(fs.target_pose.t, ref.target_pose.t)
-        assert fs.target_pose.reprojection_rms == ref.target_pose.reprojection_rms
-        assert type(fs.target_pose) is type(ref.target_pose)
-        for field in fields(fs):
-            if field.name not in ("s", "L", "error", "uv", "xy", "depths", "target_pose", "timings", "stamp"):
-                assert getattr(fs, field.name) == getattr(ref, field.name), field.name
-        assert set(fs.timings) == {"detect", "label", "pose", "features", "total"}
-        np.testing.assert_array_equal(fs.error, feature_error(fs.s, desired.s_star))
-        np.testing.assert_array_equal(fs.xy, K.pixel_to_normalized(fs.uv))
-    assert not np.shares_memory(fs.s, fs.L)
-
-
-def test_frozen_instance_is_the_dataclass_constructor():
-    from dataclasses import FrozenInstanceError, fields
-
-    from vision.pipeline import FeatureSet, _frozen_instance
-    from vision.pose import TargetPose
-
-    values = (1.5, True, None, None, np.arange(6.0), np.eye(6), np.zeros(6), np.ones((4, 2)), np.ones((4, 2)),
-              np.ones(4), "pnp", TargetPose(np.eye(3), np.zeros(3), 0.0), {"total": 1.0}, True, None)
-    fast, slow = _frozen_instance(FeatureSet, values), FeatureSet(*values)
-    assert len(values) == len(fields(FeatureSet)) and vars(fast).keys() == vars(slow).keys()
-    assert all(vars(fast)[k] is vars(slow)[k] for k in vars(slow))
-    with pytest.raises(FrozenInstanceError):
-        fast.valid = False
-    pose = _frozen_instance(TargetPose, (np.eye(3), np.array([0.0, 0.0, 2.0]), 0.25))
-    assert vars(pose).keys() == vars(TargetPose(np.eye(3), np.zeros(3), 0.25)).keys()
-    np.testing.assert_array_equal(pose.plane, [0.0, 0.0, 0.5])  # 1/Z = 1/2 on the plane z = 2 m
-
-
-def test_tracked_frames_outside_the_fast_path_take_the_general_one(desired, monkeypatch):
-    """The paper's method, prior depths, and a frame whose closed-form pose fails: still tracked,
-    computed by _features (the closed form failing there too: cv2.solvePnP)."""
-    import vision.pipeline
+def test_tracked_frames_with_the_papers_method_prior_depths_or_no_closed_form(desired, monkeypatch):
+    """The paper's method, prior depths, and frames without the compiled pose (an install
+    without a compiler, or a view it has no solution for): still tracked, the pose then by
+    cv2.solvePnP."""
     import vision.pose
-    from vision.exceptions import PoseEstimationError
 
     for fs in tracked_frames(VisionPipeline(K, TARGET, desired, feature_method="paper")):
         ref = moment_features(fs.xy, fs.depths, area_ref=desired.area_ref, depth_ref=desired.depth_ref, method="paper")
@@ -316,11 +274,7 @@ def test_tracked_frames_outside_the_fast_path_take_the_general_one(desired, monk
     for fs in tracked_frames(VisionPipeline(K, TARGET, desired, depth_mode="prior")):
         assert fs.depth_source == "prior" and np.all(fs.depths == desired.depth_ref)
 
-    def no_closed_form(xs, ys, target):
-        raise PoseEstimationError("no closed form (test)")
-
-    monkeypatch.setattr(vision.pipeline, "ippe_floats", no_closed_form)
-    monkeypatch.setattr(vision.pose, "ippe_floats", no_closed_form)
+    monkeypatch.setattr(vision.pose, "_compiled_ippe", None)
     for fs in tracked_frames(VisionPipeline(K, TARGET, desired)):
         assert fs.depth_source == "pnp"  # cv2.solvePnP's IPPE
         np.testing.assert_allclose(fs.depths, estimate_pose_depths(fs.xy), rtol=1e-10)

@@ -6,7 +6,7 @@ import pytest
 import vision.pose
 from vision.exceptions import PoseEstimationError
 from vision.geometry import rotation_about, transform, viewing_pose
-from vision.pose import estimate_pose, ippe_pose, pnp_depths
+from vision.pose import closed_form_ippe, estimate_pose, pnp_depths
 from vision.target import TargetModel
 
 TARGET = TargetModel()
@@ -91,9 +91,18 @@ def test_no_finite_solution_from_any_solver_is_a_clear_error(monkeypatch):
         estimate_pose(xy, TARGET)
 
 
+def closed_form(xy):
+    """The compiled closed-form pose (skipped where the install did not build it)."""
+    pytest.importorskip("vision._frame_math", reason="vision._frame_math was not built (no C compiler at install)")
+    out = closed_form_ippe(xy, TARGET)
+    if out is None:
+        raise PoseEstimationError("no closed-form solution")
+    return out
+
+
 def test_closed_form_ippe_is_opencvs_ippe():
-    """ippe_pose (Python floats) against cv2.solvePnP(SOLVEPNP_IPPE) on random poses, up to
-    60 deg tilts, with noise from none to 0.5 px (f = 500 px)."""
+    """The compiled closed form (pnp_depths' fast path) against cv2.solvePnP(SOLVEPNP_IPPE) on
+    random poses, up to 60 deg tilts, with noise from none to 0.5 px (f = 500 px)."""
     rng = np.random.default_rng(1)
     compared = 0
     for k in range(600):
@@ -102,7 +111,7 @@ def test_closed_form_ippe_is_opencvs_ippe():
         xy, _ = normalised(R, t)
         xy = xy + rng.normal(0.0, (0.0, 2e-5, 2e-4, 1e-3)[k % 4], xy.shape)
         reference = estimate_pose(xy, TARGET)
-        depths, pose = ippe_pose(xy, TARGET)
+        depths, pose = closed_form(xy)
         np.testing.assert_allclose(pose.R, reference.R, atol=1e-10)
         np.testing.assert_allclose(pose.t, reference.t, rtol=1e-10)
         np.testing.assert_allclose(depths, reference.depths_along_rays(xy), rtol=1e-10)
@@ -114,9 +123,6 @@ def test_closed_form_ippe_is_opencvs_ippe():
 def test_pnp_depths_falls_back_to_opencv_when_the_closed_form_fails(monkeypatch):
     import cv2
 
-    def no_solution(xy, target):
-        raise PoseEstimationError("degenerate homography (test)")
-
     calls = []
     real_solve = cv2.solvePnP
 
@@ -124,7 +130,7 @@ def test_pnp_depths_falls_back_to_opencv_when_the_closed_form_fails(monkeypatch)
         calls.append(kwargs["flags"])
         return real_solve(*args, **kwargs)
 
-    monkeypatch.setattr(vision.pose, "ippe_pose", no_solution)
+    monkeypatch.setattr(vision.pose, "closed_form_ippe", lambda xy, target: None)
     monkeypatch.setattr(cv2, "solvePnP", solve)
     R, t = POSES[2]
     xy, z = normalised(R, t)
@@ -137,28 +143,23 @@ def test_pnp_depths_falls_back_to_opencv_when_the_closed_form_fails(monkeypatch)
 def test_closed_form_rejects_what_has_no_pose():
     xy, _ = normalised(*POSES[1])
     with pytest.raises(PoseEstimationError):
-        ippe_pose(xy[[0, 2, 1, 3]], TARGET)  # crossed
+        closed_form(xy[[0, 2, 1, 3]])  # crossed
     with pytest.raises(PoseEstimationError):
-        ippe_pose(np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.05, 0.0]]), TARGET)  # aligned
+        closed_form(np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.05, 0.0]]))  # aligned
     with pytest.raises(PoseEstimationError):
-        ippe_pose(xy[:3], TARGET)
+        closed_form(xy[:3])  # three points
 
 
-def test_ippe_floats_is_ippe_pose_on_python_floats():
-    """The tracked frames' entry point: the same numbers as ippe_pose, as Python floats, and its
-    translation the least-squares solution of x_k (r3 . X_k + t_z) = r1 . X_k + t_x (y alike)."""
-    from vision.pose import ippe_floats
-
+def test_closed_form_translation_is_the_least_squares_solution():
+    """The closed form's translation is the least-squares solution of x_k (r3 . X_k + t_z) =
+    r1 . X_k + t_x (y alike) for its rotation."""
     rng = np.random.default_rng(5)
     for R, t in POSES:
         xy, _ = normalised(R, t)
         xy = xy + rng.normal(0.0, 2e-4, xy.shape)
-        depths, R_rows, t_est, squared = ippe_floats(*xy.T.tolist(), TARGET)
-        assert all(type(v) is float for v in (*depths, *t_est, squared, *R_rows[0], *R_rows[1], *R_rows[2]))
-        ref_depths, ref = ippe_pose(xy, TARGET)
-        assert np.array_equal(depths, ref_depths) and np.array_equal(R_rows, ref.R) and np.array_equal(t_est, ref.t)
-        assert ref.reprojection_rms == np.sqrt(squared / 8.0)
-        Rm = np.array(R_rows)
+        _, pose = closed_form(xy)
+        t_est = pose.t
+        Rm = pose.R
         P = TARGET.points @ Rm.T  # R X_k
         A = np.zeros((8, 3))
         A[:4, 0] = A[4:, 1] = -1.0

@@ -305,18 +305,6 @@ def test_sums_float32_may_round_are_computed_in_float64(monkeypatch):
         assert np.array_equal(uv32, uv64) and np.array_equal(areas32, areas64)
 
 
-def test_track_points_is_track_as_floats():
-    c = np.array([[200.0, 150.0], [420.0, 160.0], [410.0, 330.0], [210.0, 320.0]])
-    a, b = DotTracker(), DotTracker()
-    for tracker in (a, b):
-        tracker.start(render_discs(c, 8.0, noise_sigma=2.0, rng=0), c, np.full(4, np.pi * 64))
-    for k in range(1, 4):
-        image = render_discs(c + k * np.array([2.0, 1.0]), 8.0, noise_sigma=2.0, rng=k)
-        points = a.track_points(image)
-        assert all(type(u) is float and type(v) is float for u, v in points)
-        assert np.array_equal(np.array(points), b.track(image))
-
-
 def test_a_large_bright_dot_is_measured_in_float64(monkeypatch):
     """Radius 45 px: the weights' m10, m01 pass 2^24, so float64 measures it, to the same accuracy."""
     import vision.tracking

@@ -1,21 +1,25 @@
 /* vision._frame_math: the closed-form pose and the moment features of a frame, compiled.
  *
- * The same IEEE double operations, in the same order, as the Python functions they stand
- * for (built with -ffp-contract=off: no fused multiply-add), so both give the same bits where
- * Python's sum() adds left to right (CPython 3.11; from 3.12 sum() compensates and the
- * results agree to rounding): tests/test_frame_math.py checks it.
+ * The fast paths of vision.pose.pnp_depths and vision.features.moment_features, kept for the
+ * figure they move: the tracked frame (image -> s, L, target 50 us) and through it image ->
+ * command (docs/benchmarks.md).  Their portable paths are the library call cv2.solvePnP (IPPE)
+ * and the numpy formula of vision.features; tests/test_pose.py and tests/test_frame_math.py
+ * compare each fast path with its portable path.
  *
  *   ippe(x0, x1, x2, x3, y0, y1, y2, y3, width, height)
- *       vision.pose.ippe_floats on the four normalised points and the target's width and
- *       height [m]: (Z0..Z3 [m], R row by row (9), t (3) [m], squared error) as 17 floats;
+ *       IPPE (Collins & Bartoli 2014, "Infinitesimal Plane-Based Pose Estimation", IJCV
+ *       109(3)) in closed form on the four normalised points of the target's rectangle (dots
+ *       (-W, -H), (W, -H), (W, H), (-W, H) [m], W, H its half width and height) and its width
+ *       and height [m]: (Z0..Z3 [m] along the measured rays, R row by row (9), t (3) [m],
+ *       squared reprojection error [normalised units^2]) as 17 floats;
  *   moment_terms(xs, ys, zs, i, j, area_ref, depth_ref, exact)
- *       vision.features.moment_terms on N (3..64) points given as lists of floats: (s (6),
- *       L row by row (36), a, Z_bar [m], 1 / Z_bar [1/m], mu20, mu02, mu11, mu30, mu03,
- *       mu21, mu12) as 52 floats.
+ *       the moment features and their interaction matrix (vision/features.py's docstring) on N
+ *       (3..64) points given as lists of floats: (s (6), L row by row (36), a, Z_bar [m],
+ *       1 / Z_bar [1/m], mu20, mu02, mu11, mu30, mu03, mu21, mu12) as 52 floats.
  *
- * Each returns None where its Python function raises (a degenerate view or point set): the
- * Python caller then runs the Python function, which raises the specific error with its data.
- * Arguments of the wrong type raise TypeError.
+ * Each returns None where there is no solution (a degenerate view or point set): the caller
+ * then runs the portable path, which raises the specific error with its data (or solves what
+ * this code does not cover).  Arguments of the wrong type raise TypeError.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -23,14 +27,15 @@
 
 #define MAX_POINTS 64
 
-/* 1 - |c|^2 of a unit column c computed in floats is exact to a few eps (vision/pose.py) */
+/* 1 - |c|^2 of a unit column c computed in floats is exact to a few eps (2.2e-16) */
 static const double ROUNDING_FLOOR = 8.0 * 2.220446049250313e-16;
 
 typedef struct {
     double depths[4], R[9], t[3], squared;
 } Pose;
 
-/* vision.pose._rotate_to_z: rows of the rotation taking (ax, ay, az) to the z axis */
+/* rows of the rotation R_a taking the unit vector along (ax, ay, az) to the z axis (the rotation
+ * about their common normal; the half turn about x when it points along -z) */
 static void
 rotate_to_z(double ax, double ay, double az, double r[9])
 {
@@ -55,7 +60,9 @@ rotate_to_z(double ax, double ay, double az, double r[9])
     r[8] = 1.0 - (ax * ax + ay * ay) * d;
 }
 
-/* vision.pose._ippe_rotations: the two rotations (rows) of IPPE; 0 when degenerate */
+/* the two rotations (rows) of IPPE: the camera-from-plane rotations whose first two columns,
+ * seen through the ray (p, q, 1), give the homography's Jacobian J at the plane's origin up to
+ * the scale gamma; 0 when degenerate */
 static int
 ippe_rotations(double j00, double j01, double j10, double j11, double p, double q, double rows_1[9], double rows_2[9])
 {
@@ -66,6 +73,7 @@ ippe_rotations(double j00, double j01, double j10, double j11, double p, double 
                  r22 = a[8];
     const double b00 = r00 - p * r20, b01 = r01 - p * r21, b10 = r10 - q * r20, b11 = r11 - q * r21;
     const double inv_det = 1.0 / (b00 * b11 - b01 * b10);
+    /* A = B^-1 J, and its largest singular value gamma */
     const double a00 = inv_det * (b11 * j00 - b01 * j10);
     const double a01 = inv_det * (b11 * j01 - b01 * j11);
     const double a10 = inv_det * (b00 * j10 - b10 * j00);
@@ -76,6 +84,8 @@ ippe_rotations(double j00, double j01, double j10, double j11, double p, double 
     if (!(gamma > 1e-7))
         return 0;
     const double t00 = a00 / gamma, t01 = a01 / gamma, t10 = a10 / gamma, t11 = a11 / gamma;
+    /* bottom row of the rotation: sqrt(1 - |column of R~|^2); a value under the rounding level of
+     * that difference is rounding (a view parallel to the target: without this, sqrt(eps) tilts) */
     const double d0 = (1.0 - t00) * (1.0 + t00) - t10 * t10;
     const double d1 = (1.0 - t01) * (1.0 + t01) - t11 * t11;
     const double c0 = d0 > ROUNDING_FLOOR ? sqrt(d0) : 0.0;
@@ -84,6 +94,8 @@ ippe_rotations(double j00, double j01, double j10, double j11, double p, double 
         c1 = -c1;
     const double cross = t00 * t11 - t01 * t10;
     const double k0 = c1 * t10 - c0 * t11, k1 = c0 * t01 - c1 * t00;
+    /* R = R_v [[R~, k], [c, cross]] for (c, k) and (-c, -k): per row of R_v, the shared part u
+     * and the part e whose sign differs */
     const double rv[3][3] = {{r00, r01, r02}, {r10, r11, r12}, {r20, r21, r22}};
     for (int row = 0; row < 3; row++) {
         const double ra = rv[row][0], rb = rv[row][1], rc = rv[row][2];
@@ -99,11 +111,13 @@ ippe_rotations(double j00, double j01, double j10, double j11, double p, double 
     return 1;
 }
 
-/* vision.pose.ippe_floats; 0 where it raises */
+/* IPPE on the four points (see ippe above); 0 where there is no solution */
 static int
 ippe_core(const double xs[4], const double ys[4], double width, double height, Pose *out)
 {
     const double x0 = xs[0], x1 = xs[1], x2 = xs[2], x3 = xs[3], y0 = ys[0], y1 = ys[1], y2 = ys[2], y3 = ys[3];
+    /* unit square (0,0), (1,0), (1,1), (0,1) -> the four points (Heckbert 1989):
+     * H_sq = [[a, b, c], [d, e, f], [g, h, 1]] */
     const double sx = x0 - x1 + x2 - x3, sy = y0 - y1 + y2 - y3;
     const double dx1 = x1 - x2, dx2 = x3 - x2, dy1 = y1 - y2, dy2 = y3 - y2;
     const double den = dx1 * dy2 - dx2 * dy1;
@@ -112,6 +126,7 @@ ippe_core(const double xs[4], const double ys[4], double width, double height, P
     const double g = (sx * dy2 - dx2 * sy) / den, h = (dx1 * sy - sx * dy1) / den;
     const double a = x1 - x0 + g * x1, b = x3 - x0 + h * x3, c = x0;
     const double d = y1 - y0 + g * y1, e = y3 - y0 + h * y3, f = y0;
+    /* the target's plane (X, Y) [m] -> the square: u = X / width + 1/2, v = Y / height + 1/2 */
     const double iw = 1.0 / width, ih = 1.0 / height;
     const double w_centre = 0.5 * (g + h) + 1.0;
     if (!(w_centre > 0))
@@ -124,6 +139,11 @@ ippe_core(const double xs[4], const double ys[4], double width, double height, P
     if (!ippe_rotations(h00 - h20 * h02, h01 - h21 * h02, h10 - h20 * h12, h11 - h21 * h12, h02, h12, rotations[0],
                         rotations[1]))
         return 0;
+    /* least-squares translation: the 3x3 normal equations of x_k (r3 . X_k + t_z) = r1 . X_k + t_x
+     * (and y alike) over the points X_k = (X_k, Y_k, 0); their matrix [[n, 0, -sum x], [0, n,
+     * -sum y], [-sum x, -sum y, sum q]] (q = x^2 + y^2) does not depend on R, their right-hand
+     * side b = (r20 xX + r21 xY, r20 yX + r21 yY, r00 xX + r01 xY + r10 yX + r11 yY - r20 qX -
+     * r21 qY) with xX = sum x_k X_k and so on (sum X_k = sum Y_k = 0) */
     const double W = 0.5 * width, H = 0.5 * height;
     const double q0 = x0 * x0 + y0 * y0, q1 = x1 * x1 + y1 * y1, q2 = x2 * x2 + y2 * y2, q3 = x3 * x3 + y3 * y3;
     const double xX = W * (x1 + x2 - x0 - x3), xY = H * (x2 + x3 - x0 - x1);
@@ -143,6 +163,8 @@ ippe_core(const double xs[4], const double ys[4], double width, double height, P
         const double tx = c00 * b0 + c01 * b1 + c02 * b2;
         const double ty = c01 * b0 + c11 * b1 + c12 * b2;
         const double tz = c02 * b0 + c12 * b1 + c22 * b2;
+        /* the dots in the camera frame, t -+ W r1 -+ H r2 in the model's order: their depths, and
+         * the squared reprojection error when all are in front of the camera */
         const double az = W * r20, bz = H * r21;
         const double z0 = tz - az - bz, z1 = tz + az - bz, z2 = tz + az + bz, z3 = tz - az + bz;
         if (!(z0 > 0 && z1 > 0 && z2 > 0 && z3 > 0))
@@ -163,6 +185,7 @@ ippe_core(const double xs[4], const double ys[4], double width, double height, P
     }
     if (best < 0)
         return 0;
+    /* depths where the measured rays meet the target plane n . P = n . t (n = R's third column) */
     const double *R = rotations[best];
     const double nx = R[2], ny = R[5], nz = R[8];
     const double dd = nx * best_t[0] + ny * best_t[1] + nz * best_t[2];
@@ -185,8 +208,10 @@ ippe_core(const double xs[4], const double ys[4], double width, double height, P
     return 1;
 }
 
-/* vision.features.moment_terms on n checked points; out: s (6), L (36), a, z_bar, inv_z_bar,
- * the seven centred moments (52 numbers); 0 where it raises DegenerateFeatures */
+/* the moment features on n checked points; out: s (6), L (36) = G @ [L_x; L_y] with G =
+ * ds/d(x_1..N, y_1..N) (G itself is not formed), a, z_bar, inv_z_bar, the seven centred moments
+ * (52 numbers); exact 0: L_x, L_y with the one depth Z_bar (the paper's method, before
+ * vision.features' paper rows); 0 where a feature is undefined (DegenerateFeatures) */
 static int
 moment_core(Py_ssize_t n, const double *xs, const double *ys, const double *zs, Py_ssize_t i, Py_ssize_t j,
             double area_ref, double depth_ref, int exact, double out[52])
@@ -236,6 +261,7 @@ moment_core(Py_ssize_t n, const double *xs, const double *ys, const double *zs, 
     const double sx = (c2 * c3 + s2 * s3) / K;
     const double sy = (s2 * c3 - c2 * s3) / K;
 
+    /* partial derivatives of s_x (d*x) and s_y (d*y) w.r.t. (c1, s1, c2, s2, I3) */
     const double inv_n = 1.0 / nd;
     const double inv_k = 1.0 / K;
     const double dx1 = (2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1;
@@ -244,12 +270,15 @@ moment_core(Py_ssize_t n, const double *xs, const double *ys, const double *zs, 
     const double dy1 = (2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1;
     const double dy2 = (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1;
     const double dy3 = -s3 * inv_k, dy4 = c3 * inv_k, dy5 = -1.5 * sy / I3;
+    /* per point k, with q = p_x2 - p_y2 and r = p_xy (p_x2 = x~^2 - mu20 / N, p_y2, p_xy alike;
+     * sum x~ = sum y~ = 0), the partials of (c1, s1, c2, s2, I3) are (2 x~, 2 y~, -6 r, 3 q, 2 x~)
+     * w.r.t. x_k and (-2 y~, 2 x~, -3 q, -6 r, 2 y~) w.r.t. y_k; their combinations: */
     const double ax1 = 2.0 * (dx1 + dx5), ax2 = 2.0 * dx2, ax3 = -6.0 * dx3, ax4 = 3.0 * dx4;
     const double bx1 = 2.0 * (dx5 - dx1), bx3 = -3.0 * dx3, bx4 = -6.0 * dx4;
     const double ay1 = 2.0 * (dy1 + dy5), ay2 = 2.0 * dy2, ay3 = -6.0 * dy3, ay4 = 3.0 * dy4;
     const double by1 = 2.0 * (dy5 - dy1), by3 = -3.0 * dy3, by4 = -6.0 * dy4;
     const double m20 = mu20 * inv_n, m02 = mu02 * inv_n, m11 = mu11 * inv_n;
-    const double k_an = -a_n / a;
+    const double k_an = -a_n / a; /* d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k */
     double inv_zs[MAX_POINTS];
     double sum_iz = 0.0;
     for (Py_ssize_t k = 0; k < n; k++) {
@@ -261,6 +290,14 @@ moment_core(Py_ssize_t n, const double *xs, const double *ys, const double *zs, 
     if (!exact)
         for (Py_ssize_t k = 0; k < n; k++)
             inv_zs[k] = inv_z_bar;
+    /* L row by row without forming G: the row of a feature f whose gradient is (a_k, b_k) =
+     * (df/dx_k, df/dy_k) is sum_k a_k L_x,k + b_k L_y,k, with L_x,k = (-iz, 0, x iz, x y,
+     * -(1 + x^2), y) and L_y,k = (0, -iz, y iz, 1 + y^2, -x y, -x), iz = 1/Z_k:
+     * (-sum a iz, -sum b iz, sum (a x + b y) iz, sum a x y + b (1 + y^2), -sum a (1 + x^2) + b x y,
+     * sum a y - b x).  x_g, y_g: a = 1/N, b = 0 (and the reverse); alpha: only the diagonal's
+     * ends; a_n: (a, b) = k_an (x~, y~), k_an factored out.  The last column is y_g, -x_g, -1
+     * and 0 for a_n exactly (sum x~ = sum y~ = 0: the area does not change under a rotation
+     * about the optical axis, alpha turns with it); s_x and s_y turn with it too: summed. */
     double s_iz = 0.0, s_xiz = 0.0, s_yiz = 0.0, s_xy = 0.0, s_xx = 0.0, s_yy = 0.0;
     double n0 = 0.0, n1 = 0.0, n2 = 0.0, n3 = 0.0, n4 = 0.0;
     double x0 = 0.0, x1 = 0.0, x2 = 0.0, x3 = 0.0, x4 = 0.0, x5 = 0.0;
@@ -283,6 +320,7 @@ moment_core(Py_ssize_t n, const double *xs, const double *ys, const double *zs, 
         n2 += u * xiz + v * yiz;
         n3 += u * xy + v * py;
         n4 += u * px + v * xy;
+        /* (a, b) of s_x (xa, xb) and of s_y (ya, yb), then their rows column by column */
         const double xa = ax1 * u + ax2 * v + ax3 * r + ax4 * q, xb = bx1 * v + ax2 * u + bx3 * q + bx4 * r;
         const double ya = ay1 * u + ay2 * v + ay3 * r + ay4 * q, yb = by1 * v + ay2 * u + by3 * q + by4 * r;
         x0 = x0 + xa * iz;
@@ -298,6 +336,7 @@ moment_core(Py_ssize_t n, const double *xs, const double *ys, const double *zs, 
         x5 = x5 + (xa * y - xb * x);
         y5 = y5 + (ya * y - yb * x);
     }
+    /* alpha: d alpha / d(x_i, y_i) = (dy, -dx) / l2 = -d alpha / d(x_j, y_j) */
     const double ga = dy / l2, gb = dx / l2;
     const double iz_i = inv_zs[i], iz_j = inv_zs[j];
     const double x_i = xs[i], y_i = ys[i], x_j = xs[j], y_j = ys[j];
@@ -417,7 +456,7 @@ moment_terms(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     if (exact < 0)
         return NULL;
     if (n < 3 || n > MAX_POINTS || i < 0 || j < 0 || i >= n || j >= n)
-        Py_RETURN_NONE; /* outside what this code covers: the Python function */
+        Py_RETURN_NONE; /* outside what this code covers: the portable path */
     double out[52];
     if (!moment_core(n, xs, ys, zs, i, j, refs[0], refs[1], exact, out))
         Py_RETURN_NONE;

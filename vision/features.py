@@ -187,71 +187,54 @@ def moment_features(xy, depths, *, area_ref: float, depth_ref: float, diagonal=(
     diagonal: the two point indices whose segment defines alpha; method: "exact" or "paper".
     Raises InvalidPoints on bad input and DegenerateFeatures when a feature is undefined.
 
-    N is small (4 dots), so the per-call cost dominates: the moments and the 36 entries of L
-    are Python floats accumulated in passes over the points (:func:`moment_terms`),
-    and the only array operation is one array filled with all the numbers (np.fromiter), s and
-    L views of it.
+    Two paths, the same numbers to rounding (tests/test_frame_math.py compares them):
+
+    - the fast path, compiled (``vision/_frame_math.c`` ``moment_terms``, built by the install
+      when a compiler is there), kept for the figure it moves: the tracked frame (image -> s,
+      L, ``vservo bench vision`` ``tracked_frame``, target 50 µs) and through it image ->
+      command: on four points the numpy formula's two dozen array operations cost more in
+      calls than in arithmetic;
+    - the portable path, :func:`_moment_features_numpy`: the formula in numpy, one array
+      operation per quantity; it also runs where the compiled code has no answer (a degenerate
+      point set, whose error it raises with its data; more than 64 points).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (area_ref > 0 and depth_ref > 0):
         raise ValueError(f"area_ref and depth_ref must be > 0, got {area_ref}, {depth_ref}")
-    _, _, xs, ys, zs, i, j = _checked(xy, depths, diagonal)
-    s_values, L_values, a, z_bar, inv_z_bar, mu = moment_terms(xs, ys, zs, i, j, area_ref=area_ref,
-                                                               depth_ref=depth_ref, exact=method == "exact")
-    numbers = np.fromiter([*s_values, *L_values], float, 42)  # s and L in one array (views of it)
-    s = numbers[:6]
-    L = numbers[6:].reshape(6, 6)
-    if method != "exact":
-        _paper_rows(L, s_values, inv_z_bar, a, mu, (xs[i], ys[i]), (xs[j], ys[j]))
-    return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
-
-
-def moment_terms(xs: list[float], ys: list[float], zs: list[float], i: int, j: int, *, area_ref: float,
-                 depth_ref: float, exact: bool = True):
-    """The numbers of :func:`moment_features` on checked input given as Python floats (N
-    normalised points xs, ys, their depths zs [m] > 0, all finite; the diagonal (i, j) two
-    distinct indices): (s as 6 floats, L (6, 6) as 36 floats row by row, L = G @ [L_x; L_y]
-    with G = ds/d(x_1..N, y_1..N) (G itself is not formed), a = mu20 + mu02, Z_bar [m],
-    1 / Z_bar [1/m], the seven centred moments (mu20, mu02, mu11, mu30, mu03, mu21, mu12)).
-    ``exact`` False: L_x, L_y with the one depth Z_bar (the paper's method, before
-    :func:`_paper_rows`).  Raises DegenerateFeatures.
-
-    Computed by the compiled :mod:`vision._frame_math` when the install built it (the same
-    operations: tests/test_frame_math.py), else by :func:`_moment_terms_python`, which also
-    raises the errors (the compiled code returns None where it would)."""
+    p, z, xs, ys, zs, i, j = _checked(xy, depths, diagonal)
     if _compiled_moment_terms is not None:
-        out = _compiled_moment_terms(xs, ys, zs, i, j, area_ref, depth_ref, exact)
-        if out is not None:
-            return out[:6], out[6:42], out[42], out[43], out[44], out[45:]
-    return _moment_terms_python(xs, ys, zs, i, j, area_ref=area_ref, depth_ref=depth_ref, exact=exact)
+        out = _compiled_moment_terms(xs, ys, zs, i, j, area_ref, depth_ref, method == "exact")
+        if out is not None:  # s (6), L (36), a, Z_bar, 1 / Z_bar, the seven centred moments
+            numbers = np.fromiter(out, float, 52)  # s and L views of one array
+            L = numbers[6:42].reshape(6, 6)
+            if method != "exact":
+                _paper_rows(L, out, out[44], out[42], out[45:], (xs[i], ys[i]), (xs[j], ys[j]))
+            return MomentFeatures(s=numbers[:6], L=L, area=out[42], depth=out[43], method=method)
+    return _moment_features_numpy(p, z, i, j, area_ref=area_ref, depth_ref=depth_ref, method=method)
 
 
-def _moment_terms_python(xs: list[float], ys: list[float], zs: list[float], i: int, j: int, *, area_ref: float,
-                         depth_ref: float, exact: bool = True):
-    """:func:`moment_terms` in Python (the compiled module's twin)."""
-    n = len(xs)
+def _moment_features_numpy(p: np.ndarray, z: np.ndarray, i: int, j: int, *, area_ref: float, depth_ref: float,
+                           method: str) -> MomentFeatures:
+    """:func:`moment_features` in numpy on checked input (:func:`_checked`: points (N, 2),
+    depths (N,) [m], the diagonal's ends i, j): the moments, s, the gradient G = ds/d(x_1..N,
+    y_1..N) (6, 2N) and L = G @ [L_x; L_y] (with the one depth Z_bar for the paper's method,
+    whose rows 0..3 :func:`_paper_rows` then replaces).  Raises DegenerateFeatures."""
+    n = p.shape[0]
+    x, y = p[:, 0], p[:, 1]
 
-    # ---- moments (centred, not normalised by N)
-    xg, yg = sum(xs) / n, sum(ys) / n
-    mu20 = mu02 = mu11 = mu30 = mu03 = mu21 = mu12 = 0.0
-    for x, y in zip(xs, ys):
-        u, v = x - xg, y - yg  # x~, y~ (computed again where needed: cheaper than keeping lists)
-        u2, v2 = u * u, v * v
-        mu20 += u2
-        mu02 += v2
-        mu11 += u * v
-        mu30 += u2 * u
-        mu03 += v2 * v
-        mu21 += u2 * v
-        mu12 += u * v2
+    # ---- moments (centred, not normalised by N); scalars as Python floats (N is small)
+    xg, yg = float(x.mean()), float(y.mean())
+    xt, yt = x - xg, y - yg
+    xt2, yt2, xtyt = xt * xt, yt * yt, xt * yt
+    mu20, mu02, mu11, mu30, mu03, mu21, mu12 = np.stack(
+        (xt2, yt2, xtyt, xt2 * xt, yt2 * yt, xt2 * yt, xt * yt2)).sum(axis=1).tolist()
     a = mu20 + mu02
-    largest = max(map(abs, xs + ys))
-    scale2 = max(largest * largest, 1e-300)
+    scale2 = max(float(np.max(np.abs(p))) ** 2, 1e-300)
     if not a > 1e-18 * scale2:
         raise DegenerateFeatures("area mu20 + mu02", float(a))
 
-    dx, dy = xs[j] - xs[i], ys[j] - ys[i]
+    dx, dy = float(x[j] - x[i]), float(y[j] - y[i])
     l2 = dx * dx + dy * dy
     if not l2 > 0:
         raise DegenerateFeatures("diagonal length", math.sqrt(l2))
@@ -267,83 +250,47 @@ def _moment_terms_python(xs: list[float], ys: list[float], zs: list[float], i: i
     K = I1 * I3 ** 1.5
     sx = (c2 * c3 + s2 * s3) / K
     sy = (s2 * c3 - c2 * s3) / K
+    s = np.array([xg, yg, alpha, a_n, sx, sy])
 
     # ---- gradient G = [ds/dx_1..N, ds/dy_1..N], shape (6, 2N)
+    G = np.zeros((6, 2 * n))
     inv_n = 1.0 / n
-    inv_k = 1.0 / K
-    # partial derivatives of s_x (d*x) and s_y (d*y) w.r.t. (c1, s1, c2, s2, I3)
-    dx1 = (2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1
-    dx2 = (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1
-    dx3, dx4, dx5 = c3 * inv_k, s3 * inv_k, -1.5 * sx / I3
-    dy1 = (2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1
-    dy2 = (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1
-    dy3, dy4, dy5 = -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3
-    # Per point k, with q = p_x2 - p_y2 and r = p_xy (p_x2 = x~^2 - mu20 / N, p_y2, p_xy alike;
-    # sum x~ = sum y~ = 0), the partials of (c1, s1, c2, s2, I3) are (2 x~, 2 y~, -6 r, 3 q, 2 x~)
-    # w.r.t. x_k and (-2 y~, 2 x~, -3 q, -6 r, 2 y~) w.r.t. y_k; their combinations:
-    ax1, ax2, ax3, ax4 = 2.0 * (dx1 + dx5), 2.0 * dx2, -6.0 * dx3, 3.0 * dx4
-    bx1, bx3, bx4 = 2.0 * (dx5 - dx1), -3.0 * dx3, -6.0 * dx4
-    ay1, ay2, ay3, ay4 = 2.0 * (dy1 + dy5), 2.0 * dy2, -6.0 * dy3, 3.0 * dy4
-    by1, by3, by4 = 2.0 * (dy5 - dy1), -3.0 * dy3, -6.0 * dy4
-    m20, m02, m11 = mu20 * inv_n, mu02 * inv_n, mu11 * inv_n
+    G[0, :n] = inv_n
+    G[1, n:] = inv_n
+    G[2, j], G[2, i] = -dy / l2, dy / l2
+    G[2, n + j], G[2, n + i] = dx / l2, -dx / l2
     k_an = -a_n / a  # d a_n = -(a_n / 2a) d a, d a / d x_k = 2 x~_k
-    inv_zs = [1.0 / v for v in zs]
-    inv_z_bar = sum(inv_zs) / n
+    G[3, :n] = k_an * xt
+    G[3, n:] = k_an * yt
+    # third order: partials of (c1, s1, c2, s2, I3) w.r.t. every x_k then y_k (sum x~ = sum y~ = 0)
+    px2 = xt2 - mu20 * inv_n
+    py2 = yt2 - mu02 * inv_n
+    pxy = xtyt - mu11 * inv_n
+    basis = np.empty((5, 2 * n))
+    basis[0, :n], basis[0, n:] = 2.0 * xt, -2.0 * yt          # c1 = mu20 - mu02
+    basis[1, :n], basis[1, n:] = 2.0 * yt, 2.0 * xt           # s1 = 2 mu11
+    basis[2, :n], basis[2, n:] = -6.0 * pxy, 3.0 * (py2 - px2)  # c2 = mu03 - 3 mu21
+    basis[3, :n], basis[3, n:] = 3.0 * (px2 - py2), -6.0 * pxy  # s2 = mu30 - 3 mu12
+    basis[4, :n], basis[4, n:] = 2.0 * xt, 2.0 * yt           # I3 = mu20 + mu02
+    inv_k = 1.0 / K
+    # partial derivatives of s_x, s_y w.r.t. (c1, s1, c2, s2, I3)
+    D = np.array((
+        ((2 * c1 * c2 + 2 * s1 * s2) * inv_k - sx * 2 * c1 / I1,
+         (-2 * s1 * c2 + 2 * c1 * s2) * inv_k - sx * 2 * s1 / I1,
+         c3 * inv_k, s3 * inv_k, -1.5 * sx / I3),
+        ((2 * c1 * s2 - 2 * s1 * c2) * inv_k - sy * 2 * c1 / I1,
+         (-2 * s1 * s2 - 2 * c1 * c2) * inv_k - sy * 2 * s1 / I1,
+         -s3 * inv_k, c3 * inv_k, -1.5 * sy / I3)))
+    G[4:6] = D @ basis
+
+    inv_z_bar = float(np.mean(1.0 / z))
     z_bar = 1.0 / inv_z_bar
-    if not exact:
-        inv_zs = [inv_z_bar] * n
-    # ---- L = G @ [L_x; L_y], row by row without forming G: the row of a feature f whose gradient
-    # is (a_k, b_k) = (df/dx_k, df/dy_k) is sum_k a_k L_x,k + b_k L_y,k, with
-    # L_x,k = (-iz, 0, x iz, x y, -(1 + x^2), y) and L_y,k = (0, -iz, y iz, 1 + y^2, -x y, -x), iz = 1/Z_k:
-    # (-sum a iz, -sum b iz, sum (a x + b y) iz, sum a x y + b (1 + y^2), -sum a (1 + x^2) + b x y,
-    # sum a y - b x).  x_g, y_g: a = 1/N, b = 0 (and the reverse); alpha: only the diagonal's ends;
-    # a_n: (a, b) = k_an (x~, y~), k_an factored out.  The last column is y_g, -x_g, -1 and 0 for
-    # a_n exactly (sum x~ = sum y~ = 0: the area does not change under a rotation about the
-    # optical axis, alpha turns with it); s_x and s_y turn with it too, not invariant: summed.
-    s_iz = s_xiz = s_yiz = s_xy = s_xx = s_yy = 0.0
-    n0 = n1 = n2 = n3 = n4 = 0.0
-    x0 = x1 = x2 = x3 = x4 = x5 = y0 = y1 = y2 = y3 = y4 = y5 = 0.0
-    for x, y, iz in zip(xs, ys, inv_zs):
-        u, v = x - xg, y - yg
-        q = (u * u - m20) - (v * v - m02)
-        r = u * v - m11
-        xiz, yiz, xy, xx, yy = x * iz, y * iz, x * y, x * x, y * y
-        px, py = 1.0 + xx, 1.0 + yy
-        s_iz += iz
-        s_xiz += xiz
-        s_yiz += yiz
-        s_xy += xy
-        s_xx += xx
-        s_yy += yy
-        n0 += u * iz
-        n1 += v * iz
-        n2 += u * xiz + v * yiz
-        n3 += u * xy + v * py
-        n4 += u * px + v * xy
-        # (a, b) of s_x (xa, xb) and of s_y (ya, yb), then their rows column by column (written
-        # out: a loop or a helper over the two features costs more than the sums themselves)
-        xa, xb = ax1 * u + ax2 * v + ax3 * r + ax4 * q, bx1 * v + ax2 * u + bx3 * q + bx4 * r
-        ya, yb = ay1 * u + ay2 * v + ay3 * r + ay4 * q, by1 * v + ay2 * u + by3 * q + by4 * r
-        x0, y0 = x0 + xa * iz, y0 + ya * iz
-        x1, y1 = x1 + xb * iz, y1 + yb * iz
-        x2, y2 = x2 + (xa * xiz + xb * yiz), y2 + (ya * xiz + yb * yiz)
-        x3, y3 = x3 + (xa * xy + xb * py), y3 + (ya * xy + yb * py)
-        x4, y4 = x4 + (xa * px + xb * xy), y4 + (ya * px + yb * xy)
-        x5, y5 = x5 + (xa * y - xb * x), y5 + (ya * y - yb * x)
-    # alpha: d alpha / d(x_i, y_i) = (dy, -dx) / l2 = -d alpha / d(x_j, y_j)
-    ga, gb = dy / l2, dx / l2
-    iz_i, iz_j = inv_zs[i], inv_zs[j]
-    x_i, y_i, x_j, y_j = xs[i], ys[i], xs[j], ys[j]
-    d_iz, d_xy = iz_i - iz_j, x_i * y_i - x_j * y_j
-    s_values = (xg, yg, alpha, a_n, sx, sy)
-    L_values = (-s_iz * inv_n, 0.0, s_xiz * inv_n, s_xy * inv_n, -(n + s_xx) * inv_n, yg,
-                0.0, -s_iz * inv_n, s_yiz * inv_n, (n + s_yy) * inv_n, -s_xy * inv_n, -xg,
-                -ga * d_iz, gb * d_iz, ga * (x_i * iz_i - x_j * iz_j) - gb * (y_i * iz_i - y_j * iz_j),
-                ga * d_xy - gb * (y_i * y_i - y_j * y_j), gb * d_xy - ga * (x_i * x_i - x_j * x_j), -1.0,
-                -k_an * n0, -k_an * n1, k_an * n2, k_an * n3, -k_an * n4, 0.0,
-                -x0, -x1, x2, x3, -x4, x5,
-                -y0, -y1, y2, y3, -y4, y5)
-    return s_values, L_values, a, z_bar, inv_z_bar, (mu20, mu02, mu11, mu30, mu03, mu21, mu12)
+    if method == "exact":
+        L = G @ _stacked_point_matrices(p, 1.0 / z)
+    else:
+        L = G @ _stacked_point_matrices(p, np.full(n, inv_z_bar))
+        _paper_rows(L, s, inv_z_bar, a, (mu20, mu02, mu11, mu30, mu03, mu21, mu12), p[i], p[j])
+    return MomentFeatures(s=s, L=L, area=float(a), depth=z_bar, method=method)
 
 
 def _paper_rows(L, s, inv_z, a, mu, p_i, p_j) -> None:

@@ -36,9 +36,8 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -62,13 +61,11 @@ from vision.features import (
     METHODS,
     feature_error,
     moment_features,
-    moment_terms,
     task_rows,
-    wrap_alpha,
 )
 from vision.geometry import transform
 from vision.labelling import PointLabeller, initial_permutation
-from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, ippe_floats, pnp_depths
+from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
 from vision.target import TargetModel
 from vision.tracking import TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
 
@@ -139,21 +136,6 @@ class FeatureSet:
             raise TargetLost(self.lost_reason or "no_desired", self.lost_detail or "no desired features set")
         rows = list(task_rows(name))
         return self.error[rows], self.L[rows]
-
-
-def _frozen_instance(cls, values: tuple):
-    """``cls(*values)`` for a frozen dataclass ``cls`` without ``__post_init__`` (FeatureSet,
-    TargetPose), ``values`` one per field in declaration order, checked by the caller: one
-    dictionary update instead of the generated __init__'s object.__setattr__ per field, which
-    costs microseconds per tracked frame.  The same object as ``cls(*values)``
-    (tests/test_pipeline.py compares them)."""
-    instance = object.__new__(cls)
-    instance.__dict__.update(zip(_FIELD_NAMES[cls], values))
-    return instance
-
-
-#: the field names, in declaration order, of the dataclasses built by _frozen_instance
-_FIELD_NAMES = {cls: tuple(f.name for f in fields(cls)) for cls in (FeatureSet, TargetPose)}
 
 
 def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None, *, track_lost: str | None = None) -> FeatureSet:
@@ -345,11 +327,8 @@ class VisionPipeline:
         if intrinsics.distortion is None:  # pixel_to_normalized's arithmetic, without its checks
             self._principal = np.array([intrinsics.cx, intrinsics.cy])
             self._focal = np.array([intrinsics.fx, intrinsics.fy])
-            #: (c_x, c_y, f_x, f_y) [px] as Python floats, for the tracked frames' fast path
-            self._pixel_scale: tuple[float, float, float, float] | None = (
-                float(intrinsics.cx), float(intrinsics.cy), float(intrinsics.fx), float(intrinsics.fy))
         else:
-            self._principal = self._focal = self._pixel_scale = None
+            self._principal = self._focal = None
         self.desired: DesiredFeatures | None = None
         if desired is not None:
             self.set_desired(desired)
@@ -397,7 +376,7 @@ class VisionPipeline:
             return lost_feature_set(stamp, "detection_failed", str(exc), timings={"detect": clock() - t0})
         if tracker is not None and tracker.active:
             try:
-                centres = tracker.track_points(grey)
+                centres = tracker.track(grey)
             except TrackLost as exc:
                 track_lost = exc.reason
                 self.track_counts[track_lost] += 1
@@ -406,7 +385,8 @@ class VisionPipeline:
                     self._roi = self._search_window(*tracker.lost_at)
             else:
                 self.track_counts["tracked"] += 1
-                return self._tracked_features(centres, stamp, t0, clock() - t0)
+                return self._features(centres, stamp, labelled=True, check_bounds=False, t_start=t0,
+                                      timings={"detect": clock() - t0}, tracked=True)
         self.track_counts["detected"] += 1
         try:
             detection = None
@@ -509,67 +489,6 @@ class VisionPipeline:
             return self.intrinsics.pixel_to_normalized(uv)
         return (uv - self._principal) / self._focal
 
-    def _tracked_features(self, centres: list[tuple[float, float]], stamp, t_start: float, t_detect: float) -> FeatureSet:
-        """The feature set of a tracked frame: ``centres`` the tracker's (u, v) [px], finite,
-        in label order; ``t_detect`` [s] the tracker's time.
-
-        The same numbers as :meth:`_features` (normalisation, :func:`vision.pose.ippe_floats`,
-        :func:`vision.features.moment_terms`, e = s - s* with alpha wrapped), computed on
-        Python floats from the tracker's centres to L and put in one buffer (s, e, uv, xy, Z,
-        R, t, L), on whose parts the FeatureSet's arrays are.
-        The checks that the tracker's output makes true (shape, finite pixels, labels) are not
-        repeated.  What this path does not cover goes through :meth:`_features`: distortion,
-        depths other than PnP, the paper's method, no (or malformed) desired features, and any frame that
-        raises (no closed-form pose: cv2.solvePnP, then the prior depth; degenerate features:
-        the lost feature set), so its outcome and its reasons are :meth:`_features`' own."""
-        clock = time.perf_counter
-        desired, scale = self.desired, self._pixel_scale
-
-        def general() -> FeatureSet:
-            return self._features(np.array(centres), stamp, labelled=True, check_bounds=False, t_start=t_start,
-                                  timings={"detect": t_detect}, tracked=True)
-
-        if (scale is None or desired is None or self.depth_mode != "pnp" or self.feature_method != "exact"
-                or len(centres) != 4 or not (desired.area_ref > 0 and desired.depth_ref > 0)
-                or getattr(desired.s_star, "shape", None) != (6,)):
-            return general()
-        i, j = desired.diagonal
-        if not (0 <= i < 4 and 0 <= j < 4 and i != j):  # the general path says why
-            return general()
-        t0 = clock()
-        cx, cy, fx, fy = scale
-        (u0, v0), (u1, v1), (u2, v2), (u3, v3) = centres
-        x0, x1, x2, x3 = (u0 - cx) / fx, (u1 - cx) / fx, (u2 - cx) / fx, (u3 - cx) / fx
-        y0, y1, y2, y3 = (v0 - cy) / fy, (v1 - cy) / fy, (v2 - cy) / fy, (v3 - cy) / fy
-        xs, ys = [x0, x1, x2, x3], [y0, y1, y2, y3]
-        t1 = clock()
-        try:
-            depths, R, t, squared = ippe_floats(xs, ys, self.target)
-            t2 = clock()
-            s_values, L_values, _, _, _, _ = moment_terms(xs, ys, depths, i, j, area_ref=desired.area_ref,
-                                                          depth_ref=desired.depth_ref)
-        except (PoseEstimationError, DegenerateFeatures, InvalidPoints):
-            return general()
-        g0, g1, g2, g3, g4, g5 = desired.s_star.tolist()
-        f0, f1, f2, f3, f4, f5 = s_values
-        buffer = bytearray(_TRACKED_LAYOUT.size)
-        _TRACKED_LAYOUT.pack_into(buffer, 0, f0, f1, f2, f3, f4, f5,  # s, then e = s - s*, alpha wrapped as feature_error
-                                  f0 - g0, f1 - g1, wrap_alpha(f2 - g2), f3 - g3, f4 - g4, f5 - g5,
-                                  u0, v0, u1, v1, u2, v2, u3, v3, x0, y0, x1, y1, x2, y2, x3, y3,
-                                  *depths, *R[0], *R[1], *R[2], *t, *L_values)
-        view, f64 = np.ndarray, _FLOAT64  # float64 arrays on parts of the buffer (writable, their own memory)
-        uv = view((4, 2), f64, buffer, _UV_AT)
-        self.labeller.previous = uv  # a tracked dot keeps its label
-        self._last_perm = None
-        pose = _frozen_instance(TargetPose, (view((3, 3), f64, buffer, _R_AT), view(3, f64, buffer, _T_AT),
-                                             math.sqrt(squared / 8.0)))
-        t3 = clock()
-        timings = {"detect": t_detect, "label": t1 - t0, "pose": t2 - t1, "features": t3 - t2, "total": t3 - t_start}
-        return _frozen_instance(FeatureSet, (float(stamp), True, None, None, view(6, f64, buffer, _S_AT),
-                                             view((6, 6), f64, buffer, _L_AT), view(6, f64, buffer, _E_AT), uv,
-                                             view((4, 2), f64, buffer, _XY_AT), view(4, f64, buffer, _Z_AT), "pnp",
-                                             pose, timings, True, None))
-
     def _features(self, uv, stamp, *, labelled: bool, check_bounds: bool, t_start: float, timings: dict,
                   reference_uv=None, tracked: bool = False, track_lost: str | None = None) -> FeatureSet:
         """Labels, depths and features of the dots' pixels ``uv``; ``tracked``: they come from
@@ -658,17 +577,6 @@ class VisionPipeline:
                           depths=depths, depth_source=source, target_pose=pose, timings=timings,
                           tracked=tracked, track_lost=track_lost)
 
-
-#: the numbers _tracked_features puts in its one buffer, as float64, in this order, and how
-#: many: s, e (6 each), uv, xy (8 each), Z (4), R (9), t (3), L (36) (struct packs Python floats
-#: faster than np.fromiter reads them)
-_TRACKED_COUNTS = (6, 6, 8, 8, 4, 9, 3, 36)
-_TRACKED_LAYOUT = struct.Struct(f"={sum(_TRACKED_COUNTS)}d")
-_FLOAT64 = np.dtype(np.float64)
-#: where each of them starts in that buffer [bytes] (np.ndarray on the buffer at an offset costs
-#: less than a slice and a reshape of one array)
-_S_AT, _E_AT, _UV_AT, _XY_AT, _Z_AT, _R_AT, _T_AT, _L_AT = (
-    _FLOAT64.itemsize * sum(_TRACKED_COUNTS[:k]) for k in range(len(_TRACKED_COUNTS)))
 
 #: former private name, used by vision/node.py
 _lost = lost_feature_set

@@ -185,11 +185,6 @@ class DotTracker:
     def track(self, grey: np.ndarray) -> np.ndarray:
         """Centres (n, 2) [px] of the tracked dots in ``grey`` (uint8, the image's size), in
         label order.  Raises :class:`TrackLost` (and stops tracking) when a dot is lost."""
-        return np.array(self.track_points(grey))
-
-    def track_points(self, grey: np.ndarray) -> list[tuple[float, float]]:
-        """:meth:`track`, the centres as a list of (u, v) [px] tuples of Python floats (the
-        pipeline's tracked frames compute on floats)."""
         if self._centres is None:
             raise VisionError("DotTracker.track before start (no dots to track)")
         try:
@@ -202,7 +197,7 @@ class DotTracker:
         self._centres = centres
         self._areas = areas
         self._extra = 0.0
-        return list(centres)
+        return np.array(centres)
 
     # ------------------------------------------------------------------ internals
     def _measure(self, grey, previous, velocity, ref_areas, *, check_area: bool, extra: float):

@@ -98,7 +98,8 @@ def compiled_vision() -> dict[str, bool]:
 
 def check_compiled_vision() -> CheckResult:
     """The tracked frames' compiled code (the tracker's windows, the pose, the features):
-    optional, their Python twins then compute the same numbers, slower."""
+    optional, their portable paths (OpenCV calls, cv2.solvePnP, numpy) then compute the same
+    numbers, slower."""
     missing = [name for name, built in compiled_vision().items() if not built]
     if not missing:
         return CheckResult("compiled vision", True, f"{', '.join(COMPILED_VISION)} built", required=False)

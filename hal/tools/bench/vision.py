@@ -17,11 +17,11 @@ The tracked-dot fast path (issue 16), beside the window-detection pipeline of th
   ``tracked_frame_split`` its stages (``other``: the rest of the frame, the total minus the
   stages); the window pipeline (``pipeline_grey_window``, tracking
   off: detection in the window around the previous dots on every frame) is its baseline;
-  ``tracked_frame_python`` the same frames as an install without a C compiler runs them: the
-  tracker's windows by its five OpenCV calls per dot, the pose and the features by their Python
-  twins, instead of the compiled :mod:`vision._window_moments` and :mod:`vision._frame_math`
-  (the same numbers; ``compiled`` says which the install built: without them
-  ``tracked_frame`` is that path too);
+  ``tracked_frame_portable`` the same frames as an install without a C compiler runs them: the
+  tracker's windows by its five OpenCV calls per dot, the pose by ``cv2.solvePnP`` and the
+  features by their numpy formula (the portable paths), instead of the compiled
+  :mod:`vision._window_moments` and :mod:`vision._frame_math` (the same numbers; ``compiled``
+  says which the install built: without them ``tracked_frame`` is that path too);
 - ``centroid_error_px``: worst tracked centroid error [px] on anti-aliased discs of radius
   6-15 px at random sub-pixel centres, noise sigma = 2 grey levels
   (:func:`vision.synthetic.random_dot_sequence`, seeds 0..39, 3 tracked frames of 4 dots
@@ -89,9 +89,10 @@ def centroid_errors(seeds) -> tuple[float, float]:
 
 
 @contextlib.contextmanager
-def python_twins():
-    """The pose and the features by their Python twins while inside (what an install without a
-    compiler runs; the tracker's own switch is ``DotTracker(compiled=False)``)."""
+def portable_paths():
+    """The pose and the features by their portable paths (``cv2.solvePnP``, numpy) while inside
+    (what an install without a compiler runs; the tracker's own switch is
+    ``DotTracker(compiled=False)``)."""
     import vision.features
     import vision.pose
 
@@ -213,8 +214,8 @@ def run(quick: bool = False) -> dict:
     out["tracked_frame_split"] = tracked["split"]
     out["tracking_counts"] = tracked["counts"]
     out["compiled"] = compiled_vision()
-    with python_twins():
-        out["tracked_frame_python"] = tracked_case(K, target, desired, forth_and_back, n, compiled=False)["total"]
+    with portable_paths():
+        out["tracked_frame_portable"] = tracked_case(K, target, desired, forth_and_back, n, compiled=False)["total"]
     out["pipeline_grey_window"] = pipeline_case(images)
     out["pipeline_grey_full_image"] = pipeline_case(images, roi_search=False)
     out["pipeline_bgr_window"] = pipeline_case(bgr)
@@ -237,7 +238,7 @@ def run(quick: bool = False) -> dict:
     out["summary"]["tracked_frame_median_us"] = out["tracked_frame"]["median_us"]
     out["ratios"] = {
         "window_over_tracked_frame": median / out["tracked_frame"]["median_us"],
-        "python_over_tracked_frame": out["tracked_frame_python"]["median_us"] / out["tracked_frame"]["median_us"],
+        "portable_over_tracked_frame": out["tracked_frame_portable"]["median_us"] / out["tracked_frame"]["median_us"],
         "tracked_over_detector_centroid_error": worst_track / worst_detect,
         "window_speedup": out["summary"]["window_speedup"],
         "paper_over_exact_features": out["summary"]["paper_over_exact_features"],
