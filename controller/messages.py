@@ -17,7 +17,7 @@ import numpy as np
 
 from hal.runtime.codec import Message, register, wire
 
-#: Modes of the controller program (see :class:`controller.node.ControllerLogic`).
+#: Modes of the controller program (see :class:`controller.logic.ControllerLogic`).
 CONTROLLER_MODES = ("waiting", "running", "stopping", "stopped", "converged")
 
 

@@ -16,11 +16,10 @@ import time
 
 from hal.errors import VservoError
 from hal.messages import ImageMsg
-from hal.runtime.cli_args import apply_priority, guarded, rate_or_zero_hz
-from hal.runtime.config import add_zenoh_arguments, config_from_args
+from hal.runtime.cli_args import rate_or_zero_hz
 from hal.runtime.health import now_stamp
-from hal.runtime.keys import Keys
-from hal.runtime.node import LoopClock, NodeRuntime, setup_logging
+from hal.runtime.node import LoopClock
+from hal.runtime.program import ProgramStart, add_program_arguments, run_program
 
 log = logging.getLogger("vservo.camera")
 PROGRAM = "camera"
@@ -34,9 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="folder/file: start again after the last image")
     parser.add_argument("--width", type=_pixels, default=None, help="capture width to request from a device [px]")
     parser.add_argument("--height", type=_pixels, default=None, help="capture height to request from a device [px]")
-    parser.add_argument("--verbose", "-v", action="store_true")
-    _add_priority(parser)
-    add_zenoh_arguments(parser)
+    add_program_arguments(parser)
 
 
 def _int_in(text: str, lo: int, hi: int) -> int:
@@ -58,17 +55,14 @@ def _pixels(text: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    return guarded(PROGRAM, lambda: _run(args), verbose=args.verbose, log=log)
+    return run_program(PROGRAM, args, log, _run)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(start: ProgramStart) -> int:
     from vision.exceptions import SourceError, SourceExhausted
     from vision.sources import FileSource, open_source
 
-    setup_logging(args.verbose)
-    apply_priority(args.nice, log)
-    keys = Keys(args.robot)
-    conf = config_from_args(args, PROGRAM)
+    args, keys = start.args, start.keys
     try:
         source = open_source(args.source)
         if isinstance(source, FileSource):
@@ -81,8 +75,7 @@ def _run(args: argparse.Namespace) -> int:
 
         raise ProgramError(f"cannot open the image source: {exc}") from None
     seq = 0
-    with source, NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
-        node.stop.install()
+    with source, start.runtime(target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
         node.state = "running"
         clock = LoopClock(args.rate, PROGRAM) if args.rate > 0 else None
         node.clock = clock or LoopClock(30.0, PROGRAM)
@@ -109,10 +102,4 @@ def _run(args: argparse.Namespace) -> int:
             else:
                 node.clock.tick()
     return 0
-
-
-def _add_priority(parser: argparse.ArgumentParser) -> None:
-    from hal.runtime.cli_args import add_priority_argument
-
-    add_priority_argument(parser)
 

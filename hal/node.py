@@ -4,7 +4,7 @@ Every control period (``--rate``, default 100 Hz) it
 
 1. applies the arm requests (and ``controller/takeover`` handovers), the per-controller
    liveliness changes (``alive/controller/<id>``) and the latest command of each sender
-   since the last cycle to the command gate (:class:`hal.node_logic.HalLogic`: one owner,
+   since the last cycle to the command gate (:class:`hal.logic.HalLogic`: one owner,
    watchdogs, controlled deceleration, the recovery rule after transient stops, faults
    latched until an explicit re-arm), and logs every gate transition with its reason;
 2. writes the gate's velocity target to the arm (:class:`hal.arm.interface.ArmInterface`);
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import threading
 import time
 from collections import deque
 
@@ -34,33 +33,27 @@ from hal.arm.errors import ArmError, CommandRejected
 from hal.errors import VservoError
 from hal.messages import (
     ArmRequest,
-    DotPixelsMsg,
     HalStatus,
-    ImageMsg,
     JointStateMsg,
     JointVelocityCommand,
 )
-from hal.node_logic import FAULT, REQUESTED, HalLogic, RecoveryRule
+from hal.logic import FAULT, REQUESTED, HalLogic, RecoveryRule
 from hal.robot import available_robots
 from hal.runtime.cli_args import (
     ProgramError,
     UsageError,
     add_robot_model_argument,
-    apply_priority,
     existing_scene,
     finite_float,
-    guarded,
     key_value,
     one_of,
     positive_float,
     positive_int,
     rate_hz,
 )
-from hal.runtime.config import add_zenoh_arguments, config_from_args
 from hal.runtime.health import now_stamp
-from hal.runtime.keys import Keys
-from hal.runtime.node import NodeRuntime, setup_logging
-from vision.node import dot_reference_key
+from hal.runtime.program import ProgramStart, add_program_arguments, run_program
+from sim.camera_publisher import SimCameraPublisher, choose_camera_mode
 
 log = logging.getLogger("vservo.hal")
 PROGRAM = "hal"
@@ -109,118 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-drives", default=None, metavar="FILE", help="can, cia402: the drive file, each joint's counts per rad, gear ratio, direction and offset (docs/deploying.md; default: 2^20 counts per rev, direct, no offset)")
     parser.add_argument("--can-switch-interval", type=positive_float, default=None, metavar="S", help="can: the thread switch interval [s] while the arm runs (e.g. 0.0005; default: the interpreter's, 5 ms)")
     parser.add_argument("--backend-arg", type=key_value, action="append", default=[], metavar="KEY=VALUE", help="extra keyword argument for another registered backend (repeatable)")
-    parser.add_argument("--verbose", "-v", action="store_true")
-    _add_priority(parser)
-    add_zenoh_arguments(parser)
-
-
-#: how many of the latest rendered frames' dot projections the camera keeps for queries
-PROJECTIONS_KEPT = 64
-
-
-class SimCameraPublisher:
-    """Thread publishing the simulated eye-in-hand camera of ``world`` at ``rate_hz``.
-
-    The :class:`sim.camera.SimCamera` is built inside the thread: an offscreen GL context
-    belongs to the thread that made it. Rendered frames go out as BGR images (OpenCV's
-    order, :class:`hal.messages.ImageMsg`), analytic frames as dot pixels; each is stamped
-    when its scene is taken, before the render. For the last :data:`PROJECTIONS_KEPT`
-    rendered frames it answers queries on :func:`vision.node.dot_reference_key` (``?seq=N``) with the
-    model's projection of the dots of image ``N`` (:class:`hal.messages.DotPixelsMsg`, dots
-    0..3 in physical order): what vision asks for when it acquires the target in that image.
-    A query is not a publication, so a recording of the robot's keys does not hold them.
-    """
-
-    def __init__(self, node: NodeRuntime, world, mode: str, rate_hz: float, encoding: str = "raw", size: tuple[int, int] = (640, 480)) -> None:
-        self.node = node
-        self.world = world
-        self.requested_mode = mode
-        self.encoding = encoding
-        self.rate_hz = rate_hz
-        self.size = size
-        self.period = 1.0 / rate_hz
-        self.seq = 0
-        self.mode = ""
-        self.ready = threading.Event()
-        self._projections: dict[int, bytes] = {}  # image seq -> encoded DotPixelsMsg, insertion order
-        self._projections_lock = threading.Lock()
-        self._queryable = None
-        self._thread = threading.Thread(target=self._loop, name="sim-camera", daemon=True)
-
-    def start(self) -> None:
-        if self.requested_mode == "rendered":
-            self._queryable = self.node.session.declare_queryable(dot_reference_key(self.node.keys), self._answer)
-        self._thread.start()
-
-    def join(self, timeout: float = 2.0) -> None:
-        """Wait for the thread to release its renderer (after ``node.stop`` is set).
-
-        The GL context and the MuJoCo world must outlive the last frame: tearing them
-        down under a thread that is still rendering crashes the process.
-        """
-        if self._thread.is_alive():
-            self._thread.join(timeout)
-        if self._queryable is not None:
-            self._queryable.undeclare()
-            self._queryable = None
-
-    def _loop(self) -> None:
-        from sim.camera import SimCamera
-
-        try:
-            camera = SimCamera(self.world, self.requested_mode, self.size[0], self.size[1], self.rate_hz)
-        except Exception as exc:
-            self.node.record_error(f"camera: {exc!r}")
-            self.ready.set()
-            return
-        self.mode = camera.mode
-        if camera.fallback_reason:
-            self.node.record_error(f"camera: rendering unavailable ({camera.fallback_reason}), analytic camera")
-        self.ready.set()
-        stop = self.node.stop
-        next_t = time.monotonic()
-        try:
-            while not stop.is_set():
-                try:
-                    self.publish_one(camera)
-                except Exception as exc:  # the camera failing must not kill the arm's loop
-                    self.node.record_error(f"camera: {exc!r}")
-                next_t += self.period
-                delay = next_t - time.monotonic()
-                if delay < 0:
-                    next_t = time.monotonic()
-                elif stop.wait(delay):
-                    break
-        finally:
-            camera.close()
-
-    def publish_one(self, camera) -> None:
-        self.seq += 1
-        stamp = now_stamp()
-        frame = camera.capture()
-        dots = frame.dots
-        visible = dots.all_visible
-        uv = dots.uv if visible else dots.uv[dots.visible]
-        projection = DotPixelsMsg(self.seq, stamp, camera.width, camera.height, bool(visible), np.asarray(uv, dtype=float).reshape(-1, 2))
-        if frame.image is None:
-            self.node.publish(self.node.keys.dots, projection)
-            return
-        with self._projections_lock:
-            self._projections[self.seq] = projection.encode()
-            while len(self._projections) > PROJECTIONS_KEPT:
-                del self._projections[next(iter(self._projections))]
-        self.node.publish(self.node.keys.image, ImageMsg.from_array(self.seq, stamp, frame.image, self.encoding))
-
-    def _answer(self, query) -> None:
-        """A query ``camera/reference?seq=N`` (Zenoh's thread): the projection of image N, if kept."""
-        try:
-            seq = int(query.parameters.get("seq") or "")
-        except ValueError:
-            return
-        with self._projections_lock:
-            payload = self._projections.get(seq)
-        if payload is not None:
-            query.reply(query.key_expr, payload)
+    add_program_arguments(parser)
 
 
 def _parse_backend_args(items: list[str]) -> dict[str, object]:
@@ -267,16 +149,6 @@ def _can_options(args: argparse.Namespace) -> dict:
         options = relaxed_supervision(args.can_protocol, options)
         log.info("CAN supervision relaxed for a bus through other processes: %s", options)
     return options
-
-
-def choose_camera_mode(requested: str) -> str:
-    """``auto`` -> ``rendered`` when offscreen GL works in this process, else ``analytic``."""
-    if requested != "auto":
-        return requested
-    from sim.gl import rendering_available
-
-    ok, _why = rendering_available()
-    return "rendered" if ok else "analytic"
 
 
 def make_backend(args: argparse.Namespace, camera_mode: str):
@@ -417,14 +289,11 @@ WAITING_NOTICE_S = 5.0
 
 
 def run(args: argparse.Namespace) -> int:
-    return guarded(PROGRAM, lambda: _run(args), verbose=args.verbose, log=log)
+    return run_program(PROGRAM, args, log, _run)
 
 
-def _run(args: argparse.Namespace) -> int:
-    setup_logging(args.verbose)
-    apply_priority(args.nice, log)
-    keys = Keys(args.robot)
-    conf = config_from_args(args, PROGRAM)
+def _run(start: ProgramStart) -> int:
+    args, keys = start.args, start.keys
     _check_model(args)
     _calibration_board(args.calibration_board)  # a bad board file: refused before anything starts
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
@@ -449,7 +318,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         arm.configure()
         arm.activate()
-        with NodeRuntime(PROGRAM, keys, conf, target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
+        with start.runtime(target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
             sender = lambda m: m.controller_id  # noqa: E731
             commands = node.sender_inbox(keys.command, JointVelocityCommand, sender)
             requests = node.sender_inbox(keys.arm_request, ArmRequest, sender)
@@ -534,10 +403,4 @@ def _run(args: argparse.Namespace) -> int:
         arm.stop()
         cleanup()
     return 0
-
-
-def _add_priority(parser: argparse.ArgumentParser) -> None:
-    from hal.runtime.cli_args import add_priority_argument
-
-    add_priority_argument(parser)
 

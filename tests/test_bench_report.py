@@ -71,7 +71,7 @@ def test_vision_benchs_tracked_frames_time_both_window_measurements():
     from hal.tools.bench.vision import DESIRED_POSE, _frames, portable_paths, tracked_case
     from hal.tools.doctor import compiled_vision
     from vision.camera import CameraIntrinsics
-    from vision.pipeline import DesiredFeatures
+    from vision.desired import DesiredFeatures
     from vision.target import TargetModel
     from vision.tracking import COMPILED
 

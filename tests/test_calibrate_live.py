@@ -48,7 +48,7 @@ def test_intrinsics_live_from_vservo_camera(tmp_path):
 
 def test_hand_eye_live_through_a_running_hal(tmp_path):
     from sim.gl import rendering_available
-    from vision.node import default_intrinsics
+    from vision.camera_files import default_intrinsics
 
     ok, why = rendering_available()
     if not ok:

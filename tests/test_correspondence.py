@@ -66,7 +66,8 @@ def test_bad_points_are_refused_with_the_reason():
 
 def _pipeline_case(turn_deg: float):
     from vision.camera import CameraIntrinsics
-    from vision.pipeline import DesiredFeatures, VisionPipeline
+    from vision.desired import DesiredFeatures
+    from vision.pipeline import VisionPipeline
 
     K = CameraIntrinsics.from_fovy(640, 480, 60.0)
     R_goal = rotation_about((1, 0, 0), np.radians(20.0))

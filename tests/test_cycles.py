@@ -205,7 +205,7 @@ def test_run_now_calls_the_step_in_the_listener_exclusive_with_the_loop():
 
 
 def test_vision_processes_in_the_callback_only_while_processing_is_fast_against_the_frames():
-    from vision.node import FramePacing
+    from vision.logic import FramePacing
 
     pacing = FramePacing(fraction=0.5)
     assert pacing.inline(0.0)  # the first frame: nothing known, processed at once

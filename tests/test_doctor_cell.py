@@ -22,7 +22,7 @@ def cli(*argv, timeout=180):
 
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
-    from vision.node import default_intrinsics
+    from vision.camera_files import default_intrinsics
 
     tmp = tmp_path_factory.mktemp("cell")
     assert cli("calibrate", "mount", "--robot-model", "ur5e", "-o", str(tmp / "mount.json")).returncode == 0

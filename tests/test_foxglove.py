@@ -41,7 +41,7 @@ Q = Q_GOAL + np.array([0.1, -1.35, -0.05, 0.05, -0.05, 0.2])  # shoulder lift in
 def setup(tmp_path_factory):
     from hal.robot import RobotModel
     from sim.experiments.demo import teach_goal
-    from vision.node import default_intrinsics
+    from vision.camera_files import default_intrinsics
 
     desired, _ = teach_goal(Q_GOAL, "analytic", tmp_path_factory.mktemp("d"))
     return RobotModel.load("ur5e"), default_intrinsics("ur5e"), desired

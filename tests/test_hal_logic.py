@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hal.messages import ArmRequest, JointVelocityCommand
-from hal.node_logic import FAULT, HalLogic, RecoveryRule
+from hal.logic import FAULT, HalLogic, RecoveryRule
 
 N = 6
 DT = 0.01

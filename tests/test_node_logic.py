@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from controller.messages import ControllerStatus
-from controller.node import ControllerLogic, build_servo
+from controller.logic import ControllerLogic, build_servo
 from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg
 from hal.runtime.codec import decode
 from hal.runtime.node import LoopClock
@@ -34,7 +34,8 @@ def setup(tmp_path_factory):
 
 
 def _vision(desired):
-    from vision.node import VisionLogic, default_intrinsics
+    from vision.camera_files import default_intrinsics
+    from vision.logic import VisionLogic
     from vision.pipeline import VisionPipeline
 
     return VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=desired))
@@ -280,7 +281,7 @@ def test_recorder_decodes_every_sample_into_the_foxglove_view_and_never_raises(s
     from hal.runtime.keys import Keys
     from sim.experiments.foxglove_view import FoxgloveView, RobotInfo
     from sim.experiments.record import ZenohRecorder
-    from vision.node import default_intrinsics
+    from vision.camera_files import default_intrinsics
 
     desired, robot, uv = setup
 
@@ -344,7 +345,7 @@ def test_controller_logic_holds_on_absurd_but_finite_feature_sets_and_never_move
     a hold with the reason, the command stays zero from rest."""
     from dataclasses import replace
 
-    from controller.node import check_features
+    from controller.logic import check_features
 
     desired, robot, uv = setup
     good = _features(_vision(desired), uv, 1)
@@ -407,7 +408,7 @@ def test_controller_logic_re_armed_keeps_its_stack_and_restarts_from_rest(setup)
 
 
 def test_desired_features_are_checked_at_load(tmp_path, setup):
-    from vision.node import InvalidDesired, load_desired
+    from vision.desired import DesiredFormatError, load_desired
 
     desired, _robot, _uv = setup
     path = tmp_path / "d.json"
@@ -416,9 +417,9 @@ def test_desired_features_are_checked_at_load(tmp_path, setup):
     data = json.loads(path.read_text())
     for field, value in (("s_star", [float("nan")] * 6), ("s_star", [0.0] * 5), ("area_ref", -1.0), ("uv", [[1, 2]])):
         path.write_text(json.dumps({**data, field: value}))
-        with pytest.raises(InvalidDesired):
+        with pytest.raises(DesiredFormatError):
             load_desired(str(path))
-    with pytest.raises(InvalidDesired, match="missing"):
+    with pytest.raises(DesiredFormatError, match="missing"):
         load_desired(str(tmp_path / "missing.json"))
 
 

@@ -10,10 +10,9 @@ from vision.camera import CameraIntrinsics
 from vision.exceptions import SourceError, SourceExhausted, TooFewDots, VisionError
 from vision.features import feature_error, moment_features
 from vision.geometry import rotation_about, transform, viewing_pose
+from vision.desired import DesiredFeatures, DesiredFormatError
 from vision.pipeline import (
     LOST_REASONS,
-    DesiredFeatures,
-    DesiredFormatError,
     TargetLost,
     VisionPipeline,
 )

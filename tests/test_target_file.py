@@ -14,7 +14,8 @@ from hal.tools.cli import main
 from vision.camera import CameraIntrinsics
 from vision.exceptions import VisionError
 from vision.geometry import viewing_pose
-from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.desired import DesiredFeatures
+from vision.pipeline import VisionPipeline
 from vision.target import TargetModel
 
 INTR = CameraIntrinsics.from_fovy(640, 480, 50.0)

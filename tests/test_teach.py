@@ -9,7 +9,7 @@ from hal.tools.cli import main
 from vision.camera import CameraIntrinsics
 from vision.features import feature_error
 from vision.geometry import viewing_pose
-from vision.pipeline import DesiredFeatures
+from vision.desired import DesiredFeatures
 from vision.synthetic import render_target
 from vision.target import TargetModel
 
@@ -53,7 +53,7 @@ def test_the_shipped_sample_goal_image_teaches_a_goal(tmp_path):
     from pathlib import Path
 
     from hal.tools.cli import main
-    from vision.pipeline import DesiredFeatures
+    from vision.desired import DesiredFeatures
 
     samples = Path(__file__).resolve().parents[1] / "vision" / "samples"
     out = tmp_path / "desired.json"
@@ -70,7 +70,7 @@ def test_vision_labels_an_acquired_target_by_the_simulated_cameras_projection():
     is tracked, nobody is asked; a source that has no answer leaves the image's own rule."""
     from hal.messages import ImageMsg
     from vision.geometry import transform
-    from vision.node import VisionLogic
+    from vision.logic import VisionLogic
     from vision.pipeline import VisionPipeline
 
     target = TargetModel()

@@ -9,7 +9,8 @@ from vision.camera import CameraIntrinsics
 from vision.detect import DotDetector
 from vision.exceptions import VisionError
 from vision.geometry import rotation_about, transform, viewing_pose
-from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.desired import DesiredFeatures
+from vision.pipeline import VisionPipeline
 from vision.synthetic import random_dot_sequence, render_discs, render_target
 from vision.target import TargetModel
 from vision.tracking import COMPILED, TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost

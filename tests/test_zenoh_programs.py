@@ -271,7 +271,7 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             assert proc.returncode == 0, proc.stdout + proc.stderr
-            from vision.pipeline import DesiredFeatures
+            from vision.desired import DesiredFeatures
 
             assert DesiredFeatures.load(goal).s_star.shape == (6,)
             w.close()
@@ -407,8 +407,8 @@ def test_through_a_router_with_the_camera_program_as_image_source(tmp_path, desi
     camera's images for vision: it is given their intrinsics."""
     import cv2
 
-    from vision.node import default_intrinsics
-    from vision.pipeline import DesiredFeatures
+    from vision.camera_files import default_intrinsics
+    from vision.desired import DesiredFeatures
     from vision.synthetic import render_discs
 
     desired = DesiredFeatures.load(desired_file)

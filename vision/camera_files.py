@@ -13,6 +13,10 @@
 ``fmt`` or else the suffix (``.json`` vservo, ``.yaml``/``.yml`` ROS). A file that is not one of
 them, or that holds a camera vservo cannot use (a fisheye ``equidistant`` model, a rectified
 stereo camera), is refused with :class:`~vision.exceptions.InvalidIntrinsics` saying why.
+
+For the programs: :func:`load_checked_intrinsics` (``--intrinsics FILE``: the file checked,
+then plausible values, :func:`check_intrinsics`) and :func:`default_intrinsics` (the simulated
+camera of a robot model).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hal.files import file_problem
 from vision.camera import CameraIntrinsics
 from vision.exceptions import InvalidIntrinsics
 
@@ -232,3 +237,43 @@ def _ros_text(intrinsics: CameraIntrinsics, camera_name: str) -> str:
         "rectification_matrix": matrix(np.eye(3)), "projection_matrix": matrix(P),
     }  # fmt: skip
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+
+
+def load_checked_intrinsics(path: str | Path) -> CameraIntrinsics:
+    """The intrinsics a program is given (``--intrinsics FILE``): :func:`load_intrinsics`,
+    checked (:func:`check_intrinsics`); :class:`ValueError` naming the file for anything else:
+    no such file, not a regular file (a FIFO would block the read), not intrinsics (an image
+    given by mistake), bad values."""
+    from hal.errors import VservoError
+
+    problem = file_problem(path)
+    if problem:
+        raise ValueError(f"intrinsics {path}: {problem}")
+    try:
+        intrinsics = load_intrinsics(path)
+    except VservoError as exc:
+        raise ValueError(f"intrinsics {path}: {exc}") from None
+    check_intrinsics(intrinsics, str(path))
+    return intrinsics
+
+
+def check_intrinsics(intr, source: str) -> None:
+    """Finite positive focal lengths [px], the principal point [px] inside the image, a
+    positive size; :class:`ValueError` with the source and the value otherwise."""
+    values = [intr.fx, intr.fy, intr.cx, intr.cy]
+    if not all(np.isfinite(v) for v in values) or not (intr.fx > 0 and intr.fy > 0):
+        raise ValueError(f"intrinsics {source}: focal lengths must be finite and > 0 and the principal point finite (fx {intr.fx}, fy {intr.fy}, cx {intr.cx}, cy {intr.cy})")
+    if not (intr.width > 0 and intr.height > 0 and 0 <= intr.cx <= intr.width and 0 <= intr.cy <= intr.height):
+        raise ValueError(f"intrinsics {source}: principal point ({intr.cx}, {intr.cy}) outside the {intr.width}x{intr.height} image")
+
+
+def default_intrinsics(robot: str, width: int = 640, height: int = 480) -> CameraIntrinsics:
+    """Intrinsics of the simulated eye-in-hand camera of ``robot`` (its MJCF's fovy)."""
+    import xml.etree.ElementTree as ET
+
+    from hal.robot import robot_path
+
+    for cam in ET.parse(robot_path(robot)).getroot().iter("camera"):
+        if cam.get("name") == "eye_in_hand":
+            return CameraIntrinsics.from_fovy(width, height, float(cam.get("fovy", "45")))
+    raise ValueError(f"robot {robot!r} has no eye_in_hand camera: give --intrinsics")

@@ -25,7 +25,7 @@ import numpy as np
 
 from vision.exceptions import InvalidPoints, PoseEstimationError
 from vision.geometry import rotation_angle
-from vision.labelling import order_by_angle
+from vision.labelling import initial_permutation, order_by_angle
 from vision.pose import estimate_pose
 from vision.target import TargetModel
 
@@ -96,3 +96,23 @@ def pose_consistent_permutation(xy, target: TargetModel, taught_xy) -> np.ndarra
         raise NoConsistentLabelling(best_rms, tuple(p.shape))
     consistent = [f for f in fits if f[0] <= FIT_FACTOR * best_rms + FIT_SLACK]
     return min(consistent, key=lambda f: f[1])[2]
+
+
+def first_view_permutation(xy, target: TargetModel, depth_mode: str) -> np.ndarray:
+    """Labels for a first view with nothing to match (no reference, no taught order): the image
+    rule (:func:`vision.labelling.initial_permutation`, which defines the physical order at
+    teach time).  The rule can take a short edge for a long one under strong perspective; with
+    PnP available (``depth_mode`` "pnp"), the rule's labelling and the one shifted by one point
+    are both fitted to the model and the better fit wins."""
+    perm = initial_permutation(xy)
+    if depth_mode != "pnp":
+        return perm
+    best, best_rms = perm, np.inf
+    for candidate in (perm, np.roll(perm, -1)):
+        try:
+            rms = estimate_pose(xy[candidate], target).reprojection_rms
+        except PoseEstimationError:
+            continue
+        if rms < best_rms * 0.5 or (candidate is perm and rms <= best_rms):
+            best, best_rms = candidate, rms
+    return best

@@ -27,18 +27,15 @@ A lost target (dots missing, too many, merged, out of the image, degenerate) is 
 ``FeatureSet.valid`` is False, ``lost_reason`` one of :data:`LOST_REASONS` and ``lost_detail``
 the explanation; nothing is raised, so a control loop never crashes on a bad frame.
 
-:class:`DesiredFeatures` (s*, a*, Z*, the labelled pixels) is the goal, stored as a small JSON
-file; it comes from a taught view (:meth:`VisionPipeline.teach`, image or pixels) or from a
-desired camera-from-target pose (:meth:`DesiredFeatures.from_pose`).
+:class:`vision.desired.DesiredFeatures` (s*, a*, Z*, the labelled pixels) is the goal, stored
+as a small JSON file; it comes from a taught view (:meth:`VisionPipeline.teach`, image or
+pixels) or from a desired camera-from-target pose (:meth:`DesiredFeatures.from_pose`).
 """
 
 from __future__ import annotations
 
-import json
-import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -46,6 +43,7 @@ from vision.camera import CameraIntrinsics
 from vision.correspondence import (
     NoConsistentLabelling,
     assign_to_reference,
+    first_view_permutation,
     pose_consistent_permutation,
 )
 from vision.detect import DetectorConfig, DotDetector, to_grey
@@ -57,15 +55,14 @@ from vision.exceptions import (
     VisionError,
 )
 from vision.features import (
-    FEATURE_NAMES,
     METHODS,
     feature_error,
     moment_features,
     task_rows,
 )
-from vision.geometry import transform
-from vision.labelling import PointLabeller, initial_permutation
-from vision.pose import DEPTH_MODES, TargetPose, estimate_pose, pnp_depths
+from vision.labelling import PointLabeller
+from vision.desired import DesiredFeatures
+from vision.pose import DEPTH_MODES, TargetPose, pnp_depths
 from vision.target import TargetModel
 from vision.tracking import TRACK_LOSS_REASONS, DotTracker, TrackerConfig, TrackLost
 
@@ -83,15 +80,6 @@ class TargetLost(VisionError):
         self.reason = reason
         self.detail = detail
         super().__init__(f"target lost ({reason}): {detail}")
-
-
-class DesiredFormatError(VisionError):
-    """A desired-features file that is not one (wrong schema, version or content)."""
-
-    def __init__(self, path: str, reason: str):
-        self.path = path
-        self.reason = reason
-        super().__init__(f"desired features {path}: {reason}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,135 +132,6 @@ def lost_feature_set(stamp, reason: str, detail: str, uv=None, timings=None, *, 
     return FeatureSet(stamp=float(stamp), valid=False, lost_reason=reason, lost_detail=detail,
                       uv=None if uv is None else np.asarray(uv, dtype=float), timings=timings or {},
                       track_lost=track_lost)
-
-
-# ---------------------------------------------------------------------------- desired features
-@dataclass(frozen=True, eq=False)
-class DesiredFeatures:
-    """The goal: s_star (6,), area_ref a* = mu20 + mu02 and depth_ref Z* [m] at the desired
-    view (a_n* = Z*), uv (4, 2) its labelled pixels, diagonal used for alpha, how the depths
-    were obtained ("pose", "pnp" or "prior"), and the ``target`` it was taught with (stored in
-    the file: ``vservo vision`` measures with that target; None in files from before it was)."""
-
-    s_star: np.ndarray
-    area_ref: float
-    depth_ref: float
-    uv: np.ndarray
-    diagonal: tuple[int, int] = (0, 2)
-    depth_mode: str = "pnp"
-    target: TargetModel | None = None
-
-    SCHEMA = "vservo.vision.desired"
-    VERSION = 1
-
-    @classmethod
-    def from_normalized(cls, uv, xy, depths, *, diagonal=(0, 2), depth_mode: str, target: TargetModel | None = None) -> DesiredFeatures:
-        """From labelled pixels, their normalised coordinates and depths [m] (of ``target``)."""
-        z = np.asarray(depths, dtype=float)
-        depth_ref = float(1.0 / np.mean(1.0 / z))
-        xy = np.asarray(xy, dtype=float)
-        xt = xy - xy.mean(axis=0)
-        area_ref = float(np.sum(xt * xt))
-        f = moment_features(xy, z, area_ref=area_ref, depth_ref=depth_ref, diagonal=diagonal)
-        return cls(s_star=f.s, area_ref=area_ref, depth_ref=depth_ref, uv=np.asarray(uv, dtype=float),
-                   diagonal=tuple(int(i) for i in diagonal), depth_mode=depth_mode, target=target)
-
-    @classmethod
-    def from_pixels(cls, uv, intrinsics: CameraIntrinsics, target: TargetModel | None = None, *,
-                    depth_mode: str = "pnp", depth_prior: float | None = None, labelled: bool = False,
-                    diagonal=(0, 2)) -> DesiredFeatures:
-        """Teach from the dots' pixels (labelled afresh unless ``labelled``).  Depths by PnP of the
-        target model, or ``depth_prior`` [m] for every point (``depth_mode="prior"``)."""
-        target = target or TargetModel()
-        uv = np.asarray(uv, dtype=float)
-        xy = intrinsics.pixel_to_normalized(uv)
-        if not labelled:
-            perm = _acquisition_permutation(xy, target, depth_mode)
-            uv, xy = uv[perm], xy[perm]
-        if depth_mode == "pnp":
-            depths, _ = pnp_depths(xy, target)
-        elif depth_mode == "prior":
-            if depth_prior is None or not depth_prior > 0:
-                raise VisionError(f"depth_mode='prior' needs depth_prior > 0 [m], got {depth_prior}")
-            depths = np.full(len(xy), float(depth_prior))
-        else:
-            raise VisionError(f"depth_mode must be one of {DEPTH_MODES}, got {depth_mode!r}")
-        return cls.from_normalized(uv, xy, depths, diagonal=diagonal, depth_mode=depth_mode, target=target)
-
-    @classmethod
-    def from_pose(cls, R, t, intrinsics: CameraIntrinsics, target: TargetModel | None = None, *,
-                  diagonal=(0, 2)) -> DesiredFeatures:
-        """Goal from a desired camera-from-target pose (R, t): the model's dots projected, with
-        their exact depths, labelled in the model's order."""
-        target = target or TargetModel()
-        P = transform(R, t, target.points)
-        if np.any(P[:, 2] <= 0):
-            raise VisionError(f"desired pose puts target dots behind the camera (depths {P[:, 2].tolist()})")
-        xy = P[:, :2] / P[:, 2:3]
-        uv = intrinsics.normalized_to_pixel(xy)
-        return cls.from_normalized(uv, xy, P[:, 2], diagonal=diagonal, depth_mode="pose", target=target)
-
-    # ---- JSON
-    def to_dict(self) -> dict:
-        return {
-            "schema": self.SCHEMA, "version": self.VERSION,
-            "feature_names": list(FEATURE_NAMES), "s_star": [float(v) for v in self.s_star],
-            "area_ref": self.area_ref, "depth_ref": self.depth_ref,
-            "uv": np.asarray(self.uv, dtype=float).tolist(), "diagonal": list(self.diagonal),
-            "depth_mode": self.depth_mode,
-            **({} if self.target is None else {"target": self.target.to_dict()}),
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict, source: str = "<dict>") -> DesiredFeatures:
-        if not isinstance(data, dict) or data.get("schema") != cls.SCHEMA:
-            raise DesiredFormatError(source, f"schema is not {cls.SCHEMA!r}")
-        if data.get("version") != cls.VERSION:
-            raise DesiredFormatError(source, f"version {data.get('version')!r}, this code reads {cls.VERSION}")
-        try:
-            s_star = np.asarray(data["s_star"], dtype=float)
-            uv = np.asarray(data["uv"], dtype=float)
-            area_ref, depth_ref = float(data["area_ref"]), float(data["depth_ref"])
-            diagonal = tuple(int(i) for i in data.get("diagonal", (0, 2)))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DesiredFormatError(source, f"bad or missing field: {exc}") from exc
-        if s_star.shape != (6,) or uv.ndim != 2 or uv.shape[1] != 2 or not (area_ref > 0 and depth_ref > 0):
-            raise DesiredFormatError(source, "s_star must have 6 values, uv (N, 2), area_ref and depth_ref > 0")
-        try:
-            target = None if data.get("target") is None else TargetModel.from_dict(data["target"], f"{source}: target")
-        except VisionError as exc:
-            raise DesiredFormatError(source, str(exc)) from None
-        return cls(s_star=s_star, area_ref=area_ref, depth_ref=depth_ref, uv=uv, diagonal=diagonal,
-                   depth_mode=str(data.get("depth_mode", "pnp")), target=target)
-
-    def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def load(cls, path: str | Path) -> DesiredFeatures:
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 text at all (an image)
-            raise DesiredFormatError(str(path), f"cannot read JSON: {exc}") from exc
-        return cls.from_dict(data, str(path))
-
-
-def _acquisition_permutation(xy, target: TargetModel, depth_mode: str) -> np.ndarray:
-    """Labels for a first view.  The image rule (labelling.initial_permutation) can take a short
-    edge for a long one under strong perspective; with PnP available, the rule's labelling and
-    the one shifted by one point are both fitted to the model and the better fit wins."""
-    perm = initial_permutation(xy)
-    if depth_mode != "pnp":
-        return perm
-    best, best_rms = perm, np.inf
-    for candidate in (perm, np.roll(perm, -1)):
-        try:
-            rms = estimate_pose(xy[candidate], target).reprojection_rms
-        except PoseEstimationError:
-            continue
-        if rms < best_rms * 0.5 or (candidate is perm and rms <= best_rms):
-            best, best_rms = candidate, rms
-    return best
 
 
 # ---------------------------------------------------------------------------- pipeline
@@ -481,7 +340,7 @@ class VisionPipeline:
             taught = self.intrinsics.pixel_to_normalized(self.desired.uv)
             return pose_consistent_permutation(xy, self.target, taught)
         self.last_acquisition = "image"
-        return _acquisition_permutation(xy, self.target, self.depth_mode)
+        return first_view_permutation(xy, self.target, self.depth_mode)
 
     def _normalized(self, uv: np.ndarray) -> np.ndarray:
         """(N, 2) normalised coordinates of checked (finite, (N, 2)) pixels [px]."""
@@ -577,6 +436,3 @@ class VisionPipeline:
                           depths=depths, depth_source=source, target_pose=pose, timings=timings,
                           tracked=tracked, track_lost=track_lost)
 
-
-#: former private name, used by vision/node.py
-_lost = lost_feature_set

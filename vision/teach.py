@@ -28,7 +28,8 @@ from vision.detect import DetectorConfig
 from vision.exceptions import VisionError
 from vision.features import FEATURE_NAMES, moment_features
 from vision.geometry import rotation_from_vector
-from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.desired import DesiredFeatures
+from vision.pipeline import VisionPipeline
 from vision.pose import DEPTH_MODES, pnp_depths
 from vision.target import TargetModel
 
@@ -36,7 +37,7 @@ from vision.target import TargetModel
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     # the programs' command-line conventions (one-line errors, checked values), through the
     # vision program's module: vision's cores do not import the runtime (pyproject.toml)
-    from vision.node import cli_args
+    from hal.runtime import cli_args
 
     cli_args.one_line_errors(parser)
     goal = parser.add_mutually_exclusive_group(required=True)
@@ -76,9 +77,9 @@ def _intrinsics(args) -> CameraIntrinsics:
     """The camera of ``--intrinsics``, else of ``--fovy`` and ``--size`` (``run`` has checked
     that one is given; ``--size`` is already ``WIDTHxHEIGHT``, :func:`cli_args.image_size`)."""
     if args.intrinsics is not None:
-        from vision.node import load_intrinsics
+        from vision.camera_files import load_checked_intrinsics
 
-        return load_intrinsics(str(args.intrinsics))
+        return load_checked_intrinsics(str(args.intrinsics))
     width, height = (int(v) for v in args.size.split("x"))
     return CameraIntrinsics.from_fovy(width, height, args.fovy)
 
@@ -98,13 +99,13 @@ def _summary(desired: DesiredFeatures, intrinsics: CameraIntrinsics, target: Tar
 def run(args: argparse.Namespace) -> int:
     """``vservo teach``: exit 0 written, 1 runtime error (unreadable image, unwritable
     output), 2 usage (no camera given), 3 refused (badly conditioned goal)."""
-    from vision.node import cli_args
+    from hal.runtime import cli_args
 
     return cli_args.guarded("teach", lambda: _run(args))
 
 
 def _run(args: argparse.Namespace) -> int:
-    from vision.node import cli_args
+    from hal.runtime import cli_args
 
     if args.intrinsics is None and args.fovy is None:
         raise cli_args.UsageError("", "give the camera: --intrinsics FILE or --fovy DEG [--size WxH]")

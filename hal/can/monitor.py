@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import struct
 import sys
 import time
@@ -25,6 +24,7 @@ from dataclasses import dataclass, field
 import can
 
 from hal.can import cia402 as co
+from hal.can.logs import sigterm_as_interrupt
 from hal.can import piper as pp
 
 PROTOCOL_CHOICES = ("auto", "cia402", "piper")
@@ -208,19 +208,6 @@ class TrafficDecoder:
                 f"{j:>5}  {v.state:<24} {v.position:>+14.5f}  {v.velocity:>+16.4f}  {v.command:>+7.4f}  {v.frames:>6}"
             )
         return "\n".join(lines)
-
-
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
-def sigterm_as_interrupt() -> None:
-    """SIGTERM ends a CAN program like Ctrl-C does (its cleanup runs). Only the main
-    thread can install a handler: elsewhere (a program run in a thread) this is a no-op."""
-    import threading
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _interrupt)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -502,8 +502,7 @@ def make_server(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, interface
 
 
 def run(args: argparse.Namespace) -> int:
-    from hal.can.logs import configure_can_logging
-    from hal.can.monitor import sigterm_as_interrupt
+    from hal.can.logs import configure_can_logging, sigterm_as_interrupt
 
     configure_can_logging(args.verbose)
     logging.getLogger("can_remote").setLevel(logging.INFO if args.verbose else logging.WARNING)

@@ -28,12 +28,12 @@ import math
 import os
 import re
 import socket
-import stat
 import sys
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from hal.files import file_problem
 from hal.runtime.errors import RuntimeFault
 
 #: exit status of a command-line mistake (argparse's)
@@ -228,24 +228,6 @@ def host_name(text: str) -> str:
 
 
 # ------------------------------------------------------------------ checks at the edge
-def file_problem(path: str | Path) -> str:
-    """Why ``path`` cannot be read as a file ("" when it can): it does not exist, is a
-    folder, or is not a regular file (a FIFO, whose read would wait for a writer; a device)."""
-    try:
-        mode = os.stat(path).st_mode
-    except FileNotFoundError:
-        return "no such file"
-    except OSError as exc:
-        return exc.strerror or str(exc)
-    if stat.S_ISDIR(mode):
-        return "a folder, not a file"
-    if not stat.S_ISREG(mode):
-        return "not a regular file (a FIFO or a device)"
-    if not os.access(path, os.R_OK):
-        return "not readable (permission denied)"
-    return ""
-
-
 def input_file(path: str | Path, what: str) -> Path:
     """``path`` if it is an existing, readable regular file; else :class:`ProgramError`
     ``"<what> <path>: <why>"`` (:func:`file_problem`)."""

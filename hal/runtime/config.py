@@ -124,7 +124,7 @@ def make_config(
     if shm not in SHM_MODES:
         raise ZenohConfigError(f"shared memory mode {shm!r}: one of {', '.join(SHM_MODES)}")
     if config_file is not None:
-        from hal.runtime.cli_args import file_problem
+        from hal.files import file_problem
 
         path = Path(config_file)
         problem = file_problem(path)

@@ -10,6 +10,7 @@ robots share one Zenoh network without seeing each other's messages.
 | ``vservo/<robot>/hal/status`` | hal | :class:`hal.messages.HalStatus` |
 | ``vservo/<robot>/camera/image`` | camera, or hal (sim backend) | :class:`hal.messages.ImageMsg` |
 | ``vservo/<robot>/camera/dots`` | hal (sim backend, analytic camera) | :class:`hal.messages.DotPixelsMsg` |
+| ``vservo/<robot>/camera/reference`` | hal (sim backend), a queryable | :class:`hal.messages.DotPixelsMsg`: the dots' projection in its image ``?seq=N`` |
 | ``vservo/<robot>/vision/features`` | vision | :class:`vision.messages.FeatureSetMsg` |
 | ``vservo/<robot>/controller/command`` | controller | :class:`controller.messages.JointVelocityCommand` |
 | ``vservo/<robot>/controller/arm`` | controller | :class:`controller.messages.ArmRequest` |
@@ -79,6 +80,13 @@ class Keys:
     @property
     def dots(self) -> str:
         return f"{self.root}/camera/dots"
+
+    @property
+    def camera_reference(self) -> str:
+        """Where a simulated camera answers queries ``?seq=N`` with the model's projection of
+        the dots in its rendered image N (:class:`sim.camera_publisher.SimCameraPublisher`); a real camera
+        does not answer (``vservo vision`` then needs its intrinsics)."""
+        return f"{self.root}/camera/reference"
 
     @property
     def features(self) -> str:

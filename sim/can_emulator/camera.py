@@ -3,7 +3,7 @@
 The emulator process owns the simulated world (the MuJoCo joints behind the emulated
 drives), so it is the one that can see it: :class:`EmulatorCamera` publishes the
 camera of that world as the camera program would, as the HAL's sim backend does
-(:class:`hal.node.SimCameraPublisher`): ``analytic`` dot pixels
+(:class:`sim.camera_publisher.SimCameraPublisher`): ``analytic`` dot pixels
 (:class:`hal.messages.DotPixelsMsg` on ``vservo/<robot>/camera/dots``) or ``rendered``
 images (:class:`hal.messages.ImageMsg` on ``vservo/<robot>/camera/image``), from a thread
 at ``rate`` [Hz]. The Zenoh program name is ``camera`` (liveliness ``alive/camera``,
@@ -46,7 +46,7 @@ class EmulatorCamera:
 
     ``keys``: :class:`hal.runtime.keys.Keys` of the robot; ``conf``: the Zenoh
     configuration (:func:`hal.runtime.config.config_from_args`); ``mode``: "analytic" or
-    "rendered" (resolve "auto" with :func:`hal.node.choose_camera_mode` first; a rendered
+    "rendered" (resolve "auto" with :func:`sim.camera_publisher.choose_camera_mode` first; a rendered
     camera whose offscreen GL fails falls back to analytic, and says so in its health);
     ``rate`` [Hz]; ``encoding``: "raw", "jpeg" or "png" (rendered images).
     """
@@ -57,7 +57,7 @@ class EmulatorCamera:
         if not rate > 0:
             raise ValueError(f"camera rate must be > 0 Hz, got {rate}")
         from hal.errors import VservoError
-        from hal.node import SimCameraPublisher
+        from sim.camera_publisher import SimCameraPublisher
         from hal.runtime.node import NodeRuntime
 
         self.node = NodeRuntime(PROGRAM, keys, conf, target_rate_hz=rate, recoverable=(VservoError,))

@@ -173,8 +173,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     from hal.can.bus import CanBusError, open_bus
-    from hal.can.logs import configure_can_logging
-    from hal.can.monitor import sigterm_as_interrupt
+    from hal.can.logs import configure_can_logging, sigterm_as_interrupt
     from sim.can_emulator.setup import make_emulator, make_joints
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s %(levelname)s %(message)s")
@@ -185,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     camera_mode = args.camera
     if camera_mode != "none":
-        from hal.node import choose_camera_mode
+        from sim.camera_publisher import choose_camera_mode
 
         camera_mode = choose_camera_mode(camera_mode)
         if camera_mode == "rendered":

@@ -71,7 +71,9 @@ VISION_IDLE_S, CONTROL_IDLE_S = 1.0 / 30.0, 0.005
 
 def _vision_logic(desired: Path):
     """The vision program's core for the bench's camera (UR5e intrinsics) and goal ``desired``."""
-    from vision.node import VisionLogic, default_intrinsics, load_desired
+    from vision.camera_files import default_intrinsics
+    from vision.desired import load_desired
+    from vision.logic import VisionLogic
     from vision.pipeline import VisionPipeline
 
     return VisionLogic(VisionPipeline(default_intrinsics("ur5e"), desired=load_desired(str(desired))))
@@ -91,10 +93,10 @@ def vision_processing(image: np.ndarray, desired: Path, n: int, idle_s: float = 
 
 def controller_cycle(image: np.ndarray, desired: Path, n: int, idle_s: float = 0.0) -> dict:
     """The controller program's cycle on the feature set of ``image``, timed in this
-    process: :meth:`controller.node.ControllerLogic.step` (checks, camera Jacobian, the
+    process: :meth:`controller.logic.ControllerLogic.step` (checks, camera Jacobian, the
     servo) of the full method on the UR5e at the goal, armed; ``idle_s`` [s] of sleep before
     each call (cold caches)."""
-    from controller.node import ControllerLogic, build_servo
+    from controller.logic import ControllerLogic, build_servo
     from hal.messages import HalStatus, ImageMsg, JointStateMsg
     from hal.robot import RobotModel
     from sim.experiments.scenario import UR5E_GOAL
@@ -123,8 +125,7 @@ def measure_image_to_command(quick: bool, *, feature_sync: bool = True, shm: str
     from hal.runtime.node import LoopClock, NodeRuntime
     from hal.runtime.processes import Program, Watcher, free_tcp_port
     from sim.experiments.scenario import UR5E_GOAL
-    from vision.camera_files import save_intrinsics
-    from vision.node import default_intrinsics
+    from vision.camera_files import default_intrinsics, save_intrinsics
 
     keys = Keys("benchimg")
     if image is None:

@@ -41,7 +41,8 @@ from vision.detect import DotDetector
 from vision.features import moment_features
 from vision.geometry import rotation_about, transform, viewing_pose
 from vision.labelling import PointLabeller
-from vision.pipeline import DesiredFeatures, VisionPipeline
+from vision.desired import DesiredFeatures
+from vision.pipeline import VisionPipeline
 from vision.pose import estimate_pose, pnp_depths
 from vision.synthetic import random_dot_sequence, render_target
 from vision.target import TargetModel

@@ -138,7 +138,7 @@ class Refusal:
 
 
 class HalLogic:
-    """The command gate of :mod:`hal.node_logic`.
+    """The command gate of :mod:`hal.logic`.
 
     :param v_max: per-joint velocity limits (n,) [rad/s or m/s].
     :param decel: per-joint deceleration (n,) [rad/s² or m/s²] of a watchdog stop, also
