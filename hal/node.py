@@ -125,7 +125,7 @@ def _parse_backend_args(items: list[str]) -> dict[str, object]:
 def _can_options(args: argparse.Namespace) -> dict:
     """CanArm keyword arguments from the --can-* options and --backend-arg (a bad value:
     :class:`UsageError`)."""
-    from hal.can.driver import relaxed_supervision
+    from hal.can.supervision import relaxed_supervision
 
     options = _parse_backend_args(args.backend_arg)
     proto = {}

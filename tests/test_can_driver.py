@@ -459,7 +459,7 @@ BUSES = ["remote"] + (["socketcan"] if CHANNEL else [])
 def two_process_bus(request):
     """(interface, channel, CanArm options) of a bus another process can reach (through the
     virtual bus's server, at 100 Hz with the relaxed deadlines: the machine is shared)."""
-    from hal.can.driver import relaxed_supervision
+    from hal.can.supervision import relaxed_supervision
 
     if request.param == "socketcan":
         yield "socketcan", CHANNEL, {"rate": RATE}

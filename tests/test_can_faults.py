@@ -263,7 +263,8 @@ def test_bus_off_error_frame_is_reported_as_bus_off():
 
 
 def test_the_realtime_arm_leaves_the_switch_interval_alone_unless_asked():
-    from hal.can.driver import _acquire_switch_interval, _release_switch_interval
+    from hal.can.clock import acquire_switch_interval as _acquire_switch_interval
+    from hal.can.clock import release_switch_interval as _release_switch_interval
 
     before = sys.getswitchinterval()
     _acquire_switch_interval(0.0005)

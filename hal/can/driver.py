@@ -41,7 +41,6 @@ import collections
 import logging
 import queue
 import struct
-import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -55,67 +54,22 @@ from hal.arm.watchdog import CommandWatchdog
 from hal.arm.interface import ArmInterface, LifecycleState
 from hal.arm.limits import JointLimits
 from hal.can.bus import CanBusError, open_bus  # noqa: F401  (open_bus: re-exported)
-from hal.can.clock import MonotonicClock, SteppedClock
+from hal.can.clock import MonotonicClock, SteppedClock, acquire_switch_interval, release_switch_interval
 from hal.can.protocol import READER_ERROR, BadFrame, CanLink, CanProtocol, CycleCommand, Intent, make_protocol
-from hal.can.supervision import BadFrameCounter, BadFrames, FollowingError, FollowingMonitor, StalledFeedback
+from hal.can.supervision import (  # noqa: F401  (relaxed_supervision: re-exported)
+    BadFrameCounter,
+    BadFrames,
+    FollowingError,
+    FollowingMonitor,
+    StalledFeedback,
+    relaxed_supervision,
+)
 
 log = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "stepped")
-#: [s] a thread switch interval short enough for a real-time cycle (CPython's default: 5 ms)
-REALTIME_SWITCH_INTERVAL = 0.0005
 #: SocketCAN error class "bus-off" in an error frame's id (linux/can/error.h CAN_ERR_BUSOFF)
 CAN_ERR_BUSOFF = 0x40
-
-#: Supervision deadlines for a bus whose frames cross other processes on a shared machine
-#: (``vservo can-bus``, python-can-remote): a frame there takes 0.3-3 ms and a process may
-#: not run for tens of ms, which the hardware defaults (3 cycles, 80 ms heartbeat, 50 ms
-#: RPDO deadline, 20 ms following time-out) would take for dead drives.  CanArm keyword
-#: arguments; "protocol_options" per protocol.  Detection takes longer, by these figures.
-RELAXED_SUPERVISION: dict = {
-    "stale_limit": 10,
-    "following_timeout": 0.1,
-    "protocol_options": {
-        "cia402": {"heartbeat_timeout": 0.25, "rpdo_deadline": 0.25},
-        "piper": {"status_timeout": 0.25},
-    },
-}
-
-
-def relaxed_supervision(protocol: str, options: dict | None = None) -> dict:
-    """CanArm keyword arguments: ``options`` over :data:`RELAXED_SUPERVISION` for ``protocol``
-    (explicit options win, also inside ``protocol_options``)."""
-    out = {k: v for k, v in RELAXED_SUPERVISION.items() if k != "protocol_options"}
-    proto = dict(RELAXED_SUPERVISION["protocol_options"].get(protocol, {}))
-    options = dict(options or {})
-    proto.update(options.pop("protocol_options", {}) or {})
-    out.update(options)
-    out["protocol_options"] = proto
-    return out
-
-
-_switch_lock = threading.Lock()
-_switch_users: list[float] = []  # the interval each open arm asked for
-_switch_saved: list[float] = []  # the process's own, restored when the last arm closes
-
-
-def _acquire_switch_interval(interval: float) -> None:
-    with _switch_lock:
-        if not _switch_users:
-            _switch_saved[:] = [sys.getswitchinterval()]
-        _switch_users.append(interval)
-        sys.setswitchinterval(min(_switch_saved[0], *_switch_users))
-
-
-def _release_switch_interval(interval: float) -> None:
-    with _switch_lock:
-        if interval in _switch_users:
-            _switch_users.remove(interval)
-        if _switch_saved:
-            sys.setswitchinterval(min(_switch_saved[0], *_switch_users) if _switch_users else _switch_saved[0])
-        if not _switch_users:
-            _switch_saved.clear()
-
 
 class CanArm(ArmInterface):
     """An arm on a CAN bus.
@@ -509,7 +463,7 @@ class CanArm(ArmInterface):
         if self.clock_mode == "realtime":
             if self.switch_interval is not None and not self._switch_held:
                 # CPython lets a thread hold the GIL 5 ms by default: longer than a cycle
-                _acquire_switch_interval(self.switch_interval)
+                acquire_switch_interval(self.switch_interval)
                 self._switch_held = True
             self._stop_thread.clear()
             self._thread = threading.Thread(target=self._realtime_loop, name="can-arm-cycle", daemon=True)
@@ -603,7 +557,7 @@ class CanArm(ArmInterface):
             self._shutdown_link(link)
         if self._switch_held:
             self._switch_held = False
-            _release_switch_interval(self.switch_interval)
+            release_switch_interval(self.switch_interval)
 
     def _shutdown_link(self, link: CanLink) -> None:
         if self._external_bus is not None:

@@ -203,3 +203,30 @@ class BadFrameCounter:
 
     def clear(self) -> None:
         self._times.clear()
+
+
+#: Supervision deadlines for a bus whose frames cross other processes on a shared machine
+#: (``vservo can-bus``, python-can-remote): a frame there takes 0.3-3 ms and a process may
+#: not run for tens of ms, which the hardware defaults (3 cycles, 80 ms heartbeat, 50 ms
+#: RPDO deadline, 20 ms following time-out) would take for dead drives.  CanArm keyword
+#: arguments; "protocol_options" per protocol.  Detection takes longer, by these figures.
+RELAXED_SUPERVISION: dict = {
+    "stale_limit": 10,
+    "following_timeout": 0.1,
+    "protocol_options": {
+        "cia402": {"heartbeat_timeout": 0.25, "rpdo_deadline": 0.25},
+        "piper": {"status_timeout": 0.25},
+    },
+}
+
+
+def relaxed_supervision(protocol: str, options: dict | None = None) -> dict:
+    """CanArm keyword arguments: ``options`` over :data:`RELAXED_SUPERVISION` for ``protocol``
+    (explicit options win, also inside ``protocol_options``)."""
+    out = {k: v for k, v in RELAXED_SUPERVISION.items() if k != "protocol_options"}
+    proto = dict(RELAXED_SUPERVISION["protocol_options"].get(protocol, {}))
+    options = dict(options or {})
+    proto.update(options.pop("protocol_options", {}) or {})
+    out.update(options)
+    out["protocol_options"] = proto
+    return out
