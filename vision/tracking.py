@@ -117,7 +117,10 @@ class DotTracker:
         """``compiled``: measure the windows with the compiled :mod:`vision._window_moments`
         (True: required, VisionError if it was not built or the windows may pass its 255 px),
         with OpenCV calls (False), or the compiled one when it can (None, the default).  Both
-        give the same numbers."""
+        give the same numbers (tests/test_tracking.py).  The compiled one is the fast path of
+        the figure it moves, the tracked frame (``vservo bench vision`` ``tracked_frame``,
+        target 50 µs, and through it image -> command); ``tracked_frame_portable`` times the
+        OpenCV calls with the other portable paths."""
         self.config = config or TrackerConfig()
         if compiled and not COMPILED:
             raise VisionError("the compiled window measurement (vision._window_moments) was not built at install time")
