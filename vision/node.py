@@ -37,11 +37,6 @@ from vision.camera_files import default_intrinsics, load_checked_intrinsics
 from vision.desired import load_desired
 from vision.logic import FramePacing, VisionLogic
 
-#: the loaders' former names here, which sim/experiments/viz.py and demo.py still import
-#: (they are being changed for another issue): their home is vision.camera_files / vision.desired
-load_intrinsics = load_checked_intrinsics
-__all__ = ["add_arguments", "default_intrinsics", "load_desired", "load_intrinsics", "run"]
-
 log = logging.getLogger("vservo.vision")
 PROGRAM = "vision"
 #: a waiting program says why after this long [s]

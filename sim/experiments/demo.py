@@ -343,7 +343,7 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     from hal.runtime.processes import Program, free_tcp_port
     from sim.experiments.foxglove_view import layout_path
     from sim.experiments.record import LiveSession
-    from vision.node import default_intrinsics
+    from vision.camera_files import default_intrinsics
 
     keys = Keys(args.robot)
     port = args.hal_port or free_tcp_port()

@@ -70,9 +70,10 @@ def _run(args: argparse.Namespace) -> int:
     if demo is not None:
         args.desired = args.desired or demo.desired
         args.logs = args.logs or demo.run_dir
-    from vision.node import default_intrinsics, load_desired, load_intrinsics
+    from vision.camera_files import default_intrinsics, load_checked_intrinsics
+    from vision.desired import load_desired
 
-    intrinsics = load_intrinsics(str(args.intrinsics)) if args.intrinsics else default_intrinsics(args.robot_model)
+    intrinsics = load_checked_intrinsics(str(args.intrinsics)) if args.intrinsics else default_intrinsics(args.robot_model)
     desired = load_desired(str(args.desired)) if args.desired else None
     cli_args.check_port_free(args.port, "--port", args.host)
 
