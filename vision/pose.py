@@ -131,8 +131,9 @@ def closed_form_ippe(xy, target: TargetModel) -> tuple[np.ndarray, TargetPose] |
 
     The fast path of :func:`pnp_depths`, kept for the figure it moves: the tracked frame (image
     -> s, L; ``vservo bench vision`` ``tracked_frame``, target 50 µs, and through it image ->
-    command): ``pose_pnp`` 5.8 µs against 57 µs for ``cv2.solvePnP`` (``pose_opencv_ippe``,
-    docs/benchmarks.md), which alone would put the tracked frame (32 µs) over its target."""
+    command): ``pose_pnp`` 3.0 µs against 28 µs for ``cv2.solvePnP`` (``pose_opencv_ippe``,
+    same runs, docs/vision.md), which alone would double the tracked frame (25 µs) up to its
+    target."""
     p = np.asarray(xy, dtype=np.float64)
     if _compiled_ippe is None or p.shape != (4, 2):
         return None
