@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from controller.messages import ControllerStatus
-from controller.logic import ControllerLogic, build_servo
+from controller.logic import VARIANTS, ControllerLogic, build_servo
 from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg
 from hal.runtime.codec import decode
 from hal.runtime.node import LoopClock
@@ -79,10 +79,10 @@ def _armed(logic):
     logic.on_hal_status(HalStatus(1, 0.0, "armed", "active", logic.controller_id, "", 0, 1))
 
 
-def _controller_logic(robot, desired, *, armed=True, **options):
-    """A ControllerLogic of the full method at 100 Hz, gain 1, for controller id "me" (armed for
-    it unless ``armed=False``); ``options`` go to :class:`ControllerLogic`."""
-    servo = build_servo(robot, "full", 100.0, 1.0, desired.s_star)
+def _controller_logic(robot, desired, *, armed=True, variant="full", **options):
+    """A ControllerLogic of the full method (or ``variant``) at 100 Hz, gain 1, for controller id
+    "me" (armed for it unless ``armed=False``); ``options`` go to :class:`ControllerLogic`."""
+    servo = build_servo(robot, variant, 100.0, 1.0, desired.s_star)
     logic = ControllerLogic(servo, robot.camera_jacobian, "me", desired.s_star, **options)
     if armed:
         _armed(logic)
@@ -109,6 +109,22 @@ def test_controller_logic_waits_until_armed_for_itself(setup):
     assert logic.events and logic.events[0]["kind"] == "push"
     status = decode(logic.status(5, cmd.command).encode(), ControllerStatus)
     assert status.stack == ("centre",) and status.feature_error > 0 and status.event_count == len(logic.events)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_the_controller_program_runs_every_variant(setup, variant):
+    """``vservo controller --variant V`` for each of the six: armed, the logic pushes its first
+    task and runs, every command finite."""
+    desired, robot, uv = setup
+    logic = _controller_logic(robot, desired, variant=variant)
+    state = JointStateMsg(1, 0.0, Q_GOAL + 0.05, np.zeros(6))
+    fs = _features(_vision(desired), uv, 1)
+    cmd = None
+    for k in range(50):
+        t = 0.01 * k
+        cmd = logic.step(t, state, t, fs, t)
+    assert cmd.mode == "running" and np.all(np.isfinite(cmd.command)), (variant, cmd.reason)
+    assert logic.events and logic.events[0]["kind"] == "push"
 
 
 def test_controller_logic_ramps_to_zero_on_stale_or_lost_features(setup):
