@@ -37,7 +37,7 @@ from hal.runtime.codec import (
     wire,
 )
 from hal.runtime.health import NodeHealth
-from hal.runtime.node import DropCounters, Inbox
+from hal.runtime.inbox import DropCounters, Inbox
 from vision.messages import FeatureSetMsg
 
 rng = np.random.default_rng(7)

@@ -506,7 +506,7 @@ def test_third_party_info_is_hidden_unless_verbose():
 
 def test_sender_inbox_keeps_the_latest_per_sender_under_a_flood():
     from hal.messages import JointVelocityCommand
-    from hal.runtime.node import DropCounters, SenderInbox
+    from hal.runtime.inbox import DropCounters, SenderInbox
 
     box = SenderInbox(JointVelocityCommand, DropCounters(), lambda m: m.controller_id, max_senders=4)
     box.offer(JointVelocityCommand(1, 0.0, "owner", np.full(6, 0.1)).encode())

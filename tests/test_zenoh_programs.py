@@ -567,7 +567,7 @@ def test_images_go_the_plain_way_when_shared_memory_is_unavailable(monkeypatch):
 
 def test_control_messages_never_take_the_shared_memory_way():
     from hal.messages import JointStateMsg
-    from hal.runtime.node import SHM_MIN_BYTES
+    from hal.runtime.shm import SHM_MIN_BYTES
 
     pub, sub, _box, _as_shm, keys = _image_pair("on", "on")
     try:

@@ -20,7 +20,7 @@ Decoding is strict: unknown schema, other version, truncated or trailing bytes,
 wrong array rank or shape, non-finite floats (unless the field allows them),
 invalid UTF-8 or JSON, or a value the message's own ``__post_init__`` refuses all
 raise a subclass of :class:`DecodeError`.  Consumers catch that one class, count the
-message as dropped and carry on (see :class:`hal.runtime.node.DropCounters`).
+message as dropped and carry on (see :class:`hal.runtime.inbox.DropCounters`).
 
 Speed: :func:`register` compiles each message class into a :class:`Layout` once (its
 header bytes, runs of fixed-size fields packed with one precompiled ``struct.Struct``,

@@ -8,7 +8,7 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
   (``with zenoh.open(conf)``), declares the liveliness token ``vservo/<robot>/alive/<program>``
   and a health publisher;
 - :meth:`NodeRuntime.inbox` subscribes to a key and decodes each sample into a typed
-  message; a payload that fails to decode (or has an unknown version) is counted in
+  message (:mod:`hal.runtime.inbox`); a payload that fails to decode (or has an unknown version) is counted in
   :class:`DropCounters` and dropped, never raised into the loop;
 - only samples that came on the exact key of an inbox count: one published on a key
   expression with wildcards (``vservo/**``) is counted as dropped (``wildcard``);
@@ -17,7 +17,7 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
   follows the per-instance liveliness tokens ``alive/<program>/<id>`` (wildcard tokens
   ignored);
 - :meth:`NodeRuntime.publish` writes a large message (an image) straight into a Zenoh
-  shared-memory buffer (:class:`ShmWriter`) when the session's configuration allows shared
+  shared-memory buffer (:class:`hal.runtime.shm.ShmWriter`) when the session's configuration allows shared
   memory (one host, see :func:`hal.runtime.config.shared_memory_wanted`), and puts the plain
   bytes otherwise or when shared memory is unavailable or full;
 - :meth:`NodeRuntime.spin` runs ``step()`` at a fixed rate with a :class:`LoopClock`,
@@ -29,42 +29,27 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
 
 from __future__ import annotations
 
-import collections
 import logging
-import re
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import TypeVar
 
 import zenoh
 
-from hal.runtime.codec import (
-    DecodeError,
-    Message,
-    UnsupportedVersion,
-    decode,
-    encode,
-    encode_parts,
-)
+from hal.runtime.codec import Message, encode, encode_parts
+from hal.runtime.inbox import DropCounters, Inbox, SenderInbox
+from hal.runtime.shm import SHM_MIN_BYTES, ShmWriter
 from hal.runtime.config import shared_memory_enabled
 from hal.runtime.cycles import CycleGrid
-from hal.runtime.errors import RuntimeFault
+from hal.runtime.errors import RuntimeFault, zenoh_error_text
 from hal.runtime.health import NodeHealth, now_stamp
 from hal.runtime.keys import Keys, is_concrete
 
 log = logging.getLogger("vservo")
 M = TypeVar("M", bound=Message)
-
-_RUST_LOCATION = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
-
-
-def zenoh_error_text(exc: BaseException) -> str:
-    """A Zenoh error's message without the Rust source locations it carries."""
-    return _RUST_LOCATION.sub("", str(exc)).strip()
-
 
 class SessionOpenError(RuntimeFault):
     """The Zenoh session of ``program`` could not be opened (a port in use, an address this
@@ -134,130 +119,6 @@ class LoopClock:
         self._measure(now)
 
 
-class DropCounters:
-    """Counts of input messages dropped, by reason (``decode``, ``version``, ``refused``...)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self.by_reason: dict[str, int] = collections.Counter()
-        self.last_error = ""
-
-    def count(self, reason: str, error: str = "") -> None:
-        with self._lock:
-            self.by_reason[reason] += 1
-            if error:
-                self.last_error = error
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.by_reason.values())
-
-
-def decode_counted(payload: bytes | bytearray | memoryview, message_type: type[M], drops: DropCounters) -> M | None:
-    """``payload`` decoded as ``message_type``, or None with the failure counted in ``drops``
-    ("version": a version this code does not read; "decode": anything else wrong)."""
-    try:
-        return decode(payload, message_type)
-    except UnsupportedVersion as exc:
-        drops.count("version", str(exc))
-    except DecodeError as exc:
-        drops.count("decode", str(exc))
-    return None
-
-
-class Inbox(Generic[M]):
-    """Received messages of one type on one key: the latest (with its receive time on the
-    monotonic clock [s]) and a bounded queue of all of them.
-
-    :meth:`offer` is what the Zenoh subscriber calls with each payload; it decodes it and
-    counts a bad one in ``drops`` instead of raising.
-    """
-
-    def __init__(self, message_type: type[M], drops: DropCounters, queue_len: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
-        self.message_type = message_type
-        self.drops = drops
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._latest: M | None = None
-        self._latest_rx = -float("inf")
-        self._queue: collections.deque[tuple[float, M]] = collections.deque(maxlen=queue_len)
-        self.received = 0
-        self.listeners: list[Callable[[M, float], None]] = []
-
-    def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
-        msg = decode_counted(payload, self.message_type, self.drops)
-        if msg is None:
-            return None
-        rx = self._clock()
-        with self._lock:
-            self._latest = msg
-            self._latest_rx = rx
-            self._queue.append((rx, msg))
-            self.received += 1
-        for listener in self.listeners:
-            listener(msg, rx)
-        return msg
-
-    def latest(self) -> tuple[M | None, float]:
-        """(latest message or None, its receive time [s, monotonic])."""
-        with self._lock:
-            return self._latest, self._latest_rx
-
-    def drain(self) -> list[tuple[float, M]]:
-        """All messages queued since the last call, oldest first, as (receive time, message)."""
-        with self._lock:
-            out = list(self._queue)
-            self._queue.clear()
-            return out
-
-
-class SenderInbox(Generic[M]):
-    """The latest message of each sender on one key, and how many came from each.
-
-    ``sender(msg)`` names the sender (e.g. a command's ``controller_id``). Each sender has
-    one slot, so a flood from one sender never pushes another's message out: a queue
-    shared by every sender is what let a flood crowd the owner's commands out. At most
-    ``max_senders`` slots are kept; when a new sender comes and every slot is taken, the
-    slot silent the longest is reused (counted in ``drops`` as ``evicted``).
-    """
-
-    def __init__(self, message_type: type[M], drops: DropCounters, sender: Callable[[M], str], max_senders: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
-        if max_senders < 1:
-            raise ValueError(f"max_senders must be >= 1, got {max_senders}")
-        self.message_type = message_type
-        self.drops = drops
-        self.sender = sender
-        self.max_senders = max_senders
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._slots: dict[str, tuple[float, M, int]] = {}
-        self.received = 0
-
-    def offer(self, payload: bytes | bytearray | memoryview) -> M | None:
-        msg = decode_counted(payload, self.message_type, self.drops)
-        if msg is None:
-            return None
-        rx = self._clock()
-        who = self.sender(msg)
-        with self._lock:
-            slot = self._slots.pop(who, None)
-            if slot is None and len(self._slots) >= self.max_senders:
-                oldest = min(self._slots, key=lambda k: self._slots[k][0])
-                del self._slots[oldest]
-                self.drops.count("evicted")
-            self._slots[who] = (rx, msg, (slot[2] if slot else 0) + 1)
-            self.received += 1
-        return msg
-
-    def drain(self) -> dict[str, tuple[float, M, int]]:
-        """sender -> (receive time [s, monotonic], latest message, messages since the last
-        drain), for every sender heard from since the last call."""
-        with self._lock:
-            out, self._slots = self._slots, {}
-            return out
-
-
 class StopFlag:
     """Set by SIGINT / SIGTERM (when installed in the main thread) or by :meth:`set`."""
 
@@ -284,92 +145,6 @@ class StopFlag:
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
-
-
-#: messages at least this large [bytes] go through :class:`ShmWriter` (images; the
-#: few-hundred-byte control messages gain nothing from it)
-SHM_MIN_BYTES = 16 << 10
-#: size of a program's shared-memory pool [bytes]: a few frames of the largest image
-#: published (at least this much)
-SHM_POOL_BYTES = 32 << 20
-#: frames the pool holds (frames still read by a subscriber are not reused)
-SHM_POOL_FRAMES = 8
-
-
-class ShmWriter:
-    """Writes payloads into buffers of one Zenoh shared-memory pool (zero-copy on one host).
-
-    The pool is made on the first :meth:`buffer` call, big enough for
-    :data:`SHM_POOL_FRAMES` payloads of that size (at least :data:`SHM_POOL_BYTES`).
-    :meth:`buffer` returns None — the caller then puts the plain bytes — when this Zenoh
-    build has no shared memory, the pool cannot be made (no ``/dev/shm``), the payload is
-    over half the pool, or the pool is full even after collecting the buffers no subscriber
-    holds any more (each counted in ``fallbacks``; a missing shared memory is logged once
-    and kept in ``unavailable``)."""
-
-    def __init__(self, program: str) -> None:
-        self.program = program
-        self._provider = None
-        self._policy = None
-        self._pool_bytes = 0
-        self.unavailable = ""
-        self.written = 0
-        self.fallbacks = 0
-
-    def _open(self, size: int):
-        try:
-            from zenoh import shm
-        except ImportError as exc:
-            return self._give_up(f"this Zenoh build has no shared memory ({exc})")
-        pool = max(SHM_POOL_BYTES, SHM_POOL_FRAMES * size)
-        try:
-            self._provider = shm.ShmProvider.default_backend(pool)
-        except zenoh.ZError as exc:
-            return self._give_up(f"cannot make a {pool >> 20} MiB shared-memory pool: {zenoh_error_text(exc)}")
-        self._pool_bytes = pool
-        self._policy = shm.GarbageCollect()
-        return self._provider
-
-    def _give_up(self, reason: str) -> None:
-        self.unavailable = reason
-        log.warning("%s: %s; images go the plain way", self.program, reason)
-
-    def buffer(self, parts: list, size: int):
-        """A shared-memory buffer holding the concatenation of ``parts`` (``size`` bytes in
-        all), or None (see the class docstring)."""
-        if self.unavailable:
-            self.fallbacks += 1
-            return None
-        provider = self._provider or self._open(size)
-        if provider is None or size > self._pool_bytes // 2:
-            self.fallbacks += 1
-            return None
-        try:
-            buf = provider.alloc(size, policy=self._policy)
-        except zenoh.ZError:  # full: every buffer still held by a subscriber
-            self.fallbacks += 1
-            return None
-        pos = 0
-        small: list = []  # consecutive small parts: one copy into the buffer for all of them
-        for part in parts:
-            n = part.nbytes if type(part) is memoryview else len(part)
-            if n < SHM_MIN_BYTES:
-                small.append(part)
-                continue
-            if small:
-                pos = self._write(buf, pos, b"".join(small))
-                small = []
-            pos = self._write(buf, pos, part if type(part) in (bytes, bytearray) else bytes(part))
-        if small:
-            pos = self._write(buf, pos, b"".join(small))
-        self.written += 1
-        return buf
-
-    @staticmethod
-    def _write(buf, pos: int, data: bytes) -> int:
-        end = pos + len(data)
-        buf[pos:end] = data
-        return end
 
 
 #: the quality of service of every publisher of a program (:meth:`NodeRuntime.publisher`):
