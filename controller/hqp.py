@@ -29,6 +29,7 @@ and exact, and it needs no warm start or tolerance settings.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
@@ -37,6 +38,7 @@ import numpy as np
 from scipy.linalg.lapack import dgeqrf, dorgqr, dposv
 
 from controller.exceptions import ConfigError
+from controller.tasks import row_slices
 
 #: ε of the levels' regularisation [units of J²]: it makes each level's Hessian definite
 #: (a task of fewer rows than the free directions) and selects the smallest change
@@ -194,15 +196,6 @@ class HierarchicalQP:
         self.solver_name = solver
         self._solve_qp = SOLVERS[solver]
         self.regularisation = float(regularisation)
-        self._identities: dict[int, np.ndarray] = {}
-        #: ε I_r for r = 0..6 and beyond on demand
-        self._regularisers = _Regularisers(self.regularisation)
-
-    def _identity(self, n: int) -> np.ndarray:
-        found = self._identities.get(n)
-        if found is None:
-            found = self._identities[n] = np.eye(n)
-        return found
 
     def solve(
         self,
@@ -230,16 +223,16 @@ class HierarchicalQP:
             return HQPSolution(stack_qdot, np.zeros(n, dtype=int))
         qdot = np.clip(np.zeros(n), lower, upper)  # level 0 alone
         bases = _null_bases(jacobian, sizes)
-        levels = [(jacobian[row:row + m], rates[row:row + m]) for row, m in _offsets(sizes)]
+        levels = [(jacobian[rows], rates[rows]) for rows in row_slices(sizes)]
         if posture is not None:
-            levels.append((np.eye(n), np.asarray(posture, dtype=float)))
-            bases.append(bases[-1] if len(sizes) else np.eye(n))
-        for k, ((j, rate), basis) in enumerate(zip(levels, [self._identity(n), *bases])):
+            levels.append((_scaled_eye(n, 1.0), np.asarray(posture, dtype=float)))
+            bases.append(bases[-1] if len(sizes) else _scaled_eye(n, 1.0))
+        for k, ((j, rate), basis) in enumerate(zip(levels, [_scaled_eye(n, 1.0), *bases])):
             r = basis.shape[1]
             if r == 0:
                 continue
             a = j.dot(basis)
-            h = a.T.dot(a) + self._regularisers[r]
+            h = a.T.dot(a) + _scaled_eye(r, self.regularisation)
             f = a.T.dot(j.dot(qdot) - rate)
             _, z, info = dposv(h, -f)  # the level without the bounds (Cholesky, one LAPACK call)
             if info == 0:
@@ -265,20 +258,9 @@ class HierarchicalQP:
         return HQPSolution(qdot, active)
 
 
-class _Regularisers(dict):
-    """ε I_r by r, made once."""
-
-    def __init__(self, eps: float) -> None:
-        super().__init__()
-        self.eps = eps
-
-    def __missing__(self, r: int) -> np.ndarray:
-        self[r] = self.eps * np.eye(r)
-        return self[r]
-
-
-def _offsets(sizes: Sequence[int]):
-    row = 0
-    for m in sizes:
-        yield row, m
-        row += m
+@functools.lru_cache(maxsize=64)
+def _scaled_eye(n: int, scale: float) -> np.ndarray:
+    """scale · I_n, made once and read-only (level 1's basis I, each level's ε I_r)."""
+    out = scale * np.eye(n)
+    out.flags.writeable = False
+    return out

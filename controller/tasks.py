@@ -194,7 +194,8 @@ def classical_task(s_star: Sequence[float], gain: float = 0.5, name: str = CLASS
     return FeatureTask(name, range(N_FEATURES), s_star, gain)
 
 
-def _bounds(sizes: Sequence[int]) -> tuple[slice, ...]:
+def row_slices(sizes: Sequence[int]) -> tuple[slice, ...]:
+    """The rows of each task in a stack of tasks of ``sizes`` rows (priority order)."""
     out, start = [], 0
     for m in sizes:
         out.append(slice(start, start + m))
@@ -214,7 +215,7 @@ class StackedTasks:
     def __init__(self, tasks: Sequence[Task]) -> None:
         self.names = tuple(t.name for t in tasks)
         self.sizes = tuple(t.dim for t in tasks)
-        self.bounds = _bounds(self.sizes)
+        self.bounds = row_slices(self.sizes)
         self.gains = tuple(t.gain for t in tasks)
         self.neg_row_gains = -np.repeat(self.gains, self.sizes) if tasks else np.zeros(0)
         self._starts = np.cumsum((0, *self.sizes[:-1])) if tasks else np.zeros(0, dtype=int)
