@@ -224,7 +224,9 @@ class ServoConfig:
         if isinstance(self.rules, str):
             raise ConfigError("rules", self.rules, "a collection of rule names, not one string")
         object.__setattr__(self, "rules", check_rules(self.rules))
-        for name in ("control_period", "gain", "push_speed_threshold", "removal_cost_threshold", "damping_threshold"):
+        positive = ("control_period", "gain", "push_speed_threshold", "removal_cost_threshold", "damping_threshold",
+                    "hqp_horizon", "stall_window", "stall_residual", "adaptive_gain_scale")
+        for name in positive:
             v = getattr(self, name)
             if not (v > 0.0 and math.isfinite(v)):
                 raise ConfigError(name, v, "must be positive and finite")
@@ -235,16 +237,10 @@ class ServoConfig:
                 raise ConfigError(name, v, "must be positive and finite (or None for the default)")
         if self.min_event_interval is not None and not (self.min_event_interval >= 0.0):
             raise ConfigError("min_event_interval", self.min_event_interval, "must be >= 0 [s]")
-        if self.avoidance_rule not in AVOIDANCE_RULES:
-            raise ConfigError("avoidance_rule", self.avoidance_rule, f"one of {AVOIDANCE_RULES}")
         for name in ("avoidance_tune", "avoidance_ramp", "avoidance_gain_max"):
             v = getattr(self, name)
             if not (v >= 0.0 and math.isfinite(v)):
                 raise ConfigError(name, v, "must be >= 0 and finite")
-        if self.removal_trigger not in TRIGGERS:
-            raise ConfigError("removal_trigger", self.removal_trigger, f"one of {TRIGGERS}")
-        if self.alpha_branch not in BRANCH_RULES:
-            raise ConfigError("alpha_branch", self.alpha_branch, f"one of {BRANCH_RULES}")
         if isinstance(self.protected_tasks, str):
             raise ConfigError("protected_tasks", self.protected_tasks, "a collection of task names, not one string")
         object.__setattr__(self, "protected_tasks", tuple(self.protected_tasks))
@@ -262,30 +258,20 @@ class ServoConfig:
             raise ConfigError("rho", self.rho, "must lie in [0, 0.5]")
         if not self.rho <= self.max_rho <= 0.5:
             raise ConfigError("max_rho", self.max_rho, "must lie in [rho, 0.5]")
-        for name in ("hqp_horizon", "stall_window", "stall_residual"):
-            v = getattr(self, name)
-            if not (v > 0.0 and math.isfinite(v)):
-                raise ConfigError(name, v, "must be positive and finite")
         if not 0.0 <= self.hqp_margin < 0.5:
             raise ConfigError("hqp_margin", self.hqp_margin, "must lie in [0, 0.5) (a fraction of each range)")
         if not 0.0 < self.stall_progress < 1.0:
             raise ConfigError("stall_progress", self.stall_progress, "must lie in (0, 1) (a fraction of ‖e‖)")
-        if self.hqp_solver not in SOLVERS:
-            raise ConfigError("hqp_solver", self.hqp_solver, f"one of {sorted(SOLVERS)}")
-        if self.push_rule not in PUSH_RULES:
-            raise ConfigError("push_rule", self.push_rule, f"one of {PUSH_RULES}")
-        if self.gain_rule not in GAIN_RULES:
-            raise ConfigError("gain_rule", self.gain_rule, f"one of {GAIN_RULES}")
         if not (self.adaptive_gain_ratio >= 1.0 and math.isfinite(self.adaptive_gain_ratio)):
             raise ConfigError("adaptive_gain_ratio", self.adaptive_gain_ratio, "must be >= 1 and finite")
-        if not (self.adaptive_gain_scale > 0.0 and math.isfinite(self.adaptive_gain_scale)):
-            raise ConfigError("adaptive_gain_scale", self.adaptive_gain_scale, "must be positive and finite [units of e]")
-        if self.push_order not in PUSH_ORDERS:
-            raise ConfigError("push_order", self.push_order, f"one of {PUSH_ORDERS}")
-        if self.stall_removal_rule not in REMOVAL_RULES:
-            raise ConfigError("stall_removal_rule", self.stall_removal_rule, f"one of {REMOVAL_RULES}")
-        if self.removal_rule not in REMOVAL_RULES:
-            raise ConfigError("removal_rule", self.removal_rule, f"one of {REMOVAL_RULES}")
+        choices = (
+            ("avoidance_rule", AVOIDANCE_RULES), ("removal_trigger", TRIGGERS), ("alpha_branch", BRANCH_RULES),
+            ("hqp_solver", tuple(sorted(SOLVERS))), ("push_rule", PUSH_RULES), ("gain_rule", GAIN_RULES),
+            ("push_order", PUSH_ORDERS), ("stall_removal_rule", REMOVAL_RULES), ("removal_rule", REMOVAL_RULES),
+        )  # fmt: skip
+        for name, allowed in choices:
+            if getattr(self, name) not in allowed:
+                raise ConfigError(name, getattr(self, name), f"one of {allowed}")
         for name, g in self.gains.items():
             if not (g > 0.0 and math.isfinite(g)):
                 raise ConfigError(f"gains[{name!r}]", g, "must be positive and finite [1/s]")
