@@ -17,6 +17,7 @@ from controller.config import GAIN_RULES, PAPER_MODE, PUSH_ORDERS, PUSH_RULES
 from controller.law import REMOVAL_RULES
 from controller.servo import ServoConfig, Variant
 from controller.supervisor import DEFAULT_RULES, TRIGGERS
+from hal.runtime import cli_args
 from sim.experiments.reproduce import (
     FEATURE_MODES,
     PAPER_POLICY,
@@ -31,9 +32,33 @@ from sim.experiments.reproduce import (
 from sim.experiments.scenario import SCENARIOS
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hal.runtime import cli_args
+#: the controller's options on the command line, each a ServoConfig field (``--removal-trigger``
+#: sets ``removal_trigger``): the parser's flags and :func:`controller_settings`' overrides
+_CONFIG_OPTIONS: tuple[tuple[str, dict], ...] = (
+    ("removal_trigger", dict(choices=TRIGGERS, help="when a task leaves: stop (the look-ahead reaches a "
+                             "joint limit) or cost (the predicted V exceeds its threshold)")),
+    ("alpha_branch", dict(choices=BRANCH_RULES, help="the branch of the alpha error: shortest "
+                          "(the wrapped one) or joint_ranges (the way the joints can turn the camera)")),
+    ("avoidance_rule", dict(choices=AVOIDANCE_RULES, help="the avoidance gain: fixed, or cancel "
+                            "(raised to turn back a joint heading for its limit)")),
+    ("removal_rule", dict(choices=REMOVAL_RULES, help="which task leaves: sum (C1 and C2, the default), "
+                          "c1, c2, or lowest (the lowest-priority task)")),
+    ("push_order", dict(choices=PUSH_ORDERS, help="the order of the pushes: fixed (the tasks' order, "
+                        "the default) or online (the pending task whose law predicts the smallest V ahead)")),
+    ("push_rule", dict(choices=PUSH_RULES, help="what the push reads: stack (its velocity without "
+                       "the avoidance term, the default) or law (the whole law's, the paper's)")),
+    ("gain_rule", dict(choices=GAIN_RULES, help="the task gains: adaptive (raised near convergence, "
+                       "the default) or fixed (the paper's)")),
+    ("hqp_horizon", dict(type=cli_args.positive_float, metavar="T",
+                         help="the HQP variants' damper horizon T [s] (default 3)")),
+    ("hqp_margin", dict(type=cli_args.nonnegative_float, metavar="M",
+                        help="the HQP variants' damper margin, a fraction of each joint range (default 0.01)")),
+    ("stall_removal_rule", dict(choices=REMOVAL_RULES, help="which task hqp+stack removes on a stall: "
+                                "lowest (the lowest-priority task, the default), or sum/c1/c2 (the criteria against the bound's normal)")),
+)
 
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     cli_args.add_deprecated_alias(parser, "--robot", parser.add_argument(
         "--robot-model", dest="robot", choices=(*SCENARIOS, "all"), default="all", help="which scenario's robot to run (default all: both)"
     ))  # fmt: skip
@@ -69,26 +94,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the controller's settings: vservo's defaults, or the paper's mode (controller.config.PAPER_MODE: "
                         "the cost trigger over one period, the null-gradient gate, no protected task, the shortest alpha, "
                         "a fixed avoidance gain, the plain rules); the options below override either")
-    parser.add_argument("--removal-trigger", choices=TRIGGERS, help="when a task leaves: stop (the look-ahead reaches a "
-                        "joint limit) or cost (the predicted V exceeds its threshold)")
-    parser.add_argument("--alpha-branch", choices=BRANCH_RULES, help="the branch of the alpha error: shortest "
-                        "(the wrapped one) or joint_ranges (the way the joints can turn the camera)")
-    parser.add_argument("--avoidance-rule", choices=AVOIDANCE_RULES, help="the avoidance gain: fixed, or cancel "
-                        "(raised to turn back a joint heading for its limit)")
-    parser.add_argument("--removal-rule", choices=REMOVAL_RULES, help="which task leaves: sum (C1 and C2, the default), "
-                        "c1, c2, or lowest (the lowest-priority task)")
-    parser.add_argument("--push-order", choices=PUSH_ORDERS, help="the order of the pushes: fixed (the tasks' order, "
-                        "the default) or online (the pending task whose law predicts the smallest V ahead)")
-    parser.add_argument("--push-rule", choices=PUSH_RULES, help="what the push reads: stack (its velocity without "
-                        "the avoidance term, the default) or law (the whole law's, the paper's)")
-    parser.add_argument("--gain-rule", choices=GAIN_RULES, help="the task gains: adaptive (raised near convergence, "
-                        "the default) or fixed (the paper's)")
-    parser.add_argument("--hqp-horizon", type=cli_args.positive_float, metavar="T",
-                        help="the HQP variants' damper horizon T [s] (default 3)")
-    parser.add_argument("--hqp-margin", type=cli_args.nonnegative_float, metavar="M",
-                        help="the HQP variants' damper margin, a fraction of each joint range (default 0.01)")
-    parser.add_argument("--stall-removal-rule", choices=REMOVAL_RULES, help="which task hqp+stack removes on a stall: "
-                        "lowest (the lowest-priority task, the default), or sum/c1/c2 (the criteria against the bound's normal)")
+    for name, options in _CONFIG_OPTIONS:
+        parser.add_argument("--" + name.replace("_", "-"), **options)
     parser.add_argument("--protect", metavar="TASKS", help="tasks never removed, comma-separated ('' for none; default centre)")
     parser.add_argument("--goal-near-limits", action="store_true",
                         help="the near-limit family (sim/experiments/scenario_rules.py): alone, its first scenario in "
@@ -110,11 +117,8 @@ def controller_settings(args: argparse.Namespace) -> ServoConfig:
     from controller.supervisor import RULE_NAMES
 
     options = dict(PAPER_MODE) if args.settings == "paper" else {}
-    for name, value in (("removal_trigger", args.removal_trigger), ("alpha_branch", args.alpha_branch),
-                        ("avoidance_rule", args.avoidance_rule), ("removal_rule", args.removal_rule),
-                        ("push_order", args.push_order), ("push_rule", args.push_rule), ("gain_rule", args.gain_rule),
-                        ("hqp_horizon", args.hqp_horizon), ("hqp_margin", args.hqp_margin),
-                        ("stall_removal_rule", args.stall_removal_rule)):
+    for name, _ in _CONFIG_OPTIONS:
+        value = getattr(args, name)
         if value is not None:
             options[name] = value
     if args.protect is not None:
