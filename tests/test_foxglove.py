@@ -521,14 +521,8 @@ def test_replay_serves_the_recording_to_a_websocket_client(tmp_path, setup):
 def test_figures_draw_hold_and_resume_events(tmp_path):
     """Regression: a hold / resume in the events (target lost) made the figures fail with
     KeyError: 'hold'; now they shade the interval and draw every figure."""
-    from sim.experiments.figures import (
-        _events_after_start,
-        _hold_spans,
-        criteria_figure,
-        errors_figure,
-        joints_figure,
-        velocities_figure,
-    )
+    from sim.experiments.event_labels import events_after_start, hold_spans
+    from sim.experiments.figures import criteria_figure, errors_figure, joints_figure, velocities_figure
     from sim.experiments.trace import RunRecord, RunResult
 
     record = RunRecord()
@@ -552,8 +546,8 @@ def test_figures_draw_hold_and_resume_events(tmp_path):
     ]
     result = RunResult(robot="ur5e demo", variant="full", joint_names=tuple(f"j{i}" for i in range(6)), q_min=np.zeros(6), q_max=np.ones(6),
                        rho=0.1, record=record, outcome="timeout", events=events, detail="test")  # fmt: skip
-    assert _hold_spans(result) == [(2.0, 2.6), (5.5, pytest.approx(5.98))]
-    assert [e["kind"] for e in _events_after_start(result)] == ["push", "remove"]
+    assert hold_spans(result) == [(2.0, 2.6), (5.5, pytest.approx(5.98))]
+    assert [e["kind"] for e in events_after_start(result)] == ["push", "remove"]
     for path in (joints_figure([result], tmp_path / "j.png"), errors_figure([result], tmp_path / "e.png"),
                  criteria_figure(result, tmp_path / "c.png"), velocities_figure(result, tmp_path / "v.png")):  # fmt: skip
         assert path.stat().st_size > 10_000

@@ -359,6 +359,7 @@ def _with_close_events(run):
 @pytest.mark.sim
 def test_event_labels_never_overlap_in_any_figure(short_runs):
     from sim.experiments import figures
+    from sim.experiments.event_labels import EVENT_LABEL_GID
 
     run = _with_close_events(short_runs[2])
     builders = [figures.joints_plot, figures.errors_plot, figures.gradient_plot, figures.sigma_min_plot]
@@ -367,7 +368,7 @@ def test_event_labels_never_overlap_in_any_figure(short_runs):
                                       figures.velocities_plot)]
     for fig in figs:
         renderer = fig.canvas.get_renderer()
-        texts = [t for ax in fig.axes for t in ax.texts if t.get_gid() == figures.EVENT_LABEL_GID]
+        texts = [t for ax in fig.axes for t in ax.texts if t.get_gid() == EVENT_LABEL_GID]
         assert texts, fig
         boxes = [t.get_window_extent(renderer) for t in texts]
         for i in range(len(boxes)):

@@ -29,9 +29,7 @@ carry the feature mode when it is not the default, ``<robot>_<name>_paper-featur
 Each ``*_plot`` function returns the finished matplotlib figure (laid out, its event labels
 placed); each ``*_figure`` function writes it to a PNG and closes it.
 
-Event labels never overlap: they are placed once the figure's layout is final
-(:class:`EventLabels`); events closer than a label's thickness share one label, "(2–3) −α ↑α",
-or "(4–9) 6 events" when that would not fit.
+Event labels never overlap (:mod:`sim.experiments.event_labels`).
 """
 
 from __future__ import annotations
@@ -43,6 +41,15 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.experiments.event_labels import (
+    EVENT_STYLE,
+    TASK_SHORT,
+    EventLabels,
+    draw_events,
+    event_text,
+    events_after_start,
+    hold_note,
+)
 from sim.experiments.trace import LEVEL_NAMES, TASK_NAMES
 
 #: line colours per joint and per task, fixed so that the figures read alike
@@ -51,15 +58,6 @@ TASK_COLOURS = {
     "centre": "tab:blue", "alpha": "tab:orange", "area": "tab:green", "third_order": "tab:red", "all_features": "k",
 }  # fmt: skip
 FEATURE_LABELS = ("$x_g$", "$y_g$", r"$\alpha$", "$a_n$", "$s_x$", "$s_y$")
-EVENT_STYLE = {"push": ("0.35", "-"), "remove": ("tab:red", "--"), "reinsert": ("tab:green", "--")}
-EVENT_SYMBOL = {"push": "+", "remove": "−", "reinsert": "↑"}
-TASK_SHORT = {"centre": "centre", "alpha": "α", "area": "area", "third_order": "3rd", "all_features": "all"}
-#: shading of the intervals where the controller held (target lost, "hold" to "resume")
-HOLD_COLOUR = "tab:orange"
-#: the ``gid`` of every event label (tests find the labels by it)
-EVENT_LABEL_GID = "vservo-event-label"
-#: horizontal gap [px] kept between two event labels
-LABEL_GAP_PX = 2.0
 DPI = 110
 
 
@@ -70,123 +68,6 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def _events_after_start(result) -> list[dict]:
-    """The stack events (push / remove / reinsert) after t = 0, in time order; hold / resume
-    are not stack events (:func:`_hold_spans` draws them) and unknown kinds are left out."""
-    events = [e for e in result.events if e.get("kind") in EVENT_STYLE and e["time_s"] > 0.0]
-    return sorted(events, key=lambda e: e["time_s"])
-
-
-def _hold_spans(result) -> list[tuple[float, float]]:
-    """(start, end) [s] of the intervals where the controller held (target lost): from each
-    "hold" event to the next "resume" (or to the end of the record)."""
-    t = result.record.t
-    t_end = float(t[-1]) if len(t) else 0.0
-    spans: list[tuple[float, float]] = []
-    start = None
-    for ev in sorted(result.events, key=lambda e: e["time_s"]):
-        if ev.get("kind") == "hold" and start is None:
-            start = float(ev["time_s"])
-        elif ev.get("kind") == "resume" and start is not None:
-            spans.append((start, float(ev["time_s"])))
-            start = None
-    if start is not None:
-        spans.append((start, max(start, t_end)))
-    return spans
-
-
-def _hold_note(results: Sequence) -> str:
-    return "; orange: target lost (the controller held)" if any(_hold_spans(r) for r in results) else ""
-
-
-def _event_text(event: dict, number: int | None = None) -> str:
-    """The label of one event: ``+α``, or ``(3) +α`` with its number."""
-    text = f"{EVENT_SYMBOL[event['kind']]}{TASK_SHORT.get(event['task'], event['task'])}"
-    return text if number is None else f"({number}) {text}"
-
-
-class EventLabels:
-    """The event labels of one figure, placed by :meth:`place` once its layout is final.
-
-    Each label is vertical text on top of its axes, just left of its event's line (right of
-    it when that would leave the axes).  Walking the events in time order, an event whose
-    label would overlap the previous label joins that label instead ("(2–3) −α ↑α", or
-    "(2–9) 8 events" when the list would not fit in the axes' height), so no two labels
-    overlap."""
-
-    def __init__(self) -> None:
-        self._pending: list[tuple[object, list[tuple[int, dict]], float]] = []
-
-    def add(self, ax, events: Sequence[dict], y_text: float = 1.0) -> None:
-        """Label ``events`` (stack events in time order, numbered from 1) on ``ax``."""
-        if events:
-            self._pending.append((ax, list(enumerate(events, start=1)), y_text))
-
-    def place(self) -> list:
-        """Draw every label (call after ``tight_layout`` and the axis limits); returns the texts."""
-        texts = []
-        for ax, numbered, y_text in self._pending:
-            texts += self._place_on(ax, numbered, y_text)
-        self._pending.clear()
-        return texts
-
-    @staticmethod
-    def _place_on(ax, numbered: list[tuple[int, dict]], y_text: float) -> list:
-        renderer = ax.figure.canvas.get_renderer()
-        box = ax.get_window_extent(renderer)
-        style = {"transform": ax.get_xaxis_transform(), "rotation": 90, "va": "top", "fontsize": 8,
-                 "bbox": {"facecolor": "white", "edgecolor": "none", "alpha": 0.7, "pad": 0.5}, "gid": EVENT_LABEL_GID}
-        probe = ax.text(0.0, y_text, "(8) ↑3rd", **style)
-        thickness = probe.get_window_extent(renderer).width
-        probe.remove()
-        clusters: list[list[tuple[int, dict]]] = []
-        anchors: list[tuple[float, str]] = []  # (x [px] of the cluster's first line, "right" or "left")
-        right_edge = -math.inf  # right edge [px] of the last label
-        for number, event in numbered:
-            x = float(ax.transData.transform((event["time_s"], 0.0))[0])
-            if not box.x0 - 0.5 <= x <= box.x1 + 0.5:
-                continue  # outside the axes' time range: no line shown
-            ha = "right" if x - thickness >= box.x0 else "left"
-            left = x - thickness if ha == "right" else x
-            if clusters and left < right_edge + LABEL_GAP_PX:
-                clusters[-1].append((number, event))
-                continue
-            clusters.append([(number, event)])
-            anchors.append((x, ha))
-            right_edge = left + thickness
-        texts = []
-        for cluster, (_x, ha) in zip(clusters, anchors):
-            first_number, first = cluster[0]
-            colour = EVENT_STYLE[first["kind"]][0] if len({e["kind"] for _, e in cluster}) == 1 else "k"
-            if len(cluster) == 1:
-                candidates = [_event_text(first, first_number)]
-            else:
-                span = f"({first_number}–{cluster[-1][0]})"
-                candidates = [" ".join([span, *(_event_text(e) for _, e in cluster)]), f"{span} {len(cluster)} events"]
-            for k, text in enumerate(candidates):
-                label = ax.text(first["time_s"], y_text, text, ha=ha, color=colour, **style)
-                fits = label.get_window_extent(renderer).height <= 0.95 * box.height
-                if fits or k == len(candidates) - 1:
-                    texts.append(label)
-                    break
-                label.remove()
-        return texts
-
-
-def _draw_events(ax, result, labels: EventLabels | None = None, *, y_text: float = 1.0) -> None:
-    """Vertical lines at the stack events, and their labels (``labels``, placed later) like
-    "(1) +α" on top of the axes; the intervals where the target was lost (hold to resume)
-    shaded."""
-    for t0, t1 in _hold_spans(result):
-        ax.axvspan(t0, t1, color=HOLD_COLOUR, alpha=0.35, zorder=0, linewidth=0)
-    events = _events_after_start(result)
-    for ev in events:
-        colour, style = EVENT_STYLE[ev["kind"]]
-        ax.axvline(ev["time_s"], color=colour, linestyle=style, linewidth=1.1, zorder=1)
-    if labels is not None:
-        labels.add(ax, events, y_text)
 
 
 def _title(result) -> str:
@@ -245,7 +126,7 @@ def _per_run_plot(results: Sequence, height: float, draw, *, ylabel: str, headli
     for ax, r in zip(axes, results):
         a = r.record.arrays()
         draw(ax, r, a)
-        _draw_events(ax, r, labels)
+        draw_events(ax, r, labels)
         _time_axis(ax, a)
         ax.set_ylabel(ylabel)
         ax.set_title(_title(r), fontsize=10, loc="left")
@@ -253,7 +134,7 @@ def _per_run_plot(results: Sequence, height: float, draw, *, ylabel: str, headli
         if legend_each or ax is axes[0]:
             ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=8, title=legend_title)
     axes[-1].set_xlabel("time [s]")
-    return _finish(fig, labels, _headline(fig, f"{results[0].robot}: {headline}{_hold_note(results)}"))
+    return _finish(fig, labels, _headline(fig, f"{results[0].robot}: {headline}{hold_note(results)}"))
 
 
 def _draw_joints(ax, r, a) -> None:
@@ -343,7 +224,7 @@ def criteria_plot(result):
         values = a[key]
         for i, name in enumerate(TASK_NAMES):
             ax.plot(a["t"], values[:, i], color=TASK_COLOURS[name], linewidth=1.5, label=TASK_SHORT[name])
-        _draw_events(ax, result, labels if ax is axes[0] else None)
+        draw_events(ax, result, labels if ax is axes[0] else None)
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ev in result.events:
@@ -355,7 +236,7 @@ def criteria_plot(result):
     axes[3].plot(a["t"], a["cost"], color="k", linewidth=1.4)
     axes[3].set_ylabel("V(q)\n(eq. 37)", fontsize=9)
     axes[3].grid(alpha=0.3)
-    _draw_events(axes[3], result)
+    draw_events(axes[3], result)
     _time_axis(axes[3], a)
     axes[3].set_xlabel("time [s]")
     axes[0].set_title(
@@ -386,7 +267,7 @@ def criteria_per_task_plot(result):
         if not np.any(np.isfinite(a["c1"][:, i])):
             ax.text(0.5, 0.5, "no criteria (never in the stack while g ≠ 0)", transform=ax.transAxes, ha="center",
                     va="center", fontsize=9, color="0.4")
-        _draw_events(ax, result, labels if i == 0 else None)
+        draw_events(ax, result, labels if i == 0 else None)
         ax.grid(alpha=0.3)
         if i == 0:
             lines = ax.get_legend_handles_labels()
@@ -426,7 +307,7 @@ def bands_plot(result):
         ax.axhline(1 - result.rho, color="0.5", linestyle=":", linewidth=1)
         ax.plot(a["t"], qn[:, j], color=JOINT_COLOURS[j % len(JOINT_COLOURS)], linewidth=1.5, label="q normalised")
         widest = float(np.max(band[:, j])) if len(band) else result.rho
-        _draw_events(ax, result, labels if j == 0 else None)
+        draw_events(ax, result, labels if j == 0 else None)
         ax.set_ylim(-0.03, 1.03)
         _time_axis(ax, a)
         ax.set_title(f"{j + 1}: {result.joint_names[j]} (widest band ρ = {widest:.3g})", fontsize=9, loc="left")
@@ -437,7 +318,7 @@ def bands_plot(result):
     headline = _headline(
         fig,
         f"{result.robot}, {result.label}: each joint between its limits and the avoidance band the law used "
-        f"(grey; it widens only under band_growth){_hold_note([result])}",
+        f"(grey; it widens only under band_growth){hold_note([result])}",
         fontsize=10,
     )
     return _finish(fig, labels, headline)
@@ -489,7 +370,7 @@ def velocities_plot(result, max_zooms: int = 6):
     """Joint velocities of a run (top) and zooms around its stack events (bottom)."""
     plt = _pyplot()
     a = result.record.arrays()
-    events = _events_after_start(result)[:max_zooms]
+    events = events_after_start(result)[:max_zooms]
     ncols = max(len(events), 1)
     fig = plt.figure(figsize=(max(11, 2.6 * ncols), 7.5), dpi=DPI)
     labels = EventLabels()
@@ -497,7 +378,7 @@ def velocities_plot(result, max_zooms: int = 6):
     top = fig.add_subplot(grid[0, :])
     for j, name in enumerate(result.joint_names):
         top.plot(a["t"], a["qdot"][:, j], color=JOINT_COLOURS[j], linewidth=1.3, label=f"{j + 1}: {name}")
-    _draw_events(top, result, labels)
+    draw_events(top, result, labels)
     _time_axis(top, a)
     top.set_ylabel("q̇ sent [rad/s or m/s]")
     top.set_xlabel("time [s]")
@@ -519,7 +400,7 @@ def velocities_plot(result, max_zooms: int = 6):
             ax.plot(a["t"][window], a["qdot"][window, j], color=JOINT_COLOURS[j], linewidth=1.6)
         colour, style = EVENT_STYLE[ev["kind"]]
         ax.axvline(ev["time_s"], color=colour, linestyle=style, linewidth=1.1)
-        ax.set_title(f"{_event_text(ev, i + 1)} at {ev['time_s']:.2f} s", fontsize=9)
+        ax.set_title(f"{event_text(ev, i + 1)} at {ev['time_s']:.2f} s", fontsize=9)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
         if i == 0:
