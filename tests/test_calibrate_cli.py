@@ -15,7 +15,7 @@ from calibration_images import synthetic_views
 from hal.robot import RobotModel
 from hal.tools.cli import main
 from vision.calibration import CalibrationBoard
-from vision.camera import CameraIntrinsics
+from vision.camera_files import load_intrinsics
 
 K = np.array([[600.0, 0.0, 322.0], [0.0, 603.0, 236.0], [0.0, 0.0, 1.0]])
 
@@ -45,12 +45,12 @@ def test_intrinsics_from_a_folder_in_every_format(capsys, folder, tmp_path):
     assert status == 0, err
     assert "view00.png: " in out and "zz_blank.png: skipped (board not found" in out
     assert "all views" in out and "coverage" in out and "written" in out
-    ros = CameraIntrinsics.load(tmp_path / "cam.yaml")
+    ros = load_intrinsics(tmp_path / "cam.yaml")
     assert abs(ros.fx / 600.0 - 1) < 0.01 and "camera_matrix" in (tmp_path / "cam.yaml").read_text()
     status, out, _ = run_cli(capsys, "calibrate", "convert", str(tmp_path / "cam.yaml"), str(tmp_path / "cam_cv.yml"), "--format", "opencv")
     assert status == 0 and "!!opencv-matrix" in (tmp_path / "cam_cv.yml").read_text()
     status, _, _ = run_cli(capsys, "calibrate", "convert", str(tmp_path / "cam_cv.yml"), str(tmp_path / "cam.json"))
-    assert status == 0 and CameraIntrinsics.load(tmp_path / "cam.json") == ros
+    assert status == 0 and load_intrinsics(tmp_path / "cam.json") == ros
     status, out, _ = run_cli(capsys, "calibrate", "intrinsics", "--images", str(folder), "--json", "-o", str(tmp_path / "c.json"))
     report = json.loads(out)
     assert status == 0 and report["views"] == 12 and report["rms_px"] < 0.5 and set(report["std_px"]) == {"fx", "fy", "cx", "cy"}

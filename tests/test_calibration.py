@@ -13,18 +13,16 @@ from calibration_images import board_image, synthetic_views
 from vision.calibration import (
     CalibrationBoard,
     CalibrationError,
-    HandEyeStation,
     IntrinsicsCalibrator,
     board_pose,
     calibration_views,
     intrinsics_errors,
-    orbit_stations,
-    rotation_angle,
-    solve_hand_eye,
 )
 from vision.camera import CameraIntrinsics
 from vision.camera_files import load_intrinsics, save_intrinsics
 from vision.exceptions import InvalidIntrinsics
+from vision.geometry import rotation_angle
+from vision.hand_eye import HandEyeStation, orbit_stations, solve_hand_eye
 
 K = np.array([[600.0, 0.0, 322.0], [0.0, 603.0, 236.0], [0.0, 0.0, 1.0]])
 TRUTH = CameraIntrinsics(640, 480, 600.0, 603.0, 322.0, 236.0)
@@ -134,7 +132,7 @@ def test_intrinsics_files_round_trip(tmp_path, fmt):
     assert save_intrinsics(intr, path, fmt) == fmt
     back = load_intrinsics(path)
     assert back == intr
-    assert CameraIntrinsics.load(path) == intr  # what every program's --intrinsics reads
+    assert load_intrinsics(path) == intr  # what every program's --intrinsics reads
 
 
 def test_ros_camera_info_as_ros_writes_it(tmp_path):

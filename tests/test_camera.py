@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vision.camera import CameraIntrinsics
+from vision.camera_files import load_intrinsics
 from vision.exceptions import InvalidIntrinsics, InvalidPoints, VisionError
 from vision.target import TargetModel
 
@@ -34,12 +35,12 @@ def test_pixel_normalised_round_trip_with_and_without_distortion():
 def test_json_round_trip(tmp_path):
     K = CameraIntrinsics(800, 600, 700.0, 701.0, 399.0, 300.5, (0.1, -0.01, 0.0, 0.0, 0.001))
     K.save(tmp_path / "cam.json")
-    assert CameraIntrinsics.load(tmp_path / "cam.json") == K
+    assert load_intrinsics(tmp_path / "cam.json") == K
     (tmp_path / "bad.json").write_text("{\"width\": 10}")
     with pytest.raises(InvalidIntrinsics):
-        CameraIntrinsics.load(tmp_path / "bad.json")
+        load_intrinsics(tmp_path / "bad.json")
     with pytest.raises(InvalidIntrinsics):
-        CameraIntrinsics.load(tmp_path / "missing.json")
+        load_intrinsics(tmp_path / "missing.json")
 
 
 def test_invalid_intrinsics_and_points():

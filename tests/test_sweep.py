@@ -12,7 +12,7 @@ import pytest
 from hal.robot import RobotModel
 from sim.experiments.reproduce import ReproduceSettings, run_variant
 from sim.experiments.scenario import AFMA6, UR5E_DEMO_GOAL, Scenario
-from sim.experiments.sweep import SweepSettings, draw_starts, inverse_kinematics, run_sweep
+from sim.experiments.sweep import SweepSettings, draw_starts, run_sweep
 from sim.experiments.trace import OUTCOMES
 
 
@@ -66,7 +66,7 @@ def test_a_134_deg_turn_converges_to_the_true_pose_and_a_half_turn_wrap_to_the_t
     # the demo's goal (the former UR5e one), in the UR5e's own cell: wrist 3 has room for the twin's extra half turn
     q_goal = np.array(UR5E_DEMO_GOAL)
     R_goal, p_goal = robot.camera_pose(q_goal)
-    q_start = inverse_kinematics(robot, (R_goal @ pin.exp3(np.array([0.0, 0.0, np.radians(134.0)])), p_goal), q_goal)
+    q_start = robot.solve_camera_pose(R_goal @ pin.exp3(np.array([0.0, 0.0, np.radians(134.0)])), p_goal, q_goal)
     assert q_start is not None and np.all(q_start > robot.q_min) and np.all(q_start < robot.q_max)
     scenario = Scenario(robot="ur5e", q_start=tuple(q_start), q_goal=tuple(q_goal), duration=40.0, description="134 deg")
     result = run_variant(scenario, "classical", ReproduceSettings())

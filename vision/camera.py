@@ -5,7 +5,7 @@ u the column to the right and v the row downwards, pixel *centres* at integer va
 image spans u in [-0.5, width - 0.5].  Normalised coordinates are x = X/Z, y = Y/Z of a point
 (X, Y, Z) in the camera frame: u = fx x + cx, v = fy y + cy (without distortion).
 
-A small JSON file stores the intrinsics (:meth:`CameraIntrinsics.load` also reads OpenCV's
+A small JSON file stores the intrinsics (:func:`vision.camera_files.load_intrinsics` also reads OpenCV's
 calibration YAML and ROS's camera_info YAML, :mod:`vision.camera_files`)::
 
     {"width": 640, "height": 480, "fx": 579.4, "fy": 579.4, "cx": 319.5, "cy": 239.5,
@@ -151,11 +151,3 @@ class CameraIntrinsics:
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def load(cls, path: str | Path) -> CameraIntrinsics:
-        """Intrinsics from a vservo JSON, an OpenCV calibration YAML or a ROS camera_info YAML
-        file (told by its content: :mod:`vision.camera_files`)."""
-        from vision.camera_files import load_intrinsics
-
-        return load_intrinsics(path)

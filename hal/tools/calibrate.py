@@ -40,6 +40,16 @@ from hal.runtime.cli_args import (
     positive_float,
 )
 
+from hal.tools.calibrate_inputs import (
+    add_board_arguments,
+    board_from_args,
+    int_at_least,
+    load_intrinsics_option,
+    load_model,
+    mount_robot_name,
+    sim_cell,
+)
+
 log = logging.getLogger("vservo.calibrate")
 PROGRAM = "calibrate"
 #: default number of views of --live and --simulate
@@ -47,68 +57,6 @@ DEFAULT_VIEWS = 20
 
 
 # ---------------------------------------------------------------------------------- arguments
-def _int_at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{text!r} must be >= {low}")
-        return value
-
-    return parse
-
-
-def _grid(text: str) -> tuple[int, int]:
-    a, sep, b = text.lower().partition("x")
-    try:
-        nx, ny = int(a), int(b)
-    except ValueError:
-        nx = ny = 0
-    if not sep or nx < 3 or ny < 3:
-        raise argparse.ArgumentTypeError(f"{text!r} is not SQUARESxSQUARES with at least 3 each (e.g. 9x6)")
-    return nx, ny
-
-
-def add_board_arguments(parser: argparse.ArgumentParser) -> None:
-    """The board: ``--board FILE`` or its definition inline (default: the 9x6 ChArUco board)."""
-    from vision.calibration import CalibrationBoard
-
-    d = CalibrationBoard()
-    g = parser.add_argument_group("board (default: ChArUco 9x6 squares of 40 mm, markers 30 mm, DICT_5X5_100)")
-    g.add_argument("--board", type=Path, default=None, metavar="FILE", help="board definition JSON (written by `vservo calibrate board`)")
-    kind = g.add_mutually_exclusive_group()
-    kind.add_argument("--charuco", type=_grid, default=None, metavar="NXxNY", help="a ChArUco board of NX x NY squares")
-    kind.add_argument("--chessboard", type=_grid, default=None, metavar="NXxNY", help="a chessboard of NX x NY squares (inner corners: NX-1 x NY-1)")
-    g.add_argument("--square", type=positive_float, default=None, metavar="M", help=f"square side [m] (default {d.square_length})")
-    g.add_argument("--marker", type=positive_float, default=None, metavar="M", help=f"ChArUco marker side [m] (default {d.marker_length})")
-    g.add_argument("--dictionary", default=None, help=f"ChArUco ArUco dictionary (default {d.dictionary})")
-
-
-def board_from_args(args: argparse.Namespace):
-    """The :class:`vision.calibration.CalibrationBoard` the options describe (UsageError if not one)."""
-    from vision.calibration import CalibrationBoard, CalibrationError
-
-    inline = any(getattr(args, k) is not None for k in ("charuco", "chessboard", "square", "marker", "dictionary"))
-    if args.board is not None:
-        if inline:
-            raise UsageError("--board", "give the board as a file or inline (--charuco/--chessboard/--square...), not both")
-        try:
-            return CalibrationBoard.load(args.board)
-        except CalibrationError as exc:
-            raise UsageError("--board", exc.reason) from None
-    d = CalibrationBoard()
-    kind, squares = ("chessboard", args.chessboard) if args.chessboard else ("charuco", args.charuco or (d.squares_x, d.squares_y))
-    try:
-        return CalibrationBoard(
-            kind, squares[0], squares[1], args.square or d.square_length,
-            None if kind == "chessboard" else (args.marker or d.marker_length), args.dictionary or d.dictionary,
-        )  # fmt: skip
-    except CalibrationError as exc:
-        raise UsageError("board", exc.reason) from None
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hal.runtime.config import add_zenoh_arguments
     from vision.calibration import DISTORTION_MODELS
@@ -126,9 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--simulate", action="store_true", help="the simulated arm's camera, views of a board laid on the target (needs offscreen GL); --json gives the errors against the truth")
     add_board_arguments(p)
     p.add_argument("--distortion", choices=tuple(DISTORTION_MODELS), default="plumb_bob", help="lens model to estimate (default plumb_bob: k1 k2 p1 p2 k3)")
-    p.add_argument("--min-views", type=_int_at_least(4), default=10, help="refuse with fewer views of the board (default 10)")
+    p.add_argument("--min-views", type=int_at_least(4), default=10, help="refuse with fewer views of the board (default 10)")
     p.add_argument("--max-rms", type=positive_float, default=1.0, metavar="PX", help="refuse a calibration whose reprojection RMS is above this [px] (default 1)")
-    p.add_argument("--views", type=_int_at_least(1), default=DEFAULT_VIEWS, help=f"--live, --simulate: views to take (default {DEFAULT_VIEWS})")
+    p.add_argument("--views", type=int_at_least(1), default=DEFAULT_VIEWS, help=f"--live, --simulate: views to take (default {DEFAULT_VIEWS})")
     p.add_argument("--output", "-o", type=Path, default=None, help="intrinsics file to write (.json vservo, .yaml ROS camera_info; --format opencv for OpenCV's YAML)")
     p.add_argument("--format", choices=FORMATS, default=None, help="format of --output (default by its suffix)")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout (the views' lines go to stderr)")
@@ -231,25 +179,6 @@ def _write(path: Path, write) -> None:
         raise ProgramError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
-def load_model(spec: str, option: str = "--robot-model"):
-    """The :class:`hal.robot.RobotModel` of a ``--robot-model`` value (or of ``option``'s, e.g.
-    ``--cell``; UsageError naming ``option`` if it cannot be loaded)."""
-    from hal.errors import ModelError
-    from hal.robot import RobotModel
-
-    try:
-        return RobotModel.load(spec)
-    except ModelError as exc:
-        raise UsageError(option, str(exc)) from None
-
-
-def mount_robot_name(model) -> str:
-    """What a mount file's ``robot`` says for ``model``: its name in sim/models, else its MJCF's absolute path."""
-    from hal.robot import MODELS_DIR
-
-    return model.name if model.path.parent.resolve() == Path(MODELS_DIR).resolve() else str(model.path.resolve())
-
-
 def _mount(args: argparse.Namespace) -> int:
     from hal.mount import CameraMount
 
@@ -265,22 +194,10 @@ def _mount(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_intrinsics(path: Path, option: str):
-    from vision.camera import CameraIntrinsics
-    from vision.exceptions import InvalidIntrinsics
-
-    if not path.is_file():
-        raise UsageError(option, f"{path}: no such file")
-    try:
-        return CameraIntrinsics.load(path)
-    except InvalidIntrinsics as exc:
-        raise UsageError(option, f"{path}: {exc.reason}") from None
-
-
 def _convert(args: argparse.Namespace) -> int:
     from vision.camera_files import format_for, save_intrinsics
 
-    intrinsics = _load_intrinsics(args.input, "input")
+    intrinsics = load_intrinsics_option(args.input, "input")
     try:
         fmt = format_for(args.output, args.format)
     except ValueError as exc:
@@ -383,7 +300,7 @@ def _from_simulation(args: argparse.Namespace, calibrator):
     from hal.errors import ModelError
     from vision.calibration import calibration_views
 
-    cell = _sim_cell(args, calibrator.board)
+    cell = sim_cell(args, calibrator.board)
     try:
         views = calibration_views(calibrator.board, 6 * args.views, seed=args.seed)
         for R_bc, t_bc in views:
@@ -402,20 +319,6 @@ def _from_simulation(args: argparse.Namespace, calibrator):
         raise UsageError("--robot-model", str(exc)) from None
     finally:
         cell.close()
-
-
-def _sim_cell(args: argparse.Namespace, board, **options):
-    from hal.errors import ModelError
-    from sim.calibration_cell import SimCalibrationCell
-    from sim.gl import RenderingUnavailable
-
-    width, height = (int(v) for v in args.size.split("x"))  # image_size checked it
-    try:
-        return SimCalibrationCell(args.robot_model, board, width=width, height=height, noise=args.noise, seed=args.seed, **options)
-    except RenderingUnavailable as exc:
-        raise UsageError("--simulate", f"needs offscreen rendering ({exc.reason}): see `vservo doctor`") from None
-    except ModelError as exc:
-        raise UsageError("--robot-model", str(exc)) from None
 
 
 # ---------------------------------------------------------------------------------- live

@@ -3,13 +3,13 @@
 At each station it takes the flange pose (the joint state through the kinematic model,
 :meth:`hal.robot.RobotModel.flange_pose`) and the board's pose in the camera (PnP with the
 intrinsics, :func:`vision.calibration.board_pose`), then solves with ``cv2.calibrateHandEye`` by its
-five methods and picks one by :data:`vision.calibration.SELECTION_RULE`.
+five methods and picks one by :data:`vision.hand_eye.SELECTION_RULE`.
 
 Stations:
 
 - automatic (default): from the current pose, where the camera sees the board, the arm visits
   ``--stations`` poses that turn the camera about the board's centre (tilts of 12 and 24 deg in
-  every direction, rolls of +-20 deg: :func:`vision.calibration.orbit_stations`), each found by
+  every direction, rolls of +-20 deg: :func:`vision.hand_eye.orbit_stations`), each found by
   inverse kinematics on the model, kept only inside the joint ranges (minus a margin), within
   ``--max-joint-step`` of the start and with the board predicted in view; every move is a straight
   line in joint space at ``--joint-speed`` of v_max (:class:`hal.arm.moves.JointMove`), stopping on any
@@ -278,7 +278,7 @@ def _board_station(board, intrinsics, image, say, label: str):
 
 def plan_stations(model, intrinsics, board, q0, camera_from_board, count: int, max_step: float, margin: float):
     """Joint positions of up to ``count`` - 1 stations around ``q0`` (see the module docstring)."""
-    from vision.calibration import orbit_stations
+    from vision.hand_eye import orbit_stations
 
     R0, t0 = camera_from_board
     pivot = R0 @ board.centre + t0
@@ -300,7 +300,7 @@ def plan_stations(model, intrinsics, board, q0, camera_from_board, count: int, m
 
 
 def collect_automatic(driver, model, intrinsics, board, args, say):
-    from vision.calibration import HandEyeStation
+    from vision.hand_eye import HandEyeStation
 
     settings = MoveSettings(speed_fraction=args.joint_speed)
     q0, _qd = driver.joint_state()
@@ -328,7 +328,8 @@ def collect_automatic(driver, model, intrinsics, board, args, say):
 
 
 def collect_manual(driver, model, intrinsics, board, args, say):
-    from vision.calibration import HandEyeStation, rotation_angle
+    from vision.geometry import rotation_angle
+    from vision.hand_eye import HandEyeStation
 
     say(f"move the arm to a new pose with the board in view and hold it still; {args.stations} stations, Ctrl-C to stop early")
     stations: list = []
@@ -358,7 +359,7 @@ def collect_manual(driver, model, intrinsics, board, args, say):
 
 # ---------------------------------------------------------------------------------- the program
 def run(args: argparse.Namespace) -> int:
-    from hal.tools.calibrate import _load_intrinsics, board_from_args, load_model
+    from hal.tools.calibrate_inputs import board_from_args, load_intrinsics_option, load_model
 
     if args.manual and not args.live:
         raise UsageError("--manual", "stations moved by hand need --live (the joint state of a running `vservo hal`)")
@@ -371,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
     if board.kind != "charuco":
         raise UsageError("--board", "hand-eye calibration needs a ChArUco board: a chessboard's corner order can flip between views")
     model = load_model(args.robot_model)
-    intrinsics = None if args.intrinsics is None else _load_intrinsics(args.intrinsics, "--intrinsics")
+    intrinsics = None if args.intrinsics is None else load_intrinsics_option(args.intrinsics, "--intrinsics")
     say = lambda text: _say(args, text)  # noqa: E731
     say(f"board: {board.describe()}; model {model.name}, camera on {model.flange_frame}")
     if args.simulate:
@@ -380,9 +381,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _simulate(args, model, board, intrinsics, say) -> int:
-    from hal.tools.calibrate import _sim_cell
+    from hal.tools.calibrate_inputs import sim_cell
 
-    from hal.tools.calibrate import load_model
+    from hal.tools.calibrate_inputs import load_model
 
     cell_model = model if args.cell is None else load_model(args.cell, "--cell")
     if cell_model.name != model.name:
@@ -390,7 +391,7 @@ def _simulate(args, model, board, intrinsics, say) -> int:
     truth_mount = cell_model.mount
     if args.perturb_mount is not None:
         truth_mount = truth_mount.perturbed(args.perturb_mount[0], args.perturb_mount[1], seed=args.seed)
-    cell = _sim_cell(args, board, true_mount=truth_mount)
+    cell = sim_cell(args, board, true_mount=truth_mount)
     driver = SimDriver(cell, args.settle)
     try:
         if intrinsics is None:
@@ -431,7 +432,9 @@ def _live(args, model, board, intrinsics, say) -> int:
 
 def _solve_and_write(args, model, board, stations, say, truth) -> int:
     from hal.mount import CameraMount
-    from vision.calibration import CalibrationError, SELECTION_RULE, rotation_angle, solve_hand_eye
+    from vision.calibration import CalibrationError
+    from vision.geometry import rotation_angle
+    from vision.hand_eye import SELECTION_RULE, solve_hand_eye
 
     try:
         result = solve_hand_eye(stations, board)
@@ -453,7 +456,7 @@ def _solve_and_write(args, model, board, stations, say, truth) -> int:
         say(f"{name:<11} failed in OpenCV: {reason}")
     say(f"spread of the consistent methods about the chosen one: {result.spread_translation_m * 1000:.3f} mm, {math.degrees(result.spread_rotation_rad):.4f} deg")
     say(f"rule: {SELECTION_RULE}")
-    from hal.tools.calibrate import mount_robot_name
+    from hal.tools.calibrate_inputs import mount_robot_name
 
     best = result.best
     robot = mount_robot_name(model)

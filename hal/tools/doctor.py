@@ -15,7 +15,9 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
+
+from hal.tools.checks import CheckResult
 
 MIN_PYTHON = (3, 11)
 
@@ -33,17 +35,6 @@ DEPENDENCIES: tuple[tuple[str, str], ...] = (
 )
 
 GL_PACKAGES = "libegl1 libgl1-mesa-dri libegl-mesa0"
-
-
-@dataclass(frozen=True)
-class CheckResult:
-    """Outcome of one check: ``ok``, what was found (``detail``), how to fix it (``fix``)."""
-
-    name: str
-    ok: bool
-    detail: str
-    fix: str = ""
-    required: bool = True
 
 
 def check_python() -> CheckResult:
@@ -103,8 +94,8 @@ def check_compiled_vision() -> CheckResult:
     missing = [name for name, built in compiled_vision().items() if not built]
     if not missing:
         return CheckResult("compiled vision", True, f"{', '.join(COMPILED_VISION)} built", required=False)
-    return CheckResult("compiled vision", False, f"{', '.join(missing)} not built: tracked frames run their Python "
-                       "twins and OpenCV calls (the same numbers, slower)",
+    return CheckResult("compiled vision", False, f"{', '.join(missing)} not built: tracked frames run the portable "
+                       "path, cv2.solvePnP and numpy (the same numbers, slower)",
                        "sudo apt-get install -y gcc libc6-dev python3-dev, then reinstall: python3 -m pip install -e .",
                        required=False)
 

@@ -51,7 +51,7 @@ FEATURE_SAMPLES = 5
 
 
 def check(name: str, ok: bool, detail: str, fix: str = ""):
-    from hal.tools.doctor import CheckResult
+    from hal.tools.checks import CheckResult
 
     return CheckResult(name, bool(ok), detail, fix)
 

@@ -95,7 +95,6 @@ def ur5e_candidates(rng, samples: int, *, goal_margin: float, accept_goal=None, 
     ``samples`` goals drawn uniformly from ``rng``, best (corner to corner) first."""
     from hal.robot import RobotModel
     from sim.experiments.gantry import start_from_goal, target_in_camera
-    from sim.experiments.sweep import inverse_kinematics
 
     robot = RobotModel.load("ur5e")
     width = robot.q_max - robot.q_min
@@ -112,7 +111,7 @@ def ur5e_candidates(rng, samples: int, *, goal_margin: float, accept_goal=None, 
         if math.hypot(target_p[0], target_p[1]) < UR5E_TARGET_MIN_REACH:
             continue
         # the start on the goal's branch: inverse kinematics from the goal joints
-        q_start = inverse_kinematics(robot, start_from_goal(R_g, p_g), q_goal, iterations=300, max_step=0.05)
+        q_start = robot.solve_camera_pose(*start_from_goal(R_g, p_g), q_goal, iterations=300, max_step=0.05)
         if q_start is None or np.any(q_start < lo) or np.any(q_start > hi):
             continue
         if accept_start is not None and not accept_start(q_start):

@@ -6,7 +6,7 @@ near the scenario's, deterministically from ``--seed``, and runs every controlle
 A start (:func:`draw_starts`): the nominal start camera pose, rotated about a random axis
 through the target's centre by an angle uniform in [R/2, R] and translated by a vector
 uniform in [-T, T] on each world axis; its joints by inverse kinematics from the nominal
-start joints (:func:`inverse_kinematics`, Pinocchio).  A start is drawn again when the
+start joints (:meth:`hal.robot.RobotModel.solve_camera_pose`, Pinocchio).  A start is drawn again when the
 inverse kinematics does not converge, when the joints land on another branch of the solutions
 (a joint more than a quarter of its range from the nominal start's), when a joint is
 outside its limits (or within 1 % of its range of one), when a dot is out of the image, or, with ``near_limits``, when
@@ -29,6 +29,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from hal.errors import VservoError
+from sim.experiments.reproduce import run_variant
 from sim.experiments.scenario import Scenario
 from sim.experiments.scenario_rules import in_band
 from sim.experiments.trace import OUTCOMES
@@ -76,16 +77,6 @@ class SweepSettings:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
 
-def inverse_kinematics(
-    robot, pose, q0, *, iterations: int = 400, tolerance: float = 1e-10, damping: float = 1e-6, max_step: float = 0.1
-):
-    """Joints [rad or m] putting the camera at ``pose`` = (R (3, 3), p (3,)) world-from-optical
-    from ``q0``: :meth:`hal.robot.RobotModel.solve_camera_pose` (``None`` when it does not
-    converge; joint limits not enforced here, the caller checks them)."""
-    R_goal, p_goal = pose
-    return robot.solve_camera_pose(R_goal, p_goal, q0, iterations=iterations, tolerance=tolerance, damping=damping, max_step=max_step)
-
-
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     import pinocchio as pin
 
@@ -129,7 +120,7 @@ def draw_starts(
         shift = rng.uniform(-settings.translation_m, settings.translation_m, size=3)
         Rd = _rotation(axis, angle)
         pose = (Rd @ R0, Rd @ (p0 - centre) + centre + shift)
-        q = inverse_kinematics(robot, pose, q_nominal)
+        q = robot.solve_camera_pose(*pose, q_nominal)  # None when it does not converge
         if q is None:
             refused["no inverse kinematics"] += 1
             continue
@@ -159,8 +150,6 @@ LOST_AFTER_REMOVAL_S = 2.0
 def _one_run(args) -> dict:
     """Worker: one run, as its JSON record (``label`` names the controller: the variant, or
     an ablation's name for the variant with other settings)."""
-    from sim.experiments.reproduce import run_variant
-
     index, scenario, variant, settings, label = args
     result = run_variant(scenario, variant, settings)
     kinds = [e["kind"] for e in result.events]
