@@ -26,10 +26,11 @@ values >= σ_d, the recursion satisfies every task exactly with a q̇ in the row
 q̇ = Jᵀ G⁻¹ ė* with G = J Jᵀ, and P = I - Jᵀ G⁻¹ J.  The Cholesky factor G = L Lᵀ is block
 Gram-Schmidt on the rows of J in priority order (J̃_i J̃_iᵀ = L_ii L_iiᵀ), so the σ of J̃_i
 are those of the diagonal block L_ii.  :func:`solve_stack` factorises G and solves with it
-in one LAPACK call (``scipy.linalg.lapack.dposv``), checks the blocks' σ_min in plain floats
-and, from the first block below σ_d on, runs the recursion from the task-space solution of
-the leading levels: the result is the recursion's in every case.  One- and two-row levels
-of the recursion use closed-form SVDs (:func:`row_svd`).
+in one LAPACK call (``scipy.linalg.lapack.dposv``) and checks the blocks' σ_min in plain
+floats: this is the law's one shortcut (the control period, ``vservo bench control``).  When
+a block is below σ_d, or M > n, it runs the recursion, each J̃_i⁺ by ``numpy.linalg.svd``
+(:func:`row_svd`).  Both give the recursion's result; the tests hold them to each other and
+to the plain SVD recursion of ``tests/stack_reference.py``.
 
 The criteria (:func:`removal_criteria`) reuse G and J g of the solution: for a task of one
 or two rows with all σ >= σ_d, J_i⁺ = J_iᵀ G_ii⁻¹ and everything is a few floats.
@@ -73,38 +74,8 @@ class RowSVD(NamedTuple):
 
 
 def row_svd(a: np.ndarray, rank_tolerance: float = DEFAULT_RANK_TOLERANCE) -> RowSVD:
-    """Thin SVD of ``a`` (m, n): closed form for m <= 2 (the 2x2 Gram matrix diagonalised
-    analytically, each σ_r recovered as ‖aᵀ u_r‖, which keeps full relative accuracy for
-    small σ), ``numpy.linalg.svd`` otherwise."""
-    m, n = a.shape
-    if m == 1:
-        row = a[0]
-        s = math.sqrt(float(row.dot(row)))
-        if s > rank_tolerance:
-            return RowSVD(np.array([s]), np.ones((1, 1)), (row / s).reshape(n, 1))
-        return RowSVD(np.array([s]), np.empty((1, 0)), np.empty((n, 0)))
-    if m == 2 and n >= 2:
-        g = a.dot(a.T)
-        p, b, c = float(g[0, 0]), float(g[0, 1]), float(g[1, 1])
-        half = 0.5 * (p - c)
-        d = math.hypot(half, b)
-        # eigenvector of the largest eigenvalue (p + c)/2 + d of [[p, b], [b, c]]
-        if d == 0.0:
-            u1 = (1.0, 0.0)
-        else:
-            x, y = (half + d, b) if half >= 0.0 else (b, d - half)
-            h = math.hypot(x, y)
-            u1 = (x / h, y / h)
-        u = np.array([[u1[0], -u1[1]], [u1[1], u1[0]]])
-        w = a.T.dot(u)  # (n, 2): columns σ_r v_r
-        s1 = math.sqrt(float(w[:, 0].dot(w[:, 0])))
-        s2 = math.sqrt(float(w[:, 1].dot(w[:, 1])))
-        sigma = np.array([s1, s2])
-        if s2 > rank_tolerance:
-            return RowSVD(sigma, u, w / sigma)
-        if s1 > rank_tolerance:
-            return RowSVD(sigma, u[:, :1], w[:, :1] / s1)
-        return RowSVD(sigma, np.empty((2, 0)), np.empty((n, 0)))
+    """Thin SVD of ``a`` (m, n) (``numpy.linalg.svd``), its singular vectors kept for the
+    singular values above ``rank_tolerance``."""
     uu, ss, vt = np.linalg.svd(a, full_matrices=False)
     r = int(np.count_nonzero(ss > rank_tolerance))
     return RowSVD(ss, uu[:, :r], vt[:r].T)
@@ -172,44 +143,20 @@ class StackSolution(NamedTuple):
     projector: np.ndarray | None = None
 
 
-def _recurse(js, rs, qdot, projector, fresh, damping_threshold, rank_tolerance):
-    """The eq. 6-8 recursion over the levels ``js``/``rs`` from ``qdot``/``projector``
-    (``fresh``: they are 0 and I, which the first level skips).  Returns
-    (qdot, projector, sigma_min list, rank list)."""
+def _recurse(js, rs, n, damping_threshold, rank_tolerance):
+    """The eq. 6-8 recursion over the levels ``js``/``rs`` from q̇_0 = 0, P_0 = I, each
+    J̃_i⁺ by its SVD and the bounded inverse (module doc).  Returns (qdot, projector,
+    sigma_min list, rank list)."""
+    qdot, projector = np.zeros(n), np.eye(n)
     sigma_min: list[float] = []
     ranks: list[int] = []
-    sd = damping_threshold
-    sd2 = sd * sd
-    for level, (j, rate) in enumerate(zip(js, rs)):
-        first = fresh and level == 0
-        jt = j if first else j.dot(projector)
-        if jt.shape[0] == 1:  # one row: σ = ‖j̃‖, v = j̃/σ, in floats
-            row = jt[0]
-            sig = math.sqrt(float(row.dot(row)))
-            sigma_min.append(sig)
-            if sig <= rank_tolerance:
-                ranks.append(0)
-                continue
-            ranks.append(1)
-            residual = float(rate[0]) - (0.0 if first else float(j[0].dot(qdot)))
-            gain = 1.0 / (sig * sig) if sig >= sd else 1.0 / sd2  # f(σ)/σ
-            qdot = qdot + (gain * residual) * row
-            v = row / sig
-            projector = projector - np.outer(v, v)
-            continue
-        svd = row_svd(jt, rank_tolerance)
+    for j, rate in zip(js, rs):
+        svd = row_svd(j.dot(projector), rank_tolerance)
         sigma_min.append(svd.sigma_min)
-        r = svd.rank
-        ranks.append(r)
-        if r == 0:
+        ranks.append(svd.rank)
+        if svd.rank == 0:
             continue
-        residual = rate if first else rate - j.dot(qdot)
-        if r <= 2:  # J̃⁺ x = V diag(f(σ)) Uᵀ x, gains in floats
-            coef = svd.u.T.dot(residual).tolist()
-            scaled = [c / s if s >= sd else c * s / sd2 for c, s in zip(coef, svd.sigma.tolist())]
-            qdot = qdot + svd.v.dot(np.array(scaled))
-        else:
-            qdot = qdot + bounded_pinv_apply(svd, residual, sd)
+        qdot = qdot + bounded_pinv_apply(svd, rate - j.dot(qdot), damping_threshold)
         projector = projector - svd.v.dot(svd.v.T)
     return qdot, projector, sigma_min, ranks
 
@@ -277,35 +224,15 @@ def solve_stack(
             if projector:
                 proj = np.eye(n) - jacobian.T.dot(dpotrs(chol, jacobian, lower=1)[0])
             fields = (both[0], g - both[1], tuple(sigma_min), tuple(sizes), True, gram, jg, proj)
-            return tuple.__new__(StackSolution, fields)  # StackSolution(*fields), the hot path
-    # The well-conditioned leading levels in task space, the recursion from the first
-    # ill-conditioned one on (same result as the recursion throughout).
-    good = len(sigma_min)
-    rows = sum(sizes[:good])
-    if good:  # the leading block of L is the Cholesky factor of the leading block of G
-        head = jacobian[:rows]
-        solved = dpotrs(chol[:rows, :rows], np.column_stack((desired_rates[:rows], head)), 1)[0]
-        qdot0 = head.T.dot(solved[:, 0])
-        projector0 = np.eye(n) - head.T.dot(solved[:, 1:])
-    else:
-        qdot0, projector0 = np.zeros(n), np.eye(n)
-    jacs, rates = [], []
-    start = rows
-    for m in sizes[good:]:
+            return StackSolution(*fields)
+    # an ill-conditioned level (or more rows than joints): the recursion
+    jacs, rates, start = [], [], 0
+    for m in sizes:
         jacs.append(jacobian[start : start + m])
         rates.append(desired_rates[start : start + m])
         start += m
-    qdot, proj, smin_rest, rank_rest = _recurse(jacs, rates, qdot0, projector0, good == 0, damping_threshold, rank_tolerance)
-    return StackSolution(
-        qdot,
-        proj.dot(g),
-        tuple(sigma_min) + tuple(smin_rest),
-        tuple(sizes[:good]) + tuple(rank_rest),
-        False,
-        gram,
-        jg,
-        proj if projector else None,
-    )
+    qdot, proj, smin, ranks = _recurse(jacs, rates, n, damping_threshold, rank_tolerance)
+    return StackSolution(qdot, proj.dot(g), tuple(smin), tuple(ranks), False, gram, jg, proj if projector else None)
 
 
 # ---------------------------------------------------------------------------
@@ -486,4 +413,4 @@ def removal_criteria(
             climb.append(-lam * inner)
     if not summed:
         score = [0.0] * k if rule == "sum" else removal_scores(c1, c2, climb, motion, gnorm, speed_scale, rule)
-    return tuple.__new__(RemovalCriteria, (c1, c2, score, motion, gnorm))  # the hot path
+    return RemovalCriteria(c1, c2, score, motion, gnorm)

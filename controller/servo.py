@@ -94,10 +94,6 @@ __all__ = [
 ]  # fmt: skip
 
 
-#: TaskStatus(*fields) without its Python-level __new__ (the cycle's hot path)
-_new_status = functools.partial(tuple.__new__, TaskStatus)
-
-
 #: (depth, joint) of a look-ahead not computed: nothing in a band (Snapshot.depth_ahead)
 _NO_DEPTH = (0.0, -1)
 
@@ -123,9 +119,6 @@ class ServoController:
         #: Δt [s] of eq. 20 (:meth:`ServoConfig.resolved_prediction_horizon`)
         self.horizon = config.resolved_prediction_horizon(self.tasks)
         settings = config.supervisor_settings(self.mu)
-        self.min_interval = settings.min_interval
-        self.reinsert_cost = settings.reinsert_cost
-        self.reinsert_speed = settings.reinsert_speed
         self.speed_scale = settings.speed_scale
         self.cost = JointLimitCost(limits.q_min, limits.q_max, config.rho)
         self.smoother = VelocitySmoother(limits, config.control_period, margin=config.limit_margin, synchronization=config.synchronization)
@@ -257,9 +250,10 @@ class ServoController:
             self._start(inputs)
         ql = q.tolist()
         if not math.isfinite(sum(ql) + t):
-            if not self.supervisor.enabled("hold"):
-                raise NonFiniteInput("inputs.q", tuple(np.flatnonzero(~np.isfinite(q))) or (-1,))
-            return self._hold(t, None, "non-finite joint positions or stamp")
+            try:
+                return self._hold(t, None, "non-finite joint positions or stamp")
+            except FeaturesUnavailable:  # the supervisor does not hold (no "hold" rule): say which values
+                raise NonFiniteInput("inputs.q", tuple(np.flatnonzero(~np.isfinite(q))) or (-1,)) from None
         cost, g_cost = self.cost(ql)
         self._q, self._g_cost = q, g_cost
         ts, sup, continuity = self.task_stack, self.supervisor, self.continuity
@@ -273,11 +267,10 @@ class ServoController:
             return self._hold(t, q, exc.reason)
         self._readout = (law, g, rho)
         events: list[StackEvent] = []
-        if sup.state.holding:  # features back: resume continuously from the velocity sent
-            for action in sup.decide(Snapshot(t, cost=cost)).actions:
-                sup.record(action, t, g_cost, bool(ts.removed))
-                continuity.start(t, self.smoother.velocity, law.qdot_new)
-                events.append(self._record(StackEvent(t, action.kind, "", action.reason, cost=cost)))
+        for action in sup.resume(Snapshot(t, cost=cost)).actions:  # features back: resume continuously from the velocity sent
+            sup.record(action, t, g_cost, bool(ts.removed))
+            continuity.start(t, self.smoother.velocity, law.qdot_new)
+            events.append(self._record(StackEvent(t, action.kind, "", action.reason, cost=cost)))
         qdot_law, transient = law.qdot_new, self._no_transient
         if continuity.offset is not None:
             qdot_law = continuity.apply(t, law.qdot_new)
@@ -312,7 +305,7 @@ class ServoController:
             t, qdot.copy(), qdot_law, ts.stack, ts.removed, ts.pending, statuses, tuple(events), cost, cost_pred,
             gnorm, False, None, converged, self.smoother.cut_joints, transient,
         )  # fmt: skip
-        return tuple.__new__(ControlOutput, fields)  # ControlOutput(*fields), without its Python-level __new__
+        return ControlOutput(*fields)
 
     # ------------------------------------------------------------------ the law
     def _start(self, inputs: ControlInputs) -> None:
@@ -415,7 +408,7 @@ class ServoController:
                 kappa = cancelling_gain(sol.qdot.tolist(), sol.projected_gradient.tolist(), g.tolist(), self.cost.rho, base=kappa, **self._cancel)
             qdot = sol.qdot - (sol.projected_gradient if kappa == 1.0 else kappa * sol.projected_gradient)
         if self._hqp is None or not bounded:
-            return tuple.__new__(Law, (layout, qdot, sol, jac, err, None))  # Law(...), hot path
+            return Law(layout, qdot, sol, jac, err, None)
         # the HQP: while a task is out (hqp+stack) the avoidance acts in what the tasks leave free
         posture = -cfg.avoidance_gain * g if self.task_stack.removed else None
         try:
@@ -441,7 +434,7 @@ class ServoController:
             return ()
         sol, layout = law.solution, law.layout
         errors = map(law.error.__getitem__, layout.bounds)  # e_i: views of the stacked e
-        return tuple(map(_new_status, zip(layout.names, errors, sol.sigma_min, sol.rank, *crit.lists())))
+        return tuple(TaskStatus(*fields) for fields in zip(layout.names, errors, sol.sigma_min, sol.rank, *crit.lists()))
 
     # ------------------------------------------------------------------ decisions
     def _decide(self, t, cycle, law, qdot_law, cost, cost_pred, crit, speed, events, depth, bound_joint=-1) -> None:
@@ -459,7 +452,7 @@ class ServoController:
                 t, cost, cost_pred, speed, stack_speed, crit, ts.stack, ts.removed, ts.pending, self._q, None, cycle.probe,
                 free, *depth, residual, bound_joint, choose,
             )  # fmt: skip
-            snap = tuple.__new__(Snapshot, fields)  # Snapshot(*fields) without its Python-level __new__
+            snap = Snapshot(*fields)
             decision = sup.decide(snap)
             if not decision.actions or not self._apply(decision, cycle, facts, events):
                 return
@@ -522,7 +515,8 @@ class ServoController:
         if not self._prepare(ts.task(name), cycle):
             return None
         levels, level = ts.with_task(name)
-        g = self._g_cost if len(ts.removed) == 1 else self._law_gradient(self._q, self._g_cost)
+        rho = self.supervisor.band_after_reinsert(len(ts.removed) - 1)
+        g = self._g_cost if rho is None else self.cost.gradient(self._q, rho)
         law = self._law(levels, cycle, g, bounded=False)  # the HQP's bounds would hide the danger
         arrays = law.task_arrays()
         return Probe(
@@ -558,11 +552,9 @@ class ServoController:
 
     def _hold(self, t: float, q: np.ndarray | None, reason: str) -> ControlOutput:
         """Target lost / unusable input: ramp the command to zero and say why (the
-        supervisor's "hold" rule; without it the error propagates)."""
+        supervisor's "hold" rule; without it the supervisor raises FeaturesUnavailable)."""
         sup = self.supervisor
         self._readout = None  # no law this cycle
-        if not sup.enabled("hold"):
-            raise FeaturesUnavailable(reason)
         events: list[StackEvent] = []
         for action in sup.decide(Snapshot(t, lost=reason)).actions:
             sup.record(action, t, self._g_cost, bool(self.task_stack.removed))

@@ -463,6 +463,16 @@ class Supervisor:
             return None
         return st.band_rho
 
+    def band_after_reinsert(self, still_removed: int) -> np.ndarray | None:
+        """The ρ (n,) of the avoidance gradient a re-inserted task's law would have (its probe):
+        the fixed ρ (None) once no task is out (``still_removed`` = 0), else :meth:`law_band`."""
+        return None if still_removed == 0 else self.law_band()
+
+    def resume(self, snap: Snapshot) -> Decision:
+        """At the start of a cycle whose features are usable: the "resume" of a hold (the law
+        restarts continuously from the velocity sent), nothing when not holding."""
+        return self.decide(snap) if self.state.holding else NOTHING
+
     def decide(self, snap: Snapshot) -> Decision:
         """The decision for ``snap``: hold/resume while the features are lost or were,
         else at most one stack event (an exchange is two actions)."""

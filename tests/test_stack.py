@@ -147,20 +147,6 @@ def test_inverse_gains_continuous_and_bounded():
     assert np.max(np.abs(np.diff(f))) < 1.0  # no jump at σ_d
 
 
-@pytest.mark.parametrize("m", [1, 2, 3])
-def test_row_svd_matches_numpy(m):
-    rng = np.random.default_rng(m)
-    for _ in range(50):
-        a = rng.normal(size=(m, N)) * rng.uniform(1e-3, 10)
-        svd = row_svd(a)
-        np.testing.assert_allclose(svd.sigma, np.linalg.svd(a, compute_uv=False), rtol=1e-10)
-        np.testing.assert_allclose(svd.v @ svd.v.T, np.linalg.pinv(a) @ a, atol=1e-9)
-        np.testing.assert_allclose(svd.u @ np.diag(svd.sigma) @ svd.v.T, a, atol=1e-10)
-    # small σ keeps its relative accuracy (closed form through ‖Aᵀ u‖)
-    a = np.array([[1.0, 0, 0, 0, 0, 0], [1.0, 1e-7, 0, 0, 0, 0]])[:m] if m <= 2 else rng.normal(size=(m, N))
-    np.testing.assert_allclose(row_svd(a).sigma, np.linalg.svd(a, compute_uv=False), rtol=1e-7)
-
-
 def test_rank_deficient_row_svd_and_bounded_inverse():
     a = np.array([[1.0, 2.0, 0, 0, 0, 0], [2.0, 4.0, 0, 0, 0, 0]])
     svd = row_svd(a)
