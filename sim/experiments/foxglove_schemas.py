@@ -1,8 +1,35 @@
 """The channels of the recording and the live view, and the JSON schemas of vservo's own
 channels (:mod:`sim.experiments.foxglove_view` maps messages onto them; docs/recordings.md
-describes them field by field)."""
+describes them field by field).
+
+A channel that carries a message's fields as they are (``/hal/status``, ``/health``, the
+scalars of ``/vision/features``) takes their JSON types from the message's wire declarations
+(:func:`message_properties`: the ``FIELDS`` that :func:`hal.runtime.codec.register` derives),
+not from a second list; what a channel adds (the named features, the errors, the stack's
+levels) is written here, with each field's description.
+"""
 
 from __future__ import annotations
+
+from hal.messages import GATE_STATES, HalStatus
+from hal.runtime.health import NodeHealth
+from vision.messages import FeatureSetMsg
+
+#: the JSON type of each wire kind (hal.runtime.codec.KINDS)
+_JSON_TYPES: dict[str, dict] = {
+    "u64": {"type": "integer"}, "i64": {"type": "integer"}, "f64": {"type": "number"}, "bool": {"type": "boolean"},
+    "str": {"type": "string"}, "json": {"type": "string"}, "bytes": {"type": "string"},
+    "str[]": {"type": "array", "items": {"type": "string"}}, "f64[]": {"type": "array", "items": {"type": "number"}},
+}
+
+
+def message_properties(cls, names, descriptions: dict[str, dict] | None = None) -> dict[str, dict]:
+    """JSON-schema properties of the fields ``names`` of the message class ``cls``, each of the
+    JSON type of its wire kind (``cls.FIELDS``), with what ``descriptions`` adds to it (a
+    description, an enum); a name ``cls`` does not declare raises KeyError."""
+    kinds = {f.name: f.kind for f in cls.FIELDS}
+    extra = descriptions or {}
+    return {name: {**_JSON_TYPES[kinds[name]], **extra.get(name, {})} for name in names}
 
 def _num(description: str = "") -> dict:
     return {"type": ["number", "null"], "description": description} if description else {"type": ["number", "null"]}
@@ -46,15 +73,12 @@ JSON_SCHEMAS: dict[str, dict] = {
         "title": "vservo.Features",
         "type": "object",
         "properties": {
-            "stamp": _STAMP,
-            "image_seq": {"type": "integer"},
-            "valid": {"type": "boolean"},
-            "lost_reason": {"type": "string"},
+            **message_properties(FeatureSetMsg, ("stamp", "image_seq", "valid", "lost_reason"), {"stamp": _STAMP}),
             "s": _FEATURE_OBJECT,
             "s_star": _FEATURE_OBJECT,
             "error": {**_FEATURE_OBJECT, "description": "e = s - s* (alpha wrapped); null when the target is lost"},
             "error_norm": _num("||s - s*||, null when the target is lost"),
-            "depths": {"type": "array", "items": {"type": "number"}, "description": "depth of each dot [m]"},
+            **message_properties(FeatureSetMsg, ("depths",), {"depths": {"description": "depth of each dot [m]"}}),
             "dots": {"type": "integer", "description": "number of dots detected"},
         },
         "required": ["stamp", "valid", "lost_reason", "s", "error", "error_norm"],
@@ -131,31 +155,19 @@ JSON_SCHEMAS: dict[str, dict] = {
     "/hal/status": {
         "title": "vservo.HalStatus",
         "type": "object",
-        "properties": {
-            "stamp": _STAMP,
-            "gate": {"type": "string", "enum": ["disarmed", "armed", "stopping"]},
-            "lifecycle": {"type": "string"},
-            "controller_id": {"type": "string"},
-            "stop_reason": {"type": "string"},
-            "rejected_commands": {"type": "integer"},
-            "arm_count": {"type": "integer"},
-        },
+        "properties": message_properties(
+            HalStatus, ("stamp", "gate", "lifecycle", "controller_id", "stop_reason", "rejected_commands", "arm_count"),
+            {"stamp": _STAMP, "gate": {"enum": list(GATE_STATES)}},
+        ),
         "required": ["stamp", "gate", "lifecycle"],
     },
     "/health": {
         "title": "vservo.NodeHealth",
         "type": "object",
-        "properties": {
-            "stamp": _STAMP,
-            "program": {"type": "string"},
-            "state": {"type": "string"},
-            "rate_hz": {"type": "number"},
-            "target_rate_hz": {"type": "number"},
-            "late_cycles": {"type": "integer"},
-            "dropped": {"type": "integer"},
-            "last_error": {"type": "string"},
-            "uptime_s": {"type": "number"},
-        },
+        "properties": message_properties(
+            NodeHealth, ("stamp", "program", "state", "rate_hz", "target_rate_hz", "late_cycles", "dropped", "last_error", "uptime_s"),
+            {"stamp": _STAMP},
+        ),
         "required": ["stamp", "program", "state"],
     },
 }
