@@ -7,10 +7,15 @@ output) with what a distributed program needs:
 - it drives the arm only while the HAL is **armed for this controller** (its
   ``controller_id``); otherwise it keeps the servo reset and sends zero commands (which a
   HAL refuses anyway), so a restarted controller never moves the arm before it re-arms;
-- feature sets older than ``feature_timeout`` (vision stopped or slow), or invalid (target
-  lost), make the servo *hold*: its command ramps to zero through the jerk-limited smoother
-  (mode ``stopping``) and resumes continuously when features come back;
-- joint state older than ``state_timeout`` also holds (mode ``stopping``);
+- a lost producer *brakes*: feature sets older than ``feature_timeout`` or received before
+  vision's liveliness token disappeared (vision killed, frozen, cut off), or joint state
+  older than ``state_timeout`` (the HAL frozen or cut off), make the command zero at once
+  (mode ``stopping``), so that the HAL brakes the arm at its deceleration limit, within
+  :data:`hal.runtime.staleness.STOP_TIME_GOAL` of the loss; when the input is fresh again the
+  law resumes from the measured velocity;
+- an invalid feature set (target lost, told by a live vision) makes the servo *hold*: its
+  command ramps to zero through the jerk-limited smoother (mode ``stopping``) and resumes
+  continuously when features come back;
 - every input is checked before it can move anything (:func:`check_features`,
   :func:`check_joint_state`): a feature set marked valid but not finite, out of the image,
   with implausible depths or an interaction matrix inconsistent with its features, or a
@@ -39,6 +44,7 @@ from hal.arm.limits import JointLimits
 from hal.messages import HalStatus, JointStateMsg
 from hal.runtime.codec import all_finite
 from hal.runtime.health import now_stamp
+from hal.runtime.staleness import FEATURE_PERIODS, FEATURE_RATE_HZ, STATE_PERIODS, stale_after
 from vision.features import feature_error
 from vision.messages import FeatureSetMsg
 
@@ -160,13 +166,15 @@ class ControllerLogic:
     :param camera_jacobian: ``q -> (6, n)`` camera Jacobian (``RobotModel.camera_jacobian``).
     :param controller_id: this controller's identity (its Zenoh session id).
     :param s_star: desired features (6,), for the reported feature error.
-    :param feature_timeout: [s] features older than this are stale.
-    :param state_timeout: [s] joint state older than this is stale.
+    :param feature_timeout: [s] features older than this are stale (default 2 periods of a
+        30 Hz camera, :mod:`hal.runtime.staleness`).
+    :param state_timeout: [s] joint state older than this is stale (default 5 periods of a
+        100 Hz HAL).
     :param limits: joint limits (``q_min``, ``q_max``, ``v_max``) for :func:`check_joint_state`
         (default the servo's).
     """
 
-    def __init__(self, servo: ServoController, camera_jacobian, controller_id: str, s_star, *, feature_timeout: float = 0.25, state_timeout: float = 0.1, limits=None) -> None:
+    def __init__(self, servo: ServoController, camera_jacobian, controller_id: str, s_star, *, feature_timeout: float = stale_after(FEATURE_PERIODS, FEATURE_RATE_HZ), state_timeout: float = stale_after(STATE_PERIODS, 100.0), limits=None) -> None:
         if not (feature_timeout > 0 and state_timeout > 0):
             raise ValueError(f"timeouts must be > 0 s: feature_timeout {feature_timeout}, state_timeout {state_timeout}")
         lim = servo.limits if limits is None else limits
@@ -192,6 +200,16 @@ class ControllerLogic:
         self.feature_error = float("nan")
         self._running = False
         self._t0: float | None = None
+        #: when vision's liveliness token last disappeared [s, monotonic] (None: never)
+        self._vision_gone_at: float | None = None
+        #: the last cycle braked for a stale input: the next fresh one restarts the smoother
+        self._braked = False
+
+    def on_vision_liveliness(self, alive: bool, now: float) -> None:
+        """Vision's liveliness token (``alive/vision``) appeared or disappeared at ``now`` [s,
+        monotonic]: feature sets received before it disappeared are stale from then on."""
+        if not alive:
+            self._vision_gone_at = now
 
     def on_hal_status(self, status: HalStatus, measured_velocity: np.ndarray | None = None) -> None:
         """The HAL's latest status; ``measured_velocity`` (n,) [rad/s]: where the smoother
@@ -235,12 +253,8 @@ class ControllerLogic:
         run the law (waiting, ramping down) do not call it."""
         zero = np.zeros(self.n)
         if state is None or now - state_rx > self.state_timeout:
-            self.mode, self.reason = ("waiting", "no joint state") if state is None else ("stopping", f"joint state is {now - state_rx:.3f} s old")
-            if self.armed and state is not None and self.last_output is not None:
-                # no fresh measurement: ramp down from the last command, without the law
-                cmd = self._ramp_down()
-                return ControllerCycle(cmd, self.mode, self.reason, None, 0.0)
-            return ControllerCycle(zero, self.mode, self.reason, None, 0.0)
+            self.mode, self.reason = ("waiting", "no joint state") if state is None else ("stopping", f"joint state is {now - state_rx:.3f} s old (timeout {self.state_timeout:.3g} s)")
+            return ControllerCycle(self._brake() if self.armed else zero, self.mode, self.reason, None, 0.0)
         if state.positions.shape != (self.n,) or state.velocities.shape != (self.n,):
             self.mode, self.reason = "waiting", f"joint state has {state.positions.size} joints, the controller {self.n}"
             self.rejected_states += 1
@@ -259,7 +273,10 @@ class ControllerLogic:
         if features is None:
             stale_reason = "no feature set received"
         elif now - features_rx > self.feature_timeout:
-            stale_reason = f"features are {now - features_rx:.3f} s old (timeout {self.feature_timeout} s)"
+            stale_reason = f"features are {now - features_rx:.3f} s old (timeout {self.feature_timeout:.3g} s)"
+            fs = None
+        elif self._vision_gone_at is not None and features_rx <= self._vision_gone_at:
+            stale_reason = "vision's liveliness token disappeared (vision stopped or cut off)"
             fs = None
         elif features.valid:
             bad = check_features(features)
@@ -267,6 +284,8 @@ class ControllerLogic:
                 self.rejected_features += 1
                 fs = RejectedFeatures(features.s, features.L, bad, features.image_stamp)
         q = state.positions
+        if self._braked and not stale_reason:  # fresh again after a brake: the law resumes from the arm's velocity
+            self.servo.smoother.reset(state.velocities)
         inputs = ControlInputs(stamp=now - self._t0, q=q, qdot_measured=state.velocities, features=fs, camera_jacobian=self.camera_jacobian(q))
         source = fs.image_stamp if fs is not None else 0.0
         sent = [False]
@@ -291,7 +310,17 @@ class ControllerLogic:
             self.mode, self.reason = "converged", ""
         else:
             self.mode, self.reason = "running", ""
-        return ControllerCycle(np.asarray(out.qdot, dtype=float), self.mode, self.reason, out, source, new_events, sent[0])
+        command = self._brake() if stale_reason else np.asarray(out.qdot, dtype=float)
+        self._braked = bool(stale_reason)
+        return ControllerCycle(command, self.mode, self.reason, out, source, new_events, sent[0])
+
+    def _brake(self) -> np.ndarray:
+        """A lost producer: the command is zero at once (the HAL brakes at its deceleration
+        limit); the smoother restarts at rest, and from the measured velocity when the input is
+        fresh again."""
+        self.servo.smoother.reset()
+        self._braked = True
+        return np.zeros(self.n)
 
     def _ramp_down(self) -> np.ndarray:
         """One jerk-limited step of the command towards zero, without the law."""

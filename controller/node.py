@@ -44,6 +44,7 @@ WAITING_NOTICE_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hal.runtime import staleness
     from hal.runtime.cli_args import add_robot_model_argument, positive_float, rate_hz
     from hal.runtime.program import add_program_arguments
 
@@ -52,7 +53,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variant", choices=VARIANTS, default="full", help="classical, stack, stack+gradient, full, hqp or hqp+stack (default full)")
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
     parser.add_argument("--gain", type=positive_float, default=0.5, help="task gain lambda [1/s] (default 0.5)")
-    parser.add_argument("--feature-timeout", type=positive_float, default=0.25, help="features older than this are stale [s] (default 0.25)")
+    parser.add_argument("--feature-rate", type=rate_hz, default=staleness.FEATURE_RATE_HZ, help=f"the rate feature sets come at [Hz]: the camera's, the unit of the feature timeout (default {staleness.FEATURE_RATE_HZ:g})")
+    parser.add_argument("--feature-timeout", type=positive_float, default=None,
+                        help=f"features older than this are stale: the command goes to zero at once [s] (default {staleness.FEATURE_PERIODS} periods of --feature-rate, "
+                             f"0.067 s at 30 Hz; under {staleness.MIN_PERIODS} periods is refused; docs/safety.md)")  # fmt: skip
+    parser.add_argument("--hal-rate", type=rate_hz, default=None, help="the rate the HAL publishes joint states at [Hz], the unit of the state timeout (default: --rate, as the HAL's own default)")
+    parser.add_argument("--state-timeout", type=positive_float, default=None,
+                        help=f"a joint state older than this is stale: the command goes to zero at once [s] (default {staleness.STATE_PERIODS} periods of --hal-rate, "
+                             f"0.05 s at 100 Hz; under {staleness.MIN_PERIODS} periods is refused)")  # fmt: skip
     parser.add_argument("--request-arm", "--rearm", dest="request_arm", action="store_true", help="ask the HAL to follow this controller as soon as joint state and valid features arrive (else: send SIGUSR1)")
     parser.add_argument("--takeover", action="store_true", help="ask as a deliberate handover: the only way to take an arm whose owner is alive (refused under TLS unless the HAL's access rules allow it)")
     parser.add_argument("--no-feature-sync", action="store_true", help="cycle on the control clock's ticks only (default: a fresh feature set runs the next tick's cycle at once)")
@@ -89,7 +97,12 @@ def _run(start) -> int:
     from hal.runtime.cli_args import ProgramError, UsageError
     from vision.desired import load_desired
 
+    from hal.runtime import staleness
+
     args, keys = start.args, start.keys
+    feature_timeout = staleness.checked_timeout("--feature-timeout", args.feature_timeout, staleness.FEATURE_PERIODS, args.feature_rate, "--feature-rate", "camera and vision")
+    hal_rate = args.rate if args.hal_rate is None else args.hal_rate
+    state_timeout = staleness.checked_timeout("--state-timeout", args.state_timeout, staleness.STATE_PERIODS, hal_rate, "--hal-rate", "HAL")
     desired = load_desired(args.desired)
     try:
         robot = RobotModel.load(args.robot_model)
@@ -100,7 +113,9 @@ def _run(start) -> int:
     except VservoError as exc:
         raise ProgramError(f"cannot build the controller: {exc}") from None
     with start.runtime(target_rate_hz=args.rate, recoverable=(VservoError,), instance_token=True) as node:
-        logic = ControllerLogic(servo, robot.camera_jacobian, node.session_id, desired.s_star, feature_timeout=args.feature_timeout)
+        logic = ControllerLogic(servo, robot.camera_jacobian, node.session_id, desired.s_star, feature_timeout=feature_timeout, state_timeout=state_timeout)
+        log.info("stale after: features %.3g s (%.3g periods at %g Hz), joint state %.3g s (%.3g periods at %g Hz)",
+                 feature_timeout, feature_timeout * args.feature_rate, args.feature_rate, state_timeout, state_timeout * hal_rate, hal_rate)  # fmt: skip
         log.info("controller %s: liveliness token %s", node.session_id, keys.instance_alive(PROGRAM, node.session_id))
         states = node.inbox(keys.joint_state, JointStateMsg, queue_len=4)
         features = node.inbox(keys.features, FeatureSetMsg, queue_len=4)
@@ -159,6 +174,13 @@ def _run(start) -> int:
                 last_status, last_reason = now, cycle.reason
                 node.publish(keys.controller_status, logic.status(seq, cycle.command))
 
+        def on_vision(alive: bool) -> None:  # vision gone: brake now, not at the feature timeout
+            logic.on_vision_liveliness(alive, time.monotonic())
+            if not alive:
+                log.warning("vision's liveliness token %s disappeared: braking", keys.alive("vision"))
+                node.request_cycle()
+
+        node.watch_liveliness("vision", on_vision)
         if not args.no_feature_sync:  # a valid feature set runs the next tick's cycle at once, in its callback
             features.listeners.append(lambda msg, _rx: node.request_cycle() if msg.valid else None)
         node.spin(step, args.rate, early_cycles=not args.no_feature_sync)

@@ -23,7 +23,15 @@ to stop. The owner's token disappearing stops the arm, whatever other controller
 
 **Stops.** A *transient* stop (the owner's commands stopped for ``command_timeout``, or its
 token disappeared — a loaded machine, a network partition) can end by itself, by the
-recovery rule below. A *fault* latches until an explicit arm request: a command of the
+recovery rule below.
+
+**Command freshness** runs on each command's *receive* time (``received``, taken when the
+message arrived, not when the loop got round to it): the timeout is checked before any
+queued command is applied, a command received more than ``command_timeout`` before ``now``
+never refreshes the gate, and a command received more than ``command_timeout`` after the
+previous accepted one reveals a gap the loop did not see (a frozen or late HAL) and stops
+the arm like the timeout would have. So a HAL that was itself frozen always sees the
+freeze as a stop, whichever of its threads wakes first. A *fault* latches until an explicit arm request: a command of the
 wrong size, a speed over v_max, a command the arm rejected, an arm fault, or more
 transient stops than the rule allows.
 
@@ -143,11 +151,12 @@ class HalLogic:
     :param v_max: per-joint velocity limits (n,) [rad/s or m/s].
     :param decel: per-joint deceleration (n,) [rad/s² or m/s²] of a watchdog stop, also
         the largest change of the velocity target per second when armed.
-    :param command_timeout: [s] an armed gate stops when no accepted command came for this long.
+    :param command_timeout: [s] an armed gate stops when no accepted command came for this long
+        (default the HAL's: 5 periods of a 100 Hz controller, :mod:`hal.runtime.staleness`).
     :param recovery: the recovery rule after transient stops (None: every stop latches).
     """
 
-    def __init__(self, v_max: np.ndarray, decel: np.ndarray, command_timeout: float = 0.2, recovery: RecoveryRule | None = RecoveryRule()) -> None:
+    def __init__(self, v_max: np.ndarray, decel: np.ndarray, command_timeout: float = 0.05, recovery: RecoveryRule | None = RecoveryRule()) -> None:
         self.v_max = np.asarray(v_max, dtype=float)
         self.decel = np.broadcast_to(np.asarray(decel, dtype=float), self.v_max.shape).copy()
         if not (self.v_max > 0).all() or not (self.decel > 0).all():
@@ -235,20 +244,30 @@ class HalLogic:
         self.transitions.append(Transition(now, before, "armed", reason, cid, kind))
         return True
 
-    def on_command(self, command: JointVelocityCommand, now: float, count: int = 1) -> bool:
-        """Offer a command (the latest of ``count`` from its sender since the last cycle);
-        returns whether it was accepted."""
+    def on_command(self, command: JointVelocityCommand, now: float, count: int = 1, received: float | None = None) -> bool:
+        """Offer a command (the latest of ``count`` from its sender since the last cycle),
+        ``received`` [s, monotonic] when it arrived (default ``now``); returns whether it was
+        accepted. The command timeout is checked first (:meth:`check_command_timeout`, at
+        ``received`` if that is later than ``now``), so a command received more than
+        ``command_timeout`` after the previous accepted one stops the arm (the gap the loop
+        did not see: module docstring); one received more than ``command_timeout`` before
+        ``now`` is refused."""
+        rx = now if received is None else float(received)
         cid = command.controller_id
         if cid != self.controller_id or not cid:
             self.rejected_commands += count
             self.foreign_commands += count
             return False
+        self.check_command_timeout(max(now, rx))  # received after ``now`` was read: time has reached rx
+        if self.gate == "armed" and now - rx > self.command_timeout:
+            self.rejected_commands += count
+            return False
         if self.gate != "armed":
             self.rejected_commands += count
-            if now - self._last_owner_rx > self.command_timeout:
+            if rx - self._last_owner_rx > self.command_timeout:
                 self._flow = 0
             self._flow += count
-            self._last_owner_rx = now
+            self._last_owner_rx = max(self._last_owner_rx, rx)
             return False
         v = command.velocities
         if v.shape != (self.n,):
@@ -266,8 +285,19 @@ class HalLogic:
             self._stop(now, f"command over the velocity limit on joint {i}: {v[i]:.3g} > {self.v_max[i]:.3g}", FAULT)
             return False
         self._commanded = v.copy()
-        self._last_command_rx = now
+        self._last_command_rx = max(self._last_command_rx, rx)
         return True
+
+    def check_command_timeout(self, now: float) -> None:
+        """Stop an armed gate whose last accepted command was received more than
+        ``command_timeout`` before ``now`` [s]; :meth:`on_command` and :meth:`step` call it first."""
+        silent = now - self._last_command_rx
+        if self.gate != "armed" or silent <= self.command_timeout:
+            return
+        reason = f"no command for {silent:.3f} s (timeout {self.command_timeout:g} s)"
+        if self._last_step is not None and now - self._last_step > self.command_timeout:
+            reason += f"; the HAL itself ran no cycle for {now - self._last_step:.3f} s (frozen or starved)"
+        self._stop(now, reason, TRANSIENT)
 
     def request_stop(self, reason: str, now: float | None = None, kind: str = FAULT) -> None:
         """Stop now (an arm fault, a rejected command: ``FAULT``; shutting down: ``REQUESTED``).
@@ -287,9 +317,8 @@ class HalLogic:
         """Velocity target to send to the arm now (n,) [rad/s or m/s]; ``measured_velocity``
         (n,) [rad/s or m/s] tells the recovery rule whether the arm is at rest."""
         dt = 0.0 if self._last_step is None else max(now - self._last_step, 0.0)
+        self.check_command_timeout(now)
         self._last_step = now
-        if self.gate == "armed" and now - self._last_command_rx > self.command_timeout:
-            self._stop(now, f"no command for {now - self._last_command_rx:.3f} s (timeout {self.command_timeout:g} s)", TRANSIENT)
         wanted = self._commanded if self.gate == "armed" else np.zeros(self.n)
         step = self.decel * dt
         self.target = self.target + np.clip(wanted - self.target, -step, step)

@@ -51,6 +51,7 @@ from hal.runtime.cli_args import (
     positive_int,
     rate_hz,
 )
+from hal.runtime import staleness
 from hal.runtime.health import now_stamp
 from hal.runtime.program import ProgramStart, add_program_arguments, run_program
 from sim.camera_publisher import SimCameraPublisher, choose_camera_mode
@@ -77,7 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", type=one_of("arm backend", backend_names), default="sim", help="arm backend: sim (MuJoCo, real time), can (CAN drives, see --can-*), or another registered one (default sim)")
     add_robot_model_argument(parser, available_robots)
     parser.add_argument("--rate", type=rate_hz, default=100.0, help="control rate [Hz] (default 100)")
-    parser.add_argument("--command-timeout", type=positive_float, default=0.2, help="stop when no command came for this long [s] (default 0.2)")
+    parser.add_argument("--controller-rate", type=rate_hz, default=None, help="the rate the controller sends its commands at [Hz], the unit of the command timeout (default: --rate, as the controller's own default)")
+    parser.add_argument("--command-timeout", type=positive_float, default=None,
+                        help=f"stop when no command came for this long [s] (default {staleness.COMMAND_PERIODS} periods of --controller-rate, 0.05 s at 100 Hz; "
+                             f"under {staleness.MIN_PERIODS} periods is refused; docs/safety.md)")  # fmt: skip
     parser.add_argument("--decel", type=positive_float, default=None, help="deceleration of a watchdog stop [rad/s^2] (default: the arm's a_max)")
     parser.add_argument("--no-recovery", action="store_true", help="every stop latches until an explicit re-arm (default: after a transient stop the same owner resumes by the recovery rule, docs/deploying.md)")
     parser.add_argument("--resume-backoff", type=positive_float, default=RecoveryRule.backoff, help=f"recovery: wait after a first transient stop [s], doubled for each further one (default {RecoveryRule.backoff:g})")
@@ -295,6 +299,8 @@ def run(args: argparse.Namespace) -> int:
 def _run(start: ProgramStart) -> int:
     args, keys = start.args, start.keys
     _check_model(args)
+    controller_rate = args.rate if args.controller_rate is None else args.controller_rate
+    command_timeout = staleness.checked_timeout("--command-timeout", args.command_timeout, staleness.COMMAND_PERIODS, controller_rate, "--controller-rate", "controller")
     _calibration_board(args.calibration_board)  # a bad board file: refused before anything starts
     camera_mode = choose_camera_mode(args.camera) if args.backend == "sim" else "none"
     if camera_mode == "rendered":
@@ -308,8 +314,9 @@ def _run(start: ProgramStart) -> int:
     limits = arm.limits
     decel = limits.a_max if args.decel is None else np.minimum(limits.a_max, args.decel)
     rule = None if args.no_recovery else RecoveryRule(backoff=args.resume_backoff, max_backoff=max(RecoveryRule.max_backoff, args.resume_backoff))
-    gate = HalLogic(limits.v_max, decel, args.command_timeout, recovery=rule)
-    log.info("recovery rule: %s", rule.describe(args.command_timeout) if rule else "none (--no-recovery): every stop latches until an explicit re-arm")
+    gate = HalLogic(limits.v_max, decel, command_timeout, recovery=rule)
+    log.info("command timeout %g s (%.3g periods of the controller at %g Hz)", command_timeout, command_timeout * controller_rate, controller_rate)
+    log.info("recovery rule: %s", rule.describe(command_timeout) if rule else "none (--no-recovery): every stop latches until an explicit re-arm")
     tls = getattr(args, "tls", None) is not None
     takeover_allowed = not tls or (not args.no_acl and bool(args.acl_allow_takeover))
     events: deque = deque()  # (controller id, alive) from a Zenoh callback, applied by the loop
@@ -353,8 +360,8 @@ def _run(start: ProgramStart) -> int:
                             if arm.state.value == "stopped":
                                 arm.reset()
                                 arm.activate()
-                for _cid, (_rx, cmd, count) in commands.drain().items():
-                    gate.on_command(cmd, now, count)
+                for _cid, (rx, cmd, count) in commands.drain().items():
+                    gate.on_command(cmd, now, count, received=rx)  # the timeout is checked first, on the receive times
                 target = gate.step(now, measured)
                 for tr in gate.drain_transitions():
                     (log.warning if tr.after in ("stopping",) or tr.kind == FAULT else log.info)("%s", tr)

@@ -79,6 +79,45 @@ def test_command_timeout_stops_with_controlled_deceleration_and_without_commands
     assert kinds == [("armed", "arm"), ("stopping", "transient"), ("disarmed", "transient")]
 
 
+def test_a_command_queued_during_a_freeze_of_the_hal_never_hides_the_freeze():
+    """The HAL loop itself stalls 0.3 s (timeout 0.2 s) while the owner keeps sending: the
+    first cycle after the stall sees the gap and stops, whatever the commands queued meanwhile."""
+    for received in (0.79, 0.801):  # by a callback before the loop's clock read, or after it
+        g = armed_gate()
+        t, _ = run(g, 0.0, 0.5, cmd(0.4))  # last accepted command received at 0.49
+        assert not g.on_command(cmd(0.4), 0.8, count=30, received=received)
+        assert g.gate == "stopping" and g.stop_kind == "transient", received
+        assert "no command for 0.31" in g.stop_reason and "the HAL itself ran no cycle for 0.3" in g.stop_reason
+        out = g.step(0.8)
+        assert np.all(out < 0.4) and np.all(out >= 0.4 - 2.0 * 0.31 - 1e-9)  # braking at decel from the last target
+
+
+def test_a_command_received_longer_ago_than_the_timeout_does_not_refresh_the_gate():
+    g = armed_gate()
+    t, _ = run(g, 0.0, 0.5, cmd(0.4))
+    assert g.on_command(cmd(0.4), 0.5, received=0.499)  # received a moment ago: fresh
+    # a command late in a queue: received 0.25 s before it is offered (timeout 0.2 s)
+    assert not g.on_command(cmd(0.4), 0.75, received=0.5)
+    assert g.gate == "stopping" and "no command for 0.251 s" in g.stop_reason
+    # the recovery rule counts the owner's commands by their receive times too
+    t, _ = run(g, 0.76, 2.0)  # silent: at rest
+    for k in range(20):  # 20 commands, but every one received 0.3 s before it is seen
+        g.on_command(cmd(0.0), 2.0 + 0.01 * k, received=1.7 + 0.01 * k)
+        g.step(2.0 + 0.01 * k, np.zeros(N))
+    assert g.gate == "disarmed" and "commands from the owner (0 so far)" in g.recovery_state
+
+
+def test_commands_received_in_time_are_accepted_whatever_the_order_of_the_loop():
+    g = armed_gate()
+    t = 0.0
+    while t < 1.0:
+        assert g.on_command(cmd(0.3), t, received=t - 0.009)  # up to a loop period in the queue
+        g.step(t)
+        t += DT
+    assert g.gate == "armed"
+    np.testing.assert_allclose(g.step(t), 0.3)
+
+
 def test_transient_stop_resumes_by_the_rule_at_rest_with_owner_alive_and_commands_flowing():
     g = armed_gate()
     t, _ = run(g, 0.0, 0.5, cmd(0.4))

@@ -127,9 +127,10 @@ def test_the_controller_program_runs_every_variant(setup, variant):
     assert logic.events and logic.events[0]["kind"] == "push"
 
 
-def test_controller_logic_ramps_to_zero_on_stale_or_lost_features(setup):
+def _running_logic(setup, **options):
+    """A ControllerLogic armed and running on fresh inputs for 1 s at 100 Hz (t, state, fs, last command)."""
     desired, robot, uv = setup
-    logic = _controller_logic(robot, desired, feature_timeout=0.25)
+    logic = _controller_logic(robot, desired, **options)
     state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
     fs = _features(_vision(desired), uv, 1)
     t = 0.0
@@ -137,21 +138,71 @@ def test_controller_logic_ramps_to_zero_on_stale_or_lost_features(setup):
         t += 0.01
         last = logic.step(t, state, t, fs, t).command
     assert np.linalg.norm(last) > 1e-3
-    # features stop arriving at t: stale after 0.25 s, then a smooth ramp to zero
-    t_stop, cmds, modes = t, [last], []
-    for _ in range(200):
+    return logic, t, state, fs
+
+
+def test_controller_logic_defaults_are_a_few_periods_of_each_producer(setup):
+    desired, robot, _uv = setup
+    logic = _controller_logic(robot, desired)
+    assert logic.feature_timeout == pytest.approx(2 / 30.0) and logic.state_timeout == pytest.approx(5 / 100.0)
+
+
+def test_controller_logic_brakes_at_once_on_stale_features_then_resumes_from_the_measured_velocity(setup):
+    logic, t, state, fs = _running_logic(setup, feature_timeout=0.055)
+    t_last = t  # the last feature set arrives at t
+    modes = []
+    for _ in range(8):
         t += 0.01
-        c = logic.step(t, state, t, fs, t_stop)
+        c = logic.step(t, state, t, fs, t_last)
+        modes.append((round(t - t_last, 3), c.mode, float(np.abs(c.command).max())))
+    # fresh up to 0.05 s, then zero at once (the HAL brakes at its deceleration limit), not a ramp
+    assert [m for _age, m, _v in modes] == ["running"] * 5 + ["stopping"] * 3, modes
+    assert all(v > 0 for _age, m, v in modes[:5]) and all(v == 0.0 for _age, m, v in modes[5:]), modes
+    assert "old (timeout 0.055 s)" in logic.reason
+    # features again, the arm still moving at v: the law resumes from v (the smoother restarted there)
+    v = np.full(6, 0.01)
+    moving = JointStateMsg(2, 0.0, Q_GOAL, v)
+    t += 0.01
+    c = logic.step(t, moving, t, fs, t)
+    assert c.mode == "running"
+    j_max = logic.servo.smoother.limits.j_max  # one jerk-limited period from v at rest acceleration; from 0 it would be 0.01 off
+    assert np.all(np.abs(c.command - v) <= j_max * 0.01**2), c.command
+
+
+def test_controller_logic_brakes_when_visions_token_disappears_without_waiting_for_the_timeout(setup):
+    logic, t, state, fs = _running_logic(setup, feature_timeout=0.25)
+    logic.on_vision_liveliness(False, t + 0.001)  # the last feature set came at t
+    c = logic.step(t + 0.01, state, t + 0.01, fs, t)
+    assert c.mode == "stopping" and not c.command.any() and "liveliness token disappeared" in c.reason
+    logic.on_vision_liveliness(True, t + 0.5)  # back: a feature set received after the loss is fresh
+    for k in range(10):  # resumes continuously from the arm's velocity (at rest here)
+        c = logic.step(t + 0.52 + 0.01 * k, state, t + 0.52 + 0.01 * k, fs, t + 0.51 + 0.01 * k)
+        assert c.mode == "running"
+    assert c.command.any()
+
+
+def test_controller_logic_brakes_at_once_on_a_stale_joint_state(setup):
+    logic, t, state, fs = _running_logic(setup, state_timeout=0.05)
+    c = logic.step(t + 0.04, state, t, fs, t + 0.04)
+    assert c.mode == "running" and c.command.any()
+    c = logic.step(t + 0.06, state, t, fs, t + 0.06)
+    assert c.mode == "stopping" and not c.command.any() and "joint state is 0.060 s old" in c.reason
+
+
+def test_controller_logic_ramps_to_zero_when_vision_says_the_target_is_lost(setup):
+    """A live vision's invalid feature set (target lost) is a hold, jerk-limited, not a brake."""
+    desired, robot, _uv = setup
+    logic, t, state, _fs = _running_logic(setup)
+    lost = FeatureSetMsg(9, 0.0, 9, 0.0, False, "too_few_dots: 3 found", np.zeros(6), np.zeros((6, 6)), np.zeros((0, 2)), np.zeros(0))
+    cmds = []
+    for _ in range(100):
+        t += 0.01
+        c = logic.step(t, state, t, lost, t)
         cmds.append(c.command)
-        modes.append(c.mode)
-    assert modes[10] == "running" and modes[-1] == "stopping" and "old" in logic.reason
-    assert np.abs(cmds[-1]).max() < 1e-9
+    assert c.mode == "stopping" and "too_few_dots" in c.reason
+    assert np.abs(cmds[-1]).max() < 1e-9 and np.abs(cmds[0]).max() > 0  # a ramp, not a step
     steps = np.abs(np.diff(np.array(cmds), axis=0)).max(axis=1)
     assert steps.max() <= robot.a_max.max() * 0.01 * 1.0001
-    # a target-lost feature set holds the same way and says why
-    lost = FeatureSetMsg(9, 0.0, 9, 0.0, False, "too_few_dots: 3 found", np.zeros(6), np.zeros((6, 6)), np.zeros((0, 2)), np.zeros(0))
-    c = logic.step(t + 0.01, state, t + 0.01, lost, t + 0.01)
-    assert c.mode == "stopping" and "too_few_dots" in c.reason
 
 
 def test_loop_clock_counts_late_cycles_and_measures_rate():
