@@ -187,7 +187,9 @@ def make_backend(args: argparse.Namespace, camera_mode: str):
             args.robot_model,
             board=_calibration_board(args.calibration_board),
             clock="realtime",
-            command_timeout=max(5.0 / args.rate, 0.1),  # the backend's own watchdog (the HAL loop stalled): the interface's 0.1 s, or 5 HAL cycles
+            # the backend's own watchdog (the HAL loop stalled), 5 HAL cycles as the HAL's own command timeout: the arm's travel
+            # while the HAL is frozen (what its joint state shows after the freeze) is v x 0.05 s + braking, not v x 0.1 s
+            command_timeout=staleness.stale_after(staleness.COMMAND_PERIODS, args.rate),
             q_initial=args.q_start,
             rendering=camera_mode == "rendered",
             scene=args.scene,

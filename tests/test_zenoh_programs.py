@@ -169,7 +169,10 @@ def test_killed_controller_stops_the_arm_and_a_restarted_one_waits_for_re_arm(st
 
 
 @pytest.mark.slow
-def test_killed_vision_makes_the_controller_ramp_to_zero(stack_factory):
+def test_killed_vision_makes_the_controller_brake_at_once(stack_factory):
+    """Vision killed: the controller sees its token go (or its features go stale) and sends
+    zero at once, so the HAL brakes at its deceleration limit (tests/test_stop_time.py times it);
+    the HAL stays armed for the live controller, which resumes when vision is back."""
     st = stack_factory("killvis")
     st.wait_moving()
     time.sleep(0.5)
@@ -178,17 +181,17 @@ def test_killed_vision_makes_the_controller_ramp_to_zero(stack_factory):
     k = st.keys
     assert st.watch.wait_for(lambda: st.watch.latest(k.controller_status).mode == "stopping", 3.0)
     status = st.watch.latest(k.controller_status)
-    assert "old" in status.reason or "no feature" in status.reason
+    assert "old" in status.reason or "liveliness token disappeared" in status.reason, status.reason
     assert st.watch.wait_for(lambda: st.speed() < 1e-3, 5.0)
-    print(f"vision killed: controller stopping, arm at rest after {time.monotonic() - t_kill:.2f} s")
-    assert st.gate().gate == "armed"  # the controller is alive and in charge: a smooth hold, not a watchdog stop
-    cmds = [m.velocities for rx, m in st.watch.since(k.command, t_kill - 0.2)]
-    jumps = np.abs(np.diff(np.array(cmds), axis=0)).max()
-    from hal.robot import RobotModel
-
-    a_max = RobotModel.load("ur5e").a_max.max()
-    assert jumps <= a_max * 0.01 * 1.05 + 1e-9  # ramped (jerk-limited), never a step to zero
-    assert np.abs(cmds[-1]).max() < 1e-6
+    print(f"vision killed: controller stopping ({status.reason}), arm at rest after {time.monotonic() - t_kill:.2f} s")
+    assert st.gate().gate == "armed"  # the controller is alive and in charge
+    cmds = [np.abs(m.velocities).max() for rx, m in st.watch.since(k.command, t_kill)]
+    first_zero = next(i for i, v in enumerate(cmds) if v == 0.0)
+    assert all(v == 0.0 for v in cmds[first_zero:])  # zero at once and from then on, not a ramp
+    # vision back: the same controller resumes, the HAL armed all along
+    st.start("vision2", ["vision", "--desired", st.desired, "--connect", st.endpoint])
+    st.wait_moving(speed=0.005, timeout=30)
+    assert st.gate().arm_count == 1 and st.gate().resumes == 0
 
 
 def _fuzz_payloads(rng, good: bytes, n: int):

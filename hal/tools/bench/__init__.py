@@ -1,7 +1,7 @@
 """Benchmark harness: ``vservo bench [GROUP ...] [--json] [--output FILE] [--check]``.
 
 Each group is a function ``run(quick: bool) -> dict`` in a module of this package
-(``control``, ``vision``, ``sim``, ``can``, ``zenoh``, ``latency``); it returns plain JSON-able data.  Timings are reported as medians and
+(``control``, ``vision``, ``sim``, ``can``, ``zenoh``, ``latency``, ``stop``); it returns plain JSON-able data.  Timings are reported as medians and
 99th percentiles, and comparisons are made side by side in the same run: these
 machines are shared and noisy, so a single wall-clock figure means little.
 
@@ -31,6 +31,7 @@ GROUPS: dict[str, str] = {
     "can": "hal.tools.bench.can:run",
     "zenoh": "hal.tools.bench.zenoh:run",
     "latency": "hal.tools.bench.latency:run",
+    "stop": "hal.tools.bench.stop:run",
 }
 
 
