@@ -407,9 +407,11 @@ def can_node_ids(text: str) -> list[int]:
     return ids
 
 
-#: a niceness that puts the control loop (HAL, camera, vision, controller) before background
-#: work, for ``--nice`` (opt-in: it also puts the loop before simulated peers such as
-#: ``vservo emulate-arm``, whose deadlines then slip)
+#: the niceness the control loop's programs (HAL, camera, vision, controller) ask for by
+#: default: before background work, so that a loaded machine does not make their inputs stale
+#: (each input stops the arm after a few periods of its producer, hal/runtime/staleness.py).
+#: The emulated CAN drives, which stand in for hardware with deadlines of its own, run their
+#: threads at a real-time priority above it (sim/can_emulator).
 CONTROL_NICE = -10
 
 
@@ -424,11 +426,11 @@ def niceness(text: str) -> int:
     return value
 
 
-def add_priority_argument(parser: argparse.ArgumentParser, default: int = 0) -> None:
-    """``--nice N``: the CPU priority the program asks for at start."""
+def add_priority_argument(parser: argparse.ArgumentParser, default: int = CONTROL_NICE) -> None:
+    """``--nice N``: the CPU priority the program asks for at start (default :data:`CONTROL_NICE`)."""
     parser.add_argument("--nice", type=niceness, default=default, metavar="N",
-                        help=f"ask for this niceness at start (-20..19, e.g. {CONTROL_NICE}: the control loop before background work, "
-                             "where the system allows it: root or CAP_SYS_NICE; default 0: the inherited one)")  # fmt: skip
+                        help=f"ask for this niceness at start (-20..19; default {default}: the control loop before background work, "
+                             "where the system allows it: root or CAP_SYS_NICE, else the inherited one; 0: never raised)")  # fmt: skip
 
 
 def apply_priority(nice: int, log: logging.Logger) -> int:
