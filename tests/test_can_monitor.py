@@ -25,7 +25,7 @@ def m(arbitration_id: int, data: bytes = b"") -> can.Message:
 
 def test_decoder_cia402_frames():
     d = TrafficDecoder("cia402", counts_per_unit=1000.0)
-    assert d.decode(m(*co.nmt_frame(co.NMT_START, 0))).text == "start -> all nodes"
+    assert d.decode(m(co.NMT_ID, bytes((co.NMT_START, 0)))).text == "start -> all nodes"
     r = d.decode(m(*co.rpdo1_frame(2, 0x000F, 500)))
     assert (r.service, r.joint) == ("RPDO1", 1) and "enable operation" in r.text and "+0.5000 rad/s" in r.text
     r = d.decode(m(*co.tpdo1_frame(2, 1500, -250)))

@@ -40,9 +40,6 @@ def msg(arbitration_id: int, data: bytes) -> can.Message:
 @pytest.mark.parametrize(
     "frame, expected",
     [
-        (co.nmt_frame(co.NMT_START, 0), (0x000, bytes.fromhex("0100"))),
-        (co.nmt_frame(co.NMT_RESET_NODE, 5), (0x000, bytes.fromhex("8105"))),
-        (co.nmt_frame(co.NMT_PRE_OPERATIONAL, 127), (0x000, bytes.fromhex("807f"))),
         (co.sync_frame(), (0x080, b"")),
         (co.sync_frame(7), (0x080, b"\x07")),
         (co.rpdo1_frame(3, 0x000F, 1000), (0x203, bytes.fromhex("0f00e8030000"))),

@@ -10,7 +10,7 @@ CANopen is little-endian.  The predefined connection set (CiA 301) gives the COB
 ========================  ===================  ======================================
 service                   COB-ID               data
 ========================  ===================  ======================================
-NMT command               0x000                [command, node id (0 = all)]
+NMT command               0x000                [command, node id (0 = all)] (sent by ``canopen``)
 SYNC                      0x080                empty (or 1 counter byte)
 EMCY                      0x080 + node         <H error code, B error register, 5 bytes
 TPDO1 (drive -> master)   0x180 + node         <i position actual 0x6064, <i velocity
@@ -272,11 +272,6 @@ _RPDO1 = struct.Struct("<Hi")
 _TPDO1 = struct.Struct("<ii")
 _TPDO2 = struct.Struct("<Hb")
 _EMCY = struct.Struct("<HB5s")
-
-
-def nmt_frame(command: int, node_id: int = 0) -> tuple[int, bytes]:
-    """NMT command to ``node_id`` (0 = all nodes)."""
-    return NMT_ID, bytes((command & 0xFF, node_id & 0x7F))
 
 
 def sync_frame(counter: int | None = None) -> tuple[int, bytes]:

@@ -1,31 +1,38 @@
 """CANopen CiA 402 drives in cyclic synchronous velocity (mode 9), one drive per joint.
 
-Bring-up (:meth:`Cia402Protocol.configure`, blocking, with the ``canopen`` library's SDO
-client; the object dictionary of the drive is not needed, every access is by index):
+Bring-up (:meth:`Cia402Protocol.configure`, blocking, through the ``canopen`` library and
+each drive's EDS, :mod:`hal.can.cia402_bringup`):
 
-1. NMT "enter pre-operational"; read 0x1000 (device type must be profile 402);
-2. producer heartbeat 0x1017, consumer heartbeat 0x1016:01 (watching the master's
-   heartbeat), abort-connection reaction 0x6007 (fault), quick-stop option 0x605A (ramp
-   then switch on disabled), quick-stop deceleration 0x6085, software position limits
-   0x607D, max speed 0x6080, mode 0x6060 = 9;
-3. PDO mapping (see :mod:`hal.can.cia402`): RPDO1 = controlword + target velocity,
-   synchronous, with the RPDO deadline 0x1400:05; TPDO1 = position + velocity actual,
-   synchronous; TPDO2 = statusword + mode display, on change + event timer;
-4. NMT start, then SYNCs until every drive's TPDOs and heartbeat arrived.
+1. every EDS loaded and checked (the objects below, the mapped objects' types);
+2. per drive: NMT "enter pre-operational" (canopen's ``node.nmt``); device type 0x1000 must
+   be profile 402; by SDO: producer heartbeat 0x1017, consumer heartbeat 0x1016:01
+   (watching the master's heartbeat), abort-connection reaction 0x6007 (fault), quick-stop
+   option 0x605A (ramp then switch on disabled), quick-stop deceleration 0x6085, software
+   position limits 0x607D, max speed 0x6080, mode 0x6060 = 9;
+3. PDO mapping with canopen's ``read()`` / ``save()`` (see :mod:`hal.can.cia402`): RPDO1 =
+   controlword + target velocity, synchronous, with the RPDO deadline 0x1400:05; TPDO1 =
+   position + velocity actual, synchronous; TPDO2 = statusword + mode display, on change +
+   event timer;
+4. NMT start of every node (canopen's ``network.nmt``, a broadcast), then SYNCs until every
+   drive's TPDOs and heartbeat arrived.
 
-The 402 state machine is walked by the cyclic RPDOs (controlword), not by SDO.
+The 402 state machine is walked by the cyclic RPDOs (controlword), not by SDO.  The cyclic
+exchange builds and decodes its frames itself (:meth:`encode`, :meth:`decode`): the CAN
+cycle's work, which ``vservo bench can`` measures (target: <= 150 µs at 500 Hz, six axes).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import can
 import numpy as np
 
 from hal.can import cia402 as co
+from hal.can.cia402_bringup import configure_drive, drive_node, eds_paths
 from hal.can.protocol import (
     BadFrame,
     BringUpError,
@@ -47,32 +54,6 @@ _RPDO1 = struct.Struct("<Hi")
 _SYNC = co.sync_frame()
 
 
-def _write_pdo_mapping(
-    write: Callable[[int, int, str, int], None],
-    comm_index: int,
-    map_index: int,
-    cob_id: int,
-    entries: Sequence[tuple[int, int, int]],
-    *,
-    transmission_type: int,
-    timer: float | None = None,
-) -> None:
-    """Configure one PDO by SDO ``write(index, sub, struct format, value)`` with the CiA 301
-    mapping procedure: disable (COB-ID bit 31), clear the mapping, map ``entries``
-    ((object index, sub-index, bits) each), set their count, the transmission type, the
-    optional ``timer`` [s] (sub 5: RPDO deadline / TPDO event timer, whole ms, at least 1),
-    then enable with ``cob_id``."""
-    write(comm_index, 1, "<L", 0x80000000 | cob_id)
-    write(map_index, 0, "<B", 0)
-    for sub, (index, subindex, bits) in enumerate(entries, start=1):
-        write(map_index, sub, "<L", co.pdo_mapping_entry(index, subindex, bits))
-    write(map_index, 0, "<B", len(entries))
-    write(comm_index, 2, "<B", transmission_type)
-    if timer is not None:
-        write(comm_index, 5, "<H", max(1, round(timer * 1000)))
-    write(comm_index, 1, "<L", cob_id)
-
-
 class Cia402Protocol(CanProtocol):
     """CiA 402 CSV over raw PDO frames.
 
@@ -83,6 +64,8 @@ class Cia402Protocol(CanProtocol):
     ``heartbeat_timeout`` [s]: consumer time on both sides (default 4 periods).
     ``rpdo_deadline`` [s]: 0x1400:05 event timer, the drive's reaction to a silent driver.
     ``statusword_event_timer`` [s]: TPDO2 repetition when the statusword does not change.
+    ``eds``: the drives' EDS, one path for all or one per joint (default: the shipped
+    :data:`~hal.can.cia402_bringup.DEFAULT_EDS`); it must have the objects the bring-up uses.
     """
 
     name = "cia402"
@@ -100,6 +83,7 @@ class Cia402Protocol(CanProtocol):
         statusword_event_timer: float = 0.1,
         sdo_timeout: float = 0.3,
         bringup_timeout: float = 2.0,
+        eds: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
     ) -> None:
         super().__init__(n_joints)
         self.node_ids = tuple(int(i) for i in (node_ids if node_ids is not None else range(1, self.n + 1)))
@@ -125,6 +109,7 @@ class Cia402Protocol(CanProtocol):
         self.statusword_event_timer = float(statusword_event_timer)
         self.sdo_timeout = float(sdo_timeout)
         self.bringup_timeout = float(bringup_timeout)
+        self.eds_paths = eds_paths(eds, self.n)
         self._axis_of_node = {node: i for i, node in enumerate(self.node_ids)}
         self._counts = self.counts.tolist()  # Python floats: numpy scalars cost µs each per frame
         self._offsets = [float(s.offset) for s in self.scaling]  # [rad] at 0 counts
@@ -153,59 +138,20 @@ class Cia402Protocol(CanProtocol):
         import canopen
 
         network = link.network
-        for axis, node_id in enumerate(self.node_ids):
-            if node_id in network:
-                del network[node_id]
-            node = network.add_node(canopen.RemoteNode(node_id, canopen.ObjectDictionary()))
+        nodes = [drive_node(node_id, path) for node_id, path in zip(self.node_ids, self.eds_paths)]  # every EDS checked first
+        for axis, node in enumerate(nodes):
+            if node.id in network:
+                del network[node.id]
+            network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
-            node.nmt.send_command(co.NMT_PRE_OPERATIONAL)
+            node.nmt.state = "PRE-OPERATIONAL"
             try:
-                self._configure_drive(node, axis, limits)
+                configure_drive(node, self, axis, limits)
             except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
-                raise BringUpError("SDO configuration", str(exc), node_id) from exc
-        link.send(*co.nmt_frame(co.NMT_START, 0))
+                raise BringUpError("SDO configuration", str(exc), node.id) from exc
+        network.nmt.state = "OPERATIONAL"  # node id 0: every node
         self._operational = True
         self._wait_first_feedback(link, period, clock)
-
-    def _configure_drive(self, node, axis: int, limits) -> None:
-        def write(index: int, sub: int, fmt: str, value: int) -> None:
-            node.sdo.download(index, sub, struct.pack(fmt, value))
-
-        device_type = struct.unpack("<L", node.sdo.upload(0x1000, 0).ljust(4, b"\0")[:4])[0]
-        if device_type & 0xFFFF != 402:
-            raise BringUpError("device type 0x1000", f"profile {device_type & 0xFFFF}, expected 402", node.id)
-        scaling = self.scaling[axis]
-        c = abs(self.counts[axis])  # magnitudes: deceleration, speed
-        # the limits in counts: a reversed axis (direction -1) swaps them
-        lo, hi = sorted((scaling.position_to_counts(limits.q_min[axis]), scaling.position_to_counts(limits.q_max[axis])))
-        hb_ms = max(1, round(self.heartbeat_period * 1000))
-        timeout_ms = max(1, round(self.heartbeat_timeout * 1000))
-        write(co.OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
-        write(co.OD_CONSUMER_HEARTBEAT, 1, "<L", co.consumer_heartbeat_entry(self.master_node_id, timeout_ms))
-        write(co.OD_ABORT_CONNECTION, 0, "<h", co.ABORT_FAULT)
-        write(co.OD_QUICK_STOP_OPTION, 0, "<h", 2)  # quick-stop ramp, then switch on disabled
-        write(co.OD_QUICK_STOP_DECELERATION, 0, "<L", int(round(limits.a_max[axis] * c)))
-        write(co.OD_SOFTWARE_POSITION_LIMIT, 1, "<l", lo)
-        write(co.OD_SOFTWARE_POSITION_LIMIT, 2, "<l", hi)
-        write(co.OD_MAX_MOTOR_SPEED, 0, "<L", int(round(limits.v_max[axis] * c)))
-        write(co.OD_MODES_OF_OPERATION, 0, "<b", co.MODE_CSV)
-        node_id = node.id
-        # (communication, mapping, COB-ID base, mapped objects, transmission type, timer [s])
-        pdos = (
-            # RPDO1: controlword + target velocity, every SYNC, with the RPDO deadline
-            (co.OD_RPDO1_COMM, co.OD_RPDO1_MAP, co.RPDO1_BASE,
-             [(co.OD_CONTROLWORD, 0, 16), (co.OD_TARGET_VELOCITY, 0, 32)], 1, self.rpdo_deadline),
-            # TPDO1: position + velocity actual, every SYNC
-            (co.OD_TPDO1_COMM, co.OD_TPDO1_MAP, co.TPDO1_BASE,
-             [(co.OD_POSITION_ACTUAL, 0, 32), (co.OD_VELOCITY_ACTUAL, 0, 32)], 1, None),
-            # TPDO2: statusword + mode display, on change (type 255) + event timer
-            (co.OD_TPDO2_COMM, co.OD_TPDO2_MAP, co.TPDO2_BASE,
-             [(co.OD_STATUSWORD, 0, 16), (co.OD_MODES_DISPLAY, 0, 8)], 255, self.statusword_event_timer),
-        )
-        for comm_index, map_index, cob_base, entries, transmission_type, timer in pdos:
-            _write_pdo_mapping(
-                write, comm_index, map_index, cob_base + node_id, entries, transmission_type=transmission_type, timer=timer
-            )
 
     def _wait_first_feedback(self, link: CanLink, period: float, clock) -> None:
         """SYNC (and the master's heartbeat) until each drive sent TPDO1, TPDO2 and a heartbeat."""
@@ -344,7 +290,7 @@ class Cia402Protocol(CanProtocol):
             for node_id in self.node_ids:
                 link.send(*co.rpdo1_frame(node_id, co.CW_DISABLE_VOLTAGE, 0))
             link.send(*co.sync_frame())
-            link.send(*co.nmt_frame(co.NMT_PRE_OPERATIONAL, 0))
+            link.network.nmt.state = "PRE-OPERATIONAL"  # node id 0: every node
         except Exception as exc:  # best effort
             log.warning("CiA 402 shutdown frames not sent: %s", exc)
         self._operational = False
@@ -358,4 +304,5 @@ class Cia402Protocol(CanProtocol):
             "heartbeat_period_s": self.heartbeat_period,
             "heartbeat_timeout_s": self.heartbeat_timeout,
             "rpdo_deadline_s": self.rpdo_deadline,
+            "eds": sorted(set(self.eds_paths)),
         }

@@ -1,15 +1,17 @@
 """The object dictionary of the emulated CiA 402 drive (:mod:`sim.can_emulator.cia402_drives`):
-loaded from the shipped EDS (``cia402_drive.eds``, what a generic CANopen master reads), the
-SDO abort codes it answers, the mappable objects and the PDO parameter records."""
+loaded from the EDS the driver ships and loads by default (``hal/can/cia402_drive.eds``, what a
+generic CANopen master reads), the SDO abort codes it answers, the mappable objects and the PDO
+parameter records."""
 
 from __future__ import annotations
 
 import struct
-from pathlib import Path
 
 from hal.can import cia402 as co
+from hal.can.cia402_bringup import DEFAULT_EDS
 
-EDS_PATH = Path(__file__).with_name("cia402_drive.eds")
+#: the emulated drive's EDS: the driver's default one
+EDS_PATH = DEFAULT_EDS
 #: CiA 301 EMCY "communication, generic": here the SYNC was lost (0x1006 supervision)
 EMCY_SYNC_LOSS = 0x8100
 #: CiA 301 SDO abort codes used by the drive
