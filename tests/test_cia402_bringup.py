@@ -187,6 +187,8 @@ def test_a_user_eds_without_what_the_bringup_needs_is_refused_before_any_frame(t
             pair.arm.configure()
         assert err.value.step == "EDS" and err.value.node == 1
         assert object_name in str(err.value) and problem in str(err.value) and str(eds) in str(err.value)
+        if object_name == "0x6007:00":  # the message docs/can-deploy.md quotes
+            assert str(err.value) == f"CAN bring-up failed at EDS (node 1): 0x6007:00 (abort connection option code) is missing in {eds}"
         assert not [m for m in bus_frames(sniffer) if m.arbitration_id in (co.NMT_ID,) or m.arbitration_id & 0x780 == co.SDO_RX_BASE]
         assert isinstance(pair.arm, CanArm) and pair.arm.link is None
     finally:
@@ -220,5 +222,26 @@ def test_a_user_eds_per_joint_is_what_each_drive_is_brought_up_with(tmp_path):
         assert pair.arm.diagnostics()["eds"] == sorted(set(paths))
         pair.arm.activate()
         assert pair.emulator.states() == ["operation enabled"] * 6
+    finally:
+        pair.close()
+
+
+def test_the_command_line_option_names_the_eds(tmp_path):
+    """``vservo hal --backend can --can-protocol-option eds=FILE``: the file reaches the bring-up."""
+    import argparse
+
+    from hal.node import _can_options, add_arguments
+
+    eds = edited_eds(tmp_path, "maker_drive.eds", without("6085"))
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--backend", "can", "--can-interface", "virtual", "--can-protocol-option", f"eds={eds}"])
+    args.drive_scalings = None
+    options = _can_options(args)
+    assert options["protocol_options"] == {"eds": str(eds)}
+    pair = EmulatedCanSetup("cia402", "ur5e", clock="stepped", rate=250.0, driver_options=options)
+    try:
+        with pytest.raises(BringUpError, match=r"0x6085:00 \(quick stop deceleration\) is missing in .*maker_drive.eds"):
+            pair.arm.configure()
     finally:
         pair.close()

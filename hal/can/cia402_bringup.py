@@ -15,9 +15,9 @@ a mapped object another type than the one the raw cyclic frames carry
    heartbeat), abort-connection reaction 0x6007 (fault), quick-stop option 0x605A (ramp
    then switch on disabled), quick-stop deceleration 0x6085, software position limits
    0x607D, max speed 0x6080, mode 0x6060 = 9;
-3. the PDOs with canopen's own procedure (``node.rpdo.read()`` / ``node.tpdo.read()``, then
-   per map ``clear``, ``add_variable``, ``trans_type``, ``event_timer``, ``cob_id``,
-   ``enabled``, ``save()``; ``save`` follows CiA 301: COB-ID invalid, communication
+3. the PDOs with canopen's own procedure (per map of ``node.rpdo`` / ``node.tpdo``: ``read()``,
+   ``clear``, ``add_variable``, ``trans_type``, ``event_timer``, ``cob_id``, ``enabled``,
+   ``save()``; ``save`` follows CiA 301: COB-ID invalid, communication
    parameters, mapping count 0, entries, count, COB-ID valid): :data:`PDO_LAYOUT`; any other
    PDO the drive had enabled is disabled (its frames would reach the driver's ids).
 
@@ -29,6 +29,7 @@ NMT (pre-operational before, start after) is canopen's too, sent by the protocol
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -165,13 +166,24 @@ def check_eds(od, path: str, node_id: int) -> None:
                 refuse(index, sub, what, f"is {found}, CiA 402 and the cyclic frames need {_TYPE_NAMES[data_type]}")
 
 
+@functools.lru_cache(maxsize=64)
+def _parsed_eds(path: str, node_id: int, _mtime_ns: int, _size: int):
+    """``path`` parsed for ``node_id`` (once per version of the file: parsing costs ~15 ms a
+    node, and a bring-up after a fault or a test suite's many repeat it; the driver's nodes
+    only read their object dictionary)."""
+    import canopen
+
+    return canopen.import_od(path, node_id)
+
+
 def drive_node(node_id: int, path: str):
     """A ``canopen.RemoteNode`` for drive ``node_id`` with the EDS ``path`` (checked by
     :func:`check_eds`; a file that cannot be read or parsed: :class:`BringUpError`)."""
     import canopen
 
     try:
-        od = canopen.import_od(path, node_id)
+        stat = os.stat(path)
+        od = _parsed_eds(os.path.abspath(path), node_id, stat.st_mtime_ns, stat.st_size)
     except Exception as exc:  # noqa: BLE001 - missing file, not an EDS, a malformed entry: one line
         raise BringUpError("EDS", f"cannot load {path}: {exc}", node_id) from exc
     check_eds(od, path, node_id)
@@ -216,19 +228,24 @@ def configure_drive(node, protocol, axis: int, limits) -> None:
 
 def configure_pdos(node, protocol) -> None:
     """Step 3: :data:`PDO_LAYOUT` through canopen's PDO API, the other PDOs disabled, then
-    every PDO map unsubscribed (the cyclic path reads the frames itself)."""
-    node.rpdo.read()
-    node.tpdo.read()
-    to_save = []
+    every PDO map unsubscribed (the cyclic path reads the frames itself).
+
+    Each map of the layout is ``read()`` from the drive first (what the layout does not set,
+    e.g. a TPDO's inhibit time, is written back as it was); of the others only the COB-ID is
+    read, and a PDO found enabled is read and saved disabled: at most 5 SDO reads a PDO, not a
+    ``read()`` of all eight maps (about twice the bring-up's SDO traffic)."""
     wanted = {(pdo.direction, pdo.number): pdo for pdo in PDO_LAYOUT}
+    to_save = []
     for direction, pdos in (("rpdo", node.rpdo), ("tpdo", node.tpdo)):
         for number, pdo_map in pdos.map.items():
             setting = wanted.get((direction, number))
             if setting is None:
-                if pdo_map.enabled:  # a PDO of the drive's defaults: its frames would land on the driver's ids
+                if not pdo_map.com_record[1].raw & 0x80000000:  # enabled: its frames would land on the driver's ids
+                    pdo_map.read()
                     pdo_map.enabled = False
                     to_save.append(pdo_map)
                 continue
+            pdo_map.read()
             pdo_map.clear()
             for index, sub, _data_type in setting.objects:
                 pdo_map.add_variable(index, sub)
