@@ -10,8 +10,10 @@ reads there is what the drive does:
   0x6061 (mode display), 0x6064 / 0x606C (position / velocity actual), 0x6040, 0x1001,
   0x603F give the live values; a controlword written by SDO walks the state machine at
   once; 0x6060 only accepts 0 or 9 (0x6502 = 0x100: CSV only); PDO mappings are checked
-  (mappable object, at most 64 bits, entries written while sub-index 0 is 0, COB-ID changed
-  only while the PDO is invalid); no SDO in NMT STOPPED;
+  as CiA 301 says (a mapping written only while its PDO is invalid, entries only while
+  sub-index 0 is 0: abort 0x06010000; mappable objects, at most 64 bits; the COB-ID changed
+  only while the PDO is invalid, no reserved transmission type: abort 0x06090030), so the
+  driver's bring-up (canopen's ``save()``) is checked by them; no SDO in NMT STOPPED;
 - NMT slave (start, stop, pre-operational, reset node, reset communication): the resets
   restore the EDS defaults (reset node: every object; reset communication: 0x1000-0x1FFF)
   and send the boot-up message; leaving OPERATIONAL while the drive is enabled (NMT stop,
