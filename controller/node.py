@@ -87,6 +87,7 @@ def _run(start) -> int:
     from hal.errors import VservoError
     from hal.robot import RobotModel
     from hal.runtime.cli_args import ProgramError, UsageError
+    from hal.runtime.signing import signer_from_args
     from vision.desired import load_desired
 
     args, keys = start.args, start.keys
@@ -99,9 +100,11 @@ def _run(start) -> int:
         servo = build_servo(robot, args.variant, args.rate, args.gain, desired.s_star)
     except VservoError as exc:
         raise ProgramError(f"cannot build the controller: {exc}") from None
-    with start.runtime(target_rate_hz=args.rate, recoverable=(VservoError,), instance_token=True) as node:
-        logic = ControllerLogic(servo, robot.camera_jacobian, node.session_id, desired.s_star, feature_timeout=args.feature_timeout)
-        log.info("controller %s: liveliness token %s", node.session_id, keys.instance_alive(PROGRAM, node.session_id))
+    signer = signer_from_args(args, PROGRAM)  # under TLS: signs the commands and arm requests, names the id
+    with start.runtime(target_rate_hz=args.rate, recoverable=(VservoError,), instance_token=True, signer=signer) as node:
+        logic = ControllerLogic(servo, robot.camera_jacobian, node.instance_id, desired.s_star, feature_timeout=args.feature_timeout)
+        log.info("controller %s: liveliness token %s%s", node.instance_id, keys.instance_alive(PROGRAM, node.instance_id),
+                 f", commands signed by certificate {signer.name}" if signer else "")  # fmt: skip
         states = node.inbox(keys.joint_state, JointStateMsg, queue_len=4)
         features = node.inbox(keys.features, FeatureSetMsg, queue_len=4)
         hal_status = node.inbox(keys.hal_status, HalStatus, queue_len=16)
@@ -136,13 +139,13 @@ def _run(start) -> int:
                 elif state is not None and fs is not None and fs.valid and now - last_arm_request > 0.5:
                     arm_seq += 1
                     last_arm_request = now
-                    node.publish(arm_key, ArmRequest(arm_seq, now_stamp(), node.session_id))
+                    node.publish(arm_key, ArmRequest(arm_seq, now_stamp(), node.instance_id))
                     if arm_seq == 1 or arm_seq % 20 == 0:
-                        log.info("asked the HAL to arm for controller %s%s (%s)", node.session_id, " as a takeover" if args.takeover else "", logic.hal_summary())
+                        log.info("asked the HAL to arm for controller %s%s (%s)", node.instance_id, " as a takeover" if args.takeover else "", logic.hal_summary())
             seq += 1
 
             def send(command: np.ndarray, source_stamp: float) -> None:  # the command first, then the bookkeeping
-                node.publish(keys.command, JointVelocityCommand(seq, now_stamp(), node.session_id, command, source_stamp))
+                node.publish(keys.command, JointVelocityCommand(seq, now_stamp(), node.instance_id, command, source_stamp))
 
             cycle = logic.step(now, state, state_rx, fs, fs_rx, send)
             if not cycle.sent:

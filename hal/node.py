@@ -53,6 +53,7 @@ from hal.runtime.cli_args import (
 )
 from hal.runtime.health import now_stamp
 from hal.runtime.program import ProgramStart, add_program_arguments, run_program
+from hal.runtime.signing import SignatureVerifier
 from sim.camera_publisher import SimCameraPublisher, choose_camera_mode
 
 log = logging.getLogger("vservo.hal")
@@ -320,9 +321,12 @@ def _run(start: ProgramStart) -> int:
         arm.activate()
         with start.runtime(target_rate_hz=args.rate, recoverable=(VservoError,)) as node:
             sender = lambda m: m.controller_id  # noqa: E731
-            commands = node.sender_inbox(keys.command, JointVelocityCommand, sender)
-            requests = node.sender_inbox(keys.arm_request, ArmRequest, sender)
-            takeovers = node.sender_inbox(keys.takeover_request, ArmRequest, sender)
+            # under TLS a controller's messages are signed, and its certificate names its id
+            verifier = SignatureVerifier.from_dir(args.tls, node.drops) if tls else None
+            signed = (lambda t: verifier.hook(t, sender)) if verifier else (lambda t: None)
+            commands = node.sender_inbox(keys.command, JointVelocityCommand, sender, verify=signed(JointVelocityCommand))
+            requests = node.sender_inbox(keys.arm_request, ArmRequest, sender, verify=signed(ArmRequest))
+            takeovers = node.sender_inbox(keys.takeover_request, ArmRequest, sender, verify=signed(ArmRequest))
             node.watch_instances("controller", lambda cid, alive: events.append((cid, alive)))
             limits_payload = limits_json(limits, decel).encode()
             limits_queryable = node.session.declare_queryable(keys.hal_limits, lambda query: query.reply(query.key_expr, limits_payload))

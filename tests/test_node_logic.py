@@ -250,7 +250,7 @@ def test_access_control_rules_grant_each_key_to_its_owner_only():
     assert not any(may_put(i, keys.joint_state) for i in ("controller", "vision", "camera", "monitor"))
     assert may_put("vision", keys.features) and not may_put("camera", keys.features)
     assert may_put("camera", keys.image) and may_put("hal", keys.image)
-    assert may_put("router", keys.command)
+    assert not may_put("router", keys.command)  # peer to peer; through a router: tests/test_signing.py
 
 
 def test_certs_are_signed_by_the_ca_with_the_identity_as_common_name(tmp_path):

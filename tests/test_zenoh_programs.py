@@ -18,6 +18,8 @@ from hal.runtime.config import make_config
 from hal.runtime.keys import Keys
 from hal.runtime.processes import Program, Watcher, free_tcp_port
 
+from forgery import key_signer
+
 pytestmark = pytest.mark.multiproc
 
 Q_GOAL = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
@@ -279,8 +281,10 @@ def test_bad_payloads_are_counted_and_never_move_the_arm_and_status_lists_progra
         assert hal.stop() == 0, hal.log_tail()
 
 
-def test_without_acl_any_certified_identity_could_move_the_arm(tmp_path):
-    """The control experiment of the next test: authentication alone does not protect the arm."""
+def test_without_acl_the_signatures_alone_keep_other_identities_from_the_arm(tmp_path):
+    """The access rules off (``--no-acl``): vision's certificate reaches the HAL, but what it
+    signs is no controller's, and the HAL refuses it and counts it (issue 26: before the
+    signatures it armed and moved the arm)."""
     _access_control_run(tmp_path, acl=False)
 
 
@@ -291,6 +295,7 @@ def test_access_control_only_the_controller_identity_moves_the_arm(tmp_path):
 def _access_control_run(tmp_path, acl):
     from hal.runtime.access import tls_settings
     from hal.runtime.certs import generate
+    from hal.runtime.signing import MessageSigner
 
     certs = tmp_path / "certs"
     generate(certs)
@@ -305,27 +310,30 @@ def _access_control_run(tmp_path, acl):
             conf.insert_json5(key, json.dumps(value))
         return conf
 
-    def try_to_move(session, cid, seconds=1.5):
-        return _arm_and_command(session, keys, cid, np.full(6, 0.1), seconds)
+    def try_to_move(session, cid, seconds=1.5, signer=None):
+        return _arm_and_command(session, keys, cid, np.full(6, 0.1), seconds, signer=signer)
 
     try:
         with zenoh.open(tls_conf("monitor")) as mon:
             w = Watcher(mon, [keys.joint_state, keys.hal_status])
             assert w.wait_for(lambda: w.latest(keys.hal_status) is not None, 30), hal.log_tail()
             q0 = w.latest(keys.joint_state).positions.copy()
-            # 1. vision's certificate: its commands, arm requests and token are refused
+            # 1. vision's certificate: its commands, arm requests and token are refused (by the
+            #    access rules; without them, by the signature check, which counts them)
             with zenoh.open(tls_conf("vision")) as intruder:
-                token = try_to_move(intruder, "intruder")
+                w_health = Watcher(mon, [keys.health("hal")])
+                token = try_to_move(intruder, "vision.intruder", signer=key_signer(certs, "vision"))
                 if not acl:
-                    assert w.latest(keys.hal_status).arm_count == 1  # armed by the intruder
-                    assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) > 0.02
-                    token.undeclare()
-                    w.close()
-                    return
+                    assert w_health.wait_for(lambda: (h := w_health.latest(keys.health("hal"))) is not None and h.dropped > 100, 3), hal.log_tail()
+                    assert "not a controller's" in w_health.latest(keys.health("hal")).last_error
+                w_health.close()
                 assert w.latest(keys.hal_status).gate == "disarmed"
                 assert w.latest(keys.hal_status).arm_count == 0
                 assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) < 1e-4
                 token.undeclare()
+            if not acl:  # what follows is the access rules' (the monitor's own rules drop forged joint states)
+                w.close()
+                return
             # 2. no certificate at all: a plain session cannot even reach the TLS endpoint
             plain = zenoh.open(make_config(connect=[endpoint.replace("tls/", "tcp/")]))
             plain_w = Watcher(plain, [keys.joint_state])
@@ -339,21 +347,23 @@ def _access_control_run(tmp_path, acl):
             with zenoh.open(tls_conf("controller")) as ctl:
                 n_before = len(w.messages[keys.joint_state])
                 ctl.put(keys.joint_state, b"forged")
-                token = try_to_move(ctl, "legit")
+                signer = MessageSigner.load(certs, "controller")
+                token = try_to_move(ctl, signer.instance_id("legit"), signer=signer)
                 assert w.wait_for(lambda: w.latest(keys.hal_status).gate in ("armed", "stopping", "disarmed") and w.latest(keys.hal_status).arm_count == 1, 5)
                 assert float(np.abs(w.latest(keys.joint_state).positions - q0).max()) > 0.02
                 assert w.bad == 0 and len(w.messages[keys.joint_state]) > n_before
                 # 5. under TLS a takeover is refused unless the access rules allow it: another
                 #    controller session (same certificate, other id) cannot take the arm of a live owner
                 with zenoh.open(tls_conf("controller")) as usurper:
-                    tok2 = usurper.liveliness().declare_token(keys.instance_alive("controller", "usurper"))
+                    tok2 = usurper.liveliness().declare_token(keys.instance_alive("controller", "controller.usurper"))
                     time.sleep(0.3)
                     for i in range(40):
-                        usurper.put(keys.takeover_request, ArmRequest(i + 1, 0.0, "usurper").encode())
-                        usurper.put(keys.arm_request, ArmRequest(i + 1, 0.0, "usurper").encode())
+                        for key in (keys.takeover_request, keys.arm_request):
+                            payload = ArmRequest(i + 1, 0.0, "controller.usurper").encode()
+                            usurper.put(key, payload, attachment=signer.attachment(key, payload))
                         time.sleep(0.01)
                     time.sleep(0.3)
-                    assert w.latest(keys.hal_status).controller_id == "legit" and w.latest(keys.hal_status).refused_requests >= 1
+                    assert w.latest(keys.hal_status).controller_id == "controller.legit" and w.latest(keys.hal_status).refused_requests >= 1
                     tok2.undeclare()
                 token.undeclare()
             w.close()
@@ -361,17 +371,22 @@ def _access_control_run(tmp_path, acl):
         assert hal.stop() == 0, hal.log_tail()
 
 
-def _arm_and_command(session, keys, cid, velocity, seconds, until=None):
+def _arm_and_command(session, keys, cid, velocity, seconds, until=None, signer=None):
     """Act as controller ``cid`` for ``seconds`` (or until ``until()``): liveliness token,
-    arm requests, commands at 100 Hz. Returns the token (undeclare it to "die")."""
+    arm requests, commands at 100 Hz (signed by ``signer`` when given: under TLS). Returns the
+    token (undeclare it to "die")."""
     token = session.liveliness().declare_token(keys.instance_alive("controller", cid))
     t_end = time.monotonic() + seconds
     i = 0
+
+    def put(key, payload):
+        session.put(key, payload, **({"attachment": signer.attachment(key, payload)} if signer else {}))
+
     while time.monotonic() < t_end and not (until is not None and until()):
         i += 1
         if i % 20 == 1:
-            session.put(keys.arm_request, ArmRequest(i, 0.0, cid).encode())
-        session.put(keys.command, JointVelocityCommand(i, 0.0, cid, velocity).encode())
+            put(keys.arm_request, ArmRequest(i, 0.0, cid).encode())
+        put(keys.command, JointVelocityCommand(i, 0.0, cid, velocity).encode())
         time.sleep(0.01)
     return token
 

@@ -20,16 +20,24 @@ program identity, with the identity as the certificate's common name (CN). With
   | ``vision`` | ``vision/**``, ``alive/vision`` |
   | ``controller`` | ``controller/**`` but ``controller/takeover`` (commands, arm requests, status), ``alive/controller``, ``alive/controller/<id>`` |
   | ``monitor`` | nothing (``vservo status``, the demo's recorder: subscribe only) |
-  | ``router`` | everything (a ``zenohd`` router relays the others; it enforces the same rules on its own links) |
+  | ``router`` | through a router only (``relay``: the programs in client mode, and the router itself): everything it relays; peer to peer: nothing |
 
-  Every authenticated identity may declare subscribers and query liveliness.
+  Every authenticated identity may declare subscribers and query liveliness. Every
+  controller certificate has the common name ``controller`` (``vservo certs --controller NAME``
+  gives each controller instance its own key, its name ``controller-NAME`` in the subject's
+  pseudonym), so the rules cover them all.
+
+  A router relays the others' messages on its own link, so the rules of a program behind it
+  see them all as the router's: they cannot tell who published a relayed message. What moves
+  the arm is therefore also signed end to end (:mod:`hal.runtime.signing`): even a router, or
+  another controller's certificate, cannot forge a controller's commands.
 
   A deliberate handover of an armed arm (``vservo controller --takeover``) is a request on
   ``controller/takeover``, which no identity may publish unless the rules name it
   (``takeover=("controller",)``: ``vservo hal --tls DIR --acl-allow-takeover controller``,
   and the same in a router's rules): under TLS a takeover is refused by default.
 
-So only the controller's identity can make the arm move, and only the HAL's identity can
+So only a controller's identity can make the arm move, and only the HAL's identity can
 publish joint state. Zenoh's ACL subject matching uses ``cert_common_names``
 (zenoh 1.x ``access_control`` configuration: ``rules``, ``subjects``, ``policies``).
 """
@@ -48,7 +56,12 @@ PUBLISHERS: dict[str, tuple[str, ...]] = {
     "controller": ("controller/**",),
     "monitor": (),
 }
-IDENTITIES: tuple[str, ...] = (*PUBLISHERS, "router")
+#: the identity of the controllers' certificates (their common name)
+CONTROLLER = "controller"
+#: the identity of a router's certificate
+ROUTER = "router"
+#: every identity the rules name
+IDENTITIES: tuple[str, ...] = (*PUBLISHERS, ROUTER)
 
 _ALL_MESSAGES = [
     "put",
@@ -70,23 +83,31 @@ class MissingCertificate(FileNotFoundError):
     def __init__(self, path: Path, identity: str) -> None:
         self.path = path
         self.identity = identity
-        super().__init__(f"{path} not found: create the certificates with `vservo certs --out {path.parent}` (identity {identity!r})")
+        super().__init__(f"{path} not found: create the certificates with `vservo certs --output {path.parent}`, or this one with `vservo certs --output {path.parent} --identity {identity}` (identity {identity!r})")
 
 
-def access_control_rules(keys: Keys, takeover: tuple[str, ...] = ()) -> dict:
+def is_controller_identity(identity: str) -> bool:
+    """Whether certificate ``identity`` (a file name of ``vservo certs``) is a controller's:
+    ``controller`` or ``controller-NAME``."""
+    return identity == CONTROLLER or identity.startswith(CONTROLLER + "-")
+
+
+def access_control_rules(keys: Keys, takeover: tuple[str, ...] = (), *, relay: bool = False) -> dict:
     """The zenoh ``access_control`` section for robot ``keys.robot`` (default deny);
-    ``takeover``: the identities that may also publish takeover requests."""
+    ``takeover``: the identities that may also publish takeover requests; ``relay``: the
+    program talks through a router (client mode, or the router itself), whose identity may
+    then publish whatever it relays (peer to peer it may publish nothing)."""
     root = keys.root
     rules: list[dict] = [
         {"id": "egress", "permission": "allow", "flows": ["egress"], "messages": _ALL_MESSAGES, "key_exprs": [f"{root}/**"]},
         {"id": "declarations", "permission": "allow", "flows": ["ingress"], "messages": _DECLARATIONS, "key_exprs": [f"{root}/**"]},
-        {"id": "relay", "permission": "allow", "flows": ["ingress"], "messages": _ALL_MESSAGES, "key_exprs": [f"{root}/**"]},
     ]
-    subjects: list[dict] = [{"id": "authenticated"}, {"id": "router", "cert_common_names": ["router"]}]
-    policies: list[dict] = [
-        {"rules": ["egress", "declarations"], "subjects": ["authenticated"]},
-        {"rules": ["relay"], "subjects": ["router"]},
-    ]
+    subjects: list[dict] = [{"id": "authenticated"}]
+    policies: list[dict] = [{"rules": ["egress", "declarations"], "subjects": ["authenticated"]}]
+    if relay:
+        rules.append({"id": "relay", "permission": "allow", "flows": ["ingress"], "messages": _ALL_MESSAGES, "key_exprs": [f"{root}/**"]})
+        subjects.append({"id": ROUTER, "cert_common_names": [ROUTER]})
+        policies.append({"rules": ["relay"], "subjects": [ROUTER]})
     for identity, suffixes in PUBLISHERS.items():
         own = [keys.alive(identity), f"{keys.alive(identity)}/*", keys.health(identity)] + [f"{root}/{s}" for s in suffixes]
         rules.append(
@@ -118,8 +139,9 @@ def certificate_paths(tls_dir: Path, identity: str) -> dict[str, Path]:
     return paths
 
 
-def tls_settings(tls_dir: Path, identity: str, *, keys_robot: str = "arm", acl: bool = True, takeover: tuple[str, ...] = ()) -> dict[str, object]:
-    """Zenoh config entries (key -> JSON value) for mutual TLS as ``identity``, and the ACL."""
+def tls_settings(tls_dir: Path, identity: str, *, keys_robot: str = "arm", acl: bool = True, takeover: tuple[str, ...] = (), relay: bool = False) -> dict[str, object]:
+    """Zenoh config entries (key -> JSON value) for mutual TLS as ``identity``, and the ACL
+    (``relay``: through a router, see :func:`access_control_rules`)."""
     p = certificate_paths(Path(tls_dir).resolve(), identity)
     out: dict[str, object] = {
         "transport/link/tls": {
@@ -133,5 +155,5 @@ def tls_settings(tls_dir: Path, identity: str, *, keys_robot: str = "arm", acl: 
         }
     }
     if acl:
-        out["access_control"] = access_control_rules(Keys(keys_robot), takeover)
+        out["access_control"] = access_control_rules(Keys(keys_robot), takeover, relay=relay)
     return out

@@ -1,13 +1,17 @@
 """``vservo certs``: a certificate authority and one certificate per program identity.
 
-Writes into ``--out`` (default ``./vservo-certs``): ``ca.pem`` / ``ca.key`` (the CA; keep
+Writes into ``--output`` (default ``./vservo-certs``): ``ca.pem`` / ``ca.key`` (the CA; keep
 ``ca.key`` off the robots), and ``<identity>.pem`` / ``<identity>.key`` for each identity of
-:data:`hal.runtime.access.IDENTITIES` (or those given with ``--identity``). Each certificate has
-its identity as common name (what the access-control rules match) and the host names /
-addresses of ``--host`` as subject alternative names (what a TLS client verifies when it
-connects to ``tls/<host>:<port>``; default ``localhost`` and ``127.0.0.1``). With the
-``router`` identity it also writes ``zenohd-router.json5``, a zenohd configuration with
-the same TLS and access-control rules.
+:data:`DEFAULT_IDENTITIES` (or those given with ``--identity``), plus ``controller-NAME`` for
+each ``--controller NAME`` (one key per controller instance, so that two controllers never
+share one) and ``router`` with ``--router`` only (a router's certificate is issued when asked
+for). Each certificate has its identity as common name (what the access-control rules
+match), but the controllers': theirs is ``controller`` and their name, ``controller`` or
+``controller-NAME``, is the subject's pseudonym (what names their ids, see
+:mod:`hal.runtime.signing`). The host names / addresses of ``--hostname`` are the subject
+alternative names (what a TLS client verifies when it connects to ``tls/<host>:<port>``;
+default ``localhost`` and ``127.0.0.1``). With the ``router`` identity it also writes
+``zenohd-router.json5``, a zenohd configuration with the same TLS and access-control rules.
 
 Keys are ECDSA P-256, made with the ``cryptography`` package (pyca, the library behind
 most Python TLS tooling), in-process: no ``openssl`` command is needed, and the files are
@@ -19,14 +23,21 @@ from __future__ import annotations
 import argparse
 import datetime
 import ipaddress
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from hal.runtime.access import IDENTITIES
+from hal.runtime.access import CONTROLLER, PUBLISHERS, ROUTER, is_controller_identity
 from hal.runtime.errors import RuntimeFault
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
+#: the identities issued unless told otherwise: every program's, the router's only on request
+DEFAULT_IDENTITIES: tuple[str, ...] = tuple(PUBLISHERS)
+#: the longest controller instance name (``--controller NAME``) [characters]: its ids
+#: (``controller-NAME.<session id>``) stay within 64 bytes
+MAX_CONTROLLER_NAME = 16
+_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 #: validity of the certificates [days] (825: the longest that Apple's TLS stack accepts)
 DEFAULT_DAYS = 825
 
@@ -77,14 +88,25 @@ def _write_cert(path: Path, cert) -> None:
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
-def _builder(subject_cn: str, issuer_cn: str, public_key, days: int):
+def _subject(identity: str):
+    """The subject of ``identity``'s certificate: its common name, but a controller's
+    (``controller``, its name as the pseudonym)."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    if is_controller_identity(identity):
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CONTROLLER), x509.NameAttribute(NameOID.PSEUDONYM, identity)])
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, identity)])
+
+
+def _builder(subject: str, issuer_cn: str, public_key, days: int):
     from cryptography import x509
     from cryptography.x509.oid import NameOID
 
     now = datetime.datetime.now(datetime.timezone.utc)
     return (
         x509.CertificateBuilder()
-        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject_cn)]))
+        .subject_name(_subject(subject))
         .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer_cn)]))
         .public_key(public_key)
         .serial_number(x509.random_serial_number())
@@ -133,8 +155,9 @@ def _load_ca(out: Path, identity: str):
 
 
 def make_identity(out: Path, identity: str, hosts: Sequence[str] = DEFAULT_HOSTS, days: int = DEFAULT_DAYS) -> None:
-    """Write ``out/<identity>.pem`` / ``.key``, signed by the CA in ``out``, CN = ``identity``,
-    valid for ``hosts`` (subject alternative names), for both TLS server and client use."""
+    """Write ``out/<identity>.pem`` / ``.key``, signed by the CA in ``out``, CN = ``identity``
+    (a controller's: ``controller``, pseudonym ``identity``), valid for ``hosts`` (subject
+    alternative names), for both TLS server and client use."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -165,7 +188,23 @@ def make_identity(out: Path, identity: str, hosts: Sequence[str] = DEFAULT_HOSTS
     _write_cert(out / f"{identity}.pem", cert)
 
 
-def generate(out: Path, identities: Sequence[str] = IDENTITIES, hosts: Sequence[str] = DEFAULT_HOSTS, *, new_ca: bool = False) -> list[Path]:
+def controller_identity(name: str) -> str:
+    """The identity (file name, pseudonym) of controller instance ``name``: ``controller-NAME``."""
+    return f"{CONTROLLER}-{name}"
+
+
+def identity_problem(identity: str) -> str:
+    """Why ``identity`` cannot be issued ("" when it can): letters, digits, '_' and '-'; a
+    controller instance's name (after ``controller-``) has 1 to :data:`MAX_CONTROLLER_NAME` of them."""
+    if not _NAME.match(identity):
+        return f"{identity!r} is not a valid identity: use letters, digits, '_' and '-'"
+    name = identity[len(controller_identity("")) :]
+    if is_controller_identity(identity) and identity != CONTROLLER and not 0 < len(name) <= MAX_CONTROLLER_NAME:
+        return f"{identity!r}: a controller's name has 1 to {MAX_CONTROLLER_NAME} characters after controller-"
+    return ""
+
+
+def generate(out: Path, identities: Sequence[str] = DEFAULT_IDENTITIES, hosts: Sequence[str] = DEFAULT_HOSTS, *, new_ca: bool = False) -> list[Path]:
     """Create the CA (unless one exists and not ``new_ca``) and each identity's certificate;
     return the files written."""
     out = _out_dir(out)
@@ -185,7 +224,7 @@ def write_router_config(out: Path, robot: str = "arm", listen: str = "tls/0.0.0.
 
     from hal.runtime.access import tls_settings
 
-    settings = tls_settings(out, "router", keys_robot=robot)
+    settings = tls_settings(out, ROUTER, keys_robot=robot, relay=True)
     conf = {
         "mode": "router",
         "listen": {"endpoints": [listen]},
@@ -206,7 +245,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     output = parser.add_argument("--output", "-o", type=Path, default=Path("vservo-certs"), metavar="DIR",
                                  help="folder to write (default ./vservo-certs; made if missing, its parent must exist)")  # fmt: skip
     cli_args.add_deprecated_alias(parser, "--out", output)
-    parser.add_argument("--identity", action="append", default=None, help=f"identity to issue (repeatable; default all: {', '.join(IDENTITIES)})")
+    parser.add_argument("--identity", action="append", default=None, help=f"identity to issue (repeatable; default: {', '.join(DEFAULT_IDENTITIES)}); controller-NAME is a controller's")
+    parser.add_argument("--controller", action="append", default=[], metavar="NAME",
+                        help=f"also issue controller-NAME, a controller instance's own certificate (repeatable; at most {MAX_CONTROLLER_NAME} characters)")  # fmt: skip
+    parser.add_argument("--router", action="store_true", help="also issue the router's certificate and zenohd-router.json5 (for vservo router or zenohd; not issued otherwise)")
     hostname = parser.add_argument("--hostname", action="append", type=cli_args.host_name, default=None, metavar="HOST",
                                    help="host name or IP address the certificates are valid for (repeatable; default localhost, 127.0.0.1)")  # fmt: skip
     cli_args.add_deprecated_alias(parser, "--host", hostname)
@@ -223,14 +265,17 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from hal.runtime.cli_args import UsageError, output_folder
 
-    for identity in args.identity or ():
-        if not identity.replace("-", "").replace("_", "").isalnum():
-            raise UsageError("--identity", f"{identity!r} is not a valid identity: use letters, digits, '_' and '-'")
+    controllers = [controller_identity(name) for name in args.controller]
+    for option, identity in [("--identity", i) for i in args.identity or ()] + [("--controller", i) for i in controllers]:
+        problem = identity_problem(identity)
+        if problem:
+            raise UsageError(option, problem)
     output_folder(args.output, "--output")
     try:
-        identities = args.identity or IDENTITIES
+        identities = list(args.identity or DEFAULT_IDENTITIES)
+        identities += [i for i in [*controllers, *([ROUTER] if args.router else [])] if i not in identities]
         files = generate(args.output, identities, args.hostname or DEFAULT_HOSTS, new_ca=args.new_ca)
-        if "router" in identities:
+        if ROUTER in identities:
             files.append(write_router_config(args.output, args.robot))
     except (CertificateError, OSError) as exc:
         print(f"vservo certs: {exc}", file=sys.stderr)

@@ -229,7 +229,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_robot: str =
     g.add_argument("--config", "-c", type=Path, default=None, metavar="FILE", help="Zenoh JSON5 configuration file (options above override it)")
     g.add_argument("--tls", type=Path, default=None, metavar="DIR", help="run over mutually authenticated TLS with the certificates of DIR (made by `vservo certs`); enables access control")
     g.add_argument("--identity", default=None, help="certificate name to use with --tls (default: the program's name)")
-    g.add_argument("--no-acl", action="store_true", help="with --tls: authenticate but do not apply the access-control rules")
+    g.add_argument("--no-acl", action="store_true", help="with --tls: authenticate but do not apply the access-control rules (the HAL still checks the controllers' signatures)")
     g.add_argument("--shm", choices=SHM_MODES, default="auto", help="shared memory for images between the programs of one host: auto (default: on when every endpoint is on this host), on, off")
     g.add_argument("--insecure", action="store_true", help="allow listening on a non-loopback address without --tls (anyone who can reach it can then publish commands: see docs/deploying.md)")
 
@@ -286,7 +286,8 @@ def _config_from_args(args: argparse.Namespace, program: str, mode: str | None) 
             listen = [TLS_LOOPBACK_ANY_PORT]
         conf = make_config(mode=mode, connect=connect, listen=listen, config_file=args.config, shm=getattr(args, "shm", "auto"))
         takeover = tuple(getattr(args, "acl_allow_takeover", None) or ())
-        for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl, takeover=takeover).items():
+        relay = mode in ("client", "router")  # through a router: its identity relays the others' messages
+        for key, value in tls_settings(Path(tls_dir), identity, keys_robot=args.robot, acl=not args.no_acl, takeover=takeover, relay=relay).items():
             conf.insert_json5(key, json.dumps(value))
         return conf
     tls_endpoints = [e for e in listen + connect if e.strip().startswith(("tls/", "quic/"))]

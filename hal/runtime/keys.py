@@ -31,6 +31,8 @@ import re
 from dataclasses import dataclass
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+#: an instance's id (a controller's): a name, or under TLS ``<certificate name>.<session id>``
+_INSTANCE = re.compile(r"^[A-Za-z0-9_\-]+(\.[A-Za-z0-9_\-]+)?$")
 
 
 def is_concrete(key: str) -> bool:
@@ -129,7 +131,7 @@ class Keys:
 
     def instance_alive(self, program: str, instance: str) -> str:
         """Token of one instance of ``program`` (a controller's id)."""
-        if not _NAME.match(instance):
+        if not _INSTANCE.match(instance):
             raise InvalidRobotName(instance)
         return f"{self.alive(program)}/{instance}"
 
@@ -143,4 +145,4 @@ class Keys:
         if not key.startswith(prefix):
             return None
         instance = key[len(prefix) :]
-        return instance if _NAME.match(instance) else None
+        return instance if _INSTANCE.match(instance) else None

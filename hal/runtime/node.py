@@ -47,6 +47,7 @@ from hal.runtime.cycles import CycleGrid
 from hal.runtime.errors import RuntimeFault, zenoh_error_text
 from hal.runtime.health import NodeHealth, now_stamp
 from hal.runtime.keys import Keys, is_concrete
+from hal.runtime.signing import MessageSigner, signed_keys
 
 log = logging.getLogger("vservo")
 M = TypeVar("M", bound=Message)
@@ -171,11 +172,16 @@ class NodeRuntime:
         target_rate_hz: float = 0.0,
         recoverable: tuple[type[BaseException], ...] = (),
         instance_token: bool = False,
+        signer: MessageSigner | None = None,
     ) -> None:
         self.program = program
-        #: also declare ``alive/<program>/<session id>`` (a controller's own token)
+        #: also declare ``alive/<program>/<instance id>`` (a controller's own token)
         self.instance_token = instance_token
         self._instance_token = None
+        #: under TLS, a controller's: signs what it puts on :func:`hal.runtime.signing.signed_keys`
+        #: and names its id (:attr:`instance_id`)
+        self.signer = signer
+        self._signed_keys = signed_keys(keys) if signer is not None else frozenset()
         #: exceptions of a step that are recorded as the last error without stopping the
         #: loop: the runtime's :class:`RuntimeFault` and the program's own roots (the
         #: programs pass :class:`hal.errors.VservoError`).
@@ -213,9 +219,12 @@ class NodeRuntime:
         except zenoh.ZError as exc:
             raise SessionOpenError(self.program, zenoh_error_text(exc), _endpoints(self.conf, "listen"), _endpoints(self.conf, "connect")) from None
         self.session_id = str(self._session.zid())
+        #: this program's id as a controller: its session id, under TLS named by its certificate
+        #: (``<name>.<session id>``, :meth:`hal.runtime.signing.MessageSigner.instance_id`)
+        self.instance_id = self.session_id if self.signer is None else self.signer.instance_id(self.session_id)
         self._token = self._session.liveliness().declare_token(self.keys.alive(self.program))
         if self.instance_token:
-            self._instance_token = self._session.liveliness().declare_token(self.keys.instance_alive(self.program, self.session_id))
+            self._instance_token = self._session.liveliness().declare_token(self.keys.instance_alive(self.program, self.instance_id))
         return self
 
     def __exit__(self, *exc) -> None:
@@ -260,8 +269,13 @@ class NodeRuntime:
 
     def publish(self, key: str, msg: Message) -> None:
         """Encode ``msg`` and put it on ``key``: a message that can carry bulk data (an
-        image) of at least :data:`SHM_MIN_BYTES` through :attr:`shm` when there is one."""
+        image) of at least :data:`SHM_MIN_BYTES` through :attr:`shm` when there is one; signed
+        (the signature in the put's attachment) on the signed keys when there is a :attr:`signer`."""
         pub = self._publishers.get(key) or self.publisher(key)
+        if key in self._signed_keys:
+            payload = encode(msg)
+            pub.put(payload, attachment=self.signer.attachment(key, payload))
+            return
         if self.shm is not None and msg.LAYOUT.bulk:
             parts = encode_parts(msg)
             size = sum(p.nbytes if type(p) is memoryview else len(p) for p in parts)
@@ -275,13 +289,17 @@ class NodeRuntime:
         self._subscribe(key, box.offer)
         return box
 
-    def sender_inbox(self, key: str, message_type: type[M], sender: Callable[[M], str], max_senders: int = 64) -> SenderInbox[M]:
-        """Like :meth:`inbox`, one slot per sender (see :class:`SenderInbox`)."""
+    def sender_inbox(self, key: str, message_type: type[M], sender: Callable[[M], str], max_senders: int = 64,
+                     verify: Callable[[str, bytes, bytes | None], bool] | None = None) -> SenderInbox[M]:  # fmt: skip
+        """Like :meth:`inbox`, one slot per sender (see :class:`SenderInbox`); ``verify(key,
+        payload, attachment)``, when given, is asked first, in the subscriber's callback, and a
+        payload it refuses never reaches the inbox (the signatures of
+        :class:`hal.runtime.signing.SignatureVerifier`)."""
         box: SenderInbox[M] = SenderInbox(message_type, self.drops, sender, max_senders)
-        self._subscribe(key, box.offer)
+        self._subscribe(key, box.offer, verify)
         return box
 
-    def _subscribe(self, key: str, offer: Callable[[bytes], object]) -> None:
+    def _subscribe(self, key: str, offer: Callable[[bytes], object], verify: Callable[[str, bytes, bytes | None], bool] | None = None) -> None:
         exact = is_concrete(key)
         drops = self.drops
 
@@ -290,7 +308,12 @@ class NodeRuntime:
             if exact and got != key:  # published on a wildcard key expression: counts for nothing
                 drops.count("wildcard", f"message on key expression {got!r} instead of {key!r} dropped")
                 return
-            offer(sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
+            if verify is not None:
+                attachment = sample.attachment
+                if not verify(got, payload, None if attachment is None else attachment.to_bytes()):
+                    return
+            offer(payload)
 
         self._undeclare.append(self.session.declare_subscriber(key, cb))
 

@@ -4,13 +4,15 @@ The programs then run as clients (``--mode client --connect tcp/<router-host>:74
 the router relays between them. It is zenoh-python's own router (a session in ``router``
 mode), so it needs nothing but this package; ``zenohd`` (Zenoh's router daemon) with
 ``hal/runtime/zenoh_router.json5`` — or, under TLS, the ``zenohd-router.json5`` that
-``vservo certs`` writes — is the alternative.
+``vservo certs --router`` writes — is the alternative.
 
 Same options and defaults as the programs (:func:`hal.runtime.config.add_zenoh_arguments`):
 multicast scouting off, explicit endpoints, listening on ``tcp/127.0.0.1:7447`` by default
 (``tls/127.0.0.1:7447`` with ``--tls``); a non-loopback address needs ``--tls`` or
-``--insecure``. With ``--tls DIR`` it presents the ``router`` certificate and applies the
-access-control rules on its links (``--acl-allow-takeover IDENTITY`` lets an identity send
+``--insecure``. With ``--tls DIR`` it presents the ``router`` certificate (``vservo certs
+--router``) and applies the access-control rules on its links (the programs behind it, in
+client mode, let it relay; the controllers' signatures keep it from forging commands,
+:mod:`hal.runtime.signing`) (``--acl-allow-takeover IDENTITY`` lets an identity send
 takeover requests through it). It declares the liveliness token ``alive/router`` and
 publishes its health once a second, so ``vservo status`` lists it.
 """

@@ -159,7 +159,7 @@ class HalClient:
                 velocities = self._command if fresh else np.zeros(self.limits.n)
                 self._seq += 1
                 seq = self._seq
-            self.node.publish(self.keys.command, JointVelocityCommand(seq, now_stamp(), self.node.session_id, velocities))
+            self.node.publish(self.keys.command, JointVelocityCommand(seq, now_stamp(), self.node.instance_id, velocities))
 
     def _set_command(self, velocities) -> None:
         with self._lock:
@@ -192,7 +192,7 @@ class HalClient:
             return False, None
         if status.lifecycle == "faulted" or (status.latched and status.gate != "armed"):
             raise MoveAborted(f"the HAL stopped the arm: {status.stop_reason or status.last_stop or status.lifecycle}")
-        return status.gate == "armed" and status.controller_id == self.node.session_id, status
+        return status.gate == "armed" and status.controller_id == self.node.instance_id, status
 
     def _arm(self) -> None:
         """Ask the HAL to follow this program's commands (again after a transient stop: its
@@ -211,7 +211,7 @@ class HalClient:
                 with self._lock:
                     self._seq += 1
                     seq = self._seq
-                self.node.publish(self.keys.arm_request, ArmRequest(seq, now_stamp(), self.node.session_id))
+                self.node.publish(self.keys.arm_request, ArmRequest(seq, now_stamp(), self.node.instance_id))
                 asked = now
             if now > deadline:
                 raise ProgramError(f"the HAL did not arm for this program within {self.timeout:g} s ({'no status' if status is None else status.gate})")
@@ -409,12 +409,15 @@ def _live(args, model, board, intrinsics, say) -> int:
     from hal.runtime.config import config_from_args
     from hal.runtime.keys import Keys
     from hal.runtime.node import NodeRuntime, setup_logging
+    from hal.runtime.signing import signer_from_args
 
     setup_logging(args.verbose)
     keys = Keys(args.robot)
+    if args.tls is not None and args.identity is None:
+        args.identity = "controller"  # it commands the arm as a controller does (its certificate, access rules and signatures)
     conf = config_from_args(args, "calibrate")
     # as any controller: its own liveliness token alive/controller/<id>, which the HAL's gate asks for
-    with NodeRuntime("controller", keys, conf, instance_token=True) as node:
+    with NodeRuntime("controller", keys, conf, instance_token=True, signer=signer_from_args(args, "controller")) as node:
         node.stop.install()
         driver = HalClient(node, keys, model.limits, args.settle, args.timeout, command=not args.manual)
         try:

@@ -184,10 +184,10 @@ class CellProbe:
         deadline = time.monotonic() + self.timeout
         while True:
             status = self._status()
-            if status is not None and status.gate == "armed" and status.controller_id == self.node.session_id:
+            if status is not None and status.gate == "armed" and status.controller_id == self.node.instance_id:
                 return
             if status is not None and status.gate != "stopping":
-                self.node.publish(self.keys.arm_request, ArmRequest(int(time.monotonic() * 1e3), now_stamp(), self.node.session_id))
+                self.node.publish(self.keys.arm_request, ArmRequest(int(time.monotonic() * 1e3), now_stamp(), self.node.instance_id))
             if time.monotonic() > deadline:
                 raise ProgramError(f"the HAL did not re-arm within {self.timeout:g} s ({status.gate if status else 'no status'})")
             self.node.stop.wait(0.1)
@@ -281,6 +281,7 @@ def _run(args: argparse.Namespace) -> int:
     from hal.runtime.config import config_from_args
     from hal.runtime.keys import Keys
     from hal.runtime.node import NodeRuntime
+    from hal.runtime.signing import signer_from_args
 
     if abs(args.joint_step) > 0.05 or args.joint_step == 0:
         raise UsageError("--joint-step", f"{args.joint_step:g} rad: a few mrad, 0 < |step| <= 0.05")
@@ -302,7 +303,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.tls is not None and args.identity is None:
         args.identity = "controller"  # it commands the arm as a controller does (its certificate and access rules)
     keys = Keys(args.robot)
-    with NodeRuntime("controller", keys, config_from_args(args, "doctor"), instance_token=True) as node:
+    with NodeRuntime("controller", keys, config_from_args(args, "doctor"), instance_token=True, signer=signer_from_args(args, "controller")) as node:
         node.stop.install()
         probe = CellProbe(node, keys, model, args.timeout)
         try:
