@@ -109,6 +109,7 @@ case("controller-robot-name-empty", ["controller", "--desired", D, "--robot", ""
 case("controller-tls-missing-dir", ["controller", "--desired", D, "--tls", "nocerts"], RUNTIME, "vservo certs")
 case("controller-tls-tcp-endpoint", ["controller", "--desired", D, "--tls", "{tls}", "--connect", "tcp/127.0.0.1:7447"], USAGE, "tls/")
 case("controller-tls-unknown-identity", ["controller", "--desired", D, "--tls", "{tls}", "--identity", "ghost"], RUNTIME, "ghost")
+case("controller-tls-not-a-controller-s-certificate", ["controller", "--desired", D, "--tls", "{tls}", "--identity", "vision"], RUNTIME, "not 'controller'", proc=True)
 case("controller-nice", ["controller", "--desired", D, "--nice", "50"], USAGE, "-20..19")
 case("controller-mode", ["controller", "--desired", D, "--mode", "router"], USAGE, "invalid choice")
 case("controller-shm", ["controller", "--desired", D, "--shm", "maybe"], USAGE, "invalid choice")

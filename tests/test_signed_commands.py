@@ -32,7 +32,7 @@ def certs(tmp_path_factory):
     from hal.runtime.certs import generate
 
     d = tmp_path_factory.mktemp("certs")
-    generate(d, ["hal", "monitor", "controller-a", "controller-b", "router"])
+    generate(d, ["hal", "vision", "monitor", "controller-a", "controller-b", "router"])
     return d
 
 
@@ -274,3 +274,44 @@ def test_through_a_router_neither_the_router_nor_another_controller_moves_the_ar
     finally:
         cell.close()
     assert max(travel.values()) < STILL, travel
+
+
+@pytest.mark.slow
+def test_the_programs_through_a_tls_router_with_a_controller_s_own_certificate(tmp_path, certs):
+    """`vservo router --tls` relays for the programs in client mode (their rules let the router
+    relay), and `vservo controller --identity controller-a` arms and moves the arm under the id
+    its certificate names."""
+    from sim.experiments.demo import teach_goal
+
+    q_goal = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+    teach_goal(q_goal, "analytic", tmp_path)
+    desired = str(tmp_path / "desired.json")
+    robot = "tlsrouted"
+    keys = Keys(robot)
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    common = ["--tls", str(certs), "--robot", robot]
+    client = ["--mode", "client", "--connect", endpoint, *common]
+    progs = [Program("router", ["router", "--listen", endpoint, *common], tmp_path)]
+    progs += [  # the clients wait for the router: they retry the connection
+        Program("hal", ["hal", "--camera", "analytic", "--q-start", *map(str, q_goal + np.array([0.3, 0.15, -0.25, 0.2, -0.15, 0.8])), *client], tmp_path),
+        Program("vision", ["vision", "--desired", desired, *client], tmp_path),
+        Program("controller", ["controller", "--desired", desired, "--request-arm", "--identity", "controller-a", *client], tmp_path),
+    ]
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # until the router listens
+            try:
+                session = zenoh.open(_conf(certs, "monitor", robot, mode="client", connect=[endpoint], listen=()))
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < deadline and progs[0].alive(), progs[0].log_tail()
+                time.sleep(0.2)
+        with session:
+            w = Watcher(session, [keys.hal_status, keys.joint_state])
+            moving = lambda: (st := w.latest(keys.hal_status)) is not None and st.gate == "armed" and float(np.abs(w.latest(keys.joint_state).velocities).max()) > 0.01  # noqa: E731
+            assert w.wait_for(moving, 60), "\n".join(p.log_tail() for p in progs)
+            assert w.latest(keys.hal_status).controller_id.startswith("controller-a.")
+            w.close()
+    finally:
+        codes = {p.name: p.stop() for p in reversed(progs)}
+    assert all(c == 0 for c in codes.values()), codes
