@@ -79,7 +79,8 @@ def test_a_controller_s_signed_commands_pass_and_each_refusal_is_counted_by_reas
     stranger = _signer(other_ca, "controller-a")
     p = _command(7, cid)
     assert not _check(verifier, KEYS.command, p, stranger.attachment(KEYS.command, p))
-    assert drops.by_reason == {"unsigned": 1, "signature": 5}
+    assert not _check(verifier, KEYS.command, p, stranger.attachment(KEYS.command, p))  # refused again, from the cache
+    assert drops.by_reason == {"unsigned": 1, "signature": 6}
     assert "not signed by the CA" in drops.last_error
     # and the owner's next command still passes
     p = _command(8, cid)

@@ -60,7 +60,7 @@ DOMAIN = b"vservo signed message v1\0"
 ATTACHMENT_VERSION = 1
 #: the largest attachment read [bytes] (a certificate is about 500 bytes, a signature 72)
 MAX_ATTACHMENT = 4096
-#: verified certificates kept
+#: certificates kept, verified and refused
 MAX_CERTIFICATES = 64
 #: ids whose last seq is kept, per key (the least recently heard from is forgotten first)
 MAX_IDS = 1024
@@ -191,6 +191,14 @@ class Rejected(Exception):
         super().__init__(text)
 
 
+def _remember(lock: threading.Lock, cache: collections.OrderedDict, key: bytes, value: object) -> None:
+    """Put ``value`` in ``cache`` under ``key``, forgetting the oldest beyond :data:`MAX_CERTIFICATES`."""
+    with lock:
+        cache[key] = value
+        while len(cache) > MAX_CERTIFICATES:
+            cache.popitem(last=False)
+
+
 class SignatureVerifier:
     """Checks the signed messages a HAL receives (see the module docstring).
 
@@ -210,6 +218,7 @@ class SignatureVerifier:
         self._lock = threading.Lock()
         #: certificate DER -> (certificate, its public key, its controller name), each checked once
         self._certificates: collections.OrderedDict[bytes, tuple[object, object, str]] = collections.OrderedDict()
+        self._refused: collections.OrderedDict[bytes, tuple[str, str]] = collections.OrderedDict()  # DER -> (reason, text)
         self._last_seq: dict[str, collections.OrderedDict[str, int]] = collections.defaultdict(collections.OrderedDict)
         self.accepted = 0
 
@@ -273,17 +282,22 @@ class SignatureVerifier:
             self.accepted += 1
 
     def _certificate(self, der: bytes) -> tuple[object, str]:
-        """(public key, controller name) of the certificate ``der``, checked and cached."""
+        """(public key, controller name) of the certificate ``der``, checked and cached (a
+        refused one too: the same bad certificate again costs a look-up, not a check)."""
         with self._lock:
             hit = self._certificates.get(der)
             if hit is not None:
                 self._certificates.move_to_end(der)
+            refused = self._refused.get(der)
+        if refused is not None:
+            raise Rejected(*refused)
         if hit is None:
-            hit = self._verify_certificate(der)
-            with self._lock:
-                self._certificates[der] = hit
-                while len(self._certificates) > MAX_CERTIFICATES:
-                    self._certificates.popitem(last=False)
+            try:
+                hit = self._verify_certificate(der)
+            except Rejected as exc:
+                _remember(self._lock, self._refused, der, (exc.reason, exc.text))
+                raise
+            _remember(self._lock, self._certificates, der, hit)
         cert, public_key, name = hit
         if not self._valid_now(cert):
             raise Rejected("signature", f"certificate {name} is outside its validity")
