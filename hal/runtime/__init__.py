@@ -6,7 +6,7 @@
 - :mod:`~hal.runtime.keys`: the key expressions; :mod:`~hal.runtime.config`: Zenoh
   configuration (multicast scouting off, explicit endpoints) and the shipped
   ``zenoh_*.json5`` files; :mod:`~hal.runtime.access`, :mod:`~hal.runtime.certs`: TLS and
-  access control;
+  access control; :mod:`~hal.runtime.signing`: the signed commands under TLS;
 - :mod:`~hal.runtime.node`: the node runtime (loop clock, inboxes, health, signals) and
   :mod:`~hal.runtime.health`; :mod:`~hal.runtime.processes`: starting programs as
   subprocesses (the demo, the tests, the benches).
