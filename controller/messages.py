@@ -15,10 +15,14 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.runtime.codec import Message, register, wire
+from hal.runtime.codec import MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, Message, register, wire
 
 #: Modes of the controller program (see :class:`controller.logic.ControllerLogic`).
 CONTROLLER_MODES = ("waiting", "running", "stopping", "stopped", "converged")
+#: The most tasks of a stack (the bound of :class:`ControllerStatus` ``stack`` and its arrays).
+MAX_TASKS = 64
+#: [bytes] the bound of ``events_json`` (the latest events, :data:`controller.logic.STATUS_EVENTS`).
+MAX_EVENTS_JSON_BYTES = 64 << 10
 
 
 @register
@@ -41,17 +45,17 @@ class ControllerStatus(Message):
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    controller_id: str = wire("str")
-    mode: str = wire("str")
-    reason: str = wire("str")
-    stack: tuple[str, ...] = wire("str[]")
-    task_errors: np.ndarray = wire("f64[]", ("k",))
-    criteria_c1: np.ndarray = wire("f64[]", ("k",))
-    criteria_c2: np.ndarray = wire("f64[]", ("k",))
+    controller_id: str = wire("str", max_len=MAX_ID_BYTES)
+    mode: str = wire("str", max_len=MAX_NAME_BYTES)
+    reason: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True)
+    stack: tuple[str, ...] = wire("str[]", max_items=MAX_TASKS, max_len=MAX_NAME_BYTES)
+    task_errors: np.ndarray = wire("f64[]", ("k",), max_len=MAX_TASKS)
+    criteria_c1: np.ndarray = wire("f64[]", ("k",), max_len=MAX_TASKS)
+    criteria_c2: np.ndarray = wire("f64[]", ("k",), max_len=MAX_TASKS)
     feature_error: float = wire("f64")
     command_norm: float = wire("f64")
     event_count: int = wire("u64")
-    events_json: str = wire("json", default="[]")
+    events_json: str = wire("json", max_len=MAX_EVENTS_JSON_BYTES, default="[]")
 
     def validate(self) -> None:
         if self.mode not in CONTROLLER_MODES:

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hal.messages import ArmRequest, JointVelocityCommand
+from hal.runtime.throttled_log import short_id
 
 #: kinds of stop
 TRANSIENT = "transient"
@@ -209,7 +210,7 @@ class HalLogic:
         if blocked:
             return self._refuse(now, cid, blocked)
         if cid not in self.live:
-            return self._refuse(now, cid, f"no liveliness token alive/controller/{cid}")
+            return self._refuse(now, cid, f"no liveliness token alive/controller/{short_id(cid)}")
         owner = self.controller_id
         handover = bool(owner) and owner != cid and owner in self.live
         if handover and not takeover:
@@ -359,7 +360,7 @@ class HalLogic:
 
     def _refuse(self, now: float, cid: str, reason: str) -> bool:
         self.refused_requests += 1
-        text = f"arm request from {cid} refused: {reason}"
+        text = f"arm request from {short_id(cid)} refused: {reason}"
         self.refusals.append(Refusal(now, cid, text))
         return False
 

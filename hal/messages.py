@@ -14,12 +14,16 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.runtime.codec import Message, register, wire
+from hal.runtime.codec import MAX_BYTES, MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, Message, register, wire
 
 #: Image encodings of :class:`ImageMsg`: raw pixels on one host, compressed across machines.
 IMAGE_ENCODINGS = ("raw", "jpeg", "png")
 #: States of the HAL's command gate (see :class:`hal.node.HalLogic`).
 GATE_STATES = ("disarmed", "armed", "stopping")
+#: The most joints of an arm (the bound of the joint arrays).
+MAX_JOINTS = 64
+#: The most dots of a target (the bound of :class:`DotPixelsMsg` ``uv``).
+MAX_DOTS = 256
 
 
 
@@ -34,8 +38,8 @@ class JointStateMsg(Message):
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    positions: np.ndarray = wire("f64[]", ("n",))
-    velocities: np.ndarray = wire("f64[]", ("n",))
+    positions: np.ndarray = wire("f64[]", ("n",), max_len=MAX_JOINTS)
+    velocities: np.ndarray = wire("f64[]", ("n",), max_len=MAX_JOINTS)
 
     def validate(self) -> None:
         if self.positions.size == 0:
@@ -67,15 +71,15 @@ class HalStatus(Message):
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    gate: str = wire("str")
-    lifecycle: str = wire("str")
-    controller_id: str = wire("str")
-    stop_reason: str = wire("str")
+    gate: str = wire("str", max_len=MAX_NAME_BYTES)
+    lifecycle: str = wire("str", max_len=MAX_NAME_BYTES)
+    controller_id: str = wire("str", max_len=MAX_ID_BYTES)
+    stop_reason: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True)
     rejected_commands: int = wire("u64")
     arm_count: int = wire("u64")
-    last_stop: str = wire("str", default="")
+    last_stop: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True, default="")
     latched: bool = wire("bool", default=False)
-    recovery: str = wire("str", default="")
+    recovery: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True, default="")
     owner_alive: bool = wire("bool", default=False)
     foreign_commands: int = wire("u64", default=0)
     refused_requests: int = wire("u64", default=0)
@@ -100,8 +104,8 @@ class ImageMsg(Message):
     width: int = wire("u64")
     height: int = wire("u64")
     channels: int = wire("u64")
-    encoding: str = wire("str")
-    data: bytes = wire("bytes")
+    encoding: str = wire("str", max_len=MAX_NAME_BYTES)
+    data: bytes = wire("bytes", max_len=MAX_BYTES)
 
     def validate(self) -> None:
         if self.encoding not in IMAGE_ENCODINGS:
@@ -169,7 +173,7 @@ class DotPixelsMsg(Message):
     width: int = wire("u64")
     height: int = wire("u64")
     visible: bool = wire("bool")
-    uv: np.ndarray = wire("f64[]", (None, 2))
+    uv: np.ndarray = wire("f64[]", (None, 2), max_len=MAX_DOTS)
 
 @register
 @dataclass(frozen=True)
@@ -186,8 +190,8 @@ class JointVelocityCommand(Message):
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    controller_id: str = wire("str")
-    velocities: np.ndarray = wire("f64[]", (None,))
+    controller_id: str = wire("str", max_len=MAX_ID_BYTES)
+    velocities: np.ndarray = wire("f64[]", (None,), max_len=MAX_JOINTS)
     source_stamp: float = wire("f64", default=0.0)
 
     def validate(self) -> None:
@@ -210,7 +214,7 @@ class ArmRequest(Message):
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    controller_id: str = wire("str")
+    controller_id: str = wire("str", max_len=MAX_ID_BYTES)
 
     def validate(self) -> None:
         if not self.controller_id:

@@ -52,6 +52,7 @@ from hal.runtime.cli_args import (
     rate_hz,
 )
 from hal.runtime.health import now_stamp
+from hal.runtime.throttled_log import ThrottledLog
 from hal.runtime.program import ProgramStart, add_program_arguments, run_program
 from sim.camera_publisher import SimCameraPublisher, choose_camera_mode
 
@@ -253,28 +254,6 @@ def _check_model(args: argparse.Namespace) -> None:
         raise UsageError("--q-start", f"joint {i} at {q[i]:g} is outside its range [{robot.q_min[i]:g}, {robot.q_max[i]:g}]")
 
 
-class RefusalLog:
-    """Logs refused arm requests: the first of each sender at once, then at most one line
-    every ``period`` [s] per sender with how many were refused meanwhile (a flood of
-    requests must not flood the log)."""
-
-    def __init__(self, period: float = 2.0) -> None:
-        self.period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def add(self, now: float, sender: str, text: str) -> None:
-        last = self._last.get(sender)
-        if last is not None and now - last < self.period:
-            self._suppressed[sender] = self._suppressed.get(sender, 0) + 1
-            return
-        more = self._suppressed.pop(sender, 0)
-        self._last[sender] = now
-        log.warning("%s%s", text, f" (and {more} more refused in the last {self.period:g} s)" if more else "")
-        if len(self._last) > 1024:  # forget senders silent for long
-            self._last = {k: v for k, v in self._last.items() if now - v < 10 * self.period}
-
-
 def limits_json(limits, decel) -> str:
     """The HAL's answer on :attr:`Keys.hal_limits`: the arm's joint limits and the gate's stop
     deceleration, JSON ``{"q_min": [...], "q_max", "v_max", "a_max", "decel"}`` [rad, rad/s, rad/s^2]."""
@@ -313,7 +292,7 @@ def _run(start: ProgramStart) -> int:
     tls = getattr(args, "tls", None) is not None
     takeover_allowed = not tls or (not args.no_acl and bool(args.acl_allow_takeover))
     events: deque = deque()  # (controller id, alive) from a Zenoh callback, applied by the loop
-    refusal_log = RefusalLog()
+    refusal_log = ThrottledLog(log, period=1.0)  # refused requests: once per sender per second, written off the loop
     camera_publisher: SimCameraPublisher | None = None
     try:
         arm.configure()
@@ -353,13 +332,15 @@ def _run(start: ProgramStart) -> int:
                             if arm.state.value == "stopped":
                                 arm.reset()
                                 arm.activate()
+                for box in (commands, requests, takeovers):
+                    box.pin(gate.controller_id)  # no stranger can evict the owner's slot
                 for _cid, (_rx, cmd, count) in commands.drain().items():
                     gate.on_command(cmd, now, count)
                 target = gate.step(now, measured)
                 for tr in gate.drain_transitions():
                     (log.warning if tr.after in ("stopping",) or tr.kind == FAULT else log.info)("%s", tr)
                 for ref in gate.drain_refusals():
-                    refusal_log.add(now, ref.controller_id, ref.reason)
+                    refusal_log.add(ref.controller_id, ref.reason)
                 if gate.live:
                     alone_since, waiting_said = now, False
                 elif not waiting_said and now - alone_since > WAITING_NOTICE_S:
@@ -390,6 +371,7 @@ def _run(start: ProgramStart) -> int:
             gate.request_stop(f"HAL shutting down ({node.stop.signal_name or 'stop requested'})", time.monotonic(), REQUESTED)
             for tr in gate.drain_transitions():
                 log.info("%s", tr)
+            refusal_log.flush()
             limits_queryable.undeclare()
             if camera_publisher is not None:
                 camera_publisher.join()  # before the session closes under its last publication

@@ -3,6 +3,7 @@
 a DecodeError, and a consumer that counts and drops."""
 
 import dataclasses
+import json
 import inspect
 import struct
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from hal.runtime.codec import (
     InvalidField,
     Message,
     TruncatedMessage,
+    OversizeMessage,
     UnknownSchema,
     UnsupportedVersion,
     WrongMessageType,
@@ -168,6 +170,8 @@ def test_wrong_codec_version_and_magic_and_schema():
     with pytest.raises(UnknownSchema):
         decode(renamed)
     with pytest.raises(WrongMessageType):
+        decode(ArmRequest(1, 0.0, "ctl").encode(), JointVelocityCommand)
+    with pytest.raises(OversizeMessage):  # over the largest ArmRequest: refused before reading it
         decode(bytes(data), ArmRequest)
 
 
@@ -419,7 +423,8 @@ def _random_values(cls, draw_rng):
             shape = tuple(want if type(want) is int else dims.setdefault(want, int(draw_rng.integers(1, 9))) if want else int(draw_rng.integers(1, 9)) for want in f.shape)
             values.append(draw_rng.normal(size=shape) * 100.0)
         else:
-            values.append("".join(draw_rng.choice(list("abcé-Ω 0"), size=int(draw_rng.integers(1, 12)))))
+            text = "".join(draw_rng.choice(list("abcé-Ω 0"), size=int(draw_rng.integers(1, 12))))
+            values.append(json.dumps({"text": text}) if f.kind == "json" else text)
     return values
 
 
@@ -580,14 +585,14 @@ def test_a_message_the_generator_cannot_take_keeps_the_dataclass_init_and_the_ge
         SCHEMA: ClassVar[str] = "vservo.test.KeywordOnly"
         VERSION: ClassVar[int] = 1
         seq: int = wire("u64")
-        values: np.ndarray = wire("f64[]", (None,))
+        values: np.ndarray = wire("f64[]", (None,), max_len=16)
 
     @dataclass(frozen=True)
     class NamedLikeTheGenerator(Message):
         SCHEMA: ClassVar[str] = "vservo.test.NamedLikeTheGenerator"
         VERSION: ClassVar[int] = 1
         plan: int = wire("u64")
-        values: np.ndarray = wire("f64[]", (None,))
+        values: np.ndarray = wire("f64[]", (None,), max_len=16)
 
     try:
         for cls in (register(KeywordOnly), register(NamedLikeTheGenerator)):

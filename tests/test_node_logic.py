@@ -504,22 +504,6 @@ def test_third_party_info_is_hidden_unless_verbose():
         root.setLevel(level)
 
 
-def test_sender_inbox_keeps_the_latest_per_sender_under_a_flood():
-    from hal.messages import JointVelocityCommand
-    from hal.runtime.inbox import DropCounters, SenderInbox
-
-    box = SenderInbox(JointVelocityCommand, DropCounters(), lambda m: m.controller_id, max_senders=4)
-    box.offer(JointVelocityCommand(1, 0.0, "owner", np.full(6, 0.1)).encode())
-    for i in range(10_000):
-        box.offer(JointVelocityCommand(i, 0.0, "flooder", np.full(6, 0.3)).encode())
-    for i in range(10):  # more senders than slots: the silent ones go first, never the fresh owner
-        box.offer(JointVelocityCommand(i, 0.0, f"x{i}", np.zeros(6)).encode())
-        box.offer(JointVelocityCommand(2 + i, 0.0, "owner", np.full(6, 0.1)).encode())
-    got = box.drain()
-    assert got["owner"][1].seq == 11 and got["owner"][2] == 11
-    assert len(got) == 4 and box.drops.by_reason["evicted"] > 0 and box.drain() == {}
-
-
 def test_controller_logic_sends_the_command_before_its_bookkeeping_and_the_same_command(setup):
     """``send`` gets the law's command before the cycle decides for the next ones (events,
     statuses), and the commands equal those of a logic run without it, cycle by cycle."""

@@ -11,9 +11,11 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.runtime.codec import Message, register, wire
+from hal.runtime.codec import MAX_TEXT_BYTES, Message, register, wire
 
 N_FEATURES = 6
+#: The most dots of a target (the bound of ``uv`` and ``depths``).
+MAX_DOTS = 256
 
 
 @register
@@ -35,11 +37,11 @@ class FeatureSetMsg(Message):
     image_seq: int = wire("u64")
     image_stamp: float = wire("f64")
     valid: bool = wire("bool")
-    lost_reason: str = wire("str")
+    lost_reason: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True)
     s: np.ndarray = wire("f64[]", (N_FEATURES,))
     L: np.ndarray = wire("f64[]", (N_FEATURES, N_FEATURES))
-    uv: np.ndarray = wire("f64[]", ("k", 2))
-    depths: np.ndarray = wire("f64[]", ("k",))
+    uv: np.ndarray = wire("f64[]", ("k", 2), max_len=MAX_DOTS)
+    depths: np.ndarray = wire("f64[]", ("k",), max_len=MAX_DOTS)
 
     def validate(self) -> None:
         if self.valid and self.lost_reason:

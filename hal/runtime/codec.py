@@ -7,17 +7,30 @@ derives ``FIELDS`` (a tuple of :class:`Field`, in dataclass field order) from th
 :func:`encode` and :func:`decode` turn a message into bytes and back without pickle: a
 decoder never executes anything the sender chose.
 
-Layout (little endian)::
+Layout (little endian), and the bound every field of variable size declares::
 
     b"VS"  u8 codec version  u8 len(schema)  schema (UTF-8)  u16 schema version
-    then each field in FIELDS order:
-      u64 / i64 / f64 / bool(u8)         fixed size
-      str, json, bytes                   u32 length + bytes
-      str[]                              u16 count + (u16 length + UTF-8) each
-      f64[]                              u8 ndim + u32 per dim + float64 data (C order)
+    then each field in FIELDS order:                                bound (declared with the field)
+      u64 / i64 / f64 / bool(u8)         fixed size                 -
+      str, json                          u32 length + UTF-8         max_len [bytes of UTF-8]
+      bytes                              u32 length + bytes         max_len [bytes] (<= MAX_BYTES)
+      str[]                              u16 count + (u16 length    max_items; max_len [bytes] each
+                                         + UTF-8) each
+      f64[]                              u8 ndim + u32 per dim +    max_len: each axis the shape
+                                         float64 data (C order)     does not fix (an int) [elements]
+
+Every field of variable size declares its bound once, with the field
+(``controller_id: str = wire("str", max_len=64)``); :func:`register` refuses a field
+without one.  So every message type has a largest payload, ``LAYOUT.max_size`` [bytes]
+(:attr:`Layout.max_size`), and a payload over it is refused before anything of it is read
+(:class:`OversizeMessage`; the inboxes refuse it on its length alone, before copying it).
+A ``str`` field declared with ``clip=True`` (a diagnostic text: a stop reason, an error) is
+cut to its bound when a message is built locally (ending with "…"); decoding refuses a
+text over its bound like any other.
 
 Decoding is strict: unknown schema, other version, truncated or trailing bytes,
-wrong array rank or shape, non-finite floats (unless the field allows them),
+wrong array rank or shape, a text, byte string, list or axis over its declared bound,
+non-finite floats (unless the field allows them),
 invalid UTF-8 or JSON, or a value the message's own ``__post_init__`` refuses all
 raise a subclass of :class:`DecodeError`.  Consumers catch that one class, count the
 message as dropped and carry on (see :class:`hal.runtime.inbox.DropCounters`).
@@ -69,8 +82,18 @@ MAX_ARRAY_ELEMENTS = 1 << 20
 MAX_ARRAY_NDIM = 4
 #: Largest byte string (images) [bytes].
 MAX_BYTES = 64 << 20
+#: Bounds the message types share [bytes of UTF-8]: an id (a controller's is its Zenoh
+#: session id, 32 hex digits), a name (a state, a mode, a program, a task), a diagnostic
+#: text (a stop reason, an error: declared ``clip=True``).
+MAX_ID_BYTES = 64
+MAX_NAME_BYTES = 64
+MAX_TEXT_BYTES = 1024
 
 KINDS = ("u64", "i64", "f64", "bool", "str", "json", "bytes", "str[]", "f64[]")
+#: the kinds of variable length besides ``f64[]`` (each declares ``max_len``)
+_TEXT_KINDS = ("str", "json", "bytes", "str[]")
+#: what ends a text cut to its bound (``clip=True`` fields, see :func:`clip_utf8`)
+CLIP_MARK = "…"
 
 
 class DecodeError(RuntimeFault):
@@ -114,6 +137,16 @@ class InvalidField(DecodeError, ValueError):
         super().__init__(f"field {field!r}: {reason}", schema)
 
 
+class OversizeMessage(DecodeError):
+    """A payload of ``size`` bytes, over the ``max_size`` [bytes] of message type ``schema``
+    (the largest its declared bounds allow): refused before it is read."""
+
+    def __init__(self, schema: str, size: int, max_size: int) -> None:
+        self.size = size
+        self.max_size = max_size
+        super().__init__(f"payload of {size} bytes over the largest of this type ({max_size} bytes)", schema)
+
+
 class WrongMessageType(DecodeError):
     """A valid message of schema ``schema`` where ``expected`` was wanted."""
 
@@ -132,18 +165,65 @@ class Field:
         (any length) or a str naming a dimension that must agree across the message's
         fields (e.g. ``"n"`` joints).
     :param finite: for ``f64`` / ``f64[]``: refuse NaN and infinities (the default).
+    :param max_len: the bound of a field of variable size (required for them, see the
+        module docstring's table): ``str`` / ``json`` the UTF-8 length [bytes], ``bytes``
+        the length [bytes], ``str[]`` each item's UTF-8 length [bytes], ``f64[]`` the length
+        of each axis its shape does not fix [elements] (none when every axis is an int).
+    :param max_items: for ``str[]``: the most items.
+    :param clip: for ``str``: a message built locally cuts a longer text to ``max_len``
+        (a diagnostic text) instead of refusing it; decoding refuses it all the same.
     """
 
     name: str
     kind: str
     shape: tuple[int | str | None, ...] | None = None
     finite: bool = True
+    max_len: int | None = None
+    max_items: int | None = None
+    clip: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"unknown field kind {self.kind!r}; known: {KINDS}")
         if (self.kind == "f64[]") != (self.shape is not None):
             raise ValueError(f"field {self.name!r}: shape is given for f64[] fields and only them")
+        variable = self.kind in _TEXT_KINDS or (self.shape is not None and any(type(a) is not int for a in self.shape))
+        if variable != (self.max_len is not None):
+            what = "a field of variable size declares its bound, max_len=" if variable else "max_len is the bound of a field of variable size, not of"
+            raise ValueError(f"field {self.name!r}: {what} ({self.kind}{'' if self.shape is None else f' of shape {self.shape}'})")
+        if self.max_len is not None and not (type(self.max_len) is int and self.max_len >= 1):
+            raise ValueError(f"field {self.name!r}: max_len must be a positive int, got {self.max_len!r}")
+        if (self.kind == "str[]") != (self.max_items is not None) or (self.max_items is not None and not (type(self.max_items) is int and self.max_items >= 1)):
+            raise ValueError(f"field {self.name!r}: a str[] field (and only one) declares max_items, a positive int")
+        if self.clip and self.kind != "str":
+            raise ValueError(f"field {self.name!r}: clip is for str fields")
+        wire_max = {"bytes": MAX_BYTES, "str[]": 0xFFFF}.get(self.kind)
+        if wire_max is not None and (self.max_len > wire_max or (self.max_items or 0) > 0xFFFF):
+            raise ValueError(f"field {self.name!r}: a bound over what the wire format holds ({wire_max})")
+        if self.shape is not None and self.max_elements > MAX_ARRAY_ELEMENTS:
+            raise ValueError(f"field {self.name!r}: up to {self.max_elements} elements, over MAX_ARRAY_ELEMENTS ({MAX_ARRAY_ELEMENTS})")
+
+    @property
+    def max_elements(self) -> int:
+        """``f64[]``: the most elements the field's shape and bound allow."""
+        assert self.shape is not None
+        return math.prod(a if type(a) is int else self.max_len for a in self.shape)  # type: ignore[misc]
+
+    @property
+    def max_size(self) -> int:
+        """[bytes] the largest encoding of the field (module docstring's layout)."""
+        if self.kind in _FORMAT:
+            return _FIXED[self.kind].size
+        if self.kind == "str[]":
+            return 2 + self.max_items * (2 + self.max_len)  # type: ignore[operator]
+        if self.kind == "f64[]":
+            return 1 + 4 * len(self.shape) + 8 * self.max_elements  # type: ignore[arg-type]
+        return 4 + self.max_len  # type: ignore[operator]
+
+    def over(self, length: int) -> bool:
+        """Whether ``length`` (a text's or byte string's, an item's, an axis's) is over
+        :attr:`max_len`."""
+        return length > self.max_len  # type: ignore[operator]
 
 
 #: Key of the dataclass field metadata holding a field's wire declaration (see :func:`wire`).
@@ -155,18 +235,22 @@ def wire(
     shape: Sequence[int | str | None] | None = None,
     *,
     finite: bool = True,
+    max_len: int | None = None,
+    max_items: int | None = None,
+    clip: bool = False,
     default: Any = dataclasses.MISSING,
 ) -> Any:
     """Declare a message dataclass field and its wire layout in one go::
 
         seq: int = wire("u64")
-        positions: np.ndarray = wire("f64[]", ("n",))
+        controller_id: str = wire("str", max_len=64)
+        positions: np.ndarray = wire("f64[]", ("n",), max_len=64)
         source_stamp: float = wire("f64", default=0.0)
 
-    ``kind``, ``shape`` and ``finite`` are those of :class:`Field` (checked by
-    :func:`register`, which builds the class's ``FIELDS`` from them); ``default`` is the
-    dataclass default, if any."""
-    spec = {"kind": kind, "shape": None if shape is None else tuple(shape), "finite": finite}
+    ``kind``, ``shape``, ``finite``, ``max_len``, ``max_items`` and ``clip`` are those of
+    :class:`Field` (checked by :func:`register`, which builds the class's ``FIELDS`` from
+    them); ``default`` is the dataclass default, if any."""
+    spec = {"kind": kind, "shape": None if shape is None else tuple(shape), "finite": finite, "max_len": max_len, "max_items": max_items, "clip": clip}
     return dataclasses.field(default=default, metadata={WIRE_METADATA: spec})
 
 
@@ -280,7 +364,7 @@ def _field_check(schema: str, f: Field) -> Callable[[Any, dict[str, int]], None]
     name, kind, finite = f.name, f.kind, f.finite
     if kind == "f64[]":
         assert f.shape is not None
-        shape, ndim = f.shape, len(f.shape)
+        shape, ndim, max_len = f.shape, len(f.shape), f.max_len
         axes = tuple(enumerate(shape))
 
         def check_array(value: np.ndarray, dims: dict[str, int]) -> None:
@@ -289,6 +373,8 @@ def _field_check(schema: str, f: Field) -> Callable[[Any, dict[str, int]], None]
             got_shape = value.shape
             for axis, want in axes:
                 got = got_shape[axis]
+                if type(want) is not int and got > max_len:  # type: ignore[operator]
+                    raise InvalidField(schema, name, f"axis {axis} of length {got} over the bound of {max_len}")
                 if want is None:
                     continue
                 if type(want) is int:
@@ -326,7 +412,38 @@ def _field_check(schema: str, f: Field) -> Callable[[Any, dict[str, int]], None]
         if not isinstance(value, expected_types):
             raise InvalidField(schema, name, f"expected {what}, got {type(value).__name__}")
 
-    return check_type
+    if kind == "bool":
+        return check_type
+    bound = f.max_len
+
+    def check_bounded(value: Any, dims: dict[str, int]) -> None:
+        check_type(value, dims)
+        if kind == "str[]":
+            if len(value) > f.max_items:  # type: ignore[operator]
+                raise InvalidField(schema, name, f"{len(value)} items over the bound of {f.max_items}")
+            longest = max(map(_utf8_length, value), default=0)
+            if longest > bound:  # type: ignore[operator]
+                raise InvalidField(schema, name, f"an item of {longest} bytes over the bound of {bound}")
+            return
+        length = _utf8_length(value) if kind != "bytes" else len(value) if not isinstance(value, memoryview) else value.nbytes
+        if length > bound:  # type: ignore[operator]
+            raise InvalidField(schema, name, f"{length} bytes over the bound of {bound}")
+
+    return check_bounded
+
+
+def _utf8_length(text: str) -> int:
+    """[bytes] the UTF-8 length of ``text`` (its length when ASCII, without encoding it)."""
+    return len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
+
+
+def clip_utf8(text: str, max_bytes: int) -> str:
+    """``text`` if its UTF-8 is at most ``max_bytes`` long, else its longest start that is,
+    :data:`CLIP_MARK` included (a ``clip=True`` field of a message built locally)."""
+    if _utf8_length(text) <= max_bytes:
+        return text
+    room = max_bytes - len(CLIP_MARK.encode())
+    return text.encode("utf-8", "surrogatepass")[: max(room, 0)].decode("utf-8", "ignore") + CLIP_MARK
 
 
 _U8 = struct.Struct("<B")
@@ -418,6 +535,7 @@ class _Segment:
 
     def __init__(self, field: Field) -> None:
         self.get = attrgetter(field.name)
+        self.max_len = field.max_len
 
 
 class _Text(_Segment):
@@ -434,8 +552,9 @@ class _Text(_Segment):
 
     def take(self, buf: bytes, pos: int, values: list) -> int:
         start = pos + 4
-        end = start + _U32.unpack_from(buf, pos)[0]
-        if end > len(buf):
+        n = _U32.unpack_from(buf, pos)[0]
+        end = start + n
+        if n > self.max_len or end > len(buf):
             raise _Refused
         raw = buf[start:end]
         values.append(_json_text(raw) if self.json else raw.decode())
@@ -456,7 +575,7 @@ class _Bytes(_Segment):
         start = pos + 4
         n = _U32.unpack_from(buf, pos)[0]
         end = start + n
-        if n > MAX_BYTES or end > len(buf):
+        if n > self.max_len or end > len(buf):
             raise _Refused
         values.append(buf[start:end])
         return end
@@ -464,6 +583,10 @@ class _Bytes(_Segment):
 
 class _StrList(_Segment):
     """A ``str[]`` field: u16 count + (u16 length + UTF-8) each."""
+
+    def __init__(self, field: Field) -> None:
+        super().__init__(field)
+        self.max_items = field.max_items
 
     def put(self, msg: Message, parts: list) -> None:
         items = self.get(msg)
@@ -475,12 +598,15 @@ class _StrList(_Segment):
 
     def take(self, buf: bytes, pos: int, values: list) -> int:
         count = _U16.unpack_from(buf, pos)[0]
+        if count > self.max_items:
+            raise _Refused
         pos += 2
         items = []
         for _ in range(count):
             start = pos + 2
-            end = start + _U16.unpack_from(buf, pos)[0]
-            if end > len(buf):
+            n = _U16.unpack_from(buf, pos)[0]
+            end = start + n
+            if n > self.max_len or end > len(buf):
                 raise _Refused
             items.append(buf[start:end].decode())
             pos = end
@@ -498,6 +624,8 @@ class _Array(_Segment):
         self.ndim = len(field.shape)
         self.head = struct.Struct("<B" + "I" * self.ndim)
         self.fixed_axes = tuple((axis, want) for axis, want in enumerate(field.shape) if isinstance(want, int))
+        #: the axes the shape does not fix, each at most ``max_len`` long
+        self.bounded_axes = tuple(axis for axis, want in enumerate(field.shape) if not isinstance(want, int))
         self.finite = field.finite
 
     def put(self, msg: Message, parts: list) -> None:
@@ -515,9 +643,10 @@ class _Array(_Segment):
         for axis, want in self.fixed_axes:
             if shape[axis] != want:
                 raise _Refused
+        for axis in self.bounded_axes:
+            if shape[axis] > self.max_len:
+                raise _Refused
         size = shape[0] if self.ndim == 1 else math.prod(shape)
-        if size > MAX_ARRAY_ELEMENTS:
-            raise _Refused
         start = pos + self.head.size
         if self.finite and size and not _doubles_finite(buf, start, size):
             raise _Refused
@@ -820,6 +949,11 @@ class Layout:
         self.arrays = tuple(f.name for f in cls.FIELDS if f.kind == "f64[]")
         self.str_lists = tuple(f.name for f in cls.FIELDS if f.kind == "str[]")
         self.bools = tuple(f.name for f in cls.FIELDS if f.kind == "bool")
+        #: (name, bound [bytes]) of the ``clip=True`` texts, cut to it by :meth:`prepare`
+        self.clipped = tuple((f.name, f.max_len) for f in cls.FIELDS if f.clip)
+        #: [bytes] the largest payload of the type, its fields' bounds all reached: a longer
+        #: one is refused before it is read (:class:`OversizeMessage`)
+        self.max_size = len(self.header) + sum(f.max_size for f in cls.FIELDS)
         self.checks = tuple((f.name, _field_check(cls.SCHEMA, f)) for f in cls.FIELDS)
         #: the message can carry bulk data (a ``bytes`` field: an image)
         self.bulk = any(f.kind == "bytes" for f in cls.FIELDS)
@@ -900,16 +1034,22 @@ class Layout:
         self.plans_by_key.clear()
 
     def _declared(self, signature: tuple) -> bool:
-        """Whether the array shapes of ``signature`` are those the fields declare."""
+        """Whether the array shapes of ``signature`` are those the fields declare, and its
+        texts and axes within their bounds."""
         dims: dict[str, int] = {}
         for i, size in zip(self.variable, signature):
-            declared = self.cls.FIELDS[i].shape
+            field = self.cls.FIELDS[i]
+            declared = field.shape
             if declared is None:
+                if field.over(size):
+                    return False
                 continue
             if len(size) != len(declared) or math.prod(size) > _SUM_CHECK_UP_TO:
                 return False
             for want, got in zip(declared, size):
                 if (type(want) is int and want != got) or (type(want) is str and dims.setdefault(want, got) != got):
+                    return False
+                if type(want) is not int and field.over(got):
                     return False
         return True
 
@@ -974,6 +1114,10 @@ class Layout:
             setattr_(msg, name, a)
         for name in self.str_lists:
             setattr_(msg, name, tuple(str(s) for s in getattr(msg, name)))
+        for name, bound in self.clipped:
+            value = getattr(msg, name)
+            if type(value) is str:
+                setattr_(msg, name, clip_utf8(value, bound))
         _check_values(msg)
         for name in self.bools:  # after the check: np.bool_ is accepted, struct packs bool
             value = getattr(msg, name)
@@ -1045,6 +1189,8 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
 
     Arrays of the message are read-only views of the payload (``bytes``; any other buffer
     is copied once into one)."""
+    if expected is not None and len(payload) > expected.LAYOUT.max_size:
+        raise OversizeMessage(expected.SCHEMA, len(payload), expected.LAYOUT.max_size)
     buf = payload if type(payload) is bytes else bytes(payload)
     if expected is not None:
         layout = expected.LAYOUT
@@ -1079,6 +1225,8 @@ def _decode_checked(payload: bytes, expected: type[M] | None = None) -> M:
         raise WrongMessageType(name, expected.SCHEMA)
     if version != cls.VERSION:
         raise UnsupportedVersion(name, version, cls.VERSION)
+    if len(buf) > cls.LAYOUT.max_size:
+        raise OversizeMessage(name, len(buf), cls.LAYOUT.max_size)
     values: dict[str, Any] = {}
     for f in cls.FIELDS:
         kind = f.kind
@@ -1091,6 +1239,8 @@ def _decode_checked(payload: bytes, expected: type[M] | None = None) -> M:
             values[f.name] = v
         elif kind in ("str", "json"):
             n = r.unpack(_U32, f.name)
+            if f.over(n):
+                raise InvalidField(name, f.name, f"{n} bytes over the bound of {f.max_len}")
             values[f.name] = r.text(n, f.name)
             if kind == "json":
                 try:
@@ -1099,17 +1249,28 @@ def _decode_checked(payload: bytes, expected: type[M] | None = None) -> M:
                     raise InvalidField(name, f.name, f"invalid JSON: {exc}") from None
         elif kind == "bytes":
             n = r.unpack(_U32, f.name)
-            if n > MAX_BYTES:
-                raise InvalidField(name, f.name, f"{n} bytes is over the limit of {MAX_BYTES}")
+            if f.over(n):
+                raise InvalidField(name, f.name, f"{n} bytes over the bound of {f.max_len}")
             values[f.name] = bytes(r.take(n, f.name))
         elif kind == "str[]":
             count = r.unpack(_U16, f.name)
-            values[f.name] = tuple(r.text(r.unpack(_U16, f.name), f.name) for _ in range(count))
+            if count > f.max_items:  # type: ignore[operator]
+                raise InvalidField(name, f.name, f"{count} items over the bound of {f.max_items}")
+            items = []
+            for _ in range(count):
+                n = r.unpack(_U16, f.name)
+                if f.over(n):
+                    raise InvalidField(name, f.name, f"an item of {n} bytes over the bound of {f.max_len}")
+                items.append(r.text(n, f.name))
+            values[f.name] = tuple(items)
         else:  # f64[]
             ndim = r.unpack(_U8, f.name)
             if ndim > MAX_ARRAY_NDIM:
                 raise InvalidField(name, f.name, f"rank {ndim} over the limit of {MAX_ARRAY_NDIM}")
             shape = tuple(r.unpack(_U32, f.name) for _ in range(ndim))
+            for axis, (want, got) in enumerate(zip(f.shape, shape)):  # type: ignore[arg-type]
+                if type(want) is not int and f.over(got):
+                    raise InvalidField(name, f.name, f"axis {axis} of length {got} over the bound of {f.max_len}")
             size = math.prod(shape)
             if size > MAX_ARRAY_ELEMENTS:
                 raise InvalidField(name, f.name, f"{size} elements over the limit of {MAX_ARRAY_ELEMENTS}")

@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 from typing import ClassVar
 
-from hal.runtime.codec import Message, register, wire
+from hal.runtime.codec import MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, Message, register, wire
 
 
 def now_stamp() -> float:
@@ -25,19 +25,24 @@ class NodeHealth(Message):
     ``late_cycles`` counts cycles that overran their period; ``dropped`` counts input
     messages dropped (failed to decode, unknown version, refused); ``last_error`` is the
     latest error message (empty if none); ``state`` a one-word state of the program.
+
+    Version 2 adds ``drops_json``: the drops by reason, a JSON object (reason -> count:
+    ``oversize``, ``decode``, ``version``, ``wildcard``, ``evicted``, ``rate_sender``,
+    ``rate_key``; see :class:`hal.runtime.inbox.DropCounters`).
     """
 
     SCHEMA: ClassVar[str] = "vservo.node.Health"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     seq: int = wire("u64")
     stamp: float = wire("f64")
-    program: str = wire("str")
-    session_id: str = wire("str")
-    state: str = wire("str")
+    program: str = wire("str", max_len=MAX_NAME_BYTES)
+    session_id: str = wire("str", max_len=MAX_ID_BYTES)
+    state: str = wire("str", max_len=MAX_NAME_BYTES)
     rate_hz: float = wire("f64")
     target_rate_hz: float = wire("f64")
     late_cycles: int = wire("u64")
     dropped: int = wire("u64")
-    last_error: str = wire("str")
+    last_error: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True)
     uptime_s: float = wire("f64")
+    drops_json: str = wire("json", max_len=MAX_TEXT_BYTES, default="{}")

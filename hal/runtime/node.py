@@ -12,8 +12,13 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
   :class:`DropCounters` and dropped, never raised into the loop;
 - only samples that came on the exact key of an inbox count: one published on a key
   expression with wildcards (``vservo/**``) is counted as dropped (``wildcard``);
+- a payload longer than the largest message of its inbox's type (the bounds its fields
+  declare) is counted (``oversize``) and dropped on its length alone, before it is copied
+  out of Zenoh or decoded;
 - :meth:`NodeRuntime.sender_inbox` keeps the latest message *per sender* (a flood from
-  one sender never pushes another's message out), :meth:`NodeRuntime.watch_instances`
+  one sender never pushes another's message out; the pinned sender, the HAL's owner, keeps
+  its slot whatever the others do; each sender and the others together within a budget,
+  see :class:`hal.runtime.inbox.SenderInbox`), :meth:`NodeRuntime.watch_instances`
   follows the per-instance liveliness tokens ``alive/<program>/<id>`` (wildcard tokens
   ignored);
 - :meth:`NodeRuntime.publish` writes a large message (an image) straight into a Zenoh
@@ -29,6 +34,7 @@ mock), wrapped by :class:`NodeRuntime`, which owns the Zenoh session:
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import sys
@@ -40,7 +46,7 @@ from typing import TypeVar
 import zenoh
 
 from hal.runtime.codec import Message, encode, encode_parts
-from hal.runtime.inbox import DropCounters, Inbox, SenderInbox
+from hal.runtime.inbox import SENDER_BUDGET, STRANGERS_BUDGET, Budget, DropCounters, Inbox, SenderInbox
 from hal.runtime.shm import SHM_MIN_BYTES, ShmWriter
 from hal.runtime.config import shared_memory_enabled
 from hal.runtime.cycles import CycleGrid
@@ -272,25 +278,32 @@ class NodeRuntime:
 
     def inbox(self, key: str, message_type: type[M], queue_len: int = 64) -> Inbox[M]:
         box: Inbox[M] = Inbox(message_type, self.drops, queue_len)
-        self._subscribe(key, box.offer)
+        self._subscribe(key, box)
         return box
 
-    def sender_inbox(self, key: str, message_type: type[M], sender: Callable[[M], str], max_senders: int = 64) -> SenderInbox[M]:
+    def sender_inbox(
+        self, key: str, message_type: type[M], sender: Callable[[M], str], max_senders: int = 64,
+        *, sender_budget: Budget = SENDER_BUDGET, strangers_budget: Budget = STRANGERS_BUDGET,
+    ) -> SenderInbox[M]:  # fmt: skip
         """Like :meth:`inbox`, one slot per sender (see :class:`SenderInbox`)."""
-        box: SenderInbox[M] = SenderInbox(message_type, self.drops, sender, max_senders)
-        self._subscribe(key, box.offer)
+        box: SenderInbox[M] = SenderInbox(message_type, self.drops, sender, max_senders, sender_budget=sender_budget, strangers_budget=strangers_budget)
+        self._subscribe(key, box)
         return box
 
-    def _subscribe(self, key: str, offer: Callable[[bytes], object]) -> None:
+    def _subscribe(self, key: str, box: Inbox | SenderInbox) -> None:
         exact = is_concrete(key)
         drops = self.drops
+        offer, refuse_oversize = box.offer, box.refuse_oversize
 
         def cb(sample: zenoh.Sample) -> None:
             got = str(sample.key_expr)
             if exact and got != key:  # published on a wildcard key expression: counts for nothing
                 drops.count("wildcard", f"message on key expression {got!r} instead of {key!r} dropped")
                 return
-            offer(sample.payload.to_bytes())
+            payload = sample.payload
+            if refuse_oversize(len(payload)):  # on its length alone: never copied, never read
+                return
+            offer(payload.to_bytes())
 
         self._undeclare.append(self.session.declare_subscriber(key, cb))
 
@@ -348,6 +361,7 @@ class NodeRuntime:
             dropped=self.drops.total,
             last_error=self.last_error or self.drops.last_error,
             uptime_s=now - self._t_start,
+            drops_json=json.dumps(self.drops.snapshot()),
         )
         self.publish(self.keys.health(self.program), msg)
 
@@ -499,8 +513,6 @@ class NodeRuntime:
 
 
 def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
-    import json
-
     try:
         value = json.loads(conf.get_json(f"{section}/endpoints"))
     except Exception:  # noqa: BLE001 - only for the error message
