@@ -5,6 +5,7 @@ Owned by the runtime (:mod:`hal.runtime.node` publishes it); registered with the
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from typing import ClassVar
@@ -46,3 +47,9 @@ class NodeHealth(Message):
     last_error: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True)
     uptime_s: float = wire("f64")
     drops_json: str = wire("json", max_len=MAX_TEXT_BYTES, default="{}")
+
+    @property
+    def drops(self) -> dict[str, int]:
+        """The drops by reason (``drops_json``); {} when it is not such an object."""
+        value = json.loads(self.drops_json)
+        return {str(k): v for k, v in value.items() if type(v) is int} if isinstance(value, dict) else {}

@@ -102,6 +102,7 @@ def collect(session: zenoh.Session, keys: Keys, wait_s: float) -> dict:
             "target_rate_hz": h.target_rate_hz if h else None,
             "late_cycles": h.late_cycles if h else None,
             "dropped": h.dropped if h else None,
+            "drops": h.drops if h else {},
             "last_error": h.last_error if h else "",
             "uptime_s": round(h.uptime_s, 1) if h else None,
         }
@@ -160,6 +161,9 @@ def _run(args: argparse.Namespace) -> int:
                 late = "-" if p["late_cycles"] is None else str(p["late_cycles"])
                 dropped = "-" if p["dropped"] is None else str(p["dropped"])
                 print(f"{name:<12}{'yes' if p['alive'] else 'NO':<7}{p['state']:<11}{rate:>14}{late:>7}{dropped:>9}  {p['last_error']}")
+            for name, p in report["programs"].items():
+                if p["drops"]:
+                    print(f"{name} dropped: " + ", ".join(f"{n} {reason}" for reason, n in sorted(p["drops"].items())))
         if report["controllers"]:
             print(f"controllers alive: {', '.join(report['controllers'])}")
         if "hal" in report:
