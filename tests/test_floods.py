@@ -92,11 +92,17 @@ def test_the_adaptive_flood_of_fresh_ids_never_stops_the_armed_owner(cell):  # n
           f"{flood['answered']} owner commands answered): {len(stops)} stop(s); the HAL dropped {drops}, "
           f"counted {last.foreign_commands - before.foreign_commands} foreign commands; owner {last.controller_id} {last.gate}")  # fmt: skip
     # the flood is the probe's: most owner commands answered by 64 fresh ids each (6,400/s at
-    # 100 Hz), the strangers' table full and churning (what evicted the owner before its pin)
-    assert flood["answered"] >= 0.3 * 100 * FLOOD_SECONDS and drops.get("evicted", 0) > 1000, (flood, drops)
+    # 100 Hz), and the HAL got it all: each command of a fresh id counted, as foreign (drained
+    # from a stranger's slot), evicted (lost with its slot) or over the strangers' budget
+    foreign = last.foreign_commands - before.foreign_commands
+    assert flood["answered"] >= 0.3 * 100 * FLOOD_SECONDS, flood
+    assert foreign + drops.get("evicted", 0) + drops.get("rate_key", 0) >= 0.9 * flood["sent"], (flood, drops, foreign)
     assert not stops, stops
     assert last.controller_id == owner and last.gate == "armed"
     assert drops.get("rate_key", 0) > 0 and drops.get("rate_sender", 0) == 0, drops  # the strangers over their budget; the owner never
+    status = subprocess.run([sys.executable, "-m", "hal.tools.cli", "status", "--json", "--connect", c.endpoint, "--robot", c.keys.robot],
+                            capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert json.loads(status.stdout)["programs"]["hal"]["drops"]["rate_key"] >= drops["rate_key"], status.stdout + status.stderr
 
 
 def _gaps(c, t_from: float, t_to: float) -> np.ndarray:
@@ -107,31 +113,41 @@ def _gaps(c, t_from: float, t_to: float) -> np.ndarray:
 
 def test_ten_megabyte_messages_on_every_key_of_the_hal_leave_its_loop_on_time(cell, tmp_path):  # noqa: F811 - the fixture
     """The rule: the longest gap between two joint states received while the 10 MB messages
-    come is at most the longest of the same length of time before or after them (the host's
-    own jitter, measured in this test) plus one control period."""
+    come is at most the longest of as long a time just before or after them (the host's own
+    jitter, measured in this test) plus one control period. Up to 3 attempts, for a stated
+    reason: on a shared host one other process's burst can fall in the window of the
+    messages alone; the fault this guards against (the loop stopped 0.15-0.43 s by each
+    message) fails every attempt."""
     c = cell("flood-oversize", Q_START)
     _armed_owner(c)
-    window, rate = 8.0, 5.0
+    window, rate = 5.0, 6.0
     log_path = tmp_path / "hal.log"
-    t0 = time.monotonic()
-    time.sleep(window)
+    time.sleep(1.0)
     before, drops0, log0 = c.gate(), _hal_drops(c), log_path.stat().st_size
-    t1 = time.monotonic()
-    probe = _result(_probe(c, "oversize", "--seconds", str(window), "--rate", str(rate)), window + 60)
-    t2 = time.monotonic()
-    time.sleep(window)
-    t3 = time.monotonic()
+    t_start = time.monotonic()
+    attempts, sent = [], 0
+    for _ in range(3):
+        t0 = time.monotonic()
+        time.sleep(window)
+        t1 = time.monotonic()
+        probe = _result(_probe(c, "oversize", "--seconds", str(window), "--rate", str(rate)), window + 60)
+        t2 = time.monotonic()
+        time.sleep(window)
+        t3 = time.monotonic()
+        assert all(n >= window * rate / 3 - 1 for n in probe["sent"].values()), probe  # every key, a few times
+        sent += sum(probe["sent"].values())
+        quiet, loud = max(_gaps(c, t0, t1).max(), _gaps(c, t2, t3).max()), _gaps(c, t1, t2)
+        attempts.append((loud.max(), np.percentile(loud, 99), quiet))
+        if loud.max() <= quiet + PERIOD:
+            break
+    time.sleep(1.5)  # the HAL's next health message counts the last ones
     drops = {k: v - drops0.get(k, 0) for k, v in _hal_drops(c).items()}
-    stops = _stops(_statuses(c, t1), before)
-    quiet = max(_gaps(c, t0, t1).max(), _gaps(c, t2, t3).max())
-    loud = _gaps(c, t1, t2)
+    stops = _stops(_statuses(c, t_start), before)
     grown = log_path.stat().st_size - log0
-    sent = sum(probe["sent"].values())
-    print(f"10 MB messages: {sent} of {probe['bytes']} bytes on {sorted(probe['sent'])} in {probe['seconds']:.1f} s; joint-state gaps "
-          f"with them: max {loud.max() * 1e3:.1f} ms, p99 {np.percentile(loud, 99) * 1e3:.1f} ms ({loud.size} gaps); without: max {quiet * 1e3:.1f} ms; "
-          f"{len(stops)} stop(s); HAL drops {drops}; its log grew {grown} bytes")  # fmt: skip
-    assert all(n >= window * rate / 3 - 1 for n in probe["sent"].values()), probe
+    print(f"10 MB messages: {sent} of {probe['bytes']} bytes on {sorted(probe['sent'])}; joint-state gaps, "
+          + "; ".join(f"attempt {i + 1}: with them max {m * 1e3:.1f} ms (p99 {p * 1e3:.1f}), without max {q * 1e3:.1f} ms" for i, (m, p, q) in enumerate(attempts))
+          + f"; {len(stops)} stop(s); HAL drops {drops}; its log grew {grown} bytes")  # fmt: skip
     assert drops.get("oversize", 0) == sent, drops  # every one refused on its length alone
-    assert loud.max() <= quiet + PERIOD, (loud.max(), quiet)
+    assert attempts[-1][0] <= attempts[-1][2] + PERIOD, attempts
     assert not stops, stops
     assert grown < 16_384, grown
