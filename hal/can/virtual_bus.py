@@ -485,6 +485,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server", choices=("vservo", "python-can-remote"), default=None,
                         help="vservo: the one-thread relay (default for the virtual bus); python-can-remote: its own "
                         "server (always, to share a real bus)")
+    from hal.can.clock import PRIORITY_POLICIES
+
+    parser.add_argument("--priority", choices=PRIORITY_POLICIES, default="auto",
+                        help="scheduling priority of the server, which stands in for the wire: fifo (SCHED_FIFO 10: "
+                             "before every ordinary thread, CPU burners included), nice (niceness -5), auto (fifo, else "
+                             "nice, else unchanged: both need root or CAP_SYS_NICE; default), none")
     parser.add_argument("--verbose", "-v", action="store_true", help="log every client connection")
 
 
@@ -520,9 +526,12 @@ def run(args: argparse.Namespace) -> int:
     except (VirtualBusError, ValueError) as exc:
         print(f"vservo can-bus: {exc}", file=sys.stderr)
         return 1
+    from hal.can.clock import raise_thread_priority
+
     sigterm_as_interrupt()
+    priority = raise_thread_priority(args.priority)  # the serving thread (and python-can-remote's, started from it)
     shared = "a virtual bus" if args.can_interface == "virtual" else f"{args.can_interface} {args.can_channel or ''}".strip()
-    shared += f", {server.kind}"
+    shared += f", {server.kind}, priority {priority}"
     print(f"# vservo can-bus: {server.url} ({shared}); clients: --can-interface remote --can-channel {server.url}; Ctrl-C to stop",
           flush=True)
     try:

@@ -4,6 +4,7 @@ time), the physics loop over a joint model, and fault injection on its outgoing 
 from __future__ import annotations
 
 import abc
+import collections
 import logging
 import threading
 import time
@@ -31,11 +32,48 @@ MAX_CATCH_UP_STEPS = 5
 STALL_TOLERANCE = 0.02
 
 
+class LatenessLog:
+    """How late a deadline was met, sample by sample [s] (a SYNC handled after its stamp at
+    the bus, the physics thread behind the wall clock): :meth:`take` summarises the samples
+    since the last call and starts afresh.  Thread-safe (one thread adds, another takes);
+    at most ``size`` samples are kept between two takes (the newest)."""
+
+    def __init__(self, size: int = 100_000) -> None:
+        self._samples: collections.deque[float] = collections.deque(maxlen=size)
+        self._lock = threading.Lock()
+
+    def add(self, late: float) -> None:
+        """One deadline met ``late`` [s] after it was due (negative: early)."""
+        with self._lock:
+            self._samples.append(late)
+
+    def take(self) -> dict | None:
+        """``{"n", "median", "p99", "max"}`` [s] of the samples since the last take (None: none)."""
+        with self._lock:
+            samples, self._samples = self._samples, collections.deque(maxlen=self._samples.maxlen)
+        if not samples:
+            return None
+        a = np.sort(np.fromiter(samples, dtype=float, count=len(samples)))
+        return {"n": int(a.size), "median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a[-1])}
+
+
+def format_lateness(name: str, summary: dict | None) -> str:
+    """``"<name> late [ms] median 0.4 p99 3.1 max 5.2 (n 100)"`` ("" for no samples)."""
+    if summary is None:
+        return ""
+    return (f"{name} late [ms] median {summary['median'] * 1e3:.1f} p99 {summary['p99'] * 1e3:.1f} "
+            f"max {summary['max'] * 1e3:.1f} (n {summary['n']})")
+
+
 class _Listener(can.Listener):
     def __init__(self, emulator: EmulatedCanArm) -> None:
         self.emulator = emulator
+        self._raised = False
 
     def on_message_received(self, msg: can.Message) -> None:
+        if not self._raised:  # the bus reader's own thread (the notifier's): its priority, once
+            self._raised = True
+            self.emulator.raise_priority("bus reader")
         if msg.is_error_frame or msg.is_remote_frame:
             return
         try:
@@ -64,17 +102,26 @@ class EmulatedCanArm(abc.ABC):
     :class:`~sim.can_emulator.joints.JointModel`; ``clock``: "stepped" (physics advances
     by ``period`` [s] per cycle trigger, and by :meth:`advance`) or "realtime" (a thread
     follows the wall clock); ``physics_dt`` [s]: physics sub-step.
+    ``priority``: the scheduling priority the bus reader and the physics thread give
+    themselves (:func:`hal.can.clock.raise_thread_priority`: "auto", "fifo", "nice", "none"),
+    what they got in :attr:`priorities`: an emulator in a process of its own stands in for
+    hardware, which does not wait for the CPU on a loaded machine.
     ``drop_filter(arbitration_id) -> bool``: drop that outgoing frame (fault injection);
     :meth:`set_feedback_fault`: a joint's feedback dropped, frozen (the last frame repeated),
     or doubled by an extended-id spoof or a 12-byte FD frame on its id.
     The bus reader is a ``canopen`` network's notifier (subclasses may add nodes to it).
     """
 
-    def __init__(self, bus: can.BusABC, joints, clock: str = "stepped", period: float = 0.004, physics_dt: float = 0.002) -> None:
+    def __init__(self, bus: can.BusABC, joints, clock: str = "stepped", period: float = 0.004, physics_dt: float = 0.002,
+                 priority: str = "none") -> None:
         import canopen
+
+        from hal.can.clock import PRIORITY_POLICIES
 
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        if priority not in PRIORITY_POLICIES:
+            raise ValueError(f"priority must be one of {PRIORITY_POLICIES}, got {priority!r}")
         if not (period > 0 and physics_dt > 0):
             raise ValueError("period and physics_dt must be > 0 s")
         self.bus = bus
@@ -84,6 +131,11 @@ class EmulatedCanArm(abc.ABC):
         self.period = float(period)
         self.physics_dt = float(physics_dt)
         self.time = 0.0
+        self.priority = priority
+        #: thread ("bus reader", "physics") -> the priority it got (see :meth:`raise_priority`)
+        self.priorities: dict[str, str] = {}
+        #: real-time clock: how late the physics thread woke (and got the lock) after each wait [s]
+        self.physics_lag = LatenessLog()
         #: [s] of ``time`` the emulator was stalled (not scheduled), beyond STALL_TOLERANCE each
         self.stalled_time = 0.0
         self.lock = threading.RLock()
@@ -113,6 +165,16 @@ class EmulatedCanArm(abc.ABC):
 
     def boot(self) -> None:
         """Called by start() with the lock held, once connected."""
+
+    def raise_priority(self, thread: str) -> None:
+        """The calling thread (``thread`` names it) takes :attr:`priority`; what it got goes to
+        :attr:`priorities` (and the log, once per thread)."""
+        if self.priority == "none":
+            return
+        from hal.can.clock import raise_thread_priority
+
+        got = self.priorities[thread] = raise_thread_priority(self.priority)
+        (log.warning if got.startswith("unchanged") else log.info)("emulator %s thread: %s", thread, got)
 
     # ------------------------------------------------------------------ life
     def start(self):
@@ -262,10 +324,18 @@ class EmulatedCanArm(abc.ABC):
         return self.time - self.stalled_time
 
     def _realtime_loop(self) -> None:
-        while not self._stop.is_set():
+        """The physics thread: wakes every half ``physics_dt`` (a blocking wait, also at
+        SCHED_FIFO) and brings the physics to the wall clock; how late it woke (and got the
+        lock) after each wait goes to :attr:`physics_lag`."""
+        self.raise_priority("physics")
+        wait, monotonic, nap = self._stop.wait, time.monotonic, self.physics_dt / 2
+        while True:
+            asleep = monotonic()
+            if wait(nap):
+                return
             with self.lock:
+                self.physics_lag.add(monotonic() - asleep - nap)
                 self.catch_up_locked()
-            self._stop.wait(self.physics_dt / 2)
 
     # ------------------------------------------------------------------ inspection
     def positions(self) -> np.ndarray:

@@ -7,7 +7,7 @@ import time
 from collections.abc import Sequence
 import can
 from hal.can import cia402 as co
-from sim.can_emulator.base import EmulatedCanArm
+from sim.can_emulator.base import EmulatedCanArm, LatenessLog
 from sim.can_emulator.cia402_od import (
     NMT_BOOT,
     NMT_OPERATIONAL,
@@ -26,8 +26,8 @@ class EmulatedCia402Arm(EmulatedCanArm):
     ``node_ids`` per joint (default 1..n); ``scaling`` per joint (as the driver's);
     ``clock``: "stepped" or "realtime"; ``period`` [s]: physics advanced per SYNC
     (stepped); ``physics_dt`` [s]: physics sub-step; ``sync_loss_periods``: SYNC loss
-    after this many communication cycle periods (0x1006) without a SYNC.
-    See :class:`EmulatedCanArm`.
+    after this many communication cycle periods (0x1006) without a SYNC; ``priority``: of
+    its threads (:class:`EmulatedCanArm`).
     """
 
     def __init__(
@@ -40,8 +40,9 @@ class EmulatedCia402Arm(EmulatedCanArm):
         period: float = 0.004,
         physics_dt: float = 0.002,
         sync_loss_periods: float = 3.0,
+        priority: str = "none",
     ) -> None:
-        super().__init__(bus, joints, clock, period, physics_dt)
+        super().__init__(bus, joints, clock, period, physics_dt, priority)
         node_ids = tuple(node_ids if node_ids is not None else range(1, self.n + 1))
         if len(node_ids) != self.n:
             raise ValueError(f"{len(node_ids)} node ids for {self.n} joints")
@@ -51,9 +52,9 @@ class EmulatedCia402Arm(EmulatedCanArm):
         scaling = scaling if scaling is not None else co.AxisScaling()
         scalings = tuple(scaling) if isinstance(scaling, Sequence) else (scaling,) * self.n
         self.syncs = 0
-        #: the most a SYNC waited [s] between its stamp at the bus and its handling here
-        #: (buses that stamp on the wall clock, e.g. `vservo can-bus`); reset by the reader
-        self.sync_late_max = 0.0
+        #: how long each SYNC waited [s] between its stamp at the bus and its handling here
+        #: (buses that stamp on the wall clock, e.g. `vservo can-bus`)
+        self.sync_lateness = LatenessLog()
         self.joints_q = self.joints.positions()
         self.drives = [EmulatedDrive(self, node, i, scalings[i]) for i, node in enumerate(node_ids)]
         self._drive_of_node = {d.node_id: d for d in self.drives}
@@ -85,12 +86,10 @@ class EmulatedCia402Arm(EmulatedCanArm):
         cob = msg.arbitration_id
         if msg.is_extended_id:
             return
-        if cob == co.SYNC_ID and msg.timestamp > 1e9:  # stamped by the bus (wall clock): how late is it handled
-            late = time.time() - msg.timestamp
-            if late > self.sync_late_max:
-                self.sync_late_max = late
         with self.lock:
             if cob == co.SYNC_ID:
+                if msg.timestamp > 1e9:  # stamped by the bus (wall clock): how late is it handled, the lock held
+                    self.sync_lateness.add(time.time() - msg.timestamp)
                 self._on_sync()
                 return
             now = self.supervision_time

@@ -54,6 +54,7 @@ import time
 
 import numpy as np
 
+from hal.can.clock import PRIORITY_POLICIES
 from hal.runtime.cli_args import existing_scene
 from hal.runtime.config import add_zenoh_arguments
 from sim.can_emulator.camera import CAMERA_MODES
@@ -81,6 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=cli_args.positive_float, help="stop after this many seconds")
     parser.add_argument("--control", action="store_true", help="read fault-drill commands from standard input (see the module doc)")
     parser.add_argument("--verbose", "-v", action="store_true", help="canopen's and python-can's logs too")
+    parser.add_argument("--priority", choices=PRIORITY_POLICIES, default="auto",
+                        help="scheduling priority of the drives' bus reader and physics threads, which stand in for "
+                             "hardware: fifo (SCHED_FIFO 10: before every ordinary thread, CPU burners included), "
+                             "nice (niceness -5), auto (fifo, else nice, else unchanged: both need root or "
+                             "CAP_SYS_NICE; default), none")
     parser.add_argument("--switch-interval", type=cli_args.positive_float, default=0.0005, metavar="S",
                         help="this process's thread switch interval [s] (default 0.0005: the bus reader gets the "
                              "interpreter within 0.5 ms of a frame, not the 5 ms of CPython's default, while the "
@@ -203,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
     if args.can_interface == "virtual":
         print("vservo emulate-arm: note: the 'virtual' interface only reaches this process "
               "(across processes: `vservo can-bus` and --can-interface remote)", file=sys.stderr)
-    options: dict = {"clock": args.clock, "period": 1.0 / args.rate}
+    options: dict = {"clock": args.clock, "period": 1.0 / args.rate, "priority": args.priority}
     if args.can_protocol == "cia402":
         options["node_ids"] = args.node_ids
     if scalings is not None:
@@ -232,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"# emulated {args.can_protocol} arm on {bus.channel_info} ({args.clock} clock){cam_note}; Ctrl-C to stop", flush=True)
         t0 = time.monotonic()
         last_status = time.monotonic()
+        said: set[str] = set()  # the threads whose priority a status line gave
         if args.control:
             _control_loop(emulator, args.can_protocol)
         else:
@@ -244,11 +251,7 @@ def run(args: argparse.Namespace) -> int:
                     states = emulator.states() if hasattr(emulator, "states") else None
                     q = np.round(emulator.positions(), 4).tolist()
                     frames = f" camera frames={camera.frames}" if camera is not None else ""
-                    late = getattr(emulator, "sync_late_max", None)
-                    if late is not None:
-                        frames += f" SYNC handled late by up to {late * 1e3:.1f} ms"
-                        emulator.sync_late_max = 0.0
-                    print(f"t={emulator.time:8.3f} s states={states} q={q}{frames}", flush=True)
+                    print(f"t={emulator.time:8.3f} s states={states} q={q}{frames}{timing_report(emulator, said)}", flush=True)
     except KeyboardInterrupt:
         pass
     except Exception as exc:  # the camera's Zenoh session could not open, ...: one line, drives stopped
@@ -262,6 +265,24 @@ def run(args: argparse.Namespace) -> int:
         if close:
             close()
     return 0
+
+
+def timing_report(emulator, said: set[str]) -> str:
+    """The status line's timing since the last one: how late the SYNCs were handled (CiA 402)
+    and how late the physics thread woke, median / p99 / max [ms]; and the priority its
+    threads got (``--priority``), for those not in ``said`` (added to it)."""
+    from sim.can_emulator.base import format_lateness
+
+    parts = []
+    sync = getattr(emulator, "sync_lateness", None)
+    if sync is not None:
+        parts.append(format_lateness("SYNC", sync.take()))
+    parts.append(format_lateness("physics", emulator.physics_lag.take()))
+    new = {name: got for name, got in sorted(emulator.priorities.items()) if name not in said}
+    if new:
+        said.update(new)
+        parts.append("threads: " + ", ".join(f"{name} {got}" for name, got in new.items()))
+    return "".join(f"; {p}" for p in parts if p)
 
 
 def _camera_problem(args: argparse.Namespace) -> str:

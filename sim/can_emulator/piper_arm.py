@@ -24,7 +24,8 @@ from sim.can_emulator.base import EmulatedCanArm
 class EmulatedPiperArm(EmulatedCanArm):
     """``joints``: a 6-joint JointModel; ``v_max`` [rad/s], ``a_stop`` [rad/s^2]: default
     speed limit and emergency-stop deceleration; ``kp`` [1/s], ``a_servo`` [rad/s^2]:
-    position servo gain and the deceleration its error correction allows."""
+    position servo gain and the deceleration its error correction allows; ``priority``: of
+    its threads (:class:`~sim.can_emulator.base.EmulatedCanArm`)."""
 
     def __init__(
         self,
@@ -38,10 +39,11 @@ class EmulatedPiperArm(EmulatedCanArm):
         kp: float = 40.0,
         a_servo: float = 2.0,
         feedback_rate: float = 200.0,
+        priority: str = "none",
     ) -> None:
         if joints.n != 6:
             raise ValueError("the PiPER has 6 joints")
-        super().__init__(bus, joints, clock, period, physics_dt)
+        super().__init__(bus, joints, clock, period, physics_dt, priority)
         self.v_max = np.broadcast_to(np.asarray(v_max, dtype=float), (6,)).copy()
         self.a_stop = np.broadcast_to(np.asarray(a_stop, dtype=float), (6,)).copy()
         self.q_min = np.full(6, -np.inf)

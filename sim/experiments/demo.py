@@ -481,8 +481,19 @@ def _start_can_world(args, run_dir: Path, camera_mode: str, q_start, hal_endpoin
     return True
 
 
+def hal_latch(status) -> str | None:
+    """Why the HAL of ``status`` (its latest :class:`hal.messages.HalStatus`, None: none yet)
+    stopped for good, or None while it has not: a latched stop (an arm fault, a bad command,
+    too many transient stops) or a faulted arm holds until an explicit re-arm, which the
+    demo's controller never sends."""
+    if status is None or not (status.latched or status.lifecycle == "faulted"):
+        return None
+    return f"the HAL latched a stop: {status.last_stop or status.stop_reason or f'arm {status.lifecycle}'}"
+
+
 def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say) -> None:
-    """Watch the run until convergence, an early exit, the timeout or a signal; show progress."""
+    """Watch the run until convergence, an early exit, a stop the HAL latched (it would hold
+    until the timeout), the timeout or a signal; show progress."""
     recorder = live.recorder
     tty = sys.stdout.isatty() and not args.json
     t_run = time.monotonic()
@@ -498,6 +509,11 @@ def _supervise(args, programs: list, live, summary: dict, stop: Interrupts, say)
                 break
             if now - t_run > args.timeout:
                 summary["failure"] = f"no convergence within {args.timeout:.0f} s"
+                break
+            latch = hal_latch(recorder.hal_status)
+            if latch is not None:  # nothing moves again without an explicit re-arm: waiting is pointless
+                summary["failure"] = latch
+                say(f"vservo demo: {latch}")
                 break
             status = recorder.latest_status()
             if status is not None and status.mode == "converged" and 0 <= status.feature_error < args.tolerance:
