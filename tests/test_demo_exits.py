@@ -225,3 +225,39 @@ def test_the_rendered_camera_demo_converges_with_the_dots_labelled_by_the_projec
     pushed = [e.get("task") for e in summary["events"] if e["kind"] == "push"]
     assert pushed == ["centre", "alpha", "area", "third_order"], summary["events"]
     assert "labelled by the simulated camera's projection" in (d.run_dir / "vision.log").read_text()
+
+
+#: a latched stop -> the demo has exited [s]: its poll (50 ms) and the HAL's status (10 Hz),
+#: then stopping five programs one after the other (each at most its SIGINT grace, most at
+#: once), the summary and no figures; the 150 s the demo used to wait is the failure
+LATCH_EXIT_LIMIT_S = 30.0
+
+
+@pytest.mark.hil
+def test_the_can_demo_stops_as_soon_as_the_hal_latches_a_fault_and_says_why(demo):
+    """The emulated drives stall under the running demo (`vservo emulate-arm` stopped for
+    0.5 s, every program alive): the HAL's driver latches a fault (no feedback, heartbeat
+    lost), and the demo stops then, exit 1, with the HAL's reason, instead of waiting out
+    its timeout."""
+    d = demo("--backend", "can", "--no-figures", "--timeout", "150")
+    hal_log = d.run_dir / "hal.log"
+    armed = lambda: hal_log.exists() and "-> armed" in hal_log.read_text(errors="replace")  # noqa: E731
+    assert d.line_with("running", 120) and d.wait_for(armed, 30), d.output()[-3000:]
+    emulator = d.programs()["emulate-arm"]
+    os.kill(emulator, signal.SIGSTOP)  # that one process, by its pid
+    time.sleep(0.5)
+    os.kill(emulator, signal.SIGCONT)
+    latched = lambda: "(fault): arm faulted: " in hal_log.read_text(errors="replace")  # noqa: E731
+    assert d.wait_for(latched, 10), hal_log.read_text()[-2000:]
+    t_latch = time.monotonic()
+    rc = d.finish(LATCH_EXIT_LIMIT_S + 30)
+    took = time.monotonic() - t_latch
+    out = d.output()
+    print(f"\nCAN demo: the drives stalled 0.5 s, the HAL latched, the demo exited {took:.1f} s later (status {rc})")
+    assert rc == 1, out[-3000:]
+    assert "vservo demo: the HAL latched a stop: arm faulted: " in out, out[-3000:]
+    summary = json.loads((d.run_dir / "summary.json").read_text())
+    assert summary["failure"].startswith("the HAL latched a stop: arm faulted: "), summary["failure"]
+    assert "FAILED (the HAL latched a stop: arm faulted: " in out, out[-3000:]
+    assert took < LATCH_EXIT_LIMIT_S, (took, out[-3000:])
+    assert d.wait_for(lambda: not _group_members(d.proc.pid), 5), f"programs outlived the demo: {_group_members(d.proc.pid)}"
