@@ -27,6 +27,7 @@ MEANINGS: dict[str, str] = {
     "--tls": "mutual TLS with access control (programs: the certificates' folder; demo: made in the run directory)",
     "--identity": "the name of a certificate: the one to present (programs) or to issue (certs)",
     "--no-acl": "with `--tls`: authenticate, but apply no access rules",
+    "--priority": "the scheduling priority of the threads that stand in for hardware (the emulated drives, the bus relay): `auto` (SCHED_FIFO, else nice -5, as permitted), `fifo`, `nice`, `none`",
     "--shm": "shared memory for images between the programs of one host: `auto`, `on`, `off`",
     "--insecure": "allow listening on a non-loopback address without TLS",
     "--acl-allow-takeover": "with `--tls`: the access rules let this identity send takeover requests",
