@@ -86,7 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scheduling priority of the drives' bus reader and physics threads, which stand in for "
                              "hardware: fifo (SCHED_FIFO 10: before every ordinary thread, CPU burners included), "
                              "nice (niceness -5), auto (fifo, else nice, else unchanged: both need root or "
-                             "CAP_SYS_NICE; default), none")
+                             "CAP_SYS_NICE; default), none; with any but none the process's other threads (camera, "
+                             "Zenoh) take nice -5, so that none holds the interpreter lock behind a burner")
     parser.add_argument("--switch-interval", type=cli_args.positive_float, default=0.0005, metavar="S",
                         help="this process's thread switch interval [s] (default 0.0005: the bus reader gets the "
                              "interpreter within 0.5 ms of a frame, not the 5 ms of CPython's default, while the "
@@ -229,6 +230,13 @@ def run(args: argparse.Namespace) -> int:
         return 1
     sigterm_as_interrupt()
     sys.setswitchinterval(args.switch_interval)  # this program's own process: the drives' reader must not wait
+    if args.priority != "none":
+        # every thread started from here on (the camera's, Zenoh's) inherits at least nice -5:
+        # one that holds the interpreter lock must not wait behind the burners while the
+        # drives' SCHED_FIFO threads wait for that lock
+        from hal.can.clock import raise_thread_priority
+
+        emulator.priorities["main"] = raise_thread_priority("nice")
     camera = None
     try:
         emulator.start()
