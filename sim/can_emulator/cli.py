@@ -11,7 +11,9 @@ CiA 402 (six drives, node ids ``--node-ids``) or the AgileX PiPER controller, wh
 are the MuJoCo arm (``--robot-model``; ``--kinematic`` for ideal joints without MuJoCo).  The
 real-time clock follows the wall clock; ``--clock stepped`` advances one ``1/--rate`` per
 SYNC (CiA 402) or per 0x151 frame (PiPER), for a stepped driver in another process.
-Runs until Ctrl-C / SIGTERM (or ``--duration``).  python-can's ``virtual`` interface only
+The drives' bus reader and physics thread take SCHED_FIFO 10 where permitted (``--priority``,
+docs/can.md "Timing on a loaded machine"): they stand in for hardware, which does not wait
+for the CPU.  Runs until Ctrl-C / SIGTERM (or ``--duration``).  python-can's ``virtual`` interface only
 reaches the same process: across processes use ``vservo can-bus`` (``--can-interface remote``),
 SocketCAN (e.g. vcan0) or real hardware.
 

@@ -28,7 +28,9 @@ publishes the eye-in-hand camera over Zenoh), then ``vservo hal --backend can
 Exit code: 0 only on convergence with every program stopped cleanly; 130 when SIGINT
 (Ctrl-C) or SIGTERM interrupted it, whenever the signal lands: the signal only sets a flag,
 the run then takes the same way out (programs stopped, recording finished, ``summary.json``
-with ``"interrupted"``, figures, the list of files left); 1 otherwise.
+with ``"interrupted"``, figures, the list of files left); 1 otherwise, among others as soon as
+the HAL latches a stop (its reason said and in the summary's ``failure``: nothing would move
+again before the timeout, :func:`hal_latch`).
 """
 
 from __future__ import annotations
@@ -366,8 +368,7 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
         if not _start_can_world(args, run_dir, camera_mode, q_start, hal_endpoint, common, tls_args["camera"], env, programs, stop, say, scene_args):
             return None, None
         hal_argv = ["hal", "--backend", "can", "--can-protocol", args.can_protocol, "--can-interface", "remote", "--can-channel", programs[0].url,
-                    "--can-rate", str(args.can_rate), "--rate", str(args.rate), "--listen", hal_endpoint, *common, *tls_args["hal"],
-                    *(f"--backend-arg={kv}" for kv in CAN_DEMO_SUPERVISION)]  # fmt: skip
+                    "--can-rate", str(args.can_rate), "--rate", str(args.rate), "--listen", hal_endpoint, *common, *tls_args["hal"]]  # fmt: skip
     argvs = {
         "hal": hal_argv,
         "vision": ["vision", "--desired", desired_path, "--connect", hal_endpoint, *common, *tls_args["vision"]],
@@ -416,12 +417,6 @@ def _start(args, run_dir: Path, camera_mode: str, q_start, desired, programs: li
     return session, live
 
 
-#: ``--backend can``: the driver's missing-feedback and following-error deadlines, loosened
-#: to the 0.25 s of its other relaxed deadlines (heartbeat, RPDO), and a following window
-#: of 0.2 rad: six programs share the machine (two cores here), and the emulator handled
-#: SYNCs up to 80-250 ms late at times (its status line shows it), which at the wrist's
-#: ~1 rad/s is a following error of 0.06-0.25 rad, not a blocked joint
-CAN_DEMO_SUPERVISION = ("stale_limit=25", "following_timeout=0.25", "following_window=0.2")
 #: how long a CAN-mode program may take to come up (a loaded 2-core machine, MuJoCo import) [s]
 CAN_STARTUP_TIMEOUT_S = 60.0
 
