@@ -36,6 +36,11 @@ ARM_FEEDBACK_JOINT: dict[int, int | None] = {
     **{pp.LOW_SPEED_FEEDBACK_BASE + j + 1: j for j in range(6)},
 }
 
+#: a joint target advances by the commanded velocity times the time since the previous one,
+#: at most this many periods (a driver that stalled longer does not make the target jump;
+#: the lead clip bounds it anyway)
+MAX_TARGET_STEP_PERIODS = 4.0
+
 
 class PiperProtocol(CanProtocol):
     """``speed_percent``: 0x151 speed rate; ``status_timeout`` [s]: liveness timeout of the
@@ -74,6 +79,7 @@ class PiperProtocol(CanProtocol):
         self.status: pp.PiperStatus | None = None
         self.driver_enabled = np.zeros(6, dtype=bool)
         self._target: np.ndarray | None = None
+        self._target_time: float | None = None  # [s] the driver's clock at the last target
         self._intent = Intent.HOLD
         self._estop_requested = False
 
@@ -109,12 +115,19 @@ class PiperProtocol(CanProtocol):
                 self._target = None
                 frames.append(pp.motor_enable_frame(pp.MOTOR_ALL, True))
             else:
+                step = command.period
                 if self._target is None:
                     self._target = q.copy()
+                elif self._target_time is not None:
+                    # the time since the last target, not the nominal period: a driver whose
+                    # cycles come late (a loaded machine) would otherwise command less motion
+                    # than its own following-error check integrates, and fault on itself
+                    step = min(max(now - self._target_time, 0.0), MAX_TARGET_STEP_PERIODS * command.period)
+                self._target_time = now
                 v = np.asarray(command.velocities, dtype=float)
                 # the lead allowed grows with the speed (feedback is a cycle or two old)
                 lead = self.max_lead + 3.0 * np.abs(v) * command.period
-                self._target = np.clip(self._target + v * command.period, q - lead, q + lead)
+                self._target = np.clip(self._target + v * step, q - lead, q + lead)
                 frames.extend(pp.joint_ctrl_frames(self._target))
         elif self._target is not None and self.enabled():  # HOLD: keep the last target
             frames.extend(pp.joint_ctrl_frames(self._target))

@@ -21,6 +21,12 @@ from hal.can import piper as pp
 from sim.can_emulator.base import EmulatedCanArm
 
 
+#: the targets' feed-forward holds this many periods after the last set of targets (a real
+#: servo interpolates its master's targets): the driver's cycles on a loaded 2-core machine
+#: came up to 37 ms apart at 100 Hz (p99 34 ms; two CPU burners, the driver at nice 10)
+FEED_FORWARD_HOLD_PERIODS = 4.0
+
+
 class EmulatedPiperArm(EmulatedCanArm):
     """``joints``: a 6-joint JointModel; ``v_max`` [rad/s], ``a_stop`` [rad/s^2]: default
     speed limit and emergency-stop deceleration; ``kp`` [1/s], ``a_servo`` [rad/s^2]:
@@ -109,8 +115,9 @@ class EmulatedPiperArm(EmulatedCanArm):
             step = self.a_stop * h
             self._setpoint = np.sign(self._setpoint) * np.maximum(np.abs(self._setpoint) - step, 0.0)
         else:
-            # targets hold still between updates: feed-forward only for the period after one
-            ff = self._target_rate if self.time - self._last_target_time < 1.5 * self.period else 0.0
+            # feed-forward of the targets' rate while they come: a master late by a few periods
+            # keeps the joints at its rate; silent for longer, the targets hold still
+            ff = self._target_rate if self.time - self._last_target_time < FEED_FORWARD_HOLD_PERIODS * self.period else 0.0
             # position error closed with a "square-root" controller: linear (kp) near the
             # target, never faster than braking at a_servo allows, so no limit cycle
             # against the drives' acceleration limit
