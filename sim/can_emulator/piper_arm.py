@@ -21,10 +21,17 @@ from hal.can import piper as pp
 from sim.can_emulator.base import EmulatedCanArm
 
 
+#: the targets' feed-forward holds this many periods after the last set of targets (a real
+#: servo interpolates its master's targets): the driver's cycles on a loaded 2-core machine
+#: came up to 37 ms apart at 100 Hz (p99 34 ms; two CPU burners, the driver at nice 10)
+FEED_FORWARD_HOLD_PERIODS = 4.0
+
+
 class EmulatedPiperArm(EmulatedCanArm):
     """``joints``: a 6-joint JointModel; ``v_max`` [rad/s], ``a_stop`` [rad/s^2]: default
     speed limit and emergency-stop deceleration; ``kp`` [1/s], ``a_servo`` [rad/s^2]:
-    position servo gain and the deceleration its error correction allows."""
+    position servo gain and the deceleration its error correction allows; ``priority``: of
+    its threads (:class:`~sim.can_emulator.base.EmulatedCanArm`)."""
 
     def __init__(
         self,
@@ -38,10 +45,11 @@ class EmulatedPiperArm(EmulatedCanArm):
         kp: float = 40.0,
         a_servo: float = 2.0,
         feedback_rate: float = 200.0,
+        priority: str = "none",
     ) -> None:
         if joints.n != 6:
             raise ValueError("the PiPER has 6 joints")
-        super().__init__(bus, joints, clock, period, physics_dt)
+        super().__init__(bus, joints, clock, period, physics_dt, priority)
         self.v_max = np.broadcast_to(np.asarray(v_max, dtype=float), (6,)).copy()
         self.a_stop = np.broadcast_to(np.asarray(a_stop, dtype=float), (6,)).copy()
         self.q_min = np.full(6, -np.inf)
@@ -107,8 +115,9 @@ class EmulatedPiperArm(EmulatedCanArm):
             step = self.a_stop * h
             self._setpoint = np.sign(self._setpoint) * np.maximum(np.abs(self._setpoint) - step, 0.0)
         else:
-            # targets hold still between updates: feed-forward only for the period after one
-            ff = self._target_rate if self.time - self._last_target_time < 1.5 * self.period else 0.0
+            # feed-forward of the targets' rate while they come: a master late by a few periods
+            # keeps the joints at its rate; silent for longer, the targets hold still
+            ff = self._target_rate if self.time - self._last_target_time < FEED_FORWARD_HOLD_PERIODS * self.period else 0.0
             # position error closed with a "square-root" controller: linear (kp) near the
             # target, never faster than braking at a_servo allows, so no limit cycle
             # against the drives' acceleration limit
