@@ -89,7 +89,7 @@ SKIP_LINES[("docs/calibration.md", 37)] = "converts camera.yaml, which line 34 m
 
 #: (document, line) -> the exit status the document gives that command
 EXPECTED_STATUS: dict[tuple[str, int], int] = {
-    ("docs/deploying.md", 126): 2,  # "refused: exit 2, says why"
+    ("docs/deploying.md", 130): 2,  # "refused: exit 2, says why"
 }
 
 #: (document, line) -> options appended to shorten a long command, each one the docs give

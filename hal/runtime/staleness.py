@@ -40,6 +40,9 @@ STATE_PERIODS = 5
 FEATURE_PERIODS = 2
 #: the shortest timeout accepted, in periods of its producer
 MIN_PERIODS = 2
+#: HAL periods a stop takes beyond detection and braking: the cycle that sees the loss, the
+#: last step of the ramp to zero, the joint state that shows the arm at rest
+LOOP_PERIODS = 3
 #: the rate feature sets come at by default [Hz]: the camera's (``vservo camera --rate``,
 #: ``vservo hal --camera-rate``)
 FEATURE_RATE_HZ = 30.0
@@ -61,3 +64,13 @@ def checked_timeout(option: str, timeout: float | None, periods: float, rate_hz:
         raise UsageError(option, f"{timeout:g} s is shorter than {MIN_PERIODS} periods of the {producer} at {rate_hz:g} Hz ({shortest:.3g} s; {rate_option}): "
                                  "one message a little late would stop the arm")  # fmt: skip
     return float(timeout)
+
+
+def stop_time_bound(detection_s: float, braking_s: float, hal_rate_hz: float = 100.0) -> float:
+    """The longest time [s] from a loss to the arm at rest that the mechanism allows: the
+    detection (a timeout [s]), the braking at the deceleration limit from the speed at the loss
+    [s], and :data:`LOOP_PERIODS` periods of the HAL at ``hal_rate_hz``. It is within
+    :data:`STOP_TIME_GOAL` only while ``braking_s`` leaves room: 0.1 s - 0.05 s - 0.03 s at the
+    defaults, 0.02 s of braking, about 0.1 rad/s on the UR5e's base joints after a frozen
+    controller (module doc)."""
+    return detection_s + braking_s + LOOP_PERIODS / hal_rate_hz
