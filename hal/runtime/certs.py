@@ -99,11 +99,18 @@ def _subject(identity: str):
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, identity)])
 
 
-def _builder(subject: str, issuer_cn: str, public_key, days: int):
+def _builder(subject: str, issuer_cn: str, public_key, days: int, *, ca: bool):
+    """A certificate of ``subject`` issued by ``issuer_cn``, valid from 5 minutes ago for
+    ``days``, with its basic constraints and key usage (critical both): a CA's signs
+    certificates and CRLs, an identity's signs its TLS handshakes."""
     from cryptography import x509
     from cryptography.x509.oid import NameOID
 
     now = datetime.datetime.now(datetime.timezone.utc)
+    usage = x509.KeyUsage(
+        digital_signature=not ca, content_commitment=False, key_encipherment=False, data_encipherment=False,
+        key_agreement=False, key_cert_sign=ca, crl_sign=ca, encipher_only=False, decipher_only=False,
+    )  # fmt: skip
     return (
         x509.CertificateBuilder()
         .subject_name(_subject(subject))
@@ -112,6 +119,8 @@ def _builder(subject: str, issuer_cn: str, public_key, days: int):
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - datetime.timedelta(minutes=5))
         .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True)
+        .add_extension(usage, critical=True)
     )
 
 
@@ -124,15 +133,7 @@ def make_ca(out: Path, days: int = DEFAULT_DAYS) -> None:
     out = _out_dir(out)
     key = ec.generate_private_key(ec.SECP256R1())
     cert = (
-        _builder("vservo-ca", "vservo-ca", key.public_key(), days)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=False, content_commitment=False, key_encipherment=False, data_encipherment=False,
-                key_agreement=False, key_cert_sign=True, crl_sign=True, encipher_only=False, decipher_only=False,
-            ),
-            critical=True,
-        )  # fmt: skip
+        _builder("vservo-ca", "vservo-ca", key.public_key(), days, ca=True)
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .sign(key, hashes.SHA256())
     )
@@ -170,15 +171,7 @@ def make_identity(out: Path, identity: str, hosts: Sequence[str] = DEFAULT_HOSTS
     key = ec.generate_private_key(ec.SECP256R1())
     issuer = ca_cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
     cert = (
-        _builder(identity, str(issuer), key.public_key(), days)
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=True, content_commitment=False, key_encipherment=False, data_encipherment=False,
-                key_agreement=False, key_cert_sign=False, crl_sign=False, encipher_only=False, decipher_only=False,
-            ),
-            critical=True,
-        )  # fmt: skip
+        _builder(identity, str(issuer), key.public_key(), days, ca=False)
         .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
         .add_extension(_san(hosts), critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
