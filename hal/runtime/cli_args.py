@@ -82,21 +82,32 @@ def existing_scene(text: str) -> str:
     return str(path.resolve())
 
 
-def _sign_checked(value, text: str, *, zero: bool):
-    """``value`` if it is > 0 (or >= 0 with ``zero``), else argparse's error naming ``text``."""
-    if value < 0 or (value == 0 and not zero):
-        raise argparse.ArgumentTypeError(f"{text!r} must be {'>=' if zero else '>'} 0")
-    return value
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
 
 
-def positive_float(text: str) -> float:
-    """A finite float > 0 (argparse type), e.g. a timeout [s] or a gain [1/s]."""
-    return _sign_checked(finite_float(text), text, zero=False)
+def _sign_checked(parse: Callable[[str], float], name: str, *, zero: bool, doc: str) -> Callable[[str], float]:
+    """An argparse type named ``name``: ``parse(text)`` if it is > 0 (or >= 0 with ``zero``),
+    else argparse's error naming the text."""
+
+    def check(text: str):
+        value = parse(text)
+        if value < 0 or (value == 0 and not zero):
+            raise argparse.ArgumentTypeError(f"{text!r} must be {'>=' if zero else '>'} 0")
+        return value
+
+    check.__name__ = check.__qualname__ = name
+    check.__doc__ = doc
+    return check
 
 
-def nonnegative_float(text: str) -> float:
-    """A finite float >= 0 (argparse type)."""
-    return _sign_checked(finite_float(text), text, zero=True)
+positive_float = _sign_checked(finite_float, "positive_float", zero=False, doc="A finite float > 0 (argparse type), e.g. a timeout [s] or a gain [1/s].")
+nonnegative_float = _sign_checked(finite_float, "nonnegative_float", zero=True, doc="A finite float >= 0 (argparse type).")
+positive_int = _sign_checked(_integer, "positive_int", zero=False, doc="An integer > 0 (argparse type), e.g. a count.")
+nonnegative_int = _sign_checked(_integer, "nonnegative_int", zero=True, doc="An integer >= 0 (argparse type).")
 
 
 def rate_hz(text: str) -> float:
@@ -150,23 +161,6 @@ def port_number(text: str) -> int:
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"{text!r} is not in 0..65535")
     return value
-
-
-def positive_int(text: str) -> int:
-    """An integer > 0 (argparse type), e.g. a count."""
-    return _sign_checked(_integer(text), text, zero=False)
-
-
-def nonnegative_int(text: str) -> int:
-    """An integer >= 0 (argparse type)."""
-    return _sign_checked(_integer(text), text, zero=True)
-
-
-def _integer(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
 
 
 def one_of(kind: str, names: Callable[[], Sequence[str]]) -> Callable[[str], str]:
