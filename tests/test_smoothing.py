@@ -7,6 +7,7 @@ import ruckig
 from controller.exceptions import ConfigError, ShapeError
 from hal.arm.errors import InvalidLimits
 from hal.arm.limits import JointLimits
+from hal.tools.bench.control import LIMITS  # the Afma6 limits of the paper, the control bench's
 from controller.smoothing import (
     JointLimits,
     VelocitySmoother,
@@ -15,13 +16,6 @@ from controller.smoothing import (
 )
 
 DT = 0.004
-LIMITS = JointLimits(
-    q_min=np.array([-0.75, -0.65, -0.5, -2.73, -0.3, -1.59]),
-    q_max=np.array([0.60, 0.67, 0.46, 2.73, 2.48, 1.59]),
-    v_max=np.array([0.3, 0.3, 0.3, 1.0, 1.0, 1.0]),
-    a_max=np.array([1.0, 1.0, 1.0, 3.0, 3.0, 3.0]),
-    j_max=np.array([10.0, 10.0, 10.0, 30.0, 30.0, 30.0]),
-)
 
 
 def run_targets(smoother, targets, cycles_each, q=None):
