@@ -23,45 +23,18 @@ from hal.messages import ArmRequest, HalStatus, JointStateMsg, JointVelocityComm
 from hal.runtime.health import NodeHealth
 from hal.runtime.config import make_config
 from hal.runtime.keys import Keys
-from hal.runtime.processes import Program, Watcher, free_tcp_port
 from vision.messages import FeatureSetMsg
+
+from loopback_cell import Q_GOAL, Q_START, LoopbackCell, cells
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow]
 
-Q_GOAL = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
-Q_START = Q_GOAL + np.array([0.3, 0.15, -0.25, 0.2, -0.15, 0.8])
 
-
-@pytest.fixture(scope="module")
-def desired_file(tmp_path_factory):
-    from sim.experiments.demo import teach_goal
-
-    d = tmp_path_factory.mktemp("desired")
-    teach_goal(Q_GOAL, "analytic", d)
-    return d / "desired.json"
-
-
-class Cell:
+class Cell(LoopbackCell):
     """hal + vision + controllers on loopback, and a watcher session."""
 
     def __init__(self, tmp_path, desired, robot: str, q_start) -> None:
-        self.tmp, self.desired, self.keys = tmp_path, str(desired), Keys(robot)
-        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        self.common = ["--robot", robot]
-        self.programs: dict[str, Program] = {}
-        self.start("hal", ["hal", "--camera", "analytic", "--q-start", *map(str, q_start), "--listen", self.endpoint])
-        self.session = zenoh.open(make_config(connect=[self.endpoint]))
-        k = self.keys
-        self.watch = Watcher(self.session, [k.joint_state, k.hal_status, k.controller_status, k.health("hal")])
-        assert self.watch.wait_for(lambda: self.gate() is not None, 40), self.programs["hal"].log_tail()
-        self.start("vision", ["vision", "--desired", self.desired, "--connect", self.endpoint])
-
-    def start(self, name, argv):
-        self.programs[name] = Program(name, [*argv, *self.common], self.tmp)
-        return self.programs[name]
-
-    def controller(self, name, *extra):
-        return self.start(name, ["controller", "--desired", self.desired, "--gain", "1.0", "--connect", self.endpoint, *extra])
+        super().__init__(tmp_path, desired, robot, q_start, watch_keys=[Keys(robot).health("hal")])
 
     def gate(self):
         found = [m for _rx, m in self.watch.since(self.keys.hal_status, time.monotonic() - 1.0) if isinstance(m, HalStatus)]
@@ -87,29 +60,11 @@ class Cell:
             time.sleep(0.1)
         raise AssertionError(self.programs[name].log_tail())
 
-    def logs(self):
-        return "\n".join(f"--- {n}\n{p.log_tail(15)}" for n, p in self.programs.items())
-
-    def close(self):
-        for p in reversed(list(self.programs.values())):
-            if p.alive():
-                p.stop()
-        self.watch.close()
-        self.session.close()
-
 
 @pytest.fixture
 def cell(tmp_path, desired_file):
-    made = []
-
-    def make(robot, q_start):
-        c = Cell(tmp_path, desired_file, robot, q_start)
-        made.append(c)
-        return c
-
-    yield make
-    for c in made:
-        c.close()
+    with cells(Cell, tmp_path, desired_file) as make:
+        yield make
 
 
 def test_kill9_of_the_owner_with_another_controller_alive_stops_the_arm_at_once(cell):

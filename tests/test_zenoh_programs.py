@@ -19,51 +19,24 @@ from hal.runtime.keys import Keys
 from hal.runtime.processes import Program, Watcher, free_tcp_port
 
 from forgery import key_signer
+from loopback_cell import Q_GOAL, Q_START, LoopbackCell, cells
 
 pytestmark = pytest.mark.multiproc
 
-Q_GOAL = np.array([-1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
-Q_START = Q_GOAL + np.array([0.3, 0.15, -0.25, 0.2, -0.15, 0.8])
 COMMAND_TIMEOUT = 0.2
 
 
-@pytest.fixture(scope="module")
-def desired_file(tmp_path_factory):
-    from sim.experiments.demo import teach_goal
-
-    d = tmp_path_factory.mktemp("desired")
-    teach_goal(Q_GOAL, "analytic", d)
-    return d / "desired.json"
-
-
-class Stack:
+class Stack(LoopbackCell):
     """hal + vision + controller on loopback, and a watcher session."""
 
     def __init__(self, tmp_path, desired, robot, *, controller=True, request_arm=True):
-        self.tmp = tmp_path
-        self.desired = str(desired)
-        self.keys = Keys(robot)
-        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        self.common = ["--robot", robot]
-        self.programs = {}
-        self.start("hal", ["hal", "--camera", "analytic", "--command-timeout", str(COMMAND_TIMEOUT), "--q-start", *map(str, Q_START), "--listen", self.endpoint])
-        self.session = zenoh.open(make_config(connect=[self.endpoint]))
-        k = self.keys
-        self.watch = Watcher(self.session, [k.joint_state, k.hal_status, k.controller_status, k.command, k.features])
-        assert self.watch.wait_for(lambda: self.watch.latest(k.hal_status) is not None, 30), self.programs["hal"].log_tail()
-        self.start("vision", ["vision", "--desired", self.desired, "--connect", self.endpoint])
+        hal_args = ["--command-timeout", str(COMMAND_TIMEOUT)]
+        super().__init__(tmp_path, desired, robot, Q_START, hal_args=hal_args, watch_keys=[Keys(robot).command, Keys(robot).features])
         if controller:
             self.start_controller(request_arm)
 
-    def start(self, name, argv):
-        self.programs[name] = Program(name, [*argv, *self.common], self.tmp)
-        return self.programs[name]
-
     def start_controller(self, request_arm=True, name="controller"):
-        argv = ["controller", "--desired", self.desired, "--gain", "1.0", "--connect", self.endpoint]
-        if request_arm:
-            argv.append("--request-arm")
-        return self.start(name, argv)
+        return self.controller(name, *(["--request-arm"] if request_arm else []))
 
     def gate(self):
         return self.watch.latest(self.keys.hal_status)
@@ -79,26 +52,11 @@ class Stack:
         ok = self.watch.wait_for(lambda: self.gate() is not None and self.gate().gate == "armed" and self.speed() > speed, timeout)
         assert ok, "\n".join(p.log_tail() for p in self.programs.values())
 
-    def close(self):
-        for p in reversed(list(self.programs.values())):
-            if p.alive():
-                p.stop()
-        self.watch.close()
-        self.session.close()
-
 
 @pytest.fixture
 def stack_factory(tmp_path, desired_file):
-    made = []
-
-    def make(robot, **kw):
-        s = Stack(tmp_path, desired_file, robot, **kw)
-        made.append(s)
-        return s
-
-    yield make
-    for s in made:
-        s.close()
+    with cells(Stack, tmp_path, desired_file) as make:
+        yield make
 
 
 @pytest.mark.slow
