@@ -89,11 +89,16 @@ def _controller_logic(robot, desired, *, armed=True, variant="full", **options):
     return logic
 
 
-def test_controller_logic_waits_until_armed_for_itself(setup):
+def _logic_at_goal(setup, **options):
+    """A ControllerLogic (``options``: :func:`_controller_logic`'s), a joint state at rest at
+    the goal and the feature set of the start's view: (logic, state, fs)."""
     desired, robot, uv = setup
-    logic = _controller_logic(robot, desired, armed=False)
-    state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
-    fs = _features(_vision(desired), uv, 1)
+    logic = _controller_logic(robot, desired, **options)
+    return logic, JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6)), _features(_vision(desired), uv, 1)
+
+
+def test_controller_logic_waits_until_armed_for_itself(setup):
+    logic, state, fs = _logic_at_goal(setup, armed=False)
     c = logic.step(0.0, None, -np.inf, fs, 0.0)
     assert c.mode == "waiting" and not c.command.any()
     c = logic.step(0.0, state, 0.0, fs, 0.0)
@@ -129,10 +134,7 @@ def test_the_controller_program_runs_every_variant(setup, variant):
 
 def _running_logic(setup, **options):
     """A ControllerLogic armed and running on fresh inputs for 1 s at 100 Hz (t, state, fs, last command)."""
-    desired, robot, uv = setup
-    logic = _controller_logic(robot, desired, **options)
-    state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
-    fs = _features(_vision(desired), uv, 1)
+    logic, state, fs = _logic_at_goal(setup, **options)
     t = 0.0
     for _ in range(100):
         t += 0.01
@@ -437,10 +439,8 @@ def test_controller_logic_holds_on_absurd_but_finite_feature_sets_and_never_move
 
 
 def test_controller_logic_holds_on_joint_states_outside_the_limits(setup):
-    desired, robot, uv = setup
-    logic = _controller_logic(robot, desired)
-    fs = _features(_vision(desired), uv, 1)
-    good = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
+    _desired, robot, _uv = setup
+    logic, good, fs = _logic_at_goal(setup)
     t, cycles = _run_logic(logic, 0.0, 100, good, fs)
     moving = np.abs(cycles[-1].command).max()
     assert moving > 1e-3
@@ -456,10 +456,8 @@ def test_controller_logic_holds_on_joint_states_outside_the_limits(setup):
 
 
 def test_controller_logic_re_armed_keeps_its_stack_and_restarts_from_rest(setup):
-    desired, robot, uv = setup
-    logic = _controller_logic(robot, desired)
-    fs = _features(_vision(desired), uv, 1)
-    state = JointStateMsg(1, 0.0, Q_GOAL, np.zeros(6))
+    _desired, robot, _uv = setup
+    logic, state, fs = _logic_at_goal(setup)
     t, cycles = _run_logic(logic, 0.0, 300, state, fs)
     stack_before, events_before = logic.servo.stack, len(logic.events)
     assert np.abs(cycles[-1].command).max() > 1e-3
