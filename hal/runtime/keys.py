@@ -48,6 +48,11 @@ class InvalidRobotName(ValueError):
         super().__init__(f"{name!r} is not a valid name: use letters, digits, '_' and '-' only")
 
 
+def _under_root(path: str, doc: str = "") -> property:
+    """The key ``vservo/<robot>/<path>`` of a :class:`Keys`, as a read-only property."""
+    return property(lambda keys: f"{keys.root}/{path}", doc=doc or f"``vservo/<robot>/{path}``")
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of robot ``robot``."""
@@ -62,72 +67,33 @@ class Keys:
     def root(self) -> str:
         return f"vservo/{self.robot}"
 
-    @property
-    def joint_state(self) -> str:
-        return f"{self.root}/hal/state"
-
-    @property
-    def hal_status(self) -> str:
-        return f"{self.root}/hal/status"
-
-    @property
-    def hal_limits(self) -> str:
-        """Where the HAL answers queries with its arm's joint limits (JSON; ``vservo doctor --cell``)."""
-        return f"{self.root}/hal/limits"
-
-    @property
-    def image(self) -> str:
-        return f"{self.root}/camera/image"
-
-    @property
-    def dots(self) -> str:
-        return f"{self.root}/camera/dots"
-
-    @property
-    def camera_reference(self) -> str:
-        """Where a simulated camera answers queries ``?seq=N`` with the model's projection of
-        the dots in its rendered image N (:class:`sim.camera_publisher.SimCameraPublisher`); a real camera
-        does not answer (``vservo vision`` then needs its intrinsics)."""
-        return f"{self.root}/camera/reference"
-
-    @property
-    def features(self) -> str:
-        return f"{self.root}/vision/features"
-
-    @property
-    def command(self) -> str:
-        return f"{self.root}/controller/command"
-
-    @property
-    def arm_request(self) -> str:
-        return f"{self.root}/controller/arm"
-
-    @property
-    def takeover_request(self) -> str:
-        return f"{self.root}/controller/takeover"
-
-    @property
-    def controller_status(self) -> str:
-        return f"{self.root}/controller/status"
+    joint_state = _under_root("hal/state")
+    hal_status = _under_root("hal/status")
+    hal_limits = _under_root("hal/limits", "Where the HAL answers queries with its arm's joint limits (JSON; ``vservo doctor --cell``).")
+    image = _under_root("camera/image")
+    dots = _under_root("camera/dots")
+    camera_reference = _under_root(
+        "camera/reference",
+        "Where a simulated camera answers queries ``?seq=N`` with the model's projection of the dots in its rendered image N "
+        "(:class:`sim.camera_publisher.SimCameraPublisher`); a real camera does not answer (``vservo vision`` then needs its intrinsics).",
+    )
+    features = _under_root("vision/features")
+    command = _under_root("controller/command")
+    arm_request = _under_root("controller/arm")
+    takeover_request = _under_root("controller/takeover")
+    controller_status = _under_root("controller/status")
+    all_health = _under_root("*/health")
+    all_alive = _under_root("alive/*", "Every program's token (one chunk after ``alive/``).")
 
     def health(self, program: str) -> str:
         if not _NAME.match(program):
             raise InvalidRobotName(program)
         return f"{self.root}/{program}/health"
 
-    @property
-    def all_health(self) -> str:
-        return f"{self.root}/*/health"
-
     def alive(self, program: str) -> str:
         if not _NAME.match(program):
             raise InvalidRobotName(program)
         return f"{self.root}/alive/{program}"
-
-    @property
-    def all_alive(self) -> str:
-        """Every program's token (one chunk after ``alive/``)."""
-        return f"{self.root}/alive/*"
 
     def instance_alive(self, program: str, instance: str) -> str:
         """Token of one instance of ``program`` (a controller's id)."""
