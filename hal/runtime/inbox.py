@@ -53,10 +53,10 @@ class DropCounters:
             return dict(self.by_reason)
 
 
-def decode_counted(payload: bytes | bytearray | memoryview, message_type: type[M], drops: DropCounters) -> M | None:
-    """``payload`` decoded as ``message_type``, or None with the failure counted in ``drops``
-    ("oversize": longer than the type's largest encoding, not read; "version": a version
-    this code does not read; "decode": anything else wrong)."""
+def decode_counted(payload: bytes | bytearray | memoryview, message_type: type[M] | None, drops: DropCounters) -> M | None:
+    """``payload`` decoded as ``message_type`` (None: any registered message), or None with
+    the failure counted in ``drops`` ("oversize": longer than the type's largest encoding,
+    not read; "version": a version this code does not read; "decode": anything else wrong)."""
     try:
         return decode(payload, message_type)
     except OversizeMessage as exc:

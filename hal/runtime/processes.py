@@ -98,29 +98,33 @@ class Program:
 class Watcher:
     """Records, with their receive time [s, monotonic], the decoded messages of some keys
     (for tests, the benchmark and the demo): ``watcher.messages[key]`` is a list of
-    (receive time, message); undecodable payloads are counted in ``bad``."""
+    (receive time, message); undecodable payloads are counted in ``drops`` (by reason) and
+    ``bad`` (in all)."""
 
     def __init__(self, session, keys: Sequence[str]) -> None:
         import threading
 
+        from hal.runtime.inbox import DropCounters
+
         self.lock = threading.Lock()
         self.messages: dict[str, list] = {k: [] for k in keys}
-        self.bad = 0
+        self.drops = DropCounters()
         self._subs = [session.declare_subscriber(k, self._callback(k)) for k in keys]
 
+    @property
+    def bad(self) -> int:
+        """Payloads that did not decode, on every key."""
+        return self.drops.total
+
     def _callback(self, key: str):
-        from hal.runtime.codec import DecodeError, decode
+        from hal.runtime.inbox import decode_counted
 
         def cb(sample) -> None:
             rx = time.monotonic()
-            try:
-                msg = decode(sample.payload.to_bytes())
-            except DecodeError:
+            msg = decode_counted(sample.payload.to_bytes(), None, self.drops)
+            if msg is not None:
                 with self.lock:
-                    self.bad += 1
-                return
-            with self.lock:
-                self.messages[key].append((rx, msg))
+                    self.messages[key].append((rx, msg))
 
         return cb
 

@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+from hal.runtime.inbox import DropCounters, decode_counted
 from hal.runtime.keys import Keys
 from sim.experiments.foxglove_view import (
     FoxgloveView,
@@ -32,7 +33,8 @@ class ZenohRecorder:
 
     ``joint_states`` [(t [s since ``t0``], positions)], ``features`` and ``statuses``
     [(t, message)] are kept for the summary and the figures (``keep_history=False``: only the
-    latest status). Payloads that do not decode are counted in ``undecodable``; messages the
+    latest status). Payloads that do not decode are counted in ``drops`` (by reason) and
+    ``undecodable`` (in all); messages the
     view fails on in ``view_errors`` (the last error, with its type, in ``last_view_error``):
     the callback never raises into Zenoh.
     """
@@ -47,25 +49,26 @@ class ZenohRecorder:
         self.statuses: list = []
         self.hal_status = None
         self.received = 0
-        self.undecodable = 0
+        self.drops = DropCounters()
         self.view_errors = 0
         self.last_view_error = ""
         self.t0 = time.time()
         self._closed = False
         self.sub = session.declare_subscriber(f"{keys.root}/**", self._on_sample)
 
+    @property
+    def undecodable(self) -> int:
+        """Payloads that did not decode."""
+        return self.drops.total
+
     def _on_sample(self, sample) -> None:
         from controller.messages import ControllerStatus
         from hal.messages import HalStatus, JointStateMsg
-        from hal.runtime.codec import DecodeError, decode
         from vision.messages import FeatureSetMsg
 
         t_ns = time.time_ns()
-        try:
-            msg = decode(sample.payload.to_bytes())
-        except DecodeError:
-            with self.lock:
-                self.undecodable += 1
+        msg = decode_counted(sample.payload.to_bytes(), None, self.drops)
+        if msg is None:
             return
         now = t_ns / 1e9
         with self.lock:
