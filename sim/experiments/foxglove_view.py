@@ -46,11 +46,12 @@ __all__ = [
     "start_live_server",
 ]
 
+import functools
 import json
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -200,38 +201,12 @@ class FoxgloveView:
         a message the view does not show, e.g. an arm request, or a thinned image).
 
         :param log_time_ns: receive time [ns since the epoch] (default: now)."""
-        from controller.messages import ControllerStatus
-        from hal.messages import (
-            DotPixelsMsg,
-            HalStatus,
-            ImageMsg,
-            JointStateMsg,
-            JointVelocityCommand,
-        )
-        from hal.runtime.health import NodeHealth
-        from vision.messages import FeatureSetMsg
-
+        handler = _handlers().get(type(msg))
+        if handler is None:
+            return []
         t_ns = time.time_ns() if log_time_ns is None else int(log_time_ns)
         with self._lock:
-            if isinstance(msg, JointStateMsg):
-                return self._joint_state(msg, t_ns)
-            if isinstance(msg, JointVelocityCommand):
-                return self._command(msg, t_ns)
-            if isinstance(msg, ImageMsg):
-                return self._image(msg, t_ns)
-            if isinstance(msg, DotPixelsMsg):
-                return self._dot_pixels(msg, t_ns)
-            if isinstance(msg, FeatureSetMsg):
-                return self._features(msg, t_ns)
-            if isinstance(msg, ControllerStatus):
-                return self._controller_status(msg, t_ns)
-            if isinstance(msg, HalStatus):
-                fields = ("gate", "lifecycle", "controller_id", "stop_reason", "rejected_commands", "arm_count")
-                return self._log_json("/hal/status", {"stamp": msg.stamp, **{f: getattr(msg, f) for f in fields}}, t_ns)
-            if isinstance(msg, NodeHealth):
-                fields = ("program", "state", "rate_hz", "target_rate_hz", "late_cycles", "dropped", "last_error", "uptime_s")
-                return self._log_json("/health", {"stamp": msg.stamp, **{f: getattr(msg, f) for f in fields}}, t_ns)
-            return []
+            return handler(self, msg, t_ns)
 
     def log_entry(self, entry: LogEntry) -> list[str]:
         """One program log entry as a ``foxglove.Log`` on ``/log``."""
@@ -259,6 +234,17 @@ class FoxgloveView:
         from foxglove import messages as fm
 
         return fm.Timestamp.from_epoch_secs(max(float(stamp), 0.0))
+
+    def _hal_status(self, msg, t_ns: int) -> list[str]:
+        return self._log_fields("/hal/status", msg, ("gate", "lifecycle", "controller_id", "stop_reason", "rejected_commands", "arm_count"), t_ns)
+
+    def _health(self, msg, t_ns: int) -> list[str]:
+        fields = ("program", "state", "rate_hz", "target_rate_hz", "late_cycles", "dropped", "last_error", "uptime_s")
+        return self._log_fields("/health", msg, fields, t_ns)
+
+    def _log_fields(self, topic: str, msg, fields: Sequence[str], t_ns: int) -> list[str]:
+        """``msg``'s stamp and ``fields`` as JSON on ``topic``."""
+        return self._log_json(topic, {"stamp": msg.stamp, **{f: getattr(msg, f) for f in fields}}, t_ns)
 
     def _joint_state(self, msg, t_ns: int) -> list[str]:
         from foxglove import messages as fm
@@ -444,6 +430,26 @@ class FoxgloveView:
         """Every event seen so far, in index order."""
         with self._lock:
             return [self._events[i] for i in sorted(self._events)]
+
+
+@functools.cache
+def _handlers() -> dict[type, Callable]:
+    """The view's handler of each message type it shows: ``handler(view, msg, t_ns)``."""
+    from controller.messages import ControllerStatus
+    from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg, JointVelocityCommand
+    from hal.runtime.health import NodeHealth
+    from vision.messages import FeatureSetMsg
+
+    return {
+        JointStateMsg: FoxgloveView._joint_state,
+        JointVelocityCommand: FoxgloveView._command,
+        ImageMsg: FoxgloveView._image,
+        DotPixelsMsg: FoxgloveView._dot_pixels,
+        FeatureSetMsg: FoxgloveView._features,
+        ControllerStatus: FoxgloveView._controller_status,
+        HalStatus: FoxgloveView._hal_status,
+        NodeHealth: FoxgloveView._health,
+    }
 
 
 def event_time(event: dict) -> float:
