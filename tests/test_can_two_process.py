@@ -191,24 +191,26 @@ def test_bringup_motion_and_stop_across_processes(pair):
 
 
 # ------------------------------------------------------------------ faults
-#: protocol -> kind -> (emulator command to inject, command to end it or None, text in the fault)
+#: kind -> (emulator command to inject, command to end it or None, text in the fault), the
+#: faults both protocols' emulators inject alike
+SHARED_FAULTS = {
+    "missing feedback": ("drop 2 on", "drop 2 off", "no feedback"),
+    "frozen feedback": ("freeze 2 on", "freeze 2 off", "stalled feedback"),
+    "extended-id spoof": ("spoof 2 on", "spoof 2 off", "extended"),
+    "fd frame": ("fd 2 on", "fd 2 off", "FD"),
+}
+#: protocol -> kind -> (inject, end or None, text in the fault)
 FAULTS = {
     "cia402": {
         "emcy": ("emcy 2 0x2310", None, "0x2310"),
         "empty emcy": ("empty-emcy 2", None, "empty EMCY"),
         "heartbeat loss": ("heartbeat 2 off", "heartbeat 2 on", "heartbeat"),
-        "missing feedback": ("drop 2 on", "drop 2 off", "no feedback"),
-        "frozen feedback": ("freeze 2 on", "freeze 2 off", "stalled feedback"),
-        "extended-id spoof": ("spoof 2 on", "spoof 2 off", "extended"),
-        "fd frame": ("fd 2 on", "fd 2 off", "FD"),
+        **SHARED_FAULTS,
         "bus-off": ("bus-off", None, "bus-off"),
     },
     "piper": {
         "status loss": ("heartbeat 0 off", "heartbeat 0 on", "heartbeat"),
-        "missing feedback": ("drop 2 on", "drop 2 off", "no feedback"),
-        "frozen feedback": ("freeze 2 on", "freeze 2 off", "stalled feedback"),
-        "extended-id spoof": ("spoof 2 on", "spoof 2 off", "extended"),
-        "fd frame": ("fd 2 on", "fd 2 off", "FD"),
+        **SHARED_FAULTS,
         "joint error": ("joint-error 2", None, "arm status"),
     },
 }
