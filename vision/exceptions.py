@@ -55,16 +55,24 @@ class PoseEstimationError(VisionError):
 
 
 class DetectionError(VisionError):
-    """Root of the dot-detection failures.  ``areas`` are the candidate blob areas [px]."""
+    """Root of the dot-detection failures: ``found`` dots where ``expected`` were wanted,
+    ``areas`` the candidate blob areas [px]. The message says "found N dot(s), expected M"
+    and then the subclass's ``detail``; ``inside`` (the dots inside the image) is said after
+    the count when it matters."""
 
     #: short machine-readable reason, used as ``FeatureSet.lost_reason``
     reason = "detection_failed"
 
-    def __init__(self, message: str, *, expected: int, found: int, areas: Sequence[float] = ()):
+    def __init__(self, detail: str, *, expected: int, found: int, areas: Sequence[float] = (), inside: bool = False):
         self.expected = expected
         self.found = found
         self.areas = [float(a) for a in areas]
-        super().__init__(message)
+        super().__init__(f"found {found} dot(s){' inside the image' if inside else ''}, expected {expected}{detail}")
+
+
+def _px(areas: Sequence[float]) -> list[float]:
+    """Blob areas rounded to 0.1 px, for a message."""
+    return [round(float(a), 1) for a in areas]
 
 
 class TooFewDots(DetectionError):
@@ -74,11 +82,8 @@ class TooFewDots(DetectionError):
 
     def __init__(self, *, expected: int, found: int, areas: Sequence[float] = (), rejected: int = 0):
         self.rejected = rejected
-        super().__init__(
-            f"found {found} dot(s), expected {expected} (blob areas {[round(a, 1) for a in areas]} px, "
-            f"{rejected} blob(s) rejected by size)",
-            expected=expected, found=found, areas=areas,
-        )
+        detail = f" (blob areas {_px(areas)} px, {rejected} blob(s) rejected by size)"
+        super().__init__(detail, expected=expected, found=found, areas=areas)
 
 
 class TooManyDots(DetectionError):
@@ -87,10 +92,7 @@ class TooManyDots(DetectionError):
     reason = "too_many_dots"
 
     def __init__(self, *, expected: int, found: int, areas: Sequence[float] = ()):
-        super().__init__(
-            f"found {found} dots, expected {expected} (blob areas {[round(a, 1) for a in areas]} px)",
-            expected=expected, found=found, areas=areas,
-        )
+        super().__init__(f" (blob areas {_px(areas)} px)", expected=expected, found=found, areas=areas)
 
 
 class AmbiguousDots(DetectionError):
@@ -100,11 +102,8 @@ class AmbiguousDots(DetectionError):
 
     def __init__(self, *, expected: int, found: int, areas: Sequence[float] = (), suspects: Sequence[float] = ()):
         self.suspects = [float(a) for a in suspects]
-        super().__init__(
-            f"found {found} dot(s), expected {expected}; blob(s) of area {[round(a, 1) for a in suspects]} px "
-            f"look like merged dots (all areas {[round(a, 1) for a in areas]} px)",
-            expected=expected, found=found, areas=areas,
-        )
+        detail = f"; blob(s) of area {_px(suspects)} px look like merged dots (all areas {_px(areas)} px)"
+        super().__init__(detail, expected=expected, found=found, areas=areas)
 
 
 class DotsOutOfImage(DetectionError):
@@ -114,10 +113,7 @@ class DotsOutOfImage(DetectionError):
 
     def __init__(self, *, expected: int, found: int, on_border: int, areas: Sequence[float] = ()):
         self.on_border = on_border
-        super().__init__(
-            f"found {found} dot(s) inside the image, expected {expected}; {on_border} blob(s) touch the border",
-            expected=expected, found=found, areas=areas,
-        )
+        super().__init__(f"; {on_border} blob(s) touch the border", expected=expected, found=found, areas=areas, inside=True)
 
 
 class SourceError(VisionError):
