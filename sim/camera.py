@@ -83,7 +83,10 @@ class CameraFrame:
 
 
 def camera_mode_report(requested: str = "rendered") -> tuple[str, str]:
-    """(mode the sim camera will use, reason), for ``vservo doctor``."""
+    """(mode the sim camera will use, reason) for a ``requested`` mode: ``rendered`` or
+    ``auto`` give ``rendered`` when offscreen GL works in this process, else ``analytic``
+    (reason ``fallback: <why>``). The one answer of ``vservo doctor``, of ``auto`` in the
+    programs (:func:`sim.camera_publisher.choose_camera_mode`) and of the demo."""
     if requested == "analytic":
         return "analytic", "requested"
     ok, reason = rendering_available()

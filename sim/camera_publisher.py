@@ -17,13 +17,13 @@ from hal.runtime.node import NodeRuntime
 
 
 def choose_camera_mode(requested: str) -> str:
-    """``auto`` -> ``rendered`` when offscreen GL works in this process, else ``analytic``."""
+    """``auto`` -> ``rendered`` when offscreen GL works in this process, else ``analytic``
+    (:func:`sim.camera.camera_mode_report`); any other mode as it is."""
     if requested != "auto":
         return requested
-    from sim.gl import rendering_available
+    from sim.camera import camera_mode_report
 
-    ok, _why = rendering_available()
-    return "rendered" if ok else "analytic"
+    return camera_mode_report(requested)[0]
 
 
 #: how many of the latest rendered frames' dot projections the camera keeps for queries

@@ -162,16 +162,17 @@ def _choose_camera(requested: str, say) -> str | None:
     "rendered" was asked and cannot work."""
     if requested not in ("auto", "rendered"):
         return requested
-    from sim.gl import rendering_available
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before sim.camera imports mujoco
+    from sim.camera import camera_mode_report
 
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    ok, why = rendering_available()
-    if not ok:
+    mode, reason = camera_mode_report(requested)
+    if mode != "rendered":
+        why = reason.removeprefix("fallback: ")
         if requested == "rendered":
             say(f"vservo demo: offscreen rendering unavailable ({why}); use --camera analytic")
             return None
         say(f"offscreen rendering unavailable ({why}): analytic camera")
-    return "rendered" if ok else "analytic"
+    return mode
 
 
 def run(args: argparse.Namespace) -> int:
