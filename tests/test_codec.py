@@ -4,7 +4,6 @@ a DecodeError, and a consumer that counts and drops."""
 
 import dataclasses
 import json
-import inspect
 import struct
 from dataclasses import dataclass
 from typing import ClassVar
@@ -274,41 +273,19 @@ def test_inbox_counts_and_drops_bad_payloads():
     assert box.latest()[0].seq == 1 and box.received == 1 and len(box.drain()) == 1 and box.drain() == []
 
 
-# -- the compiled fast path (Layout) against the checked reader ---------------------------
-from hal.runtime.codec import _decode_checked, _nonfinite_bits, all_finite
-
-
-def _same_outcome(payload: bytes):
-    """decode (fast path first) and the checked reader agree: the same message, or the
-    same error class and text."""
-    try:
-        fast = decode(payload)
-    except DecodeError as exc:
-        with pytest.raises(type(exc)) as checked:
-            _decode_checked(payload)
-        assert str(checked.value) == str(exc)
-        return None
-    _equal(fast, _decode_checked(payload))
-    return fast
+# -- the layouts: one engine writes, reads and checks -------------------------------------
+from hal.runtime.codec import all_finite
 
 
 @pytest.mark.parametrize("msg", examples(), ids=lambda m: m.SCHEMA)
-def test_fast_path_decodes_what_the_checked_reader_decodes(msg):
-    out = _same_outcome(encode(msg))
-    _equal(msg, out)
-    assert encode(out) == encode(msg)
-
-
-@settings(max_examples=400, deadline=None, derandomize=True)
-@given(st.data())
-def test_fast_path_and_checked_reader_agree_on_mutated_payloads(data):
-    raw = bytearray(encode(data.draw(st.sampled_from(examples()))))
-    for _ in range(data.draw(st.integers(1, 3))):
-        i = data.draw(st.integers(0, len(raw) - 1))
-        raw[i] = data.draw(st.integers(0, 255))
-    cut = data.draw(st.integers(0, len(raw)))
-    _same_outcome(bytes(raw[:cut]))
-    _same_outcome(bytes(raw))
+def test_truncation_names_the_field_it_ends_in(msg):
+    """Every cut of a valid payload names the field (or header part) the payload ends in."""
+    data = encode(msg)
+    names = {f.name for f in type(msg).FIELDS} | {"magic", "codec version", "schema length", "schema", "schema version"}
+    for cut in range(len(data)):
+        with pytest.raises(TruncatedMessage) as err:
+            decode(data[:cut])
+        assert err.value.field in names and err.value.needed > 0
 
 
 def test_decoded_arrays_are_read_only_views_of_a_bytes_payload_and_copies_of_others():
@@ -344,119 +321,21 @@ def test_all_finite_is_exact_even_when_the_sum_overflows():
 
 
 def test_consecutive_fixed_fields_share_one_struct():
-    segments = HalStatus.LAYOUT.segments
-    assert [type(s).__name__ for s in segments] == ["_FixedRun", "_Text", "_Text", "_Text", "_Text", "_FixedRun", "_Text", "_FixedRun", "_Text", "_FixedRun"]
-    assert segments[0].struct.format == "<Qd"
+    from hal.runtime.codec_layout import RUN, TEXT
+
+    steps = HalStatus.LAYOUT.steps
+    assert [step[0] for step in steps] == [RUN, TEXT, TEXT, TEXT, TEXT, RUN, TEXT, RUN, TEXT, RUN]
+    assert steps[0][1].format == "<Qd"
     assert JointStateMsg.LAYOUT.header == b"VS\x01" + bytes([len(JointStateMsg.SCHEMA)]) + JointStateMsg.SCHEMA.encode() + b"\x01\x00"
 
 
-def _joint_state_payload(positions, velocities) -> bytes:
+def _joint_state_payload(positions, velocities, seq=7, stamp=1.5) -> bytes:
     """A joint-state payload written by hand (any shapes and values, even ones the message
     refuses)."""
-    parts = [JointStateMsg.LAYOUT.header, struct.pack("<Qd", 7, 1.5)]
+    parts = [JointStateMsg.LAYOUT.header, struct.pack("<Qd", seq, stamp)]
     for a in (np.asarray(positions, float), np.asarray(velocities, float)):
-        parts += [struct.pack("<BI", 1, a.size), a.tobytes()]
+        parts += [struct.pack("<B" + "I" * a.ndim, a.ndim, *a.shape), a.tobytes()]
     return b"".join(parts)
-
-
-def test_a_payload_length_once_decoded_is_read_whole_and_still_checked():
-    good = JointStateMsg(7, 1.5, np.arange(6.0), -np.arange(6.0))
-    assert _joint_state_payload(good.positions, good.velocities) == encode(good)
-    _equal(decode(encode(good)), good)
-    plan = JointStateMsg.LAYOUT.plans_by_length[len(encode(good))]
-    assert plan is JointStateMsg.LAYOUT.plans[((6,), (6,))] and plan.size == len(encode(good))
-    assert plan.source.count("unpack_from") == 1  # every number in one unpack
-    _equal(plan.take(encode(good)), good)
-    _equal(_same_outcome(encode(good)), good)  # through the plan
-    huge_payload = _joint_state_payload(np.full(6, 1e308), np.full(6, -np.finfo(float).max))  # finite, whatever their sum
-    huge = plan.take(huge_payload)  # the finiteness test reads the bits: exact
-    assert huge is not None and huge.positions[0] == 1e308 and huge.velocities[0] == -np.finfo(float).max
-    _equal(_same_outcome(huge_payload), huge)
-    subnormal_payload = _joint_state_payload(np.full(6, 5e-324), np.full(6, -0.0))
-    _equal(plan.take(subnormal_payload), _decode_checked(subnormal_payload))
-    for positions, velocities in (
-        (np.r_[np.nan, np.ones(5)], np.ones(6)),
-        (np.ones(6), np.r_[np.ones(5), -np.inf]),
-        (np.ones(6), np.r_[np.ones(5), np.inf]),
-        (np.r_[np.ones(3), -np.nan, np.ones(2)], np.ones(6)),
-        (np.ones(5), np.ones(7)),  # the same length, dimension "n" disagrees
-        (np.ones(0), np.ones(12)),
-    ):
-        payload = _joint_state_payload(positions, velocities)
-        assert len(payload) == len(encode(good))
-        assert plan.take(payload) is None
-        assert _same_outcome(payload) is None
-    assert JointStateMsg.LAYOUT.plans_by_length[len(encode(good))] is plan
-    assert not ImageMsg.LAYOUT.plannable and not ControllerStatus.LAYOUT.plannable  # bytes, str[]: segment by segment
-    assert HalStatus.LAYOUT.plannable and JointVelocityCommand.LAYOUT.plannable
-
-
-# -- the generated build (Layout.init) and plan reader (_Plan.take) against the generic ones
-
-
-def _plannable_examples():
-    return [m for m in examples() if type(m).LAYOUT.plannable]
-
-
-def _built_generically(cls, values):
-    """A message of ``values`` (in field order) made by the generic ``__post_init__``
-    (:meth:`Layout.prepare`) instead of the generated ``__init__``."""
-    msg = object.__new__(cls)
-    msg.__dict__.update(zip(cls.LAYOUT.names, values))
-    cls.LAYOUT.prepare(msg)
-    return msg
-
-
-def _random_values(cls, draw_rng):
-    """Valid field values of ``cls`` (plannable) of random sizes, texts and numbers."""
-    dims, values = {}, []
-    for f in cls.FIELDS:
-        if f.kind == "u64":
-            values.append(int(draw_rng.integers(0, 2**63)) * 2 + int(draw_rng.integers(0, 2)))
-        elif f.kind == "i64":
-            values.append(int(draw_rng.integers(-(2**62), 2**62)))
-        elif f.kind == "f64":
-            values.append(float(draw_rng.normal() * 10.0 ** draw_rng.integers(-3, 6)))
-        elif f.kind == "bool":
-            values.append(bool(draw_rng.integers(0, 2)))
-        elif f.kind == "f64[]":
-            shape = tuple(want if type(want) is int else dims.setdefault(want, int(draw_rng.integers(1, 9))) if want else int(draw_rng.integers(1, 9)) for want in f.shape)
-            values.append(draw_rng.normal(size=shape) * 100.0)
-        else:
-            text = "".join(draw_rng.choice(list("abcé-Ω 0"), size=int(draw_rng.integers(1, 12))))
-            values.append(json.dumps({"text": text}) if f.kind == "json" else text)
-    return values
-
-
-@pytest.mark.parametrize("msg", _plannable_examples(), ids=lambda m: m.SCHEMA)
-def test_generated_build_writes_the_payload_of_the_generic_encoder(msg):
-    cls = type(msg)
-    cls.LAYOUT.clear_plans()  # a cache: room for the signatures of this test (at most _MAX_PLANS)
-    r = np.random.default_rng(3)
-    for trial in range(12):
-        values = [getattr(msg, f.name) for f in cls.FIELDS] if trial == 0 else _random_values(cls, r)
-        if trial == 0:
-            values = [np.array(v) if isinstance(v, np.ndarray) else v for v in values]
-        try:
-            generic = _built_generically(cls, values)
-        except ValueError:  # the message's own validate() refuses these random values
-            with pytest.raises(ValueError):
-                cls(*values)
-            continue
-        fast = cls(*values)
-        assert fast._payload is not None and generic._payload is None  # built by the plan, kept
-        _equal(fast, generic)
-        assert encode(fast) == b"".join(cls.LAYOUT.encode_parts(generic)) == b"".join(cls.LAYOUT.encode_parts(fast))
-        for f in cls.FIELDS:
-            if f.kind == "f64[]":
-                a = getattr(fast, f.name)
-                assert a.dtype == np.float64 and not a.flags.writeable
-                with pytest.raises(ValueError):
-                    a.setflags(write=True)  # a view of the payload, which is bytes
-        out = cls.LAYOUT.plans[cls.LAYOUT.signature(values)].take(encode(fast))  # the plan the build made
-        assert out is not None and encode(out) == encode(fast)
-        _equal(out, _decode_checked(encode(fast)))
-        _equal(decode(encode(fast), cls), out)
 
 
 def _error_of(make, *args):
@@ -468,73 +347,33 @@ def _error_of(make, *args):
     return None
 
 
-def test_generated_build_refuses_what_the_generic_one_refuses_with_the_same_errors():
+def test_decoding_refuses_what_building_refuses_with_the_same_error():
+    """The field checks are one: a payload written by hand with values the message refuses
+    raises, on decoding, the InvalidField that building the message with them raises."""
     q = np.linspace(-1.0, 1.0, 6)
-    bad = {
-        JointStateMsg: [
-            (1, 0.0, np.r_[np.nan, q[1:]], q), (1, 0.0, q, np.r_[q[:5], np.inf]), (1, np.inf, q, q), (1, np.nan, q, q),
-            (1, 0.0, q, q[:5]), (1, 0.0, q.reshape(2, 3), q), (-1, 0.0, q, q), (2**64, 0.0, q, q), (True, 0.0, q, q),
-            (1, "0", q, q), (1, 0.0, np.zeros(0), np.zeros(0)), (1, 0.0, np.array(["a"] * 6), q), (1, 0.0, None, q),
-        ],
-        JointVelocityCommand: [
-            (1, 0.0, "", q, 0.0), (1, 0.0, "ctl", q, np.inf), (1, 0.0, 3, q, 0.0), (1, 0.0, "ctl", np.r_[q, np.nan], 0.0),
-            (1, 0.0, "ctl", q.reshape(3, 2), 0.0),
-        ],
-        DotPixelsMsg: [(1, 0.0, 640, 480, True, np.zeros((4, 3))), (1, 0.0, 640, 480, 1, np.zeros((4, 2))), (1, 0.0, 640, -1, True, np.zeros((4, 2)))],
-        HalStatus: [(1, 0.0, "flying", "active", "", "", 0, 0), (1, 0.0, "armed", "active", "", "", -3, 0)],
-    }
-    for cls, cases in bad.items():
-        for values in cases:
-            expected = _error_of(_built_generically, cls, list(values))
-            assert expected is not None, (cls, values)
-            assert _error_of(cls, *values) == expected, (cls, values)
-
-
-def test_generated_build_falls_back_to_the_generic_checks_on_other_types_and_layouts():
-    for msg in (
-        JointStateMsg(np.uint64(1), 0, [0.0] * 6, np.arange(6)),  # numpy int, int stamp, a list, int elements
-        JointStateMsg(1, 0.0, np.ones(6, np.float32), np.ones(6).astype(object)),
-        JointStateMsg(1, 0.0, np.arange(12.0)[::2], np.ones(6)),  # not C-contiguous: copied by the generic build
-        JointStateMsg(1, 0.0, np.ones(6), np.ones(6).astype(">f8")),  # big-endian
-        DotPixelsMsg(1, 0.0, 4, 4, np.bool_(True), np.asfortranarray(np.ones((3, 2)))),
-        DotPixelsMsg(1, 0.0, 4, 4, True, np.asfortranarray(np.arange(6.0).reshape(3, 2))),  # Fortran order
-    ):
-        assert msg._payload is None
-        _equal(decode(encode(msg)), msg)
-    np.testing.assert_array_equal(JointStateMsg(1, 0.0, np.arange(12.0)[::2], np.ones(6)).positions, np.arange(0.0, 12.0, 2.0))
-
-
-def test_the_bit_test_of_finiteness_agrees_with_numpy_on_every_kind_of_float64():
-    r = np.random.default_rng(5)
-    special = np.array([0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, np.finfo(float).max, -np.finfo(float).max, np.inf, -np.inf, np.nan, -np.nan])
-    nan_payloads = (np.uint64(0x7FF0000000000001) | r.integers(0, 2**51, size=8, dtype=np.uint64)).view(np.float64)  # quiet and signalling NaNs
-    pool = np.concatenate([special, nan_payloads, r.integers(0, 2**64, size=200, dtype=np.uint64).view(np.float64)])
-    for trial in range(300):
-        numbers = r.choice(pool, size=int(r.integers(1, 9)))
-        skip = int(r.integers(0, 6))  # numbers at any byte offset, other bytes around them
-        payload = bytes(r.integers(0, 256, size=skip, dtype=np.uint8)) + b"".join(
-            x.tobytes() + bytes(r.integers(0, 256, size=3, dtype=np.uint8)) for x in numbers
-        )
-        exponents, carries, signs = _nonfinite_bits([skip + 11 * k for k in range(len(numbers))])
-        nonfinite = bool(((int.from_bytes(payload, "little") & exponents) + carries) & signs)
-        assert nonfinite == (not np.isfinite(numbers).all()), (trial, numbers)
-    assert _nonfinite_bits([]) == (0, 0, 0)
-
-
-def test_generated_build_takes_huge_finite_numbers_and_refuses_every_non_finite_one():
     huge = np.r_[np.full(3, np.finfo(float).max), np.full(3, -1e308)]  # finite, whatever their sum
-    msg = JointStateMsg(1, 1e308, huge, huge)
-    assert msg._payload is not None  # the fast path: its finiteness test reads the bits, exact
-    _equal(decode(encode(msg)), msg)
-    _equal(msg, _built_generically(JointStateMsg, [1, 1e308, huge, huge]))
+    _equal(decode(_joint_state_payload(huge, huge)), JointStateMsg(7, 1.5, huge, huge))
+    for positions, velocities, stamp in (
+        (np.r_[np.nan, q[1:]], q, 1.5), (q, np.r_[q[:5], np.inf], 1.5), (q, np.r_[q[:5], -np.inf], 1.5),
+        (q, q, np.inf), (q, q, np.nan), (q, q[:5], 1.5), (q.reshape(2, 3), q, 1.5), (np.zeros(0), np.zeros(12), 1.5),
+    ):
+        built = _error_of(JointStateMsg, 7, stamp, positions, velocities)
+        assert built is not None and built[0] is InvalidField, (positions, velocities, stamp)
+        assert _error_of(decode, _joint_state_payload(positions, velocities, stamp=stamp)) == built
     for bad in (np.nan, -np.nan, np.inf, -np.inf):
-        for i in range(6):
-            values = np.ones(6)
-            values[i] = bad
-            with pytest.raises(InvalidField, match="velocities.*NaN or infinite"):
-                JointVelocityCommand(1, 0.0, "ctl", values, 0.0)
         with pytest.raises(InvalidField, match="source_stamp.*not finite"):
             JointVelocityCommand(1, 0.0, "ctl", np.ones(6), bad)
+    with pytest.raises(InvalidField, match="bool byte is 2"):
+        decode(_with_bool_byte(2))
+
+
+def _with_bool_byte(value: int) -> bytes:
+    """A valid dot-pixels payload whose ``visible`` byte is ``value``."""
+    shown, hidden = (encode(DotPixelsMsg(6, 4.0, 640, 480, visible, np.ones((4, 2)))) for visible in (True, False))
+    (at,) = [i for i, (a, b) in enumerate(zip(shown, hidden)) if a != b]  # the one byte that differs
+    data = bytearray(shown)
+    data[at] = value
+    return bytes(data)
 
 
 def test_a_rebuilt_message_writes_a_new_payload():
@@ -544,42 +383,7 @@ def test_a_rebuilt_message_writes_a_new_payload():
     np.testing.assert_array_equal(decode(encode(other)).velocities, np.ones(6))
 
 
-@settings(max_examples=400, deadline=None, derandomize=True)
-@given(st.data())
-def test_what_a_plan_takes_the_checked_reader_reads_the_same(data):
-    msg = data.draw(st.sampled_from(_plannable_examples()))
-    raw = bytearray(encode(msg))
-    plan = type(msg).LAYOUT.plans_by_length[len(raw)]
-    for _ in range(data.draw(st.integers(1, 3))):
-        raw[data.draw(st.integers(len(type(msg).LAYOUT.header), len(raw) - 1))] = data.draw(st.integers(0, 255))
-    try:
-        taken = plan.take(bytes(raw))
-    except ValueError:  # invalid UTF-8 or JSON, or validate() refuses: as None, decode's fallback
-        taken = None
-    try:
-        checked = _decode_checked(bytes(raw))
-    except DecodeError:
-        assert taken is None
-        return
-    if taken is not None:
-        _equal(taken, checked)
-
-
-def test_the_generated_init_takes_the_dataclass_parameters():
-    for cls in registered_schemas().values():
-        if not cls.LAYOUT.plannable:
-            continue
-        parameters = list(inspect.signature(cls).parameters.values())
-        assert [p.name for p in parameters] == [f.name for f in dataclasses.fields(cls)]
-        assert [p.default for p in parameters] == [inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default for f in dataclasses.fields(cls)]
-    cmd = JointVelocityCommand(velocities=np.ones(6), controller_id="ctl", stamp=2.0, seq=4)
-    assert cmd._payload is not None and cmd.source_stamp == 0.0
-    _equal(decode(encode(cmd)), JointVelocityCommand(4, 2.0, "ctl", [1.0] * 6, 0.0))
-    with pytest.raises(TypeError):
-        JointVelocityCommand(1, 2.0, "ctl")  # velocities missing, as with the dataclass __init__
-
-
-def test_a_message_the_generator_cannot_take_keeps_the_dataclass_init_and_the_generic_checks():
+def test_keyword_only_messages_and_any_field_names_are_encoded_and_decoded():
     @dataclass(frozen=True, kw_only=True)
     class KeywordOnly(Message):
         SCHEMA: ClassVar[str] = "vservo.test.KeywordOnly"
@@ -588,23 +392,22 @@ def test_a_message_the_generator_cannot_take_keeps_the_dataclass_init_and_the_ge
         values: np.ndarray = wire("f64[]", (None,), max_len=16)
 
     @dataclass(frozen=True)
-    class NamedLikeTheGenerator(Message):
-        SCHEMA: ClassVar[str] = "vservo.test.NamedLikeTheGenerator"
+    class NamedLikeInternals(Message):
+        SCHEMA: ClassVar[str] = "vservo.test.NamedLikeInternals"
         VERSION: ClassVar[int] = 1
         plan: int = wire("u64")
         values: np.ndarray = wire("f64[]", (None,), max_len=16)
 
+    from hal.runtime import codec_registry
+
     try:
-        for cls in (register(KeywordOnly), register(NamedLikeTheGenerator)):
-            assert not cls.LAYOUT.plannable and cls.LAYOUT.init is None
+        for cls in (register(KeywordOnly), register(NamedLikeInternals)):
             msg = cls(**{cls.FIELDS[0].name: 3, "values": np.arange(3.0)})
-            assert msg._payload is None and not msg.values.flags.writeable
+            assert not msg.values.flags.writeable
             _equal(decode(encode(msg), cls), msg)
             with pytest.raises(InvalidField, match="values"):
                 cls(**{cls.FIELDS[0].name: 3, "values": np.array([np.nan])})
     finally:
-        from hal.runtime import codec
-
-        for cls in (KeywordOnly, NamedLikeTheGenerator):
-            codec._REGISTRY.pop(cls.SCHEMA, None)
-            codec._LAYOUTS.pop(cls.LAYOUT.header, None)
+        for cls in (KeywordOnly, NamedLikeInternals):
+            codec_registry.REGISTRY.pop(cls.SCHEMA, None)
+            codec_registry.LAYOUTS.pop(cls.LAYOUT.header, None)

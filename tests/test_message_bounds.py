@@ -24,7 +24,6 @@ from hal.runtime.codec import (
     InvalidField,
     Message,
     OversizeMessage,
-    _decode_checked,
     clip_utf8,
     decode,
     register,
@@ -79,12 +78,12 @@ def _set_u32_before(payload: bytes, content: bytes, length: int, grow: int) -> b
 
 
 def _refused_by_every_path(payload: bytes, cls, field: str):
-    """The fast decoder and the checked reader both refuse ``payload``, naming ``field``."""
-    with pytest.raises(InvalidField, match=field) as fast:
+    """The decoder refuses ``payload``, naming ``field``, with and without the expected type."""
+    with pytest.raises(InvalidField, match=field) as typed:
         decode(payload, cls)
-    with pytest.raises(InvalidField, match=field) as checked:
-        _decode_checked(payload, cls)
-    assert str(fast.value) == str(checked.value) and "over the bound" in str(fast.value)
+    with pytest.raises(InvalidField, match=field) as untyped:
+        decode(payload)
+    assert str(typed.value) == str(untyped.value) and "over the bound" in str(typed.value)
 
 
 def test_a_text_one_byte_over_its_bound_is_refused_on_every_path_even_in_a_payload_under_the_largest():
@@ -134,7 +133,7 @@ def test_a_list_over_its_items_or_an_item_over_its_length_is_refused():
 
 def test_a_payload_over_the_types_largest_is_refused_before_it_is_read():
     huge = ArmRequest(1, 0.0, "c" * 64).encode().replace(b"c" * 64, b"c" * (10 << 20))
-    for reader in (lambda p: decode(p, ArmRequest), decode, _decode_checked):
+    for reader in (lambda p: decode(p, ArmRequest), decode):
         with pytest.raises(OversizeMessage) as exc:
             reader(huge)
         assert exc.value.max_size == ArmRequest.LAYOUT.max_size and exc.value.size == len(huge)
