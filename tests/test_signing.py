@@ -87,6 +87,42 @@ def test_a_controller_s_signed_commands_pass_and_each_refusal_is_counted_by_reas
     assert _check(verifier, KEYS.command, p, a.attachment(KEYS.command, p)) and verifier.accepted == 2
 
 
+def test_a_certificate_over_its_budget_is_dropped_before_its_signature_is_checked(certs):
+    from hal.runtime.inbox import Budget
+    from hal.runtime.signing import NEW_CERTIFICATE_BUDGET, SignatureVerifier, pack_attachment
+
+    now = [100.0]
+    drops = DropCounters()
+    from cryptography import x509
+
+    ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+    verifier = SignatureVerifier(ca, drops, budget=Budget(rate=10.0, burst=5.0), monotonic=lambda: now[0])
+    a, b = _signer(certs, "controller-a"), _signer(certs, "controller-b")
+    a_id, b_id = a.instance_id("aa"), b.instance_id("bb")
+    checked = []
+    real_check = verifier._certificate
+    verifier._certificate = lambda der: checked.append(der) or real_check(der)  # counts what reaches the costly checks
+    forged = _command(1, a_id, v=0.5)  # a payload the signature below does not cover
+    attachment = a.attachment(KEYS.command, _command(1, a_id))
+    for _ in range(50):  # a flood of well-formed messages, badly signed, under a valid certificate
+        assert not _check(verifier, KEYS.command, forged, attachment)
+    assert drops.by_reason == {"signature": 5, "rate_signer": 45} and len(checked) == 5
+    for seq in range(1, 4):  # another certificate's budget is its own
+        p = _command(seq, b_id)
+        assert _check(verifier, KEYS.command, p, b.attachment(KEYS.command, p))
+    now[0] += 1.0  # the flooding certificate's budget refills at its rate: 10 more
+    p = _command(2, a_id)
+    assert _check(verifier, KEYS.command, p, a.attachment(KEYS.command, p))
+    # certificates never seen before: at most NEW_CERTIFICATE_BUDGET checked against the CA together
+    before = dict(drops.by_reason)
+    for k in range(100):
+        assert not _check(verifier, KEYS.command, p, pack_attachment(b"\0" * 64, b"not a certificate %d" % k))
+    assert drops.by_reason["signature"] - before["signature"] == NEW_CERTIFICATE_BUDGET.burst
+    assert drops.by_reason["rate_signer"] - before["rate_signer"] == 100 - NEW_CERTIFICATE_BUDGET.burst
+    p = _command(5, b_id)  # a certificate verified before waits for none of them
+    assert _check(verifier, KEYS.command, p, b.attachment(KEYS.command, p))
+
+
 def test_a_certificate_speaks_only_for_the_ids_it_names(certs):
     """controller-b cannot sign for controller-a's id (armed or not), nor for a bare session
     id; a certificate that is not a controller's (vision, router) signs for nothing."""
@@ -158,8 +194,13 @@ def test_an_expired_certificate_signs_nothing(certs):
 
 def test_sign_and_verify_cost_per_command(certs):
     """The cost of a signature on the controller's side and of its check in the HAL's
-    callback (the certificate cached), per command [µs]."""
-    verifier, _drops = _verifier(certs)
+    callback (the certificate cached), per command [µs]: back to back, faster than a
+    certificate's budget allows (no controller sends at 1 kHz), so without it."""
+    from hal.runtime.inbox import Budget
+    from hal.runtime.signing import SignatureVerifier
+
+    verifier = SignatureVerifier.from_dir(certs, DropCounters())
+    verifier.budget = Budget(rate=1e9, burst=1e9)
     a = _signer(certs, "controller-a")
     cid = a.instance_id("cafe")
     sign_us, verify_us = [], []

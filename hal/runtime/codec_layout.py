@@ -28,7 +28,6 @@ import math
 import struct
 import sys
 from collections.abc import Callable, Sequence
-from operator import attrgetter, itemgetter
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -54,7 +53,6 @@ from hal.runtime.codec_plans import (
     PAYLOAD,
     Plan,
     arg_types,
-    nonfinite_masks,
     plannable,
 )
 
@@ -83,12 +81,10 @@ def all_finite(a: np.ndarray) -> bool:
     return bool(np.isfinite(a).all())
 
 
-def field_check(schema: str, f: Field, *, numbers: bool = True) -> Callable[[Any, dict[str, int]], None]:
+def field_check(schema: str, f: Field) -> Callable[[Any, dict[str, int]], None]:
     """The check of field ``f`` of message ``schema``: ``check(value, dims)`` raises
-    :class:`InvalidField`; ``dims`` collects the named dimensions seen so far.  ``numbers``
-    False: an array's rank, shape and dimensions only, not the finiteness of its numbers
-    (which the layouts test for every array of a message at once, :func:`nonfinite_masks`)."""
-    name, kind, finite = f.name, f.kind, f.finite and numbers
+    :class:`InvalidField`; ``dims`` collects the named dimensions seen so far."""
+    name, kind, finite = f.name, f.kind, f.finite
     if kind == "f64[]":
         assert f.shape is not None
         shape, ndim, max_len = f.shape, len(f.shape), f.max_len
@@ -162,10 +158,6 @@ def field_check(schema: str, f: Field, *, numbers: bool = True) -> Callable[[Any
 #: the steps of a layout (see :class:`Layout`): a run of fixed-size fields, a text (``str`` or
 #: ``json``), a byte string, a list of texts, a float64 array
 RUN, TEXT, BYTES, STRS, ARRAY = range(5)
-#: the Python type a fixed-size kind's value has once checked (and once read)
-_SCALAR_TYPES = {"u64": int, "i64": int, "f64": float, "bool": bool}
-#: most sets of masks (:func:`nonfinite_masks`) a layout keeps, one per placement of its arrays
-_MAX_MASKS = 32
 
 
 def _text(schema: str, field: str, raw: bytes) -> str:
@@ -175,24 +167,14 @@ def _text(schema: str, field: str, raw: bytes) -> str:
         raise InvalidField(schema, field, f"invalid UTF-8: {exc.reason}") from None
 
 
-def _run_step(schema: str, fields: Sequence[Field], checks: Sequence[Callable]) -> tuple:
-    """The step of consecutive fixed-size ``fields``: (RUN, struct, names, their checked
-    Python types, the indices of the finite f64 ones and of the bools, each field's end
-    [bytes] within the run, their checks)."""
+def _run_step(fields: Sequence[Field], checks: Sequence[Callable]) -> tuple:
+    """The step of consecutive fixed-size ``fields``: (RUN, struct, names, each field's end
+    [bytes] within the run, their checks, the indices of the bools, of the finite f64)."""
     st = struct.Struct("<" + "".join(FORMAT[f.kind] for f in fields))
-    ends, offset = [], 0
-    for f in fields:
-        offset += struct.calcsize("<" + FORMAT[f.kind])
-        ends.append(offset)
-    names = tuple(f.name for f in fields)
+    ends = tuple(struct.calcsize("<" + "".join(FORMAT[f.kind] for f in fields[: k + 1])) for k in range(len(fields)))
+    bools = tuple(i for i, f in enumerate(fields) if f.kind == "bool")
     finite = tuple(i for i, f in enumerate(fields) if f.kind == "f64" and f.finite)
-    get = attrgetter(*names)
-    # the values as a tuple, and the finite ones' sum (finite exactly when each is, barring an
-    # overflow, which the checks then tell apart), without a Python-level loop
-    values_of = get if len(names) > 1 else (lambda msg: (get(msg),))
-    finite_of = itemgetter(*finite) if len(finite) > 1 else (lambda v: (v[finite[0]],)) if finite else None
-    return (RUN, st, names, tuple(_SCALAR_TYPES[f.kind] for f in fields), finite_of,
-            tuple(i for i, f in enumerate(fields) if f.kind == "bool"), tuple(ends), tuple(checks), values_of, finite)
+    return (RUN, st, tuple(f.name for f in fields), ends, tuple(checks), bools, finite)
 
 
 class Layout:
@@ -206,9 +188,7 @@ class Layout:
     ``steps``: the fields in order, consecutive fixed-size ones merged into one
     ``struct.Struct`` (a RUN), each other field one step (TEXT, BYTES, STRS, ARRAY);
     ``checks``: one per field (:func:`field_check`), the same for a message built and one
-    read.  Both directions go through the steps in one loop each, the common case (values of
-    the declared types, finite) tested at once per run of numbers, the field checks then
-    naming what is wrong."""
+    read.  Both directions go through the steps in one loop each, every field checked."""
 
     def __init__(self, cls: type[Message], *, direct: bool) -> None:
         self.cls = cls
@@ -222,7 +202,7 @@ class Layout:
 
         def end_run() -> None:
             if run:
-                steps.append(_run_step(cls.SCHEMA, [cls.FIELDS[i] for i in run], [self.checks[i] for i in run]))
+                steps.append(_run_step([cls.FIELDS[i] for i in run], [self.checks[i] for i in run]))
                 run.clear()
 
         for i, f in enumerate(cls.FIELDS):
@@ -240,7 +220,7 @@ class Layout:
             else:
                 assert f.shape is not None
                 head = struct.Struct("<B" + "I" * len(f.shape))
-                steps.append((ARRAY, f.name, len(f.shape), head, field_check(cls.SCHEMA, f, numbers=False), f.finite, check))
+                steps.append((ARRAY, f.name, len(f.shape), head, check))
         end_run()
         self.steps = tuple(steps)
         #: (name, bound [bytes]) of the ``clip=True`` texts, cut to it by :meth:`prepare`
@@ -253,9 +233,6 @@ class Layout:
         #: build decoded messages without calling ``__init__`` (unless the class has its own
         #: ``__post_init__``): :meth:`read` has made every check ``prepare`` would make
         self.direct = direct
-        #: the masks of :func:`nonfinite_masks` by the (offset, size) of the finite arrays
-        self.masks: dict[tuple, tuple[int, int, int]] = {}
-        self.finite_arrays = tuple(f.name for f in cls.FIELDS if f.kind == "f64[]" and f.finite)
         #: messages of numbers, texts and float64 arrays (no ``bytes``, no ``str[]``, no
         #: ``__post_init__`` of their own) are built and read by one
         #: :class:`~hal.runtime.codec_plans.Plan` per signature (see :meth:`plan_for`)
@@ -315,28 +292,6 @@ class Layout:
                     return False
         return True
 
-    def _arrays_finite(self, buf: bytes, spans: list) -> bool:
-        """Whether the finite arrays at ``spans`` ((offset [bytes], size) each) of the payload
-        ``buf`` hold only finite numbers: one bit test (:func:`nonfinite_masks`) when they
-        are small, numpy's test for the larger ones."""
-        key = tuple(spans)
-        masks = self.masks.get(key)
-        if masks is None:
-            if any(size > _SUM_CHECK_UP_TO for _offset, size in spans):
-                return all(bool(np.isfinite(np.frombuffer(buf, _F8, size, offset)).all()) for offset, size in spans)
-            masks = nonfinite_masks([offset + 8 * k for offset, size in spans for k in range(size)])
-            if len(self.masks) < _MAX_MASKS:
-                self.masks[key] = masks
-        exponents, carries, signs = masks
-        return not ((int.from_bytes(buf, "little") & exponents) + carries) & signs
-
-    def _name_nonfinite(self, arrays: list) -> None:
-        """Raise the :class:`InvalidField` of the first array of ``arrays`` ((name, array)
-        each) that holds a number that is not finite."""
-        for name, a in arrays:
-            if not all_finite(a):
-                raise InvalidField(self.schema, name, "holds NaN or infinite values")
-
     # -- writing ---------------------------------------------------------------------------
     def prepare(self, msg: Message) -> None:
         """``__post_init__`` of a message built locally: by the plan of its signature when
@@ -360,49 +315,43 @@ class Layout:
         for name, bound in self.clipped:
             if type(d[name]) is str:
                 d[name] = clip_utf8(d[name], bound)
-        parts, arrays, spans = self.write(msg)
+        parts, arrays = self.write(msg)
         try:
             payload = b"".join(parts)
         except TypeError:  # an array not C-contiguous (join takes contiguous memory only)
             for name, _shape, _offset in arrays:
                 d[name] = np.ascontiguousarray(d[name])
-            parts, arrays, spans = self.write(msg)
+            parts, arrays = self.write(msg)
             payload = b"".join(parts)
-        if spans and not self._arrays_finite(payload, spans):
-            self._name_nonfinite([(name, d[name]) for name in self.finite_arrays])
         for name, shape, offset in arrays:
             d[name] = np.ndarray(shape, _F8, payload, offset)
         d[PAYLOAD] = payload
         msg.validate()
 
-    def write(self, msg: Message) -> tuple[list, list, list]:
+    def write(self, msg: Message) -> tuple[list, list]:
         """(the payload of ``msg`` as bytes-like parts, (name, shape, offset) of each array's
-        data in it, (name, offset, size) of each array whose numbers must be finite), its
-        fields checked on the way but for those numbers (:meth:`prepare` tests them at once):
-        :class:`InvalidField` for a value the field does not allow; ``str[]`` made tuples,
-        numpy bools bools, arrays float64 (stored so on ``msg``)."""
+        data in it), every field checked on the way: :class:`InvalidField` for a value the
+        field does not allow; ``str[]`` made tuples, numpy bools bools, arrays float64 (stored
+        so on ``msg``)."""
         d = msg.__dict__
         parts: list = [self.header]
         offset = len(self.header)
         arrays: list = []
-        spans: list = []
         dims: dict[str, int] = {}
         for step in self.steps:
             op = step[0]
             if op == RUN:
-                _, st, names, types, finite_of, bools, _ends, checks, values_of, _finite = step
-                values = values_of(msg)
-                if tuple(map(type, values)) != types or (finite_of is not None and not math.isfinite(sum(finite_of(values)))):
-                    values = self._checked_scalars(d, names, values, bools, checks, dims)
-                try:
-                    raw = st.pack(*values)
-                except struct.error:  # an integer out of range: its check says which
-                    self._checked_scalars(d, names, values, bools, checks, dims)
-                    raise
+                _, st, names, _ends, checks, bools, _finite = step
+                values = [d[name] for name in names]
+                for check, value in zip(checks, values):
+                    check(value, dims)
+                for i in bools:
+                    values[i] = d[names[i]] = bool(values[i])
+                raw = st.pack(*values)
                 parts.append(raw)
                 offset += len(raw)
             elif op == ARRAY:
-                _, name, ndim, head, check, finite, _check_all = step
+                _, name, ndim, head, check = step
                 a = d[name]
                 if type(a) is not np.ndarray or a.dtype is not _F8:
                     a = d[name] = np.ascontiguousarray(a, dtype=_F8)
@@ -413,11 +362,8 @@ class Layout:
                 raw = head.pack(ndim, *shape)
                 offset += len(raw)
                 arrays.append((name, shape, offset))
-                size = a.size
-                if finite and size:
-                    spans.append((offset, size))
                 parts += (raw, a.data)
-                offset += 8 * size
+                offset += 8 * a.size
             else:
                 name, check = step[1], step[-1]
                 if op == STRS:
@@ -439,20 +385,7 @@ class Layout:
                         raw = text.encode()
                         parts += (U16.pack(len(raw)), raw)
                         offset += 2 + len(raw)
-        return parts, arrays, spans
-
-    @staticmethod
-    def _checked_scalars(d: dict, names, values, bools, checks, dims) -> tuple:
-        """The values of a run of numbers that are not all of their declared types or not all
-        finite: each field's check (:class:`InvalidField` naming the first wrong one), numpy
-        bools made bools (stored on the message)."""
-        for check, value in zip(checks, values):
-            check(value, dims)
-        if bools:
-            values = list(values)
-            for i in bools:
-                values[i] = d[names[i]] = bool(values[i])
-        return tuple(values)
+        return parts, arrays
 
     def encode_parts(self, msg: Message) -> list:
         """The payload of ``msg`` as a list of bytes-like parts (their concatenation)."""
@@ -467,11 +400,10 @@ class Layout:
         schema, n = self.schema, len(buf)
         values: list = []
         dims: dict[str, int] = {}
-        spans: list = []
         for step in self.steps:
             op = step[0]
             if op == RUN:
-                _, st, names, _types, finite_of, bools, ends, checks, _values_of, finite = step
+                _, st, names, ends, checks, bools, finite = step
                 end = pos + st.size
                 if end > n:
                     for name, field_end in zip(names, ends):
@@ -484,13 +416,12 @@ class Layout:
                         if v[i] > 1:
                             raise InvalidField(schema, names[i], f"bool byte is {v[i]}")
                         v[i] = v[i] == 1
-                if finite_of is not None and not math.isfinite(sum(finite_of(v))):
-                    for i in finite:
-                        checks[i](v[i], dims)
+                for i in finite:
+                    checks[i](v[i], dims)
                 values.extend(v)
                 pos = end
             elif op == ARRAY:
-                _, name, ndim, head, check, finite, _check_all = step
+                _, name, ndim, head, check = step
                 if pos + head.size <= n and buf[pos] == ndim:
                     shape = head.unpack_from(buf, pos)[1:]
                 else:  # another rank (refused by the field's check, once read) or a short payload
@@ -511,8 +442,6 @@ class Layout:
                     raise TruncatedMessage(schema, name, pos - n)
                 a = np.ndarray(shape, _F8, buf, start)
                 check(a, dims)
-                if finite and size:
-                    spans.append((start, size))
                 values.append(a)
             else:
                 name = step[1]
@@ -558,9 +487,6 @@ class Layout:
                     except ValueError as exc:
                         raise InvalidField(schema, name, f"invalid JSON: {exc}") from None
                 values.append(text)
-        if spans and not self._arrays_finite(buf, spans):
-            by_name = dict(zip(self.names, values))
-            self._name_nonfinite([(name, by_name[name]) for name in self.finite_arrays])
         return values, pos
 
     def build(self, values: list) -> Message:

@@ -22,13 +22,21 @@ callback, before the message reaches its inbox (off the control loop):
   whose ``controller_id`` does not start with the signer's name and a dot is refused: a
   certificate can speak only for the ids it names, armed or not;
 - **replay**: per key and id, each ``seq`` must be greater than the last one accepted (a
-  table of the :data:`MAX_IDS` ids heard from most recently).
+  table of the :data:`MAX_IDS` ids heard from most recently);
+- **a budget per certificate**, spent before anything costly: checking a signature takes
+  60–100 µs of the subscriber's thread, so each certificate (by its bytes, in the attachment)
+  may have at most :data:`SIGNER_BUDGET` messages checked (the inbox's budget of one sender),
+  and the messages over it are dropped before their signature is read; a flood of
+  well-formed messages with bad signatures under a valid certificate costs a table look-up
+  each beyond that, and never spends another certificate's budget; certificates not seen
+  before are checked against the CA at most :data:`NEW_CERTIFICATE_BUDGET` together (a
+  certificate already verified, the armed controller's, never waits for them).
 
 What is refused is counted in the program's :class:`hal.runtime.inbox.DropCounters`:
 ``unsigned`` (no attachment), ``signature`` (a malformed attachment, a certificate the CA did
 not sign or out of its validity, a bad signature), ``signer`` (a certificate that is not a
-controller's, or an id it does not name), ``replay``. Without ``--tls`` nothing is signed nor
-checked.
+controller's, or an id it does not name), ``replay``, ``rate_signer`` (a certificate over
+its budget). Without ``--tls`` nothing is signed nor checked.
 
 A process holding a controller's own private key is that controller: nothing here can tell
 them apart (a key compromise); give each controller its own certificate
@@ -42,6 +50,7 @@ import datetime
 import hashlib
 import struct
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
@@ -49,7 +58,7 @@ from typing import TypeVar
 from hal.runtime.access import CONTROLLER, MissingCertificate, certificate_paths
 from hal.runtime.codec import DecodeError, Message, decode
 from hal.runtime.errors import RuntimeFault
-from hal.runtime.inbox import DropCounters
+from hal.runtime.inbox import SENDER_BUDGET, Budget, DropCounters, TokenBucket
 from hal.runtime.keys import Keys
 
 M = TypeVar("M", bound=Message)
@@ -64,6 +73,12 @@ MAX_ATTACHMENT = 4096
 MAX_CERTIFICATES = 64
 #: ids whose last seq is kept, per key (the least recently heard from is forgotten first)
 MAX_IDS = 1024
+#: the budget of one certificate's messages whose signature is checked [messages/s, messages]:
+#: the inbox's budget of one sender (the signature is checked before the inbox sees them)
+SIGNER_BUDGET = SENDER_BUDGET
+#: the budget of the certificates not seen before, together [certificates/s, certificates]:
+#: checking one against the CA costs about a millisecond
+NEW_CERTIFICATE_BUDGET = Budget(rate=20.0, burst=20.0)
 #: the separator between a controller's name and its session id in its id
 ID_SEPARATOR = "."
 _HEADER = struct.Struct("<BH")  # version, signature length [bytes]
@@ -205,9 +220,14 @@ class SignatureVerifier:
     :param ca_certificate: the CA every signer's certificate must be signed by.
     :param drops: where refusals are counted.
     :param clock: the wall clock [s since the epoch] for the certificates' validity.
+    :param budget: each certificate's budget of checked messages (see the module docstring).
+    :param monotonic: the clock of the budgets [s].
     """
 
-    def __init__(self, ca_certificate, drops: DropCounters, *, clock: Callable[[], float] | None = None) -> None:
+    def __init__(
+        self, ca_certificate, drops: DropCounters, *, clock: Callable[[], float] | None = None,
+        budget: Budget = SIGNER_BUDGET, monotonic: Callable[[], float] = time.monotonic,
+    ) -> None:  # fmt: skip
         from cryptography.hazmat.primitives import hashes
         from cryptography.hazmat.primitives.asymmetric import ec
 
@@ -220,6 +240,11 @@ class SignatureVerifier:
         self._certificates: collections.OrderedDict[bytes, tuple[object, object, str]] = collections.OrderedDict()
         self._refused: collections.OrderedDict[bytes, tuple[str, str]] = collections.OrderedDict()  # DER -> (reason, text)
         self._last_seq: dict[str, collections.OrderedDict[str, int]] = collections.defaultdict(collections.OrderedDict)
+        self.budget = budget
+        self._monotonic = monotonic
+        #: certificate DER -> its budget (the :data:`MAX_CERTIFICATES` heard from most recently)
+        self._buckets: collections.OrderedDict[bytes, TokenBucket] = collections.OrderedDict()
+        self._new_certificates = TokenBucket(NEW_CERTIFICATE_BUDGET, monotonic())
         self.accepted = 0
 
     @classmethod
@@ -258,6 +283,8 @@ class SignatureVerifier:
             signature, der = unpack_attachment(attachment)
         except ValueError as exc:
             raise Rejected("signature", f"bad signature attachment: {exc}") from None
+        if not self._spend(der):
+            raise Rejected("rate_signer", f"a certificate over its budget of {self.budget.rate:g} messages/s: dropped before its signature is checked")
         public_key, name = self._certificate(der)
         try:
             public_key.verify(signature, signed_bytes(key, payload), self._algorithm)
@@ -281,6 +308,19 @@ class SignatureVerifier:
                 seen.popitem(last=False)
             self.accepted += 1
 
+    def _spend(self, der: bytes) -> bool:
+        """Spend one message of certificate ``der``'s budget; whether it had one."""
+        now = self._monotonic()
+        with self._lock:
+            bucket = self._buckets.get(der)
+            if bucket is None:
+                bucket = self._buckets[der] = TokenBucket(self.budget, now)
+                while len(self._buckets) > MAX_CERTIFICATES:
+                    self._buckets.popitem(last=False)
+            else:
+                self._buckets.move_to_end(der)
+            return bucket.take(now)
+
     def _certificate(self, der: bytes) -> tuple[object, str]:
         """(public key, controller name) of the certificate ``der``, checked and cached (a
         refused one too: the same bad certificate again costs a look-up, not a check)."""
@@ -292,6 +332,10 @@ class SignatureVerifier:
         if refused is not None:
             raise Rejected(*refused)
         if hit is None:
+            with self._lock:
+                spent = not self._new_certificates.take(self._monotonic())
+            if spent:
+                raise Rejected("rate_signer", f"the certificates not seen before over their budget of {NEW_CERTIFICATE_BUDGET.rate:g}/s: dropped before it is checked")
             try:
                 hit = self._verify_certificate(der)
             except Rejected as exc:
