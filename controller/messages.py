@@ -15,7 +15,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.runtime.codec import MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, Message, register, wire
+from hal.runtime.codec import MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, StampedMessage, register, wire
 
 #: Modes of the controller program (see :class:`controller.logic.ControllerLogic`).
 CONTROLLER_MODES = ("waiting", "running", "stopping", "stopped", "converged")
@@ -27,7 +27,7 @@ MAX_EVENTS_JSON_BYTES = 64 << 10
 
 @register
 @dataclass(frozen=True)
-class ControllerStatus(Message):
+class ControllerStatus(StampedMessage):
     """What the controller is doing.
 
     ``mode`` one of :data:`CONTROLLER_MODES`; ``stack`` the task names, highest priority
@@ -43,8 +43,6 @@ class ControllerStatus(Message):
     SCHEMA: ClassVar[str] = "vservo.controller.ControllerStatus"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     controller_id: str = wire("str", max_len=MAX_ID_BYTES)
     mode: str = wire("str", max_len=MAX_NAME_BYTES)
     reason: str = wire("str", max_len=MAX_TEXT_BYTES, clip=True)

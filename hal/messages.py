@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.runtime.codec import MAX_BYTES, MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, Message, register, wire
+from hal.runtime.codec import MAX_BYTES, MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, StampedMessage, register, wire
 
 #: Image encodings of :class:`ImageMsg`: raw pixels on one host, compressed across machines.
 IMAGE_ENCODINGS = ("raw", "jpeg", "png")
@@ -30,14 +30,12 @@ MAX_DOTS = 256
 
 @register
 @dataclass(frozen=True)
-class JointStateMsg(Message):
+class JointStateMsg(StampedMessage):
     """Measured joint state of the arm: ``positions`` [rad or m], ``velocities`` [rad/s or m/s]."""
 
     SCHEMA: ClassVar[str] = "vservo.hal.JointState"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     positions: np.ndarray = wire("f64[]", ("n",), max_len=MAX_JOINTS)
     velocities: np.ndarray = wire("f64[]", ("n",), max_len=MAX_JOINTS)
 
@@ -48,7 +46,7 @@ class JointStateMsg(Message):
 
 @register
 @dataclass(frozen=True)
-class HalStatus(Message):
+class HalStatus(StampedMessage):
     """State of the HAL's command gate and of the arm.
 
     ``gate``: ``disarmed`` (holding still, waiting for a controller's :class:`ArmRequest`
@@ -69,8 +67,6 @@ class HalStatus(Message):
     SCHEMA: ClassVar[str] = "vservo.hal.HalStatus"
     VERSION: ClassVar[int] = 2
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     gate: str = wire("str", max_len=MAX_NAME_BYTES)
     lifecycle: str = wire("str", max_len=MAX_NAME_BYTES)
     controller_id: str = wire("str", max_len=MAX_ID_BYTES)
@@ -92,15 +88,13 @@ class HalStatus(Message):
 
 @register
 @dataclass(frozen=True)
-class ImageMsg(Message):
+class ImageMsg(StampedMessage):
     """One camera frame. ``encoding`` ``raw``: ``data`` is ``height*width*channels`` uint8 in
     row-major order (OpenCV's BGR for 3 channels); ``jpeg`` / ``png``: an encoded file."""
 
     SCHEMA: ClassVar[str] = "vservo.camera.Image"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     width: int = wire("u64")
     height: int = wire("u64")
     channels: int = wire("u64")
@@ -160,7 +154,7 @@ class ImageMsg(Message):
 
 @register
 @dataclass(frozen=True)
-class DotPixelsMsg(Message):
+class DotPixelsMsg(StampedMessage):
     """What an ideal dot detector would see (the simulator's analytic camera): the pixels
     ``uv`` (k, 2) [px] of the k target dots inside the image, in the target's dot order,
     with ``visible`` false when some dot is outside the image or behind the camera."""
@@ -168,8 +162,6 @@ class DotPixelsMsg(Message):
     SCHEMA: ClassVar[str] = "vservo.camera.DotPixels"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     width: int = wire("u64")
     height: int = wire("u64")
     visible: bool = wire("bool")
@@ -177,7 +169,7 @@ class DotPixelsMsg(Message):
 
 @register
 @dataclass(frozen=True)
-class JointVelocityCommand(Message):
+class JointVelocityCommand(StampedMessage):
     """Joint velocities to apply now, ``velocities`` (n,) [rad/s or m/s].
 
     ``controller_id`` identifies the controller session (the HAL follows only the one
@@ -188,8 +180,6 @@ class JointVelocityCommand(Message):
     SCHEMA: ClassVar[str] = "vservo.controller.JointVelocityCommand"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     controller_id: str = wire("str", max_len=MAX_ID_BYTES)
     velocities: np.ndarray = wire("f64[]", (None,), max_len=MAX_JOINTS)
     source_stamp: float = wire("f64", default=0.0)
@@ -200,7 +190,7 @@ class JointVelocityCommand(Message):
 
 @register
 @dataclass(frozen=True)
-class ArmRequest(Message):
+class ArmRequest(StampedMessage):
     """A controller's explicit request that the HAL follow its commands from now on.
 
     The HAL grants it only while that controller's liveliness token
@@ -212,8 +202,6 @@ class ArmRequest(Message):
     SCHEMA: ClassVar[str] = "vservo.controller.ArmRequest"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     controller_id: str = wire("str", max_len=MAX_ID_BYTES)
 
     def validate(self) -> None:

@@ -11,7 +11,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from hal.runtime.codec import MAX_TEXT_BYTES, Message, register, wire
+from hal.runtime.codec import MAX_TEXT_BYTES, StampedMessage, register, wire
 
 N_FEATURES = 6
 #: The most dots of a target (the bound of ``uv`` and ``depths``).
@@ -20,7 +20,7 @@ MAX_DOTS = 256
 
 @register
 @dataclass(frozen=True)
-class FeatureSetMsg(Message):
+class FeatureSetMsg(StampedMessage):
     """Visual features of one image (see :class:`vision.pipeline.FeatureSet`).
 
     ``s`` (6,) the features (x_g, y_g, alpha, a_n, s_x, s_y) [-, -, rad, m, -, -],
@@ -32,8 +32,6 @@ class FeatureSetMsg(Message):
     SCHEMA: ClassVar[str] = "vservo.vision.FeatureSet"
     VERSION: ClassVar[int] = 1
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     image_seq: int = wire("u64")
     image_stamp: float = wire("f64")
     valid: bool = wire("bool")

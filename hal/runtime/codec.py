@@ -4,6 +4,8 @@ Every message type is a frozen dataclass (owned by the program that publishes it
 declares ``SCHEMA`` (a dotted name), ``VERSION`` (an int, bumped on any layout change) and
 its fields once each, with their wire kind: ``seq: int = wire("u64")``.  :func:`register`
 derives ``FIELDS`` (a tuple of :class:`Field`, in dataclass field order) from them.
+vservo's message types derive from :class:`StampedMessage`, whose ``seq`` and ``stamp``
+come first in each.
 :func:`encode` and :func:`decode` turn a message into bytes and back without pickle: a
 decoder never executes anything the sender chose.
 
@@ -91,6 +93,7 @@ from hal.runtime.codec_reader import decode, peek_schema
 from hal.runtime.codec_registry import (
     MESSAGE_ENTRY_POINT_GROUP,
     Message,
+    StampedMessage,
     load_message_modules,
     register,
     registered_schemas,
@@ -99,7 +102,7 @@ from hal.runtime.codec_registry import (
 __all__ = [
     "CLIP_MARK", "CODEC_VERSION", "KINDS", "MAGIC", "MAX_ARRAY_ELEMENTS", "MAX_ARRAY_NDIM", "MAX_BYTES", "MAX_ID_BYTES",
     "MAX_NAME_BYTES", "MAX_TEXT_BYTES", "MESSAGE_ENTRY_POINT_GROUP", "WIRE_METADATA", "DecodeError", "Field",
-    "InvalidField", "Layout", "Message", "OversizeMessage", "TruncatedMessage", "UnknownSchema",
+    "InvalidField", "Layout", "Message", "OversizeMessage", "StampedMessage", "TruncatedMessage", "UnknownSchema",
     "UnsupportedVersion", "WrongMessageType", "all_finite", "check_names", "clip_utf8", "decode", "encode", "encode_parts",
     "load_message_modules", "peek_schema", "register", "registered_schemas", "wire",
 ]

@@ -11,7 +11,7 @@ import inspect
 from collections.abc import Callable
 from typing import ClassVar, TypeVar
 
-from hal.runtime.codec_fields import WIRE_METADATA, Field
+from hal.runtime.codec_fields import WIRE_METADATA, Field, wire
 from hal.runtime.codec_layout import Layout
 from hal.runtime.codec_plans import PAYLOAD, plan_init
 
@@ -37,6 +37,16 @@ class Message:
         when it was built or read."""
         payload = self.__dict__.get(PAYLOAD)
         return payload if payload is not None else b"".join(self.LAYOUT.encode_parts(self))
+
+
+@dataclasses.dataclass(frozen=True)
+class StampedMessage(Message):
+    """The first two fields of every vservo message: ``seq``, the publisher's count of the
+    messages of this type it made, and ``stamp`` [s since the epoch], when it made this one
+    (a message type derives from this class and declares its own fields after them)."""
+
+    seq: int = wire("u64")
+    stamp: float = wire("f64")
 
 
 #: message classes by schema name

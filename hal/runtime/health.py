@@ -10,7 +10,7 @@ import time
 from dataclasses import dataclass
 from typing import ClassVar
 
-from hal.runtime.codec import MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, Message, register, wire
+from hal.runtime.codec import MAX_ID_BYTES, MAX_NAME_BYTES, MAX_TEXT_BYTES, StampedMessage, register, wire
 
 
 def now_stamp() -> float:
@@ -19,7 +19,7 @@ def now_stamp() -> float:
 
 @register
 @dataclass(frozen=True)
-class NodeHealth(Message):
+class NodeHealth(StampedMessage):
     """Health of one program, published about once a second by every program.
 
     ``rate_hz`` is the measured loop rate, ``target_rate_hz`` the asked one;
@@ -35,8 +35,6 @@ class NodeHealth(Message):
     SCHEMA: ClassVar[str] = "vservo.node.Health"
     VERSION: ClassVar[int] = 2
 
-    seq: int = wire("u64")
-    stamp: float = wire("f64")
     program: str = wire("str", max_len=MAX_NAME_BYTES)
     session_id: str = wire("str", max_len=MAX_ID_BYTES)
     state: str = wire("str", max_len=MAX_NAME_BYTES)
