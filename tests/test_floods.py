@@ -25,7 +25,7 @@ import pytest
 
 from hal.messages import HalStatus
 from hal.runtime.health import NodeHealth
-from test_ownership import Q_START, cell, desired_file  # noqa: F401 - the cell and its fixtures
+from test_ownership import Q_START, cell  # noqa: F401 - the cell fixture (desired_file is in conftest.py)
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow]
 
