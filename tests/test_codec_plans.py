@@ -180,9 +180,12 @@ def test_a_payload_length_once_decoded_is_read_whole_and_still_checked():
 
 def test_plans_are_a_bounded_cache():
     JointStateMsg.LAYOUT.clear_plans()
-    for n in range(1, 40):
-        _equal(decode(encode(JointStateMsg(1, 0.0, np.ones(n), np.ones(n)))), JointStateMsg(1, 0.0, np.ones(n), np.ones(n)))
-    assert len(JointStateMsg.LAYOUT.plans) == MAX_PLANS and len(JointStateMsg.LAYOUT.write_by_key) <= MAX_PLANS
+    try:
+        for n in range(1, 40):
+            _equal(decode(encode(JointStateMsg(1, 0.0, np.ones(n), np.ones(n)))), JointStateMsg(1, 0.0, np.ones(n), np.ones(n)))
+        assert len(JointStateMsg.LAYOUT.plans) == MAX_PLANS and len(JointStateMsg.LAYOUT.write_by_key) <= MAX_PLANS
+    finally:
+        JointStateMsg.LAYOUT.clear_plans()  # the tests after this one get the plans of their own signatures
 
 
 @settings(max_examples=400, deadline=None, derandomize=True)
