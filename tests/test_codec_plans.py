@@ -15,7 +15,7 @@ from hal.messages import DotPixelsMsg, HalStatus, ImageMsg, JointStateMsg, Joint
 from hal.runtime.codec import DecodeError, InvalidField, decode, encode, registered_schemas
 from hal.runtime.codec_plans import MAX_PLANS, nonfinite_masks
 from controller.messages import ControllerStatus
-from tests.test_codec import _equal, _error_of, _joint_state_payload, examples
+from test_codec import _equal, _error_of, _joint_state_payload, examples
 
 
 def _plannable_examples():

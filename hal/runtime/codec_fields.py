@@ -32,8 +32,10 @@ KINDS = ("u64", "i64", "f64", "bool", "str", "json", "bytes", "str[]", "f64[]")
 #: the wire's length and count prefixes
 U16 = struct.Struct("<H")
 U32 = struct.Struct("<I")
+#: struct format letter of each fixed-size kind
+FORMAT = {"u64": "Q", "i64": "q", "f64": "d", "bool": "B"}
 #: [bytes] the size of each fixed-size kind
-FIXED_SIZES = {"u64": 8, "i64": 8, "f64": 8, "bool": 1}
+FIXED_SIZES = {kind: struct.calcsize("<" + letter) for kind, letter in FORMAT.items()}
 #: the kinds of variable length besides ``f64[]`` (each declares ``max_len``)
 _TEXT_KINDS = ("str", "json", "bytes", "str[]")
 #: what ends a text cut to its bound (``clip=True`` fields, see :func:`clip_utf8`)

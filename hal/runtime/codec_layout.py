@@ -2,13 +2,13 @@
 are written and read, and what a valid value of each is.
 
 :func:`hal.runtime.codec_registry.register` compiles a :class:`Layout` per message class
-once: its header bytes, its fields as *segments* (consecutive fixed-size fields merged into
+once: its header bytes, its fields as *steps* (consecutive fixed-size fields merged into
 one precompiled ``struct.Struct``; a text, a byte string, a list of texts or a float64 array
-each one segment), and one check per field (:func:`field_check`: the type of a scalar, an
+each one step), and one check per field (:func:`field_check`: the type of a scalar, an
 integer's range, an array's rank, its shape and named dimensions, the finiteness of the
 numbers).  The same checks serve a message built locally (:meth:`Layout.prepare`, its
 ``__post_init__``) and one decoded (:meth:`Layout.read`, then :meth:`Layout.build`), so both
-agree on what is valid by construction.  Reading is checked as it goes: a segment that runs
+agree on what is valid by construction.  Reading is checked as it goes: a step that runs
 past the payload's end raises :class:`~hal.runtime.codec_fields.TruncatedMessage` naming the
 field, a bool byte other than 0 or 1, invalid UTF-8 or JSON, a rank or size over the limits
 or a text, list or axis over its declared bound
@@ -23,6 +23,7 @@ which hand it whatever they do not take.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import struct
@@ -37,6 +38,8 @@ from hal.runtime.codec_fields import (
     MAGIC,
     MAX_ARRAY_ELEMENTS,
     MAX_ARRAY_NDIM,
+    FIXED_SIZES,
+    FORMAT,
     Field,
     InvalidField,
     U16,
@@ -47,7 +50,6 @@ from hal.runtime.codec_fields import (
 )
 
 from hal.runtime.codec_plans import (
-    FORMAT,
     MAX_PLANNED_ELEMENTS,
     MAX_PLANS,
     PAYLOAD,
@@ -171,7 +173,7 @@ def _run_step(fields: Sequence[Field], checks: Sequence[Callable]) -> tuple:
     """The step of consecutive fixed-size ``fields``: (RUN, struct, names, each field's end
     [bytes] within the run, their checks, the indices of the bools, of the finite f64)."""
     st = struct.Struct("<" + "".join(FORMAT[f.kind] for f in fields))
-    ends = tuple(struct.calcsize("<" + "".join(FORMAT[f.kind] for f in fields[: k + 1])) for k in range(len(fields)))
+    ends = tuple(itertools.accumulate(FIXED_SIZES[f.kind] for f in fields))
     bools = tuple(i for i, f in enumerate(fields) if f.kind == "bool")
     finite = tuple(i for i, f in enumerate(fields) if f.kind == "f64" and f.finite)
     return (RUN, st, tuple(f.name for f in fields), ends, tuple(checks), bools, finite)

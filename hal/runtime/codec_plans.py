@@ -1,16 +1,15 @@
 """The fast path of the wire codec (:mod:`hal.runtime.codec`): a message of numbers, texts and
 float64 arrays (no ``bytes``, no ``str[]``) built and read whole, through one precompiled
-``struct.Struct`` per *signature* (the UTF-8 length [bytes] of each text, the shape of each
-array, in field order).
+``struct.Struct`` per *signature* (the shape of each array, then the UTF-8 length [bytes] of
+each text, each in field order).
 
 The figure it moves is the Zenoh hop (``vservo bench zenoh``, ``ratios.hop_over_bare``,
 target 1.5): a hop's codec work runs after milliseconds of sleep, on cold caches, where
-every Python and numpy call counts, and the field-by-field engine of
-:mod:`hal.runtime.codec_layout` costs about twice as much there (docs/benchmarks.md,
-"Figures (issue 25)").  It is plain Python, no generated code: a :class:`Plan` is data (the
-struct, the places of the prefixes, arrays, texts and numbers, the masks of the finiteness
-test) bound as closure variables of two short functions, its ``take`` and ``write``, and
-:func:`builder` makes a layout's ``build``.  Their loops run over a few small tuples with
+every Python and numpy call counts (docs/benchmarks.md, "Figures (issue 25)").  It is plain
+Python, no generated code: a :class:`Plan` is data (the struct, the places of the prefixes,
+arrays, texts and numbers, the masks of the finiteness test), read by two short functions,
+the plan's ``take`` (its data bound as closure variables) and the class's ``__init__``
+(:func:`plan_init`, which writes by the plan's ``writing``).  Their loops run over a few small tuples with
 the interpreter's core operations only (indexing, ``type(x) is``, tuple and dict stores): on
 cold caches a call of a less used C function (``map``, ``zip``, ``operator.itemgetter``,
 ``dict.update``) costs more than the whole loop it would replace.
@@ -24,6 +23,7 @@ comes out the same either way (the tests hold both paths to it).
 from __future__ import annotations
 
 import inspect
+import json
 import math
 import struct
 from collections.abc import Callable, Sequence
@@ -31,14 +31,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hal.runtime.codec_fields import FIXED_SIZES, U32
+from hal.runtime.codec_fields import FIXED_SIZES, FORMAT, U32
 
 if TYPE_CHECKING:
     from hal.runtime.codec_layout import Layout
     from hal.runtime.codec_registry import Message
 
-#: struct format letter of each fixed-size kind
-FORMAT = {"u64": "Q", "i64": "q", "f64": "d", "bool": "B"}
 #: most plans a layout keeps (signatures seen): a cache, made again on first use
 MAX_PLANS = 16
 #: arrays over this many elements are read by the field-by-field engine (numpy's finiteness
@@ -201,8 +199,6 @@ def _reader(cls, unpack_from, header_size, prefixes, scalars, bools, arrays, tex
 
 def _json_text(raw: bytes) -> str:
     """The text of a ``json`` field: UTF-8 that parses as JSON (``ValueError`` otherwise)."""
-    import json
-
     text = raw.decode()
     json.loads(text)
     return text
@@ -302,7 +298,7 @@ def plan_init(layout: Layout, dataclass_init: Callable[..., None]) -> Callable[.
 
 
 def arg_types(fields: Sequence) -> tuple[type, ...]:
-    """The exact Python type of each of ``fields``' values that :func:`build` takes."""
+    """The exact Python type of each of ``fields``' values that :func:`plan_init` takes."""
     return tuple(_ARG_TYPES[f.kind] for f in fields)
 
 
